@@ -1,0 +1,1 @@
+"""Point cloud, ground segmentation, rolling elevation map, traversability and costmap."""

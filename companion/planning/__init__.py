@@ -1,0 +1,1 @@
+"""Planner, path smoothing, setpoint generation and speed limits."""

@@ -1,0 +1,1 @@
+"""The safety gate: every outgoing command passes through it."""

@@ -1,0 +1,1 @@
+"""Visual-inertial odometry: feature tracking, IMU preintegration, estimator, landmarks."""

@@ -1,0 +1,1 @@
+"""Goals and missions: sources (ground station, .plan files, command line) and the executor state machine."""

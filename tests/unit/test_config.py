@@ -1,0 +1,40 @@
+import pytest
+
+from companion.config import Config, dump_config, from_dict, load_config
+from companion.errors import ConfigError
+
+
+def test_defaults_load_and_dump_round_trip(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text(dump_config(Config()))
+    assert load_config(p) == Config()
+
+
+def test_unknown_key_is_named(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("vehicle:\n  kind: rover\n  wheels: 4\n")
+    with pytest.raises(ConfigError, match=r"vehicle: unknown key\(s\) \['wheels'\]"):
+        load_config(p)
+
+
+def test_wrong_type_and_literal_are_named():
+    with pytest.raises(ConfigError, match=r"config.vehicle.max_speed_m_s: must be a number"):
+        from_dict(Config, {"vehicle": {"max_speed_m_s": "fast"}})
+    with pytest.raises(ConfigError, match=r"must be one of \['rover', 'copter'\]"):
+        from_dict(Config, {"vehicle": {"kind": "boat"}})
+    with pytest.raises(ConfigError, match=r"must have 3 items"):
+        from_dict(Config, {"camera": {"position_body_m": [1, 2]}})
+
+
+def test_validate_rejects_impossible_values():
+    with pytest.raises(ConfigError, match="footprint_radius_m must be > 0"):
+        from_dict(Config, {"vehicle": {"footprint_radius_m": -1.0}})
+
+
+def test_bad_yaml_and_missing_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("vehicle: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "missing.yaml")
