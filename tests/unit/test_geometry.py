@@ -86,3 +86,14 @@ def test_depth_image_backprojection_matches_pointwise():
     np.testing.assert_allclose(pts, ref, rtol=1e-5)
     with pytest.raises(ContractError, match=r"depth_m must be \[H, W\]"):
         backproject_depth_image(K, d.T)
+
+
+def test_geodetic_roundtrip_and_scale():
+    from companion.geometry.geodetic import GeoOrigin
+
+    o = GeoOrigin(-35.363261, 149.165230, 584.0)
+    lat, lon, alt = o.to_geodetic(100.0, -250.0, -10.0)
+    np.testing.assert_allclose(o.to_ned(lat, lon, alt), (100.0, -250.0, -10.0), atol=1e-6)
+    # one arc-minute of latitude is about one nautical mile (1852 m) at mid latitudes
+    n, e, d = o.to_ned(o.lat_deg + 1.0 / 60.0, o.lon_deg, o.alt_m)
+    assert abs(n - 1848.0) < 10.0 and abs(e) < 1e-9 and d == 0.0
