@@ -1,0 +1,198 @@
+"""The mission executor: a transport-free state machine from "link up" to "goal reached".
+
+Each tick the daemon fills :class:`MissionInputs` from the vehicle state and the safety gate, and
+asks :meth:`MissionExecutor.tick` for at most one :class:`Command` to issue (set a mode, arm, take
+off, land). Streaming setpoints along the path is not a command: while ``executor.navigating`` is
+true the daemon's control loop streams (through the gate); otherwise it streams nothing.
+
+Rules it keeps:
+- it never fights the operator: if the mode leaves GUIDED after we took control, the executor goes
+  to ``OVERRIDDEN`` and issues nothing more;
+- a landing is only commanded when the gate allows descent; otherwise the vehicle holds at the goal
+  and the refusal is reported;
+- retries are rate-limited and bounded; running out of them ends in ``FAILED`` with the reason.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass
+
+from mission.goals import Goal
+
+log = logging.getLogger(__name__)
+
+
+class Phase(enum.Enum):
+    WAIT_LINK = "wait_link"
+    WAIT_EKF = "wait_ekf"
+    GUIDED = "set_guided"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    NAVIGATE = "navigate"
+    LAND = "land"
+    DONE = "done"
+    OVERRIDDEN = "overridden"
+    FAILED = "failed"
+
+
+class CommandKind(enum.Enum):
+    SET_MODE = "set_mode"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    LAND = "land"
+
+
+@dataclass(frozen=True)
+class Command:
+    kind: CommandKind
+    mode: str = ""  # SET_MODE: mode name
+    altitude_m: float = 0.0  # TAKEOFF: height above home [m]
+
+
+@dataclass(frozen=True)
+class MissionInputs:
+    now_s: float
+    link_ok: bool
+    ekf_ok: bool
+    mode: str  # mode name, e.g. "GUIDED"
+    armed: bool
+    landed: bool
+    position_ned_m: tuple[float, float, float] | None
+    home_down_m: float = 0.0  # down of home in the world frame [m]
+    allow_descent: bool = False  # the safety gate's verdict on descent
+
+
+class MissionExecutor:
+    def __init__(
+        self,
+        vehicle_kind: str,
+        goals: list[Goal],
+        cruise_height_m: float = 3.0,
+        retry_interval_s: float = 2.0,
+        max_retries: int = 10,
+    ) -> None:
+        if vehicle_kind not in ("rover", "copter"):
+            raise ValueError(f"vehicle_kind must be rover or copter, got {vehicle_kind!r}")
+        self.vehicle_kind = vehicle_kind
+        self.goals = list(goals)
+        self.goal_index = 0
+        self.cruise_height_m = cruise_height_m
+        self.retry_interval_s = retry_interval_s
+        self.max_retries = max_retries
+        self.phase = Phase.WAIT_LINK
+        self.reason = ""
+        self._last_issue_s = -1e9
+        self._tries = 0
+        self._took_control = False
+        self._landing_refused = False
+
+    # -- queries -----------------------------------------------------------------------------
+    @property
+    def goal(self) -> Goal | None:
+        return self.goals[self.goal_index] if self.goal_index < len(self.goals) else None
+
+    @property
+    def navigating(self) -> bool:
+        """True while the control loop should stream setpoints toward :attr:`goal`."""
+        return self.phase is Phase.NAVIGATE
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in (Phase.DONE, Phase.FAILED, Phase.OVERRIDDEN)
+
+    @property
+    def landing_refused(self) -> bool:
+        return self._landing_refused
+
+    # -- transitions -------------------------------------------------------------------------
+    def _to(self, phase: Phase, reason: str = "") -> None:
+        if phase is not self.phase:
+            log.info("mission: %s -> %s%s", self.phase.value, phase.value, f" ({reason})" if reason else "")
+        self.phase, self.reason = phase, reason
+        self._tries = 0
+        self._last_issue_s = -1e9
+
+    def _issue(self, now_s: float, cmd: Command) -> Command | None:
+        if now_s - self._last_issue_s < self.retry_interval_s:
+            return None
+        if self._tries >= self.max_retries:
+            self._to(Phase.FAILED, f"{cmd.kind.value} not achieved after {self.max_retries} tries")
+            return None
+        self._tries += 1
+        self._last_issue_s = now_s
+        return cmd
+
+    def tick(self, inp: MissionInputs) -> Command | None:
+        """Advance the state machine; return the one command to issue now, if any."""
+        if self.finished:
+            return None
+        if self._took_control and inp.link_ok and inp.mode not in ("GUIDED", "LAND"):
+            self._to(Phase.OVERRIDDEN, f"mode changed to {inp.mode} by someone else")
+            return None
+        if self.phase is Phase.WAIT_LINK:
+            if inp.link_ok:
+                self._to(Phase.WAIT_EKF)
+            return None
+        if not inp.link_ok:
+            return None  # the gate holds on link loss; the state machine waits
+        if self.phase is Phase.WAIT_EKF:
+            if inp.ekf_ok and inp.position_ned_m is not None:
+                self._to(Phase.GUIDED)
+            return None
+        if self.phase is Phase.GUIDED:
+            if inp.mode == "GUIDED":
+                self._took_control = True
+                self._to(Phase.ARM)
+                return None
+            return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode="GUIDED"))
+        if self.phase is Phase.ARM:
+            if inp.armed:
+                airborne_needed = self.vehicle_kind == "copter"
+                self._to(Phase.TAKEOFF if airborne_needed else Phase.NAVIGATE)
+                return None
+            return self._issue(inp.now_s, Command(CommandKind.ARM))
+        assert inp.position_ned_m is not None
+        height_m = inp.home_down_m - inp.position_ned_m[2]
+        if self.phase is Phase.TAKEOFF:
+            if not inp.armed:
+                self._to(Phase.FAILED, "disarmed during takeoff")
+                return None
+            if height_m >= 0.9 * self.cruise_height_m:
+                self._to(Phase.NAVIGATE)
+                return None
+            # one takeoff command; re-issued only if the vehicle has not left the ground
+            if inp.landed or self._tries == 0:
+                return self._issue(inp.now_s, Command(CommandKind.TAKEOFF, altitude_m=self.cruise_height_m))
+            return None
+        if self.phase is Phase.NAVIGATE:
+            goal = self.goal
+            assert goal is not None
+            if goal.distance_m(inp.position_ned_m[0], inp.position_ned_m[1]) <= goal.acceptance_radius_m:
+                if goal.land_at_goal and self.vehicle_kind == "copter":
+                    self._to(Phase.LAND)
+                    return None
+                self.goal_index += 1
+                if self.goal is None:
+                    self._to(Phase.DONE, "goal reached")
+            return None
+        if self.phase is Phase.LAND:
+            if inp.landed:
+                self.goal_index += 1
+                self._to(Phase.DONE, "landed at goal")
+                return None
+            if not inp.allow_descent:
+                # hold at the goal; say why once, then keep asking the gate every tick
+                if not self._landing_refused:
+                    log.warning("mission: landing refused by the safety gate; holding at the goal")
+                self._landing_refused = True
+                return None
+            self._landing_refused = False
+            return self._issue(inp.now_s, Command(CommandKind.LAND))
+        return None
+
+    def report_result(self, cmd: Command, ok: bool, detail: str = "") -> None:
+        """Tell the executor how a command it issued went (for logging; progress is judged from state)."""
+        if not ok:
+            log.warning("mission: %s failed: %s", cmd.kind.value, detail)

@@ -1,0 +1,111 @@
+import json
+
+import pytest
+
+from companion.errors import MissionError
+from companion.geometry.geodetic import GeoOrigin
+from mission.executor import CommandKind, MissionExecutor, MissionInputs, Phase
+from mission.goals import Goal, load_plan, parse_cli_goal
+
+
+def inputs(t, **kw):
+    base = dict(now_s=t, link_ok=True, ekf_ok=True, mode="MANUAL", armed=False, landed=True,
+                position_ned_m=(0.0, 0.0, 0.0))
+    base.update(kw)
+    return MissionInputs(**base)
+
+
+def test_rover_sequence_to_goal():
+    ex = MissionExecutor("rover", [Goal(10.0, 0.0)])
+    assert ex.tick(inputs(0.0, link_ok=False)) is None and ex.phase is Phase.WAIT_LINK
+    ex.tick(inputs(0.1))
+    assert ex.phase is Phase.WAIT_EKF
+    ex.tick(inputs(0.2))
+    cmd = ex.tick(inputs(0.3))
+    assert cmd.kind is CommandKind.SET_MODE and cmd.mode == "GUIDED"
+    assert ex.tick(inputs(0.4)) is None  # rate-limited retry
+    ex.tick(inputs(0.5, mode="GUIDED"))
+    assert ex.tick(inputs(0.6, mode="GUIDED")).kind is CommandKind.ARM
+    ex.tick(inputs(0.7, mode="GUIDED", armed=True))
+    assert ex.navigating
+    ex.tick(inputs(5.0, mode="GUIDED", armed=True, position_ned_m=(5.0, 0.0, 0.0)))
+    assert ex.navigating
+    ex.tick(inputs(9.0, mode="GUIDED", armed=True, position_ned_m=(9.5, 0.2, 0.0)))
+    assert ex.phase is Phase.DONE and ex.finished
+
+
+def test_copter_takes_off_then_refuses_to_land_without_descent_permission():
+    ex = MissionExecutor("copter", [Goal(5.0, 0.0, land_at_goal=True)], cruise_height_m=3.0)
+    t = 0.0
+    for _ in range(3):
+        ex.tick(inputs(t))
+        t += 0.1
+    ex.tick(inputs(t, mode="GUIDED"))
+    ex.tick(inputs(t + 0.1, mode="GUIDED", armed=True))
+    assert ex.phase is Phase.TAKEOFF
+    cmd = ex.tick(inputs(t + 0.2, mode="GUIDED", armed=True))
+    assert cmd.kind is CommandKind.TAKEOFF and cmd.altitude_m == 3.0
+    ex.tick(inputs(t + 3, mode="GUIDED", armed=True, landed=False, position_ned_m=(0, 0, -2.9)))
+    assert ex.navigating
+    at_goal = dict(mode="GUIDED", armed=True, landed=False, position_ned_m=(5.0, 0.0, -3.0))
+    ex.tick(inputs(t + 6, **at_goal))
+    assert ex.phase is Phase.LAND
+    assert ex.tick(inputs(t + 7, allow_descent=False, **at_goal)) is None
+    assert ex.landing_refused
+    assert ex.tick(inputs(t + 8, allow_descent=True, **at_goal)).kind is CommandKind.LAND
+    ex.tick(inputs(t + 12, **{**at_goal, "mode": "LAND", "landed": True}))
+    assert ex.phase is Phase.DONE
+
+
+def test_operator_override_stops_the_executor():
+    ex = MissionExecutor("rover", [Goal(10.0, 0.0)])
+    for i, mode in enumerate(["MANUAL", "MANUAL", "MANUAL", "GUIDED"]):
+        ex.tick(inputs(i, mode=mode))
+    assert ex.phase is Phase.ARM
+    assert ex.tick(inputs(5, mode="HOLD")) is None
+    assert ex.phase is Phase.OVERRIDDEN and "HOLD" in ex.reason
+
+
+def test_arming_retries_are_bounded():
+    ex = MissionExecutor("rover", [Goal(1.0, 1.0)], retry_interval_s=1.0, max_retries=3)
+    for i in range(3):
+        ex.tick(inputs(i * 0.01, mode="GUIDED"))
+    assert ex.phase is Phase.ARM
+    issued = [ex.tick(inputs(10 + i, mode="GUIDED")) for i in range(5)]
+    assert sum(c is not None for c in issued) == 3
+    assert ex.phase is Phase.FAILED and "arm" in ex.reason
+
+
+def test_cli_goal_parsing():
+    g = parse_cli_goal("12.5,-3")
+    assert (g.north_m, g.east_m, g.down_m) == (12.5, -3.0, None)
+    with pytest.raises(MissionError, match="NORTH_M,EAST_M"):
+        parse_cli_goal("12.5")
+    with pytest.raises(MissionError, match="numbers"):
+        parse_cli_goal("north,3")
+    with pytest.raises(MissionError, match="finite"):
+        parse_cli_goal("nan,3")
+
+
+def _plan(items):
+    return {"fileType": "Plan", "version": 1, "mission": {"items": items}}
+
+
+def test_plan_file_waypoints_and_errors(tmp_path):
+    o = GeoOrigin(-35.0, 149.0, 600.0)
+    lat, lon, _ = o.to_geodetic(20.0, 10.0, 0.0)
+    wp = {"type": "SimpleItem", "command": 16, "frame": 3, "params": [0, 0, 0, 0, lat, lon, 4.0]}
+    land = {"type": "SimpleItem", "command": 21, "frame": 3, "params": [0, 0, 0, 0, lat, lon, 0]}
+    p = tmp_path / "m.plan"
+    p.write_text(json.dumps(_plan([{"type": "SimpleItem", "command": 22, "frame": 3, "params": [0] * 7}, wp, land])))
+    (g,) = load_plan(p, o)
+    assert abs(g.north_m - 20.0) < 1e-6 and abs(g.east_m - 10.0) < 1e-6 and g.down_m == -4.0 and g.land_at_goal
+    p.write_text(json.dumps(_plan([{**wp, "command": 183}])))
+    with pytest.raises(MissionError, match="item 0: unsupported command 183"):
+        load_plan(p, o)
+    p.write_text("{not json")
+    with pytest.raises(MissionError, match="not valid JSON"):
+        load_plan(p, o)
+    p.write_text(json.dumps({"fileType": "KML"}))
+    with pytest.raises(MissionError, match="fileType"):
+        load_plan(p, o)
