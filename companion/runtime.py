@@ -1,0 +1,140 @@
+"""Concurrency plumbing for the daemon: latest-value slots, supervised stage threads, sd_notify.
+
+Stages never wait on each other's work: each publishes its newest output into a :class:`Latest`
+slot stamped with the *capture* time of the data it came from, and consumers read whatever is
+newest. A slow or hung stage therefore shows up as stale stamps (judged by the safety gate) and as
+a missed heartbeat (judged by :class:`Stage`), never as a blocked setpoint stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Generic, TypeVar
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Stamped(Generic[T]):
+    value: T
+    stamp_s: float  # capture time of the data the value was computed from [s, daemon clock]
+    seq: int
+
+
+class Latest(Generic[T]):
+    """A thread-safe single-value mailbox: writers replace, readers take the newest."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Stamped[T] | None = None
+        self._seq = 0
+
+    def put(self, value: T, stamp_s: float) -> None:
+        with self._cond:
+            self._seq += 1
+            self._item = Stamped(value, stamp_s, self._seq)
+            self._cond.notify_all()
+
+    def get(self) -> Stamped[T] | None:
+        with self._cond:
+            return self._item
+
+    def wait_newer(self, seq: int, timeout_s: float) -> Stamped[T] | None:
+        """The newest item with ``seq`` greater than the given one, or None after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._item is None or self._item.seq <= seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return self._item
+
+
+class Stage:
+    """A supervised worker thread calling ``step()`` until stopped.
+
+    ``step`` returns normally after each unit of work (it should block at most ``period_s`` or on
+    a slot's ``wait_newer`` with a timeout). An exception in ``step`` is logged with its traceback,
+    counted, stored in :attr:`last_error` and the stage continues after a short pause: the safety
+    gate sees the stage as unhealthy through :meth:`healthy` and holds the vehicle.
+    """
+
+    def __init__(self, name: str, step: Callable[[], None], period_s: float = 0.0, hang_timeout_s: float = 2.0):
+        self.name = name
+        self._step = step
+        self.period_s = period_s
+        self.hang_timeout_s = hang_timeout_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"stage-{name}", daemon=True)
+        self.last_beat_s = time.monotonic()
+        self.last_step_ms = 0.0
+        self.errors = 0
+        self.last_error = ""
+        self._error_active = False
+
+    def start(self) -> "Stage":
+        self._thread.start()
+        return self
+
+    def stop(self, join_timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(join_timeout_s)
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def healthy(self, now_s: float | None = None) -> tuple[bool, str]:
+        """(ok, reason): not ok if the last step raised or no step finished within the hang timeout."""
+        now_s = time.monotonic() if now_s is None else now_s
+        if self._error_active:
+            return False, f"{self.name} failed: {self.last_error}"
+        age = now_s - self.last_beat_s
+        if age > self.hang_timeout_s:
+            return False, f"{self.name} hung for {age:.1f} s"
+        return True, ""
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                self._step()
+                self._error_active = False
+            except Exception as e:  # the supervised boundary: report, let the gate hold, carry on
+                self.errors += 1
+                self.last_error = f"{type(e).__name__}: {e}"
+                if not self._error_active:
+                    log.exception("stage %s raised", self.name)
+                self._error_active = True
+                self._stop.wait(0.2)
+            t1 = time.monotonic()
+            self.last_beat_s = t1
+            self.last_step_ms = (t1 - t0) * 1e3
+            if self.period_s > 0:
+                self._stop.wait(max(0.0, self.period_s - (t1 - t0)))
+
+
+def sd_notify(message: str) -> bool:
+    """Send a message (``READY=1``, ``WATCHDOG=1``, ``STATUS=...``) to systemd if it supervises us."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(addr)
+            s.sendall(message.encode())
+        return True
+    except OSError as e:
+        log.warning("sd_notify(%s) failed: %s", message, e)
+        return False

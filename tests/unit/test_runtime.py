@@ -1,0 +1,68 @@
+import os
+import socket
+import threading
+
+from companion.runtime import Latest, Stage, sd_notify
+
+
+def test_latest_wait_newer_returns_only_newer_items():
+    slot: Latest[int] = Latest()
+    assert slot.get() is None
+    assert slot.wait_newer(0, timeout_s=0.01) is None
+    slot.put(7, stamp_s=1.0)
+    item = slot.get()
+    assert item.value == 7 and item.stamp_s == 1.0
+    assert slot.wait_newer(item.seq, timeout_s=0.01) is None
+    threading.Timer(0.05, slot.put, args=(8, 2.0)).start()
+    newer = slot.wait_newer(item.seq, timeout_s=5.0)
+    assert newer.value == 8 and newer.seq == item.seq + 1
+
+
+def test_stage_reports_errors_and_recovers():
+    state = {"n": 0}
+    failed = threading.Event()
+    recovered = threading.Event()
+
+    def step():
+        state["n"] += 1
+        if state["n"] == 2:
+            failed.set()
+            raise RuntimeError("boom")
+        if state["n"] > 3:
+            recovered.set()
+            stage._stop.wait(0.01)
+
+    stage = Stage("t", step)
+    stage.start()
+    try:
+        assert failed.wait(5)
+        assert recovered.wait(5)
+        assert stage.errors == 1 and "RuntimeError: boom" in stage.last_error
+        assert stage.healthy()[0]
+    finally:
+        stage.stop()
+
+
+def test_stage_detects_a_hang():
+    release = threading.Event()
+    stage = Stage("slow", lambda: release.wait(5), hang_timeout_s=0.5)
+    stage.start()
+    try:
+        ok, reason = stage.healthy(now_s=stage.last_beat_s + 1.0)
+        assert not ok and "slow hung" in reason
+    finally:
+        release.set()
+        stage.stop()
+
+
+def test_sd_notify_sends_datagram(tmp_path, monkeypatch):
+    path = str(tmp_path / "notify")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)
+    srv.settimeout(2)
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    assert sd_notify("READY=1")
+    assert srv.recv(64) == b"READY=1"
+    srv.close()
+    monkeypatch.delenv("NOTIFY_SOCKET")
+    assert not sd_notify("READY=1")
