@@ -75,6 +75,9 @@ class Frame:
     intrinsics: CameraIntrinsics
     T_body_cam: NDArray[np.float64]
     source: str = "unknown"
+    # name -> 2-D array travelling with the image (e.g. "emulator_inv_depth" from the simulator)
+    attachments: dict[str, NDArray[np.generic]] = field(default_factory=dict)
+    capture_boot_s: float | None = None  # capture time on the autopilot's boot clock [s], if the source knows it
 
     def __post_init__(self) -> None:
         img = self.image
