@@ -2,11 +2,91 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
+
+
+@dataclass
+class ImuMonitorConfig:
+    min_rate_hz: float = 30.0  # below this the IMU is too slow for VIO [Hz]
+    max_gap_s: float = 0.1  # a gap longer than this between samples counts as a gap [s]
+    max_gap_fraction: float = 0.05  # more than this share of the recent time in gaps: too gappy [-]
+    reboot_backjump_s: float = 0.5  # time going back by more than this means the autopilot rebooted [s]
+    max_accel_m_s2: float = 160.0  # larger |specific force| is a corrupt sample [m/s^2]
+    max_gyro_rad_s: float = 35.0  # larger |rate| is a corrupt sample [rad/s]
+    window_s: float = 2.0  # length of the recent history the verdict is computed over [s]
+    buffer_s: float = 10.0  # samples older than this are dropped [s]
+
+    def validate(self) -> None:
+        if self.min_rate_hz <= 0 or self.max_gap_s <= 0 or self.window_s <= 0:
+            raise ValueError("imu monitor rates, gaps and windows must be > 0")
+        if self.buffer_s < self.window_s:
+            raise ValueError(f"buffer_s {self.buffer_s} must be >= window_s {self.window_s}")
+
+
+@dataclass
+class FrontendConfig:
+    max_features: int = 200  # tracked corners per frame
+    grid_rows: int = 6  # detection grid, rows
+    grid_cols: int = 8  # detection grid, columns
+    quality_level: float = 0.01  # Shi-Tomasi quality relative to the best corner [-]
+    min_distance_px: float = 15.0  # minimum spacing between corners [px]
+    klt_window_px: int = 21  # KLT window side [px]
+    klt_levels: int = 3  # pyramid levels above the base image
+    fb_max_px: float = 1.0  # forward-backward disagreement above this rejects a track [px]
+    ransac_px: float = 1.0  # essential-matrix RANSAC threshold [px]
+    rotation_check_px: float = 25.0  # tracks this far from the IMU-rotation prediction + epipolar fit are outliers [px]
+    keyframe_parallax_px: float = 12.0  # median rotation-compensated parallax that makes a keyframe [px]
+    keyframe_min_tracks: int = 60  # fewer tracks than this makes a keyframe [-]
+    opencv_threads: int = 1  # cv2.setNumThreads; 1 keeps the front end off the other stages' cores
+
+
+@dataclass
+class EstimatorConfig:
+    window_size: int = 10  # frames in the sliding window
+    gyro_noise_rad_s_rt_hz: float = 2.0e-3  # gyro white noise density [rad/s/sqrt(Hz)]
+    accel_noise_m_s2_rt_hz: float = 2.0e-2  # accelerometer white noise density [m/s^2/sqrt(Hz)]
+    gyro_bias_rw_rad_s2_rt_hz: float = 2.0e-5  # gyro bias random walk [rad/s^2/sqrt(Hz)]
+    accel_bias_rw_m_s3_rt_hz: float = 5.0e-4  # accelerometer bias random walk [m/s^3/sqrt(Hz)]
+    pixel_sigma_px: float = 1.0  # feature position noise [px]
+    huber_px: float = 2.0  # Huber threshold of the reprojection residual [px]
+    outlier_px: float = 6.0  # observations with a larger residual after a solve are dropped [px]
+    max_iterations: int = 6  # least-squares iterations per frame
+    init_window_s: float = 2.0  # IMU/visual history used by the initialisation [s]
+    init_min_frames: int = 8  # frames needed before the initialisation is tried
+    init_min_accel_std_m_s2: float = 0.15  # specific-force excitation below this: not exciting enough [m/s^2]
+    init_max_scale_rel_sigma: float = 0.03  # alignment scale 1-sigma above this (relative): reject [-]
+    init_min_parallax_px: float = 15.0  # parallax of the SfM reference pair [px]
+    scale_min_accel_std_m_s2: float = 0.1  # window excitation below this: scale reported unobservable [m/s^2]
+    min_landmark_obs: int = 3  # frames that must see a landmark before it enters the optimisation
+    max_landmarks: int = 150  # landmarks in the optimisation (the best-tracked first)
+    min_depth_m: float = 0.3  # landmarks nearer than this are rejected [m]
+    max_depth_m: float = 80.0  # landmarks farther than this are rejected [m]
+
+
+@dataclass
+class EkfTriangulationConfig:
+    min_observations: int = 3  # frames a feature must be seen in
+    min_parallax_deg: float = 1.0  # ray angle below this: depth not reported [deg]
+    max_rel_sigma: float = 0.2  # depth 1-sigma/depth above this: not reported [-]
+    max_frames: int = 12  # most recent frames of a track used
+    pixel_sigma_px: float = 1.0  # feature position noise [px]
+    pose_sigma_m: float = 0.02  # relative position noise of the EKF poses between frames [m]
+    max_reproj_px: float = 3.0  # rms reprojection above this rejects the point [px]
 
 
 @dataclass
 class VioConfig:
     source: Literal["vio", "ekf"] = "vio"  # vio: visual-inertial estimator; ekf: triangulate from EKF poses
-    max_features: int = 200  # tracked corners per frame
+    max_features: int = 200  # tracked corners per frame (copied into the front end)
+    imu: ImuMonitorConfig = field(default_factory=ImuMonitorConfig)
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    ekf: EkfTriangulationConfig = field(default_factory=EkfTriangulationConfig)
+
+    def validate(self) -> None:
+        self.imu.validate()
+        if self.estimator.window_size < 4:
+            raise ValueError(f"estimator.window_size must be >= 4, got {self.estimator.window_size}")
+        if self.max_features < 20:
+            raise ValueError(f"max_features must be >= 20, got {self.max_features}")
