@@ -5,6 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.geometry import R_body_cam_forward, make_T
+
 
 @dataclass
 class MavlinkConfig:
@@ -20,9 +25,46 @@ class MavlinkConfig:
 @dataclass
 class CameraConfig:
     source: Literal["sim", "opencv", "folder", "oak"] = "sim"  # which camera source to open
-    uri: str = "tcp:127.0.0.1:5600"  # sim: frame server; opencv: device/pipeline/URL/file; folder: path
+    # sim: frame server "tcp:HOST:PORT"; opencv: device index ("0"), device path ("/dev/video0"),
+    # GStreamer pipeline (contains " ! "), URL (rtsp://, http://) or video file; folder: a directory;
+    # oak: "" for the first device, or a device MX id / IP address
+    uri: str = "tcp:127.0.0.1:5600"
     calibration: str = ""  # calibration YAML written by `companion calibrate` ("" = from the source)
     # camera-to-body mounting: position of the optical centre in body FRD [m], tilt down [deg]
     position_body_m: tuple[float, float, float] = (0.2, 0.0, -0.5)
     pitch_down_deg: float = 10.0
     stall_timeout_s: float = 1.0  # a source with no frame for this long is reported stalled [s]
+    reconnect_after_stall_s: float = 5.0  # drop and reopen a connection silent this long [s] (0 = never)
+    reconnect_initial_s: float = 0.5  # first delay before reopening a lost source [s]
+    reconnect_max_s: float = 5.0  # longest delay between reopening attempts (doubling backoff) [s]
+    frozen_after_frames: int = 5  # this many identical consecutive images are reported frozen
+    lockstep: bool = False  # sim: acknowledge every frame so the simulator waits for the daemon
+    realtime: bool = True  # video file / folder: pace frames at their recorded rate (False: as fast as read)
+    width: int = 0  # opencv / oak: requested capture width [px] (0 = the device default)
+    height: int = 0  # opencv / oak: requested capture height [px] (0 = the device default)
+    fps: float = 0.0  # opencv / oak: requested frame rate [Hz] (0 = the device default)
+    oak_stereo_depth: bool = True  # oak: attach stereo depth aligned to RGB ("oak_stereo_depth_m", float32 [m])
+    oak_imu: bool = True  # oak: collect the OAK's IMU samples where the device has one
+
+    def validate(self) -> None:
+        for name in ("stall_timeout_s", "reconnect_initial_s", "reconnect_max_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.reconnect_max_s < self.reconnect_initial_s:
+            raise ValueError(
+                f"reconnect_max_s ({self.reconnect_max_s}) must be >= reconnect_initial_s ({self.reconnect_initial_s})"
+            )
+        if self.reconnect_after_stall_s < 0:
+            raise ValueError(f"reconnect_after_stall_s must be >= 0, got {self.reconnect_after_stall_s}")
+        if self.frozen_after_frames < 2:
+            raise ValueError(f"frozen_after_frames must be >= 2, got {self.frozen_after_frames}")
+        if self.width < 0 or self.height < 0 or self.fps < 0:
+            raise ValueError(f"width, height, fps must be >= 0, got {self.width}, {self.height}, {self.fps}")
+        if not -90.0 <= self.pitch_down_deg <= 90.0:
+            raise ValueError(f"pitch_down_deg must be within [-90, 90] deg, got {self.pitch_down_deg}")
+        if self.source in ("opencv", "folder") and not self.uri:
+            raise ValueError(f"uri must name the {self.source} input")
+
+    def T_body_cam(self) -> NDArray[np.float64]:
+        """Mounting transform (camera optical frame -> body FRD) from position and tilt."""
+        return make_T(R_body_cam_forward(np.radians(self.pitch_down_deg)), self.position_body_m)
