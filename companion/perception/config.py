@@ -2,8 +2,109 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
+
+
+@dataclass
+class ModelConfig:
+    input_hw: tuple[int, int] = (308, 406)  # network input height, width [px]; multiples of 14 (ViT patch)
+    providers: tuple[str, ...] = ("TensorRT", "CUDA", "CPU")  # execution providers, tried in this order
+    intra_op_threads: int = 0  # onnxruntime threads inside one operator (0 = onnxruntime's default)
+    inter_op_threads: int = 1  # onnxruntime threads across operators
+    min_finite_fraction: float = 0.99  # an output with fewer finite pixels than this is a model error [-]
+
+    def validate(self) -> None:
+        h, w = self.input_hw
+        if h <= 0 or w <= 0 or h % 14 or w % 14:
+            raise ValueError(f"input_hw must be positive multiples of 14, got {self.input_hw}")
+        known = {"TensorRT", "CUDA", "CPU"}
+        if not self.providers or not set(self.providers) <= known:
+            raise ValueError(f"providers must be a non-empty subset of {sorted(known)}, got {self.providers}")
+        if self.intra_op_threads < 0 or self.inter_op_threads < 0:
+            raise ValueError("thread counts must be >= 0")
+
+
+@dataclass
+class ScaleFitConfig:
+    mode: Literal["scale_shift", "scale_only"] = "scale_shift"  # metric 1/z = s*rel + t, or s*rel with t = 0
+    min_points: int = 20  # fewer usable sparse points than this: no fit [-]
+    min_inliers: int = 15  # fewer inliers than this: unhealthy [-]
+    min_inlier_ratio: float = 0.4  # lower inlier share of the usable points: unhealthy [-]
+    min_depth_m: float = 0.3  # sparse points nearer than this are not used [m]
+    max_depth_m: float = 30.0  # sparse points farther than this are not used [m]
+    sigma_floor_rel: float = 0.02  # each point's inverse-depth sigma is at least this share of 1/z [-]
+    ransac_iterations: int = 64  # hypotheses drawn (2-point samples; 1-point in scale_only)
+    ransac_threshold: float = 3.0  # inlier if |residual| < this many sigmas [-]
+    ransac_seed: int = 0  # seed of the sampler, so a fit is reproducible
+    irls_loss: Literal["huber", "tukey"] = "tukey"  # robust loss of the refinement
+    irls_iterations: int = 8  # refinement iterations (stops early on convergence)
+    huber_k: float = 1.345  # Huber corner [robust sigmas]
+    tukey_c: float = 4.685  # Tukey cut-off [robust sigmas]
+    max_residual_rel: float = 0.15  # RMS relative inverse-depth residual of the inliers above this: unhealthy [-]
+    max_scale_sigma_rel: float = 0.1  # 1-sigma of the scale above this share of it: unhealthy [-]
+    min_rel_spread: float = 1e-6  # spread (std) of the relative values at the points below this: degenerate
+
+    def validate(self) -> None:
+        if self.min_points < 3 or self.min_inliers < 2:
+            raise ValueError("min_points must be >= 3 and min_inliers >= 2")
+        if not 0.0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
+        if self.ransac_iterations < 1 or self.ransac_threshold <= 0:
+            raise ValueError("ransac_iterations must be >= 1 and ransac_threshold > 0")
+
+
+@dataclass
+class ScaleFilterConfig:
+    kind: Literal["kalman", "ema"] = "kalman"  # temporal filter on (log s, t); ema is the simple baseline
+    ema_alpha: float = 0.2  # EMA weight of the new value [-]
+    process_logs_per_sqrt_s: float = 0.05  # random-walk density of log(scale) [1/sqrt(s)]
+    process_shift_per_sqrt_s: float = 0.005  # random-walk density of the shift [1/m/sqrt(s)]
+    meas_floor_logs: float = 0.01  # added 1-sigma of a measured log(scale) (correlated network error) [-]
+    meas_floor_shift: float = 0.002  # added 1-sigma of a measured shift [1/m]
+    gate_chi2: float = 13.8  # Mahalanobis^2 above this rejects a measurement (2 dof, 99.9 %) [-]
+    reset_after_rejections: int = 5  # this many consecutive rejections: re-initialise on the new value
+    max_age_s: float = 1.0  # no accepted measurement for this long: the scale is stale and unusable [s]
+    default_dt_s: float = 0.1  # prediction step when stamps do not advance [s]
+
+    def validate(self) -> None:
+        if not 0.0 < self.ema_alpha <= 1.0:
+            raise ValueError(f"ema_alpha must be in (0, 1], got {self.ema_alpha}")
+        if self.gate_chi2 <= 0 or self.reset_after_rejections < 1 or self.max_age_s <= 0:
+            raise ValueError("gate_chi2, reset_after_rejections and max_age_s must be > 0")
+
+
+@dataclass
+class EdgeConfig:
+    rel_threshold: float = 0.08  # edge where |Sobel grad of 1/z| / (1/z) exceeds this [1/px]
+    dilate_radius_px: int = 5  # edge mask grown by this radius [px]
+    sky_rel_below: float = 0.0  # relative values <= this are sky (the network's far plateau) [-]
+
+    def validate(self) -> None:
+        if self.rel_threshold <= 0 or self.dilate_radius_px < 0:
+            raise ValueError("rel_threshold must be > 0 and dilate_radius_px >= 0")
+
+
+@dataclass
+class SigmaConfig:
+    model_sigma_rel: float = 0.05  # network error 1-sigma as a share of depth (grows with depth) [-]
+    edge_sigma_rel: float = 0.2  # extra 1-sigma share of depth right next to an edge [-]
+    edge_decay_px: float = 6.0  # the edge term decays with this length scale away from edges [px]
+
+
+@dataclass
+class ChecksConfig:
+    mounting_height_m: float = 0.0  # camera height above flat ground when on the ground (0 = unknown) [m]
+    ground_region_rows: float = 0.35  # the ground plane is fitted in this lower share of the image [-]
+    ground_stride_px: int = 8  # pixel stride of the ground-plane samples [px]
+    ground_min_points: int = 80  # fewer plane inliers than this: unavailable [-]
+    ground_inlier_m: float = 0.05  # plane RANSAC inlier distance, relative to the mounting height [-]
+    ground_max_tilt_deg: float = 15.0  # plane normal farther than this from gravity: not the ground [deg]
+    ground_tolerance_rel: float = 0.12  # |height ratio - 1| above this disagrees [-]
+    rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees [-]
+    vio_min_baseline_m: float = 1.0  # EKF displacement shorter than this: unavailable [m]
+    vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this disagrees [-]
+    max_scale_jump_rel: float = 0.25  # |fit / filtered scale - 1| above this: unhealthy fit [-]
 
 
 @dataclass
@@ -11,5 +112,18 @@ class DepthConfig:
     backend: Literal["onnx", "emulator", "oracle"] = "emulator"  # emulator/oracle exist in simulation only
     model_path: str = ""  # ONNX file of Depth Anything V2 (backend onnx)
     max_range_m: float = 20.0  # depth beyond this is not used [m]
+    min_range_m: float = 0.2  # depth nearer than this is not used [m]
     edge_mask: bool = True  # mask depth discontinuities (Sobel + dilation)
     smoothing: bool = True  # temporal filter on the scale/shift
+    model: ModelConfig = field(default_factory=ModelConfig)  # network runner
+    fit: ScaleFitConfig = field(default_factory=ScaleFitConfig)  # robust scale/shift fit
+    filter: ScaleFilterConfig = field(default_factory=ScaleFilterConfig)  # temporal filter
+    edges: EdgeConfig = field(default_factory=EdgeConfig)  # edge mask
+    sigma: SigmaConfig = field(default_factory=SigmaConfig)  # per-pixel uncertainty
+    checks: ChecksConfig = field(default_factory=ChecksConfig)  # independent scale references
+
+    def validate(self) -> None:
+        if not 0.0 < self.min_range_m < self.max_range_m:
+            raise ValueError(f"need 0 < min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
+        for sub in (self.model, self.fit, self.filter, self.edges):
+            sub.validate()

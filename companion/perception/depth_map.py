@@ -1,0 +1,104 @@
+"""Relative inverse depth + (scale, shift) with covariance -> metric depth with per-pixel sigma.
+
+Per pixel with relative inverse depth ``r``::
+
+    rho = s r + t,   z = 1 / rho                                        [m]
+    var_fit   = (dz/ds, dz/dt) C (dz/ds, dz/dt)^T = (r^2 Css + 2 r Cst + Ctt) z^4
+    sigma_mod = model_sigma_rel * z                     (network error growing with depth)
+    sigma_edg = edge_sigma_rel * z * exp(-d / edge_decay_px)   (d: distance to the nearest edge [px])
+    sigma     = sqrt(var_fit + sigma_mod^2 + sigma_edg^2)
+
+Pixels are invalid (depth NaN) where ``rho`` is not finite and positive, ``z`` is outside
+[min_range_m, max_range_m], or the input mask says so (edges, sky). :func:`metric_depth_arrays` is
+the fused numba kernel; :func:`metric_depth_arrays_reference` is the plain numpy statement of the same
+equations, kept for the agreement test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ContractError
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def _kernel(rel, keep, dist, s, t, css, cst, ctt, k_mod, k_edge, inv_decay, zmin, zmax, depth, sigma, valid):
+    H, W = rel.shape
+    nan = np.float32(np.nan)
+    for i in range(H):
+        for j in range(W):
+            r = np.float64(rel[i, j])
+            rho = s * r + t
+            ok = keep[i, j] and rho > 0.0 and math.isfinite(rho)
+            if ok:
+                z = 1.0 / rho
+                ok = zmin <= z <= zmax
+            if not ok:
+                depth[i, j] = nan
+                sigma[i, j] = nan
+                valid[i, j] = False
+                continue
+            z2 = z * z
+            v_fit = (r * r * css + 2.0 * r * cst + ctt) * z2 * z2
+            sm = k_mod * z
+            se = k_edge * z * math.exp(-np.float64(dist[i, j]) * inv_decay)
+            depth[i, j] = np.float32(z)
+            sigma[i, j] = np.float32(math.sqrt(max(v_fit, 0.0) + sm * sm + se * se))
+            valid[i, j] = True
+
+
+def _check(rel: NDArray, keep: NDArray, dist: NDArray) -> None:
+    if rel.ndim != 2 or keep.shape != rel.shape or dist.shape != rel.shape:
+        raise ContractError(f"rel, keep and dist must share one [H, W] shape, got {rel.shape}, {keep.shape}, {dist.shape}")
+
+
+def metric_depth_arrays(
+    rel: NDArray, scale: float, shift: float, cov_2x2: NDArray, keep: NDArray, dist_to_edge_px: NDArray,
+    model_sigma_rel: float, edge_sigma_rel: float, edge_decay_px: float, min_range_m: float, max_range_m: float,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_]]:
+    """(depth_m, sigma_m, valid), all ``[H, W]``, from relative inverse depth ``rel [H, W]``.
+
+    keep: ``[H, W]`` bool, False for pixels masked upstream (edges, sky). dist_to_edge_px: ``[H, W]``
+    float32 distance to the nearest edge [px]. ``cov_2x2`` is the covariance of (scale, shift).
+    """
+    rel = np.ascontiguousarray(rel, dtype=np.float32)
+    keep = np.ascontiguousarray(keep, dtype=np.bool_)
+    dist = np.ascontiguousarray(dist_to_edge_px, dtype=np.float32)
+    _check(rel, keep, dist)
+    C = np.asarray(cov_2x2, dtype=np.float64)
+    if not np.all(np.isfinite(C)):
+        raise ContractError(f"scale/shift covariance must be finite, got {C.tolist()}")
+    depth = np.empty(rel.shape, np.float32)
+    sigma = np.empty(rel.shape, np.float32)
+    valid = np.empty(rel.shape, np.bool_)
+    _kernel(rel, keep, dist, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
+            float(model_sigma_rel), float(edge_sigma_rel), 1.0 / float(edge_decay_px), float(min_range_m),
+            float(max_range_m), depth, sigma, valid)
+    return depth, sigma, valid
+
+
+def metric_depth_arrays_reference(
+    rel: NDArray, scale: float, shift: float, cov_2x2: NDArray, keep: NDArray, dist_to_edge_px: NDArray,
+    model_sigma_rel: float, edge_sigma_rel: float, edge_decay_px: float, min_range_m: float, max_range_m: float,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_]]:
+    """The same as :func:`metric_depth_arrays`, in plain numpy (float64)."""
+    r = np.asarray(rel, dtype=np.float64)
+    _check(r, np.asarray(keep), np.asarray(dist_to_edge_px))
+    C = np.asarray(cov_2x2, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        rho = scale * r + shift
+        z = 1.0 / rho
+        valid = np.asarray(keep, bool) & np.isfinite(rho) & (rho > 0) & (z >= min_range_m) & (z <= max_range_m)
+        jac_s = -r * z * z  # dz/ds
+        jac_t = -z * z  # dz/dt
+        v_fit = jac_s * jac_s * C[0, 0] + 2 * jac_s * jac_t * C[0, 1] + jac_t * jac_t * C[1, 1]
+        sm = model_sigma_rel * z
+        se = edge_sigma_rel * z * np.exp(-np.asarray(dist_to_edge_px, np.float64) / edge_decay_px)
+        sig = np.sqrt(np.maximum(v_fit, 0) + sm * sm + se * se)
+    depth = np.where(valid, z, np.nan).astype(np.float32)
+    sigma = np.where(valid, sig, np.nan).astype(np.float32)
+    return depth, sigma, valid

@@ -1,0 +1,203 @@
+"""Relative depth + sparse metric points -> metric :class:`DepthMap`: fit, filter, mask and sigma.
+
+:class:`MetricDepthEstimator` is a thin stateful wrapper over the pure functions of this package:
+
+1. edge mask on the inverse depth (:mod:`edges`), made scale-invariant by using the last filtered
+   (s, t) when there is one; edge pixels never enter the fit (whatever ``edge_mask`` says) and are
+   removed from the output when ``edge_mask`` is on;
+2. robust fit of (s, t) on the sparse points (:func:`fit_scale_shift`);
+3. temporal filter (Kalman on (log s, t), or none when ``smoothing`` is off);
+4. metric depth, per-pixel sigma and validity (:mod:`depth_map`).
+
+When no usable scale exists (never initialised, or stale: no accepted fit for ``filter.max_age_s``)
+the returned map is entirely invalid, and :attr:`status` says why; a stale scale is never used.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ContractError
+from companion.perception import checks as _checks
+from companion.perception.config import DepthConfig
+from companion.perception.depth_map import metric_depth_arrays
+from companion.perception.edges import distance_to_edges_px, edge_mask
+from companion.perception.scale_filter import (
+    EmaScaleFilter,
+    FilteredScale,
+    FilterState,
+    ScaleKalmanFilter,
+)
+from companion.perception.scale_fit import fit_scale_shift
+from companion.types import (
+    CameraIntrinsics,
+    DepthMap,
+    RelativeDepth,
+    ScaleCheck,
+    ScaleConsensus,
+    ScaleEstimate,
+    SparsePoints,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EstimatorStatus:
+    """What the last :meth:`MetricDepthEstimator.update` did (for the gate, logs and benchmarks)."""
+
+    stamp_s: float = math.nan
+    fit: ScaleEstimate | None = None
+    filtered: FilteredScale | None = None
+    scale_used: float = math.nan
+    shift_used: float = math.nan
+    usable: bool = False
+    reference_scale: float = math.nan  # filtered scale before this frame (for the jump check)
+    valid_fraction: float = 0.0
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    reasons: tuple[str, ...] = ()
+    edges_raw: NDArray[np.bool_] | None = None
+    edges_dilated: NDArray[np.bool_] | None = None
+
+
+class MetricDepthEstimator:
+    """Stateful metric-depth stage: ``update(rel, points, T_world_cam, intrinsics) -> DepthMap``."""
+
+    def __init__(self, cfg: DepthConfig | None = None) -> None:
+        self.cfg = cfg or DepthConfig()
+        self.cfg.validate()
+        self._kf = self._make_filter()
+        self.status = EstimatorStatus()
+
+    def _make_filter(self) -> ScaleKalmanFilter | EmaScaleFilter:
+        if self.cfg.filter.kind == "ema":
+            return EmaScaleFilter(self.cfg.filter)
+        return ScaleKalmanFilter(self.cfg.filter, scale_only=self.cfg.fit.mode == "scale_only")
+
+    def reset(self) -> None:
+        self._kf = self._make_filter()
+        self.status = EstimatorStatus()
+
+    def update(
+        self, rel: RelativeDepth, points: SparsePoints, T_world_cam: NDArray, intrinsics: CameraIntrinsics,
+        sky: NDArray | None = None,
+    ) -> DepthMap:
+        """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional mask."""
+        if not isinstance(rel, RelativeDepth):
+            raise ContractError(f"update needs RelativeDepth, got {type(rel).__name__}")
+        inv = np.asarray(rel.inv_depth, dtype=np.float32)
+        shp = (intrinsics.height, intrinsics.width)
+        if inv.shape != shp:
+            raise ContractError(f"relative depth is {inv.shape} but the intrinsics are {shp}")
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ContractError(f"T_world_cam must be 4x4, got {T.shape}")
+        cfg = self.cfg
+        ms: dict[str, float] = {}
+        prev = self.status.filtered
+        prev_ok = prev is not None and prev.usable
+        ref_scale = prev.scale if prev_ok else math.nan  # type: ignore[union-attr]
+
+        # 1. edges, on a metric-like inverse depth when a scale is known (scale/shift invariant then)
+        t0 = time.perf_counter()
+        if prev_ok:
+            assert prev is not None
+            rho = inv * np.float32(prev.scale) + np.float32(prev.shift)
+        else:
+            rho = inv
+        raw, dil = edge_mask(rho, cfg.edges.rel_threshold, cfg.edges.dilate_radius_px)
+        fit_ok = ~dil & np.isfinite(inv) & (inv > cfg.edges.sky_rel_below)
+        if sky is not None:
+            fit_ok &= ~np.asarray(sky, dtype=bool)
+        t1 = time.perf_counter()
+        ms["mask"] = (t1 - t0) * 1e3
+
+        # 2. fit (edge and invalid pixels excluded)
+        est = fit_scale_shift(inv, points, fit_ok, cfg.fit)
+        t2 = time.perf_counter()
+        ms["fit"] = (t2 - t1) * 1e3
+
+        # 3. temporal filter, or the raw fit
+        reasons: list[str] = []
+        if cfg.smoothing:
+            filt = self._kf.update(est, rel.stamp_s)
+        else:
+            filt = _raw_as_filtered(est, rel.stamp_s)
+        usable = filt.usable and math.isfinite(filt.scale) and np.all(np.isfinite(filt.cov_2x2))
+        reasons.extend(filt.reasons)
+        t3 = time.perf_counter()
+        ms["filter"] = (t3 - t2) * 1e3
+
+        # 4. metric depth + sigma + validity
+        keep = np.isfinite(inv) & (inv > cfg.edges.sky_rel_below)
+        if cfg.edge_mask:
+            keep &= ~dil
+        if sky is not None:
+            keep &= ~np.asarray(sky, dtype=bool)
+        if usable:
+            dist = distance_to_edges_px(raw)
+            s, t = filt.scale, filt.shift
+            depth, sigma, valid = metric_depth_arrays(
+                inv, s, t, filt.cov_2x2, keep, dist, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
+                cfg.sigma.edge_decay_px, cfg.min_range_m, cfg.max_range_m)
+        else:
+            s = t = math.nan
+            depth = np.full(shp, np.nan, np.float32)
+            sigma = np.full(shp, np.nan, np.float32)
+            valid = np.zeros(shp, bool)
+            reasons.append(f"no usable metric scale (filter {filt.state.value}): depth map all invalid")
+            log.warning("metric depth unavailable at %.3f s: %s", rel.stamp_s, "; ".join(reasons))
+        ms["sigma"] = (time.perf_counter() - t3) * 1e3
+        ms["total"] = sum(ms.values())
+
+        self.status = EstimatorStatus(
+            stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
+            reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, reasons=tuple(reasons),
+            edges_raw=raw, edges_dilated=dil)
+        return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,
+                        T_world_cam=T, source=f"{rel.source}+scale_fit")
+
+    def check_scale(
+        self, depth: DepthMap, *, mounting_height_m: float | None = None, rangefinder_m: float | None = None,
+        rangefinder_ray_cam: NDArray | None = None, rangefinder_limits_m: tuple[float, float] = (0.0, math.inf),
+        vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
+        ekf_healthy: bool = False, include_vio: bool = False,
+    ) -> ScaleConsensus:
+        """Run the configured scale checks on ``depth`` (the map this estimator just produced).
+
+        The ground plane runs when a mounting height is known (argument or config); the rangefinder
+        when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``.
+        """
+        cc = self.cfg.checks
+        out: list[ScaleCheck] = []
+        ref = self.status.reference_scale
+        out.append(_checks.fit_health_check(self.status.fit, cc, ref if math.isfinite(ref) else None))
+        h = cc.mounting_height_m if mounting_height_m is None else mounting_height_m
+        plane = None
+        if h and h > 0:
+            plane = _checks.fit_ground_plane(depth, cc, scale_hint_m=h) if depth.valid.any() else None
+            out.append(_checks.ground_plane_check(depth, cc, h, plane=plane))
+        if rangefinder_ray_cam is not None:
+            out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam,
+                                                 min_distance_m=rangefinder_limits_m[0],
+                                                 max_distance_m=rangefinder_limits_m[1], plane=plane))
+        if include_vio:
+            out.append(_checks.vio_ekf_check(vio_displacement_m, ekf_displacement_m, ekf_healthy, cc))
+        if not self.status.usable:
+            out.append(ScaleCheck("scale_state", _checks.CheckResult.DISAGREE,
+                                  "; ".join(self.status.reasons) or "no usable scale"))
+        return _checks.consensus(out, depth.stamp_s)
+
+
+def _raw_as_filtered(est: ScaleEstimate, stamp_s: float) -> FilteredScale:
+    """The unfiltered fit in the filter's output type (smoothing off): usable only when healthy."""
+    state = FilterState.TRACKING if est.healthy else FilterState.STALE
+    reasons = () if est.healthy else ("fit unhealthy, no smoothing: " + "; ".join(est.reasons),)
+    return FilteredScale(stamp_s, est.scale, est.shift, np.array(est.cov_2x2, dtype=np.float64), state,
+                         0.0 if est.healthy else math.inf, est.healthy, math.nan, 0, 0, 0, reasons)

@@ -1,0 +1,248 @@
+"""Robust fit of the affine map from a network's relative inverse depth to metric inverse depth.
+
+Model (inverse-depth space, where monocular networks are affine-ambiguous)::
+
+    1 / z_i  =  s * r_i + t   (+ noise)          [1/m]
+
+with ``r_i`` the relative inverse depth sampled bilinearly at sparse point ``i`` and ``z_i`` its
+metric z-depth from VIO. ``scale_only`` fixes ``t = 0``.
+
+Steps: (1) sample ``r`` at the points' pixels, dropping points whose 2x2 bilinear support touches an
+invalid/edge pixel or leaves the image, and points outside the usable depth range; (2) RANSAC with
+2-point (1-point) minimal samples scored by MSAC on sigma-normalised residuals; (3) iteratively
+reweighted least squares (Huber or Tukey) started from the RANSAC inliers; (4) the covariance of
+(s, t) from the inliers' residuals: ``cov = sigma_hat^2 (A^T W A)^-1`` with ``sigma_hat^2`` the
+weighted residual variance (so it follows the real spread even when the points' sigmas are off).
+
+Failure is reported, never raised, for data problems: the returned :class:`ScaleEstimate` is
+``healthy=False`` with reasons (too few points, too few inliers, degenerate spread, large residual,
+uncertain scale). Contract violations (shapes) raise :class:`ContractError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ContractError
+from companion.perception.config import ScaleFitConfig
+from companion.types import RelativeDepth, ScaleEstimate, SparsePoints
+
+log = logging.getLogger(__name__)
+
+NAN_COV = ((math.nan, math.nan), (math.nan, math.nan))
+
+
+def sample_bilinear(
+    img: NDArray, uv_px: NDArray, valid: NDArray | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Bilinear samples of ``img [H, W]`` at pixels ``uv_px [N, 2]`` (u = column, v = row).
+
+    Returns (values ``[N]``, ok ``[N]``). ``ok`` is False where the 2x2 support leaves the image, holds
+    a non-finite value, or touches a pixel where ``valid`` is False; values there are NaN.
+    """
+    im = np.asarray(img)
+    if im.ndim != 2:
+        raise ContractError(f"image to sample must be [H, W], got {im.shape}")
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+    H, W = im.shape
+    u, v = uv[:, 0], uv[:, 1]
+    fin = np.isfinite(u) & np.isfinite(v)
+    u0 = np.floor(np.where(fin, u, -10.0)).astype(np.int64)
+    v0 = np.floor(np.where(fin, v, -10.0)).astype(np.int64)
+    inside = fin & (u0 >= 0) & (v0 >= 0) & (u0 + 1 < W) & (v0 + 1 < H)
+    # pixels exactly on the last row/column: use a degenerate support on the border
+    on_edge = fin & ~inside & (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
+    u0 = np.where(on_edge, np.minimum(u0, W - 2), u0)
+    v0 = np.where(on_edge, np.minimum(v0, H - 2), v0)
+    inside |= on_edge
+    uc = np.where(inside, u0, 0)
+    vc = np.where(inside, v0, 0)
+    fu = np.where(inside, u - uc, 0.0)
+    fv = np.where(inside, v - vc, 0.0)
+    a = im[vc, uc].astype(np.float64)
+    b = im[vc, uc + 1].astype(np.float64)
+    c = im[vc + 1, uc].astype(np.float64)
+    d = im[vc + 1, uc + 1].astype(np.float64)
+    val = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+    ok = inside & np.isfinite(a) & np.isfinite(b) & np.isfinite(c) & np.isfinite(d)
+    if valid is not None:
+        vm = np.asarray(valid, dtype=bool)
+        if vm.shape != im.shape:
+            raise ContractError(f"valid mask must be {im.shape}, got {vm.shape}")
+        ok &= vm[vc, uc] & vm[vc, uc + 1] & vm[vc + 1, uc] & vm[vc + 1, uc + 1]
+    val = np.where(ok, val, np.nan)
+    return val, ok
+
+
+def _wls(x: NDArray, y: NDArray, w: NDArray, scale_only: bool) -> tuple[float, float, NDArray]:
+    """Weighted least squares of y = s x + t. Returns (s, t, (A^T W A)^-1 as 2x2)."""
+    if scale_only:
+        sxx = float(np.sum(w * x * x))
+        if sxx <= 0:
+            return math.nan, 0.0, np.full((2, 2), np.nan)
+        s = float(np.sum(w * x * y)) / sxx
+        inv = np.array([[1.0 / sxx, 0.0], [0.0, 0.0]])
+        return s, 0.0, inv
+    sw = float(np.sum(w))
+    sx = float(np.sum(w * x))
+    sxx = float(np.sum(w * x * x))
+    sy = float(np.sum(w * y))
+    sxy = float(np.sum(w * x * y))
+    # normal equations [[sxx, sx], [sx, sw]] [s, t]^T = [sxy, sy]^T
+    det = sxx * sw - sx * sx
+    if not det > 1e-300:
+        return math.nan, math.nan, np.full((2, 2), np.nan)
+    s = (sw * sxy - sx * sy) / det
+    t = (sxx * sy - sx * sxy) / det
+    inv = np.array([[sw, -sx], [-sx, sxx]]) / det
+    return s, t, inv
+
+
+def _robust_weights(u: NDArray, loss: str, huber_k: float, tukey_c: float) -> NDArray:
+    """IRLS weights psi(u)/u for standardised residuals ``u``."""
+    a = np.abs(u)
+    if loss == "huber":
+        return np.where(a <= huber_k, 1.0, huber_k / np.maximum(a, 1e-12))
+    return np.where(a < tukey_c, (1.0 - (u / tukey_c) ** 2) ** 2, 0.0)
+
+
+def _unhealthy(n_points: int, reasons: list[str], s: float = math.nan, t: float = math.nan,
+               cov: tuple = NAN_COV, n_in: int = 0, residual: float = math.nan) -> ScaleEstimate:
+    return ScaleEstimate(scale=s, shift=t, cov_2x2=cov, n_inliers=n_in, n_points=n_points,
+                         residual=residual, healthy=False, reasons=tuple(reasons))
+
+
+def fit_scale_shift(
+    rel: RelativeDepth | NDArray,
+    points: SparsePoints,
+    valid_mask: NDArray | None = None,
+    cfg: ScaleFitConfig | None = None,
+) -> ScaleEstimate:
+    """Fit metric inverse depth = ``s * rel + t`` to sparse metric points, robustly.
+
+    rel: :class:`RelativeDepth` or its inverse-depth array ``[H, W]`` (larger = nearer).
+    points: sparse metric points in this frame's camera (pixels, z-depth [m], 1-sigma [m]).
+    valid_mask: ``[H, W]`` bool, False at edge / invalid pixels (those never enter the fit).
+    Returns a :class:`ScaleEstimate`; ``residual`` is the RMS relative inverse-depth residual of the
+    inliers (``(s r + t) z - 1``, about the relative depth error). ``n_points`` counts the usable points.
+    """
+    cfg = cfg or ScaleFitConfig()
+    inv = rel.inv_depth if isinstance(rel, RelativeDepth) else np.asarray(rel)
+    if inv.ndim != 2:
+        raise ContractError(f"relative inverse depth must be [H, W], got {inv.shape}")
+    if not isinstance(points, SparsePoints):
+        raise ContractError(f"points must be SparsePoints, got {type(points).__name__}")
+    scale_only = cfg.mode == "scale_only"
+    n_total = len(points)
+
+    r, ok = sample_bilinear(inv, points.uv_px, valid_mask)
+    z = np.asarray(points.depth_m, dtype=np.float64)
+    sz = np.asarray(points.sigma_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        ok &= np.isfinite(z) & (z >= cfg.min_depth_m) & (z <= cfg.max_depth_m)
+        ok &= np.isfinite(sz) & (sz > 0)
+    x = r[ok]
+    y = 1.0 / z[ok]
+    # sigma of 1/z from sigma of z: d(1/z) = dz / z^2, floored at a share of 1/z
+    sig = np.maximum(sz[ok] / z[ok] ** 2, cfg.sigma_floor_rel * y)
+    n = int(x.size)
+    reasons: list[str] = []
+    if n < cfg.min_points:
+        reasons.append(f"too few usable points: {n} < {cfg.min_points} (of {n_total}; the rest off-image, "
+                       f"on edges/invalid pixels or outside {cfg.min_depth_m}-{cfg.max_depth_m} m)")
+        return _unhealthy(n, reasons)
+    if float(np.std(x)) < cfg.min_rel_spread and not scale_only:
+        reasons.append(f"degenerate: relative depth spread {np.std(x):.3g} < {cfg.min_rel_spread:g} at the points")
+        return _unhealthy(n, reasons)
+
+    # --- RANSAC (vectorised over hypotheses), MSAC score on sigma-normalised residuals ---
+    rng = np.random.default_rng(cfg.ransac_seed)
+    m = cfg.ransac_iterations
+    th = cfg.ransac_threshold
+    if scale_only:
+        i = rng.integers(0, n, size=m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_h = y[i] / x[i]
+        t_h = np.zeros(m)
+    else:
+        i = rng.integers(0, n, size=m)
+        j = (i + rng.integers(1, n, size=m)) % n  # j != i
+        dx = x[i] - x[j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_h = (y[i] - y[j]) / dx
+        t_h = y[i] - s_h * x[i]
+    good = np.isfinite(s_h) & (s_h > 0) & np.isfinite(t_h)
+    if not np.any(good):
+        reasons.append("no RANSAC hypothesis with a positive scale (relative depth not increasing with 1/z?)")
+        return _unhealthy(n, reasons)
+    s_h, t_h = s_h[good], t_h[good]
+    res = (s_h[:, None] * x[None, :] + t_h[:, None] - y[None, :]) / sig[None, :]
+    cost = np.minimum(res * res, th * th).sum(axis=1)
+    best = int(np.argmin(cost))
+    inl = np.abs(res[best]) < th
+    if int(inl.sum()) < 2:
+        reasons.append(f"RANSAC found {int(inl.sum())} inliers")
+        return _unhealthy(n, reasons)
+
+    # --- IRLS refinement from the RANSAC inliers ---
+    w_sig = 1.0 / (sig * sig)
+    w_rob = inl.astype(np.float64)
+    s, t, _ = _wls(x, y, w_sig * w_rob, scale_only)
+    scale_hat = 1.0
+    for _ in range(cfg.irls_iterations):
+        u = (s * x + t - y) / sig
+        # robust scale of the standardised residuals (MAD over the current support)
+        core = np.abs(u[w_rob > 0])
+        scale_hat = max(1.4826 * float(np.median(core)), 1e-9) if core.size else 1.0
+        w_new = _robust_weights(u / scale_hat, cfg.irls_loss, cfg.huber_k, cfg.tukey_c)
+        s_new, t_new, _ = _wls(x, y, w_sig * w_new, scale_only)
+        if not (math.isfinite(s_new) and math.isfinite(t_new)):
+            break
+        converged = abs(s_new - s) <= 1e-9 * abs(s) + 1e-15 and abs(t_new - t) <= 1e-9 * max(abs(t), abs(s)) + 1e-15
+        s, t, w_rob = s_new, t_new, w_new
+        if converged:
+            break
+
+    u = (s * x + t - y) / sig
+    if cfg.irls_loss == "tukey":
+        inliers = np.abs(u) < cfg.tukey_c * scale_hat
+    else:
+        inliers = np.abs(u) < th * max(scale_hat, 1.0)
+    n_in = int(inliers.sum())
+    p = 1 if scale_only else 2
+    if n_in <= p:
+        reasons.append(f"too few inliers: {n_in} of {n}")
+        return _unhealthy(n, reasons, s, t, n_in=n_in)
+    # final weighted LS on the inliers; covariance from their residuals
+    w_fin = w_sig * inliers
+    s, t, inv_n = _wls(x, y, w_fin, scale_only)
+    rr = (s * x + t - y)
+    sigma2 = float(np.sum(w_fin * rr * rr)) / (n_in - p)
+    cov = sigma2 * inv_n
+    if scale_only:
+        cov[1, 1] = cov[0, 1] = cov[1, 0] = 0.0
+    rel_res = rr[inliers] / y[inliers]
+    residual = float(np.sqrt(np.mean(rel_res * rel_res)))
+    cov_t = ((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1])))
+
+    ratio = n_in / n
+    if n_in < cfg.min_inliers:
+        reasons.append(f"too few inliers: {n_in} < {cfg.min_inliers}")
+    if ratio < cfg.min_inlier_ratio:
+        reasons.append(f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio:.2f}")
+    if not (s > 0 and math.isfinite(s) and math.isfinite(t)):
+        reasons.append(f"non-positive or non-finite scale {s:.4g}")
+    if residual > cfg.max_residual_rel:
+        reasons.append(f"RMS relative residual {residual:.3f} > {cfg.max_residual_rel:.3f}")
+    s_sigma_rel = math.sqrt(max(cov[0, 0], 0.0)) / abs(s) if s else math.inf
+    if not np.all(np.isfinite(cov)) or s_sigma_rel > cfg.max_scale_sigma_rel:
+        reasons.append(f"scale 1-sigma {s_sigma_rel:.1%} of the scale > {cfg.max_scale_sigma_rel:.0%}")
+    healthy = not reasons
+    if not healthy:
+        log.debug("scale fit unhealthy: %s", "; ".join(reasons))
+    return ScaleEstimate(scale=float(s), shift=float(t), cov_2x2=cov_t, n_inliers=n_in, n_points=n,
+                         residual=residual, healthy=healthy, reasons=tuple(reasons))
