@@ -1,0 +1,862 @@
+"""The companion's MAVLink link: connection, identity, receive thread, commands, streams, setpoints.
+
+Public API (what the daemon loop uses)::
+
+    link = MavlinkLink.open(cfg.mavlink, vehicle_kind="rover")   # any pymavlink connection string
+    state = link.wait_connected(timeout_s=10)      # VehicleState once the autopilot's HEARTBEAT arrived
+    report = link.wait_streams(timeout_s=10)       # StreamReport: requested / accepted / DENIED fallbacks
+    link.verify_rates(window_s=2)                  # measured rates against the accepted ones
+    link.state                                     # thread-safe VehicleState snapshot (vehicle_state.py)
+    sample = link.imu_queue.get(timeout=1)         # companion.types.ImuSample, companion clock
+    link.add_imu_listener(fn)                      # or a callback per ImuSample (receive thread)
+    link.set_mode("GUIDED"); link.arm(); link.takeoff(3.0); link.hold(); link.land(); link.disarm()
+    link.command(MAV_CMD, params)                  # COMMAND_LONG with ack, timeout and retry
+    link.send_setpoint(setpoint)                   # companion.types.Setpoint -> SET_POSITION_TARGET_LOCAL_NED
+    streamer = link.setpoint_streamer(); streamer.update(setpoint)   # steady resend from its own thread
+    link.statustext("scale check failed: holding", severity=4)
+    link.close()
+
+Identity: the autopilot's system id (``cfg.target_system``, or the first autopilot HEARTBEAT's) and
+component id ``cfg.source_component`` (191, MAV_COMP_ID_ONBOARD_COMPUTER); HEARTBEAT type 18
+(ONBOARD_CONTROLLER), autopilot 8 (INVALID) at 1 Hz. Nothing is sent before the system id is known,
+so the link never speaks as system 255 (which ArduPilot would treat as the ground station).
+
+Threads: a receive thread parses every frame (garbage, bad CRCs and truncated frames come out of
+pymavlink as BAD_DATA and are counted), records it (``cfg.record_tlog``), updates the
+:class:`~companion.io.vehicle_state.VehicleStateTracker`, matches COMMAND_ACKs and answers
+TIMESYNC; a housekeeping thread sends HEARTBEAT and TIMESYNC requests and re-requests the streams
+after an autopilot reboot. Every send goes through one lock (pymavlink's sequence numbers and
+signing state are not thread-safe). Callbacks run on the receive thread: keep them short.
+
+Commands (:meth:`MavlinkLink.command`) are serialised; each try waits ``cfg.command_timeout_s``
+for a COMMAND_ACK whose ``command`` matches and whose target is our own system/component (or 0/0
+from autopilots that do not fill the target), from the autopilot; IN_PROGRESS extends the wait;
+``cfg.command_retries`` tries with ``confirmation`` counting up. :class:`CommandError` carries the
+command and the result on rejection or silence.
+
+Stream requests use MAV_CMD_SET_MESSAGE_INTERVAL. A DENIED rate (ArduPilot: above 0.8 x
+SCHED_LOOP_RATE) is retried down a ladder of common rates until one is accepted; the report says
+so. IMU message types are tried in ``cfg.imu_messages`` order until one is accepted.
+
+A ``.tlog`` connection string replays the log (paced by ``cfg.replay_speed``) through the same
+tracker, with the log's timestamps as the clock; such a link is read-only (sending raises
+:class:`LinkError`).
+
+Before exiting or on an internal fault the daemon should call :meth:`hold` (BRAKE on a copter,
+HOLD on a rover): ArduPilot has no companion-loss failsafe.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+from companion.errors import CommandError, ContractError, LinkError
+from companion.io.config import MavlinkConfig
+from companion.io.recorder import TlogRecorder
+from companion.io.timesync import TimeSync
+from companion.io.vehicle_state import (
+    MAV_AUTOPILOT_ARDUPILOTMEGA,
+    MAV_AUTOPILOT_PX4,
+    StatusText,
+    VehicleState,
+    VehicleStateTracker,
+    encode_mode,
+)
+from companion.types import ImuSample, Setpoint
+
+log = logging.getLogger(__name__)
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_OFFSET_NED = 7
+MAV_FRAME_BODY_NED = 8
+MAV_FRAME_BODY_OFFSET_NED = 9
+ARM_FORCE_MAGIC = 21196
+
+MAV_RESULT = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+              5: "IN_PROGRESS", 6: "CANCELLED"}
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
+MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED, MAV_RESULT_IN_PROGRESS = 3, 4, 5
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask (set bit = ignore), ArduPilot's documented combinations,
+# keyed by (has position, has velocity, has yaw).
+COPTER_TYPE_MASKS: dict[tuple[bool, bool, bool], int] = {
+    (True, False, False): 3576, (False, True, False): 3527, (True, True, False): 3520,
+    (True, False, True): 2552, (True, True, True): 2496, (False, True, True): 2503,
+    (False, False, True): 2559,
+}
+# A rover with a position target ignores velocity and yaw; it has no yaw-only target.
+ROVER_TYPE_MASKS: dict[tuple[bool, bool, bool], int] = {
+    (True, False, False): 3580, (True, True, False): 3580, (True, False, True): 3580,
+    (True, True, True): 3580, (False, True, False): 3559, (False, True, True): 2535,
+}
+
+# Rates (Hz) tried, highest first, after a DENIED; ArduPilot accepts up to 0.8 x its loop rate
+# (loop rates 50/100/200/300/400 Hz -> 40/80/160/240/320 Hz).
+FALLBACK_RATES_HZ = (333.0, 320.0, 250.0, 240.0, 200.0, 160.0, 100.0, 80.0, 50.0, 40.0, 25.0, 20.0,
+                     10.0, 5.0, 2.0, 1.0)
+
+
+def type_mask_for(vehicle_kind: str, has_position: bool, has_velocity: bool, has_yaw: bool) -> int:
+    """ArduPilot type_mask for a SET_POSITION_TARGET_LOCAL_NED (see MAVLink and ArduPilot docs)."""
+    table = COPTER_TYPE_MASKS if vehicle_kind == "copter" else ROVER_TYPE_MASKS
+    key = (has_position, has_velocity, has_yaw)
+    if key not in table:
+        raise ContractError(
+            f"a {vehicle_kind} setpoint needs a position or a velocity (got position={has_position}, "
+            f"velocity={has_velocity}, yaw={has_yaw})")
+    return table[key]
+
+
+def fallback_rates_hz(requested_hz: float) -> list[float]:
+    """The rates tried after ``requested_hz`` was DENIED, highest first."""
+    return [r for r in FALLBACK_RATES_HZ if r < requested_hz - 1e-9]
+
+
+def statustext_chunks(text: str) -> list[str]:
+    """Split ``text`` into 50-character STATUSTEXT chunks; a text that fills its last chunk
+    exactly gets an empty terminating chunk (receivers end a text on a short chunk)."""
+    data = text.encode("utf-8", "replace")[:50 * 255]
+    chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
+    if len(chunks) > 1 and len(chunks[-1]) == 50:
+        chunks.append(b"")
+    return [c.decode("utf-8", "ignore") for c in chunks]
+
+
+def _pymavlink() -> tuple[Any, Any]:
+    """mavutil and the MAVLink 2 ardupilotmega dialect (imported on first use, not at import)."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    mavutil.set_dialect("ardupilotmega")
+    return mavutil, mavutil.mavlink
+
+
+def is_tlog(connection: str) -> bool:
+    return connection.lower().endswith((".tlog", ".mavlink")) and os.path.isfile(connection)
+
+
+@dataclass(frozen=True)
+class StreamRequest:
+    """Outcome of one SET_MESSAGE_INTERVAL request, with the DENIED fallbacks tried."""
+
+    message: str
+    requested_hz: float
+    accepted_hz: float | None  # the rate the autopilot accepted (None: none)
+    result: str  # "accepted", "fallback" (a lower rate after DENIED), "unsupported", "failed", "no_ack"
+    tries: tuple[tuple[float, str], ...] = ()
+    achieved_hz: float | None = None  # measured by verify_rates()
+    verified: bool | None = None
+
+
+@dataclass
+class StreamReport:
+    requests: dict[str, StreamRequest] = field(default_factory=dict)
+    imu_message: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"imu_message": self.imu_message, "streams": {
+            k: {"requested_hz": r.requested_hz, "accepted_hz": r.accepted_hz, "result": r.result,
+                "achieved_hz": r.achieved_hz, "verified": r.verified, "tries": [list(t) for t in r.tries]}
+            for k, r in self.requests.items()}}
+
+
+class MavlinkLink:
+    """See the module docstring. Construct with :meth:`open`."""
+
+    def __init__(self, conn: Any, mavlink: Any, cfg: MavlinkConfig, vehicle_kind: str, replay: bool) -> None:
+        self.cfg = cfg
+        self.vehicle_kind = vehicle_kind
+        self.replay = replay
+        self._conn = conn
+        self._mavlink = mavlink
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
+        self._tx_lock = threading.Lock()
+        self._cmd_lock = threading.Lock()
+        self._stop = threading.Event()
+        self.replay_done = threading.Event()
+        self.imu_queue: queue.Queue[ImuSample] = queue.Queue(maxsize=cfg.imu_queue_size)
+        self.imu_dropped = 0
+        self._imu_listeners: list[Callable[[ImuSample], None]] = []
+        self._msg_listeners: dict[str, list[Callable[[dict[str, Any], float], None]]] = {}
+        self._statustext_listeners: list[Callable[[StatusText], None]] = []
+        self.timesync = TimeSync()
+        self._tracker = VehicleStateTracker(
+            target_system=cfg.target_system, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
+            timesync=self.timesync, on_imu=self._on_imu, on_reboot=self._on_reboot,
+            on_statustext=self._on_statustext)
+        self._pending_cmd: int | None = None
+        self._ack: Any = None
+        self._reboot_pending = False
+        self._streams_requested = False
+        self.stream_report: StreamReport | None = None
+        self._streams_done = threading.Event()
+        self._statustext_id = 0
+        self._boot_mono = time.monotonic()
+        self.sent_heartbeats = 0
+        self._recorder: TlogRecorder | None = None
+        if cfg.record_tlog and not replay:
+            self._recorder = TlogRecorder(cfg.record_tlog)
+        self._rx = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
+        self._hk = threading.Thread(target=self._housekeeping_loop, name="mavlink-hk", daemon=True)
+
+    # ---------------------------------------------------------------- opening and closing
+
+    @classmethod
+    def open(cls, cfg: MavlinkConfig, vehicle_kind: str = "rover") -> "MavlinkLink":
+        """Open ``cfg.connection`` and start the threads. Raises :class:`LinkError` if it cannot.
+
+        Connection strings: ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``, ``udpin:HOST:PORT``,
+        ``udpout:HOST:PORT``, a serial device (``/dev/ttyTHS1`` with ``cfg.baud``, or
+        ``/dev/ttyTHS1,921600``), or a ``.tlog`` file (replay, read-only).
+        """
+        if vehicle_kind not in ("rover", "copter"):
+            raise ContractError(f"vehicle_kind must be 'rover' or 'copter', got {vehicle_kind!r}")
+        cfg.validate()
+        mavutil, mavlink = _pymavlink()
+        conn_str, baud = cfg.connection, cfg.baud
+        replay = is_tlog(conn_str)
+        if not replay and "," in conn_str and not conn_str.startswith(("tcp", "udp")):
+            dev, _, b = conn_str.rpartition(",")
+            if b.isdigit():
+                conn_str, baud = dev, int(b)
+        source_system = cfg.target_system if cfg.target_system else 1  # replaced before the first send
+        try:
+            if replay:
+                conn = mavutil.mavlink_connection(conn_str, dialect="ardupilotmega", notimestamps=False)
+            else:
+                conn = mavutil.mavlink_connection(
+                    conn_str, baud=baud, source_system=source_system,
+                    source_component=cfg.source_component, dialect="ardupilotmega",
+                    autoreconnect=conn_str.startswith("tcp:"), retries=3)
+        except (OSError, ValueError) as e:
+            raise LinkError(f"cannot open MAVLink connection {cfg.connection!r}: {e}") from e
+        if not replay:
+            conn.mav.robust_parsing = True
+            if cfg.signing_key_hex:
+                try:
+                    conn.setup_signing(bytes.fromhex(cfg.signing_key_hex), sign_outgoing=True)
+                except ValueError as e:
+                    raise LinkError(f"signing_key_hex is not hex: {e}") from e
+        link = cls(conn, mavlink, cfg, vehicle_kind, replay)
+        link._rx.start()
+        if not replay:
+            link._hk.start()
+        log.info("MAVLink link open on %s (%s, component %d)", cfg.connection,
+                 "replay" if replay else "live", cfg.source_component)
+        return link
+
+    def close(self) -> None:
+        """Stop the threads and close the connection and the recorder. Idempotent."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        for t in (self._rx, self._hk):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(timeout=5.0)
+        try:
+            self._conn.close()
+        except (OSError, AttributeError) as e:
+            log.debug("closing the connection: %s", e)
+        if self._recorder is not None:
+            self._recorder.close()
+        log.info("MAVLink link on %s closed", self.cfg.connection)
+
+    def __enter__(self) -> "MavlinkLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------- state
+
+    def now_s(self) -> float:
+        """The link's clock: companion monotonic time, or the log's time when replaying."""
+        if self.replay:
+            return self._tracker.last_stamp_s or 0.0
+        return time.monotonic()
+
+    @property
+    def state(self) -> VehicleState:
+        """A consistent snapshot of the vehicle state (thread-safe)."""
+        with self._lock:
+            return self._tracker.snapshot(self.now_s())
+
+    def session_state(self) -> VehicleState:
+        """Snapshot with message rates averaged over the whole session (for inspection)."""
+        with self._lock:
+            return self._tracker.snapshot(self.now_s(), window_rates=False)
+
+    def history(self) -> dict[str, Any]:
+        """Modes seen, mode changes and armed intervals (tracker clock) for reports."""
+        with self._lock:
+            t = self._tracker
+            return {"modes_seen": list(t.modes_seen), "mode_changes": list(t.mode_changes),
+                    "armed_intervals": [list(iv) for iv in t.armed_intervals],
+                    "first_stamp_s": t.first_stamp_s, "last_stamp_s": t.last_stamp_s,
+                    "message_counts": t.rates.counts()}
+
+    def wait_for(self, predicate: Callable[[VehicleState], bool], timeout_s: float) -> VehicleState:
+        """Block until ``predicate(state)`` holds; raises :class:`LinkError` after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                st = self._tracker.snapshot(self.now_s())
+                if predicate(st):
+                    return st
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set() or self.replay_done.is_set():
+                    raise LinkError(f"vehicle state condition not reached within {timeout_s:.1f} s "
+                                    f"(mode {st.mode}, armed {st.armed}, link_ok {st.link_ok})")
+                self._cond.wait(min(left, 0.2))
+
+    def wait_connected(self, timeout_s: float = 10.0) -> VehicleState:
+        """Wait for the autopilot's HEARTBEAT; warns when its type contradicts ``vehicle_kind``."""
+        try:
+            st = self.wait_for(lambda s: s.mav_type is not None, timeout_s)
+        except LinkError:
+            raise LinkError(f"no autopilot HEARTBEAT on {self.cfg.connection} within {timeout_s:.1f} s") from None
+        if st.vehicle_type not in (self.vehicle_kind, "boat" if self.vehicle_kind == "rover" else "-"):
+            log.error("configured vehicle kind %s but the autopilot reports a %s", self.vehicle_kind, st.vehicle_type)
+        return st
+
+    def add_imu_listener(self, fn: Callable[[ImuSample], None]) -> None:
+        """Call ``fn(sample)`` for every ImuSample (on the receive thread)."""
+        self._imu_listeners.append(fn)
+
+    def add_statustext_listener(self, fn: Callable[[StatusText], None]) -> None:
+        self._statustext_listeners.append(fn)
+
+    def add_message_listener(self, msg_type: str, fn: Callable[[dict[str, Any], float], None]) -> None:
+        """Call ``fn(fields, stamp_s)`` for every message of ``msg_type`` from the autopilot."""
+        self._msg_listeners.setdefault(msg_type, []).append(fn)
+
+    # ---------------------------------------------------------------- receive side
+
+    def _rx_loop(self) -> None:
+        last_replay_t: float | None = None
+        replay_wall0 = time.monotonic()
+        replay_t0: float | None = None
+        while not self._stop.is_set():
+            t_call = time.monotonic()
+            try:
+                msg = self._conn.recv_match(blocking=not self.replay, timeout=0.05)
+            except Exception as e:  # noqa: BLE001 - a transport fault must not kill the link
+                log.warning("MAVLink receive failed on %s: %s", self.cfg.connection, e)
+                self._stop.wait(0.2)
+                continue
+            if msg is None:
+                if self.replay:
+                    self.replay_done.set()
+                    with self._cond:
+                        self._cond.notify_all()
+                    return
+                if time.monotonic() - t_call < 0.01:
+                    self._stop.wait(0.005)  # closed peer: pymavlink returns at once, do not spin
+                continue
+            if self.replay and self.cfg.replay_speed > 0:
+                ts = float(getattr(msg, "_timestamp", 0.0))
+                if replay_t0 is None:
+                    replay_t0, replay_wall0 = ts, time.monotonic()
+                elif last_replay_t is not None and ts >= last_replay_t:
+                    delay = replay_wall0 + (ts - replay_t0) / self.cfg.replay_speed - time.monotonic()
+                    if delay > 0:
+                        self._stop.wait(delay)
+                last_replay_t = ts
+            try:
+                self._on_message(msg)
+            except Exception:  # noqa: BLE001 - one bad message must not kill the link
+                log.exception("MAVLink message %s could not be handled; ignored", msg.get_type())
+
+    def _on_message(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            with self._lock:
+                self._tracker.handle(msg, self.now_s())
+            log.debug("bad MAVLink data ignored: %s", getattr(msg, "reason", "?"))
+            return
+        if self._recorder is not None:
+            self._recorder.write(msg.get_msgbuf(), float(getattr(msg, "_timestamp", time.time())))
+        now = float(msg._timestamp) if self.replay else time.monotonic()
+        reply: Any = None
+        with self._cond:
+            tr = self._tracker
+            tr.handle(msg, now)
+            from_vehicle = (tr.m.system_id is not None and
+                            (msg.get_srcSystem(), msg.get_srcComponent()) == (tr.m.system_id, tr.m.component_id))
+            if from_vehicle and mtype == "COMMAND_ACK":
+                self._match_ack(msg)
+            elif from_vehicle and mtype == "TIMESYNC" and not self.replay:
+                reply = self._handle_timesync(msg)
+            elif mtype == "COMMAND_LONG" and not self.replay:
+                reply = self._foreign_command(msg)
+            self._cond.notify_all()
+        if reply is not None:
+            self._send(reply)
+        listeners = self._msg_listeners.get(mtype)
+        if listeners and from_vehicle:
+            fields = msg.to_dict()
+            for fn in listeners:
+                try:
+                    fn(fields, now)
+                except Exception:  # noqa: BLE001
+                    log.exception("message listener for %s failed", mtype)
+
+    def _match_ack(self, ack: Any) -> None:
+        if self._pending_cmd is None or ack.command != self._pending_cmd:
+            log.debug("COMMAND_ACK for command %s not awaited; ignored", ack.command)
+            return
+        tgt = (getattr(ack, "target_system", 0), getattr(ack, "target_component", 0))
+        ours = (self._conn.mav.srcSystem, self._conn.mav.srcComponent)
+        if tgt not in (ours, (0, 0)):
+            log.debug("COMMAND_ACK for command %d addressed to %s, not to us %s; ignored", ack.command, tgt, ours)
+            return
+        if ack.result not in MAV_RESULT:
+            log.warning("COMMAND_ACK for command %d with unknown result %d; ignored", ack.command, ack.result)
+            return
+        self._ack = ack
+
+    def _handle_timesync(self, msg: Any) -> Any:
+        now_ns = time.monotonic_ns()
+        if msg.tc1 == 0:  # a request from the autopilot: answer with our clock
+            return self._mavlink.MAVLink_timesync_message(now_ns, msg.ts1)
+        self.timesync.handle_reply(int(msg.tc1), int(msg.ts1), now_ns)
+        return None
+
+    def _foreign_command(self, msg: Any) -> Any:
+        """A COMMAND_LONG addressed to us: we implement none, so answer UNSUPPORTED."""
+        ours = (self._conn.mav.srcSystem, self._conn.mav.srcComponent)
+        if (msg.target_system, msg.target_component) != ours:
+            return None
+        log.info("command %d from %d/%d addressed to the companion: UNSUPPORTED",
+                 msg.command, msg.get_srcSystem(), msg.get_srcComponent())
+        return self._mavlink.MAVLink_command_ack_message(
+            msg.command, MAV_RESULT_UNSUPPORTED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _on_imu(self, sample: ImuSample) -> None:
+        try:
+            self.imu_queue.put_nowait(sample)
+        except queue.Full:
+            try:
+                self.imu_queue.get_nowait()
+            except queue.Empty:
+                pass
+            self.imu_dropped += 1
+            self.imu_queue.put_nowait(sample)
+        for fn in self._imu_listeners:
+            try:
+                fn(sample)
+            except Exception:  # noqa: BLE001
+                log.exception("IMU listener failed")
+
+    def _on_statustext(self, st: StatusText) -> None:
+        for fn in self._statustext_listeners:
+            try:
+                fn(st)
+            except Exception:  # noqa: BLE001
+                log.exception("STATUSTEXT listener failed")
+
+    def _on_reboot(self, count: int) -> None:
+        self._reboot_pending = True
+
+    # ---------------------------------------------------------------- housekeeping
+
+    def _housekeeping_loop(self) -> None:
+        next_hb = next_ts = time.monotonic()
+        while not self._stop.wait(0.02):
+            now = time.monotonic()
+            with self._lock:
+                sysid = self._tracker.m.system_id
+                reboot, self._reboot_pending = self._reboot_pending, False
+                rounds = self.timesync.status().rounds
+            if sysid is None:
+                continue
+            if self._conn.mav.srcSystem != sysid:
+                self._conn.mav.srcSystem = sysid
+                log.info("identifying as system %d component %d (onboard controller)", sysid, self.cfg.source_component)
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self._send(self._mavlink.MAVLink_heartbeat_message(
+                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
+                self.sent_heartbeats += 1
+            if now >= next_ts:
+                # fast rounds until the window has a few answers, then the configured period
+                next_ts = now + (0.1 if rounds < 5 else self.cfg.timesync_period_s)
+                with self._lock:
+                    ts1 = self.timesync.make_request(time.monotonic_ns())
+                self._send(self._mavlink.MAVLink_timesync_message(0, ts1))
+            if self.cfg.request_streams and (not self._streams_requested or reboot):
+                self._streams_requested = True
+                if reboot:
+                    log.warning("autopilot rebooted: requesting the streams again")
+                threading.Thread(target=self._request_streams_bg, name="mavlink-streams", daemon=True).start()
+
+    def _request_streams_bg(self) -> None:
+        try:
+            self.request_streams()
+        except (LinkError, CommandError) as e:
+            log.error("stream requests failed: %s", e)
+        finally:
+            self._streams_done.set()
+
+    # ---------------------------------------------------------------- sending
+
+    def _send(self, msg: Any) -> None:
+        if self.replay:
+            raise LinkError(f"the link on {self.cfg.connection} replays a log and cannot send")
+        if self._tracker.m.system_id is None and self.cfg.target_system == 0:
+            raise LinkError("no autopilot heard yet: the system id to send as is unknown")
+        with self._tx_lock:
+            try:
+                self._conn.mav.send(msg)
+            except OSError as e:
+                raise LinkError(f"MAVLink send failed on {self.cfg.connection}: {e}") from e
+
+    def send_message(self, msg: Any) -> None:
+        """Send an already-built pymavlink message (for io-internal helpers)."""
+        self._send(msg)
+
+    def _target(self) -> tuple[int, int]:
+        sysid = self._tracker.m.system_id or self.cfg.target_system
+        if not sysid:
+            raise LinkError("no autopilot heard yet: cannot address a command")
+        return sysid, self._tracker.m.component_id or self.cfg.target_component
+
+    def command(self, command: int, params: Sequence[float] = (), timeout_s: float | None = None,
+                retries: int | None = None, check: bool = True) -> int:
+        """Send COMMAND_LONG ``command`` with up to 7 ``params``; return the MAV_RESULT.
+
+        With ``check`` a result other than ACCEPTED raises :class:`CommandError`; silence after
+        all tries always raises it.
+        """
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        if len(p) != 7 or not all(math.isfinite(x) for x in p):
+            raise ContractError(f"command {command} needs at most 7 finite params, got {list(params)}")
+        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        retries = self.cfg.command_retries if retries is None else retries
+        tsys, tcomp = self._target()
+        with self._cmd_lock:
+            for attempt in range(retries):
+                with self._lock:
+                    self._pending_cmd, self._ack = command, None
+                self._send(self._mavlink.MAVLink_command_long_message(tsys, tcomp, command, attempt, *p))
+                deadline = time.monotonic() + timeout_s
+                ack = None
+                with self._cond:
+                    while not self._stop.is_set():
+                        if self._ack is not None:
+                            if self._ack.result == MAV_RESULT_IN_PROGRESS:
+                                self._ack = None
+                                deadline = time.monotonic() + timeout_s  # still working on it
+                                continue
+                            ack = self._ack
+                            break
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cond.wait(left)
+                    self._pending_cmd = None
+                if ack is None:
+                    log.info("no COMMAND_ACK for command %d (try %d/%d)", command, attempt + 1, retries)
+                    continue
+                result = int(ack.result)
+                if check and result != MAV_RESULT_ACCEPTED:
+                    raise CommandError(f"command {command} {MAV_RESULT.get(result, result)} by the autopilot",
+                                       command=command, result=result)
+                return result
+        raise CommandError(f"no COMMAND_ACK for command {command} after {retries} tries of {timeout_s:.1f} s",
+                           command=command, result=None)
+
+    # -- typed helpers
+
+    def _mode_ids(self) -> tuple[int, str]:
+        st = self._tracker
+        ap = st.m.autopilot_id if st.m.autopilot_id is not None else MAV_AUTOPILOT_ARDUPILOTMEGA
+        vclass = st.vehicle_type if st.vehicle_type != "unknown" else self.vehicle_kind
+        return ap, vclass
+
+    def set_mode(self, name: str, confirm: bool = True) -> None:
+        """Command mode ``name`` (e.g. "GUIDED", "BRAKE", "HOLD", PX4 "OFFBOARD" / "AUTO.LOITER")
+        and wait until the HEARTBEAT shows it. Raises :class:`CommandError` (rejected, not
+        confirmed) or :class:`ContractError` (a name the vehicle does not have)."""
+        ap, vclass = self._mode_ids()
+        try:
+            main, sub = encode_mode(ap, vclass, name)
+        except KeyError as e:
+            raise ContractError(str(e.args[0])) from None
+        self.command(MAV_CMD_DO_SET_MODE, (1, main, sub))
+        if confirm:
+            want = name.upper()
+            try:
+                self.wait_for(lambda s: s.mode == want, self.cfg.mode_confirm_timeout_s)
+            except LinkError:
+                raise CommandError(f"mode {want} accepted but not shown by HEARTBEAT within "
+                                   f"{self.cfg.mode_confirm_timeout_s:.1f} s (mode is {self.state.mode})",
+                                   command=MAV_CMD_DO_SET_MODE, result=0) from None
+
+    def arm(self, force: bool = False, confirm: bool = True) -> None:
+        self.command(MAV_CMD_COMPONENT_ARM_DISARM, (1, ARM_FORCE_MAGIC if force else 0))
+        if confirm:
+            self._confirm(lambda s: s.armed, "armed", MAV_CMD_COMPONENT_ARM_DISARM)
+
+    def disarm(self, force: bool = False, confirm: bool = True) -> None:
+        self.command(MAV_CMD_COMPONENT_ARM_DISARM, (0, ARM_FORCE_MAGIC if force else 0))
+        if confirm:
+            self._confirm(lambda s: not s.armed, "disarmed", MAV_CMD_COMPONENT_ARM_DISARM)
+
+    def _confirm(self, pred: Callable[[VehicleState], bool], what: str, cmd: int) -> None:
+        try:
+            self.wait_for(pred, self.cfg.mode_confirm_timeout_s)
+        except LinkError:
+            raise CommandError(f"command accepted but the vehicle is not {what} after "
+                               f"{self.cfg.mode_confirm_timeout_s:.1f} s", command=cmd, result=0) from None
+
+    def takeoff(self, altitude_m: float) -> None:
+        """NAV_TAKEOFF to ``altitude_m`` above home (copter, in GUIDED and armed)."""
+        if self.vehicle_kind != "copter":
+            raise ContractError(f"takeoff needs a copter, this link drives a {self.vehicle_kind}")
+        if not (math.isfinite(altitude_m) and altitude_m > 0):
+            raise ContractError(f"takeoff altitude must be > 0 m, got {altitude_m}")
+        self.command(MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, altitude_m))
+
+    def land(self) -> None:
+        """NAV_LAND at the current position (copter)."""
+        if self.vehicle_kind != "copter":
+            raise ContractError(f"land needs a copter, this link drives a {self.vehicle_kind}")
+        self.command(MAV_CMD_NAV_LAND, ())
+
+    def hold(self) -> None:
+        """The safe stop: BRAKE (ArduCopter), HOLD (ArduRover), AUTO.LOITER (PX4)."""
+        ap, vclass = self._mode_ids()
+        if ap == MAV_AUTOPILOT_PX4:
+            self.set_mode("AUTO.LOITER")
+        else:
+            self.set_mode("BRAKE" if vclass == "copter" else "HOLD")
+
+    def request_message(self, name: str) -> int:
+        """MAV_CMD_REQUEST_MESSAGE for one message by name (e.g. "AUTOPILOT_VERSION")."""
+        return self.command(MAV_CMD_REQUEST_MESSAGE, (self._msg_id(name),), check=False)
+
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """Send STATUSTEXT (MAV_SEVERITY 0-7); texts over 50 characters go as MAVLink 2 chunks."""
+        if not 0 <= severity <= 7:
+            raise ContractError(f"STATUSTEXT severity must be 0..7, got {severity}")
+        chunks = statustext_chunks(text)
+        if len(chunks) == 1:
+            msg_id = 0
+        else:
+            self._statustext_id = self._statustext_id % 65535 + 1
+            msg_id = self._statustext_id
+        for seq, chunk in enumerate(chunks):
+            self._send(self._mavlink.MAVLink_statustext_message(severity, chunk.encode("utf-8"), msg_id, seq))
+
+    def send_position_target_local_ned(
+        self,
+        position_ned_m: Sequence[float] | None = None,
+        velocity_ned_m_s: Sequence[float] | None = None,
+        yaw_rad: float | None = None,
+        frame: int = MAV_FRAME_LOCAL_NED,
+    ) -> int:
+        """SET_POSITION_TARGET_LOCAL_NED with the vehicle's type_mask; returns the mask used.
+
+        Positions are metres from the EKF origin (frame 1) or from the vehicle (7, 9); velocities
+        m/s; yaw rad from north. Non-finite values raise :class:`ContractError`.
+        """
+        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED):
+            raise ContractError(f"frame must be 1, 7, 8 or 9 (MAV_FRAME_*NED), got {frame}")
+        pos = (0.0, 0.0, 0.0) if position_ned_m is None else tuple(float(v) for v in position_ned_m)
+        vel = (0.0, 0.0, 0.0) if velocity_ned_m_s is None else tuple(float(v) for v in velocity_ned_m_s)
+        yaw = 0.0 if yaw_rad is None else float(yaw_rad)
+        if len(pos) != 3 or len(vel) != 3 or not all(math.isfinite(v) for v in (*pos, *vel, yaw)):
+            raise ContractError(f"setpoint needs finite 3-vectors and yaw, got position {position_ned_m}, "
+                                f"velocity {velocity_ned_m_s}, yaw {yaw_rad}")
+        mask = type_mask_for(self.vehicle_kind, position_ned_m is not None, velocity_ned_m_s is not None,
+                             yaw_rad is not None)
+        tsys, tcomp = self._target()
+        t_ms = int((time.monotonic() - self._boot_mono) * 1000) & 0xFFFFFFFF
+        self._send(self._mavlink.MAVLink_set_position_target_local_ned_message(
+            t_ms, tsys, tcomp, frame, mask, *pos, *vel, 0.0, 0.0, 0.0, yaw, 0.0))
+        return mask
+
+    def send_setpoint(self, sp: Setpoint, use_velocity: bool = True, use_yaw: bool = True) -> int:
+        """A :class:`companion.types.Setpoint` (local NED) as a position(+velocity)(+yaw) target."""
+        return self.send_position_target_local_ned(
+            sp.position_ned_m, sp.velocity_ned_m_s if use_velocity else None, sp.yaw_rad if use_yaw else None)
+
+    def setpoint_streamer(self, rate_hz: float | None = None, max_age_s: float | None = None) -> "SetpointStreamer":
+        s = SetpointStreamer(self, self.cfg.setpoint_rate_hz if rate_hz is None else rate_hz,
+                             self.cfg.setpoint_max_age_s if max_age_s is None else max_age_s)
+        s.start()
+        return s
+
+    # ---------------------------------------------------------------- streams
+
+    def _msg_id(self, name: str) -> int:
+        mid = getattr(self._mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None)
+        if mid is None:
+            raise ContractError(f"unknown MAVLink message name {name!r}")
+        return int(mid)
+
+    def request_message_interval(self, name: str, rate_hz: float) -> StreamRequest:
+        """Ask for ``name`` at ``rate_hz``; on DENIED try lower rates (see FALLBACK_RATES_HZ)."""
+        if not rate_hz > 0:
+            raise ContractError(f"rate must be > 0 Hz, got {rate_hz}")
+        mid = self._msg_id(name)
+        tries: list[tuple[float, str]] = []
+        for rate in [rate_hz, *fallback_rates_hz(rate_hz)]:
+            interval_us = round(1e6 / rate)
+            try:
+                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), check=False)
+            except CommandError:
+                tries.append((rate, "no_ack"))
+                return StreamRequest(name, rate_hz, None, "no_ack", tuple(tries))
+            rname = MAV_RESULT.get(result, str(result))
+            tries.append((rate, rname))
+            if result == MAV_RESULT_TEMPORARILY_REJECTED:
+                time.sleep(0.2)
+                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), check=False)
+                tries.append((rate, MAV_RESULT.get(result, str(result))))
+            if result == MAV_RESULT_ACCEPTED:
+                accepted = 1e6 / interval_us
+                kind = "accepted" if rate == rate_hz else "fallback"
+                if kind == "fallback":
+                    log.warning("%s at %.0f Hz DENIED by the autopilot; %.1f Hz accepted", name, rate_hz, accepted)
+                return StreamRequest(name, rate_hz, accepted, kind, tuple(tries))
+            if result != MAV_RESULT_DENIED:
+                return StreamRequest(name, rate_hz, None, "unsupported" if result == MAV_RESULT_UNSUPPORTED else "failed",
+                                     tuple(tries))
+        return StreamRequest(name, rate_hz, None, "denied", tuple(tries))
+
+    def request_streams(self) -> StreamReport:
+        """Request the IMU, telemetry and status streams of the config; returns the report."""
+        cfg = self.cfg
+        report = StreamReport()
+        for name in cfg.imu_messages:
+            r = self.request_message_interval(name, cfg.imu_rate_hz)
+            report.requests[name] = r
+            if r.accepted_hz is not None:
+                report.imu_message = name
+                with self._lock:
+                    self._tracker.imu_source = name
+                break
+        for name in cfg.telemetry_streams:
+            report.requests[name] = self.request_message_interval(name, cfg.telemetry_rate_hz)
+        for name in cfg.status_streams:
+            report.requests[name] = self.request_message_interval(name, cfg.status_rate_hz)
+        self.stream_report = report
+        log.info("streams requested: %s", {k: (r.result, r.accepted_hz) for k, r in report.requests.items()})
+        return report
+
+    def wait_streams(self, timeout_s: float = 15.0) -> StreamReport:
+        """Wait for the automatic stream requests made after connecting; the report."""
+        if not self._streams_done.wait(timeout_s) or self.stream_report is None:
+            raise LinkError(f"stream requests not completed within {timeout_s:.1f} s")
+        return self.stream_report
+
+    def verify_rates(self, window_s: float = 2.0) -> StreamReport:
+        """Measure each accepted stream for ``window_s`` and mark it verified when achieved >=
+        ``cfg.rate_ok_fraction`` x accepted. Returns the updated report."""
+        if self.stream_report is None:
+            raise LinkError("no streams requested yet")
+        if not 0 < window_s <= self._tracker.rates.keep_s:
+            raise ContractError(f"window_s must be in (0, {self._tracker.rates.keep_s}] s, got {window_s}")
+        self._stop.wait(window_s)
+        with self._lock:
+            rates = self._tracker.rates.window_rates_hz(self.now_s(), window_s)
+        new = {}
+        for name, r in self.stream_report.requests.items():
+            if r.accepted_hz is None:
+                new[name] = r
+                continue
+            achieved = rates.get(name, 0.0)
+            ok = achieved >= self.cfg.rate_ok_fraction * r.accepted_hz
+            if not ok:
+                log.warning("%s accepted at %.1f Hz but arrives at %.1f Hz", name, r.accepted_hz, achieved)
+            new[name] = StreamRequest(r.message, r.requested_hz, r.accepted_hz, r.result, r.tries, achieved, ok)
+        self.stream_report = StreamReport(new, self.stream_report.imu_message)
+        return self.stream_report
+
+
+class SetpointStreamer:
+    """Resends the latest setpoint at ``rate_hz`` from its own thread.
+
+    A setpoint older than ``max_age_s`` (the producer stalled) is no longer resent, so the
+    autopilot's own guided timeout stops a velocity target instead of the companion keeping a
+    stale one alive. Send errors are logged, never raised into the thread.
+    """
+
+    def __init__(self, link: MavlinkLink, rate_hz: float, max_age_s: float) -> None:
+        if not (rate_hz > 0 and max_age_s > 0):
+            raise ContractError(f"SetpointStreamer needs rate_hz > 0 and max_age_s > 0, got {rate_hz}, {max_age_s}")
+        self.link = link
+        self.period_s = 1.0 / rate_hz
+        self.max_age_s = max_age_s
+        self._lock = threading.Lock()
+        self._latest: tuple[float, dict[str, Any]] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="setpoint-streamer", daemon=True)
+        self.sent = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def update(self, position_ned_m: Sequence[float] | None = None, velocity_ned_m_s: Sequence[float] | None = None,
+               yaw_rad: float | None = None, frame: int = MAV_FRAME_LOCAL_NED) -> None:
+        """Replace the target (sent at once, then resent every period)."""
+        kw = {"position_ned_m": None if position_ned_m is None else tuple(position_ned_m),
+              "velocity_ned_m_s": None if velocity_ned_m_s is None else tuple(velocity_ned_m_s),
+              "yaw_rad": yaw_rad, "frame": frame}
+        type_mask_for(self.link.vehicle_kind, position_ned_m is not None, velocity_ned_m_s is not None,
+                      yaw_rad is not None)  # reject impossible targets in the caller's thread
+        with self._lock:
+            self._latest = (time.monotonic(), kw)
+        self._send(kw)
+
+    def update_setpoint(self, sp: Setpoint, use_velocity: bool = True) -> None:
+        self.update(sp.position_ned_m, sp.velocity_ned_m_s if use_velocity else None, sp.yaw_rad)
+
+    def clear(self) -> None:
+        """Stop resending (the autopilot keeps the last position target; velocity targets time out)."""
+        with self._lock:
+            self._latest = None
+
+    def _send(self, kw: dict[str, Any]) -> None:
+        try:
+            self.link.send_position_target_local_ned(**kw)
+            self.sent += 1
+        except (LinkError, ContractError) as e:
+            log.warning("setpoint not sent: %s", e)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period_s):
+            with self._lock:
+                latest = self._latest
+            if latest is None:
+                continue
+            t, kw = latest
+            if time.monotonic() - t > self.max_age_s:
+                continue
+            self._send(kw)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
