@@ -58,8 +58,8 @@ class ScaleFitConfig:
 class ScaleFilterConfig:
     kind: Literal["kalman", "ema"] = "kalman"  # temporal filter on (log s, t); ema is the simple baseline
     ema_alpha: float = 0.2  # EMA weight of the new value [-]
-    process_logs_per_sqrt_s: float = 0.05  # random-walk density of log(scale) [1/sqrt(s)]
-    process_shift_per_sqrt_s: float = 0.005  # random-walk density of the shift [1/m/sqrt(s)]
+    process_logs_per_sqrt_s: float = 0.01  # random-walk density of log(scale) [1/sqrt(s)]
+    process_shift_per_sqrt_s: float = 0.002  # random-walk density of the shift [1/m/sqrt(s)]
     meas_floor_logs: float = 0.01  # added 1-sigma of a measured log(scale) (correlated network error) [-]
     meas_floor_shift: float = 0.002  # added 1-sigma of a measured shift [1/m]
     gate_chi2: float = 13.8  # Mahalanobis^2 above this rejects a measurement (2 dof, 99.9 %) [-]

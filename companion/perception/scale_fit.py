@@ -195,8 +195,9 @@ def fit_scale_shift(
     scale_hat = 1.0
     for _ in range(cfg.irls_iterations):
         u = (s * x + t - y) / sig
-        # robust scale of the standardised residuals (MAD over the current support)
-        core = np.abs(u[w_rob > 0])
+        # robust scale of the standardised residuals: MAD over the RANSAC consensus set (a Huber
+        # support would include the gross outliers)
+        core = np.abs(u[inl])
         scale_hat = max(1.4826 * float(np.median(core)), 1e-9) if core.size else 1.0
         w_new = _robust_weights(u / scale_hat, cfg.irls_loss, cfg.huber_k, cfg.tukey_c)
         s_new, t_new, _ = _wls(x, y, w_sig * w_new, scale_only)

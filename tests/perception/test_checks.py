@@ -1,0 +1,156 @@
+"""Scale checks against known scenes, the consensus logic, and the estimator end to end."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from perception_synth import CAM_HEIGHT_M, K, relative_from_depth, scene_depth, sparse_points
+
+from companion.perception.checks import (
+    consensus,
+    fit_health_check,
+    ground_plane_check,
+    rangefinder_check,
+    vio_ekf_check,
+)
+from companion.perception.config import ChecksConfig, DepthConfig
+from companion.perception.pipeline import MetricDepthEstimator
+from companion.types import CheckResult, DepthMap, RelativeDepth, ScaleCheck, ScaleEstimate, Verdict
+
+# camera optical frame (x right, y down, z forward) with a level camera: NED down = camera +y
+T_WORLD_CAM = np.array([[0.0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, -CAM_HEIGHT_M], [0, 0, 0, 1]])
+DOWN_CAM = np.array([0.0, 1.0, 0.0])
+
+
+def depth_map(scale_error: float = 1.0, rng=None) -> DepthMap:
+    z = scene_depth() * scale_error
+    if rng is not None:
+        z = z * (1.0 + 0.01 * rng.standard_normal(z.shape))
+    valid = z < 20.0
+    z = np.where(valid, z, np.nan).astype(np.float32)
+    return DepthMap(0.0, z, np.full(z.shape, 0.05, np.float32), valid, K, T_WORLD_CAM, "test")
+
+
+def test_world_to_camera_fixture_has_gravity_along_camera_y():
+    np.testing.assert_allclose(T_WORLD_CAM[:3, :3].T @ [0, 0, 1], DOWN_CAM)
+
+
+def test_ground_plane_agrees_on_the_true_scale_and_disagrees_on_a_corrupted_one(rng):
+    cfg = ChecksConfig()
+    ok = ground_plane_check(depth_map(1.0, rng), cfg, CAM_HEIGHT_M)
+    assert ok.result is CheckResult.AGREE, ok.detail
+    assert ok.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
+    assert ok.values["tilt_deg"] < 2.0
+    bad = ground_plane_check(depth_map(1.3, rng), cfg, CAM_HEIGHT_M)
+    assert bad.result is CheckResult.DISAGREE
+    assert bad.values["ratio"] == pytest.approx(1.3, rel=0.03)
+    low = ground_plane_check(depth_map(0.8, rng), cfg, CAM_HEIGHT_M)
+    assert low.result is CheckResult.DISAGREE
+
+
+def test_ground_plane_unavailable_without_ground_or_height():
+    dm = depth_map()
+    wall = DepthMap(0.0, np.full(dm.depth_m.shape, 4.0, np.float32), dm.sigma_m, np.ones(dm.valid.shape, bool), K,
+                    T_WORLD_CAM, "test")
+    assert ground_plane_check(wall, ChecksConfig(), CAM_HEIGHT_M).result is CheckResult.UNAVAILABLE
+    assert ground_plane_check(dm, ChecksConfig(), 0.0).result is CheckResult.UNAVAILABLE
+
+
+def test_rangefinder_through_the_ground_plane_and_in_view():
+    cfg = ChecksConfig(mounting_height_m=CAM_HEIGHT_M)
+    dm = depth_map()
+    # straight down: out of a level camera's view -> via the ground plane
+    ok = rangefinder_check(dm, cfg, 1.0, DOWN_CAM, max_distance_m=10.0)
+    assert ok.result is CheckResult.AGREE and ok.values["range_est_m"] == pytest.approx(1.0, rel=0.02)
+    assert "ground plane" in ok.detail
+    assert rangefinder_check(dm, cfg, 1.3, DOWN_CAM, max_distance_m=10.0).result is CheckResult.DISAGREE
+    # an axis 30 deg below the optical axis is in view: range to the ground = h / sin(30 deg)
+    ray = np.array([0.0, math.sin(math.radians(30)), math.cos(math.radians(30))])
+    rng_true = CAM_HEIGHT_M / math.sin(math.radians(30))
+    inview = rangefinder_check(dm, cfg, rng_true, ray, max_distance_m=10.0)
+    assert inview.result is CheckResult.AGREE and "in view" in inview.detail
+    assert inview.values["range_est_m"] == pytest.approx(rng_true, rel=0.02)
+    assert rangefinder_check(dm, cfg, None, DOWN_CAM).result is CheckResult.UNAVAILABLE
+    assert rangefinder_check(dm, cfg, 12.0, DOWN_CAM, max_distance_m=10.0).result is CheckResult.UNAVAILABLE
+
+
+def test_vio_vs_ekf():
+    cfg = ChecksConfig()
+    assert vio_ekf_check(np.array([3.0, 0, 0]), np.array([3.1, 0, 0]), True, cfg).result is CheckResult.AGREE
+    bad = vio_ekf_check(np.array([4.0, 0, 0]), np.array([3.0, 0, 0]), True, cfg)
+    assert bad.result is CheckResult.DISAGREE and bad.values["ratio"] == pytest.approx(4 / 3)
+    assert vio_ekf_check(np.array([4.0, 0, 0]), np.array([3.0, 0, 0]), False, cfg).result is CheckResult.UNAVAILABLE
+    assert vio_ekf_check(np.array([0.4, 0, 0]), np.array([0.5, 0, 0]), True, cfg).result is CheckResult.UNAVAILABLE
+
+
+def test_fit_health():
+    cfg = ChecksConfig(max_scale_jump_rel=0.25)
+    good = ScaleEstimate(0.05, 0.01, ((1e-8, 0), (0, 1e-8)), 200, 250, 0.02, True)
+    assert fit_health_check(good, cfg, 0.05).result is CheckResult.AGREE
+    jump = fit_health_check(good, cfg, 0.035)
+    assert jump.result is CheckResult.DISAGREE and "jumped" in jump.detail
+    bad = ScaleEstimate(math.nan, math.nan, ((math.nan,) * 2,) * 2, 0, 5, math.nan, False, ("too few usable points",))
+    assert fit_health_check(bad, cfg).result is CheckResult.DISAGREE
+    assert fit_health_check(None, cfg).result is CheckResult.UNAVAILABLE
+
+
+def _c(name, result):
+    return ScaleCheck(name, result, "x")
+
+
+def test_consensus_logic():
+    A, D, U = CheckResult.AGREE, CheckResult.DISAGREE, CheckResult.UNAVAILABLE
+    assert consensus([_c("fit_health", A), _c("ground_plane", A)], 1.0).verdict is Verdict.HEALTHY
+    # any disagreement fails, whatever else agrees
+    r = consensus([_c("fit_health", A), _c("ground_plane", A), _c("rangefinder", D)], 1.0)
+    assert r.verdict is Verdict.FAILED and any("rangefinder disagrees" in x for x in r.reasons)
+    assert consensus([_c("fit_health", D), _c("ground_plane", A)], 1.0).verdict is Verdict.FAILED
+    # an unavailable reference degrades
+    r = consensus([_c("fit_health", A), _c("ground_plane", A), _c("vio_vs_ekf", U)], 1.0)
+    assert r.verdict is Verdict.DEGRADED and any("vio_vs_ekf unavailable" in x for x in r.reasons)
+    # the fit alone is no independent reference
+    r = consensus([_c("fit_health", A)], 1.0)
+    assert r.verdict is Verdict.DEGRADED and any("no independent" in x for x in r.reasons)
+    assert consensus([_c("ground_plane", A)], 1.0).verdict is Verdict.DEGRADED
+
+
+def _frames(est: MetricDepthEstimator, n: int, rng, depth_factor: float = 1.0, t0: float = 0.0):
+    z = scene_depth()
+    rel = relative_from_depth(z, 0.04, 0.015)
+    out = []
+    for k in range(n):
+        pts, _ = sparse_points(z, rng, n=250, outlier_share=0.2)
+        pts = type(pts)(pts.stamp_s, pts.uv_px, pts.depth_m * depth_factor, pts.sigma_m * depth_factor)
+        dm = est.update(RelativeDepth(t0 + 0.1 * k, rel, "synthetic"), pts, T_WORLD_CAM, K)
+        out.append((dm, est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M)))
+    return out
+
+
+def test_estimator_end_to_end_healthy_then_failed_on_a_corrupted_scale(rng):
+    est = MetricDepthEstimator(DepthConfig())
+    frames = _frames(est, 5, rng)
+    dm, cons = frames[-1]
+    assert cons.verdict is Verdict.HEALTHY, cons.reasons
+    z = scene_depth()
+    v = dm.valid
+    assert v.mean() > 0.5
+    assert np.median(np.abs(dm.depth_m[v] / z[v] - 1.0)) < 0.01
+    # edge pixels are invalid in the output
+    assert not (v & est.status.edges_dilated).any()
+    # the sparse depths become 40 % too large (a VIO scale failure): never healthy
+    bad = _frames(est, 8, rng, depth_factor=1.4, t0=1.0)
+    assert all(c.verdict is not Verdict.HEALTHY for _, c in bad)
+    assert bad[-1][1].verdict is Verdict.FAILED
+    assert est.status.filtered.n_resets == 1
+
+
+def test_estimator_without_scale_returns_an_all_invalid_map(rng):
+    est = MetricDepthEstimator(DepthConfig())
+    z = scene_depth()
+    pts, _ = sparse_points(z, rng, n=5)
+    dm = est.update(RelativeDepth(0.0, relative_from_depth(z, 0.04, 0.015), "synthetic"), pts, T_WORLD_CAM, K)
+    assert not dm.valid.any() and np.isnan(dm.depth_m).all()
+    assert any("no usable metric scale" in r for r in est.status.reasons)
+    assert est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M).verdict is Verdict.FAILED

@@ -1,0 +1,96 @@
+"""Kalman filter on (log s, t) and the EMA baseline."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.perception.config import ScaleFilterConfig
+from companion.perception.scale_filter import EmaScaleFilter, FilterState, ScaleKalmanFilter
+from companion.types import ScaleEstimate
+
+S0, T0 = 0.05, 0.02
+SD_S, SD_T = 0.001, 0.0005
+
+
+def meas(s: float, t: float, healthy: bool = True) -> ScaleEstimate:
+    return ScaleEstimate(s, t, ((SD_S**2, 0.0), (0.0, SD_T**2)), 200, 300, 0.02, healthy,
+                         () if healthy else ("synthetic failure",))
+
+
+def run_noisy(kf: ScaleKalmanFilter, rng: np.random.Generator, n: int, t0_s: float = 0.0):
+    out = None
+    for k in range(n):
+        out = kf.update(meas(S0 + SD_S * rng.standard_normal(), T0 + SD_T * rng.standard_normal()), t0_s + 0.1 * k)
+    return out
+
+
+def test_kalman_converges_to_the_true_parameters(rng):
+    kf = ScaleKalmanFilter(ScaleFilterConfig())
+    raw_err, filt_err = [], []
+    for k in range(80):
+        m = meas(S0 + SD_S * rng.standard_normal(), T0 + SD_T * rng.standard_normal())
+        out = kf.update(m, 0.1 * k)
+        if k >= 30:
+            raw_err.append(m.scale - S0)
+            filt_err.append(out.scale - S0)
+    assert out.state is FilterState.TRACKING and out.usable and out.n_rejected == 0
+    sd_s = math.sqrt(out.cov_2x2[0, 0])
+    assert abs(out.scale - S0) < 3 * sd_s
+    assert abs(out.shift - T0) < 3 * math.sqrt(out.cov_2x2[1, 1])
+    # smoother than the raw fits, and its sigma says so
+    assert np.sqrt(np.mean(np.square(filt_err))) < 0.6 * np.sqrt(np.mean(np.square(raw_err)))
+    assert sd_s < SD_S
+
+
+def test_kalman_rejects_a_jump_counts_it_and_resets_after_persistent_jumps(rng):
+    cfg = ScaleFilterConfig(reset_after_rejections=4)
+    kf = ScaleKalmanFilter(cfg)
+    settled = run_noisy(kf, rng, 40)
+    out = kf.update(meas(1.5 * S0, T0), 4.0)
+    assert not out.accepted and out.state is FilterState.COASTING
+    assert out.n_rejected == 1 and out.consecutive_rejections == 1
+    assert out.scale == pytest.approx(settled.scale, rel=0.01)  # not pulled by the jump
+    assert out.mahalanobis2 > cfg.gate_chi2
+    assert any("gated" in r for r in out.reasons)
+    # a good measurement ends the run of rejections
+    out = kf.update(meas(S0, T0), 4.1)
+    assert out.accepted and out.consecutive_rejections == 0
+    # a persistent jump: rejected 3 times, then the filter resets onto it and says so
+    states = [kf.update(meas(1.5 * S0, T0), 4.2 + 0.1 * k) for k in range(4)]
+    assert [s.accepted for s in states] == [False, False, False, True]
+    assert states[-1].state is FilterState.RESET and states[-1].n_resets == 1
+    assert states[-1].n_rejected == 5  # one earlier jump + four here
+    assert states[-1].scale == pytest.approx(1.5 * S0, rel=1e-9)
+    assert any("reset after 4 consecutive" in r for r in states[-1].reasons)
+
+
+def test_kalman_coasts_then_goes_stale_and_never_keeps_a_stale_scale_silently(rng):
+    cfg = ScaleFilterConfig(max_age_s=0.5)
+    kf = ScaleKalmanFilter(cfg)
+    run_noisy(kf, rng, 10)  # last accepted at 0.9 s
+    coast = kf.update(meas(S0, T0, healthy=False), 1.2)
+    assert coast.state is FilterState.COASTING and coast.usable
+    assert coast.age_s == pytest.approx(0.3)
+    stale = kf.update(None, 1.5)
+    assert stale.state is FilterState.STALE and not stale.usable
+    assert stale.age_s == pytest.approx(0.6)
+    assert any("stale" in r for r in stale.reasons)
+    # the prediction inflated the covariance while coasting
+    assert stale.cov_2x2[0, 0] > coast.cov_2x2[0, 0]
+
+
+def test_kalman_before_any_measurement_is_uninitialised():
+    out = ScaleKalmanFilter().update(None, 0.0)
+    assert out.state is FilterState.UNINITIALISED and not out.usable and math.isnan(out.scale)
+
+
+def test_ema_baseline_follows_the_reference_numbers():
+    ema = EmaScaleFilter(ScaleFilterConfig(ema_alpha=0.2))
+    got = [ema.update(meas(s, 0.0), 0.1 * k).scale for k, s in enumerate([11.0, 14.5, 10.8, 11.2])]
+    # 11.0 ; 0.8*11 + 0.2*14.5 = 11.7 ; 0.8*11.7 + 0.2*10.8 = 11.52 ; 0.8*11.52 + 0.2*11.2 = 11.456
+    np.testing.assert_allclose(got, [11.0, 11.7, 11.52, 11.456], rtol=1e-12)
+    out = ema.update(None, 5.0)
+    assert out.state is FilterState.STALE and not out.usable

@@ -1,0 +1,121 @@
+"""Robust scale/shift fit: known answers on seeded synthetic scenes, and an agreement test of the covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from perception_synth import relative_from_depth, scene_depth, sparse_points
+
+from companion.perception.config import ScaleFitConfig
+from companion.perception.scale_fit import fit_scale_shift, sample_bilinear
+from companion.types import RelativeDepth, SparsePoints
+
+S0, T0 = 0.04, 0.015
+
+
+def test_bilinear_sampling_is_exact_on_a_linear_image_and_respects_the_mask():
+    h, w = 20, 30
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = 2.0 * uu + 3.0 * vv + 1.0
+    uv = np.array([[3.25, 4.5], [10.0, 10.0], [28.9, 18.2], [29.0, 19.0], [-0.5, 3.0], [30.0, 3.0]])
+    val, ok = sample_bilinear(img, uv)
+    assert ok.tolist() == [True, True, True, True, False, False]
+    np.testing.assert_allclose(val[ok], 2.0 * uv[ok, 0] + 3.0 * uv[ok, 1] + 1.0, rtol=1e-12)
+    mask = np.ones((h, w), bool)
+    mask[5, 4] = False  # in the 2x2 support of the first sample only
+    _, ok2 = sample_bilinear(img, uv, mask)
+    assert ok2.tolist() == [False, True, True, True, False, False]
+
+
+def test_recovers_known_scale_and_shift_with_30_percent_outliers(rng):
+    z = scene_depth()
+    rel = RelativeDepth(0.0, relative_from_depth(z, S0, T0), "synthetic")
+    pts, out = sparse_points(z, rng, n=300, outlier_share=0.3)
+    est = fit_scale_shift(rel, pts, None, ScaleFitConfig())
+    assert est.healthy, est.reasons
+    assert est.scale == pytest.approx(S0, rel=0.01)
+    assert est.shift == pytest.approx(T0, abs=0.002)
+    # the inliers are about the clean points (gross outliers are at least x1.6 off)
+    assert abs(est.n_inliers - int((~out).sum())) <= 10
+    assert est.residual < 0.04
+
+
+@pytest.mark.parametrize("loss", ["huber", "tukey"])
+def test_covariance_matches_the_empirical_spread_over_seeds(loss):
+    """Agreement test: predicted cov of (s, t) vs the spread of the estimates over 200 seeded draws."""
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, T0)
+    cfg = ScaleFitConfig(irls_loss=loss)
+    est_st, covs = [], []
+    for seed in range(200):
+        pts, _ = sparse_points(z, np.random.default_rng(seed), n=150, outlier_share=0.2)
+        e = fit_scale_shift(relmap, pts, None, cfg)
+        assert e.healthy, e.reasons
+        est_st.append((e.scale, e.shift))
+        covs.append(np.array(e.cov_2x2))
+    est_st = np.array(est_st)
+    emp = np.cov(est_st.T)
+    pred = np.mean(covs, axis=0)
+    emp_sd, pred_sd = np.sqrt(np.diag(emp)), np.sqrt(np.diag(pred))
+    np.testing.assert_allclose(pred_sd, emp_sd, rtol=0.3)
+    corr_e = emp[0, 1] / (emp_sd[0] * emp_sd[1])
+    corr_p = pred[0, 1] / (pred_sd[0] * pred_sd[1])
+    assert corr_p == pytest.approx(corr_e, abs=0.15)
+    # unbiased
+    assert np.mean(est_st[:, 0]) == pytest.approx(S0, abs=3 * emp_sd[0] / np.sqrt(200) + 1e-5)
+
+
+def test_scale_only_mode(rng):
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, 0.0)
+    pts, _ = sparse_points(z, rng, n=200, outlier_share=0.3)
+    est = fit_scale_shift(relmap, pts, None, ScaleFitConfig(mode="scale_only"))
+    assert est.healthy, est.reasons
+    assert est.scale == pytest.approx(S0, rel=0.01)
+    assert est.shift == 0.0
+    assert est.cov_2x2[1][1] == 0.0 and est.cov_2x2[0][0] > 0.0
+
+
+def test_too_few_points_is_unhealthy_with_the_reason(rng):
+    z = scene_depth()
+    pts, _ = sparse_points(z, rng, n=12, outlier_share=0.0)
+    est = fit_scale_shift(relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig(min_points=20))
+    assert not est.healthy
+    assert np.isnan(est.scale)
+    assert any("too few usable points: 12 < 20" in r for r in est.reasons)
+
+
+def test_points_beyond_the_usable_range_do_not_count(rng):
+    z = scene_depth()
+    pts, _ = sparse_points(z, rng, n=100, outlier_share=0.0)
+    far = pts.depth_m > 5.0
+    est = fit_scale_shift(relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig(max_depth_m=5.0, min_points=3))
+    assert est.n_points == int((~far).sum())
+
+
+def test_edge_pixels_are_excluded_from_the_fit(rng):
+    """Points whose bilinear support touches a masked (edge) pixel must not enter the fit."""
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, T0)
+    pts, _ = sparse_points(z, rng, n=300, outlier_share=0.0)
+    # corrupt the relative map in a band (as a smeared edge would) and mask that band
+    band = np.zeros(z.shape, bool)
+    band[:, 100:160] = True
+    bad = relmap.copy()
+    bad[band] *= 3.0
+    u = pts.uv_px[:, 0]
+    clean = (u < 99) | (u >= 160)
+    est_masked = fit_scale_shift(bad, pts, ~band, ScaleFitConfig())
+    ref = SparsePoints(0.0, pts.uv_px[clean], pts.depth_m[clean], pts.sigma_m[clean])
+    est_ref = fit_scale_shift(relmap, ref, None, ScaleFitConfig())
+    assert est_masked.n_points == int(clean.sum())
+    assert est_masked.scale == pytest.approx(est_ref.scale, rel=1e-9)
+    assert est_masked.shift == pytest.approx(est_ref.shift, rel=1e-9, abs=1e-12)
+    assert est_masked.scale == pytest.approx(S0, rel=0.01)
+
+
+def test_rejects_a_relative_map_that_decreases_with_inverse_depth(rng):
+    z = scene_depth()
+    pts, _ = sparse_points(z, rng, n=100, outlier_share=0.0)
+    est = fit_scale_shift(-relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig())
+    assert not est.healthy
