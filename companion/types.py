@@ -255,6 +255,8 @@ class Setpoint:
     position_ned_m: tuple[float, float, float]
     velocity_ned_m_s: tuple[float, float, float]
     yaw_rad: float
+    # SET_POSITION_TARGET_LOCAL_NED type_mask (set bit = ignore); None: the MAVLink layer picks one
+    type_mask: int | None = None
 
 
 @dataclass(frozen=True)

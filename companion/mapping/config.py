@@ -1,4 +1,4 @@
-"""Configuration of the elevation map, traversability and costmap."""
+"""Configuration of the point cloud, ground split, elevation map, traversability and costmap."""
 
 from __future__ import annotations
 
@@ -8,4 +8,52 @@ from dataclasses import dataclass
 @dataclass
 class MappingConfig:
     resolution_m: float = 0.2  # cell size [m]
-    size_m: float = 40.0  # side of the rolling square map [m]
+    size_m: float = 40.0  # side of the rolling square map centred on the vehicle [m]
+    # point cloud
+    cloud_stride_px: int = 4  # keep every n-th pixel in rows and columns [px]
+    max_range_m: float = 15.0  # depth beyond this is not mapped [m]
+    max_point_sigma_m: float = 0.6  # points whose depth 1-sigma exceeds this are not mapped [m]
+    min_range_m: float = 0.2  # depth nearer than this is not mapped (lens, own body) [m]
+    # ground segmentation
+    ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]
+    obstacle_threshold_m: float = 0.12  # a point this far above the local ground is an obstacle [m]
+    ground_smoothing: bool = True  # 3x3 averaging of the ground estimate over observed cells
+    # hidden ground (negative obstacles from missing observations)
+    hidden_range_m: float = 10.0  # gaps in the observed ground are judged up to this range [m]
+    hidden_min_gap_m: float = 0.5  # shortest unobserved gap in the ground that counts as hidden [m]
+    hidden_spacing_factor: float = 3.0  # a gap must exceed this x the expected ground sample spacing
+    # fusion and decay
+    fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
+    min_height_var_m2: float = 0.0004  # floor of a measurement's height variance [m^2]
+    decay_var_rate_m2_s: float = 0.002  # height variance added per second without observation [m^2/s]
+    unknown_var_m2: float = 0.36  # a cell whose height variance exceeds this is unknown again [m^2]
+    # traversability
+    max_roughness_m: float = 0.08  # height std in a 3x3 window that counts as impassable (rover) [m]
+    unknown_cost: float = 0.6  # extra cost of an unknown cell, relative to a free known cell [-]
+    unknown_allowance_m: float = 0.8  # unknown cells this close to the vehicle cost nothing extra [m]
+    copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block [m]
+    # costmap
+    sigma_inflation_k: float = 2.0  # inflation grows by k x the obstacle's height 1-sigma [-]
+    inflation_decay_m: float = 0.6  # soft cost beyond the lethal radius falls off over this [m]
+    inflation_weight: float = 1.0  # peak of the soft inflation cost [-]
+    sigma_bins_m: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4, 0.6)  # upper edges of the sigma bins [m]
+
+    @property
+    def size_cells(self) -> int:
+        """Map side in cells (even)."""
+        n = int(round(self.size_m / self.resolution_m))
+        return n + (n % 2)
+
+    def validate(self) -> None:
+        for name in ("resolution_m", "size_m", "max_range_m", "max_point_sigma_m", "obstacle_threshold_m",
+                     "unknown_var_m2", "inflation_decay_m"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.cloud_stride_px < 1:
+            raise ValueError(f"cloud_stride_px must be >= 1, got {self.cloud_stride_px}")
+        if not 0 < self.ground_slope_limit_deg < 89:
+            raise ValueError(f"ground_slope_limit_deg must be in (0, 89), got {self.ground_slope_limit_deg}")
+        if self.size_cells < 10:
+            raise ValueError(f"map must be at least 10 cells wide, got {self.size_cells}")
+        if list(self.sigma_bins_m) != sorted(self.sigma_bins_m) or not self.sigma_bins_m:
+            raise ValueError(f"sigma_bins_m must be non-empty and ascending, got {self.sigma_bins_m}")

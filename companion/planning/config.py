@@ -10,3 +10,21 @@ class PlanningConfig:
     replan_hz: float = 5.0  # replanning rate [Hz]
     setpoint_hz: float = 10.0  # setpoint streaming rate [Hz]
     clearance_m: float = 0.3  # clearance margin beyond the footprint [m]
+    goal_tolerance_m: float = 0.5  # the goal counts as reached within this distance [m]
+    escape_radius_m: float = 2.0  # start/goal inside an obstacle: search this far for a free cell [m]
+    smoothing: bool = True  # shortcut the grid path with line-of-sight checks on the costmap
+    lookahead_m: float = 1.5  # carrot distance along the path (pure pursuit) [m]
+    trusted_sigma_m: float = 0.3  # depth counts as trusted while its 1-sigma stays below this [m]
+    stop_margin_m: float = 0.5  # distance kept in reserve beyond latency + braking [m]
+    latency_s: float = 0.25  # camera-to-actuation latency assumed by the speed limit [s]
+    min_trusted_range_m: float = 0.0  # below this trusted range the speed limit is zero [m]
+    max_lateral_accel_m_s2: float = 1.0  # speed at a corner <= sqrt(a_lat x radius) [m/s^2]
+    max_climb_m_s: float = 1.0  # copter vertical speed limit [m/s]
+
+    def validate(self) -> None:
+        for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

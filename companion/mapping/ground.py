@@ -1,0 +1,298 @@
+"""Ground segmentation of one frame's cloud: robust lowest surface per cell, slope-limited and smoothed.
+
+Per map cell the frame's points give a robust lowest and highest elevation (second-lowest /
+second-highest once a cell has three points, so one stray point does not move them). The ground is
+the lower envelope of the lowest surface under a slope limit: ``g(c) = min(low(c), min_n g(n) + d(c, n)
+tan(slope_limit))``, computed with two chamfer passes. On the top of a box, where the ground itself is
+not seen, this puts the ground at the neighbouring ground plus at most the slope limit, so the box
+stands out; on real slopes below the limit it follows the terrain. Points more than
+``obstacle_threshold_m`` above their cell's ground are obstacles.
+
+Also here: *hidden ground*, the negative-obstacle cue from missing observations. Marching rays out
+from the camera over the frame's observed cells, a run of unobserved cells that starts after observed
+*ground* (not after an obstacle, which would explain it as a shadow) and ends at an observed cell is
+ground that should have been visible but was not (a ditch, a drop-off, a hole) when it is longer than
+both a minimum and a multiple of the spacing at which the camera samples the ground at that range.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.mapping.cloud import PointCloud
+from companion.mapping.grid import GridSpec
+
+log = logging.getLogger(__name__)
+
+LABEL_NONE = 0
+LABEL_GROUND = 1
+LABEL_OBSTACLE = 2
+
+
+@dataclass(frozen=True, eq=False)
+class FrameCells:
+    """One frame's cloud binned on a grid; arrays are ``[size, size]``; elevations [m] (= -down).
+
+    ``count`` points per cell; ``low``/``high`` robust lowest/highest elevation (NaN where empty);
+    ``sigma`` mean 1-sigma of the cell's points [m].
+    """
+
+    grid: GridSpec
+    count: NDArray[np.int32]
+    low: NDArray[np.float32]
+    high: NDArray[np.float32]
+    sigma: NDArray[np.float32]
+
+
+@dataclass(frozen=True, eq=False)
+class GroundSegmentation:
+    """Ground elevation [m] per observed cell (NaN elsewhere), obstacle-height above it, and labels.
+
+    ``label``: 0 unobserved, 1 ground, 2 obstacle (int8 ``[size, size]``); ``hidden``: bool, ground
+    that should have been visible in this frame but was not (see module doc).
+    """
+
+    cells: FrameCells
+    ground: NDArray[np.float32]
+    obstacle_height: NDArray[np.float32]
+    label: NDArray[np.int8]
+    hidden: NDArray[np.bool_]
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_kernel(pts, sig, oi, oj, n, res):  # pragma: no cover - numba
+    count = np.zeros((n, n), dtype=np.int32)
+    lo1 = np.full((n, n), np.inf, dtype=np.float32)
+    lo2 = np.full((n, n), np.inf, dtype=np.float32)
+    hi1 = np.full((n, n), -np.inf, dtype=np.float32)
+    hi2 = np.full((n, n), -np.inf, dtype=np.float32)
+    ssum = np.zeros((n, n), dtype=np.float32)
+    inv = 1.0 / res
+    for k in range(pts.shape[0]):
+        i = int(math.floor(pts[k, 0] * inv)) - oi
+        j = int(math.floor(pts[k, 1] * inv)) - oj
+        if i < 0 or j < 0 or i >= n or j >= n:
+            continue
+        e = -pts[k, 2]
+        count[i, j] += 1
+        ssum[i, j] += sig[k]
+        if e < lo1[i, j]:
+            lo2[i, j] = lo1[i, j]
+            lo1[i, j] = e
+        elif e < lo2[i, j]:
+            lo2[i, j] = e
+        if e > hi1[i, j]:
+            hi2[i, j] = hi1[i, j]
+            hi1[i, j] = e
+        elif e > hi2[i, j]:
+            hi2[i, j] = e
+    low = np.full((n, n), np.nan, dtype=np.float32)
+    high = np.full((n, n), np.nan, dtype=np.float32)
+    sigma = np.full((n, n), np.nan, dtype=np.float32)
+    for i in range(n):
+        for j in range(n):
+            c = count[i, j]
+            if c == 0:
+                continue
+            if c >= 3:
+                low[i, j] = lo2[i, j]
+                high[i, j] = hi2[i, j]
+            else:
+                low[i, j] = lo1[i, j]
+                high[i, j] = hi1[i, j]
+            sigma[i, j] = ssum[i, j] / c
+    return count, low, high, sigma
+
+
+def bin_cloud(cloud: PointCloud, grid: GridSpec) -> FrameCells:
+    """Bin ``cloud`` on ``grid``; points outside the grid are dropped."""
+    count, low, high, sigma = _bin_kernel(
+        cloud.points_ned_m, cloud.sigma_m, grid.origin_i, grid.origin_j, grid.size, float(grid.resolution_m))
+    return FrameCells(grid, count, low, high, sigma)
+
+
+@numba.njit(cache=True, nogil=True)
+def _envelope_kernel(low, count, d1, d2, smooth, obst_thr, high):  # pragma: no cover - numba
+    n0, n1 = low.shape
+    g = np.empty((n0, n1), dtype=np.float32)
+    for i in range(n0):
+        for j in range(n1):
+            g[i, j] = low[i, j] if count[i, j] > 0 else np.inf
+    # forward chamfer pass
+    for i in range(n0):
+        for j in range(n1):
+            v = g[i, j]
+            if i > 0:
+                v = min(v, g[i - 1, j] + d1)
+                if j > 0:
+                    v = min(v, g[i - 1, j - 1] + d2)
+                if j < n1 - 1:
+                    v = min(v, g[i - 1, j + 1] + d2)
+            if j > 0:
+                v = min(v, g[i, j - 1] + d1)
+            g[i, j] = v
+    # backward chamfer pass
+    for i in range(n0 - 1, -1, -1):
+        for j in range(n1 - 1, -1, -1):
+            v = g[i, j]
+            if i < n0 - 1:
+                v = min(v, g[i + 1, j] + d1)
+                if j > 0:
+                    v = min(v, g[i + 1, j - 1] + d2)
+                if j < n1 - 1:
+                    v = min(v, g[i + 1, j + 1] + d2)
+            if j < n1 - 1:
+                v = min(v, g[i, j + 1] + d1)
+            g[i, j] = v
+    ground = np.full((n0, n1), np.nan, dtype=np.float32)
+    oh = np.full((n0, n1), np.nan, dtype=np.float32)
+    label = np.zeros((n0, n1), dtype=np.int8)
+    for i in range(n0):
+        for j in range(n1):
+            if count[i, j] == 0:
+                continue
+            v = g[i, j]
+            if smooth:
+                s = 0.0
+                m = 0
+                for a in range(max(i - 1, 0), min(i + 2, n0)):
+                    for b in range(max(j - 1, 0), min(j + 2, n1)):
+                        if count[a, b] > 0:
+                            s += g[a, b]
+                            m += 1
+                # the ground never rises above the lowest point seen in the cell
+                v = min(s / m, low[i, j])
+            ground[i, j] = v
+            h = high[i, j] - v
+            oh[i, j] = h
+            label[i, j] = 2 if h > obst_thr else 1
+    return ground, oh, label
+
+
+@numba.njit(cache=True, nogil=True)
+def _hidden_kernel(label, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta):  # pragma: no cover - numba
+    n0, n1 = label.shape
+    hidden = np.zeros((n0, n1), dtype=np.bool_)
+    max_cells = int(max_range / res) + 2
+    n_rays = int(2.0 * math.pi * max_range / res * 1.5) + 8
+    step = 0.5
+    gap_i = np.empty(4 * max_cells, dtype=np.int32)
+    gap_j = np.empty(4 * max_cells, dtype=np.int32)
+    h = max(cam_h, 0.05)
+    for r in range(n_rays):
+        a = 2.0 * math.pi * r / n_rays
+        di = math.cos(a)
+        dj = math.sin(a)
+        last_i = -1
+        last_j = -1
+        prev = 0
+        ng = 0
+        gap_start_m = 0.0
+        t = 0.0
+        while t * res < max_range:
+            fi = ci + di * t
+            fj = cj + dj * t
+            t += step
+            i = int(math.floor(fi + 0.5))
+            j = int(math.floor(fj + 0.5))
+            if i == last_i and j == last_j:
+                continue
+            last_i = i
+            last_j = j
+            if i < 0 or j < 0 or i >= n0 or j >= n1:
+                break
+            lab = label[i, j]
+            if lab == 0:
+                if prev != 0:
+                    if ng == 0:
+                        gap_start_m = t * res
+                    if ng < gap_i.shape[0]:
+                        gap_i[ng] = i
+                        gap_j[ng] = j
+                        ng += 1
+                continue
+            if ng > 0 and prev == 1:
+                gap_len = t * res - gap_start_m
+                d = gap_start_m
+                spacing = (d * d + h * h) / h * dtheta
+                if gap_len > min_gap and gap_len > factor * spacing:
+                    for k in range(ng):
+                        hidden[gap_i[k], gap_j[k]] = True
+            ng = 0
+            prev = lab
+    return hidden
+
+
+def camera_height_above_ground(cloud: PointCloud, seg_ground: NDArray, label: NDArray, grid: GridSpec) -> float:
+    """Camera elevation minus the median observed ground within 3 m of it [m]; NaN without ground."""
+    cam_e = -float(cloud.camera_ned_m[2])
+    ci, cj = grid.frac_cell_of(float(cloud.camera_ned_m[0]), float(cloud.camera_ned_m[1]))
+    r = int(math.ceil(3.0 / grid.resolution_m))
+    i0, i1 = max(int(ci) - r, 0), min(int(ci) + r + 1, grid.size)
+    j0, j1 = max(int(cj) - r, 0), min(int(cj) + r + 1, grid.size)
+    win = seg_ground[i0:i1, j0:j1][label[i0:i1, j0:j1] == LABEL_GROUND] if i1 > i0 and j1 > j0 else np.empty(0)
+    if win.size == 0:
+        allg = seg_ground[label == LABEL_GROUND]
+        if allg.size == 0:
+            return float("nan")
+        return cam_e - float(np.median(allg))
+    return cam_e - float(np.median(win))
+
+
+def segment_ground(
+    cloud: PointCloud,
+    grid: GridSpec,
+    slope_limit_deg: float = 35.0,
+    obstacle_threshold_m: float = 0.12,
+    smoothing: bool = True,
+    hidden_range_m: float = 10.0,
+    hidden_min_gap_m: float = 0.5,
+    hidden_spacing_factor: float = 3.0,
+) -> GroundSegmentation:
+    """Split one frame's cloud into ground and obstacle cells on ``grid`` (see the module doc)."""
+    cells = bin_cloud(cloud, grid)
+    res = float(grid.resolution_m)
+    tan_s = math.tan(math.radians(slope_limit_deg))
+    ground, oh, label = _envelope_kernel(
+        cells.low, cells.count, np.float32(res * tan_s), np.float32(res * math.sqrt(2.0) * tan_s),
+        bool(smoothing), np.float32(obstacle_threshold_m), cells.high)
+    if hidden_range_m > 0 and len(cloud) > 0:
+        cam_h = camera_height_above_ground(cloud, ground, label, grid)
+        ci, cj = grid.frac_cell_of(float(cloud.camera_ned_m[0]), float(cloud.camera_ned_m[1]))
+        if np.isfinite(cam_h) and cam_h > 0:
+            hidden = _hidden_kernel(label, float(ci), float(cj), float(cam_h), res, float(hidden_range_m),
+                                    float(hidden_min_gap_m), float(hidden_spacing_factor),
+                                    float(cloud.stride_px / cloud.fy_px))
+        else:
+            hidden = np.zeros(label.shape, dtype=np.bool_)
+    else:
+        hidden = np.zeros(label.shape, dtype=np.bool_)
+    return GroundSegmentation(cells, ground, oh, label, hidden)
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_points_kernel(pts, ground, oi, oj, res, thr):  # pragma: no cover - numba
+    n = ground.shape[0]
+    out = np.zeros(pts.shape[0], dtype=np.bool_)
+    for k in range(pts.shape[0]):
+        i = int(math.floor(pts[k, 0] / res)) - oi
+        j = int(math.floor(pts[k, 1] / res)) - oj
+        if i < 0 or j < 0 or i >= n or j >= n:
+            continue
+        g = ground[i, j]
+        if g == g and -pts[k, 2] - g > thr:
+            out[k] = True
+    return out
+
+
+def obstacle_points(cloud: PointCloud, seg: GroundSegmentation, obstacle_threshold_m: float = 0.12) -> NDArray[np.bool_]:
+    """Per point ``[N]``: True where the point is more than the threshold above its cell's ground."""
+    g = seg.cells.grid
+    return _label_points_kernel(cloud.points_ned_m, seg.ground, g.origin_i, g.origin_j, float(g.resolution_m),
+                                float(obstacle_threshold_m))

@@ -1,0 +1,314 @@
+"""A* on an 8-connected costmap (numba), line-of-sight shortcutting and a turning-radius check.
+
+Costs are per metre and >= 1 (``inf`` = blocked), as :class:`~companion.mapping.costmap.Costmap`
+gives them. Moving between neighbouring cells a -> b costs ``|ab| x (cost[a] + cost[b]) / 2`` with
+``|ab|`` = 1 or sqrt(2) cells x resolution; a diagonal move is allowed only when both cells it cuts
+past are free (no squeezing between diagonal obstacles). The heuristic is the octile distance times
+the smallest cost in the map, which keeps it admissible and consistent, so the path is optimal.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import PlanningError
+
+log = logging.getLogger(__name__)
+
+_SQRT2 = math.sqrt(2.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_push(hf, hi, n, f, idx):  # pragma: no cover - numba
+    k = n
+    hf[k] = f
+    hi[k] = idx
+    while k > 0:
+        p = (k - 1) >> 1
+        if hf[p] <= hf[k]:
+            break
+        hf[p], hf[k] = hf[k], hf[p]
+        hi[p], hi[k] = hi[k], hi[p]
+        k = p
+    return n + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_pop(hf, hi, n):  # pragma: no cover - numba
+    f = hf[0]
+    idx = hi[0]
+    n -= 1
+    hf[0] = hf[n]
+    hi[0] = hi[n]
+    k = 0
+    while True:
+        l = 2 * k + 1
+        if l >= n:
+            break
+        r = l + 1
+        c = l
+        if r < n and hf[r] < hf[l]:
+            c = r
+        if hf[k] <= hf[c]:
+            break
+        hf[c], hf[k] = hf[k], hf[c]
+        hi[c], hi[k] = hi[k], hi[c]
+        k = c
+    return f, idx, n
+
+
+@numba.njit(cache=True, nogil=True)
+def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
+    n0, n1 = cost.shape
+    N = n0 * n1
+    g = np.full(N, np.inf)
+    parent = np.full(N, -1, dtype=np.int64)
+    closed = np.zeros(N, dtype=np.bool_)
+    cap = 8 * N + 16
+    hf = np.empty(cap)
+    hi = np.empty(cap, dtype=np.int64)
+    cmin = np.inf
+    for a in range(n0):
+        for b in range(n1):
+            c = cost[a, b]
+            if c < cmin:
+                cmin = c
+    if not (cmin > 0.0) or cmin == np.inf:
+        cmin = 0.0
+    di8 = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
+    dj8 = np.array([-1, 0, 1, -1, 1, -1, 0, 1])
+    s = si * n1 + sj
+    goal = gi * n1 + gj
+    g[s] = 0.0
+    n = 0
+    n = _heap_push(hf, hi, n, 0.0, s)
+    while n > 0:
+        f, u, n = _heap_pop(hf, hi, n)
+        if closed[u]:
+            continue
+        closed[u] = True
+        if u == goal:
+            break
+        ui = u // n1
+        uj = u - ui * n1
+        cu = cost[ui, uj]
+        for k in range(8):
+            vi = ui + di8[k]
+            vj = uj + dj8[k]
+            if vi < 0 or vj < 0 or vi >= n0 or vj >= n1:
+                continue
+            cv = cost[vi, vj]
+            if not (cv < np.inf):
+                continue
+            diag = di8[k] != 0 and dj8[k] != 0
+            if diag:
+                if not (cost[ui, vj] < np.inf and cost[vi, uj] < np.inf):
+                    continue
+                step = 1.4142135623730951 * res
+            else:
+                step = res
+            v = vi * n1 + vj
+            if closed[v]:
+                continue
+            nd = g[u] + step * 0.5 * (cu + cv)
+            if nd < g[v]:
+                g[v] = nd
+                parent[v] = u
+                ai = abs(vi - gi)
+                aj = abs(vj - gj)
+                h = (max(ai, aj) + 0.41421356237309515 * min(ai, aj)) * res * cmin
+                if n >= cap:
+                    return np.empty(0, dtype=np.int64), np.inf
+                n = _heap_push(hf, hi, n, nd + h, v)
+    if not closed[goal]:
+        return np.empty(0, dtype=np.int64), np.inf
+    m = 0
+    v = goal
+    while v != -1:
+        m += 1
+        v = parent[v]
+    out = np.empty(m, dtype=np.int64)
+    v = goal
+    for k in range(m - 1, -1, -1):
+        out[k] = v
+        v = parent[v]
+    return out, g[goal]
+
+
+@dataclass(frozen=True, eq=False)
+class GridPath:
+    """Cells ``[N, 2]`` (i, j) from start to goal inclusive, and the path's cost (cost x metres)."""
+
+    cells: NDArray[np.int64]
+    cost: float
+
+
+def _check_query(cost: NDArray, start: tuple[int, int], goal: tuple[int, int]) -> None:
+    if cost.ndim != 2 or cost.dtype.kind != "f":
+        raise PlanningError(f"costmap must be a float [H, W] array, got {cost.dtype} {cost.shape}")
+    if np.any(np.isnan(cost)):
+        raise PlanningError("costmap contains NaN; blocked cells must be +inf")
+    finite = cost[np.isfinite(cost)]
+    if finite.size and finite.min() < 0:
+        raise PlanningError(f"costs must be >= 0, found {finite.min()}")
+    for name, (i, j) in (("start", start), ("goal", goal)):
+        if not (0 <= i < cost.shape[0] and 0 <= j < cost.shape[1]):
+            raise PlanningError(f"{name} cell ({i}, {j}) is outside the {cost.shape[0]}x{cost.shape[1]} costmap")
+        if not np.isfinite(cost[i, j]):
+            raise PlanningError(f"{name} cell ({i}, {j}) is blocked")
+
+
+def astar(cost: NDArray, start: tuple[int, int], goal: tuple[int, int], resolution_m: float = 1.0) -> GridPath | None:
+    """Optimal 8-connected path from ``start`` to ``goal`` cells, or None when none exists.
+
+    Raises :class:`PlanningError` for an invalid query: a malformed costmap, or a start/goal cell that is
+    outside it or blocked (the planner escapes such cells before calling this).
+    """
+    c = np.ascontiguousarray(cost, dtype=np.float64)
+    _check_query(c, start, goal)
+    idx, total = _astar_kernel(c, int(start[0]), int(start[1]), int(goal[0]), int(goal[1]), float(resolution_m))
+    if idx.size == 0:
+        return None
+    cells = np.stack(np.divmod(idx, c.shape[1]), axis=1)
+    return GridPath(cells, float(total))
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_ok(cost, ai, aj, bi, bj, bound):  # pragma: no cover - numba
+    n0, n1 = cost.shape
+    L = math.hypot(bi - ai, bj - aj)
+    m = int(math.ceil(L / 0.2)) + 1
+    for k in range(m + 1):
+        t = k / m
+        pi = ai + (bi - ai) * t
+        pj = aj + (bj - aj) * t
+        # the four cells around a small square at the sample: no slipping between diagonal cells
+        for oi in (-0.3, 0.3):
+            for oj in (-0.3, 0.3):
+                i = int(math.floor(pi + oi + 0.5))
+                j = int(math.floor(pj + oj + 0.5))
+                if i < 0 or j < 0 or i >= n0 or j >= n1:
+                    return False
+                c = cost[i, j]
+                if not (c <= bound):
+                    return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _shortcut_kernel(cost, cells, tol):  # pragma: no cover - numba
+    n = cells.shape[0]
+    keep = np.zeros(n, dtype=np.int64)
+    m = 0
+    a = 0
+    keep[m] = 0
+    m += 1
+    while a < n - 1:
+        nxt = a + 1
+        b = n - 1
+        while b > a + 1:
+            bound = 0.0
+            for k in range(a, b + 1):
+                c = cost[cells[k, 0], cells[k, 1]]
+                if c > bound:
+                    bound = c
+            if _segment_ok(cost, cells[a, 0], cells[a, 1], cells[b, 0], cells[b, 1], bound + tol):
+                nxt = b
+                break
+            b -= 1
+        keep[m] = nxt
+        m += 1
+        a = nxt
+    return keep[:m]
+
+
+def shortcut(cost: NDArray, cells: NDArray, cost_tolerance: float = 0.05) -> NDArray[np.int64]:
+    """Greedy line-of-sight shortcutting of a grid path ``[N, 2]`` -> kept vertices ``[M, 2]`` (M <= N).
+
+    A straight segment replaces a stretch of the path only if every cell it passes (checked with a
+    small square swept along it) is free and no costlier than the costliest cell of that stretch
+    plus ``cost_tolerance``: the shortcut never enters worse terrain than the path it replaces.
+    """
+    cells = np.ascontiguousarray(cells, dtype=np.int64)
+    if cells.shape[0] <= 2:
+        return cells.copy()
+    keep = _shortcut_kernel(np.ascontiguousarray(cost, dtype=np.float64), cells, float(cost_tolerance))
+    return cells[keep]
+
+
+@dataclass(frozen=True)
+class TurnCheck:
+    """``ok`` when every corner admits an arc of at least ``required_m``; ``min_radius_m`` of the worst
+    corner (inf for a straight path) at waypoint ``worst_index`` (-1 if none)."""
+
+    ok: bool
+    min_radius_m: float
+    worst_index: int
+    required_m: float
+
+
+def corner_radii(waypoints: NDArray) -> NDArray[np.float64]:
+    """Largest arc radius [m] that fits each vertex of a polyline ``[N, 2]`` -> ``[N]`` (ends: inf).
+
+    At a vertex with turn angle theta the arc tangent to both segments may use at most half of an
+    inner segment (the neighbouring corner needs the other half) and all of the first/last one:
+    ``R = min(l_in, l_out) / tan(theta / 2)``.
+    """
+    p = np.asarray(waypoints, dtype=np.float64)
+    n = p.shape[0]
+    out = np.full(n, np.inf)
+    for k in range(1, n - 1):
+        a = p[k] - p[k - 1]
+        b = p[k + 1] - p[k]
+        la, lb = float(np.hypot(*a)), float(np.hypot(*b))
+        if la < 1e-9 or lb < 1e-9:
+            continue
+        cos_t = float(np.clip(np.dot(a, b) / (la * lb), -1.0, 1.0))
+        theta = math.acos(cos_t)
+        if theta < 1e-6:
+            continue
+        la_use = la if k - 1 == 0 else 0.5 * la
+        lb_use = lb if k + 1 == n - 1 else 0.5 * lb
+        out[k] = min(la_use, lb_use) / math.tan(0.5 * theta)
+    return out
+
+
+def check_turning_radius(waypoints: NDArray, min_radius_m: float) -> TurnCheck:
+    """Whether the polyline ``[N, 2]`` [m] can be driven with turning radius ``min_radius_m``."""
+    r = corner_radii(waypoints)
+    if r.size == 0 or not np.isfinite(r).any():
+        return TurnCheck(True, math.inf, -1, min_radius_m)
+    k = int(np.argmin(r))
+    return TurnCheck(bool(r[k] >= min_radius_m), float(r[k]), k, min_radius_m)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_free_kernel(cost, ci, cj, max_r):  # pragma: no cover - numba
+    n0, n1 = cost.shape
+    best = np.inf
+    bi = -1
+    bj = -1
+    for i in range(max(ci - max_r, 0), min(ci + max_r + 1, n0)):
+        for j in range(max(cj - max_r, 0), min(cj + max_r + 1, n1)):
+            if cost[i, j] < np.inf:
+                d = (i - ci) ** 2 + (j - cj) ** 2
+                if d < best and d <= max_r * max_r:
+                    best = d
+                    bi = i
+                    bj = j
+    return bi, bj
+
+
+def nearest_free_cell(cost: NDArray, cell: tuple[int, int], max_radius_cells: int) -> tuple[int, int] | None:
+    """The free cell nearest to ``cell`` (Euclidean) within ``max_radius_cells``, or None."""
+    bi, bj = _nearest_free_kernel(np.ascontiguousarray(cost, dtype=np.float64), int(cell[0]), int(cell[1]),
+                                  int(max_radius_cells))
+    if bi < 0:
+        return None
+    return int(bi), int(bj)

@@ -1,0 +1,193 @@
+"""The planner: a thin class that replans from the latest costmap to a goal in world north/east.
+
+Each :meth:`Planner.plan` call:
+
+1. finds the start cell under the vehicle; if it is blocked (the vehicle is inside an inflated
+   obstacle, e.g. after the map learnt something new), escapes to the nearest free cell within
+   ``escape_radius_m`` (the path then starts with that escape segment);
+2. finds the goal cell; a goal outside the map is brought to the map's edge along the line from the
+   vehicle (an intermediate goal: the map will move); a blocked goal moves to the nearest free cell
+   within ``escape_radius_m`` (an intermediate goal is searched for more widely);
+3. runs A*, shortcuts the grid path with line-of-sight checks (optional), checks the rover's
+   turning radius on the result, and for the copter sets each waypoint's height to the cruise height
+   above the highest mapped ground within the footprint (obstacles taller than the flight height are
+   lethal in the copter's costmap and so avoided laterally).
+
+It never returns a path that crosses a blocked cell (beyond the escape segment) and raises
+:class:`~companion.errors.PlanningError` with the reason when no path exists.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import PlanningError
+from companion.mapping.costmap import Costmap
+from companion.planning.astar import TurnCheck, astar, check_turning_radius, nearest_free_cell, shortcut
+from companion.planning.config import PlanningConfig
+from companion.types import Path
+from companion.vehicle import VehicleConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """A planned :class:`~companion.types.Path` and how it came about.
+
+    ``goal_reached_in_map``: False when the goal lay outside the map or was blocked and the path ends at
+    an intermediate goal; ``escaped``: the start was blocked; ``turn``: turning-radius check of the path.
+    """
+
+    path: Path
+    cells: NDArray[np.int64]
+    goal_reached_in_map: bool
+    escaped: bool
+    turn: TurnCheck
+    costmap_stamp_s: float
+
+
+def _edge_goal(costmap: Costmap, start_ij: tuple[int, int], goal_ne: tuple[float, float]) -> tuple[int, int]:
+    """The goal's cell clipped to one cell inside the map edge along the line from the start."""
+    g = costmap.grid
+    gi, gj = g.frac_cell_of(*goal_ne)
+    si, sj = start_ij
+    lo, hi = 1.0, g.size - 2.0
+    t = 1.0
+    di, dj = gi - si, gj - sj
+    for d, s in ((di, si), (dj, sj)):
+        if d > 0 and s + d * t > hi:
+            t = (hi - s) / d
+        elif d < 0 and s + d * t < lo:
+            t = (lo - s) / d
+    return int(round(si + di * t)), int(round(sj + dj * t))
+
+
+def copter_down_profile(costmap: Costmap, waypoints_ne: NDArray, cruise_height_m: float, radius_m: float,
+                        fallback_ground_elev_m: float) -> NDArray[np.float64]:
+    """Target down [m] per waypoint: -(highest known ground within ``radius_m`` + cruise height).
+
+    Where no ground is known near a waypoint the previous waypoint's ground is kept (the first falls back
+    to ``fallback_ground_elev_m``).
+    """
+    g = costmap.grid
+    r = max(int(math.ceil(radius_m / g.resolution_m)), 0)
+    out = np.empty(len(waypoints_ne))
+    last = fallback_ground_elev_m
+    for k, (n, e) in enumerate(waypoints_ne):
+        i, j = g.cell_of(float(n), float(e))
+        win = costmap.ground[max(i - r, 0):min(i + r + 1, g.size), max(j - r, 0):min(j + r + 1, g.size)]
+        vals = win[np.isfinite(win)] if win.size else win
+        if vals.size:
+            last = float(vals.max())
+        out[k] = -(last + cruise_height_m)
+    return out
+
+
+def densify(waypoints: NDArray, step_m: float) -> NDArray[np.float64]:
+    """Polyline ``[N, 2]`` resampled so that no segment is longer than ``step_m`` (vertices kept)."""
+    p = np.asarray(waypoints, dtype=np.float64)
+    if len(p) < 2:
+        return p.copy()
+    out = [p[0]]
+    for a, b in zip(p[:-1], p[1:]):
+        L = float(np.hypot(*(b - a)))
+        m = max(int(math.ceil(L / step_m)), 1)
+        for k in range(1, m + 1):
+            out.append(a + (b - a) * (k / m))
+    return np.array(out)
+
+
+class Planner:
+    """Replans at ``replan_hz`` from the latest costmap (see the module doc)."""
+
+    def __init__(self, planning: PlanningConfig, vehicle: VehicleConfig):
+        planning.validate()
+        vehicle.validate()
+        self.planning = planning
+        self.vehicle = vehicle
+        self.last: PlanResult | None = None
+        self._last_plan_s = -math.inf
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.planning.replan_hz
+
+    def due(self, now_s: float) -> bool:
+        """True when the replanning period has elapsed since the last successful or failed plan."""
+        return now_s - self._last_plan_s >= self.period_s
+
+    def plan(self, costmap: Costmap, start_ned_m: tuple[float, float, float], goal_ne_m: tuple[float, float],
+             stamp_s: float) -> PlanResult:
+        """Plan from the vehicle at ``start_ned_m`` to ``goal_ne_m``; raises PlanningError when impossible."""
+        self._last_plan_s = stamp_s
+        try:
+            result = self._plan(costmap, start_ned_m, goal_ne_m, stamp_s)
+        except PlanningError:
+            self.last = None
+            raise
+        self.last = result
+        return result
+
+    def _plan(self, costmap: Costmap, start_ned_m: tuple[float, float, float], goal_ne_m: tuple[float, float],
+              stamp_s: float) -> PlanResult:
+        g = costmap.grid
+        res = g.resolution_m
+        if not all(math.isfinite(v) for v in (*start_ned_m, *goal_ne_m)):
+            raise PlanningError(f"start {start_ned_m} and goal {goal_ne_m} must be finite")
+        start_ne = (float(start_ned_m[0]), float(start_ned_m[1]))
+        s_ij = g.cell_of(*start_ne)
+        if not g.contains(*s_ij):
+            raise PlanningError(f"vehicle at {start_ne} is outside the costmap (origin cell {g.origin_i},{g.origin_j})")
+        escape_cells = int(math.ceil(self.planning.escape_radius_m / res))
+        escaped = False
+        if not np.isfinite(costmap.cost[s_ij]):
+            free = nearest_free_cell(costmap.cost, s_ij, escape_cells)
+            if free is None:
+                raise PlanningError(f"vehicle is boxed in: no free cell within {self.planning.escape_radius_m} m")
+            log.info("start cell %s blocked, escaping to %s", s_ij, free)
+            s_ij = free
+            escaped = True
+        in_map = True
+        g_ij = g.cell_of(*goal_ne_m)
+        if not g.contains(*g_ij):
+            g_ij = _edge_goal(costmap, s_ij, goal_ne_m)
+            in_map = False
+        if not np.isfinite(costmap.cost[g_ij]):
+            radius = escape_cells if in_map else g.size // 4
+            free = nearest_free_cell(costmap.cost, g_ij, radius)
+            if free is None:
+                raise PlanningError(f"goal {goal_ne_m} is blocked and no free cell lies within {radius * res:.1f} m")
+            dist_m = math.hypot(free[0] - g_ij[0], free[1] - g_ij[1]) * res
+            if in_map and dist_m > self.planning.goal_tolerance_m:
+                in_map = False
+            g_ij = free
+        gp = astar(costmap.cost, s_ij, g_ij, res)
+        if gp is None:
+            raise PlanningError(f"no path from cell {s_ij} to cell {g_ij}: every route is blocked")
+        cells = shortcut(costmap.cost, gp.cells) if self.planning.smoothing else gp.cells
+        wp = g.centres_ne(cells)
+        # the path starts at the vehicle itself, and ends exactly at the goal when it is reachable
+        wp[0] = start_ne if not escaped else wp[0]
+        if escaped:
+            wp = np.vstack([np.array(start_ne)[None, :], wp])
+        if in_map:
+            wp[-1] = goal_ne_m
+        turn = check_turning_radius(wp, self.vehicle.turning_radius_m)
+        if self.vehicle.kind == "rover" and not turn.ok:
+            log.debug("path corner %d allows radius %.2f m < %.2f m", turn.worst_index, turn.min_radius_m,
+                      turn.required_m)
+        if self.vehicle.kind == "copter":
+            wp = densify(wp, 4.0 * res)
+            fallback = -float(start_ned_m[2]) - self.vehicle.cruise_height_m
+            down = copter_down_profile(costmap, wp, self.vehicle.cruise_height_m, self.vehicle.footprint_radius_m,
+                                       fallback)
+        else:
+            down = np.full(len(wp), float(start_ned_m[2]))
+        path = Path(stamp_s, wp, down, gp.cost)
+        return PlanResult(path, cells, in_map, escaped, turn, costmap.stamp_s)

@@ -1,0 +1,200 @@
+"""Setpoints along a path: a carrot (pure-pursuit lookahead) with a trusted-range speed limit.
+
+The generator is pure: it returns :class:`~companion.types.Setpoint` objects for
+SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED), never sends them; the safety gate filters them and
+the MAVLink layer transports them.
+
+type_mask (ArduPilot; set bit = ignore):
+
+- copter: position + velocity + yaw (2496); the velocity is ArduPilot's feed-forward;
+- rover: velocity + yaw (2535): with a position ArduPilot Rover ignores velocity and yaw, and a
+  velocity target stops the rover by itself 3 s after the stream ends, which is the safer failure.
+
+Speed limit: the vehicle must be able to stop within the range in which depth is trusted (1-sigma
+below ``trusted_sigma_m``), after the latency has passed and with a margin:
+
+    latency_s v + v^2 / (2 a) <= R_trusted - margin
+    =>  v_max = a (-latency_s + sqrt(latency_s^2 + 2 (R_trusted - margin) / a))
+
+and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``) and by
+the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ContractError
+from companion.planning.astar import corner_radii
+from companion.planning.config import PlanningConfig
+from companion.types import DepthMap, Path, Setpoint
+from companion.vehicle import VehicleConfig
+
+log = logging.getLogger(__name__)
+
+COPTER_MASK_POS_VEL_YAW = 2496
+COPTER_MASK_POS_YAW = 2552
+COPTER_MASK_VEL_YAW = 2503
+ROVER_MASK_VEL_YAW = 2535
+ROVER_MASK_POSITION = 3580
+MAV_FRAME_LOCAL_NED = 1
+
+
+def type_mask_for(kind: str) -> int:
+    """The type_mask the setpoint stream uses for a vehicle kind (see the module doc)."""
+    if kind == "copter":
+        return COPTER_MASK_POS_VEL_YAW
+    if kind == "rover":
+        return ROVER_MASK_VEL_YAW
+    raise ContractError(f"vehicle kind must be 'rover' or 'copter', got {kind!r}")
+
+
+def max_safe_speed(trusted_range_m: float, latency_s: float, decel_m_s2: float, margin_m: float) -> float:
+    """Largest v [m/s] with ``latency_s v + v^2 / (2 decel) <= trusted_range_m - margin_m``; 0 if none."""
+    if decel_m_s2 <= 0:
+        raise ContractError(f"decel_m_s2 must be > 0, got {decel_m_s2}")
+    room = trusted_range_m - margin_m
+    if room == math.inf:
+        return math.inf
+    if not room > 0:  # also NaN
+        return 0.0
+    a, L = decel_m_s2, max(latency_s, 0.0)
+    return a * (-L + math.sqrt(L * L + 2.0 * room / a))
+
+
+def trusted_range_m(depth: DepthMap, sigma_bound_m: float, percentile: float = 95.0,
+                    column_fraction: float = 0.5) -> float:
+    """Range [m] up to which ``depth`` is trusted: a high percentile of the z-depth of valid pixels with
+    1-sigma <= ``sigma_bound_m``, in the central ``column_fraction`` of the image (the direction of
+    travel). 0 when no such pixel exists.
+    """
+    w = depth.intrinsics.width
+    c0 = int(round(w * (1.0 - column_fraction) / 2))
+    c1 = max(w - c0, c0 + 1)
+    d = depth.depth_m[::2, c0:c1:2]
+    s = depth.sigma_m[::2, c0:c1:2]
+    ok = depth.valid[::2, c0:c1:2] & np.isfinite(d) & (s <= sigma_bound_m)
+    if not ok.any():
+        return 0.0
+    return float(np.percentile(d[ok], percentile))
+
+
+@dataclass(frozen=True)
+class PathProgress:
+    """Where the vehicle projects on the path: segment ``index``, arc length ``s_m`` from the start,
+    ``remaining_m`` to the end, ``cross_track_m`` distance from the path."""
+
+    index: int
+    s_m: float
+    remaining_m: float
+    cross_track_m: float
+
+
+def project_on_path(waypoints_ne: NDArray, p_ne: NDArray) -> PathProgress:
+    """Closest point of the polyline ``[N, 2]`` to ``p_ne`` [m]."""
+    w = np.asarray(waypoints_ne, dtype=np.float64)
+    p = np.asarray(p_ne, dtype=np.float64)
+    if len(w) == 1:
+        d = float(np.hypot(*(p - w[0])))
+        return PathProgress(0, 0.0, 0.0, d)
+    a, b = w[:-1], w[1:]
+    ab = b - a
+    L = np.hypot(ab[:, 0], ab[:, 1])
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(L * L, 1e-12), 0.0, 1.0)
+    q = a + ab * t[:, None]
+    dist = np.hypot(*(q - p).T)
+    k = int(np.argmin(dist))
+    cum = np.concatenate([[0.0], np.cumsum(L)])
+    s = float(cum[k] + t[k] * L[k])
+    return PathProgress(k, s, float(cum[-1] - s), float(dist[k]))
+
+
+def point_at(waypoints_ne: NDArray, down_m: NDArray, s_m: float) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """(north/east, down, unit tangent) at arc length ``s_m`` (clamped to the path)."""
+    w = np.asarray(waypoints_ne, dtype=np.float64)
+    dn = np.asarray(down_m, dtype=np.float64)
+    if len(w) == 1:
+        return w[0].copy(), float(dn[0]), np.array([1.0, 0.0])
+    seg = np.diff(w, axis=0)
+    L = np.hypot(seg[:, 0], seg[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(L)])
+    s = min(max(s_m, 0.0), cum[-1])
+    k = int(min(np.searchsorted(cum, s, side="right") - 1, len(L) - 1))
+    t = 0.0 if L[k] < 1e-12 else (s - cum[k]) / L[k]
+    p = w[k] + seg[k] * t
+    d = dn[k] + (dn[k + 1] - dn[k]) * t
+    tangent = seg[k] / L[k] if L[k] > 1e-12 else np.array([1.0, 0.0])
+    return p, float(d), tangent
+
+
+class SetpointGenerator:
+    """Carrot-following setpoints along the latest path (see the module doc). Pure apart from config."""
+
+    def __init__(self, planning: PlanningConfig, vehicle: VehicleConfig):
+        planning.validate()
+        vehicle.validate()
+        self.planning = planning
+        self.vehicle = vehicle
+        self.type_mask = type_mask_for(vehicle.kind)
+
+    def speed_limit(self, trusted_range: float, path: Path | None = None, progress: PathProgress | None = None) -> float:
+        """The speed limit [m/s] from trusted range, cruise speed, path end and corners ahead."""
+        a = self.vehicle.max_accel_m_s2
+        v = min(self.vehicle.max_speed_m_s,
+                max_safe_speed(trusted_range, self.planning.latency_s, a, self.planning.stop_margin_m))
+        if path is not None and progress is not None:
+            v = min(v, math.sqrt(2.0 * a * max(progress.remaining_m, 0.0)))
+            radii = corner_radii(path.waypoints_ne_m)
+            w = np.asarray(path.waypoints_ne_m)
+            if len(w) > 2:
+                cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(w, axis=0).T))])
+                for k in range(progress.index + 1, len(w) - 1):
+                    d_ahead = cum[k] - progress.s_m
+                    if d_ahead < 0:
+                        continue
+                    v_corner = math.sqrt(self.planning.max_lateral_accel_m_s2 * radii[k])
+                    # brake from v to v_corner over d_ahead: v^2 <= v_corner^2 + 2 a d
+                    v = min(v, math.sqrt(v_corner**2 + 2.0 * a * d_ahead))
+        return max(v, 0.0)
+
+    def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
+             trusted_range: float, yaw_rad: float | None = None) -> Setpoint:
+        """The setpoint for the vehicle at ``position_ned_m`` following ``path``.
+
+        ``trusted_range`` [m] from :func:`trusted_range_m`; ``yaw_rad`` (current yaw) is held when the
+        path gives no direction. Raises ContractError on an empty path.
+        """
+        w = np.asarray(path.waypoints_ne_m, dtype=np.float64)
+        if w.ndim != 2 or w.shape[1] != 2 or len(w) == 0:
+            raise ContractError(f"path waypoints must be [N>=1, 2], got {w.shape}")
+        p = np.asarray(position_ned_m, dtype=np.float64)
+        prog = project_on_path(w, p[:2])
+        v = self.speed_limit(trusted_range, path, prog)
+        carrot_ne, carrot_down, tangent = point_at(w, path.down_m, prog.s_m + self.planning.lookahead_m)
+        to_carrot = carrot_ne - p[:2]
+        dist = float(np.hypot(*to_carrot))
+        if prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m:
+            v = 0.0
+        direction = to_carrot / dist if dist > 1e-6 else tangent
+        v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < self.planning.lookahead_m else v
+        vel_ne = direction * v_h
+        if self.vehicle.kind == "copter":
+            dz = carrot_down - p[2]
+            horizon_s = max(dist / max(v_h, 0.1), 0.5)
+            vd = float(np.clip(dz / horizon_s, -self.planning.max_climb_m_s, self.planning.max_climb_m_s))
+            target = (float(carrot_ne[0]), float(carrot_ne[1]), float(carrot_down))
+        else:
+            vd = 0.0
+            target = (float(carrot_ne[0]), float(carrot_ne[1]), float(p[2]))
+        if dist > 1e-3 and v_h > 1e-3:
+            yaw = math.atan2(direction[1], direction[0])
+        elif yaw_rad is not None:
+            yaw = float(yaw_rad)
+        else:
+            yaw = math.atan2(tangent[1], tangent[0])
+        return Setpoint(stamp_s, target, (float(vel_ne[0]), float(vel_ne[1]), vd), yaw, self.type_mask)
