@@ -20,6 +20,42 @@ class MavlinkConfig:
     imu_rate_hz: float = 200.0  # requested IMU stream rate [Hz] (capped by the autopilot)
     telemetry_rate_hz: float = 20.0  # requested attitude/position rate [Hz]
     heartbeat_timeout_s: float = 3.0  # link declared lost after this long without a HEARTBEAT [s]
+    target_component: int = 1  # autopilot component id: MAV_COMP_ID_AUTOPILOT1
+    request_streams: bool = True  # request the streams below on connect (and again after a reboot)
+    imu_messages: tuple[str, ...] = ("HIGHRES_IMU", "RAW_IMU")  # IMU message types by preference
+    telemetry_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR")  # at telemetry_rate_hz
+    status_rate_hz: float = 2.0  # requested rate of the status streams [Hz]
+    status_streams: tuple[str, ...] = (
+        "SYSTEM_TIME", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS", "GLOBAL_POSITION_INT",
+        "GPS_RAW_INT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN",
+    )  # at status_rate_hz
+    rate_ok_fraction: float = 0.8  # a stream is verified when achieved >= this x accepted rate
+    command_timeout_s: float = 1.0  # wait for a COMMAND_ACK this long per try [s]
+    command_retries: int = 3  # tries per command (COMMAND_LONG confirmation counts them)
+    mode_confirm_timeout_s: float = 3.0  # wait for HEARTBEAT to show a commanded mode/arm state [s]
+    timesync_period_s: float = 1.0  # TIMESYNC request period once synchronised [s]
+    setpoint_rate_hz: float = 10.0  # SetpointStreamer resend rate [Hz]
+    setpoint_max_age_s: float = 1.0  # the streamer stops resending a setpoint older than this [s]
+    imu_queue_size: int = 4000  # ImuSample queue length; the oldest sample is dropped when full
+    replay_speed: float = 1.0  # .tlog replay pacing: 1 = as recorded, 0 = as fast as possible
+    record_tlog: str = ""  # write everything received to this .tlog ("" = no recording)
+    signing_key_hex: str = ""  # MAVLink 2 signing secret, 64 hex digits ("" = unsigned)
+
+    def validate(self) -> None:
+        if not 0 < self.source_component < 256:
+            raise ValueError(f"source_component must be 1..255, got {self.source_component}")
+        if not 0 <= self.target_system < 255:
+            raise ValueError(f"target_system must be 0..254 (255 is a ground station), got {self.target_system}")
+        for name in ("imu_rate_hz", "telemetry_rate_hz", "status_rate_hz", "heartbeat_timeout_s",
+                     "command_timeout_s", "setpoint_rate_hz", "setpoint_max_age_s", "timesync_period_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.command_retries < 1:
+            raise ValueError(f"command_retries must be >= 1, got {self.command_retries}")
+        if not self.imu_messages:
+            raise ValueError("imu_messages must name at least one IMU message type")
+        if self.signing_key_hex and len(self.signing_key_hex) != 64:
+            raise ValueError(f"signing_key_hex must be 64 hex digits, got {len(self.signing_key_hex)}")
 
 
 @dataclass
