@@ -1,0 +1,201 @@
+"""The link against a scripted ArduPilot-like peer over a real loopback TCP socket."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+from mavpeer import ScriptedAutopilot, m2
+
+from companion.errors import CommandError, ContractError
+from companion.io.config import MavlinkConfig
+from companion.io.mavlink_link import MavlinkLink
+
+
+def _cfg(port: int, **kw) -> MavlinkConfig:
+    base = dict(connection=f"tcp:127.0.0.1:{port}", command_timeout_s=0.3, command_retries=3,
+                imu_rate_hz=200.0, telemetry_rate_hz=20.0, status_rate_hz=2.0,
+                telemetry_streams=("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"),
+                status_streams=("SYSTEM_TIME", "EKF_STATUS_REPORT"))
+    base.update(kw)
+    return MavlinkConfig(**base)
+
+
+@pytest.fixture
+def peer():
+    p = ScriptedAutopilot("rover", loop_rate_hz=50.0)
+    yield p
+    p.close()
+
+
+@pytest.fixture
+def link(peer):
+    lk = MavlinkLink.open(_cfg(peer.port), "rover")
+    lk.wait_connected(5.0)
+    yield lk
+    lk.close()
+
+
+def test_identifies_as_onboard_computer_with_vehicle_sysid(peer, link):
+    hb = peer.wait_received(lambda m: m.get_type() == "HEARTBEAT")
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 191)
+    assert hb.type == m2.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == m2.MAV_AUTOPILOT_INVALID
+    link.wait_streams(10.0)
+    assert peer.received and all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in peer.received)
+    st = link.state
+    assert st.vehicle_type == "rover" and st.autopilot == "ardupilot" and st.system_id == 1 and st.link_ok
+
+
+def test_imu_rate_denied_falls_back_to_40hz_and_is_verified(peer, link):
+    rep = link.wait_streams(10.0)
+    imu = rep.requests["HIGHRES_IMU"]
+    assert rep.imu_message == "HIGHRES_IMU"
+    assert imu.result == "fallback" and imu.accepted_hz == pytest.approx(40.0)
+    assert imu.tries[0] == (200.0, "DENIED") and imu.tries[-1] == (40.0, "ACCEPTED")
+    assert rep.requests["ATTITUDE_QUATERNION"].result == "accepted"
+    rep = link.verify_rates(1.0)
+    assert rep.requests["HIGHRES_IMU"].verified, rep.requests["HIGHRES_IMU"]
+    assert 30.0 <= rep.requests["HIGHRES_IMU"].achieved_hz <= 45.0
+    assert any("too fast" in s.text for s in link.state.statustexts)
+
+
+def test_unavailable_stream_is_reported_not_fatal(peer):
+    with MavlinkLink.open(_cfg(peer.port, telemetry_streams=("DISTANCE_SENSOR",)), "rover") as lk:
+        lk.wait_connected(5.0)
+        rep = lk.wait_streams(10.0)
+        assert rep.requests["DISTANCE_SENSOR"].result == "failed"
+        assert rep.requests["DISTANCE_SENSOR"].accepted_hz is None
+        assert rep.imu_message == "HIGHRES_IMU"
+
+
+def test_imu_samples_in_si_on_companion_clock(peer, link):
+    link.wait_streams(10.0)
+    link.wait_for(lambda s: s.timesync.ok and s.timesync.rounds >= 3, 5.0)
+    # drain, then take fresh samples
+    while not link.imu_queue.empty():
+        link.imu_queue.get_nowait()
+    samples = [link.imu_queue.get(timeout=2.0) for _ in range(5)]
+    now = time.monotonic()
+    for s in samples:
+        assert s.gyro_rad_s == pytest.approx((0.01, 0.02, -0.03))
+        assert s.accel_m_s2 == pytest.approx((0.1, -0.2, -9.80665))
+        assert now - 0.5 < s.stamp_s <= now + 0.01  # peer's boot clock (100 s ahead) mapped to ours
+    assert all(b.stamp_s > a.stamp_s for a, b in zip(samples, samples[1:]))
+    ts = link.state.timesync
+    assert ts.offset_s == pytest.approx(peer.boot_s() - time.monotonic(), abs=0.02)
+
+
+def test_mode_arm_and_unsupported_command(peer, link):
+    link.set_mode("GUIDED")
+    assert peer.custom_mode == 15 and link.state.mode == "GUIDED"
+    link.arm()
+    assert link.state.armed and peer.armed
+    link.hold()
+    assert link.state.mode == "HOLD"
+    with pytest.raises(CommandError) as e:
+        link.command(31010, (1,))  # a command the peer does not know
+    assert e.value.result == m2.MAV_RESULT_UNSUPPORTED
+    with pytest.raises(ContractError, match="unknown rover mode"):
+        link.set_mode("BRAKE")
+    with pytest.raises(ContractError, match="takeoff needs a copter"):
+        link.takeoff(3.0)
+
+
+def test_command_retry_and_timeout(peer, link):
+    link.wait_streams(10.0)
+    peer.drop_first_commands = 1
+    n0 = len(peer.commands)
+    link.set_mode("GUIDED")
+    tries = [c for c in peer.commands[n0:] if c.command == m2.MAV_CMD_DO_SET_MODE]
+    assert [c.confirmation for c in tries] == [0, 1]
+    peer.ack_commands = False
+    n0 = len(peer.commands)
+    with pytest.raises(CommandError, match="no COMMAND_ACK for command 400 after 3 tries") as e:
+        link.arm()
+    assert e.value.result is None and len(peer.commands) - n0 == 3
+
+
+def test_ack_for_another_component_is_not_taken(peer, link):
+    link.wait_streams(10.0)
+    peer.ack_commands = False
+    result: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            result["r"] = link.command(m2.MAV_CMD_DO_SET_MODE, (1, 15), timeout_s=1.0, retries=1)
+        except CommandError as e:
+            result["e"] = e
+
+    t = threading.Thread(target=run)
+    t.start()
+    peer.wait_received(lambda m: m.get_type() == "COMMAND_LONG" and m.command == m2.MAV_CMD_DO_SET_MODE)
+    # an ACK addressed to a ground station must not satisfy our command
+    peer.send(m2.MAVLink_command_ack_message(m2.MAV_CMD_DO_SET_MODE, 0, 0, 0, 255, 190))
+    t.join(3.0)
+    assert isinstance(result.get("e"), CommandError)
+
+
+def test_statustext_chunks_arrive_with_one_id(peer, link):
+    text = "scale check failed: " + "z" * 100
+    link.statustext(text, severity=4)
+    last = peer.wait_received(lambda m: m.get_type() == "STATUSTEXT" and m.chunk_seq == 2)
+    chunks = [m for m in peer.received if m.get_type() == "STATUSTEXT" and m.id == last.id]
+    assert last.id != 0 and [c.chunk_seq for c in chunks] == [0, 1, 2]
+    assert "".join(c.text for c in chunks) == text and all(c.severity == 4 for c in chunks)
+
+
+def test_incoming_statustext_chunks_are_joined(peer, link):
+    peer.send(m2.MAVLink_statustext_message(6, b"A" * 50, 9, 0))
+    peer.send(m2.MAVLink_statustext_message(6, b"B" * 10, 9, 1))
+    st = link.wait_for(lambda s: any(t.text.startswith("A") for t in s.statustexts), 3.0)
+    assert [t.text for t in st.statustexts if t.text.startswith("A")] == ["A" * 50 + "B" * 10]
+
+
+def test_setpoint_mask_and_streamer_stops_when_stale(peer, link):
+    mask = link.send_position_target_local_ned((5.0, -2.0, 0.0), (1.0, 0.0, 0.0), 0.5)
+    sp = peer.wait_received(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+    assert mask == 3580 and sp.type_mask == 3580 and sp.coordinate_frame == 1
+    assert (sp.x, sp.y) == (5.0, -2.0) and (sp.target_system, sp.target_component) == (1, 1)
+    with pytest.raises(ContractError, match="finite"):
+        link.send_position_target_local_ned((float("nan"), 0, 0))
+
+    def count() -> int:
+        return sum(1 for m in peer.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+
+    s = link.setpoint_streamer(rate_hz=20.0, max_age_s=0.4)
+    try:
+        n0 = count()
+        t_upd = time.monotonic()
+        s.update(velocity_ned_m_s=(0.5, 0.0, 0.0))
+        peer.wait_received(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.type_mask == 3559)
+        threading.Event().wait(max(0.0, t_upd + 0.4 + 0.15 - time.monotonic()))  # past max_age
+        n_stale = count()
+        assert n_stale - n0 >= 4  # resent while fresh
+        threading.Event().wait(0.3)
+        assert count() == n_stale  # a stale velocity target is no longer kept alive
+    finally:
+        s.stop()
+
+
+def test_reboot_detected_and_streams_requested_again(peer, link):
+    link.wait_streams(10.0)
+    link.wait_for(lambda s: s.boot_s is not None and s.boot_s > 50, 5.0)
+    n_req = sum(1 for c in peer.commands if c.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL)
+    peer.boot_offset_s = 0.0  # boot clock restarts near 0
+    peer.intervals.pop(m2.MAVLINK_MSG_ID_HIGHRES_IMU)  # a rebooted autopilot forgets requested rates
+    st = link.wait_for(lambda s: s.reboot_count == 1, 5.0)
+    assert st.boot_s < 50
+    n_imu = st.imu_count
+    link.wait_streams(5.0)
+    link.wait_for(lambda s: m2.MAVLINK_MSG_ID_HIGHRES_IMU in peer.intervals, 5.0)
+    assert sum(1 for c in peer.commands if c.command == m2.MAV_CMD_SET_MESSAGE_INTERVAL) > n_req
+    # samples with the restarted (smaller) boot stamps are accepted again
+    link.wait_for(lambda s: s.imu_count > n_imu + 5, 5.0)
+
+
+def test_command_to_companion_gets_unsupported(peer, link):
+    peer.send(m2.MAVLink_command_long_message(1, 191, 31000, 0, 0, 0, 0, 0, 0, 0, 0))
+    ack = peer.wait_received(lambda m: m.get_type() == "COMMAND_ACK")
+    assert ack.command == 31000 and ack.result == m2.MAV_RESULT_UNSUPPORTED
+    assert (ack.target_system, ack.target_component) == (1, 1)

@@ -1,0 +1,163 @@
+"""Known-answer tests of the pure parts of the MAVLink layer: time sync, modes, EKF flags, units,
+type masks, STATUSTEXT chunking, the DENIED fallback ladder."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import ardupilotmega as m2  # noqa: E402
+
+from companion.errors import ContractError
+from companion.io.mavlink_link import fallback_rates_hz, statustext_chunks, type_mask_for
+from companion.io.timesync import TimeSync, min_rtt_offset_ns, round_offset_ns
+from companion.io.vehicle_state import (
+    GRAVITY_M_S2,
+    StatusTextJoiner,
+    decode_mode,
+    ekf_ok_for_guided,
+    encode_mode,
+    imu_to_si,
+    quat_from_euler,
+)
+
+AP, PX4 = 3, 12
+
+
+def test_round_offset_symmetric_delay_is_exact():
+    # companion sends at 1000 ns, autopilot clock reads 5_000_500 when the request arrives 500 ns later
+    off, rtt = round_offset_ns(1000, 5_000_000 + 1500, 2000)
+    assert off == 5_000_000 and rtt == 1000
+
+
+def test_round_offset_rejects_answer_before_request():
+    with pytest.raises(ContractError, match="before its request"):
+        round_offset_ns(2000, 5, 1000)
+
+
+def test_min_rtt_filter_beats_asymmetric_queueing(rng):
+    true_off = 7_000_000_000
+    ts = TimeSync(window=16, max_rtt_s=0.5)
+    t = 1_000_000_000
+    errs_single = []
+    for _ in range(16):
+        up = int(rng.exponential(20e6)) + 200_000  # queueing on the uplink, 0.2 ms minimum
+        down = int(rng.exponential(2e6)) + 200_000
+        ts1 = ts.make_request(t)
+        tc1 = t + up + true_off
+        t4 = t + up + down
+        errs_single.append(abs(round_offset_ns(ts1, tc1, t4)[0] - true_off))
+        assert ts.handle_reply(tc1, ts1, t4)
+        t += 100_000_000
+    st = ts.status()
+    assert st.source == "timesync" and st.rounds == 16
+    err = abs(st.offset_s * 1e9 - true_off)
+    # the min-RTT round's error is bounded by half its RTT, and is far better than a typical round
+    assert err <= st.rtt_s * 1e9 / 2
+    assert err < np.median(errs_single)
+
+
+def test_timesync_ignores_foreign_and_stale_replies():
+    ts = TimeSync(max_rtt_s=0.1)
+    assert not ts.handle_reply(123, 999, 1000)  # never requested
+    ts1 = ts.make_request(0)
+    assert not ts.handle_reply(10**9, ts1, 200_000_000)  # rtt 0.2 s > 0.1 s
+    assert ts.status().source == "none" and ts.offset_s() is None
+
+
+def test_arrival_fallback_and_conversion_round_trip():
+    ts = TimeSync()
+    ts.observe_arrival(boot_ns=50_000_000_000, now_ns=10_030_000_000)
+    ts.observe_arrival(boot_ns=50_100_000_000, now_ns=10_110_000_000)  # 10 ms latency: the minimum
+    st = ts.status()
+    assert st.source == "arrival" and not st.ok
+    assert st.offset_s == pytest.approx(40.0 - 0.01)
+    assert ts.boot_to_local_s(ts.local_to_boot_s(3.25)) == pytest.approx(3.25)
+    ts.reset()
+    assert ts.offset_s() is None
+
+
+def test_ardupilot_mode_tables_depend_on_vehicle_type():
+    assert decode_mode(AP, m2.MAV_TYPE_QUADROTOR, 1, 6) == "RTL"
+    assert decode_mode(AP, m2.MAV_TYPE_GROUND_ROVER, 1, 6) == "FOLLOW"
+    assert decode_mode(AP, m2.MAV_TYPE_QUADROTOR, 1, 17) == "BRAKE"
+    assert decode_mode(AP, m2.MAV_TYPE_GROUND_ROVER, 1, 15) == "GUIDED"
+    assert decode_mode(AP, m2.MAV_TYPE_GROUND_ROVER, 1, 999) == "UNKNOWN(999)"
+    assert encode_mode(AP, "copter", "guided") == (4, 0)
+    assert encode_mode(AP, "rover", "HOLD") == (4, 0)
+    with pytest.raises(KeyError, match="unknown rover mode 'BRAKE'"):
+        encode_mode(AP, "rover", "BRAKE")
+
+
+def test_px4_custom_mode_decoding_and_encoding():
+    assert decode_mode(PX4, 2, 1, 6 << 16) == "OFFBOARD"
+    assert decode_mode(PX4, 2, 1, (4 << 16) | (3 << 24)) == "AUTO.LOITER"
+    main, sub = encode_mode(PX4, "copter", "AUTO.LAND")
+    assert decode_mode(PX4, 2, 1, (main << 16) | (sub << 24)) == "AUTO.LAND"
+    with pytest.raises(KeyError):
+        encode_mode(PX4, "copter", "GUIDED")
+
+
+def test_ekf_flags():
+    assert ekf_ok_for_guided(0x33F)  # ArduPilot healthy with GPS
+    assert not ekf_ok_for_guided(0x33F | 128)  # constant position mode
+    assert not ekf_ok_for_guided(0x1)  # attitude only
+
+
+def test_imu_unit_conversion():
+    raw = m2.MAVLink_raw_imu_message(12_345_678, 10, -20, -1000, 10, 20, -30, 0, 0, 0)
+    gyro, acc, boot_s = imu_to_si("RAW_IMU", raw)
+    assert acc == pytest.approx((0.01 * GRAVITY_M_S2, -0.02 * GRAVITY_M_S2, -GRAVITY_M_S2))
+    assert gyro == pytest.approx((0.01, 0.02, -0.03))
+    assert boot_s == pytest.approx(12.345678)
+    sc = m2.MAVLink_scaled_imu_message(4321, 0, 0, 1000, 0, 0, 5, 0, 0, 0)
+    assert imu_to_si("SCALED_IMU", sc)[2] == pytest.approx(4.321)
+    hi = m2.MAVLink_highres_imu_message(1, float("nan"), 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 20.0, 0x3F)
+    assert imu_to_si("HIGHRES_IMU", hi) is None
+
+
+def test_quat_from_euler_known_answers():
+    assert quat_from_euler(0, 0, math.pi / 2) == pytest.approx((math.sqrt(0.5), 0, 0, math.sqrt(0.5)))
+    assert quat_from_euler(math.pi, 0, 0) == pytest.approx((0, 1, 0, 0), abs=1e-12)
+
+
+def test_type_masks_match_ardupilot_documentation():
+    assert type_mask_for("copter", True, False, False) == 3576
+    assert type_mask_for("copter", True, True, True) == 2496
+    assert type_mask_for("copter", False, True, True) == 2503
+    assert type_mask_for("rover", True, True, True) == 3580  # rover ignores vel/yaw with a position
+    assert type_mask_for("rover", False, True, False) == 3559
+    assert type_mask_for("rover", False, True, True) == 2535
+    with pytest.raises(ContractError, match="needs a position or a velocity"):
+        type_mask_for("rover", False, False, True)
+    # bit semantics: 3576 ignores velocity (bits 3-5), acceleration (6-8), yaw (10) and yaw rate (11)
+    assert 3576 == sum(1 << b for b in (3, 4, 5, 6, 7, 8, 10, 11))
+
+
+def test_statustext_chunks():
+    assert statustext_chunks("short") == ["short"]
+    c = statustext_chunks("x" * 120)
+    assert [len(s) for s in c] == [50, 50, 20]
+    c = statustext_chunks("y" * 100)
+    assert [len(s) for s in c] == [50, 50, 0]  # terminating empty chunk
+
+
+def test_statustext_joiner_joins_and_flushes():
+    j = StatusTextJoiner(timeout_s=1.0)
+    assert j.add(4, "a" * 50, 7, 0, 0.0) == []
+    out = j.add(4, "tail", 7, 1, 0.1)
+    assert [s.text for s in out] == ["a" * 50 + "tail"] and out[0].severity == 4
+    assert j.add(6, "b" * 50, 8, 0, 0.2) == []
+    assert j.add(6, "c" * 50, 8, 2, 0.3) == []  # chunk 1 lost
+    out = j.flush_stale(2.0)
+    assert [s.text for s in out] == ["b" * 50 + "..." + "c" * 50]
+
+
+def test_fallback_ladder_reaches_rover_cap():
+    ladder = fallback_rates_hz(200.0)
+    assert ladder[0] == 160.0 and 40.0 in ladder and all(r < 200 for r in ladder)
+    assert ladder == sorted(ladder, reverse=True)
