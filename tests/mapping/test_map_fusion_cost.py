@@ -1,0 +1,186 @@
+"""Elevation-map fusion, re-centring and decay; traversability of ditches and unknown cells; costmap inflation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.errors import ContractError
+from companion.mapping.cloud import PointCloud
+from companion.mapping.config import MappingConfig
+from companion.mapping.costmap import build_costmap, clearance_map
+from companion.mapping.elevation_map import ElevationMap, shift_layer
+from companion.mapping.grid import GridSpec
+from companion.mapping.ground import segment_ground
+from companion.mapping.traversability import assess
+from companion.types import CameraIntrinsics
+from companion.vehicle import VehicleConfig
+from sitl.harness.bench_pipeline import AnalyticScene, camera_pose
+
+K = CameraIntrinsics.from_fov(320, 240, 90.0)
+
+
+def _cloud_at(points_ne_elev: np.ndarray, sigma: float, cam_ned=(0.0, 0.0, -1.0)) -> PointCloud:
+    p = np.asarray(points_ne_elev, np.float32).copy()
+    p[:, 2] = -p[:, 2]
+    return PointCloud(0.0, p, np.full(len(p), sigma, np.float32), np.array(cam_ned, float), 4, 160.0)
+
+
+def _small_cfg(**kw) -> MappingConfig:
+    return MappingConfig(resolution_m=0.2, size_m=8.0, hidden_range_m=0.0, **kw)
+
+
+def test_fusion_variance_decreases_and_estimate_converges(rng) -> None:
+    cfg = _small_cfg(decay_var_rate_m2_s=0.0)
+    m = ElevationMap(cfg)
+    true_h, sigma = 0.3, 0.1
+    i, j = m.grid.cell_of(1.05, 1.05)
+    vars_, ests = [], []
+    for k in range(40):
+        z = true_h + sigma * rng.standard_normal()
+        seg = segment_ground(_cloud_at([[1.05, 1.05, z]], sigma), m.grid, hidden_range_m=0.0)
+        m.fuse(seg, float(k) * 0.1)
+        vars_.append(float(m.elevation_var[i, j]))
+        ests.append(float(m.elevation[i, j]))
+    assert all(b < a for a, b in zip(vars_, vars_[1:]))
+    # Kalman with equal measurement variances: v_n = sigma^2 / n
+    assert vars_[-1] == pytest.approx(sigma**2 / 40, rel=1e-3)
+    assert abs(ests[-1] - true_h) < 4 * sigma / math.sqrt(40)
+    assert m.count[i, j] == 40
+    assert m.last_update_s[i, j] == pytest.approx(3.9)
+
+
+def test_measurement_outside_the_gate_replaces_the_cell() -> None:
+    m = ElevationMap(_small_cfg(decay_var_rate_m2_s=0.0))
+    i, j = m.grid.cell_of(0.5, 0.5)
+    for k in range(10):
+        m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.0]], 0.05), m.grid, hidden_range_m=0.0), k * 0.1)
+    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 1.0]], 0.05), m.grid, hidden_range_m=0.0), 1.1)
+    assert m.elevation[i, j] == pytest.approx(1.0)
+    assert m.elevation_var[i, j] == pytest.approx(0.05**2)
+
+
+def test_recentering_keeps_overlapping_content() -> None:
+    m = ElevationMap(_small_cfg(decay_var_rate_m2_s=0.0))
+    pts = [[1.1, -0.7, 0.4], [-1.3, 1.5, 0.9], [3.5, 3.5, 0.2]]
+    m.fuse(segment_ground(_cloud_at(pts, 0.05), m.grid, hidden_range_m=0.0), 0.0)
+    before = {tuple(p[:2]): float(m.elevation[m.grid.cell_of(p[0], p[1])]) for p in pts}
+    assert m.recenter(2.0, 1.0)
+    # the first two points are still inside the moved map, at the same world place
+    for p in pts[:2]:
+        i, j = m.grid.cell_of(p[0], p[1])
+        assert m.grid.contains(i, j)
+        assert m.elevation[i, j] == pytest.approx(before[tuple(p[:2])])
+        assert m.count[i, j] == 1
+    assert m.count.sum() == 3  # the third (north-east corner) stays inside too after this move
+    m.recenter(-10.0, 0.0)
+    assert m.count.sum() == 0
+    with pytest.raises(ContractError):
+        m.fuse(segment_ground(_cloud_at(pts, 0.05), GridSpec(0, 0, m.grid.size, 0.2), hidden_range_m=0.0), 1.0)
+
+
+def test_shift_layer_is_an_integer_translation() -> None:
+    a = np.arange(25).reshape(5, 5)
+    b = shift_layer(a, 1, -2, -1)
+    assert b[0, 2] == a[1, 0] and b[3, 4] == a[4, 2]
+    assert (b[4, :] == -1).all() and (b[:, :2] == -1).all()
+
+
+def test_stale_cells_decay_to_unknown() -> None:
+    cfg = _small_cfg(decay_var_rate_m2_s=0.01, unknown_var_m2=0.05)
+    m = ElevationMap(cfg)
+    i, j = m.grid.cell_of(0.5, 0.5)
+    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.2]], 0.1), m.grid, hidden_range_m=0.0), 0.0)
+    v0 = float(m.elevation_var[i, j])
+    m.decay(2.0)
+    assert m.elevation_var[i, j] == pytest.approx(v0 + 0.02, rel=1e-4)
+    assert m.count[i, j] == 1
+    m.decay(6.0)  # 0.01 + 0.06 > 0.05
+    assert m.count[i, j] == 0 and np.isnan(m.elevation[i, j])
+
+
+def _scene_map(scene: AnalyticScene, vehicle: VehicleConfig, height_m: float = 1.0, **cfg_kw):
+    cfg = MappingConfig(resolution_m=0.2, size_m=24.0, **cfg_kw)
+    m = ElevationMap(cfg)
+    T = camera_pose(0.0, 0.0, height_m, pitch_down_rad=math.radians(20))
+    dm = scene.depth_map(K, T, 0.0)
+    seg = m.integrate(dm)
+    trav = assess(m, vehicle, (0.0, 0.0))
+    return m, seg, trav
+
+
+def test_ditch_is_not_free_for_the_rover() -> None:
+    ditch = (3.0, 4.4, -1.0, 1.0, 0.8)
+    m, seg, trav = _scene_map(AnalyticScene(ditches=[ditch], sigma_k=0.002), VehicleConfig(kind="rover"))
+    g = m.grid
+    i0, j0 = g.cell_of(3.2, -0.1)
+    i1, j1 = g.cell_of(4.2, 0.1)
+    block = trav.lethal[i0:i1 + 1, j0:j1 + 1]
+    assert block.mean() > 0.8, "the ditch's cells must be lethal"
+    assert trav.negative[i0:i1 + 1, j0:j1 + 1].mean() > 0.5
+    cm = build_costmap(trav, 0.0, 0.35, 0.3)
+    # no straight drive across: every cell on the line north = 3..4.4, east = 0 is blocked somewhere
+    col = cm.cost[g.cell_of(3.0, 0.0)[0]:g.cell_of(4.4, 0.0)[0] + 1, g.cell_of(0.0, 0.0)[1]]
+    assert np.isinf(col).any()
+    # flat ground beside and before it is free
+    assert np.isfinite(cm.cost[g.cell_of(1.5, 0.0)])
+    # the same ground without the ditch has nothing lethal there
+    _, _, trav0 = _scene_map(AnalyticScene(sigma_k=0.002), VehicleConfig(kind="rover"))
+    assert not trav0.lethal[i0:i1 + 1, j0:j1 + 1].any()
+
+
+def test_hidden_ground_behind_an_obstacle_is_a_shadow_not_a_ditch() -> None:
+    box = (3.0, 3.6, -0.6, 0.6, 0.8)
+    m, seg, trav = _scene_map(AnalyticScene(boxes=[box], sigma_k=0.002), VehicleConfig(kind="rover"))
+    g = m.grid
+    i, j = g.cell_of(4.4, 0.0)  # in the box's shadow
+    assert m.count[i, j] == 0
+    assert not trav.negative[i, j]
+    assert trav.unknown[i, j]
+
+
+def test_unknown_cells_are_not_free_beyond_the_allowance() -> None:
+    cfg = _small_cfg(unknown_cost=0.6, unknown_allowance_m=0.8)
+    m = ElevationMap(cfg)
+    trav = assess(m, VehicleConfig(), (0.0, 0.0))
+    cm = build_costmap(trav, 0.0, 0.35, 0.3)
+    near = cm.cost[m.grid.cell_of(0.3, 0.3)]
+    far = cm.cost[m.grid.cell_of(2.5, 2.5)]
+    assert near == pytest.approx(1.0)
+    assert far == pytest.approx(1.6)
+    # a known flat cell costs less than an unknown one
+    m.fuse(segment_ground(_cloud_at([[2.5, 2.5, 0.0]], 0.05), m.grid, hidden_range_m=0.0), 0.0)
+    cm2 = build_costmap(assess(m, VehicleConfig(), (0.0, 0.0)), 0.0, 0.35, 0.3)
+    assert cm2.cost[m.grid.cell_of(2.5, 2.5)] < far
+
+
+def test_costmap_inflation_radius_grows_with_sigma() -> None:
+    n, res = 61, 0.1
+    lethal = np.zeros((n, n), bool)
+    lethal[30, 30] = True
+    radii = []
+    for sigma in (0.02, 0.1, 0.3):
+        sig = np.full((n, n), sigma, np.float32)
+        clear = clearance_map(lethal, sig, res, 2.0, (0.05, 0.1, 0.2, 0.4))
+        blocked = clear < 0.5
+        radii.append(np.abs(np.nonzero(blocked[30])[0] - 30).max() * res)
+        # the clearance uses the bin's upper edge: conservative
+        edge = [e for e in (0.05, 0.1, 0.2, 0.4) if sigma <= e][0]
+        assert clear[30, 40] == pytest.approx(1.0 - 0.05 - 2.0 * edge, abs=1e-3)
+    assert radii[0] < radii[1] < radii[2]
+
+
+def test_copter_flies_over_low_obstacles_but_not_tall_ones() -> None:
+    boxes = [(3.0, 3.6, -1.6, -1.0, 0.8), (3.0, 3.6, 1.0, 1.6, 3.0)]
+    v = VehicleConfig(kind="copter", cruise_height_m=3.0)
+    m, _, trav = _scene_map(AnalyticScene(boxes=boxes, sigma_k=0.002), v, height_m=3.5)
+    g = m.grid
+    low = trav.lethal[g.cell_of(3.0, -1.4)[0]:g.cell_of(3.6, -1.0)[0] + 1, g.cell_of(0, -1.6)[1]:g.cell_of(0, -1.0)[1]]
+    tall = trav.lethal[g.cell_of(3.0, 1.0)[0]:g.cell_of(3.6, 1.0)[0] + 1, g.cell_of(0, 1.0)[1]:g.cell_of(0, 1.6)[1]]
+    assert not low.any()
+    assert tall.any()
+    _, _, trav_r = _scene_map(AnalyticScene(boxes=boxes, sigma_k=0.002), VehicleConfig(kind="rover"), height_m=1.0)
+    assert trav_r.lethal[g.cell_of(3.0, -1.4)[0]:g.cell_of(3.6, -1.0)[0] + 1,
+                         g.cell_of(0, -1.6)[1]:g.cell_of(0, -1.0)[1]].any()
