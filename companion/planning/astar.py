@@ -183,14 +183,16 @@ def astar(cost: NDArray, start: tuple[int, int], goal: tuple[int, int], resoluti
 def _segment_ok(cost, ai, aj, bi, bj, bound):  # pragma: no cover - numba
     n0, n1 = cost.shape
     L = math.hypot(bi - ai, bj - aj)
-    m = int(math.ceil(L / 0.2)) + 1
+    # samples every <= 0.1 cell; a 0.7-cell square around each covers every cell within 0.3 cell of
+    # the segment (the square is smaller than a cell, so its four corners name all cells it touches)
+    m = int(math.ceil(L / 0.1)) + 1
     for k in range(m + 1):
         t = k / m
         pi = ai + (bi - ai) * t
         pj = aj + (bj - aj) * t
         # the four cells around a small square at the sample: no slipping between diagonal cells
-        for oi in (-0.3, 0.3):
-            for oj in (-0.3, 0.3):
+        for oi in (-0.35, 0.35):
+            for oj in (-0.35, 0.35):
                 i = int(math.floor(pi + oi + 0.5))
                 j = int(math.floor(pj + oj + 0.5))
                 if i < 0 or j < 0 or i >= n0 or j >= n1:
@@ -231,8 +233,8 @@ def _shortcut_kernel(cost, cells, tol):  # pragma: no cover - numba
 def shortcut(cost: NDArray, cells: NDArray, cost_tolerance: float = 0.05) -> NDArray[np.int64]:
     """Greedy line-of-sight shortcutting of a grid path ``[N, 2]`` -> kept vertices ``[M, 2]`` (M <= N).
 
-    A straight segment replaces a stretch of the path only if every cell it passes (checked with a
-    small square swept along it) is free and no costlier than the costliest cell of that stretch
+    A straight segment replaces a stretch of the path only if every cell within 0.3 cell of it (a
+    0.7-cell square swept along it) is free and no costlier than the costliest cell of that stretch
     plus ``cost_tolerance``: the shortcut never enters worse terrain than the path it replaces.
     """
     cells = np.ascontiguousarray(cells, dtype=np.int64)
