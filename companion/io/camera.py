@@ -526,7 +526,7 @@ def folder_index(folder: str | Path) -> list[tuple[Path, float]]:
     Stamps come from ``timestamps.csv`` (a header with ``filename`` and ``stamp_ns`` or ``stamp_s``)
     or else from image names that are integer nanoseconds (``1700000000123456789.png``). Raises
     :class:`SourceUnusable` for a missing or empty folder, missing stamps, unknown files in the CSV
-    and stamps that do not increase.
+    and repeated stamps.
     """
     d = Path(folder)
     if not d.is_dir():
@@ -564,10 +564,11 @@ def folder_index(folder: str | Path) -> list[tuple[Path, float]]:
         out = sorted(((p, int(p.stem) * 1e-9) for p in images), key=lambda x: x[1])
     if not out:
         raise SourceUnusable(f"{csv_path} lists no images")
+    out.sort(key=lambda x: x[1])
     stamps = np.array([s for _, s in out])
     if np.any(np.diff(stamps) <= 0):
         k = int(np.flatnonzero(np.diff(stamps) <= 0)[0])
-        raise SourceUnusable(f"image stamps in {str(d)!r} must increase: {out[k][0].name} then {out[k + 1][0].name}")
+        raise SourceUnusable(f"image stamps in {str(d)!r} must differ: {out[k][0].name} and {out[k + 1][0].name}")
     return out
 
 

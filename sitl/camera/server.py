@@ -92,6 +92,7 @@ class FrameServer:
         self._thread: threading.Thread | None = None
 
     def start(self) -> "FrameServer":
+        """Listen (port 0 picks a free port, kept for later restarts). Raises :class:`CameraError`."""
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -103,7 +104,7 @@ class FrameServer:
         s.settimeout(0.2)
         self.port = int(s.getsockname()[1])
         self._listener = s
-        self._thread = threading.Thread(target=self._accept_loop, name="frame-server", daemon=True)
+        self._thread = threading.Thread(target=self._accept_loop, args=(s,), name="frame-server", daemon=True)
         self._thread.start()
         log.info("frame server listening on %s:%d", self.host, self.port)
         return self
@@ -129,25 +130,32 @@ class FrameServer:
         return True
 
     def set_refuse(self, refuse: bool) -> None:
-        """Stream loss on/off: drop every client now and close new connections while on."""
-        self._refuse = refuse
+        """Stream loss on/off: on drops every client and stops listening (connections are refused);
+        off listens again on the same port."""
+        with self._cond:
+            if refuse == self._refuse:
+                return
+            self._refuse = refuse
         if refuse:
+            listener, self._listener = self._listener, None
+            if listener is not None:
+                listener.close()
+            if self._thread is not None:
+                self._thread.join(timeout=2.0)
             with self._cond:
                 for c in list(self._clients):
                     self._drop(c, "stream loss injected")
+        elif not self._stop.is_set():
+            self.start()
 
-    def _accept_loop(self) -> None:
-        assert self._listener is not None
+    def _accept_loop(self, listener: socket.socket) -> None:
         while not self._stop.is_set():
             try:
-                sock, addr = self._listener.accept()
+                sock, addr = listener.accept()
             except (TimeoutError, socket.timeout):
                 continue
             except OSError:
                 return
-            if self._refuse:
-                sock.close()
-                continue
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.settimeout(self.send_timeout_s)
             c = _Client(sock, addr)
@@ -229,8 +237,9 @@ class FrameServer:
 
     def close(self) -> None:
         self._stop.set()
-        if self._listener is not None:
-            self._listener.close()
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            listener.close()
         with self._cond:
             for c in list(self._clients):
                 self._drop(c, "server closing")
