@@ -3,7 +3,7 @@
 Each tick the daemon fills a :class:`GateInputs` snapshot; :func:`evaluate` (pure) turns it into the
 raw verdict: reasons to HOLD, reasons to SLOW, and reasons to refuse descent. :class:`SafetyGate`
 adds hysteresis (worse is immediate; better needs ``good_ticks_to_release`` consecutive better
-evaluations, and HOLD lasts at least ``min_hold_s``; descent needs ``descent_good_ticks`` good
+evaluations, and HOLD lasts at least ``min_hold_s`` after the last evaluation that called for it; descent needs ``descent_good_ticks`` good
 evaluations), logs every change with its reasons and queues a :class:`GateEvent` whose ``text`` is
 ready for STATUSTEXT (<= 50 characters) with a MAVLink severity.
 
@@ -284,7 +284,8 @@ class SafetyGate:
         raw = a.action
         raw_reasons = a.hold or a.slow
         prev_action, prev_descent = self._action, self._allow_descent
-        if self._entered_s == -math.inf:
+        first = self._entered_s == -math.inf
+        if first:
             self._entered_s = x.stamp_s
         if _RANK[raw] > _RANK[self._action]:
             self._action, self._entered_s, self._better_ticks = raw, x.stamp_s, 0
@@ -296,8 +297,10 @@ class SafetyGate:
                 self._action, self._entered_s, self._better_ticks = raw, x.stamp_s, 0
                 self._reasons = raw_reasons
         else:
+            # the hold timer runs from the last evaluation that called for the current state
             self._better_ticks = 0
             self._reasons = raw_reasons
+            self._entered_s = x.stamp_s
         if a.no_descent:
             self._allow_descent, self._descent_ticks = False, 0
             descent_reasons = a.no_descent
@@ -315,7 +318,7 @@ class SafetyGate:
             reasons = tuple(dict.fromkeys((*reasons, *(descent_reasons or ("recovering",)))))
         self.decision = GateDecision(x.stamp_s, self._action, self._allow_descent, speed, reasons)
         self._last_inputs, self._last_assessment = x, a
-        if self._action is not prev_action or self._allow_descent is not prev_descent:
+        if first or self._action is not prev_action or self._allow_descent is not prev_descent:
             self._emit(x.stamp_s, prev_action)
         return self.decision
 
