@@ -10,8 +10,9 @@ Per pixel with relative inverse depth ``r``::
 
 Pixels are invalid (depth NaN) where ``rho`` is not finite and positive, ``z`` is outside
 [min_range_m, max_range_m], or the input mask says so (edges, sky). :func:`metric_depth_arrays` is
-the fused numba kernel; :func:`metric_depth_arrays_reference` is the plain numpy statement of the same
-equations, kept for the agreement test.
+the fused numba kernel (float32, the exponential from an interpolated table, zero beyond 64 px);
+:func:`metric_depth_arrays_reference` is the plain float64 numpy statement of the same equations, kept for
+the agreement test.
 """
 
 from __future__ import annotations
@@ -25,30 +26,42 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 
 
-@numba.njit(cache=True, fastmath=False, nogil=True)
-def _kernel(rel, keep, dist, s, t, css, cst, ctt, k_mod, k_edge, inv_decay, zmin, zmax, depth, sigma, valid):
+LUT_PER_PX = 4  # edge-term lookup table samples per pixel of distance
+LUT_SIZE = 257  # covers 64 px
+
+
+# fastmath without nnan/ninf: the NaN handling below must survive. float32 and branch-free so that
+# LLVM vectorises the loop; exp(-d / decay) comes from a linearly interpolated table.
+@numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True)
+def _kernel(rel, keep, dist, lut, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
+            depth, sigma, valid):  # pragma: no cover - numba
     H, W = rel.shape
     nan = np.float32(np.nan)
+    s32, t32 = np.float32(s), np.float32(t)
+    css32, cst2, ctt32 = np.float32(css), np.float32(2.0 * cst), np.float32(ctt)
+    km2, ke = np.float32(k_mod * k_mod), np.float32(k_edge)
+    zmin32, zmax32 = np.float32(zmin), np.float32(zmax)
+    top = np.float32(lut.size - 2)
+    per = np.float32(LUT_PER_PX)
+    one, zero = np.float32(1.0), np.float32(0.0)
     for i in range(H):
         for j in range(W):
-            r = np.float64(rel[i, j])
-            rho = s * r + t
-            ok = keep[i, j] and rho > 0.0 and math.isfinite(rho)
-            if ok:
-                z = 1.0 / rho
-                ok = zmin <= z <= zmax
-            if not ok:
-                depth[i, j] = nan
-                sigma[i, j] = nan
-                valid[i, j] = False
-                continue
+            r = rel[i, j]
+            rho = s32 * r + t32
+            z = one / rho
+            ok = keep[i, j] & (rho > zero) & (z >= zmin32) & (z <= zmax32)
             z2 = z * z
-            v_fit = (r * r * css + 2.0 * r * cst + ctt) * z2 * z2
-            sm = k_mod * z
-            se = k_edge * z * math.exp(-np.float64(dist[i, j]) * inv_decay)
-            depth[i, j] = np.float32(z)
-            sigma[i, j] = np.float32(math.sqrt(max(v_fit, 0.0) + sm * sm + se * se))
-            valid[i, j] = True
+            # var_fit = (r^2 Css + 2 r Cst + Ctt) z^4
+            v_fit = (r * r * css32 + r * cst2 + ctt32) * z2 * z2
+            x = min(dist[i, j] * per, top)
+            k = np.int64(x)
+            f = x - np.float32(k)
+            e = ke * (lut[k] * (one - f) + lut[k + 1] * f)
+            var = max(v_fit, zero) + z2 * (km2 + e * e)
+            sg = np.sqrt(var)
+            depth[i, j] = z if ok else nan
+            sigma[i, j] = sg if ok else nan
+            valid[i, j] = ok
 
 
 def _check(rel: NDArray, keep: NDArray, dist: NDArray) -> None:
@@ -75,9 +88,11 @@ def metric_depth_arrays(
     depth = np.empty(rel.shape, np.float32)
     sigma = np.empty(rel.shape, np.float32)
     valid = np.empty(rel.shape, np.bool_)
-    _kernel(rel, keep, dist, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
-            float(model_sigma_rel), float(edge_sigma_rel), 1.0 / float(edge_decay_px), float(min_range_m),
-            float(max_range_m), depth, sigma, valid)
+    lut = np.exp(-np.arange(LUT_SIZE, dtype=np.float64) / (LUT_PER_PX * float(edge_decay_px))).astype(np.float32)
+    lut[-1] = 0.0  # beyond 64 px the edge term is zero
+    _kernel(rel, keep, dist, lut, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
+            float(model_sigma_rel), float(edge_sigma_rel), float(min_range_m), float(max_range_m),
+            depth, sigma, valid)
     return depth, sigma, valid
 
 

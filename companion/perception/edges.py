@@ -16,6 +16,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -27,41 +28,93 @@ def _disk(radius_px: int) -> NDArray[np.uint8]:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
 
 
+@numba.njit(cache=True, nogil=True)
+def _sobel_edges(rho, thr, raw):  # pragma: no cover - numba
+    """raw[i, j] = |Sobel(rho)| / 8 > thr * rho, replicate borders; non-positive/non-finite rho read as 0."""
+    H, W = rho.shape
+    clean = np.empty((H, W), np.float32)
+    for i in range(H):
+        for j in range(W):
+            v = rho[i, j]
+            clean[i, j] = v if (v > 0.0 and v < np.inf) else np.float32(0.0)
+    t2 = np.float32(thr * thr * 64.0)  # compare |Sobel|^2 with (8 thr rho)^2: no sqrt, no division
+    two = np.float32(2.0)
+    for i in range(H):
+        a = clean[i - 1 if i > 0 else 0]
+        b = clean[i]
+        c = clean[i + 1 if i < H - 1 else H - 1]
+        # interior columns: branch-free so LLVM vectorises it
+        for j in range(1, W - 1):
+            gx = (a[j + 1] - a[j - 1]) + two * (b[j + 1] - b[j - 1]) + (c[j + 1] - c[j - 1])
+            gy = (c[j - 1] - a[j - 1]) + two * (c[j] - a[j]) + (c[j + 1] - a[j + 1])
+            r = b[j]
+            raw[i, j] = (r > 0.0) & (gx * gx + gy * gy > t2 * r * r)
+        for j in (0, W - 1):
+            jm = j - 1 if j > 0 else 0
+            jp = j + 1 if j < W - 1 else W - 1
+            gx = (a[jp] - a[jm]) + two * (b[jp] - b[jm]) + (c[jp] - c[jm])
+            gy = (c[jm] - a[jm]) + two * (c[j] - a[j]) + (c[jp] - a[jp])
+            r = b[j]
+            raw[i, j] = (r > 0.0) and (gx * gx + gy * gy > t2 * r * r)
+
+
 def edge_mask(
     inv_depth: NDArray, rel_threshold: float, dilate_radius_px: int
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Edge pixels of an inverse-depth image ``[H, W]`` (any positive scale).
 
-    Returns (raw ``[H, W]`` bool: the thresholded Sobel edges, dilated ``[H, W]`` bool: grown by
-    ``dilate_radius_px``). Non-finite or non-positive pixels are treated as very far (inverse depth 0),
-    so the boundary of an invalid region is an edge; the invalid pixels themselves are not flagged
-    here (see :func:`validity_mask`).
+    Returns (raw ``[H, W]`` bool: the thresholded Sobel edges, dilated ``[H, W]`` bool: grown by a
+    disk of ``dilate_radius_px``). The gradient is the 3x3 Sobel divided by 8 (a smoothed central
+    difference per pixel), with replicated borders. Non-finite or non-positive pixels are read as
+    very far (inverse depth 0), so the boundary of an invalid region is an edge; the invalid pixels
+    themselves are not flagged here (see :func:`validity_mask`).
     """
     rho = np.asarray(inv_depth)
     if rho.ndim != 2:
         raise ContractError(f"inverse depth must be [H, W], got {rho.shape}")
     if rel_threshold <= 0 or dilate_radius_px < 0:
         raise ContractError(f"need rel_threshold > 0 and dilate_radius_px >= 0, got {rel_threshold}, {dilate_radius_px}")
-    rho = rho.astype(np.float32, copy=False)
-    bad = ~(rho > 0) | ~np.isfinite(rho)  # NaN compares False
-    if bad.any():
-        rho = np.where(bad, np.float32(0.0), rho)
-    # Sobel 3x3 / 8 = central-difference derivative per pixel, smoothed across
-    gx = cv2.Sobel(rho, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    gy = cv2.Sobel(rho, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    mag = cv2.magnitude(gx, gy)
-    raw = mag > np.float32(rel_threshold) * rho
-    raw &= ~bad
+    rho = np.ascontiguousarray(rho, dtype=np.float32)
+    raw = np.empty(rho.shape, np.bool_)
+    _sobel_edges(rho, float(rel_threshold), raw)
     if dilate_radius_px == 0:
         return raw, raw.copy()
     dil = cv2.dilate(raw.view(np.uint8), _disk(int(dilate_radius_px))).view(bool)
     return raw, dil
 
 
-def distance_to_edges_px(raw_edges: NDArray[np.bool_]) -> NDArray[np.float32]:
-    """Euclidean distance [px] of every pixel to the nearest raw edge pixel (large where there is none)."""
-    src = (~np.asarray(raw_edges, dtype=bool)).view(np.uint8)
-    return cv2.distanceTransform(src, cv2.DIST_L2, 3)
+def edge_mask_reference(
+    inv_depth: NDArray, rel_threshold: float, dilate_radius_px: int
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """:func:`edge_mask` with OpenCV's Sobel (the agreement test's reference)."""
+    rho = np.asarray(inv_depth, dtype=np.float32)
+    bad = ~(rho > 0) | ~np.isfinite(rho)
+    rho = np.where(bad, np.float32(0.0), rho)
+    gx = cv2.Sobel(rho, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(rho, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    raw = (cv2.magnitude(gx, gy) > np.float32(rel_threshold) * rho) & ~bad
+    if dilate_radius_px == 0:
+        return raw, raw.copy()
+    return raw, cv2.dilate(raw.view(np.uint8), _disk(int(dilate_radius_px))).view(bool)
+
+
+def distance_to_edges_px(raw_edges: NDArray[np.bool_], half_resolution: bool = True) -> NDArray[np.float32]:
+    """Euclidean distance [px] of every pixel to the nearest raw edge pixel (large where there is none).
+
+    ``half_resolution`` computes it on a 2x2 max-pooled edge map and upsamples (nearest, distances
+    doubled): error within about 2 px, a quarter of the cost; it only feeds the sigma term.
+    """
+    e = np.asarray(raw_edges, dtype=bool)
+    if not half_resolution or min(e.shape) < 4:
+        return cv2.distanceTransform((~e).view(np.uint8), cv2.DIST_L2, 3)
+    H, W = e.shape
+    h2, w2 = (H + 1) // 2, (W + 1) // 2
+    pad = np.zeros((2 * h2, 2 * w2), np.uint8)
+    pad[:H, :W] = e.view(np.uint8)
+    pooled = cv2.dilate(pad, np.ones((2, 2), np.uint8), anchor=(0, 0))[::2, ::2]  # any edge in the 2x2 block
+    d = cv2.distanceTransform((pooled == 0).view(np.uint8), cv2.DIST_L2, 3)
+    d *= 2.0
+    return cv2.resize(d, (2 * w2, 2 * h2), interpolation=cv2.INTER_NEAREST)[:H, :W]
 
 
 def validity_mask(

@@ -67,8 +67,8 @@ def test_numba_kernel_agrees_with_the_numpy_reference():
     d1, s1, v1 = metric_depth_arrays(*args)
     d2, s2, v2 = metric_depth_arrays_reference(*args)
     assert np.array_equal(v1, v2)
-    np.testing.assert_allclose(d1[v1], d2[v2], rtol=1e-6)
-    np.testing.assert_allclose(s1[v1], s2[v2], rtol=1e-5)
+    np.testing.assert_allclose(d1[v1], d2[v2], rtol=1e-5)
+    np.testing.assert_allclose(s1[v1], s2[v2], rtol=1e-3)  # float32 + tabulated exp vs float64
     assert np.isnan(d1[~v1]).all()
 
 
@@ -113,3 +113,25 @@ def test_fit_term_matches_monte_carlo_propagation():
     for (r, c) in [(200, 20), (150, 100), (120, 160)]:
         zs = 1.0 / (st[:, 0] * rel[r, c] + st[:, 1])
         assert s[r, c] == pytest.approx(np.std(zs), rel=0.05)
+
+
+def test_numba_edge_mask_agrees_with_opencv_sobel(rng):
+    inv = (1.0 / scene_depth()).astype(np.float32) * (1 + 0.02 * rng.standard_normal((K.height, K.width))).astype(np.float32)
+    inv[10:20, 10:30] = np.nan
+    inv[50, 50] = -1.0
+    from companion.perception.edges import edge_mask_reference
+
+    raw1, dil1 = edge_mask(inv, 0.08, 5)
+    raw2, dil2 = edge_mask_reference(inv, 0.08, 5)
+    # float rounding may flip pixels sitting exactly on the threshold; allow a handful
+    assert (raw1 != raw2).sum() <= 5
+    assert (dil1 != dil2).sum() <= 5 * 121
+
+
+def test_half_resolution_distance_is_within_two_pixels():
+    z = scene_depth()
+    raw, _ = edge_mask((1.0 / z).astype(np.float32), 0.08, 5)
+    exact = distance_to_edges_px(raw, half_resolution=False)
+    approx = distance_to_edges_px(raw, half_resolution=True)
+    near = exact < 60
+    assert np.abs(approx[near] - exact[near]).max() <= 2.0

@@ -1,0 +1,162 @@
+"""``companion bench depth-model``: latency of the ONNX depth runner on a Depth Anything V2 Small-shaped net.
+
+The network is Depth Anything V2 Small's architecture (DINOv2 ViT-S/14 encoder + DPT head, about
+24.8 M parameters) built from its configuration with random weights, so no checkpoint download is
+needed and the figure is the real compute cost; the accuracy of random weights is irrelevant here.
+It is exported to ONNX once per input size into a cache directory and then timed through the
+project's own runner (:class:`companion.io.onnx_model.OnnxDepthModel`), pre- and post-processing
+included, on a 640x480 camera frame.
+
+Needs the optional ``bench`` extra (torch + transformers) for the one-off export only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.errors import CompanionError
+from companion.perception.model import parse_hw
+
+log = logging.getLogger(__name__)
+
+EXTRA_HINT = ("companion bench depth-model needs the optional 'bench' extra (torch and transformers) to build "
+              "the network: pip install 'companion-nav[bench]'  (or: pip install torch==2.13.0 transformers)")
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "companion" / "depth-model-bench"
+
+
+def build_dav2_small(seed: int = 0):  # type: ignore[no-untyped-def]
+    """A randomly initialised Depth Anything V2 Small network (transformers), in eval mode."""
+    import torch
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    torch.manual_seed(seed)
+    backbone = Dinov2Config(
+        hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4, patch_size=14,
+        image_size=518, out_indices=[3, 6, 9, 12], reshape_hidden_states=False, apply_layernorm=True,
+    )
+    cfg = DepthAnythingConfig(
+        backbone_config=backbone, patch_size=14, reassemble_hidden_size=384, reassemble_factors=[4, 2, 1, 0.5],
+        neck_hidden_sizes=[48, 96, 192, 384], fusion_hidden_size=64, head_hidden_size=32,
+        depth_estimation_type="relative",
+    )
+    model = DepthAnythingForDepthEstimation(cfg)
+    model.eval()
+    return model
+
+
+def export_onnx(path: Path, input_hw: tuple[int, int], seed: int = 0) -> int:
+    """Export the random DAv2-Small network at a fixed input size to ``path``; returns its parameter count."""
+    import torch
+
+    model = build_dav2_small(seed)
+    n_params = int(sum(p.numel() for p in model.parameters()))
+
+    class Wrapper(torch.nn.Module):
+        def __init__(self, m):  # type: ignore[no-untyped-def]
+            super().__init__()
+            self.m = m
+
+        def forward(self, image):  # type: ignore[no-untyped-def]
+            return self.m(pixel_values=image).predicted_depth  # [N, H, W] relative inverse depth
+
+    h, w = input_hw
+    x = torch.randn(1, 3, h, w)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.onnx")
+    with torch.no_grad():
+        torch.onnx.export(Wrapper(model), (x,), str(tmp), input_names=["image"], output_names=["depth"],
+                          opset_version=17, dynamo=False)
+    tmp.replace(path)
+    path.with_suffix(".params").write_text(str(n_params))
+    return n_params
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench depth-model", description=__doc__.splitlines()[0])
+    ap.add_argument("--input", action="append", default=None,
+                    help="network input HEIGHTxWIDTH, multiples of 14 (repeatable; default 308x406)")
+    ap.add_argument("--runs", type=int, default=10, help="timed runs per size (median reported)")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed runs first")
+    ap.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (0 = its default)")
+    ap.add_argument("--providers", default="TensorRT,CUDA,CPU", help="execution providers in order of preference")
+    ap.add_argument("--camera", default="480x640", help="camera frame HEIGHTxWIDTH fed to the runner")
+    ap.add_argument("--cache-dir", type=Path, default=None, help="where the exported ONNX files are kept")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    try:
+        sizes = [parse_hw(s) for s in (args.input or ["308x406"])]
+        ch, cw = (int(v) for v in args.camera.lower().split("x"))
+    except (CompanionError, ValueError) as e:
+        print(f"companion bench depth-model: {e}", file=sys.stderr)
+        return 2
+    cache = args.cache_dir or default_cache_dir()
+    from companion.io.onnx_model import OnnxDepthModel
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (ch, cw, 3), dtype=np.uint8)
+    result: dict = {"model": "depth-anything-v2-small architecture, random weights", "camera_hw": [ch, cw],
+                    "runs": args.runs, "threads": args.threads, "latency_ms": {}, "network_ms": {}}
+    n_params = None
+    for hw in sizes:
+        key = f"{hw[0]}x{hw[1]}"
+        path = cache / f"dav2_small_random_{key}.onnx"
+        if path.is_file() and path.with_suffix(".params").is_file():
+            n_params = int(path.with_suffix(".params").read_text())
+        else:
+            try:
+                import torch  # noqa: F401
+                import transformers  # noqa: F401
+            except ImportError:
+                print(EXTRA_HINT, file=sys.stderr)
+                return 2
+            if not args.json:
+                print(f"exporting {key} to {path} (once) ...", file=sys.stderr)
+            n_params = export_onnx(path, hw)
+        try:
+            m = OnnxDepthModel(path, hw, args.providers.split(","), intra_op_threads=args.threads)
+        except CompanionError as e:
+            print(f"companion bench depth-model: {e}", file=sys.stderr)
+            return 1
+        result["provider"] = m.provider
+        for _ in range(max(0, args.warmup)):
+            m.predict(frame, 0.0)
+        lat, net = [], []
+        from companion.perception.model import preprocess
+
+        for _ in range(max(1, args.runs)):
+            t0 = time.perf_counter()
+            m.predict(frame, 0.0)
+            lat.append((time.perf_counter() - t0) * 1e3)
+            x = preprocess(frame, hw)
+            t1 = time.perf_counter()
+            m.run(x)
+            net.append((time.perf_counter() - t1) * 1e3)
+        result["latency_ms"][key] = round(statistics.median(lat), 2)
+        result["network_ms"][key] = round(statistics.median(net), 2)
+    result["params"] = n_params
+    result["params_m"] = round(n_params / 1e6, 2) if n_params else None
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{result['model']}: {result['params_m']} M parameters, provider {result.get('provider')}")
+        for key, ms in result["latency_ms"].items():
+            print(f"  input {key}: {ms:.1f} ms per frame (network {result['network_ms'][key]:.1f} ms), "
+                  f"median of {args.runs}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
