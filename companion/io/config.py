@@ -40,6 +40,7 @@ class MavlinkConfig:
     replay_speed: float = 1.0  # .tlog replay pacing: 1 = as recorded, 0 = as fast as possible
     record_tlog: str = ""  # write everything received to this .tlog ("" = no recording)
     signing_key_hex: str = ""  # MAVLink 2 signing secret, 64 hex digits ("" = unsigned)
+    heartbeat_watchdog_s: float = 0.0  # stop HEARTBEAT when the daemon loop has not called link.alive() this long [s] (0 = off)
 
     def validate(self) -> None:
         if not 0 < self.source_component < 256:

@@ -200,7 +200,7 @@ class MavlinkLink:
         self._tracker = VehicleStateTracker(
             target_system=cfg.target_system, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
             timesync=self.timesync, on_imu=self._on_imu, on_reboot=self._on_reboot,
-            on_statustext=self._on_statustext)
+            on_statustext=self._on_statustext, require_timesync=not replay)
         self._pending_cmd: int | None = None
         self._ack: Any = None
         self._reboot_pending = False
@@ -210,6 +210,8 @@ class MavlinkLink:
         self._statustext_id = 0
         self._boot_mono = time.monotonic()
         self.sent_heartbeats = 0
+        self._alive_mono = time.monotonic()
+        self._watchdog_tripped = False
         self._recorder: TlogRecorder | None = None
         if cfg.record_tlog and not replay:
             self._recorder = TlogRecorder(cfg.record_tlog)
@@ -410,7 +412,10 @@ class MavlinkLink:
                 reply = self._foreign_command(msg)
             self._cond.notify_all()
         if reply is not None:
-            self._send(reply)
+            try:
+                self._send(reply)
+            except LinkError as e:
+                log.debug("reply not sent: %s", e)
         listeners = self._msg_listeners.get(mtype)
         if listeners and from_vehicle:
             fields = msg.to_dict()
@@ -480,34 +485,53 @@ class MavlinkLink:
     # ---------------------------------------------------------------- housekeeping
 
     def _housekeeping_loop(self) -> None:
-        next_hb = next_ts = time.monotonic()
+        self._next_hb = self._next_ts = time.monotonic()
         while not self._stop.wait(0.02):
-            now = time.monotonic()
+            try:
+                self._housekeeping_step()
+            except Exception:  # noqa: BLE001 - the heartbeat must outlive any single failure
+                log.exception("MAVLink housekeeping step failed; continuing")
+
+    def _housekeeping_step(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            sysid = self._tracker.m.system_id
+            reboot, self._reboot_pending = self._reboot_pending, False
+            rounds = self.timesync.status().rounds
+        if sysid is None:
+            return
+        if self._conn.mav.srcSystem != sysid:
+            self._conn.mav.srcSystem = sysid
+            log.info("identifying as system %d component %d (onboard controller)", sysid, self.cfg.source_component)
+        wd = self.cfg.heartbeat_watchdog_s
+        if wd > 0 and now - self._alive_mono > wd:
+            if not self._watchdog_tripped:
+                log.error("daemon loop silent for %.1f s: HEARTBEAT stopped so the vehicle sees the companion lost", wd)
+            self._watchdog_tripped = True
+        elif self._watchdog_tripped:
+            self._watchdog_tripped = False
+            log.warning("daemon loop alive again: HEARTBEAT resumed")
+        if now >= self._next_hb and not self._watchdog_tripped:
+            self._next_hb = now + 1.0
+            self._send(self._mavlink.MAVLink_heartbeat_message(
+                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
+            self.sent_heartbeats += 1
+        if now >= self._next_ts:
+            # fast rounds until the window has a few answers, then the configured period
+            self._next_ts = now + (0.1 if rounds < 5 else self.cfg.timesync_period_s)
             with self._lock:
-                sysid = self._tracker.m.system_id
-                reboot, self._reboot_pending = self._reboot_pending, False
-                rounds = self.timesync.status().rounds
-            if sysid is None:
-                continue
-            if self._conn.mav.srcSystem != sysid:
-                self._conn.mav.srcSystem = sysid
-                log.info("identifying as system %d component %d (onboard controller)", sysid, self.cfg.source_component)
-            if now >= next_hb:
-                next_hb = now + 1.0
-                self._send(self._mavlink.MAVLink_heartbeat_message(
-                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
-                self.sent_heartbeats += 1
-            if now >= next_ts:
-                # fast rounds until the window has a few answers, then the configured period
-                next_ts = now + (0.1 if rounds < 5 else self.cfg.timesync_period_s)
-                with self._lock:
-                    ts1 = self.timesync.make_request(time.monotonic_ns())
-                self._send(self._mavlink.MAVLink_timesync_message(0, ts1))
-            if self.cfg.request_streams and (not self._streams_requested or reboot):
-                self._streams_requested = True
-                if reboot:
-                    log.warning("autopilot rebooted: requesting the streams again")
-                threading.Thread(target=self._request_streams_bg, name="mavlink-streams", daemon=True).start()
+                ts1 = self.timesync.make_request(time.monotonic_ns())
+            self._send(self._mavlink.MAVLink_timesync_message(0, ts1))
+        if self.cfg.request_streams and (not self._streams_requested or reboot):
+            self._streams_requested = True
+            if reboot:
+                log.warning("autopilot rebooted: requesting the streams again")
+            threading.Thread(target=self._request_streams_bg, name="mavlink-streams", daemon=True).start()
+
+    def alive(self) -> None:
+        """Called by the daemon loop each cycle; with ``cfg.heartbeat_watchdog_s`` > 0 the HEARTBEAT
+        stops when these calls stop, as if the companion's main loop sent it."""
+        self._alive_mono = time.monotonic()
 
     def _request_streams_bg(self) -> None:
         try:

@@ -413,6 +413,9 @@ class VehicleStateTracker:
     ``heartbeat_timeout_s``: the link is reported lost after this long without a HEARTBEAT.
     ``imu_source``: the IMU message type turned into samples (None = the first one seen).
     ``on_imu``, ``on_reboot``, ``on_statustext``: callbacks (called with the tracker's caller's lock held).
+    ``require_timesync``: emit IMU samples only once a TIMESYNC round gives the clock offset (live
+    links), so the switch from the arrival-time fallback cannot make stamps jump; replays use the
+    fallback. Emitted stamps are strictly increasing: a sample that would go back is dropped.
     """
 
     def __init__(
@@ -425,6 +428,7 @@ class VehicleStateTracker:
         on_reboot: Callable[[int], None] | None = None,
         on_statustext: Callable[[StatusText], None] | None = None,
         statustext_keep: int = 50,
+        require_timesync: bool = False,
     ) -> None:
         self.target_system = target_system
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -433,6 +437,9 @@ class VehicleStateTracker:
         self.on_imu = on_imu
         self.on_reboot = on_reboot
         self.on_statustext = on_statustext
+        self.require_timesync = require_timesync
+        self.imu_waiting_sync = 0  # samples dropped before the first TIMESYNC round (live links)
+        self._imu_last_stamp_s: float | None = None
         self.rates = RateMeter()
         self.joiner = StatusTextJoiner()
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=statustext_keep)
@@ -547,6 +554,7 @@ class VehicleStateTracker:
         self.m.ekf = None
         self.m.position_ned_m = self.m.velocity_ned_m_s = self.m.position_stamp_s = None
         self.m.imu_last_boot_s = None
+        self._imu_last_stamp_s = None  # a consumer sees the reboot through reboot_count
         if self.on_reboot is not None:
             self.on_reboot(self.m.reboot_count)
 
@@ -687,8 +695,15 @@ class VehicleStateTracker:
             return
         self.m.imu_last_boot_s = boot_s
         self.timesync.observe_arrival(int(boot_s * 1e9), int(now_s * 1e9))
+        if self.require_timesync and not self.timesync.status().ok:
+            self.imu_waiting_sync += 1
+            return
         local = self.timesync.boot_to_local_s(boot_s)
         stamp = now_s if local is None else local
+        if self._imu_last_stamp_s is not None and stamp <= self._imu_last_stamp_s:
+            self._reject(mtype, f"IMU stamp {stamp:.6f} s would go back (offset re-estimated)")
+            return
+        self._imu_last_stamp_s = stamp
         self.m.imu_count += 1
         if self.on_imu is not None:
             self.on_imu(ImuSample(stamp, gyro, acc))

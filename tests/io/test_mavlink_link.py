@@ -199,3 +199,19 @@ def test_command_to_companion_gets_unsupported(peer, link):
     ack = peer.wait_received(lambda m: m.get_type() == "COMMAND_ACK")
     assert ack.command == 31000 and ack.result == m2.MAV_RESULT_UNSUPPORTED
     assert (ack.target_system, ack.target_component) == (1, 1)
+
+
+def test_heartbeat_watchdog_stops_heartbeat_when_loop_stalls(peer):
+    cfg = _cfg(peer.port, heartbeat_watchdog_s=0.6, request_streams=False)
+    with MavlinkLink.open(cfg, "rover") as lk:
+        lk.wait_connected(5.0)
+        lk.alive()
+        peer.wait_received(lambda m: m.get_type() == "HEARTBEAT")
+        tick = threading.Event()
+        tick.wait(0.9)  # the loop stalls: no alive() for longer than the watchdog
+        n = sum(1 for m in peer.received if m.get_type() == "HEARTBEAT")
+        tick.wait(1.5)  # more than a heartbeat period while stalled
+        assert sum(1 for m in peer.received if m.get_type() == "HEARTBEAT") == n
+        lk.alive()
+        peer.wait_received(lambda m: m.get_type() == "HEARTBEAT" and
+                           sum(1 for x in peer.received if x.get_type() == "HEARTBEAT") > n, 3.0)
