@@ -125,7 +125,7 @@ def inspect_live(cfg: MavlinkConfig, duration_s: float, vehicle_kind: str = "rov
         link._stop.wait(left)
         hist = link.history()
         t1 = time.monotonic()
-        rates = {k: (n - c0.get(k, 0)) / (t1 - t0) for k, n in hist["message_counts"].items()}
+        rates = {k: (n - c0.get(k, 0)) / (t1 - t0) for k, n in hist["message_counts"].items() if n > c0.get(k, 0)}
         st = link.session_state()
         return build_report(st, hist, rates, "live", t1 - t_start, streams)
     finally:
@@ -174,6 +174,9 @@ def main(argv: list[str]) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from companion.io.mavlink_link import is_tlog
 
+    if args.mavlink.lower().endswith(".tlog") and not is_tlog(args.mavlink):
+        print(f"companion inspect: no such tlog file {args.mavlink!r}", file=sys.stderr)
+        return 1
     try:
         if is_tlog(args.mavlink):
             report = inspect_tlog(args.mavlink, args.sysid)

@@ -739,35 +739,70 @@ class MavlinkLink:
             raise ContractError(f"unknown MAVLink message name {name!r}")
         return int(mid)
 
+    def _set_interval(self, mid: int, rate_hz: float, tries: list[tuple[float, str]]) -> int | None:
+        """One SET_MESSAGE_INTERVAL at ``rate_hz`` (TEMPORARILY_REJECTED retried once); None = no ack."""
+        interval_us = round(1e6 / rate_hz)
+        for _ in range(2):
+            try:
+                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), check=False)
+            except CommandError:
+                tries.append((rate_hz, "no_ack"))
+                return None
+            tries.append((rate_hz, MAV_RESULT.get(result, str(result))))
+            if result != MAV_RESULT_TEMPORARILY_REJECTED:
+                return result
+            self._stop.wait(0.2)
+        return result
+
     def request_message_interval(self, name: str, rate_hz: float) -> StreamRequest:
-        """Ask for ``name`` at ``rate_hz``; on DENIED try lower rates (see FALLBACK_RATES_HZ)."""
+        """Ask for ``name`` at ``rate_hz``; if DENIED, find the highest rate the autopilot accepts.
+
+        ArduPilot answers DENIED both for a rate above its cap and for a message it cannot send,
+        so a DENIED is followed by a probe at the lowest ladder rate (1 Hz): DENIED there too means
+        the message is not available ("denied", 2 requests); otherwise the ladder of common rates
+        below ``rate_hz`` is walked down to the first accepted one ("fallback").
+        """
         if not rate_hz > 0:
             raise ContractError(f"rate must be > 0 Hz, got {rate_hz}")
         mid = self._msg_id(name)
         tries: list[tuple[float, str]] = []
-        for rate in [rate_hz, *fallback_rates_hz(rate_hz)]:
-            interval_us = round(1e6 / rate)
-            try:
-                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), check=False)
-            except CommandError:
-                tries.append((rate, "no_ack"))
+
+        def outcome(result: int | None) -> StreamRequest | None:
+            if result is None:
                 return StreamRequest(name, rate_hz, None, "no_ack", tuple(tries))
-            rname = MAV_RESULT.get(result, str(result))
-            tries.append((rate, rname))
-            if result == MAV_RESULT_TEMPORARILY_REJECTED:
-                time.sleep(0.2)
-                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), check=False)
-                tries.append((rate, MAV_RESULT.get(result, str(result))))
+            if result in (MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED):
+                return StreamRequest(name, rate_hz, None,
+                                     "unsupported" if result == MAV_RESULT_UNSUPPORTED else "failed", tuple(tries))
+            return None
+
+        result = self._set_interval(mid, rate_hz, tries)
+        if result == MAV_RESULT_ACCEPTED:
+            return StreamRequest(name, rate_hz, 1e6 / round(1e6 / rate_hz), "accepted", tuple(tries))
+        if (r := outcome(result)) is not None:
+            return r
+        ladder = fallback_rates_hz(rate_hz)
+        if not ladder:
+            return StreamRequest(name, rate_hz, None, "denied", tuple(tries))
+        lowest = ladder[-1]
+        result = self._set_interval(mid, lowest, tries)
+        if result != MAV_RESULT_ACCEPTED:
+            if (r := outcome(result)) is not None:
+                return r
+            log.warning("%s DENIED even at %.0f Hz: the autopilot does not provide it", name, lowest)
+            return StreamRequest(name, rate_hz, None, "denied", tuple(tries))
+        accepted = lowest
+        for rate in ladder[:-1]:
+            result = self._set_interval(mid, rate, tries)
             if result == MAV_RESULT_ACCEPTED:
-                accepted = 1e6 / interval_us
-                kind = "accepted" if rate == rate_hz else "fallback"
-                if kind == "fallback":
-                    log.warning("%s at %.0f Hz DENIED by the autopilot; %.1f Hz accepted", name, rate_hz, accepted)
-                return StreamRequest(name, rate_hz, accepted, kind, tuple(tries))
+                accepted = rate
+                break
             if result != MAV_RESULT_DENIED:
-                return StreamRequest(name, rate_hz, None, "unsupported" if result == MAV_RESULT_UNSUPPORTED else "failed",
-                                     tuple(tries))
-        return StreamRequest(name, rate_hz, None, "denied", tuple(tries))
+                # lost or refused for another reason: restore the 1 Hz that was accepted
+                self._set_interval(mid, lowest, tries)
+                break
+        accepted_hz = 1e6 / round(1e6 / accepted)
+        log.warning("%s at %.0f Hz DENIED by the autopilot; %.1f Hz accepted", name, rate_hz, accepted_hz)
+        return StreamRequest(name, rate_hz, accepted_hz, "fallback", tuple(tries))
 
     def request_streams(self) -> StreamReport:
         """Request the IMU, telemetry and status streams of the config; returns the report."""

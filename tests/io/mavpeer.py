@@ -179,6 +179,7 @@ class ScriptedAutopilot:
                 self._ack(msg, m2.MAV_RESULT_FAILED)
                 return
             self.intervals[mid] = round(iv_us / 1000.0) / 1000.0  # whole milliseconds, like ArduPilot
+            self.next_due[mid] = 0.0
             self._ack(msg, m2.MAV_RESULT_ACCEPTED)
         elif msg.command == m2.MAV_CMD_DO_SET_MODE:
             self.custom_mode = int(msg.param2)

@@ -52,7 +52,8 @@ def test_imu_rate_denied_falls_back_to_40hz_and_is_verified(peer, link):
     imu = rep.requests["HIGHRES_IMU"]
     assert rep.imu_message == "HIGHRES_IMU"
     assert imu.result == "fallback" and imu.accepted_hz == pytest.approx(40.0)
-    assert imu.tries[0] == (200.0, "DENIED") and imu.tries[-1] == (40.0, "ACCEPTED")
+    assert imu.tries[0] == (200.0, "DENIED") and imu.tries[1] == (1.0, "ACCEPTED")
+    assert imu.tries[-1] == (40.0, "ACCEPTED") and all(r == "DENIED" for _, r in imu.tries[2:-1])
     assert rep.requests["ATTITUDE_QUATERNION"].result == "accepted"
     rep = link.verify_rates(1.0)
     assert rep.requests["HIGHRES_IMU"].verified, rep.requests["HIGHRES_IMU"]
