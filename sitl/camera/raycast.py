@@ -1,0 +1,703 @@
+"""Numba ray caster over a world's analytic primitives and bilinear terrain.
+
+Acceleration: a uniform 2-D grid of *blocks* over north/east (``block_cells`` terrain cells per
+side). Each block lists the primitives whose horizontal bounding box overlaps it and stores the
+highest point (smallest down) of those primitives and of its terrain. A ray walks the blocks along
+its horizontal projection (Amanatides-Woo DDA); in each block it tests the listed primitives when it
+passes low enough, then walks the block's terrain cells and intersects each bilinear patch exactly
+(a quadratic along the ray). The walk stops at the first block whose exit lies beyond the nearest
+hit, or when a rising ray is above everything.
+
+Directions are unit vectors and ``t`` is the Euclidean distance along the ray [m]; the caller turns
+it into z-depth. Hit kinds: 0 sky, 1 terrain, 2 cylinder, 3 spheroid, 4 capsule.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numpy.typing import NDArray
+
+KIND_SKY = 0
+KIND_TERRAIN = 1
+KIND_CYL = 2
+KIND_SPH = 3
+KIND_CAP = 4
+
+T_MIN = 1e-4  # nearest accepted hit along a ray [m]
+
+# fast-math without the no-NaN / no-inf assumptions: misses are inf, sky depth is NaN
+_FM = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+class Accel:
+    """Block grid over a world (see the module docstring). Plain arrays, built once per world."""
+
+    def __init__(self, cyl: NDArray, sph: NDArray, cap: NDArray, grid: NDArray, n0: float, e0: float, res: float,
+                 block_cells: int = 8) -> None:
+        ni, nj = grid.shape
+        bc = int(block_cells)
+        self.bc = bc
+        self.bs = bc * res
+        self.nbi = int(math.ceil((ni - 1) / bc))
+        self.nbj = int(math.ceil((nj - 1) / bc))
+        ter_top = np.empty((self.nbi, self.nbj))
+        for I in range(self.nbi):
+            for J in range(self.nbj):
+                ter_top[I, J] = grid[I * bc:min(I * bc + bc, ni - 1) + 1, J * bc:min(J * bc + bc, nj - 1) + 1].min()
+        self.ter_top = ter_top
+        # primitive footprints: (list, type, index, n_lo, n_hi, e_lo, e_hi, top_down, bottom_down);
+        # list 0 holds what stands on the ground, list 1 the canopies overhead
+        boxes = []
+        for k, c in enumerate(cyl):
+            boxes.append((0, 0, k, c[0] - c[2], c[0] + c[2], c[1] - c[2], c[1] + c[2], c[3], c[4]))
+        for k, sp in enumerate(sph):
+            lst = 1 if int(sp[5]) == 3 else 0
+            boxes.append((lst, 1, k, sp[0] - sp[3], sp[0] + sp[3], sp[1] - sp[3], sp[1] + sp[3], sp[2] - sp[4],
+                          sp[2] + sp[4]))
+        for k, p in enumerate(cap):
+            r = p[6]
+            boxes.append((0, 2, k, min(p[0], p[3]) - r, max(p[0], p[3]) + r, min(p[1], p[4]) - r,
+                          max(p[1], p[4]) + r, min(p[2], p[5]) - r, max(p[2], p[5]) + r))
+        nb_ = self.nbi * self.nbj
+        lists: list[list[list[int]]] = [[[] for _ in range(nb_)] for _ in range(2)]
+        # per block and list: highest top (smallest down) and lowest bottom (largest down) of its items
+        self.obj_top = np.full((2, self.nbi, self.nbj), 1e9)
+        self.obj_bot = np.full((2, self.nbi, self.nbj), -1e9)
+        pad = 1e-6
+        for lst, typ, k, nlo, nhi, elo, ehi, top, bot in boxes:
+            i0 = max(0, int(math.floor((nlo - pad - n0) / self.bs)))
+            i1 = min(self.nbi - 1, int(math.floor((nhi + pad - n0) / self.bs)))
+            j0 = max(0, int(math.floor((elo - pad - e0) / self.bs)))
+            j1 = min(self.nbj - 1, int(math.floor((ehi + pad - e0) / self.bs)))
+            for I in range(i0, i1 + 1):
+                for J in range(j0, j1 + 1):
+                    lists[lst][I * self.nbj + J].append(k * 4 + typ)
+                    self.obj_top[lst, I, J] = min(self.obj_top[lst, I, J], top)
+                    self.obj_bot[lst, I, J] = max(self.obj_bot[lst, I, J], bot)
+        # CSR over (list, block): entries of block b of list l are items[start[l*nb + b] : start[l*nb + b + 1]]
+        flat = lists[0] + lists[1]
+        self.cell_start = np.zeros(2 * nb_ + 1, dtype=np.int64)
+        self.cell_start[1:] = np.cumsum([len(x) for x in flat])
+        self.items = np.array([v for x in flat for v in x], dtype=np.int64)
+        if self.items.size == 0:
+            self.items = np.zeros(1, dtype=np.int64)
+        tops = [bx[7] for bx in boxes] + [float(grid.min())]
+        self.global_top = float(min(tops))
+
+
+# --------------------------------------------------------------------------- intersections
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _hit_cyl(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, c: np.ndarray, tmax: float) -> float:
+    """Nearest t in (T_MIN, tmax) where the ray meets a vertical finite cylinder (side or top cap); else inf."""
+    ocn = o0 - c[0]
+    oce = o1 - c[1]
+    r2 = c[2] * c[2]
+    a = d0 * d0 + d1 * d1
+    best = math.inf
+    if a > 1e-14:
+        b = ocn * d0 + oce * d1
+        cc = ocn * ocn + oce * oce - r2
+        disc = b * b - a * cc
+        if disc >= 0.0:
+            t = (-b - math.sqrt(disc)) / a
+            if T_MIN < t < tmax:
+                z = o2 + d2 * t
+                if c[3] <= z <= c[4]:
+                    return t
+    if d2 > 1e-12:  # top cap, seen from above
+        t = (c[3] - o2) / d2
+        if T_MIN < t < tmax:
+            pn = ocn + d0 * t
+            pe = oce + d1 * t
+            if pn * pn + pe * pe <= r2:
+                best = t
+    return best
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _hit_sph(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, s: np.ndarray, tmax: float) -> float:
+    ih = 1.0 / s[3]
+    iv = 1.0 / s[4]
+    q0 = (o0 - s[0]) * ih
+    q1 = (o1 - s[1]) * ih
+    q2 = (o2 - s[2]) * iv
+    e0 = d0 * ih
+    e1 = d1 * ih
+    e2 = d2 * iv
+    a = e0 * e0 + e1 * e1 + e2 * e2
+    b = q0 * e0 + q1 * e1 + q2 * e2
+    c = q0 * q0 + q1 * q1 + q2 * q2 - 1.0
+    disc = b * b - a * c
+    if disc < 0.0:
+        return math.inf
+    t = (-b - math.sqrt(disc)) / a
+    if T_MIN < t < tmax:
+        return t
+    return math.inf
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _hit_cap(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, k: np.ndarray, tmax: float) -> float:
+    """Ray (unit direction) against a capsule: the cylinder body, then the end sphere it reaches."""
+    ba0 = k[3] - k[0]
+    ba1 = k[4] - k[1]
+    ba2 = k[5] - k[2]
+    oa0 = o0 - k[0]
+    oa1 = o1 - k[1]
+    oa2 = o2 - k[2]
+    r = k[6]
+    baba = ba0 * ba0 + ba1 * ba1 + ba2 * ba2
+    bard = ba0 * d0 + ba1 * d1 + ba2 * d2
+    baoa = ba0 * oa0 + ba1 * oa1 + ba2 * oa2
+    rdoa = d0 * oa0 + d1 * oa1 + d2 * oa2
+    oaoa = oa0 * oa0 + oa1 * oa1 + oa2 * oa2
+    a = baba - bard * bard
+    b = baba * rdoa - baoa * bard
+    c = baba * oaoa - baoa * baoa - r * r * baba
+    h = b * b - a * c
+    if h < 0.0:
+        return math.inf
+    if a > 1e-14:
+        t = (-b - math.sqrt(h)) / a
+        y = baoa + t * bard
+        if 0.0 < y < baba:
+            if T_MIN < t < tmax:
+                return t
+            return math.inf
+    else:
+        y = baoa
+    # end caps
+    if y <= 0.0:
+        c0, c1, c2 = oa0, oa1, oa2
+    else:
+        c0, c1, c2 = o0 - k[3], o1 - k[4], o2 - k[5]
+    bb = d0 * c0 + d1 * c1 + d2 * c2
+    cc = c0 * c0 + c1 * c1 + c2 * c2 - r * r
+    hh = bb * bb - cc
+    if hh > 0.0:
+        t = -bb - math.sqrt(hh)
+        if T_MIN < t < tmax:
+            return t
+    return math.inf
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _patch_root(h00: float, h10: float, h01: float, h11: float, u0: float, v0: float, du: float, dv: float,
+                z0: float, dz: float, smax: float) -> float:
+    """Smallest s in [0, smax] where the ray z0 + dz s reaches the bilinear patch (down >= terrain); else inf.
+
+    f(s) = terrain(u0 + du s, v0 + dv s) - (z0 + dz s) = A s^2 + B s + C; the ray is above ground while f > 0.
+    """
+    a1 = h10 - h00
+    a2 = h01 - h00
+    k = h00 - h10 - h01 + h11
+    A = k * du * dv
+    B = a1 * du + a2 * dv + k * (u0 * dv + v0 * du) - dz
+    C = h00 + a1 * u0 + a2 * v0 + k * u0 * v0 - z0
+    if C <= 0.0:
+        return 0.0
+    if abs(A) < 1e-12:
+        if B < 0.0:
+            s = -C / B
+            if s <= smax:
+                return s
+        return math.inf
+    disc = B * B - 4.0 * A * C
+    if disc < 0.0:
+        return math.inf
+    sq = math.sqrt(disc)
+    q = -0.5 * (B + sq) if B >= 0.0 else -0.5 * (B - sq)
+    s1 = q / A
+    s2 = C / q if q != 0.0 else math.inf
+    lo = min(s1, s2)
+    hi = max(s1, s2)
+    if 0.0 <= lo <= smax:
+        return lo
+    if 0.0 <= hi <= smax:
+        return hi
+    return math.inf
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _terrain_in_block(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, ta: float, tb: float,
+                      I: int, J: int, bc: int, grid: np.ndarray, n0: float, e0: float, res: float) -> float:
+    """Exact first terrain hit t in [ta, tb] within block (I, J), walking its cells; inf if none."""
+    ni, nj = grid.shape
+    i_lo = I * bc
+    i_hi = min(I * bc + bc, ni - 1) - 1
+    j_lo = J * bc
+    j_hi = min(J * bc + bc, nj - 1) - 1
+    pn = o0 + d0 * ta
+    pe = o1 + d1 * ta
+    i = min(max(int(math.floor((pn - n0) / res)), i_lo), i_hi)
+    j = min(max(int(math.floor((pe - e0) / res)), j_lo), j_hi)
+    if d0 > 0:
+        si = 1
+        tmi = (n0 + (i + 1) * res - o0) / d0
+        tdi = res / d0
+    elif d0 < 0:
+        si = -1
+        tmi = (n0 + i * res - o0) / d0
+        tdi = -res / d0
+    else:
+        si = 0
+        tmi = math.inf
+        tdi = math.inf
+    if d1 > 0:
+        sj = 1
+        tmj = (e0 + (j + 1) * res - o1) / d1
+        tdj = res / d1
+    elif d1 < 0:
+        sj = -1
+        tmj = (e0 + j * res - o1) / d1
+        tdj = -res / d1
+    else:
+        sj = 0
+        tmj = math.inf
+        tdj = math.inf
+    t = ta
+    inv = 1.0 / res
+    while True:
+        te = min(tmi, tmj, tb)
+        h00 = grid[i, j]
+        h10 = grid[i + 1, j]
+        h01 = grid[i, j + 1]
+        h11 = grid[i + 1, j + 1]
+        # the patch lies within its corners' range: skip it when the ray stays above the highest corner
+        if max(o2 + d2 * t, o2 + d2 * te) >= min(min(h00, h10), min(h01, h11)):
+            u0 = (o0 + d0 * t - (n0 + i * res)) * inv
+            v0 = (o1 + d1 * t - (e0 + j * res)) * inv
+            s = _patch_root(h00, h10, h01, h11, u0, v0, d0 * inv, d1 * inv, o2 + d2 * t, d2, max(te - t, 0.0))
+            if s < math.inf:
+                return t + s
+        if te >= tb:
+            return math.inf
+        if tmi < tmj:
+            i += si
+            t = tmi
+            tmi += tdi
+            if i < i_lo or i > i_hi:
+                return math.inf
+        else:
+            j += sj
+            t = tmj
+            tmj += tdj
+            if j < j_lo or j > j_hi:
+                return math.inf
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def trace(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, tmax: float,
+          cyl: np.ndarray, sph: np.ndarray, cap: np.ndarray, grid: np.ndarray, n0: float, e0: float, res: float,
+          bc: int, bs: float, nbi: int, nbj: int, ter_top: np.ndarray, obj_top: np.ndarray, obj_bot: np.ndarray,
+          cell_start: np.ndarray, items: np.ndarray, global_top: float) -> tuple[float, int, int]:
+    """(t [m], kind, index) of the nearest hit of the unit ray o + t d; kind 0 (sky) when nothing is hit."""
+    # clip to the block grid's horizontal box
+    t0 = T_MIN
+    t1 = tmax
+    n_hi = n0 + (grid.shape[0] - 1) * res
+    e_hi = e0 + (grid.shape[1] - 1) * res
+    if abs(d0) < 1e-12:
+        if o0 < n0 or o0 > n_hi:
+            return math.inf, KIND_SKY, -1
+    else:
+        ta = (n0 - o0) / d0
+        tb = (n_hi - o0) / d0
+        t0 = max(t0, min(ta, tb))
+        t1 = min(t1, max(ta, tb))
+    if abs(d1) < 1e-12:
+        if o1 < e0 or o1 > e_hi:
+            return math.inf, KIND_SKY, -1
+    else:
+        ta = (e0 - o1) / d1
+        tb = (e_hi - o1) / d1
+        t0 = max(t0, min(ta, tb))
+        t1 = min(t1, max(ta, tb))
+    if t0 >= t1:
+        return math.inf, KIND_SKY, -1
+    pn = o0 + d0 * t0
+    pe = o1 + d1 * t0
+    I = min(max(int(math.floor((pn - n0) / bs)), 0), nbi - 1)
+    J = min(max(int(math.floor((pe - e0) / bs)), 0), nbj - 1)
+    if d0 > 0:
+        si = 1
+        tmi = (n0 + (I + 1) * bs - o0) / d0
+        tdi = bs / d0
+    elif d0 < 0:
+        si = -1
+        tmi = (n0 + I * bs - o0) / d0
+        tdi = -bs / d0
+    else:
+        si = 0
+        tmi = math.inf
+        tdi = math.inf
+    if d1 > 0:
+        sj = 1
+        tmj = (e0 + (J + 1) * bs - o1) / d1
+        tdj = bs / d1
+    elif d1 < 0:
+        sj = -1
+        tmj = (e0 + J * bs - o1) / d1
+        tdj = -bs / d1
+    else:
+        sj = 0
+        tmj = math.inf
+        tdj = math.inf
+    best = t1
+    kind = KIND_SKY
+    index = -1
+    t = t0
+    while True:
+        te = min(tmi, tmj, t1)
+        zin = o2 + d2 * t
+        zout = o2 + d2 * te
+        zlow = max(zin, zout)  # lowest point of the segment (largest down)
+        zhigh = min(zin, zout)
+        for lst in range(2):
+            if zlow < obj_top[lst, I, J] or zhigh > obj_bot[lst, I, J]:
+                continue  # the segment passes above or below everything listed here
+            b = lst * nbi * nbj + I * nbj + J
+            for q in range(cell_start[b], cell_start[b + 1]):
+                code = items[q]
+                typ = code & 3
+                k = code >> 2
+                if typ == 0:
+                    th = _hit_cyl(o0, o1, o2, d0, d1, d2, cyl[k], best)
+                    if th < best:
+                        best = th
+                        kind = KIND_CYL
+                        index = k
+                elif typ == 1:
+                    th = _hit_sph(o0, o1, o2, d0, d1, d2, sph[k], best)
+                    if th < best:
+                        best = th
+                        kind = KIND_SPH
+                        index = k
+                else:
+                    th = _hit_cap(o0, o1, o2, d0, d1, d2, cap[k], best)
+                    if th < best:
+                        best = th
+                        kind = KIND_CAP
+                        index = k
+        tend = min(te, best)
+        if tend > t:
+            zl = max(zin, o2 + d2 * tend)
+            if zl >= ter_top[I, J]:
+                th = _terrain_in_block(o0, o1, o2, d0, d1, d2, t, tend, I, J, bc, grid, n0, e0, res)
+                if th < best:
+                    best = th
+                    kind = KIND_TERRAIN
+                    index = -1
+        if best <= te or te >= t1:
+            break
+        if d2 < 0.0 and zout < global_top:
+            break  # rising and above everything
+        if tmi < tmj:
+            I += si
+            t = tmi
+            tmi += tdi
+            if I < 0 or I >= nbi:
+                break
+        else:
+            J += sj
+            t = tmj
+            tmj += tdj
+            if J < 0 or J >= nbj:
+                break
+    if kind == KIND_SKY:
+        return math.inf, KIND_SKY, -1
+    return best, kind, index
+
+
+# --------------------------------------------------------------------------- textures
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _hash(ix: int, iy: int, iz: int, seed: int) -> float:
+    h = (ix * 374761393 + iy * 668265263 + iz * 1274126177 + seed * 1013904223) & 0xFFFFFFFF
+    h = ((h ^ (h >> 13)) * 1274126177) & 0xFFFFFFFF
+    h = h ^ (h >> 16)
+    return h * 2.3283064365386963e-10
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _smooth(x: float) -> float:
+    return x * x * (3.0 - 2.0 * x)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def vnoise2(x: float, y: float, seed: int) -> float:
+    """Value noise in [0, 1) on the plane (lattice spacing 1)."""
+    fx = math.floor(x)
+    fy = math.floor(y)
+    ix = int(fx)
+    iy = int(fy)
+    u = _smooth(x - fx)
+    v = _smooth(y - fy)
+    a = _hash(ix, iy, 0, seed)
+    b = _hash(ix + 1, iy, 0, seed)
+    c = _hash(ix, iy + 1, 0, seed)
+    d = _hash(ix + 1, iy + 1, 0, seed)
+    return (a + (b - a) * u) * (1 - v) + (c + (d - c) * u) * v
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def vnoise3(x: float, y: float, z: float, seed: int) -> float:
+    """Value noise in [0, 1) in space (lattice spacing 1)."""
+    fx = math.floor(x)
+    fy = math.floor(y)
+    fz = math.floor(z)
+    ix = int(fx)
+    iy = int(fy)
+    iz = int(fz)
+    u = _smooth(x - fx)
+    v = _smooth(y - fy)
+    w = _smooth(z - fz)
+    c000 = _hash(ix, iy, iz, seed)
+    c100 = _hash(ix + 1, iy, iz, seed)
+    c010 = _hash(ix, iy + 1, iz, seed)
+    c110 = _hash(ix + 1, iy + 1, iz, seed)
+    c001 = _hash(ix, iy, iz + 1, seed)
+    c101 = _hash(ix + 1, iy, iz + 1, seed)
+    c011 = _hash(ix, iy + 1, iz + 1, seed)
+    c111 = _hash(ix + 1, iy + 1, iz + 1, seed)
+    x00 = c000 + (c100 - c000) * u
+    x10 = c010 + (c110 - c010) * u
+    x01 = c001 + (c101 - c001) * u
+    x11 = c011 + (c111 - c011) * u
+    y0 = x00 + (x10 - x00) * v
+    y1 = x01 + (x11 - x01) * v
+    return y0 + (y1 - y0) * w
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _fade(freq_per_m: float, footprint_m: float) -> float:
+    """Weight of a texture octave: 1 when well resolved, 0 when its period is under ~3 pixels."""
+    x = freq_per_m * footprint_m
+    return min(max(1.5 - 4.5 * x, 0.0), 1.0)
+
+
+# --------------------------------------------------------------------------- shading
+LABEL_SKY = 0
+LABEL_GROUND = 1
+LABEL_TRUNK = 2
+LABEL_LOG = 5
+LABEL_GRASS = 6
+LABEL_HOLE = 7
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _seg_d2(pn: float, pe: float, an: float, ae: float, bn: float, be: float) -> float:
+    dn = bn - an
+    de = be - ae
+    L2 = dn * dn + de * de
+    s = 0.0
+    if L2 > 0.0:
+        s = min(max(((pn - an) * dn + (pe - ae) * de) / L2, 0.0), 1.0)
+    qn = an + s * dn - pn
+    qe = ae + s * de - pe
+    return math.sqrt(qn * qn + qe * qe)
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _sky(d2: float, horizon: np.ndarray, zenith: np.ndarray) -> tuple[float, float, float]:
+    el = -d2
+    if el < 0.0:
+        return horizon[0] * 0.9, horizon[1] * 0.9, horizon[2] * 0.9
+    s = math.sqrt(el)
+    return (horizon[0] + (zenith[0] - horizon[0]) * s, horizon[1] + (zenith[1] - horizon[1]) * s,
+            horizon[2] + (zenith[2] - horizon[2]) * s)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: float, d2: float, t: float,
+          footprint_m: float, cyl: np.ndarray, sph: np.ndarray, cap: np.ndarray, grid_normals: np.ndarray,
+          n0: float, e0: float, res: float, grass: np.ndarray, hole: np.ndarray, ditch: np.ndarray,
+          sun: np.ndarray, seed: int) -> tuple[float, float, float, int]:
+    """Lit RGB in [0, 1] (before exposure) and the label of a hit at p with textures fixed to the surface."""
+    if kind == KIND_TERRAIN:
+        ni, nj = grid_normals.shape[0], grid_normals.shape[1]
+        fu = min(max((p0 - n0) / res, 0.0), ni - 1.000001)
+        fv = min(max((p1 - e0) / res, 0.0), nj - 1.000001)
+        i = int(fu)
+        j = int(fv)
+        u = fu - i
+        v = fv - j
+        w00 = (1 - u) * (1 - v)
+        w10 = u * (1 - v)
+        w01 = (1 - u) * v
+        w11 = u * v
+        nx = w00 * grid_normals[i, j, 0] + w10 * grid_normals[i + 1, j, 0] + w01 * grid_normals[i, j + 1, 0] + w11 * grid_normals[i + 1, j + 1, 0]
+        ny = w00 * grid_normals[i, j, 1] + w10 * grid_normals[i + 1, j, 1] + w01 * grid_normals[i, j + 1, 1] + w11 * grid_normals[i + 1, j + 1, 1]
+        nz = w00 * grid_normals[i, j, 2] + w10 * grid_normals[i + 1, j, 2] + w01 * grid_normals[i, j + 1, 2] + w11 * grid_normals[i + 1, j + 1, 2]
+        label = LABEL_GROUND
+        for q in range(grass.shape[0]):
+            if (p0 - grass[q, 0]) ** 2 + (p1 - grass[q, 1]) ** 2 <= grass[q, 2] ** 2:
+                label = LABEL_GRASS
+        for q in range(hole.shape[0]):
+            if (p0 - hole[q, 0]) ** 2 + (p1 - hole[q, 1]) ** 2 < hole[q, 2] ** 2:
+                label = LABEL_HOLE
+        for q in range(ditch.shape[0]):
+            if _seg_d2(p0, p1, ditch[q, 0], ditch[q, 1], ditch[q, 2], ditch[q, 3]) < ditch[q, 4]:
+                label = LABEL_HOLE
+        # soil / litter mix at 3 m, detail at 0.6 m and 0.15 m, all on (north, east)
+        m = vnoise2(p0 * 0.33, p1 * 0.33, seed)
+        w1 = _fade(1.6, footprint_m)
+        w2 = _fade(6.5, footprint_m)
+        dA = vnoise2(p0 * 1.6, p1 * 1.6, seed + 7) - 0.5
+        dB = vnoise2(p0 * 6.5, p1 * 6.5, seed + 11) - 0.5
+        det = 1.0 + 0.55 * w1 * dA + 0.9 * w2 * dB
+        if label == LABEL_GRASS:
+            g = vnoise2(p0 * 9.0, p1 * 2.5, seed + 13) - 0.5
+            det = 1.0 + 0.5 * w1 * dA + 0.9 * _fade(9.0, footprint_m) * g
+            r, gg, b = 0.30, 0.45, 0.16
+        elif label == LABEL_HOLE:
+            r, gg, b = 0.26, 0.20, 0.15
+        else:
+            r = 0.44 * (1 - m) + 0.30 * m
+            gg = 0.36 * (1 - m) + 0.35 * m
+            b = 0.25 * (1 - m) + 0.17 * m
+        r *= det
+        gg *= det
+        b *= det
+    elif kind == KIND_CYL:
+        c = cyl[k]
+        nx = (p0 - c[0]) / c[2]
+        ny = (p1 - c[1]) / c[2]
+        nz = 0.0
+        if p2 < c[3] + 1e-6 and nx * nx + ny * ny < 0.98:
+            nx, ny, nz = 0.0, 0.0, -1.0
+        # bark: ridges along the trunk (angle around the axis x height), fixed to the trunk
+        ang = math.atan2(ny, nx) * c[2]  # arc length [m]
+        w1 = _fade(14.0, footprint_m)
+        w2 = _fade(3.0, footprint_m)
+        bark = vnoise3(ang * 14.0, p2 * 1.3, k * 1.0, seed + 17) - 0.5
+        knots = vnoise3(ang * 3.0, p2 * 3.0, k * 1.0, seed + 19) - 0.5
+        det = 1.0 + 1.0 * w1 * bark + 0.6 * w2 * knots
+        r, gg, b = 0.30 * det, 0.22 * det, 0.15 * det
+        label = LABEL_TRUNK
+    elif kind == KIND_SPH:
+        s = sph[k]
+        nx = (p0 - s[0]) / (s[3] * s[3])
+        ny = (p1 - s[1]) / (s[3] * s[3])
+        nz = (p2 - s[2]) / (s[4] * s[4])
+        ln = math.sqrt(nx * nx + ny * ny + nz * nz)
+        nx /= ln
+        ny /= ln
+        nz /= ln
+        label = int(s[5])
+        if label == 3:  # canopy: leafy clumps
+            w1 = _fade(1.5, footprint_m)
+            w2 = _fade(6.0, footprint_m)
+            a = vnoise3(p0 * 1.5, p1 * 1.5, p2 * 1.5, seed + 23) - 0.5
+            bq = vnoise3(p0 * 6.0, p1 * 6.0, p2 * 6.0, seed + 29) - 0.5
+            det = 1.0 + 0.8 * w1 * a + 1.0 * w2 * bq
+            r, gg, b = 0.15 * det, 0.30 * det, 0.11 * det
+        else:  # rock
+            w1 = _fade(3.0, footprint_m)
+            w2 = _fade(12.0, footprint_m)
+            a = vnoise3(p0 * 3.0, p1 * 3.0, p2 * 3.0, seed + 31) - 0.5
+            bq = vnoise3(p0 * 12.0, p1 * 12.0, p2 * 12.0, seed + 37) - 0.5
+            det = 1.0 + 0.6 * w1 * a + 0.7 * w2 * bq
+            r, gg, b = 0.50 * det, 0.49 * det, 0.46 * det
+    else:
+        c = cap[k]
+        ba0 = c[3] - c[0]
+        ba1 = c[4] - c[1]
+        ba2 = c[5] - c[2]
+        L2 = ba0 * ba0 + ba1 * ba1 + ba2 * ba2
+        sp = min(max(((p0 - c[0]) * ba0 + (p1 - c[1]) * ba1 + (p2 - c[2]) * ba2) / L2, 0.0), 1.0)
+        nx = (p0 - c[0] - sp * ba0) / c[6]
+        ny = (p1 - c[1] - sp * ba1) / c[6]
+        nz = (p2 - c[2] - sp * ba2) / c[6]
+        w1 = _fade(10.0, footprint_m)
+        a = vnoise3(p0 * 10.0, p1 * 10.0, p2 * 10.0, seed + 41) - 0.5
+        bq = vnoise3(sp * math.sqrt(L2) * 1.5, nz * 2.0, k * 1.0, seed + 43) - 0.5
+        det = 1.0 + 0.9 * w1 * a + 0.6 * _fade(1.5, footprint_m) * bq
+        r, gg, b = 0.36 * det, 0.29 * det, 0.21 * det
+        label = LABEL_LOG
+    # Lambert with a sun and a sky-dome ambient that is brighter on upward-facing surfaces
+    ndl = max(nx * sun[0] + ny * sun[1] + nz * sun[2], 0.0)
+    amb = 0.30 + 0.15 * (-nz)
+    light = amb + 0.85 * ndl
+    return r * light, gg * light, b * light, label
+
+
+@nb.njit(cache=True, parallel=True, fastmath=_FM)
+def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, inv_fx: float,
+                  cyl: np.ndarray, sph: np.ndarray, cap: np.ndarray, grid: np.ndarray, grid_normals: np.ndarray,
+                  n0: float, e0: float, res: float, grass: np.ndarray, hole: np.ndarray, ditch: np.ndarray,
+                  bc: int, bs: float, nbi: int, nbj: int, ter_top: np.ndarray, obj_top: np.ndarray,
+                  obj_bot: np.ndarray, cell_start: np.ndarray, items: np.ndarray, global_top: float,
+                  sun: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, fog_m: float, seed: int,
+                  weight: float, accumulate: bool, write_geometry: bool,
+                  out_rgb: np.ndarray, out_depth: np.ndarray, out_label: np.ndarray) -> None:
+    """Trace every pixel: radiance into ``out_rgb`` (RGB, [H, W, 3], += weight * value when ``accumulate``),
+    z-depth [m] (NaN for sky) and labels when ``write_geometry``.
+
+    ``rays`` ``[H, W, 2]``: normalised camera coordinates (x/z, y/z) of each pixel (distortion removed).
+    """
+    H = rays.shape[0]
+    W = rays.shape[1]
+    nan = np.float32(np.nan)
+    for row in nb.prange(H):
+        for col in range(W):
+            x = rays[row, col, 0]
+            y = rays[row, col, 1]
+            # world direction of the camera ray (x, y, 1)
+            w0 = R[0, 0] * x + R[0, 1] * y + R[0, 2]
+            w1 = R[1, 0] * x + R[1, 1] * y + R[1, 2]
+            w2 = R[2, 0] * x + R[2, 1] * y + R[2, 2]
+            nrm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            d0 = w0 / nrm
+            d1 = w1 / nrm
+            d2 = w2 / nrm
+            t, kind, k = trace(o[0], o[1], o[2], d0, d1, d2, tmax, cyl, sph, cap, grid, n0, e0, res, bc, bs,
+                               nbi, nbj, ter_top, obj_top, obj_bot, cell_start, items, global_top)
+            if kind == KIND_SKY:
+                r, g, b = _sky(d2, horizon, zenith)
+                lab = LABEL_SKY
+                z = nan
+            else:
+                z = t / nrm
+                p0 = o[0] + d0 * t
+                p1 = o[1] + d1 * t
+                p2 = o[2] + d2 * t
+                r, g, b, lab = shade(kind, k, p0, p1, p2, d0, d1, d2, t, z * inv_fx, cyl, sph, cap, grid_normals,
+                                     n0, e0, res, grass, hole, ditch, sun, seed)
+                # aerial perspective towards the horizon colour
+                f = 1.0 - math.exp(-t / fog_m)
+                r += (horizon[0] - r) * f
+                g += (horizon[1] - g) * f
+                b += (horizon[2] - b) * f
+            if accumulate:
+                out_rgb[row, col, 0] += weight * r
+                out_rgb[row, col, 1] += weight * g
+                out_rgb[row, col, 2] += weight * b
+            else:
+                out_rgb[row, col, 0] = r
+                out_rgb[row, col, 1] = g
+                out_rgb[row, col, 2] = b
+            if write_geometry:
+                out_depth[row, col] = z
+                out_label[row, col] = lab
+
+
+@nb.njit(cache=True, parallel=True, fastmath=_FM)
+def finalize_kernel(rgb: np.ndarray, gain: float, noise_sigma: float, seed: int, out_bgr: np.ndarray) -> None:
+    """BGR uint8 = clip(255 * gain * rgb + noise); noise ~ N(0, sigma^2) per channel (sum of 4 hashed uniforms)."""
+    H = rgb.shape[0]
+    W = rgb.shape[1]
+    # the four bytes of one hash are four U(0, 256) draws; their sum minus 510 has variance 4 * 65535 / 12
+    scale = noise_sigma / math.sqrt(4.0 * 65535.0 / 12.0)
+    for row in nb.prange(H):
+        for col in range(W):
+            for ch in range(3):
+                v = 255.0 * gain * rgb[row, col, 2 - ch]
+                if noise_sigma > 0.0:
+                    hb = int(_hash((row * W + col) * 3 + ch, 1, 0, seed) * 4294967296.0)
+                    nsum = (hb & 255) + ((hb >> 8) & 255) + ((hb >> 16) & 255) + ((hb >> 24) & 255) - 510.0
+                    v += scale * nsum
+                v = min(max(v + 0.5, 0.0), 255.0)
+                out_bgr[row, col, ch] = np.uint8(v)
