@@ -78,12 +78,30 @@ def pixel_rays_distorted(K: CameraIntrinsics) -> NDArray[np.float64]:
     uu, vv = np.meshgrid(u, v)
     if not any(K.distortion):
         return np.ascontiguousarray(np.stack([(uu - K.cx) / K.fx, (vv - K.cy) / K.fy], axis=-1))
-    import cv2
+    k1, k2, p1, p2, k3 = (list(K.distortion) + [0.0] * 5)[:5]
+    xd = (uu - K.cx) / K.fx
+    yd = (vv - K.cy) / K.fy
 
-    pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
-    und = cv2.undistortPointsIter(pts, K.K, np.array(K.distortion, dtype=np.float64), None, None,
-                                  (3, 40, 1e-10))
-    return np.ascontiguousarray(und.reshape(K.height, K.width, 2).astype(np.float64))
+    def distort(x: NDArray, y: NDArray) -> tuple[NDArray, NDArray]:
+        # OpenCV's model: radial (k1, k2, k3) and tangential (p1, p2)
+        r2 = x * x + y * y
+        rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        return (x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+
+    # fixed-point inversion, then check the residual in pixels
+    x, y = xd.copy(), yd.copy()
+    for _ in range(100):
+        fx, fy = distort(x, y)
+        x, y = x - (fx - xd), y - (fy - yd)
+    fx, fy = distort(x, y)
+    resid_px = float(np.max(np.hypot((fx - xd) * K.fx, (fy - yd) * K.fy)))
+    if not np.isfinite(resid_px) or resid_px > 1e-6:
+        raise ContractError(
+            f"distortion {K.distortion} cannot be inverted over the image (residual {resid_px:.3g} px); "
+            "is it too strong for this field of view?"
+        )
+    return np.ascontiguousarray(np.stack([x, y], axis=-1))
 
 
 class Renderer:
