@@ -36,7 +36,6 @@ class MappingConfig:
     sigma_inflation_k: float = 2.0  # inflation grows by k x the obstacle's height 1-sigma [-]
     inflation_decay_m: float = 0.6  # soft cost beyond the lethal radius falls off over this [m]
     inflation_weight: float = 1.0  # peak of the soft inflation cost [-]
-    sigma_bins_m: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4, 0.6)  # upper edges of the sigma bins [m]
 
     @property
     def size_cells(self) -> int:
@@ -55,5 +54,3 @@ class MappingConfig:
             raise ValueError(f"ground_slope_limit_deg must be in (0, 89), got {self.ground_slope_limit_deg}")
         if self.size_cells < 10:
             raise ValueError(f"map must be at least 10 cells wide, got {self.size_cells}")
-        if list(self.sigma_bins_m) != sorted(self.sigma_bins_m) or not self.sigma_bins_m:
-            raise ValueError(f"sigma_bins_m must be non-empty and ascending, got {self.sigma_bins_m}")

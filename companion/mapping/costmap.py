@@ -6,8 +6,9 @@ height 1-sigma, is below ``footprint radius + clearance margin``:
     clearance(c) = min_o ( |c - o| - res/2 - k sigma(o) )  over lethal cells o
     blocked(c)   = clearance(c) < r_footprint + margin
 
-The minimum over o is evaluated exactly per sigma bin (one distance transform per bin, using the
-bin's upper sigma edge, so the result is conservative). Free cells cost
+The minimum over o is one weighted distance transform (two raster passes of a 5x5 chamfer mask
+started from ``-k sigma(o) - res/2`` at each lethal cell), exact for that metric per obstacle's own
+sigma, with the metric scaled to never exceed the Euclidean distance: conservative. Free cells cost
 ``1 + traversal + unknown + w exp(-(clearance - r) / decay)`` per metre (>= 1, which keeps A*'s
 octile heuristic admissible).
 """
@@ -17,7 +18,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,6 +26,7 @@ from companion.mapping.grid import GridSpec
 from companion.mapping.traversability import Traversability
 
 log = logging.getLogger(__name__)
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,33 +55,55 @@ class Costmap:
         return float(self.cost[i, j])
 
 
-def clearance_map(lethal: NDArray[np.bool_], sigma_m: NDArray, resolution_m: float, k_sigma: float,
-                  sigma_bins_m: tuple[float, ...]) -> NDArray[np.float32]:
-    """Clearance [m] per cell to the nearest lethal cell, less k x its sigma (see module doc).
+@numba.njit(cache=True, nogil=True)
+def _weighted_chamfer(lethal, offset, w1, w2, w3):  # pragma: no cover - numba
+    """min over lethal o of (offset[o] + chamfer distance(c, o)) with the 5x5 mask (w1, w2, w3)."""
+    n0, n1 = lethal.shape
+    big = np.float32(1e6)
+    # two cells of padding on every side: the mask needs no bounds checks
+    f = np.full((n0 + 4, n1 + 4), big, dtype=np.float32)
+    for i in range(n0):
+        for j in range(n1):
+            if lethal[i, j]:
+                f[i + 2, j + 2] = offset[i, j]
+    # each pass: first the rows above (below), independent across j so the compiler vectorises it,
+    # then the single in-row dependency chain; equivalent to the classic raster scan
+    for i in range(2, n0 + 2):
+        for j in range(2, n1 + 2):
+            v = min(f[i, j], f[i - 1, j] + w1)
+            v = min(v, min(f[i - 1, j - 1], f[i - 1, j + 1]) + w2)
+            v = min(v, min(min(f[i - 1, j - 2], f[i - 1, j + 2]), min(f[i - 2, j - 1], f[i - 2, j + 1])) + w3)
+            f[i, j] = v
+        for j in range(2, n1 + 2):
+            f[i, j] = min(f[i, j], f[i, j - 1] + w1)
+    for i in range(n0 + 1, 1, -1):
+        for j in range(2, n1 + 2):
+            v = min(f[i, j], f[i + 1, j] + w1)
+            v = min(v, min(f[i + 1, j - 1], f[i + 1, j + 1]) + w2)
+            v = min(v, min(min(f[i + 1, j - 2], f[i + 1, j + 2]), min(f[i + 2, j - 1], f[i + 2, j + 1])) + w3)
+            f[i, j] = v
+        for j in range(n1 + 1, 1, -1):
+            f[i, j] = min(f[i, j], f[i, j + 1] + w1)
+    return np.ascontiguousarray(f[2:n0 + 2, 2:n1 + 2])
 
-    ``sigma_m`` above the last bin edge is counted at its own maximum. Cells far from everything get
-    a large finite value (1e6).
+
+# the 5x5 chamfer metric with weights (1, sqrt 2, sqrt 5) over-estimates the Euclidean distance by
+# at most this factor (checked in the tests); dividing the weights by it gives a lower bound
+_CHAMFER5_MAX_OVER = 1.028
+
+
+def clearance_map(lethal: NDArray[np.bool_], sigma_m: NDArray, resolution_m: float, k_sigma: float) -> NDArray[np.float32]:
+    """Clearance [m] per cell: ``min_o (|c - o| - res/2 - k sigma(o))`` over lethal cells o (module doc).
+
+    ``|c - o|`` is a 5x5 chamfer distance scaled to never exceed the Euclidean one (within 3 % of it),
+    so the clearance is conservative. Non-finite sigma counts as 0 (e.g. hidden ground, lethal anyway).
+    Cells far from everything get a large finite value (~1e6).
     """
-    out = np.full(lethal.shape, 1e6, dtype=np.float32)
-    if not lethal.any():
-        return out
-    sig = np.where(np.isfinite(sigma_m), sigma_m, 0.0)
-    lo = -np.inf
-    edges = list(sigma_bins_m)
-    top = float(sig[lethal].max())
-    if top > edges[-1]:
-        edges.append(top)
-    for hi in edges:
-        sel = lethal & (sig > lo) & (sig <= hi)
-        lo = hi
-        if not sel.any():
-            continue
-        src = np.where(sel, 0, 255).astype(np.uint8)
-        dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * resolution_m
-        np.minimum(out, dist - 0.5 * resolution_m - k_sigma * hi, out=out)
-    # the lethal cells themselves
-    out[lethal] = np.minimum(out[lethal], -0.5 * resolution_m)
-    return out
+    sig = np.where(np.isfinite(sigma_m), sigma_m, 0.0).astype(np.float32)
+    offset = (-0.5 * resolution_m - k_sigma * sig).astype(np.float32)
+    s = resolution_m / _CHAMFER5_MAX_OVER
+    return _weighted_chamfer(np.ascontiguousarray(lethal, dtype=np.bool_), offset, np.float32(s),
+                             np.float32(s * np.sqrt(2.0)), np.float32(s * np.sqrt(5.0)))
 
 
 def build_costmap(
@@ -90,12 +114,11 @@ def build_costmap(
     k_sigma: float = 2.0,
     inflation_decay_m: float = 0.6,
     inflation_weight: float = 1.0,
-    sigma_bins_m: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4, 0.6),
 ) -> Costmap:
     """Inflate ``trav`` into a :class:`Costmap` (see the module doc)."""
     res = float(trav.grid.resolution_m)
     r = float(footprint_radius_m + clearance_margin_m)
-    clear = clearance_map(trav.lethal, trav.sigma_m, res, k_sigma, sigma_bins_m)
+    clear = clearance_map(trav.lethal, trav.sigma_m, res, k_sigma)
     soft = inflation_weight * np.exp(-np.maximum(clear - r, 0.0) / inflation_decay_m)
     cost = (1.0 + trav.cost + soft).astype(np.float32)
     cost[clear < r] = np.inf

@@ -22,7 +22,9 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
+import math
+
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -33,8 +35,6 @@ from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
 
-_BIG = np.float32(1e6)
-_K3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +54,92 @@ class Traversability:
     ground: NDArray[np.float32]
 
 
+@numba.njit(cache=True, nogil=True)
+def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_deg, max_rough, h_lethal,
+                   res, unknown_cost, vi, vj, allow_r2):  # pragma: no cover - numba
+    n0, n1 = elev.shape
+    cost = np.zeros((n0, n1), dtype=np.float32)
+    lethal = np.zeros((n0, n1), dtype=np.bool_)
+    unknown = np.zeros((n0, n1), dtype=np.bool_)
+    negative = np.zeros((n0, n1), dtype=np.bool_)
+    sigma = np.full((n0, n1), np.inf, dtype=np.float32)
+    step = np.zeros((n0, n1), dtype=np.float32)
+    slope = np.zeros((n0, n1), dtype=np.float32)
+    rough = np.zeros((n0, n1), dtype=np.float32)
+    oh = np.zeros((n0, n1), dtype=np.float32)
+    ground = np.full((n0, n1), np.nan, dtype=np.float32)
+    rad2deg = 180.0 / math.pi
+    for i in range(n0):
+        for j in range(n1):
+            if count[i, j] == 0:
+                if hidden[i, j]:
+                    negative[i, j] = True
+                    if rover:
+                        lethal[i, j] = True
+                    else:
+                        cost[i, j] = 0.5
+                else:
+                    unknown[i, j] = True
+                    di = i - vi
+                    dj = j - vj
+                    if di * di + dj * dj > allow_r2:
+                        cost[i, j] = unknown_cost
+                continue
+            g = gnd[i, j]
+            e = elev[i, j]
+            ground[i, j] = g
+            sigma[i, j] = math.sqrt(evar[i, j])
+            h = e - g
+            oh[i, j] = h
+            gmax = g
+            gmin = g
+            all_known = i > 0 and j > 0 and i < n0 - 1 and j < n1 - 1
+            s1 = 0.0
+            s2 = 0.0
+            for a in range(max(i - 1, 0), min(i + 2, n0)):
+                for b in range(max(j - 1, 0), min(j + 2, n1)):
+                    if count[a, b] == 0:
+                        all_known = False
+                        continue
+                    gg = gnd[a, b]
+                    if gg > gmax:
+                        gmax = gg
+                    if gg < gmin:
+                        gmin = gg
+                    ee = elev[a, b]
+                    s1 += ee
+                    s2 += ee * ee
+            up = gmax - g
+            down = g - gmin
+            st = max(up, down)
+            step[i, j] = st
+            sl = 0.0
+            ro = 0.0
+            if all_known:
+                # Sobel: d/di and d/dj of the ground over the 3x3 window, / (8 res)
+                gi = (gnd[i + 1, j - 1] + 2.0 * gnd[i + 1, j] + gnd[i + 1, j + 1]
+                      - gnd[i - 1, j - 1] - 2.0 * gnd[i - 1, j] - gnd[i - 1, j + 1]) / (8.0 * res)
+                gj = (gnd[i - 1, j + 1] + 2.0 * gnd[i, j + 1] + gnd[i + 1, j + 1]
+                      - gnd[i - 1, j - 1] - 2.0 * gnd[i, j - 1] - gnd[i + 1, j - 1]) / (8.0 * res)
+                sl = math.atan(math.sqrt(gi * gi + gj * gj)) * rad2deg
+                m1 = s1 / 9.0
+                ro = math.sqrt(max(s2 / 9.0 - m1 * m1, 0.0))
+            slope[i, j] = sl
+            rough[i, j] = ro
+            if rover:
+                if down > max_step:
+                    negative[i, j] = True
+                ratio = max(max(st, h) / max_step, max(sl / max_slope_deg, ro / max_rough))
+                if ratio > 1.0 or negative[i, j]:
+                    lethal[i, j] = True
+            else:
+                ratio = h / h_lethal
+                if ratio > 1.0:
+                    lethal[i, j] = True
+            cost[i, j] = min(max(ratio, 0.0), 0.999)
+    return cost, lethal, unknown, negative, sigma, step, slope, rough, oh, ground
+
+
 def assess_layers(
     grid: GridSpec,
     elevation: NDArray,
@@ -67,49 +153,20 @@ def assess_layers(
 ) -> Traversability:
     """Assess map layers (see :class:`~companion.mapping.elevation_map.ElevationMap`) for ``vehicle``."""
     res = float(grid.resolution_m)
-    known = count > 0
-    g = np.where(known, ground, 0.0).astype(np.float32)
-    e = np.where(known, elevation, 0.0).astype(np.float32)
-    oh = np.where(known, e - g, 0.0).astype(np.float32)
-    gmax = cv2.dilate(np.where(known, g, -_BIG), _K3)
-    gmin = cv2.erode(np.where(known, g, _BIG), _K3)
-    step_up = np.where(known, gmax - g, 0.0)
-    step_down = np.where(known, g - gmin, 0.0)
-    step = np.maximum(step_up, step_down).astype(np.float32)
-    known3 = cv2.erode(known.astype(np.uint8), _K3, borderValue=0).astype(bool)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / (8.0 * res)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / (8.0 * res)
-    slope = np.where(known3, np.degrees(np.arctan(np.hypot(gx, gy))), 0.0).astype(np.float32)
-    m1 = cv2.blur(e, (3, 3))
-    m2 = cv2.blur(e * e, (3, 3))
-    rough = np.where(known3, np.sqrt(np.maximum(m2 - m1 * m1, 0.0)), 0.0).astype(np.float32)
-    negative = hidden & ~known
-    if vehicle.kind == "rover":
-        negative = negative | (known & (step_down > vehicle.max_step_m))
-        r_step = np.maximum(step, oh) / vehicle.max_step_m
-        r_slope = slope / vehicle.max_slope_deg
-        r_rough = rough / cfg.max_roughness_m
-        ratio = np.maximum(np.maximum(r_step, r_slope), r_rough)
-        lethal = (known & (ratio > 1.0)) | negative
-        cost = np.where(known, np.clip(ratio, 0.0, 0.999), 0.0).astype(np.float32)
-    else:
-        h_lethal = max(vehicle.cruise_height_m - cfg.copter_vertical_clearance_m, 0.05)
-        ratio = oh / h_lethal
-        lethal = known & (ratio > 1.0)
-        cost = np.where(known, np.clip(ratio, 0.0, 0.999), 0.0).astype(np.float32)
-        cost = np.where(negative, np.float32(0.5), cost).astype(np.float32)
-    unknown = ~known & ~negative
-    extra = np.where(unknown, np.float32(cfg.unknown_cost), np.float32(0.0))
     if vehicle_ne_m is not None and cfg.unknown_allowance_m > 0:
-        ci, cj = grid.frac_cell_of(*vehicle_ne_m)
-        ii = np.arange(grid.size, dtype=np.float32)[:, None]
-        jj = np.arange(grid.size, dtype=np.float32)[None, :]
-        near = (ii - ci) ** 2 + (jj - cj) ** 2 <= (cfg.unknown_allowance_m / res) ** 2
-        extra = np.where(near, np.float32(0.0), extra)
-    cost = (cost + extra).astype(np.float32)
-    sigma = np.where(known, np.sqrt(elevation_var), np.inf).astype(np.float32)
-    return Traversability(grid, cost, lethal, unknown, negative, sigma, step, slope, rough, oh,
-                          np.where(known, g, np.nan).astype(np.float32))
+        vi, vj = grid.frac_cell_of(*vehicle_ne_m)
+        allow_r2 = (cfg.unknown_allowance_m / res) ** 2
+    else:
+        vi, vj, allow_r2 = 0.0, 0.0, -1.0
+    h_lethal = max(vehicle.cruise_height_m - cfg.copter_vertical_clearance_m, 0.05)
+    out = _assess_kernel(
+        np.ascontiguousarray(elevation, dtype=np.float32), np.ascontiguousarray(elevation_var, dtype=np.float32),
+        np.ascontiguousarray(ground, dtype=np.float32), np.ascontiguousarray(count, dtype=np.int32),
+        np.ascontiguousarray(hidden, dtype=np.bool_), vehicle.kind == "rover", float(vehicle.max_step_m),
+        float(vehicle.max_slope_deg), float(cfg.max_roughness_m), float(h_lethal), res, float(cfg.unknown_cost),
+        float(vi), float(vj), float(allow_r2))
+    cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g = out
+    return Traversability(grid, cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g)
 
 
 def assess(emap: ElevationMap, vehicle: VehicleConfig, vehicle_ne_m: tuple[float, float] | None = None) -> Traversability:

@@ -66,25 +66,36 @@ def _heap_pop(hf, hi, n):  # pragma: no cover - numba
 @numba.njit(cache=True, nogil=True)
 def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
     n0, n1 = cost.shape
-    N = n0 * n1
-    g = np.full(N, np.inf)
-    parent = np.full(N, -1, dtype=np.int64)
-    closed = np.zeros(N, dtype=np.bool_)
-    cap = 8 * N + 16
-    hf = np.empty(cap)
-    hi = np.empty(cap, dtype=np.int64)
+    # padded copy with a blocked border: neighbours need no bounds checks
+    w = n1 + 2
+    N = (n0 + 2) * w
+    c = np.full(N, np.inf)
     cmin = np.inf
     for a in range(n0):
         for b in range(n1):
-            c = cost[a, b]
-            if c < cmin:
-                cmin = c
+            v = cost[a, b]
+            c[(a + 1) * w + b + 1] = v
+            if v < cmin:
+                cmin = v
     if not (cmin > 0.0) or cmin == np.inf:
         cmin = 0.0
-    di8 = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
-    dj8 = np.array([-1, 0, 1, -1, 1, -1, 0, 1])
-    s = si * n1 + sj
-    goal = gi * n1 + gj
+    g = np.full(N, np.inf)
+    parent = np.full(N, -1, dtype=np.int64)
+    closed = np.zeros(N, dtype=np.bool_)
+    cap = 8 * n0 * n1 + 16
+    hf = np.empty(cap)
+    hi = np.empty(cap, dtype=np.int64)
+    # neighbour offsets: 4 straight then 4 diagonal; for a diagonal the two straight cells it passes
+    off = np.array([-w, w, -1, 1, -w - 1, -w + 1, w - 1, w + 1])
+    side_a = np.array([0, 0, 0, 0, -w, -w, w, w])
+    side_b = np.array([0, 0, 0, 0, -1, 1, -1, 1])
+    s = (si + 1) * w + sj + 1
+    goal = (gi + 1) * w + gj + 1
+    gi1 = gi + 1
+    gj1 = gj + 1
+    rs = res
+    rd = 1.4142135623730951 * res
+    hk = res * cmin
     g[s] = 0.0
     n = 0
     n = _heap_push(hf, hi, n, 0.0, s)
@@ -95,34 +106,30 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
         closed[u] = True
         if u == goal:
             break
-        ui = u // n1
-        uj = u - ui * n1
-        cu = cost[ui, uj]
+        cu = c[u]
+        gu = g[u]
         for k in range(8):
-            vi = ui + di8[k]
-            vj = uj + dj8[k]
-            if vi < 0 or vj < 0 or vi >= n0 or vj >= n1:
+            v = u + off[k]
+            cv = c[v]
+            if cv == np.inf or closed[v]:
                 continue
-            cv = cost[vi, vj]
-            if not (cv < np.inf):
-                continue
-            diag = di8[k] != 0 and dj8[k] != 0
-            if diag:
-                if not (cost[ui, vj] < np.inf and cost[vi, uj] < np.inf):
+            if k >= 4:
+                if c[u + side_a[k]] == np.inf or c[u + side_b[k]] == np.inf:
                     continue
-                step = 1.4142135623730951 * res
+                nd = gu + rd * 0.5 * (cu + cv)
             else:
-                step = res
-            v = vi * n1 + vj
-            if closed[v]:
-                continue
-            nd = g[u] + step * 0.5 * (cu + cv)
+                nd = gu + rs * 0.5 * (cu + cv)
             if nd < g[v]:
                 g[v] = nd
                 parent[v] = u
-                ai = abs(vi - gi)
-                aj = abs(vj - gj)
-                h = (max(ai, aj) + 0.41421356237309515 * min(ai, aj)) * res * cmin
+                vi = v // w
+                vj = v - vi * w
+                ai = abs(vi - gi1)
+                aj = abs(vj - gj1)
+                if ai > aj:
+                    h = (ai + 0.41421356237309515 * aj) * hk
+                else:
+                    h = (aj + 0.41421356237309515 * ai) * hk
                 if n >= cap:
                     return np.empty(0, dtype=np.int64), np.inf
                 n = _heap_push(hf, hi, n, nd + h, v)
@@ -136,7 +143,8 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
     out = np.empty(m, dtype=np.int64)
     v = goal
     for k in range(m - 1, -1, -1):
-        out[k] = v
+        vi = v // w
+        out[k] = (vi - 1) * n1 + (v - vi * w - 1)
         v = parent[v]
     return out, g[goal]
 
@@ -211,16 +219,19 @@ def _shortcut_kernel(cost, cells, tol):  # pragma: no cover - numba
     a = 0
     keep[m] = 0
     m += 1
+    pm = np.empty(n)
     while a < n - 1:
         nxt = a + 1
+        # running maximum of the path's cell costs from the anchor on
+        run = 0.0
+        for k in range(a, n):
+            c = cost[cells[k, 0], cells[k, 1]]
+            if c > run:
+                run = c
+            pm[k] = run
         b = n - 1
         while b > a + 1:
-            bound = 0.0
-            for k in range(a, b + 1):
-                c = cost[cells[k, 0], cells[k, 1]]
-                if c > bound:
-                    bound = c
-            if _segment_ok(cost, cells[a, 0], cells[a, 1], cells[b, 0], cells[b, 1], bound + tol):
+            if _segment_ok(cost, cells[a, 0], cells[a, 1], cells[b, 0], cells[b, 1], pm[b] + tol):
                 nxt = b
                 break
             b -= 1

@@ -114,3 +114,214 @@ def camera_pose(north_m: float, east_m: float, height_m: float, yaw_rad: float =
     T_world_body = make_T(R_from_euler(0.0, 0.0, yaw_rad), [north_m, east_m, -(ground_elev_m + height_m)])
     T_body_cam = make_T(R_body_cam_forward(pitch_down_rad))
     return T_world_body @ T_body_cam
+
+
+# --------------------------------------------------------------------------------------------
+# the benchmark
+# --------------------------------------------------------------------------------------------
+STAGES = ("cloud", "ground", "map", "costmap", "plan", "setpoint")
+MAPPING_STAGES = ("cloud", "ground", "map", "costmap", "plan")  # the <= 8 ms budget of the issue
+
+
+@dataclass
+class PipelineBenchResult:
+    """Per-stage milliseconds (median / p90 over the timed frames) and the end-to-end latency.
+
+    ``latency_ms`` is the camera-capture-to-setpoint latency measured by the daemon loop; the
+    daemon's benchmark fills it (``None`` here when no measurement was handed in).
+    """
+
+    scene: str
+    vehicle: str
+    width: int
+    height: int
+    frames: int
+    stages_ms: dict[str, dict[str, float]]
+    total_ms: dict[str, float]
+    points_per_frame: float
+    path_found_fraction: float
+    latency_ms: float | None = None
+    latency_note: str = "camera-to-setpoint latency is measured by the daemon loop"
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "scene": self.scene, "vehicle": self.vehicle, "resolution": f"{self.width}x{self.height}",
+            "frames": self.frames, "stages_ms": self.stages_ms, "total_ms": self.total_ms,
+            "mapping_plan_total_ms": self.total_ms.get("mapping_plan_median"),
+            "points_per_frame": self.points_per_frame, "path_found_fraction": self.path_found_fraction,
+            "latency_ms": self.latency_ms, "latency_note": self.latency_note,
+        }
+
+
+def _sigma_model(depth_m: NDArray, sigma0_m: float = 0.02, k: float = 0.005) -> NDArray[np.float32]:
+    return (sigma0_m + k * depth_m * depth_m).astype(np.float32)
+
+
+def _forest_frames(n_frames: int, seed: int, difficulty: str, K: CameraIntrinsics, kind: str):
+    """(poses, depth maps, goal) along the world's shortest path at 0.1 m spacing (rendered depth)."""
+    from sitl.camera.render import CameraModel, Renderer
+    from sitl.world import generate_world
+
+    world = generate_world("forest", difficulty, seed)
+    cam = CameraModel(width=K.width, height=K.height)
+    K = cam.intrinsics()
+    renderer = Renderer(world, K, max_range_m=30.0)
+    length, wp = world.shortest_path(resolution_m=0.2)
+    if not math.isfinite(length) or len(wp) < 2:
+        raise RuntimeError("forest world has no path")
+    seg = np.diff(wp, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    T_body_cam = cam.T_body_cam()
+    out = []
+    for k in range(n_frames):
+        s = min(2.0 + 0.1 * k, cum[-1] - 0.1)
+        i = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
+        p = wp[i] + seg[i] * (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+        yaw = math.atan2(seg[i][1], seg[i][0])
+        ground_down = float(world.terrain_down_m(p[0], p[1]))
+        height = 3.0 if kind == "copter" else 0.1
+        T_world_body = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], ground_down - height])
+        T = T_world_body @ T_body_cam
+        r = renderer.render(T, noise_sigma=0.0)
+        d = r.depth_m
+        valid = np.isfinite(d) & (d > 0)
+        out.append((T_world_body, DepthMap(0.1 * k, np.where(valid, d, np.nan).astype(np.float32),
+                                           np.where(valid, _sigma_model(d), np.nan).astype(np.float32), valid, K,
+                                           T, "rendered")))
+    return out, (float(world.goal_ne_m[0]), float(world.goal_ne_m[1])), K
+
+
+def _analytic_frames(n_frames: int, K: CameraIntrinsics, kind: str):
+    rng = np.random.default_rng(3)
+    boxes = []
+    for _ in range(40):
+        n, e = rng.uniform(3, 30), rng.uniform(-10, 10)
+        s = rng.uniform(0.3, 1.0)
+        boxes.append((n, n + s, e, e + s, float(rng.uniform(0.3, 2.5))))
+    scene = AnalyticScene(slope_n=0.05, boxes=boxes, ditches=[(12.0, 13.0, 2.0, 6.0, 0.8)])
+    out = []
+    for k in range(n_frames):
+        north = 0.1 * k
+        height = 3.5 if kind == "copter" else 0.6
+        g = float(scene.ground_elev(north, 0.0))
+        T_world_body = make_T(np.eye(3), [north, 0.0, -(g + height - 0.5)])
+        T = camera_pose(north, 0.0, height, 0.0, math.radians(10.0), g)
+        out.append((T_world_body, scene.depth_map(K, T, 0.1 * k)))
+    return out, (40.0, 0.0), K
+
+
+def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: int = 1, difficulty: str = "medium",
+                  vehicle_kind: str = "rover", latency_ms: float | None = None) -> PipelineBenchResult:
+    """Time the mapping and planning stages on ``frames`` frames after ``warmup`` untimed ones."""
+    import cv2
+    import numba
+
+    from companion.errors import PlanningError
+    from companion.mapping.cloud import depth_to_cloud
+    from companion.mapping.config import MappingConfig
+    from companion.mapping.costmap import build_costmap
+    from companion.mapping.elevation_map import ElevationMap
+    from companion.mapping.ground import segment_ground
+    from companion.mapping.traversability import assess
+    from companion.planning.config import PlanningConfig
+    from companion.planning.planner import Planner
+    from companion.planning.setpoints import SetpointGenerator, trusted_range_m
+    from companion.vehicle import VehicleConfig
+
+    cv2.setNumThreads(1)
+    numba.set_num_threads(1)
+    K = CameraIntrinsics.from_fov(640, 480, 90.0)
+    n_total = frames + warmup
+    used = scene
+    data = None
+    if scene in ("auto", "forest"):
+        try:
+            data = _forest_frames(n_total, seed, difficulty, K, vehicle_kind)
+            used = f"forest-{difficulty}-seed{seed}"
+        except ImportError as e:
+            if scene == "forest":
+                raise
+            log.info("renderer not available (%s); using the analytic scene", e)
+    if data is None:
+        data = _analytic_frames(n_total, K, vehicle_kind)
+        used = "analytic"
+    seq, goal_ne, K = data
+    vehicle = VehicleConfig(kind=vehicle_kind)  # type: ignore[arg-type]
+    mcfg, pcfg = MappingConfig(), PlanningConfig()
+    T0 = seq[0][0]
+    emap = ElevationMap(mcfg, float(T0[0, 3]), float(T0[1, 3]))
+    planner = Planner(pcfg, vehicle)
+    gen = SetpointGenerator(pcfg, vehicle)
+    times: dict[str, list[float]] = {s: [] for s in STAGES}
+    npts: list[int] = []
+    found = 0
+    for k, (T_wb, dm) in enumerate(seq):
+        pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
+        t = [time.perf_counter()]
+        cloud = depth_to_cloud(dm, mcfg.cloud_stride_px, mcfg.min_range_m, mcfg.max_range_m, mcfg.max_point_sigma_m)
+        t.append(time.perf_counter())
+        emap.recenter(pos[0], pos[1])
+        seg = segment_ground(cloud, emap.grid, mcfg.ground_slope_limit_deg, mcfg.obstacle_threshold_m,
+                             mcfg.ground_smoothing, mcfg.hidden_range_m, mcfg.hidden_min_gap_m,
+                             mcfg.hidden_spacing_factor)
+        t.append(time.perf_counter())
+        emap.fuse(seg, dm.stamp_s)
+        t.append(time.perf_counter())
+        trav = assess(emap, vehicle, (pos[0], pos[1]))
+        cm = build_costmap(trav, dm.stamp_s, vehicle.footprint_radius_m, pcfg.clearance_m, mcfg.sigma_inflation_k,
+                           mcfg.inflation_decay_m, mcfg.inflation_weight)
+        t.append(time.perf_counter())
+        try:
+            res = planner.plan(cm, pos, goal_ne, dm.stamp_s)
+            ok = True
+        except PlanningError as e:
+            log.debug("frame %d: %s", k, e)
+            ok = False
+        t.append(time.perf_counter())
+        if ok:
+            gen.step(res.path, pos, dm.stamp_s, trusted_range_m(dm, pcfg.trusted_sigma_m))
+        t.append(time.perf_counter())
+        if k >= warmup:
+            for s, a, b in zip(STAGES, t[:-1], t[1:]):
+                times[s].append((b - a) * 1e3)
+            npts.append(len(cloud))
+            found += int(ok)
+
+    def stats(v: list[float]) -> dict[str, float]:
+        return {"median": round(statistics.median(v), 3), "p90": round(float(np.percentile(v, 90)), 3)}
+
+    totals = [sum(times[s][i] for s in MAPPING_STAGES) for i in range(frames)]
+    all_totals = [sum(times[s][i] for s in STAGES) for i in range(frames)]
+    return PipelineBenchResult(
+        used, vehicle_kind, K.width, K.height, frames, {s: stats(v) for s, v in times.items()},
+        {"mapping_plan_median": round(statistics.median(totals), 3),
+         "mapping_plan_p90": round(float(np.percentile(totals, 90)), 3),
+         "all_stages_median": round(statistics.median(all_totals), 3)},
+        float(statistics.median(npts)), found / frames, latency_ms)
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench pipeline", description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print JSON")
+    ap.add_argument("--frames", type=int, default=40, help="timed frames")
+    ap.add_argument("--warmup", type=int, default=5, help="untimed frames first (JIT, caches)")
+    ap.add_argument("--scene", choices=("auto", "forest", "analytic"), default="auto")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--difficulty", default="medium")
+    ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
+    ap.add_argument("--latency-ms", type=float, default=None, help="end-to-end latency measured elsewhere [ms]")
+    a = ap.parse_args(argv)
+    if a.frames < 1 or a.warmup < 0:
+        ap.error("--frames must be >= 1 and --warmup >= 0")
+    r = run_benchmark(a.frames, a.warmup, a.scene, a.seed, a.difficulty, a.vehicle, a.latency_ms)
+    if a.json:
+        print(json.dumps(r.to_dict(), indent=2))
+    else:
+        print(f"pipeline benchmark, {r.scene}, {r.vehicle}, {r.width}x{r.height}, {r.frames} frames, "
+              f"{r.points_per_frame:.0f} points/frame, pid {os.getpid()}")
+        for s in STAGES:
+            print(f"  {s:<9} median {r.stages_ms[s]['median']:7.3f} ms   p90 {r.stages_ms[s]['p90']:7.3f} ms")
+        print(f"  cloud+ground+map+costmap+plan: median {r.total_ms['mapping_plan_median']:.3f} ms, "
+              f"p90 {r.total_ms['mapping_plan_p90']:.3f} ms; path found in {100 * r.path_found_fraction:.0f} % of frames")
+        print(f"  latency_ms: {r.latency_ms if r.latency_ms is not None else 'n/a (measured by the daemon loop)'}")
+    return 0

@@ -163,13 +163,40 @@ def test_costmap_inflation_radius_grows_with_sigma() -> None:
     radii = []
     for sigma in (0.02, 0.1, 0.3):
         sig = np.full((n, n), sigma, np.float32)
-        clear = clearance_map(lethal, sig, res, 2.0, (0.05, 0.1, 0.2, 0.4))
+        clear = clearance_map(lethal, sig, res, 2.0)
         blocked = clear < 0.5
         radii.append(np.abs(np.nonzero(blocked[30])[0] - 30).max() * res)
-        # the clearance uses the bin's upper edge: conservative
-        edge = [e for e in (0.05, 0.1, 0.2, 0.4) if sigma <= e][0]
-        assert clear[30, 40] == pytest.approx(1.0 - 0.05 - 2.0 * edge, abs=1e-3)
+        for i, j in ((30, 40), (37, 37), (30 + 4, 30 + 9)):
+            d = math.hypot(i - 30, j - 30) * res
+            exact = d - 0.05 - 2.0 * sigma
+            # conservative, and within 3 % of the distance
+            assert exact - 0.03 * d <= clear[i, j] <= exact + 1e-6
     assert radii[0] < radii[1] < radii[2]
+
+
+def test_clearance_uses_each_obstacles_own_sigma(rng) -> None:
+    n, res, k = 80, 0.2, 2.0
+    lethal = rng.random((n, n)) < 0.01
+    sig = rng.uniform(0.0, 0.6, (n, n)).astype(np.float32)
+    clear = clearance_map(lethal, sig, res, k)
+    oi, oj = np.nonzero(lethal)
+    for i, j in rng.integers(0, n, (40, 2)):
+        d = np.hypot(oi - i, oj - j) * res
+        exact = np.min(d - 0.5 * res - k * sig[oi, oj])
+        assert exact - 0.03 * d.max() - 1e-6 <= clear[i, j] <= exact + 1e-5
+
+
+def test_chamfer_bound_constant_holds() -> None:
+    from companion.mapping.costmap import _CHAMFER5_MAX_OVER, _weighted_chamfer
+
+    n = 201
+    lethal = np.zeros((n, n), bool)
+    lethal[100, 100] = True
+    f = _weighted_chamfer(lethal, np.zeros((n, n), np.float32), 1.0, math.sqrt(2), math.sqrt(5))
+    ii, jj = np.mgrid[:n, :n]
+    ex = np.hypot(ii - 100, jj - 100)
+    ex[100, 100] = 1.0
+    assert (f / ex).max() <= _CHAMFER5_MAX_OVER
 
 
 def test_copter_flies_over_low_obstacles_but_not_tall_ones() -> None:
