@@ -12,7 +12,8 @@ only when ``attach_oracle`` is set, for explicitly named upper-bound benchmarks.
 Lockstep: with ``lockstep`` the sensor renders inside ``step`` and then waits (up to
 ``ack_timeout_s``) until every client that declared lockstep acknowledged the frame, so simulator
 time does not run ahead of the daemon. Otherwise rendering runs on a worker thread; if it is still
-busy when the next frame is due, that frame is skipped (counted).
+busy when the next frame is due, that frame is skipped (counted). While no client is connected
+nothing is rendered (frame numbers still advance).
 
 Fault injection (:class:`CameraFaults`), switchable at run time with :meth:`CameraSensor.set_faults`
 or the line-based JSON control socket :class:`CameraControlServer`:
@@ -274,6 +275,7 @@ class CameraStats:
     frames_dropped_fault: int = 0  # skipped by drop_prob
     frames_skipped_busy: int = 0  # renderer still busy when the next frame was due
     frames_frozen: int = 0  # resent by the frozen fault
+    frames_no_client: int = 0  # not rendered: nobody connected
     ack_timeouts: int = 0  # lockstep waits that gave up
 
 
@@ -389,6 +391,9 @@ class CameraSensor:
         faults = self.faults
         frame_no = self._frame_no
         self._frame_no += 1
+        if self.server.n_clients == 0:
+            self.stats.frames_no_client += 1
+            return
         if faults.drop_prob > 0 and self._drop_rng.random() < faults.drop_prob:
             self.stats.frames_dropped_fault += 1
             return

@@ -206,4 +206,4 @@ def test_on_rendered_forest_when_renderer_exists() -> None:
     em = DepthNetworkEmulator(seed=0)
     vals = [abs_rel_after_alignment(em.process(out.depth_m), out.depth_m) for _ in range(3)]
     print(f"emulator AbsRel after alignment on a rendered forest: {np.round(vals, 4)}")
-    assert 0.04 <= float(np.mean(vals)) <= 0.11
+    assert 0.05 <= float(np.mean(vals)) <= 0.1
