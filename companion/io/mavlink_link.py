@@ -443,6 +443,8 @@ class MavlinkLink:
         now_ns = time.monotonic_ns()
         if msg.tc1 == 0:  # a request from the autopilot: answer with our clock
             return self._mavlink.MAVLink_timesync_message(now_ns, msg.ts1)
+        if self.timesync.is_ours(int(msg.ts1)):  # our round: tc1 is the autopilot's boot clock now
+            self._tracker.observe_boot_clock(msg.tc1 * 1e-9, now_ns * 1e-9)
         self.timesync.handle_reply(int(msg.tc1), int(msg.ts1), now_ns)
         return None
 

@@ -94,6 +94,10 @@ class TimeSync:
         self._pending[now_ns] = now_ns
         return now_ns
 
+    def is_ours(self, ts1_ns: int) -> bool:
+        """True if ``ts1_ns`` echoes a request of ours still awaiting its answer."""
+        return ts1_ns in self._pending
+
     def handle_reply(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> bool:
         """Feed one TIMESYNC answer (``tc1 != 0``); True if it was ours and was used."""
         if ts1_ns not in self._pending:

@@ -19,7 +19,8 @@ What it derives, all in SI units (MAVLink's scaled integers never leave this mod
 - IMU samples (HIGHRES_IMU, SCALED_IMU, RAW_IMU) as :class:`companion.types.ImuSample` in body FRD,
   rad/s and m/s^2, stamped on the companion clock through :class:`companion.io.timesync.TimeSync`;
   only one IMU message type (``imu_source``) is turned into samples, so none is counted twice;
-- link health (heartbeat age), autopilot reboot detection (SYSTEM_TIME.time_boot_ms drops),
+- link health (heartbeat age), autopilot reboot detection (the boot clock, seen in SYSTEM_TIME,
+  TIMESYNC answers and IMU stamps, falls behind its prediction by over 1 s),
   joined STATUSTEXT chunks, message rates per type (sliding window and whole-session).
 
 Bad input (non-finite fields, out-of-range enums, non-unit quaternions, unknown senders) is
@@ -87,6 +88,8 @@ EKF_FLAGS: dict[int, str] = {
 }
 _EKF_NEEDED_FOR_GUIDED = 1 | 2 | 8 | 32  # attitude, horizontal velocity, relative horiz pos, vert pos
 _EKF_BAD = 128 | 2048  # constant-position mode (no aiding), accelerometer error
+
+REBOOT_DROP_S = 1.0  # a boot clock this far behind its prediction means a reboot [s]
 
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
 
@@ -440,6 +443,7 @@ class VehicleStateTracker:
         self.require_timesync = require_timesync
         self.imu_waiting_sync = 0  # samples dropped before the first TIMESYNC round (live links)
         self._imu_last_stamp_s: float | None = None
+        self._boot_ref: tuple[float, float] | None = None  # (now_s, boot_s) of the last boot-clock evidence
         self.rates = RateMeter()
         self.joiner = StatusTextJoiner()
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=statustext_keep)
@@ -539,15 +543,28 @@ class VehicleStateTracker:
 
     def _system_time(self, msg: Any, now_s: float) -> None:
         boot_ms = int(msg.time_boot_ms)
-        prev = self.m.boot_ms
         self.m.boot_ms = boot_ms
-        # A drop of the boot clock means the autopilot restarted (allow 0.5 s of reordering).
-        if prev is not None and boot_ms + 500 < prev:
-            self._rebooted(prev, boot_ms)
+        self.observe_boot_clock(boot_ms * 1e-3, now_s)
+
+    def observe_boot_clock(self, boot_s: float, now_s: float) -> None:
+        """Evidence of the autopilot's boot clock (SYSTEM_TIME, TIMESYNC answers, IMU stamps).
+
+        The boot clock advances with ours; one that reads more than ``REBOOT_DROP_S`` behind
+        where the previous observation predicts means the autopilot restarted. This catches a
+        reboot even when the restarted autopilot streams nothing (ArduPilot forgets requested
+        rates), as long as TIMESYNC is answered.
+        """
+        ref = self._boot_ref
+        self._boot_ref = (now_s, boot_s)
+        if ref is None:
+            return
+        expected = ref[1] + (now_s - ref[0])
+        if boot_s < expected - REBOOT_DROP_S:
+            self._rebooted(int(expected * 1e3), int(boot_s * 1e3))
 
     def _rebooted(self, prev_ms: int, boot_ms: int) -> None:
         self.m.reboot_count += 1
-        log.warning("autopilot reboot detected: boot time fell from %.1f s to %.1f s (reboot #%d)",
+        log.warning("autopilot reboot detected: boot time %.1f s expected, %.1f s seen (reboot #%d)",
                     prev_ms * 1e-3, boot_ms * 1e-3, self.m.reboot_count)
         self.timesync.reset()
         self.m.home = self.m.home_ned_m = self.m.origin = None
@@ -689,6 +706,7 @@ class VehicleStateTracker:
         if max(abs(g) for g in gyro) > 70.0 or max(abs(a) for a in acc) > 1600.0:
             self._reject(mtype, f"IMU values out of range gyro {gyro} rad/s accel {acc} m/s^2")
             return
+        self.observe_boot_clock(boot_s, now_s)
         last = self.m.imu_last_boot_s
         if last is not None and boot_s <= last:
             self._reject(mtype, f"IMU stamp {boot_s:.6f} s not after previous {last:.6f} s")

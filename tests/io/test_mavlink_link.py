@@ -186,7 +186,8 @@ def test_reboot_detected_and_streams_requested_again(peer, link):
     peer.boot_offset_s = 0.0  # boot clock restarts near 0
     peer.intervals.pop(m2.MAVLINK_MSG_ID_HIGHRES_IMU)  # a rebooted autopilot forgets requested rates
     st = link.wait_for(lambda s: s.reboot_count == 1, 5.0)
-    assert st.boot_s < 50
+    link.wait_for(lambda s: s.boot_s is not None and s.boot_s < 50, 5.0)
+    assert link.state.reboot_count == 1  # one reboot, however many messages showed it
     n_imu = st.imu_count
     link.wait_streams(5.0)
     link.wait_for(lambda s: m2.MAVLINK_MSG_ID_HIGHRES_IMU in peer.intervals, 5.0)

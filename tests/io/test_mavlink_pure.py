@@ -161,3 +161,18 @@ def test_fallback_ladder_reaches_rover_cap():
     ladder = fallback_rates_hz(200.0)
     assert ladder[0] == 160.0 and 40.0 in ladder and all(r < 200 for r in ladder)
     assert ladder == sorted(ladder, reverse=True)
+
+
+def test_reboot_seen_from_any_boot_clock_evidence():
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    seen = []
+    tr = VehicleStateTracker(on_reboot=seen.append)
+    tr.observe_boot_clock(100.0, 10.0)
+    tr.observe_boot_clock(100.9, 11.0)  # 0.1 s behind prediction: latency, not a reboot
+    tr.observe_boot_clock(105.0, 15.0)
+    assert seen == []
+    tr.observe_boot_clock(2.0, 16.0)  # restarted
+    assert seen == [1] and tr.m.reboot_count == 1
+    tr.observe_boot_clock(3.0, 17.0)  # the new clock advances normally
+    assert seen == [1]

@@ -1,0 +1,198 @@
+"""The link against the real simulator process (``python -m sitl vehicle``) over loopback TCP.
+
+A byte relay between the link and the simulator parses what the companion sends, so identity
+(system id, component 191, HEARTBEAT type 18 / autopilot 8) is checked on the wire.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mavpeer import m2
+
+from companion.io import inspect
+from companion.io.config import MavlinkConfig
+from companion.io.mavlink_link import MavlinkLink
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"simulator exited with {proc.returncode}: {proc.stderr.read().decode()[-2000:]}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            threading.Event().wait(0.05)
+    raise TimeoutError(f"simulator did not listen on {port} within {timeout_s} s")
+
+
+class Relay:
+    """TCP relay client <-> simulator that parses the client's (the companion's) messages."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self.srv = socket.socket()
+        self.srv.bind(("127.0.0.1", 0))
+        self.srv.listen(1)
+        self.port = self.srv.getsockname()[1]
+        self.parser = m2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.from_companion: list = []
+        self._stop = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _pump(self, a: socket.socket, b: socket.socket, parse: bool) -> None:
+        while not self._stop.is_set():
+            try:
+                data = a.recv(65536)
+            except OSError:
+                return
+            if not data:
+                return
+            if parse:
+                self.from_companion.extend(m for m in (self.parser.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
+            try:
+                b.sendall(data)
+            except OSError:
+                return
+
+    def _run(self) -> None:
+        c, _ = self.srv.accept()
+        u = socket.create_connection(("127.0.0.1", self.upstream_port))
+        self.socks = (c, u)
+        threading.Thread(target=self._pump, args=(u, c, False), daemon=True).start()
+        self._pump(c, u, True)
+
+    def close(self) -> None:
+        self._stop.set()
+        for s in (self.srv, *getattr(self, "socks", ())):
+            s.close()
+
+
+def _start_sim(vehicle: str) -> tuple[subprocess.Popen, int, int]:
+    port, ctl = _free_port(), _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl", "vehicle", "--vehicle", vehicle, "--mavlink", f"tcpin:127.0.0.1:{port}",
+         "--ekf-delay-s", "1.0", "--control", str(ctl), "--log-level", "WARNING"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        _wait_port(port, proc)
+        _wait_port(ctl, proc)
+    except Exception:
+        proc.kill()
+        raise
+    return proc, port, ctl
+
+
+def _control(ctl: int, req: dict) -> dict:
+    with socket.create_connection(("127.0.0.1", ctl), timeout=5.0) as s:
+        s.sendall((json.dumps(req) + "\n").encode())
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf)
+
+
+@pytest.fixture
+def rover_sim():
+    proc, port, ctl = _start_sim("rover")
+    yield port, ctl
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_path, capsys):
+    port, ctl = rover_sim
+    relay = Relay(port)
+    tlog = tmp_path / "rover.tlog"
+    cfg = MavlinkConfig(connection=f"tcp:127.0.0.1:{relay.port}", imu_rate_hz=200.0, record_tlog=str(tlog))
+    try:
+        with MavlinkLink.open(cfg, "rover") as link:
+            st = link.wait_connected(10.0)
+            assert st.vehicle_type == "rover" and st.autopilot == "ardupilot" and st.system_id == 1
+            rep = link.wait_streams(20.0)
+            imu = rep.requests[rep.imu_message]
+            assert imu.tries[0] == (200.0, "DENIED") and imu.result == "fallback"
+            assert imu.accepted_hz == pytest.approx(40.0)
+            rep = link.verify_rates(1.5)
+            assert rep.requests[rep.imu_message].verified, rep.requests[rep.imu_message]
+            assert rep.requests["LOCAL_POSITION_NED"].verified
+
+            # identity on the wire: everything we sent came from (1, 191); heartbeats are type 18 / autopilot 8
+            sent = list(relay.from_companion)
+            assert sent and all((m.get_srcSystem(), m.get_srcComponent()) == (1, 191) for m in sent)
+            hbs = [m for m in sent if m.get_type() == "HEARTBEAT"]
+            assert hbs and all(h.type == 18 and h.autopilot == 8 for h in hbs)
+
+            # IMU in SI on our clock: at rest a rover's accelerometer reads about -g on z
+            link.wait_for(lambda s: s.timesync.ok, 5.0)
+            while not link.imu_queue.empty():
+                link.imu_queue.get_nowait()
+            samples = [link.imu_queue.get(timeout=2.0) for _ in range(10)]
+            az = sum(s.accel_m_s2[2] for s in samples) / len(samples)
+            assert az == pytest.approx(-9.81, abs=0.5)
+            assert abs(samples[-1].stamp_s - time.monotonic()) < 0.5
+
+            link.set_mode("GUIDED")
+            link.wait_for(lambda s: s.ekf_ok and s.position_ned_m is not None, 15.0)
+            link.arm()
+            p0 = link.state.position_ned_m
+            streamer = link.setpoint_streamer(rate_hz=5.0)
+            try:
+                streamer.update(position_ned_m=(p0[0] + 6.0, p0[1], p0[2]))
+                st = link.wait_for(lambda s: s.position_ned_m[0] > p0[0] + 1.5, 15.0)
+            finally:
+                streamer.stop()
+            link.hold()
+            assert link.state.mode == "HOLD"
+
+            # autopilot reboot through the simulator's fault injection
+            assert _control(ctl, {"fault": "reboot"}).get("ok")
+            st = link.wait_for(lambda s: s.reboot_count >= 1, 15.0)
+            n = st.imu_count
+            link.wait_for(lambda s: s.imu_count > n + 20 and s.link_ok, 15.0)  # streams requested again
+            assert link.state.imu_rate_hz > 20.0
+    finally:
+        relay.close()
+
+    # the recording replays in inspect, with rates from the log's timestamps
+    assert inspect.main(["--mavlink", str(tlog), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["vehicle_type"] == "rover" and "GUIDED" in r["modes_seen"] and "HOLD" in r["modes_seen"]
+    assert len(r["armed_s"]) >= 1 and r["reboots"] >= 1
+    assert 30.0 <= r["message_rates_hz"][r["imu_message"]] <= 45.0
+    assert r["home"] is not None
+
+
+def test_inspect_live_on_the_simulator(rover_sim, capsys):
+    port, _ = rover_sim
+    assert inspect.main(["--mavlink", f"tcp:127.0.0.1:{port}", "--duration", "3", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["vehicle_type"] == "rover" and r["autopilot"] == "ardupilot"
+    assert r["streams"]["streams"][r["imu_message"]]["accepted_hz"] == pytest.approx(40.0)
+    assert 34.0 <= r["imu_rate_hz"] <= 44.0 and r["imu_ok_for_vio"] == (r["imu_rate_hz"] >= 38.0)
+    assert r["home"] is not None and r["ekf_flags"] is not None
