@@ -276,19 +276,24 @@ def corner_radii(waypoints: NDArray) -> NDArray[np.float64]:
     p = np.asarray(waypoints, dtype=np.float64)
     n = p.shape[0]
     out = np.full(n, np.inf)
-    for k in range(1, n - 1):
-        a = p[k] - p[k - 1]
-        b = p[k + 1] - p[k]
-        la, lb = float(np.hypot(*a)), float(np.hypot(*b))
-        if la < 1e-9 or lb < 1e-9:
-            continue
-        cos_t = float(np.clip(np.dot(a, b) / (la * lb), -1.0, 1.0))
-        theta = math.acos(cos_t)
-        if theta < 1e-6:
-            continue
-        la_use = la if k - 1 == 0 else 0.5 * la
-        lb_use = lb if k + 1 == n - 1 else 0.5 * lb
-        out[k] = min(la_use, lb_use) / math.tan(0.5 * theta)
+    if n < 3:
+        return out
+    a = p[1:-1] - p[:-2]
+    b = p[2:] - p[1:-1]
+    la = np.hypot(a[:, 0], a[:, 1])
+    lb = np.hypot(b[:, 0], b[:, 1])
+    ok = (la > 1e-9) & (lb > 1e-9)
+    cos_t = np.clip(np.einsum("ij,ij->i", a, b) / np.maximum(la * lb, 1e-18), -1.0, 1.0)
+    theta = np.arccos(cos_t)
+    ok &= theta >= 1e-6
+    # inner legs are shared between two corners; the first and last belong to one corner only
+    la_use = la * 0.5
+    la_use[0] = la[0]
+    lb_use = lb * 0.5
+    lb_use[-1] = lb[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.minimum(la_use, lb_use) / np.tan(0.5 * theta)
+    out[1:-1] = np.where(ok, r, np.inf)
     return out
 
 
