@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -117,6 +118,8 @@ class Autopilot:
         self.mode_names = {v: k for k, v in self.modes.items()}
         self.model: CopterModel | RoverModel = CopterModel(terrain) if vehicle == "copter" else RoverModel(terrain)
         self.events: list[tuple[str, object]] = []
+        # the same events, kept (bounded) for inspection after the MAVLink layer consumed them
+        self.history: deque[tuple[float, str, object]] = deque(maxlen=1000)
         self.est_offset = np.zeros(3)  # estimate minus truth [m], changed by EKF resets
         self.gps_offset = np.zeros(3)  # GPS glitch offset [m]
         self.gps_glitch = False
@@ -147,7 +150,11 @@ class Autopilot:
 
     def say(self, severity: int, text: str) -> None:
         log.info("statustext[%d]: %s", severity, text)
-        self.events.append(("statustext", (severity, text)))
+        self._event("statustext", (severity, text))
+
+    def _event(self, kind: str, payload: object) -> None:
+        self.events.append((kind, payload))
+        self.history.append((self.boot_s, kind, payload))
 
     @property
     def custom_mode(self) -> int:
@@ -258,7 +265,7 @@ class Autopilot:
             self.landed_since_s = self.boot_s
             if self.origin_set:
                 self.home = self.est_pos()
-                self.events.append(("home", None))
+                self._event("home", None)
             if self.mode == "AUTO":
                 self._start_item()
             log.info("armed in %s", self.mode)
@@ -375,7 +382,7 @@ class Autopilot:
         if not 0 <= seq < max(len(items), 1):
             return False
         self.mission_seq = max(1, seq)
-        self.events.append(("mission_current", self.mission_seq))
+        self._event("mission_current", self.mission_seq)
         if self.mode == "AUTO" and self.armed:
             self._start_item()
         return True
@@ -414,7 +421,7 @@ class Autopilot:
             self.origin_set = True
             self.home = self.est_pos()
             self.say(6, "EKF3 IMU0 origin set")
-            self.events.append(("home", None))
+            self._event("home", None)
         if not self.ekf_ready and t >= self.ekf.ready_s:
             self.ekf_ready = True
             self.say(6, "EKF3 IMU0 is using GPS")
@@ -646,7 +653,7 @@ class Autopilot:
         items = self._mission()
         while self.mission_seq < len(items):
             it = items[self.mission_seq]
-            self.events.append(("mission_current", self.mission_seq))
+            self._event("mission_current", self.mission_seq)
             if it.command == ms.DO_CHANGE_SPEED:
                 if it.param2 > 0:
                     self.speed_override_m_s = it.param2
@@ -697,7 +704,7 @@ class Autopilot:
             self.nav = Nav("hold", p) if not self.landed else Nav("idle")
 
     def _item_done(self, seq: int, advance: bool = True) -> None:
-        self.events.append(("item_reached", seq))
+        self._event("item_reached", seq)
         if advance and self.mode == "AUTO":
             self.mission_seq = seq + 1
             self._start_item()

@@ -136,7 +136,6 @@ class RoverModel:
             # a = dv/dt along x plus centripetal v * r along y; f = a - g in body
             s.specific_force_m_s2 = np.array([accel, v1 * r, -GRAVITY_M_S2])
             return s
-        p_old = s.position_ned_m
         v_old = s.velocity_ned_m_s
         R_old = s.R_world_body
         # move along the ground: the horizontal part of the body x axis carries the speed
@@ -149,7 +148,8 @@ class RoverModel:
         self.yaw_rad = wrap_pi(self.yaw_rad + r * dt_s)
         p_new = np.array([self.north_m, self.east_m, self._down(self.north_m, self.east_m)])
         R_new = self._R()
-        v_new = (p_new - p_old) / dt_s
+        # velocity along the ground: the speed along the new body x axis (tangent to the terrain)
+        v_new = v1 * R_new[:, 0]
         a = (v_new - v_old) / dt_s
         s.position_ned_m = p_new
         s.velocity_ned_m_s = v_new

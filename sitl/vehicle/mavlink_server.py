@@ -593,7 +593,7 @@ class MavlinkServer:
             if not all(math.isfinite(v) for v in (lat, lon, alt)) or abs(lat) > 90 or abs(lon) > 180:
                 return DENIED
             a.home = a.origin.to_ned(lat, lon, alt)
-        a.events.append(("home", None))
+        a._event("home", None)
         return ACCEPTED
 
     # -- GUIDED targets (never acknowledged, as ArduPilot)
