@@ -114,15 +114,24 @@ def _control(ctl: int, req: dict) -> dict:
     return json.loads(buf)
 
 
-@pytest.fixture
-def rover_sim():
-    proc, port, ctl = _start_sim("rover")
+def _sim(vehicle: str):
+    proc, port, ctl = _start_sim(vehicle)
     yield port, ctl
     proc.terminate()
     try:
         proc.wait(5)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+@pytest.fixture
+def rover_sim():
+    yield from _sim("rover")
+
+
+@pytest.fixture
+def copter_sim():
+    yield from _sim("copter")
 
 
 def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_path, capsys):
@@ -196,3 +205,35 @@ def test_inspect_live_on_the_simulator(rover_sim, capsys):
     assert r["streams"]["streams"][r["imu_message"]]["accepted_hz"] == pytest.approx(40.0)
     assert 34.0 <= r["imu_rate_hz"] <= 44.0 and r["imu_ok_for_vio"] == (r["imu_rate_hz"] >= 38.0)
     assert r["home"] is not None and r["ekf_flags"] is not None
+
+
+def test_copter_takeoff_setpoint_brake_land_and_link_loss(copter_sim):
+    port, ctl = copter_sim
+    cfg = MavlinkConfig(connection=f"tcp:127.0.0.1:{port}", imu_rate_hz=200.0, heartbeat_timeout_s=1.0,
+                        telemetry_streams=("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"))
+    with MavlinkLink.open(cfg, "copter") as link:
+        st = link.wait_connected(10.0)
+        assert st.vehicle_type == "copter"
+        rep = link.wait_streams(20.0)
+        imu = rep.requests[rep.imu_message]
+        assert imu.result == "accepted" and imu.accepted_hz == pytest.approx(200.0)  # copter loop 400 Hz
+        link.set_mode("GUIDED")
+        link.wait_for(lambda s: s.ekf_ok and s.position_ned_m is not None and s.home is not None, 15.0)
+        link.arm()
+        link.takeoff(3.0)
+        home_d = link.state.home_ned_m[2]
+        link.wait_for(lambda s: s.position_ned_m[2] < home_d - 2.5 and s.landed_state == "in_air", 20.0)
+        p = link.state.position_ned_m
+        mask = link.send_position_target_local_ned((p[0] + 3.0, p[1], p[2]), yaw_rad=0.0)
+        assert mask == 2552
+        link.wait_for(lambda s: s.position_ned_m[0] > p[0] + 1.0, 15.0)
+        link.hold()
+        assert link.state.mode == "BRAKE"
+
+        # link loss: HEARTBEATs stop, the state says so, and the link recovers by itself
+        assert _control(ctl, {"fault": "link_loss", "duration_s": 2.0}).get("ok")
+        link.wait_for(lambda s: not s.link_ok, 5.0)
+        link.wait_for(lambda s: s.link_ok, 10.0)
+
+        link.land()
+        link.wait_for(lambda s: s.landed_state == "on_ground" and not s.armed, 30.0)
