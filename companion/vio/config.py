@@ -51,11 +51,13 @@ class EstimatorConfig:
     pixel_sigma_px: float = 1.0  # feature position noise [px]
     huber_px: float = 2.0  # Huber threshold of the reprojection residual [px]
     outlier_px: float = 6.0  # observations with a larger residual after a solve are dropped [px]
-    max_iterations: int = 6  # least-squares iterations per frame
-    init_window_s: float = 2.0  # IMU/visual history used by the initialisation [s]
-    init_min_frames: int = 8  # frames needed before the initialisation is tried
+    max_iterations: int = 4  # least-squares iterations per frame
+    solver: Literal["lm_schur", "scipy"] = "lm_schur"  # lm_schur: LM with landmark Schur complement; scipy: least_squares trf/lsmr
+    init_min_frames: int = 20  # frames needed before the initialisation is tried
+    init_window_frames: int = 24  # frames (keyframes + newest) the initialisation window holds at most
     init_min_accel_std_m_s2: float = 0.15  # specific-force excitation below this: not exciting enough [m/s^2]
-    init_max_scale_rel_sigma: float = 0.03  # alignment scale 1-sigma above this (relative): reject [-]
+    init_max_scale_rel_sigma: float = 0.25  # linear-alignment scale 1-sigma above this (relative): refuse [-]
+    init_max_window_scale_rel_sigma: float = 0.05  # after the window solve: scale 1-sigma above this refuses the initialisation [-]
     init_min_parallax_px: float = 15.0  # parallax of the SfM reference pair [px]
     scale_min_accel_std_m_s2: float = 0.1  # window excitation below this: scale reported unobservable [m/s^2]
     min_landmark_obs: int = 3  # frames that must see a landmark before it enters the optimisation
@@ -86,6 +88,8 @@ class VioConfig:
 
     def validate(self) -> None:
         self.imu.validate()
+        if self.estimator.init_window_frames < self.estimator.init_min_frames:
+            raise ValueError("estimator.init_window_frames must be >= init_min_frames")
         if self.estimator.window_size < 4:
             raise ValueError(f"estimator.window_size must be >= 4, got {self.estimator.window_size}")
         if self.max_features < 20:

@@ -1,0 +1,819 @@
+"""Sliding-window visual-inertial estimator (in the spirit of VINS-Mono).
+
+State per window frame k (body FRD in local NED): ``R_k, p_k, v_k, b_g,k, b_a,k``; per landmark
+its inverse depth ``rho`` along the bearing it had in its anchor frame (the first window frame
+that saw it). The cost, solved with :func:`scipy.optimize.least_squares` (trust-region, sparse
+analytic Jacobian), is
+
+    || prior(x_0) ||^2 + sum_k || L_k^T r_imu(x_k, x_k+1) ||^2 + sum_obs huber(|| f/sigma (pi(P_c) - x_obs) ||)
+
+with the preintegrated-IMU residual of :mod:`companion.vio.preintegration` whitened by its
+covariance, and reprojection errors in pixels over ``pixel_sigma_px`` (Huber weights by IRLS
+from the residuals at the start of each solve). Window management as in VINS-Mono: a new frame
+enters; if the frame before it was not a keyframe (too little parallax) it is removed (its IMU
+segment merged into the next), otherwise the oldest frame is marginalised. Marginalisation keeps
+a prior on the new oldest frame: the Schur complement of the old prior and the old IMU factor
+(the visual information of the dropped frame is discarded — conservative, never overconfident).
+
+Covariances come from ``J^T J`` at the solution (Schur complement over the landmarks): the
+newest pose's 6x6 block and each landmark's inverse-depth variance.
+
+Scale observability: the health reports it only while the IMU shows excitation in the window
+(noise-corrected spread of the per-frame mean specific force); at constant velocity (or constant
+body acceleration) scale is carried from earlier estimates only, and the health says so.
+
+Frames: world = local NED with gravity along +z; body FRD; camera OpenCV optical.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from companion.errors import ContractError, EstimatorError
+from companion.types import CameraIntrinsics, ImuSample, Pose, SparsePoints, VioHealth
+from companion.vio.config import VioConfig
+from companion.vio.ekf_triangulation import triangulate_batch
+from companion.vio.imu_buffer import ImuBuffer, ImuVerdict, PushResult
+from companion.vio.initialization import imu_excitation, initialise, rotation_compensated_parallax_px
+from companion.vio.preintegration import G_WORLD, ImuNoise, Preintegration, predict_state, propagate
+from companion.vio.so3_batch import exp_batch, jr_batch, jr_inv_batch, log_batch, skew_batch
+
+log = logging.getLogger(__name__)
+
+NX = 15  # parameters per frame: dtheta, dp, dv, dbg, dba
+
+
+@dataclass
+class WindowFrame:
+    serial: int
+    stamp_s: float
+    pre: Preintegration | None  # from the previous window frame to this one
+    obs: dict[int, NDArray]  # landmark id -> normalised (x, y)
+    uv: dict[int, NDArray]  # landmark id -> pixel (u, v)
+    keyframe: bool = True
+    R: NDArray = field(default_factory=lambda: np.eye(3))
+    p: NDArray = field(default_factory=lambda: np.zeros(3))
+    v: NDArray = field(default_factory=lambda: np.zeros(3))
+    bg: NDArray = field(default_factory=lambda: np.zeros(3))
+    ba: NDArray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass
+class Landmark:
+    anchor: int  # serial of the anchor frame
+    bearing: NDArray  # (x, y, 1) in the anchor camera
+    rho: float = float("nan")  # inverse depth [1/m] along the bearing (z-depth = 1/rho)
+    rho_var: float = float("inf")
+
+
+@dataclass
+class Prior:
+    """Gaussian prior on one frame: mean state and the upper-triangular square root of its information."""
+
+    serial: int
+    R: NDArray
+    p: NDArray
+    v: NDArray
+    bg: NDArray
+    ba: NDArray
+    sqrt_info: NDArray  # [15, 15]
+
+
+@dataclass(frozen=True)
+class VioOutput:
+    """What one frame produces: the pose (None until initialised), metric points, health, timing [ms]."""
+
+    pose: Pose | None
+    points: SparsePoints
+    health: VioHealth
+    backend_ms: float = 0.0
+    scale_rel_sigma: float = float("nan")
+
+
+def _normalise(K: CameraIntrinsics, uv: NDArray) -> NDArray:
+    if any(abs(d) > 0 for d in K.distortion):
+        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K.K, np.asarray(K.distortion))
+        return pts.reshape(-1, 2)
+    return np.stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy], axis=1)
+
+
+class VioEstimator:
+    """Feed IMU samples (``add_imu``) and per-frame tracks (``add_tracks``); read :class:`VioOutput`.
+
+    Tracks are ``ids [N]`` (persistent per feature) and ``uv_px [N, 2]`` in the raw image; a
+    frame must be bracketed by IMU samples (frames whose IMU has not arrived are refused with a
+    reason, not queued). ``reset_counter`` increments on every re-initialisation (a MAVLink
+    ODOMETRY consumer forwards it).
+    """
+
+    def __init__(self, cfg: VioConfig, intrinsics: CameraIntrinsics, T_body_cam: NDArray,
+                 initial_yaw_rad: float = 0.0, origin_ned_m: NDArray | None = None):
+        if np.shape(T_body_cam) != (4, 4):
+            raise ContractError(f"T_body_cam must be 4x4, got {np.shape(T_body_cam)}")
+        self.cfg = cfg
+        self.ec = cfg.estimator
+        self.K = intrinsics
+        self.focal = 0.5 * (intrinsics.fx + intrinsics.fy)
+        self.T_bc = np.asarray(T_body_cam, dtype=np.float64)
+        self.R_bc, self.t_bc = self.T_bc[:3, :3].copy(), self.T_bc[:3, 3].copy()
+        self.initial_yaw_rad = initial_yaw_rad
+        self.origin = np.zeros(3) if origin_ned_m is None else np.asarray(origin_ned_m, dtype=np.float64)
+        self.noise = ImuNoise(self.ec.gyro_noise_rad_s_rt_hz, self.ec.accel_noise_m_s2_rt_hz,
+                              self.ec.gyro_bias_rw_rad_s2_rt_hz, self.ec.accel_bias_rw_m_s3_rt_hz)
+        self.imu = ImuBuffer(cfg.imu)
+        self._imu_resets_seen = 0
+        self.reset_counter = 0
+        self._serial = 0
+        self.window: list[WindowFrame] = []
+        self.landmarks: dict[int, Landmark] = {}
+        self._bad_ids: set[int] = set()
+        self.prior: Prior | None = None
+        self.initialised = False
+        self.init_time_s: float | None = None
+        self.scale_rel_sigma = float("nan")
+        self._cov_pose = np.eye(6)
+        self._reasons: list[str] = []
+        self._last_init_reasons: tuple[str, ...] = ()
+        self._init_cooldown = 0
+        self._cov_p_span: NDArray | None = None
+
+    # -- inputs --------------------------------------------------------------------------------
+    def add_imu(self, s: ImuSample) -> PushResult:
+        r = self.imu.push(s)
+        if self.imu.reset_counter != self._imu_resets_seen:
+            self._imu_resets_seen = self.imu.reset_counter
+            self.reset("IMU time went back: autopilot reboot")
+        return r
+
+    def reset(self, reason: str) -> None:
+        """Drop the window and landmarks; the next frames re-initialise."""
+        if self.window or self.initialised:
+            log.warning("VIO reset: %s", reason)
+            self.reset_counter += 1
+        self.window.clear()
+        self.landmarks.clear()
+        self._bad_ids.clear()
+        self.prior = None
+        self.initialised = False
+        self._reasons = [f"reset: {reason}"]
+
+    def add_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray) -> VioOutput:
+        """Process one frame's tracks; returns the output for this frame."""
+        t0 = time.perf_counter()
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        if uv.shape[0] != ids.shape[0]:
+            raise ContractError(f"ids [N] and uv_px [N,2] disagree: {ids.shape} vs {uv.shape}")
+        self._reasons = [r for r in self._reasons if r.startswith("reset")]
+        assess = self.imu.assess(now_s=stamp_s)
+        if assess.verdict is not ImuVerdict.OK:
+            if self.window:
+                self.reset(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
+            self._reasons.append(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
+            return self._output(stamp_s, assess.rate_hz, t0, ids.size)
+        if self.window:
+            prev = self.window[-1]
+            if stamp_s <= prev.stamp_s:
+                raise ContractError(f"frame stamp {stamp_s:.4f} s not after the previous {prev.stamp_s:.4f} s")
+            if not self.imu.covers(prev.stamp_s, stamp_s):
+                self._reasons.append(f"IMU does not reach the frame at {stamp_s:.3f} s yet (newest {self.imu.newest_s:.3f} s)")
+                return self._output(stamp_s, assess.rate_hz, t0, ids.size)
+            tt, gg, aa = self.imu.window(prev.stamp_s, stamp_s)
+            pre = Preintegration.from_samples(tt, gg, aa, prev.stamp_s, stamp_s, prev.bg, prev.ba, self.noise)
+        else:
+            pre = None
+        self.imu.mark_consumed(stamp_s - 1.0)
+        xn = _normalise(self.K, uv)
+        fr = WindowFrame(self._serial, stamp_s, pre, {int(i): x for i, x in zip(ids, xn)},
+                         {int(i): u for i, u in zip(ids, uv)})
+        self._serial += 1
+        if pre is not None:
+            prev = self.window[-1]
+            fr.bg, fr.ba = prev.bg.copy(), prev.ba.copy()
+            if self.initialised:
+                fr.R, fr.p, fr.v = predict_state(prev.R, prev.p, prev.v, pre, prev.bg, prev.ba)
+            fr.keyframe = self._is_keyframe(fr)
+        self.window.append(fr)
+        for i in fr.obs:
+            if i not in self.landmarks and i not in self._bad_ids:
+                self.landmarks[i] = Landmark(fr.serial, np.array([*fr.obs[i], 1.0]))
+        if not self.initialised:
+            if self._init_cooldown > 0:
+                self._init_cooldown -= 1
+                self._reasons.extend(self._last_reasons_init_text())
+            else:
+                self._try_initialise(assess.rate_hz)
+        else:
+            try:
+                self._triangulate_new()
+                self._solve()
+            except (np.linalg.LinAlgError, EstimatorError) as e:
+                self.reset(f"optimisation failed: {e}")
+        out = self._output(stamp_s, assess.rate_hz, t0, ids.size)
+        self._slide()
+        return out
+
+    # -- keyframes and window ---------------------------------------------------------------------
+    def _is_keyframe(self, fr: WindowFrame) -> bool:
+        kf = next((f for f in reversed(self.window) if f.keyframe), self.window[0])
+        common = [i for i in fr.obs if i in kf.obs]
+        if len(common) < self.cfg.frontend.keyframe_min_tracks:
+            return True
+        R_bk_bn = np.eye(3)
+        for f in self.window[self.window.index(kf) + 1 :]:
+            R_bk_bn = R_bk_bn @ f.pre.dR
+        R_bk_bn = R_bk_bn @ fr.pre.dR
+        R_cn_ck = self.R_bc.T @ R_bk_bn.T @ self.R_bc
+        xa = np.array([kf.obs[i] for i in common])
+        xb = np.array([fr.obs[i] for i in common])
+        fr_par = rotation_compensated_parallax_px(xa, xb, R_cn_ck, self.focal)
+        self._last_parallax_px = fr_par
+        return fr_par >= self.cfg.frontend.keyframe_parallax_px
+
+    def _slide(self) -> None:
+        limit = self.ec.window_size if self.initialised else self.ec.init_window_frames
+        if len(self.window) <= limit:
+            return
+        if not self.window[-2].keyframe:
+            self._remove_frame(len(self.window) - 2)
+        else:
+            if self.initialised:
+                self._marginalise_oldest()
+            self._remove_frame(0)
+
+    def _remove_frame(self, k: int) -> None:
+        fr = self.window[k]
+        if k + 1 < len(self.window) and k > 0:
+            nxt = self.window[k + 1]
+            nxt.pre = fr.pre.merge(nxt.pre)
+        elif k == 0 and len(self.window) > 1:
+            self.window[1].pre = None
+        del self.window[k]
+        # re-anchor landmarks anchored here; forget those no frame sees any more
+        serial_to_frame = {f.serial: f for f in self.window}
+        for i, lm in list(self.landmarks.items()):
+            seen = [f for f in self.window if i in f.obs]
+            if not seen:
+                del self.landmarks[i]
+                continue
+            if lm.anchor == fr.serial:
+                new = seen[0]
+                if self.initialised and np.isfinite(lm.rho) and lm.rho > 0:
+                    P_w = fr.R @ (self.R_bc @ (lm.bearing / lm.rho) + self.t_bc) + fr.p
+                    P_c = self.R_bc.T @ (new.R.T @ (P_w - new.p) - self.t_bc)
+                    lm.rho = 1.0 / P_c[2] if P_c[2] > 1e-3 else float("nan")
+                else:
+                    lm.rho = float("nan")
+                lm.anchor = new.serial
+                lm.bearing = np.array([*new.obs[i], 1.0])
+        del serial_to_frame
+
+    # -- initialisation ---------------------------------------------------------------------------
+    def _last_reasons_init_text(self) -> list[str]:
+        return [r for r in self._reasons if r.startswith("not initialised")] or ["initialising: waiting before the next attempt"]
+
+    def _try_initialise(self, rate_hz: float) -> None:
+        if len(self.window) < self.ec.init_min_frames:
+            self._reasons.append(f"initialising: {len(self.window)}/{self.ec.init_min_frames} frames")
+            return
+        w = self.window
+        pres = [f.pre for f in w[1:]]
+        res = initialise([f.obs for f in w], pres, self.T_bc, self.focal, self.ec, self.cfg.frontend.ransac_px,
+                         self.initial_yaw_rad, self.origin)
+        self._last_init_reasons = res.reasons
+        self.scale_rel_sigma = res.scale_rel_sigma
+        if not res.ok:
+            self._reasons.extend(f"not initialised: {r}" for r in res.reasons)
+            return
+        for k, f in enumerate(w):
+            f.R, f.p, f.v = res.R_world_body[k], res.p_world_body[k], res.v_world[k]
+            f.bg, f.ba = res.gyro_bias.copy(), np.zeros(3)
+        for i, lm in list(self.landmarks.items()):
+            a = next(f for f in w if f.serial == lm.anchor)
+            if i in res.points_world:
+                P_c = self.R_bc.T @ (a.R.T @ (res.points_world[i] - a.p) - self.t_bc)
+                lm.rho = 1.0 / P_c[2] if P_c[2] > 1e-3 else float("nan")
+        f0 = w[0]
+        # the alignment's velocities are rough (errors-in-variables bias of the linear problem): leave them free
+        sig = np.array([0.05] * 3 + [1e-3] * 3 + [5.0] * 3 + [0.01] * 3 + [0.2] * 3)
+        self.prior = Prior(f0.serial, f0.R.copy(), f0.p.copy(), f0.v.copy(), f0.bg.copy(), f0.ba.copy(), np.diag(1.0 / sig))
+        self.initialised = True
+        log.debug("init: newest speed %.3f m/s from the alignment", np.linalg.norm(w[-1].v))
+        try:
+            for _ in range(3):
+                self._solve(max_iterations=25)
+        except (np.linalg.LinAlgError, EstimatorError) as e:
+            self._abandon_init(f"window solve failed: {e}")
+            return
+        rel = self._window_scale_rel_sigma()
+        log.debug("init: newest speed %.3f m/s after the window solve, scale 1-sigma %.2f %%", np.linalg.norm(w[-1].v), 100 * rel)
+        self.scale_rel_sigma = rel
+        if not rel <= self.ec.init_max_window_scale_rel_sigma:
+            self._abandon_init(
+                f"window scale 1-sigma {100 * rel:.1f} % > {100 * self.ec.init_max_window_scale_rel_sigma:.1f} %: motion not exciting enough"
+            )
+            return
+        self.init_time_s = w[-1].stamp_s
+        self._reasons = []
+        while len(self.window) > self.ec.window_size:
+            self._marginalise_oldest()
+            self._remove_frame(0)
+        self._solve(max_iterations=10)
+
+    def _abandon_init(self, reason: str) -> None:
+        self.initialised = False
+        self.prior = None
+        for lm in self.landmarks.values():
+            lm.rho, lm.rho_var = float("nan"), float("inf")
+        self._reasons.append(f"not initialised: {reason}")
+        self._init_cooldown = 5
+
+    def _window_scale_rel_sigma(self) -> float:
+        """1-sigma of the window's oldest-to-newest displacement length over that length (scale uncertainty)."""
+        w = self.window
+        d = w[-1].p - w[0].p
+        n = float(np.linalg.norm(d))
+        if n < 1e-3 or self._cov_p_span is None:
+            return float("inf")
+        u = d / n
+        return float(np.sqrt(max(u @ self._cov_p_span @ u, 0.0)) / n)
+
+    # -- landmarks --------------------------------------------------------------------------------
+    def _triangulate_new(self) -> None:
+        todo = [i for i, lm in self.landmarks.items() if not (np.isfinite(lm.rho) and lm.rho > 0)]
+        cand = []
+        for i in todo:
+            fs = [f for f in self.window if i in f.obs]
+            if len(fs) >= 2:
+                cand.append((i, fs))
+        if not cand:
+            return
+        M = max(len(fs) for _, fs in cand)
+        N = len(cand)
+        Rw = np.tile(np.eye(3), (N, M, 1, 1))
+        cw = np.zeros((N, M, 3))
+        xo = np.zeros((N, M, 2))
+        mask = np.zeros((N, M), dtype=bool)
+        for n, (i, fs) in enumerate(cand):
+            for m, f in enumerate(fs):
+                Rw[n, m] = f.R @ self.R_bc
+                cw[n, m] = f.p + f.R @ self.t_bc
+                xo[n, m] = f.obs[i]
+                mask[n, m] = True
+        res = triangulate_batch(Rw, cw, xo, mask, self.focal, self.ec.pixel_sigma_px, 0.0, iterations=2)
+        ok = res.ok & (res.parallax_rad > np.radians(1.0)) & (res.rms_px < 3.0)
+        for n, (i, fs) in enumerate(cand):
+            if not ok[n]:
+                continue
+            lm = self.landmarks[i]
+            a = next(f for f in self.window if f.serial == lm.anchor)
+            P_c = self.R_bc.T @ (a.R.T @ (res.p_world[n] - a.p) - self.t_bc)
+            if self.ec.min_depth_m < P_c[2] < self.ec.max_depth_m:
+                lm.rho = 1.0 / P_c[2]
+
+    # -- the optimisation ---------------------------------------------------------------------------
+    def _problem(self):
+        w = self.window
+        K = len(w)
+        idx = {f.serial: k for k, f in enumerate(w)}
+        lms = []
+        for i, lm in self.landmarks.items():
+            if not (np.isfinite(lm.rho) and lm.rho > 0) or lm.anchor not in idx:
+                continue
+            n = sum(1 for f in w if i in f.obs)
+            if n >= self.ec.min_landmark_obs:
+                lms.append((n, i))
+        lms.sort(reverse=True)
+        lms = [i for _, i in lms[: self.ec.max_landmarks]]
+        ol, oa, oj, ox = [], [], [], []
+        for l, i in enumerate(lms):
+            a = idx[self.landmarks[i].anchor]
+            for k, f in enumerate(w):
+                if k != a and i in f.obs:
+                    ol.append(l)
+                    oa.append(a)
+                    oj.append(k)
+                    ox.append(f.obs[i])
+        return K, lms, np.array(ol, dtype=np.int64), np.array(oa, dtype=np.int64), np.array(oj, dtype=np.int64), np.array(ox).reshape(-1, 2)
+
+    def _solve(self, max_iterations: int | None = None) -> None:
+        w = self.window
+        K, lms, ol, oa, oj, ox = self._problem()
+        L = len(lms)
+        R0 = np.array([f.R for f in w])
+        p0 = np.array([f.p for f in w])
+        v0 = np.array([f.v for f in w])
+        bg0 = np.array([f.bg for f in w])
+        ba0 = np.array([f.ba for f in w])
+        rho0 = np.array([self.landmarks[i].rho for i in lms])
+        bear = np.array([self.landmarks[i].bearing for i in lms]).reshape(-1, 3)
+        pres = [f.pre for f in w[1:]]
+        P = len(pres)
+        dR = np.array([p.dR for p in pres])
+        dv = np.array([p.dv for p in pres])
+        dp = np.array([p.dp for p in pres])
+        JRg = np.array([p.J_R_bg for p in pres])
+        Jvg = np.array([p.J_v_bg for p in pres])
+        Jva = np.array([p.J_v_ba for p in pres])
+        Jpg = np.array([p.J_p_bg for p in pres])
+        Jpa = np.array([p.J_p_ba for p in pres])
+        bgl = np.array([p.bg_lin for p in pres])
+        bal = np.array([p.ba_lin for p in pres])
+        dts = np.array([p.dt_s for p in pres])
+        S = np.array([p.sqrt_information() for p in pres])
+        pr = self.prior
+        if pr is None or pr.serial != w[0].serial:
+            raise EstimatorError("no prior on the oldest window frame")
+        vis_scale = self.focal / self.ec.pixel_sigma_px
+        R_bc, t_bc = self.R_bc, self.t_bc
+        nobs = ol.size
+        n_par = NX * K + L
+        n_res = 15 + 15 * P + 2 * nobs
+        huber_w = np.ones(nobs)
+
+        def states(x):
+            d = x[: NX * K].reshape(K, NX)
+            R = R0 @ exp_batch(d[:, 0:3])
+            return d, R, p0 + d[:, 3:6], v0 + d[:, 6:9], bg0 + d[:, 9:12], ba0 + d[:, 12:15], rho0 + x[NX * K :]
+
+        cache: dict[str, object] = {}
+
+        def evaluate(x, want_jac: bool):
+            d, R, p, v, bg, ba, rho = states(x)
+            res = np.empty(n_res)
+            rows, cols, vals = [], [], []
+            # prior on frame 0
+            rp = np.concatenate([log_batch((pr.R.T @ R[0])[None])[0], p[0] - pr.p, v[0] - pr.v, bg[0] - pr.bg, ba[0] - pr.ba])
+            res[0:15] = pr.sqrt_info @ rp
+            if want_jac:
+                Jp = np.eye(15)
+                Jp[0:3, 0:3] = jr_inv_batch(rp[None, 0:3])[0] @ jr_batch(d[None, 0, 0:3])[0]
+                blk = pr.sqrt_info @ Jp
+                rr, cc = np.meshgrid(np.arange(15), np.arange(15), indexing="ij")
+                rows.append(rr.ravel())
+                cols.append(cc.ravel())
+                vals.append(blk.ravel())
+            # IMU factors between k and k+1
+            if P:
+                Ri, Rj = R[:-1], R[1:]
+                dbg = bg[:-1] - bgl
+                dba = ba[:-1] - bal
+                corr = JRg @ dbg[:, :, None]
+                Ecorr = exp_batch(corr[:, :, 0])
+                dRc = dR @ Ecorr
+                RiT = np.transpose(Ri, (0, 2, 1))
+                E = np.transpose(dRc, (0, 2, 1)) @ RiT @ Rj
+                rR = log_batch(E)
+                dvc = dv + (Jvg @ dbg[:, :, None])[:, :, 0] + (Jva @ dba[:, :, None])[:, :, 0]
+                dpc = dp + (Jpg @ dbg[:, :, None])[:, :, 0] + (Jpa @ dba[:, :, None])[:, :, 0]
+                av = v[1:] - v[:-1] - G_WORLD[None] * dts[:, None]
+                ap = p[1:] - p[:-1] - v[:-1] * dts[:, None] - 0.5 * G_WORLD[None] * dts[:, None] ** 2
+                avb = (RiT @ av[:, :, None])[:, :, 0]
+                apb = (RiT @ ap[:, :, None])[:, :, 0]
+                r = np.concatenate([rR, avb - dvc, apb - dpc, bg[1:] - bg[:-1], ba[1:] - ba[:-1]], axis=1)
+                res[15 : 15 + 15 * P] = (S @ r[:, :, None])[:, :, 0].ravel()
+                if want_jac:
+                    J = np.zeros((P, 15, 30))
+                    Jri = jr_inv_batch(rR)
+                    JrR = jr_batch(d[:, 0:3])  # right Jacobians of the parameter increments
+                    I3 = np.eye(3)[None]
+                    J[:, 0:3, 0:3] = -Jri @ np.transpose(Rj, (0, 2, 1)) @ Ri
+                    J[:, 0:3, 15:18] = Jri
+                    J[:, 0:3, 9:12] = -Jri @ np.transpose(E, (0, 2, 1)) @ jr_batch(corr[:, :, 0]) @ JRg
+                    J[:, 3:6, 0:3] = skew_batch(avb)
+                    J[:, 3:6, 6:9] = -RiT
+                    J[:, 3:6, 21:24] = RiT
+                    J[:, 3:6, 9:12] = -Jvg
+                    J[:, 3:6, 12:15] = -Jva
+                    J[:, 6:9, 0:3] = skew_batch(apb)
+                    J[:, 6:9, 3:6] = -RiT
+                    J[:, 6:9, 18:21] = RiT
+                    J[:, 6:9, 6:9] = -RiT * dts[:, None, None]
+                    J[:, 6:9, 9:12] = -Jpg
+                    J[:, 6:9, 12:15] = -Jpa
+                    J[:, 9:12, 9:12] = -I3
+                    J[:, 9:12, 24:27] = I3
+                    J[:, 12:15, 12:15] = -I3
+                    J[:, 12:15, 27:30] = I3
+                    # chain through R = R0 Exp(d): dtheta_right = Jr(d) dd
+                    J[:, :, 0:3] = J[:, :, 0:3] @ JrR[:-1]
+                    J[:, :, 15:18] = J[:, :, 15:18] @ JrR[1:]
+                    J = S @ J
+                    k = np.arange(P)
+                    rr = 15 + 15 * k[:, None, None] + np.arange(15)[None, :, None]
+                    cc = NX * k[:, None, None] + np.arange(30)[None, None, :]
+                    rows.append(np.broadcast_to(rr, J.shape).ravel())
+                    cols.append(np.broadcast_to(cc, J.shape).ravel())
+                    vals.append(J.ravel())
+            # reprojection
+            if nobs:
+                Ra, pa, Rj_, pj = R[oa], p[oa], R[oj], p[oj]
+                fb = bear[ol]
+                rl = rho[ol]
+                q = (fb @ R_bc.T) / rl[:, None] + t_bc
+                Pw = (Ra @ q[:, :, None])[:, :, 0] + pa
+                Pb = (np.transpose(Rj_, (0, 2, 1)) @ (Pw - pj)[:, :, None])[:, :, 0]
+                Pc = (Pb - t_bc) @ R_bc
+                z = Pc[:, 2]
+                zs = np.where(np.abs(z) > 1e-6, z, 1e-6)
+                e = (Pc[:, :2] / zs[:, None] - ox) * vis_scale
+                res[15 + 15 * P :] = (e * huber_w[:, None]).ravel()
+                cache["vis_err"] = e
+                cache["z"] = z
+                if want_jac:
+                    dpi = np.zeros((nobs, 2, 3))
+                    dpi[:, 0, 0] = 1.0 / zs
+                    dpi[:, 1, 1] = 1.0 / zs
+                    dpi[:, 0, 2] = -Pc[:, 0] / zs**2
+                    dpi[:, 1, 2] = -Pc[:, 1] / zs**2
+                    dpi *= (vis_scale * huber_w)[:, None, None]
+                    A = dpi @ R_bc.T  # d r / d Pb
+                    B = A @ np.transpose(Rj_, (0, 2, 1))  # d r / d Pw
+                    Jv = np.zeros((nobs, 2, 13))
+                    Jv[:, :, 0:3] = -B @ Ra @ skew_batch(q) @ JrR_sel(oa)
+                    Jv[:, :, 3:6] = B
+                    Jv[:, :, 6:9] = A @ skew_batch(Pb) @ JrR_sel(oj)
+                    Jv[:, :, 9:12] = -B
+                    Jv[:, :, 12] = (B @ Ra @ (fb @ R_bc.T)[:, :, None])[:, :, 0] * (-1.0 / rl**2)[:, None]
+                    r0 = 15 + 15 * P + 2 * np.arange(nobs)
+                    rr = r0[:, None, None] + np.arange(2)[None, :, None]
+                    cc = np.concatenate(
+                        [NX * oa[:, None] + np.arange(6)[None], NX * oj[:, None] + np.arange(6)[None], (NX * K + ol)[:, None]], axis=1
+                    )[:, None, :]
+                    rows.append(np.broadcast_to(rr, Jv.shape).ravel())
+                    cols.append(np.broadcast_to(cc, Jv.shape).ravel())
+                    vals.append(Jv.ravel())
+            if not want_jac:
+                return res, None
+            Jm = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_res, n_par))
+            return res, Jm
+
+        jr_cache: dict[str, NDArray] = {}
+
+        def JrR_sel(ix):
+            return jr_cache["JrR"][ix]
+
+        def fun(x):
+            return evaluate(x, False)[0]
+
+        def jac(x):
+            d = x[: NX * K].reshape(K, NX)
+            jr_cache["JrR"] = jr_batch(d[:, 0:3])
+            return evaluate(x, True)[1]
+
+        x0 = np.zeros(n_par)
+        if nobs:
+            evaluate(x0, False)
+            nrm = np.linalg.norm(cache["vis_err"], axis=1)
+            k_h = self.ec.huber_px / self.ec.pixel_sigma_px
+            huber_w[:] = np.where(nrm > k_h, np.sqrt(k_h / np.maximum(nrm, 1e-12)), 1.0)
+        iters = max_iterations or self.ec.max_iterations
+        if self.ec.solver == "scipy":
+            sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", max_nfev=iters,
+                                x_scale="jac", xtol=1e-8, ftol=1e-6)
+            x = sol.x
+        else:
+            x = levenberg_marquardt_schur(fun, jac, x0, NX * K, iters)
+        d, R, p, v, bg, ba, rho = states(x)
+        if not np.all(np.isfinite(x)):
+            raise EstimatorError("non-finite solution")
+        for k, f in enumerate(w):
+            f.R, f.p, f.v, f.bg, f.ba = R[k], p[k], v[k], bg[k], ba[k]
+        for l, i in enumerate(lms):
+            self.landmarks[i].rho = float(rho[l])
+        # covariance from J^T J (without the Huber down-weighting's effect on inliers: weights are 1 there)
+        J = jac(x)
+        H = (J.T @ J).toarray()
+        npp = NX * K
+        Hpp, Hpl, hll = H[:npp, :npp], H[:npp, npp:], np.diag(H)[npp:].copy()
+        hll = np.maximum(hll, 1e-12)
+        Spp = Hpp - (Hpl / hll) @ Hpl.T
+        try:
+            Cpp = np.linalg.inv(Spp + np.eye(npp) * 1e-12)
+        except np.linalg.LinAlgError as e:
+            raise EstimatorError(f"singular window information: {e}") from None
+        kN = K - 1
+        blk = np.r_[NX * kN : NX * kN + 6]
+        self._cov_pose = Cpp[np.ix_(blk, blk)]
+        # covariance of p_newest - p_oldest (scale uncertainty of the window)
+        a0, a1 = np.r_[3:6], np.r_[NX * kN + 3 : NX * kN + 6]
+        self._cov_p_span = Cpp[np.ix_(a1, a1)] + Cpp[np.ix_(a0, a0)] - Cpp[np.ix_(a1, a0)] - Cpp[np.ix_(a0, a1)]
+        self._cov_pose = 0.5 * (self._cov_pose + self._cov_pose.T)
+        if L:
+            G = Hpl / hll  # [npp, L]
+            var = 1.0 / hll + np.einsum("il,ij,jl->l", G, Cpp, G)
+            for l, i in enumerate(lms):
+                self.landmarks[i].rho_var = float(var[l])
+        # outliers and depth limits
+        if nobs:
+            evaluate(x, False)
+            err_px = np.linalg.norm(cache["vis_err"], axis=1) * self.ec.pixel_sigma_px
+            # a solve that has not converged (e.g. right after initialisation) has large residuals
+            # everywhere: only residuals far above the bulk are outliers
+            thr = max(self.ec.outlier_px, 4.0 * float(np.median(err_px)))
+            bad = (err_px > thr) | (cache["z"] <= 0)
+            for n in np.flatnonzero(bad):
+                i = lms[ol[n]]
+                w[oj[n]].obs.pop(i, None)
+        for i in lms:
+            lm = self.landmarks[i]
+            if not (1.0 / self.ec.max_depth_m < lm.rho < 1.0 / self.ec.min_depth_m):
+                lm.rho, lm.rho_var = float("nan"), float("inf")  # re-triangulated when it can be
+        # re-linearise preintegrations whose bias moved
+        for k, f in enumerate(w[1:]):
+            prev = w[k]
+            if np.linalg.norm(prev.bg - f.pre.bg_lin) > 2e-3 or np.linalg.norm(prev.ba - f.pre.ba_lin) > 5e-2:
+                f.pre.repropagate(prev.bg, prev.ba)
+        self._n_landmarks = L
+
+    def _drop_landmark(self, i: int) -> None:
+        self.landmarks.pop(i, None)
+        self._bad_ids.add(i)
+        for f in self.window:
+            f.obs.pop(i, None)
+
+    def _marginalise_oldest(self) -> None:
+        """Prior on frame 1 = Schur complement of frame 0 in {prior(0), imu(0->1)}."""
+        f0, f1 = self.window[0], self.window[1]
+        pr = self.prior
+        assert pr is not None and pr.serial == f0.serial
+        pre = f1.pre
+        J = np.zeros((30, 30))
+        rp = so3_log_safe(pr.R.T @ f0.R)
+        Jp = np.eye(15)
+        Jp[0:3, 0:3] = jr_inv_batch(rp[None])[0]
+        J[0:15, 0:15] = pr.sqrt_info @ Jp
+        # IMU factor Jacobian at the current estimate (same expressions as in the solve)
+        dbg = f0.bg - pre.bg_lin
+        dba = f0.ba - pre.ba_lin
+        corr = pre.J_R_bg @ dbg
+        dRc = pre.dR @ exp_batch(corr[None])[0]
+        E = dRc.T @ f0.R.T @ f1.R
+        rR = log_batch(E[None])[0]
+        Jri = jr_inv_batch(rR[None])[0]
+        RiT = f0.R.T
+        dt = pre.dt_s
+        avb = RiT @ (f1.v - f0.v - G_WORLD * dt)
+        apb = RiT @ (f1.p - f0.p - f0.v * dt - 0.5 * G_WORLD * dt * dt)
+        Ji = np.zeros((15, 30))
+        Ji[0:3, 0:3] = -Jri @ f1.R.T @ f0.R
+        Ji[0:3, 15:18] = Jri
+        Ji[0:3, 9:12] = -Jri @ E.T @ jr_batch(corr[None])[0] @ pre.J_R_bg
+        Ji[3:6, 0:3] = skew_batch(avb[None])[0]
+        Ji[3:6, 6:9] = -RiT
+        Ji[3:6, 21:24] = RiT
+        Ji[3:6, 9:12] = -pre.J_v_bg
+        Ji[3:6, 12:15] = -pre.J_v_ba
+        Ji[6:9, 0:3] = skew_batch(apb[None])[0]
+        Ji[6:9, 3:6] = -RiT
+        Ji[6:9, 18:21] = RiT
+        Ji[6:9, 6:9] = -RiT * dt
+        Ji[6:9, 9:12] = -pre.J_p_bg
+        Ji[6:9, 12:15] = -pre.J_p_ba
+        Ji[9:12, 9:12], Ji[9:12, 24:27] = -np.eye(3), np.eye(3)
+        Ji[12:15, 12:15], Ji[12:15, 27:30] = -np.eye(3), np.eye(3)
+        J[15:30] = pre.sqrt_information() @ Ji
+        H = J.T @ J
+        H00, H01, H11 = H[:15, :15], H[:15, 15:], H[15:, 15:]
+        Hm = H11 - H01.T @ np.linalg.solve(H00 + np.eye(15) * 1e-12, H01)
+        Hm = 0.5 * (Hm + Hm.T) + np.eye(15) * 1e-9
+        try:
+            Lc = np.linalg.cholesky(Hm)
+        except np.linalg.LinAlgError:
+            ev, V = np.linalg.eigh(Hm)
+            Hm = (V * np.maximum(ev, 1e-9)) @ V.T
+            Lc = np.linalg.cholesky(Hm)
+        self.prior = Prior(f1.serial, f1.R.copy(), f1.p.copy(), f1.v.copy(), f1.bg.copy(), f1.ba.copy(), Lc.T)
+
+    # -- outputs ------------------------------------------------------------------------------------
+    def _excitation(self) -> float:
+        pres = [f.pre for f in self.window[1:] if f.pre is not None]
+        return imu_excitation(pres, self.ec.accel_noise_m_s2_rt_hz)
+
+    def _output(self, stamp_s: float, rate_hz: float, t0: float, n_tracks: int) -> VioOutput:
+        reasons = list(self._reasons)
+        pose = None
+        pts = SparsePoints(stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), source="vio")
+        tracked = 0
+        excitation = self._excitation() if len(self.window) > 3 else 0.0
+        scale_obs = False
+        par = float(getattr(self, "_last_parallax_px", 0.0))
+        if self.initialised and self.window and self.window[-1].stamp_s == stamp_s:
+            f = self.window[-1]
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = f.R, f.p
+            pose = Pose(stamp_s, T, self._cov_pose.copy(), f.v.copy(), source="vio")
+            uv, dep, sig = [], [], []
+            for i, x in f.obs.items():
+                lm = self.landmarks.get(i)
+                if lm is None or not (np.isfinite(lm.rho) and lm.rho > 0) or not np.isfinite(lm.rho_var):
+                    continue
+                a = next((g for g in self.window if g.serial == lm.anchor), None)
+                if a is None or sum(1 for g in self.window if i in g.obs) < self.ec.min_landmark_obs:
+                    continue
+                P_w = a.R @ (self.R_bc @ (lm.bearing / lm.rho) + self.t_bc) + a.p
+                P_c = self.R_bc.T @ (f.R.T @ (P_w - f.p) - self.t_bc)
+                if P_c[2] <= 0:
+                    continue
+                d_a = 1.0 / lm.rho
+                sd_a = np.sqrt(lm.rho_var) * d_a * d_a
+                uv.append(f.uv[i])
+                dep.append(P_c[2])
+                sig.append(sd_a * P_c[2] / d_a)
+            tracked = len(f.obs)
+            if uv:
+                pts = SparsePoints(stamp_s, np.array(uv), np.array(dep), np.array(sig), source="vio")
+            scale_obs = excitation >= self.ec.scale_min_accel_std_m_s2
+            if not scale_obs:
+                reasons.append(
+                    f"scale not observable now: specific-force spread {excitation:.3f} m/s^2 < "
+                    f"{self.ec.scale_min_accel_std_m_s2:.3f} (constant velocity); scale carried from earlier motion"
+                )
+        health = VioHealth(stamp_s, self.initialised and pose is not None, tracked if tracked else n_tracks, par,
+                           scale_obs, rate_hz, tuple(reasons))
+        return VioOutput(pose, pts, health, (time.perf_counter() - t0) * 1e3, self.scale_rel_sigma)
+
+    def propagate_to(self, t_s: float) -> Pose | None:
+        """IMU-rate pose at ``t_s`` (daemon clock) from the newest window state and buffered IMU; None before init.
+
+        Position covariance grows with the accelerometer noise (``sigma_a^2 dt^3 / 3``), rotation with the gyro's.
+        """
+        if not self.initialised or not self.window:
+            return None
+        f = self.window[-1]
+        R, p, v = f.R, f.p, f.v
+        t, g, a = self.imu.arrays()
+        sel = (t > f.stamp_s) & (t <= t_s)
+        tk = f.stamp_s
+        for ti, gi, ai in zip(t[sel], g[sel], a[sel]):
+            R, p, v = propagate(R, p, v, f.bg, f.ba, gi, ai, ti - tk)
+            tk = ti
+        if t_s > tk and sel.any():
+            R, p, v = propagate(R, p, v, f.bg, f.ba, g[sel][-1], a[sel][-1], t_s - tk)
+        dt = t_s - f.stamp_s
+        cov = self._cov_pose.copy()
+        cov[:3, :3] += np.eye(3) * self.ec.gyro_noise_rad_s_rt_hz**2 * dt
+        cov[3:, 3:] += np.eye(3) * self.ec.accel_noise_m_s2_rt_hz**2 * dt**3 / 3.0
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        return Pose(t_s, T, cov, v, source="vio-imu")
+
+
+def levenberg_marquardt_schur(fun, jac, x0: NDArray, n_pose: int, max_iterations: int,
+                              lam0: float = 1e-4, ftol: float = 1e-7) -> NDArray:
+    """Levenberg-Marquardt for ``min |fun(x)|^2`` whose parameters after ``n_pose`` each touch
+    their own residuals only (landmark inverse depths), so their block of ``J^T J`` is diagonal
+    and is eliminated by the Schur complement: per iteration one dense ``n_pose`` solve.
+
+    ``fun(x) -> r [m]``, ``jac(x) -> sparse J [m, n]``. Returns the best ``x`` found.
+    """
+    x = x0.copy()
+    r = fun(x)
+    cost = float(r @ r)
+    J = jac(x)
+    lam = lam0
+    for _ in range(max_iterations):
+        H = (J.T @ J).toarray()
+        g = J.T @ r
+        Hpp = H[:n_pose, :n_pose]
+        Hpl = H[:n_pose, n_pose:]
+        hll = np.diag(H)[n_pose:]
+        improved = False
+        for _try in range(6):
+            Hd = Hpp + np.diag(lam * np.diag(Hpp) + 1e-9)
+            hd = hll * (1.0 + lam) + 1e-9
+            G = Hpl / hd
+            Sc = Hd - G @ Hpl.T
+            bS = g[:n_pose] - G @ g[n_pose:]
+            try:
+                dp = -np.linalg.solve(Sc, bS)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            dl = -(g[n_pose:] + Hpl.T @ dp) / hd
+            xn = x + np.concatenate([dp, dl])
+            rn = fun(xn)
+            cn = float(rn @ rn)
+            if np.isfinite(cn) and cn < cost:
+                improved = True
+                rel = (cost - cn) / max(cost, 1e-12)
+                x, r, cost = xn, rn, cn
+                lam = max(lam / 3.0, 1e-7)
+                break
+            lam *= 4.0
+        if not improved or rel < ftol:
+            break
+        J = jac(x)
+    return x
+
+
+def so3_log_safe(R: NDArray) -> NDArray:
+    return log_batch(np.asarray(R)[None])[0]

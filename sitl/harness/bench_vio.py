@@ -1,0 +1,170 @@
+"""``companion bench vio``: VIO accuracy and cost on simulated rover and copter sequences.
+
+Sequences come from :mod:`sitl.harness.vio_sequences` (analytic trajectories, simulator-like IMU
+noise and bias random walk, landmarks projected into a pinhole camera with pixel noise). When the
+camera renderer is available the front end could run on rendered images; until then the back end
+is fed the projected tracks directly and the JSON says ``"frontend": "synthetic"``.
+
+Metrics (after aligning the estimate to the truth by yaw + translation, the 4 unobservable
+degrees of freedom of VIO): ``ate_rmse_m``, ``ate_pct_of_distance``, ``rpe_m_per_10m``,
+``scale_error_pct`` (length of the estimated path vs the true one), ``init_time_s``,
+``landmark_depth_err_pct`` (median over all reported points of all frames), ``ms_per_frame``
+of the front end and the back end (median, one thread).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.types import ImuSample
+from companion.vio.config import VioConfig
+from companion.vio.estimator import VioEstimator, VioOutput
+from sitl.harness.vio_sequences import ImuModel, Sequence, copter_trajectory, make_sequence, rover_trajectory
+
+
+@dataclass
+class RunResult:
+    stamps: NDArray  # [M] frames with a pose
+    frame_idx: NDArray  # [M] index into the sequence's frames
+    p_est: NDArray  # [M, 3]
+    R_est: NDArray  # [M, 3, 3]
+    outputs: list[VioOutput]
+    depth_rel_err: NDArray  # all reported points: |d - d_true| / d_true
+    depth_nerr: NDArray  # (d - d_true) / sigma
+    backend_ms: NDArray
+    init_time_s: float
+
+
+def run_sequence(seq: Sequence, cfg: VioConfig | None = None, stop_after_s: float | None = None) -> RunResult:
+    """Feed the whole sequence (IMU up to each frame, then its tracks) through :class:`VioEstimator`."""
+    cfg = cfg or VioConfig()
+    est = VioEstimator(cfg, seq.intrinsics, seq.T_body_cam)
+    j = 0
+    n_imu = seq.imu_t.size
+    stamps, fidx, ps, Rs, outs, rel, nerr, ms = [], [], [], [], [], [], [], []
+    for f, t in enumerate(seq.cam_t):
+        if stop_after_s is not None and t > stop_after_s:
+            break
+        while j < n_imu and seq.imu_t[j] <= t + 0.02:
+            est.add_imu(ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j])))
+            j += 1
+        ids, uv = seq.tracks[f]
+        out = est.add_tracks(float(t), ids, uv)
+        outs.append(out)
+        ms.append(out.backend_ms)
+        if out.pose is not None:
+            stamps.append(t)
+            fidx.append(f)
+            ps.append(out.pose.T_world_body[:3, 3].copy())
+            Rs.append(out.pose.T_world_body[:3, :3].copy())
+            if len(out.points):
+                lookup = {(float(a), float(b)): d for (a, b), d in zip(uv, seq.depths[f])}
+                dt = np.array([lookup[(float(a), float(b))] for a, b in out.points.uv_px])
+                rel.append(np.abs(out.points.depth_m - dt) / dt)
+                nerr.append((out.points.depth_m - dt) / out.points.sigma_m)
+    return RunResult(
+        np.array(stamps), np.array(fidx, dtype=int), np.array(ps).reshape(-1, 3), np.array(Rs).reshape(-1, 3, 3), outs,
+        np.concatenate(rel) if rel else np.zeros(0), np.concatenate(nerr) if nerr else np.zeros(0), np.array(ms),
+        float(est.init_time_s) if est.init_time_s is not None else float("nan"),
+    )
+
+
+def align_yaw_translation(p_est: NDArray, p_true: NDArray) -> tuple[NDArray, NDArray]:
+    """Yaw rotation ``R`` and translation ``t`` minimising ``|R p_est + t - p_true|`` (gravity axis kept)."""
+    me, mt = p_est.mean(axis=0), p_true.mean(axis=0)
+    a, b = p_est[:, :2] - me[:2], p_true[:, :2] - mt[:2]
+    H = a.T @ b
+    yaw = np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    return R, mt - R @ me
+
+
+def metrics(seq: Sequence, res: RunResult) -> dict[str, float]:
+    """ATE/RPE/scale/depth/timing figures of one run (see the module docstring)."""
+    if res.p_est.shape[0] < 5:
+        return {"initialised": 0.0}
+    p_true = seq.T_world_body[res.frame_idx, :3, 3]
+    R, t = align_yaw_translation(res.p_est, p_true)
+    p_al = res.p_est @ R.T + t
+    err = np.linalg.norm(p_al - p_true, axis=1)
+    seg_true = np.linalg.norm(np.diff(p_true, axis=0), axis=1)
+    seg_est = np.linalg.norm(np.diff(res.p_est, axis=0), axis=1)
+    dist = float(seg_true.sum())
+    # RPE over 10 m of travelled distance
+    cum = np.concatenate([[0.0], np.cumsum(seg_true)])
+    rpe = []
+    for i in range(len(cum)):
+        k = int(np.searchsorted(cum, cum[i] + 10.0))
+        if k >= len(cum):
+            break
+        d_true = p_true[k] - p_true[i]
+        d_est = p_al[k] - p_al[i]
+        rpe.append(np.linalg.norm(d_est - d_true))
+    ate = float(np.sqrt(np.mean(err**2)))
+    return {
+        "initialised": 1.0,
+        "distance_m": dist,
+        "ate_rmse_m": ate,
+        "ate_pct_of_distance": 100.0 * ate / max(dist, 1e-9),
+        "rpe_m_per_10m": float(np.median(rpe)) if rpe else float("nan"),
+        "scale_error_pct": 100.0 * abs(seg_est.sum() / max(dist, 1e-9) - 1.0),
+        "init_time_s": res.init_time_s - float(seq.cam_t[0]),
+        "landmark_depth_err_pct": 100.0 * float(np.median(res.depth_rel_err)) if res.depth_rel_err.size else float("nan"),
+        "landmark_depth_within_3sigma_pct": 100.0 * float(np.mean(np.abs(res.depth_nerr) < 3.0)) if res.depth_nerr.size else float("nan"),
+        "backend_ms_per_frame": float(np.median(res.backend_ms)),
+        "backend_ms_p95": float(np.percentile(res.backend_ms, 95)),
+    }
+
+
+def _sequence(vehicle: str, imu_rate_hz: float, seed: int) -> Sequence:
+    if vehicle == "rover":
+        return make_sequence(rover_trajectory(100.0, 2.0), 50.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(),
+                             pixel_sigma_px=0.7, seed=seed, ground_down_m=0.6)
+    return make_sequence(copter_trajectory(40.0), 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), pixel_sigma_px=0.7, seed=seed)
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench vio", description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicle", choices=["rover", "copter"], default="rover")
+    ap.add_argument("--rates", default="40,200", help="IMU rates [Hz], comma separated")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:
+        pass
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": "synthetic",
+                                 "frontend_note": "back end fed projected landmark tracks (0.7 px noise); no rendered images",
+                                 "runs": {}}
+    for rate in [float(r) for r in args.rates.split(",")]:
+        seq = _sequence(args.vehicle, rate, args.seed)
+        t0 = time.perf_counter()
+        res = run_sequence(seq)
+        m = metrics(seq, res)
+        m["wall_s"] = time.perf_counter() - t0
+        m["frontend_ms_per_frame"] = float("nan")
+        report["runs"][f"imu_{int(rate)}hz"] = m  # type: ignore[index]
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for k, m in report["runs"].items():  # type: ignore[union-attr]
+            print(k, " ".join(f"{a}={b:.3f}" for a, b in m.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
