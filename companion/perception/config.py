@@ -41,7 +41,7 @@ class ScaleFitConfig:
     irls_iterations: int = 8  # refinement iterations (stops early on convergence)
     huber_k: float = 1.345  # Huber corner [robust sigmas]
     tukey_c: float = 4.685  # Tukey cut-off [robust sigmas]
-    max_residual_rel: float = 0.15  # RMS relative inverse-depth residual of the inliers above this: unhealthy [-]
+    max_residual_rel: float = 0.25  # RMS relative inverse-depth residual of the inliers above this: unhealthy [-]
     max_scale_sigma_rel: float = 0.1  # 1-sigma of the scale above this share of it: unhealthy [-]
     min_rel_spread: float = 1e-6  # spread (std) of the relative values at the points below this: degenerate
 
@@ -58,8 +58,8 @@ class ScaleFitConfig:
 class ScaleFilterConfig:
     kind: Literal["kalman", "ema"] = "kalman"  # temporal filter on (log s, t); ema is the simple baseline
     ema_alpha: float = 0.2  # EMA weight of the new value [-]
-    process_logs_per_sqrt_s: float = 0.01  # random-walk density of log(scale) [1/sqrt(s)]
-    process_shift_per_sqrt_s: float = 0.002  # random-walk density of the shift [1/m/sqrt(s)]
+    process_logs_per_sqrt_s: float = 0.03  # random-walk density of log(scale) (~1 %/frame at 10 Hz) [1/sqrt(s)]
+    process_shift_per_sqrt_s: float = 0.003  # random-walk density of the shift [1/m/sqrt(s)]
     meas_floor_logs: float = 0.01  # added 1-sigma of a measured log(scale) (correlated network error) [-]
     meas_floor_shift: float = 0.002  # added 1-sigma of a measured shift [1/m]
     gate_chi2: float = 13.8  # Mahalanobis^2 above this rejects a measurement (2 dof, 99.9 %) [-]
@@ -100,7 +100,7 @@ class ChecksConfig:
     ground_min_points: int = 80  # fewer plane inliers than this: unavailable [-]
     ground_inlier_m: float = 0.05  # plane RANSAC inlier distance, relative to the mounting height [-]
     ground_max_tilt_deg: float = 15.0  # plane normal farther than this from gravity: not the ground [deg]
-    ground_tolerance_rel: float = 0.12  # |height ratio - 1| above this disagrees [-]
+    ground_tolerance_rel: float = 0.2  # |height ratio - 1| above this disagrees (rough ground: +-10 % is normal) [-]
     rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees [-]
     vio_min_baseline_m: float = 1.0  # EKF displacement shorter than this: unavailable [m]
     vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this disagrees [-]

@@ -10,7 +10,7 @@ Per pixel with relative inverse depth ``r``::
 
 Pixels are invalid (depth NaN) where ``rho`` is not finite and positive, ``z`` is outside
 [min_range_m, max_range_m], or the input mask says so (edges, sky). :func:`metric_depth_arrays` is
-the fused numba kernel (float32, the exponential from an interpolated table, zero beyond 64 px);
+the fused numba kernel (float32);
 :func:`metric_depth_arrays_reference` is the plain float64 numpy statement of the same equations, kept for
 the agreement test.
 """
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numba
 import numpy as np
 from numpy.typing import NDArray
@@ -26,14 +27,10 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 
 
-LUT_PER_PX = 4  # edge-term lookup table samples per pixel of distance
-LUT_SIZE = 257  # covers 64 px
-
-
 # fastmath without nnan/ninf: the NaN handling below must survive. float32 and branch-free so that
-# LLVM vectorises the loop; exp(-d / decay) comes from a linearly interpolated table.
+# LLVM vectorises the loop; the edge factor exp(-d / decay) is computed before (OpenCV's SIMD exp).
 @numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True)
-def _kernel(rel, keep, dist, lut, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
+def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
             depth, sigma, valid):  # pragma: no cover - numba
     H, W = rel.shape
     nan = np.float32(np.nan)
@@ -41,8 +38,6 @@ def _kernel(rel, keep, dist, lut, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax
     css32, cst2, ctt32 = np.float32(css), np.float32(2.0 * cst), np.float32(ctt)
     km2, ke = np.float32(k_mod * k_mod), np.float32(k_edge)
     zmin32, zmax32 = np.float32(zmin), np.float32(zmax)
-    top = np.float32(lut.size - 2)
-    per = np.float32(LUT_PER_PX)
     one, zero = np.float32(1.0), np.float32(0.0)
     for i in range(H):
         for j in range(W):
@@ -53,10 +48,7 @@ def _kernel(rel, keep, dist, lut, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax
             z2 = z * z
             # var_fit = (r^2 Css + 2 r Cst + Ctt) z^4
             v_fit = (r * r * css32 + r * cst2 + ctt32) * z2 * z2
-            x = min(dist[i, j] * per, top)
-            k = np.int64(x)
-            f = x - np.float32(k)
-            e = ke * (lut[k] * (one - f) + lut[k + 1] * f)
+            e = ke * prox[i, j]
             var = max(v_fit, zero) + z2 * (km2 + e * e)
             sg = np.sqrt(var)
             depth[i, j] = z if ok else nan
@@ -88,9 +80,10 @@ def metric_depth_arrays(
     depth = np.empty(rel.shape, np.float32)
     sigma = np.empty(rel.shape, np.float32)
     valid = np.empty(rel.shape, np.bool_)
-    lut = np.exp(-np.arange(LUT_SIZE, dtype=np.float64) / (LUT_PER_PX * float(edge_decay_px))).astype(np.float32)
-    lut[-1] = 0.0  # beyond 64 px the edge term is zero
-    _kernel(rel, keep, dist, lut, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
+    prox = np.empty(rel.shape, np.float32)
+    cv2.multiply(dist, -1.0 / float(edge_decay_px), dst=prox)
+    cv2.exp(prox, dst=prox)  # exp(-d / decay), the edge-proximity factor in [0, 1]
+    _kernel(rel, keep, prox, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
             float(model_sigma_rel), float(edge_sigma_rel), float(min_range_m), float(max_range_m),
             depth, sigma, valid)
     return depth, sigma, valid

@@ -112,9 +112,11 @@ class MetricDepthEstimator:
         else:
             rho = inv
         raw, dil = edge_mask(rho, cfg.edges.rel_threshold, cfg.edges.dilate_radius_px)
-        fit_ok = ~dil & np.isfinite(inv) & (inv > cfg.edges.sky_rel_below)
+        # pixels that may carry depth at all: finite, not the network's sky plateau, not a given sky mask
+        usable_px = inv > np.float32(cfg.edges.sky_rel_below)  # NaN compares False
         if sky is not None:
-            fit_ok &= ~np.asarray(sky, dtype=bool)
+            usable_px &= ~np.asarray(sky, dtype=bool)
+        fit_ok = usable_px & ~dil
         t1 = time.perf_counter()
         ms["mask"] = (t1 - t0) * 1e3
 
@@ -135,11 +137,7 @@ class MetricDepthEstimator:
         ms["filter"] = (t3 - t2) * 1e3
 
         # 4. metric depth + sigma + validity
-        keep = np.isfinite(inv) & (inv > cfg.edges.sky_rel_below)
-        if cfg.edge_mask:
-            keep &= ~dil
-        if sky is not None:
-            keep &= ~np.asarray(sky, dtype=bool)
+        keep = fit_ok if cfg.edge_mask else usable_px
         if usable:
             dist = distance_to_edges_px(raw)
             s, t = filt.scale, filt.shift

@@ -46,7 +46,7 @@ def test_ground_plane_agrees_on_the_true_scale_and_disagrees_on_a_corrupted_one(
     bad = ground_plane_check(depth_map(1.3, rng), cfg, CAM_HEIGHT_M)
     assert bad.result is CheckResult.DISAGREE
     assert bad.values["ratio"] == pytest.approx(1.3, rel=0.03)
-    low = ground_plane_check(depth_map(0.8, rng), cfg, CAM_HEIGHT_M)
+    low = ground_plane_check(depth_map(0.7, rng), cfg, CAM_HEIGHT_M)
     assert low.result is CheckResult.DISAGREE
 
 

@@ -68,7 +68,7 @@ def test_numba_kernel_agrees_with_the_numpy_reference():
     d2, s2, v2 = metric_depth_arrays_reference(*args)
     assert np.array_equal(v1, v2)
     np.testing.assert_allclose(d1[v1], d2[v2], rtol=1e-5)
-    np.testing.assert_allclose(s1[v1], s2[v2], rtol=1e-3)  # float32 + tabulated exp vs float64
+    np.testing.assert_allclose(s1[v1], s2[v2], rtol=1e-4)  # float32 vs float64
     assert np.isnan(d1[~v1]).all()
 
 

@@ -28,7 +28,8 @@ def run_noisy(kf: ScaleKalmanFilter, rng: np.random.Generator, n: int, t0_s: flo
 
 
 def test_kalman_converges_to_the_true_parameters(rng):
-    kf = ScaleKalmanFilter(ScaleFilterConfig())
+    # constant truth: a small process noise lets the filter average many frames
+    kf = ScaleKalmanFilter(ScaleFilterConfig(process_logs_per_sqrt_s=0.01, process_shift_per_sqrt_s=0.002))
     raw_err, filt_err = [], []
     for k in range(80):
         m = meas(S0 + SD_S * rng.standard_normal(), T0 + SD_T * rng.standard_normal())

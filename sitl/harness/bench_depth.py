@@ -1,0 +1,284 @@
+"""``companion bench depth``: metric-depth quality on simulated sequences.
+
+Pipeline per frame: world -> camera renderer (truth z-depth) -> depth-network *emulator* (relative
+inverse depth with drifting affine, distance-growing error, edge smear, sky) -> sparse metric points
+-> :class:`companion.perception.pipeline.MetricDepthEstimator` (fit -> filter -> mask -> sigma) ->
+scale checks. The estimator never sees the truth; the truth only scores it.
+
+Sparse points: the VIO is not wired in here, so points are sampled the way a VIO would see them:
+Shi-Tomasi corners of the rendered image, with the truth depth at the corner pixel, a depth error
+that grows with distance (1-sigma ``0.015 + 0.004 z`` of z, as triangulation), and 10 % gross
+outliers (x0.5-x2), all through the same :class:`~companion.types.SparsePoints` type.
+
+Figures (medians/means over all frames after a 5-frame warm-up):
+
+- ``abs_rel``, ``delta1`` (share with max(d/d*, d*/d) < 1.25), ``rmse_m``: valid output pixels with
+  finite truth, the masked Kalman estimator; ``abs_rel_by_filter`` compares Kalman, EMA (alpha 0.2)
+  and no smoothing.
+- ``scale_error_pct``: |median(d / d*) - 1| of the output, in percent (median over frames).
+- ``phantom_rate_masked`` / ``_unmasked``: share of back-projected valid pixels (stride 4) lying in
+  free space more than 0.3 m from any surface, with and without the edge mask;
+  ``phantom_removed_pct`` = 1 - masked phantom count / unmasked phantom count;
+  ``phantom_rate_truth`` is the same measure on the truth depth (the measure's own floor).
+- ``check_false_accept``: in a corruption suite where the sparse depths (and the VIO displacement)
+  are scaled by a wrong factor, the number of frames whose depth scale error exceeds 10 % but whose
+  scale consensus is HEALTHY; ``corrupted_frames_healthy`` counts every HEALTHY frame after the
+  corruption started.
+- ``stage_ms``: per stage (mask, fit, filter, sigma, total) at 640x480, one thread (OpenCV set to 1
+  thread, numba kernels are serial).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.geometry import R_from_euler, backproject_depth_image, make_T, transform_points
+from companion.perception.config import DepthConfig
+from companion.perception.pipeline import MetricDepthEstimator
+from companion.types import DepthMap, RelativeDepth, SparsePoints, Verdict
+from sitl.camera.render import CameraModel, Renderer
+from sitl.emulator import DepthNetworkEmulator
+from sitl.world import generate_world
+
+log = logging.getLogger(__name__)
+
+BODY_HEIGHT_M = 0.35  # body origin above the ground [m]
+PHANTOM_M = 0.3  # a point farther than this from every surface, in free space, is a phantom [m]
+FPS_HZ = 10.0
+SPEED_M_S = 1.0
+VIO_WINDOW_FRAMES = 20
+
+
+@dataclass
+class Pose:
+    T_world_body: NDArray[np.float64]
+    T_world_cam: NDArray[np.float64]
+
+
+def rover_poses(world, cam: CameraModel, n_frames: int, start_offset_m: float = 0.0) -> list[Pose]:  # type: ignore[no-untyped-def]
+    """Poses along the world's reference path at SPEED_M_S, body levelled on the terrain slope."""
+    _, path = world.shortest_path()
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s_cum = np.concatenate([[0.0], np.cumsum(seg)])
+    T_body_cam = cam.T_body_cam()
+    out = []
+    for k in range(n_frames):
+        s = min(start_offset_m + k * SPEED_M_S / FPS_HZ, s_cum[-1] - 1.0)
+        n = float(np.interp(s, s_cum, path[:, 0]))
+        e = float(np.interp(s, s_cum, path[:, 1]))
+        n2 = float(np.interp(s + 1.0, s_cum, path[:, 0]))
+        e2 = float(np.interp(s + 1.0, s_cum, path[:, 1]))
+        yaw = math.atan2(e2 - e, n2 - n)
+        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        lat = np.array([-math.sin(yaw), math.cos(yaw)])
+        d_f = world.terrain_down_m(n + 0.5 * fwd[0], e + 0.5 * fwd[1])
+        d_b = world.terrain_down_m(n - 0.5 * fwd[0], e - 0.5 * fwd[1])
+        d_r = world.terrain_down_m(n + 0.5 * lat[0], e + 0.5 * lat[1])
+        d_l = world.terrain_down_m(n - 0.5 * lat[0], e - 0.5 * lat[1])
+        pitch = math.atan2(d_b - d_f, 1.0)  # uphill (down decreasing ahead) = nose up
+        roll = math.atan2(d_r - d_l, 1.0)
+        R = R_from_euler(roll, pitch, yaw)
+        d = world.terrain_down_m(n, e)
+        T_wb = make_T(R, np.array([n, e, d]) + R @ np.array([0.0, 0.0, -BODY_HEIGHT_M]))
+        out.append(Pose(T_wb, T_wb @ T_body_cam))
+    return out
+
+
+def vio_like_points(bgr: NDArray, depth_m: NDArray, rng: np.random.Generator, stamp_s: float,
+                    factor: float = 1.0, n_max: int = 300, outlier_share: float = 0.1) -> SparsePoints:
+    """Sparse metric points at Shi-Tomasi corners with triangulation-like noise and gross outliers."""
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    c = cv2.goodFeaturesToTrack(grey, n_max, 0.01, 10)
+    if c is None:
+        return SparsePoints(stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), "bench-vio-like")
+    uv = c.reshape(-1, 2).astype(np.float64)
+    r = np.clip(np.round(uv[:, 1]).astype(int), 0, depth_m.shape[0] - 1)
+    q = np.clip(np.round(uv[:, 0]).astype(int), 0, depth_m.shape[1] - 1)
+    z = depth_m[r, q].astype(np.float64)
+    ok = np.isfinite(z) & (z > 0.3) & (z < 30.0)
+    uv, z = uv[ok], z[ok]
+    sig_rel = 0.015 + 0.004 * z
+    zm = z * (1.0 + sig_rel * rng.standard_normal(len(z)))
+    out = rng.random(len(z)) < outlier_share
+    zm[out] = z[out] * rng.uniform(0.5, 2.0, int(out.sum()))
+    zm *= factor
+    return SparsePoints(stamp_s, uv, zm, sig_rel * z * factor, "bench-vio-like")
+
+
+def depth_errors(dm: DepthMap, truth: NDArray, max_m: float) -> dict[str, float] | None:
+    t = truth.astype(np.float64)
+    ok = dm.valid & np.isfinite(t) & (t > 0) & (t <= max_m)
+    if ok.sum() < 100:
+        return None
+    d, g = dm.depth_m[ok].astype(np.float64), t[ok]
+    ratio = d / g
+    return {
+        "abs_rel": float(np.mean(np.abs(d - g) / g)),
+        "delta1": float(np.mean(np.maximum(ratio, 1.0 / ratio) < 1.25)),
+        "rmse_m": float(np.sqrt(np.mean((d - g) ** 2))),
+        "scale_error_pct": float(abs(np.median(ratio) - 1.0) * 100.0),
+        "valid_fraction": float(dm.valid.mean()),
+    }
+
+
+def phantoms(world, depth_m: NDArray, valid: NDArray, K, T_world_cam: NDArray, stride: int = 4,  # type: ignore[no-untyped-def]
+             near_m: float = 6.0) -> tuple[int, int, int, int]:
+    """(phantoms, points, phantoms nearer than ``near_m``, points nearer) of the back-projected valid
+    pixels on a ``stride`` grid."""
+    pts, _ = backproject_depth_image(K, depth_m, valid, stride=stride)
+    if len(pts) == 0:
+        return 0, 0, 0, 0
+    pw = transform_points(T_world_cam, pts.astype(np.float64))
+    ph = world.is_free(pw) & (world.distance_to_surface_m(pw) > PHANTOM_M)
+    near = pts[:, 2] <= near_m
+    return int(ph.sum()), int(len(pw)), int((ph & near).sum()), int(near.sum())
+
+
+def _add_phantoms(acc: dict, key: str, counts: tuple[int, int, int, int]) -> None:
+    for suffix, v in zip(("", "_n", "_near", "_near_n"), counts):
+        acc[key + suffix] = acc.get(key + suffix, 0) + v
+
+
+def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corruption: float | None,
+                 corrupt_from: int, warmup: int, stats: dict) -> None:
+    world = generate_world(scenario, "medium", seed)
+    cam = CameraModel()
+    K = cam.intrinsics()
+    rend = Renderer(world, K)
+    emu = DepthNetworkEmulator(seed=seed)
+    rng = np.random.default_rng(1000 + seed)
+    poses = rover_poses(world, cam, n_frames)
+    mount_h = BODY_HEIGHT_M - float(cam.position_body_m[2])  # camera above the ground along body z [m]
+    suite = "clean" if corruption is None else "corrupt"
+    ests = {"kalman": MetricDepthEstimator(cfg)}
+    if suite == "clean":
+        cfg_nomask = DepthConfig(**{**cfg.__dict__, "edge_mask": False})
+        cfg_ema = DepthConfig(**{**cfg.__dict__})
+        cfg_ema.filter = type(cfg.filter)(**{**cfg.filter.__dict__, "kind": "ema"})
+        cfg_raw = DepthConfig(**{**cfg.__dict__, "smoothing": False})
+        ests.update({"unmasked": MetricDepthEstimator(cfg_nomask), "ema": MetricDepthEstimator(cfg_ema),
+                     "none": MetricDepthEstimator(cfg_raw)})
+    true_pos = [p.T_world_body[:3, 3] for p in poses]
+    for k, pose in enumerate(poses):
+        stamp = k / FPS_HZ
+        ro = rend.render(pose.T_world_cam, rng=rng)
+        rel = RelativeDepth(stamp, emu.process(ro.depth_m), "emulator")
+        factor = corruption if (corruption is not None and k >= corrupt_from) else 1.0
+        pts = vio_like_points(ro.bgr, ro.depth_m, rng, stamp, factor)
+        vio_d = ekf_d = None
+        if k >= VIO_WINDOW_FRAMES:
+            d_true = true_pos[k] - true_pos[k - VIO_WINDOW_FRAMES]
+            ekf_d = d_true + 0.05 * rng.standard_normal(3)
+            vio_d = factor * d_true + 0.02 * rng.standard_normal(3)
+        for name, est in ests.items():
+            dm = est.update(rel, pts, pose.T_world_cam, K)
+            if k < warmup:
+                continue
+            if name == "kalman":
+                cons = est.check_scale(dm, mounting_height_m=mount_h, vio_displacement_m=vio_d,
+                                       ekf_displacement_m=ekf_d, ekf_healthy=True, include_vio=True)
+                err = depth_errors(dm, ro.depth_m, cfg.max_range_m)
+                stats[suite]["verdicts"].append(cons.verdict.value)
+                if suite == "clean":
+                    stats["stage_ms"].append(dict(est.status.stage_ms))
+                    if err:
+                        stats["clean"]["errors"].append(err)
+                    _add_phantoms(stats["phantom"], "masked", phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam))
+                    tv = np.isfinite(ro.depth_m) & (ro.depth_m <= cfg.max_range_m)
+                    _add_phantoms(stats["phantom"], "truth", phantoms(world, ro.depth_m, tv, K, pose.T_world_cam))
+                elif k >= corrupt_from:
+                    scale_err = err["scale_error_pct"] if err else 0.0
+                    healthy = cons.verdict is Verdict.HEALTHY
+                    stats["corrupt"]["frames"] += 1
+                    stats["corrupt"]["healthy"] += int(healthy)
+                    stats["corrupt"]["false_accept"] += int(healthy and scale_err > 10.0)
+                    stats["corrupt"]["bad_scale_frames"] += int(scale_err > 10.0)
+            elif name == "unmasked":
+                _add_phantoms(stats["phantom"], "unmasked", phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam))
+            if suite == "clean":
+                err = depth_errors(dm, ro.depth_m, cfg.max_range_m)
+                if err:
+                    stats["by_filter"].setdefault(name, []).append(err["abs_rel"])
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench depth", description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40, help="frames per sequence (10 Hz)")
+    ap.add_argument("--seeds", type=int, default=2, help="worlds per scenario")
+    ap.add_argument("--scenarios", default="forest,meadow")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    cv2.setNumThreads(1)
+    cfg = DepthConfig()
+    warmup = 5
+    stats: dict = {"clean": {"errors": [], "verdicts": []}, "corrupt": {"verdicts": [], "frames": 0, "healthy": 0,
+                   "false_accept": 0, "bad_scale_frames": 0}, "stage_ms": [], "by_filter": {},
+                   "phantom": {}}
+    t0 = time.perf_counter()
+    scen = [s for s in args.scenarios.split(",") if s]
+    for sc in scen:
+        for seed in range(args.seeds):
+            run_sequence(sc, seed, args.frames, cfg, None, 0, warmup, stats)
+            # corruption suite: a VIO scale failure mid-run (x1.5, x0.65) and one from the start (x1.3)
+            for factor, start in ((1.5, args.frames // 3), (0.65, args.frames // 3), (1.3, 0)):
+                run_sequence(sc, seed, args.frames, cfg, factor, start, 0 if start == 0 else warmup, stats)
+    errs = stats["clean"]["errors"]
+    ph = stats["phantom"]
+
+    def med(key: str) -> float:
+        return round(statistics.median(e[key] for e in errs), 4) if errs else math.nan
+
+    def mean(key: str) -> float:
+        return round(statistics.fmean(e[key] for e in errs), 4) if errs else math.nan
+
+    stage = {k: round(statistics.median(s[k] for s in stats["stage_ms"]), 3) for k in stats["stage_ms"][0]} \
+        if stats["stage_ms"] else {}
+    rate = lambda a, n: round(a / n, 5) if n else math.nan  # noqa: E731
+    verdicts = stats["clean"]["verdicts"]
+
+    def removed(suffix: str) -> float:
+        m, u = ph.get("masked" + suffix, 0), ph.get("unmasked" + suffix, 0)
+        return round(100.0 * (1.0 - m / u), 1) if u else math.nan
+    result = {
+        "sequences": len(scen) * args.seeds, "frames_per_sequence": args.frames, "resolution": "640x480",
+        "abs_rel": mean("abs_rel"), "abs_rel_median": med("abs_rel"), "delta1": mean("delta1"),
+        "rmse_m": mean("rmse_m"), "scale_error_pct": med("scale_error_pct"),
+        "valid_fraction": mean("valid_fraction"),
+        "abs_rel_by_filter": {k: round(statistics.fmean(v), 4) for k, v in stats["by_filter"].items()},
+        "phantom_rate_masked": rate(ph.get("masked", 0), ph.get("masked_n", 0)),
+        "phantom_rate_unmasked": rate(ph.get("unmasked", 0), ph.get("unmasked_n", 0)),
+        "phantom_removed_pct": removed(""),
+        "phantom_rate_truth": rate(ph.get("truth", 0), ph.get("truth_n", 0)),
+        "phantom_rate_masked_within_6m": rate(ph.get("masked_near", 0), ph.get("masked_near_n", 0)),
+        "phantom_rate_unmasked_within_6m": rate(ph.get("unmasked_near", 0), ph.get("unmasked_near_n", 0)),
+        "phantom_removed_within_6m_pct": removed("_near"),
+        "check_false_accept": stats["corrupt"]["false_accept"],
+        "corrupted_frames": stats["corrupt"]["frames"],
+        "corrupted_frames_bad_scale": stats["corrupt"]["bad_scale_frames"],
+        "corrupted_frames_healthy": stats["corrupt"]["healthy"],
+        "clean_verdicts": {v.value: verdicts.count(v.value) for v in Verdict},
+        "stage_ms": stage,
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>28}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
