@@ -34,6 +34,7 @@ class MavlinkConfig:
     command_retries: int = 3  # tries per command (COMMAND_LONG confirmation counts them)
     mode_confirm_timeout_s: float = 3.0  # wait for HEARTBEAT to show a commanded mode/arm state [s]
     timesync_period_s: float = 1.0  # TIMESYNC request period once synchronised [s]
+    timesync_grace_s: float = 3.0  # without a TIMESYNC answer this long, stamp IMU by arrival time [s]
     setpoint_rate_hz: float = 10.0  # SetpointStreamer resend rate [Hz]
     setpoint_max_age_s: float = 1.0  # the streamer stops resending a setpoint older than this [s]
     imu_queue_size: int = 4000  # ImuSample queue length; the oldest sample is dropped when full
@@ -104,4 +105,4 @@ class CameraConfig:
 
     def T_body_cam(self) -> NDArray[np.float64]:
         """Mounting transform (camera optical frame -> body FRD) from position and tilt."""
-        return make_T(R_body_cam_forward(np.radians(self.pitch_down_deg)), self.position_body_m)
+        return make_T(R_body_cam_forward(np.radians(self.pitch_down_deg)), np.asarray(self.position_body_m, dtype=float))

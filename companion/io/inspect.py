@@ -110,7 +110,7 @@ def inspect_live(cfg: MavlinkConfig, duration_s: float, vehicle_kind: str = "rov
     t_start = time.monotonic()
     link = MavlinkLink.open(cfg, vehicle_kind)
     try:
-        link.wait_connected(timeout_s=max(duration_s, 1.0))
+        link.wait_connected(timeout_s=max(duration_s, 1.0), check_kind=False)
         streams = None
         if cfg.request_streams:
             left = max(1.0, duration_s - (time.monotonic() - t_start))

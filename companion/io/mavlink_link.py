@@ -21,6 +21,9 @@ component id ``cfg.source_component`` (191, MAV_COMP_ID_ONBOARD_COMPUTER); HEART
 (ONBOARD_CONTROLLER), autopilot 8 (INVALID) at 1 Hz. Nothing is sent before the system id is known,
 so the link never speaks as system 255 (which ArduPilot would treat as the ground station).
 
+Callbacks must not call blocking methods (commands, ``set_mode``, ``wait_*``): they run on the
+receive thread that delivers the answers; doing so raises :class:`ContractError`.
+
 Threads: a receive thread parses every frame (garbage, bad CRCs and truncated frames come out of
 pymavlink as BAD_DATA and are counted), records it (``cfg.record_tlog``), updates the
 :class:`~companion.io.vehicle_state.VehicleStateTracker`, matches COMMAND_ACKs and answers
@@ -200,7 +203,8 @@ class MavlinkLink:
         self._tracker = VehicleStateTracker(
             target_system=cfg.target_system, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
             timesync=self.timesync, on_imu=self._on_imu, on_reboot=self._on_reboot,
-            on_statustext=self._on_statustext, require_timesync=not replay)
+            on_statustext=self._on_statustext, require_timesync=not replay,
+            timesync_grace_s=cfg.timesync_grace_s)
         self._pending_cmd: int | None = None
         self._ack: Any = None
         self._reboot_pending = False
@@ -330,14 +334,17 @@ class MavlinkLink:
                                     f"(mode {st.mode}, armed {st.armed}, link_ok {st.link_ok})")
                 self._cond.wait(min(left, 0.2))
 
-    def wait_connected(self, timeout_s: float = 10.0) -> VehicleState:
-        """Wait for the autopilot's HEARTBEAT; warns when its type contradicts ``vehicle_kind``."""
+    def wait_connected(self, timeout_s: float = 10.0, check_kind: bool = True) -> VehicleState:
+        """Wait for the autopilot's HEARTBEAT. With ``check_kind`` a vehicle type that contradicts
+        ``vehicle_kind`` (a rover config on a copter: wrong modes and type masks) raises
+        :class:`LinkError`."""
         try:
             st = self.wait_for(lambda s: s.mav_type is not None, timeout_s)
         except LinkError:
             raise LinkError(f"no autopilot HEARTBEAT on {self.cfg.connection} within {timeout_s:.1f} s") from None
-        if st.vehicle_type not in (self.vehicle_kind, "boat" if self.vehicle_kind == "rover" else "-"):
-            log.error("configured vehicle kind %s but the autopilot reports a %s", self.vehicle_kind, st.vehicle_type)
+        if check_kind and st.vehicle_type not in (self.vehicle_kind, "boat" if self.vehicle_kind == "rover" else "-"):
+            raise LinkError(f"configured vehicle kind is {self.vehicle_kind} but the autopilot reports a "
+                            f"{st.vehicle_type} (MAV_TYPE {st.mav_type})")
         return st
 
     def add_imu_listener(self, fn: Callable[[ImuSample], None]) -> None:
@@ -576,6 +583,8 @@ class MavlinkLink:
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7 or not all(math.isfinite(x) for x in p):
             raise ContractError(f"command {command} needs at most 7 finite params, got {list(params)}")
+        if threading.current_thread() in (self._rx, self._hk):
+            raise ContractError("blocking commands cannot be sent from a link callback (receive thread)")
         timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
         retries = self.cfg.command_retries if retries is None else retries
         tsys, tcomp = self._target()

@@ -418,7 +418,8 @@ class VehicleStateTracker:
     ``on_imu``, ``on_reboot``, ``on_statustext``: callbacks (called with the tracker's caller's lock held).
     ``require_timesync``: emit IMU samples only once a TIMESYNC round gives the clock offset (live
     links), so the switch from the arrival-time fallback cannot make stamps jump; replays use the
-    fallback. Emitted stamps are strictly increasing: a sample that would go back is dropped.
+    fallback, and so does a live link whose autopilot leaves TIMESYNC unanswered for
+    ``timesync_grace_s`` (logged). Emitted stamps are strictly increasing: a sample that would go back is dropped.
     """
 
     def __init__(
@@ -432,6 +433,7 @@ class VehicleStateTracker:
         on_statustext: Callable[[StatusText], None] | None = None,
         statustext_keep: int = 50,
         require_timesync: bool = False,
+        timesync_grace_s: float = 3.0,
     ) -> None:
         self.target_system = target_system
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -442,6 +444,8 @@ class VehicleStateTracker:
         self.on_statustext = on_statustext
         self.require_timesync = require_timesync
         self.imu_waiting_sync = 0  # samples dropped before the first TIMESYNC round (live links)
+        self.timesync_grace_s = timesync_grace_s
+        self._sync_wait_since_s: float | None = None
         self._imu_last_stamp_s: float | None = None
         self._boot_ref: tuple[float, float] | None = None  # (now_s, boot_s) of the last boot-clock evidence
         self.rates = RateMeter()
@@ -714,8 +718,14 @@ class VehicleStateTracker:
         self.m.imu_last_boot_s = boot_s
         self.timesync.observe_arrival(int(boot_s * 1e9), int(now_s * 1e9))
         if self.require_timesync and not self.timesync.status().ok:
-            self.imu_waiting_sync += 1
-            return
+            if self._sync_wait_since_s is None:
+                self._sync_wait_since_s = now_s
+            if now_s - self._sync_wait_since_s < self.timesync_grace_s:
+                self.imu_waiting_sync += 1
+                return
+            self.require_timesync = False
+            log.warning("no TIMESYNC answer within %.1f s: IMU stamped from arrival times "
+                        "(biased by the smallest transport latency)", self.timesync_grace_s)
         local = self.timesync.boot_to_local_s(boot_s)
         stamp = now_s if local is None else local
         if self._imu_last_stamp_s is not None and stamp <= self._imu_last_stamp_s:

@@ -8,7 +8,7 @@ import time
 import pytest
 from mavpeer import ScriptedAutopilot, m2
 
-from companion.errors import CommandError, ContractError
+from companion.errors import CommandError, ContractError, LinkError
 from companion.io.config import MavlinkConfig
 from companion.io.mavlink_link import MavlinkLink
 
@@ -217,3 +217,43 @@ def test_heartbeat_watchdog_stops_heartbeat_when_loop_stalls(peer):
         lk.alive()
         peer.wait_received(lambda m: m.get_type() == "HEARTBEAT" and
                            sum(1 for x in peer.received if x.get_type() == "HEARTBEAT") > n, 3.0)
+
+
+def test_imu_falls_back_to_arrival_stamps_without_timesync():
+    p = ScriptedAutopilot("rover", loop_rate_hz=50.0, timesync=False)
+    try:
+        with MavlinkLink.open(_cfg(p.port, timesync_grace_s=0.5), "rover") as lk:
+            lk.wait_connected(5.0)
+            lk.wait_streams(10.0)
+            s = lk.imu_queue.get(timeout=5.0)
+            st = lk.state
+            assert st.timesync.source == "arrival" and not st.timesync.ok
+            assert abs(s.stamp_s - time.monotonic()) < 1.0
+            assert lk._tracker.imu_waiting_sync > 0  # samples were held back during the grace period
+    finally:
+        p.close()
+
+
+def test_vehicle_kind_mismatch_is_refused(peer):
+    with MavlinkLink.open(_cfg(peer.port, request_streams=False), "copter") as lk:
+        with pytest.raises(LinkError, match="configured vehicle kind is copter but the autopilot reports a rover"):
+            lk.wait_connected(5.0)
+        assert lk.wait_connected(5.0, check_kind=False).vehicle_type == "rover"
+
+
+def test_blocking_command_from_a_callback_is_refused(peer, link):
+    errors: list[Exception] = []
+    done = threading.Event()
+
+    def cb(sample) -> None:
+        if done.is_set():
+            return
+        try:
+            link.arm()
+        except ContractError as e:
+            errors.append(e)
+        done.set()
+
+    link.add_imu_listener(cb)
+    link.wait_streams(10.0)
+    assert done.wait(5.0) and errors and "callback" in str(errors[0])
