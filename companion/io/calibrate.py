@@ -61,7 +61,7 @@ def find_board(grey: NDArray[np.uint8], cols: int, rows: int) -> NDArray[np.floa
     if not found:
         return None
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
-    return cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), criteria)
+    return np.asarray(cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), criteria), dtype=np.float32)
 
 
 def list_images(folder: str | Path) -> list[Path]:
@@ -86,9 +86,10 @@ def calibrate_images(paths: list[Path], cols: int, rows: int, square_m: float) -
     obj_pts, img_pts, used, skipped = [], [], [], []
     size: tuple[int, int] | None = None
     for p in paths:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
+        raw = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if raw is None:
             raise CameraError(f"cannot read image {p}")
+        img = np.asarray(raw, dtype=np.uint8)
         if size is None:
             size = (img.shape[1], img.shape[0])
         elif (img.shape[1], img.shape[0]) != size:

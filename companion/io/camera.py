@@ -336,7 +336,7 @@ class CameraSource(ABC):
                                     K.width, K.height)
             self._undistort = (m1, m2, K, rect)
         m1, m2, _, rect = self._undistort
-        return cv2.remap(image, m1, m2, cv2.INTER_LINEAR), rect
+        return np.asarray(cv2.remap(image, m1, m2, cv2.INTER_LINEAR), dtype=np.uint8), rect
 
     def _make_frame(self, g: Grab) -> Frame:
         stamp = g.stamp_s if g.stamp_s is not None else self.clock()
@@ -420,7 +420,7 @@ class SimStreamSource(CameraSource):
 # ------------------------------------------------------------------------------------------- opencv
 
 
-def describe_opencv_uri(uri: str) -> tuple[str, object, int]:
+def describe_opencv_uri(uri: str) -> tuple[str, int | str, int]:
     """Classify an OpenCV source address -> (kind, argument for VideoCapture, backend).
 
     kinds: ``device`` (index or /dev path, V4L2), ``gstreamer`` (a pipeline with ``!``), ``url``
@@ -606,14 +606,14 @@ class FolderSource(CameraSource):
                 delay = local - self.clock()
                 if delay > 0:
                     self._stop.wait(delay)
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if img is None or img.dtype != np.uint8 or img.ndim not in (2, 3):
+            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.dtype != np.uint8 or raw.ndim not in (2, 3):
                 log.warning("camera %s: unreadable image %s skipped", self.name, path.name)
                 self._dropped += 1
                 continue
-            if img.ndim == 3 and img.shape[2] == 4:
-                img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-            return Grab(img, stamp_s=local, frame_no=self._pos - 1)
+            if raw.ndim == 3 and raw.shape[2] == 4:
+                raw = cv2.cvtColor(raw, cv2.COLOR_BGRA2BGR)
+            return Grab(np.asarray(raw, dtype=np.uint8), stamp_s=local, frame_no=self._pos - 1)
         raise EndOfStream(f"image folder {self.uri!r}: all {len(self._index)} images delivered")
 
 

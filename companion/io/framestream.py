@@ -297,6 +297,7 @@ def decode_body(header: FrameHeader, body: bytes | memoryview) -> WireFrame:
         raise CameraError(f"frame body must be {header.body_len} bytes, got {len(body)}")
     w, h = header.width, header.height
     payload = body[: header.payload_len]
+    image: NDArray[np.uint8]
     if header.encoding == Encoding.BGR8:
         image = np.frombuffer(payload, dtype=np.uint8).reshape(h, w, 3).copy()
     elif header.encoding == Encoding.MONO8:
@@ -307,7 +308,7 @@ def decode_body(header: FrameHeader, body: bytes | memoryview) -> WireFrame:
             raise CameraError(f"jpeg payload of frame {header.frame_no} does not decode")
         if decoded.shape[:2] != (h, w):
             raise CameraError(f"jpeg decodes to {decoded.shape[1]}x{decoded.shape[0]}, header says {w}x{h}")
-        image = decoded
+        image = np.asarray(decoded, dtype=np.uint8)
     atts: dict[str, NDArray] = {}
     off = header.payload_len
     end = header.body_len

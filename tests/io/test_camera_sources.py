@@ -398,3 +398,36 @@ def test_calibration_file_round_trip_and_rejections(tmp_path: Path) -> None:
     p.write_text(p.read_text() + "colour: blue\n")
     with pytest.raises(CameraError, match=r"unknown key\(s\) \['colour'\]"):
         load_calibration(p)
+
+
+class ManualClock:
+    """A daemon clock the test sets by hand, so rates and ages have exact known values."""
+
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_health_rate_and_age_on_the_daemon_clock(server) -> None:
+    clock = ManualClock()
+    src = _sim_source(server, clock=clock, stall_timeout_s=1.0)
+    src.open()
+    try:
+        assert server.wait_for_clients(1)
+        h = src.health()
+        assert h.fps == 0.0 and h.last_frame_age_s == float("inf") and not h.stalled
+        for i in range(6):
+            clock.t = 100.0 + 0.125 * i  # frames arrive at 8 Hz on the daemon clock
+            server.broadcast(fs.encode_frame(i, i, _img(i), K))
+            f = src.read(timeout_s=5.0)
+            assert f is not None and f.stamp_s == clock.t
+        clock.t += 0.5
+        h = src.health()
+        assert h.fps == pytest.approx(8.0) and h.last_frame_age_s == pytest.approx(0.5) and not h.stalled
+        clock.t += 0.6
+        h = src.health()
+        assert h.stalled and h.last_frame_age_s == pytest.approx(1.1) and not h.ok
+    finally:
+        src.close()
