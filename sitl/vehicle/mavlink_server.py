@@ -465,7 +465,7 @@ class MavlinkServer:
         if interval_us < 0:
             return DENIED
         if interval_us < 1e6 / (0.8 * self.loop_rate_hz):
-            self.statustext(4, "Message interval too fast, Increase SCHED_LOOP_RATE", link)
+            self.statustext(4, "Message rate too fast, Increase SCHED_LOOP_RATE", link)
             return DENIED
         # ArduPilot keeps intervals in whole milliseconds
         interval_s = (int(interval_us) // 1000) / 1000.0

@@ -7,6 +7,7 @@ starts a :class:`Simulator` on a free loopback port in a background thread.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import time
 from typing import Any, Callable, Iterator
@@ -22,6 +23,7 @@ class MavClient:
 
     def __init__(self, address: str, source_system: int = 255, source_component: int = 190, timeout_s: float = 10.0) -> None:
         self.conn = mavutil.mavlink_connection(address, source_system=source_system, source_component=source_component, autoreconnect=False)
+        self._kept: dict[str, collections.deque[Any]] = {}
         self.sysid = source_system
         self.compid = source_component
         if self.conn.wait_heartbeat(timeout=timeout_s) is None:
@@ -31,23 +33,49 @@ class MavClient:
     def mav(self) -> Any:
         return self.conn.mav
 
+    def _next(self, types: set[str], timeout_s: float) -> Any | None:
+        """Next message of one of ``types``: unconsumed ones received earlier first, then new ones.
+        Messages of other types read meanwhile are kept (up to 500 per type) for later waits."""
+        for t in types:
+            q = self._kept.get(t)
+            if q:
+                return q.popleft()
+        end = time.monotonic() + timeout_s
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            m = self.conn.recv_match(blocking=True, timeout=min(left, 0.5))
+            if m is None:
+                continue
+            t = m.get_type()
+            if t in types:
+                return m
+            self._kept.setdefault(t, collections.deque(maxlen=500)).append(m)
+
     def wait(self, mtype: str | list[str], cond: Callable[[Any], bool] | None = None, timeout_s: float = 10.0) -> Any:
-        """First message of ``mtype`` satisfying ``cond``; raises TimeoutError naming what was awaited."""
+        """First message of ``mtype`` satisfying ``cond`` (including ones received earlier and not
+        yet consumed); raises TimeoutError naming what was awaited."""
+        types = {mtype} if isinstance(mtype, str) else set(mtype)
         end = time.monotonic() + timeout_s
         while True:
             left = end - time.monotonic()
             if left <= 0:
                 raise TimeoutError(f"no {mtype} matching the condition within {timeout_s} s")
-            m = self.conn.recv_match(type=mtype, blocking=True, timeout=min(left, 0.5))
+            m = self._next(types, left)
             if m is not None and (cond is None or cond(m)):
                 return m
 
-    def collect(self, mtype: str | list[str], until: Callable[[Any], bool], timeout_s: float = 10.0) -> list[Any]:
-        """Every ``mtype`` message up to and including the first that satisfies ``until``."""
+    def drain(self, mtype: str) -> None:
+        """Forget the unconsumed messages of a type (e.g. after changing its rate)."""
+        self._kept.pop(mtype, None)
+
+    def collect(self, mtype: str, until: Callable[[Any], bool], timeout_s: float = 10.0) -> list[Any]:
+        """Every ``mtype`` message, in order, up to and including the first that satisfies ``until``."""
         out: list[Any] = []
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            m = self.conn.recv_match(type=mtype, blocking=True, timeout=0.5)
+            m = self._next({mtype}, end - time.monotonic())
             if m is None:
                 continue
             out.append(m)
