@@ -344,7 +344,7 @@ class VehicleState:
     origin: GeoPoint | None
     position_ned_m: tuple[float, float, float] | None
     velocity_ned_m_s: tuple[float, float, float] | None
-    position_stamp_s: float | None
+    position_stamp_s: float | None  # autopilot sample time on our clock (TIMESYNC), else arrival [s]
     attitude_q_wxyz: tuple[float, float, float, float] | None  # body FRD -> NED
     attitude_stamp_s: float | None
     global_position: GeoPoint | None
@@ -625,7 +625,15 @@ class VehicleStateTracker:
             return
         self.m.position_ned_m = (float(msg.x), float(msg.y), float(msg.z))
         self.m.velocity_ned_m_s = (float(msg.vx), float(msg.vy), float(msg.vz))
-        self.m.position_stamp_s = now_s
+        self.m.position_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
+
+    def _stamp_boot_ms(self, time_boot_ms: int, now_s: float) -> float:
+        """The autopilot's sample time on our clock once TIMESYNC is good, else the arrival time."""
+        if time_boot_ms > 0 and self.timesync.status().ok:
+            local = self.timesync.boot_to_local_s(time_boot_ms * 1e-3)
+            if local is not None and abs(local - now_s) < 2.0:
+                return local
+        return now_s
 
     def _attitude_quaternion(self, msg: Any, now_s: float) -> None:
         q = (msg.q1, msg.q2, msg.q3, msg.q4)
@@ -637,7 +645,7 @@ class VehicleStateTracker:
             self._reject("ATTITUDE_QUATERNION", f"quaternion norm {n:.3f} is not 1")
             return
         self.m.attitude_q = tuple(float(c) / n for c in q)  # type: ignore[assignment]
-        self.m.attitude_stamp_s = now_s
+        self.m.attitude_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
         self.m.quat_seen = True
 
     def _attitude(self, msg: Any, now_s: float) -> None:
@@ -648,7 +656,7 @@ class VehicleStateTracker:
             self._reject("ATTITUDE", f"non-finite or out-of-range angles {rpy}")
             return
         self.m.attitude_q = quat_from_euler(*rpy)
-        self.m.attitude_stamp_s = now_s
+        self.m.attitude_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
 
     def _global_position(self, msg: Any, now_s: float) -> None:
         g = self._geo(msg.lat, msg.lon, msg.alt)

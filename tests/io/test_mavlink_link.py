@@ -85,6 +85,12 @@ def test_imu_samples_in_si_on_companion_clock(peer, link):
     assert all(b.stamp_s > a.stamp_s for a, b in zip(samples, samples[1:]))
     ts = link.state.timesync
     assert ts.offset_s == pytest.approx(peer.boot_s() - time.monotonic(), abs=0.02)
+    # a position sampled 0.5 s before it was sent is stamped at its sample time, not its arrival
+    peer.intervals.pop(m2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+    t_send = time.monotonic()
+    peer.send(m2.MAVLink_local_position_ned_message(int((peer.boot_s() - 0.5) * 1000), 9.0, 0, 0, 0, 0, 0))
+    st = link.wait_for(lambda s: s.position_ned_m[0] == 9.0, 3.0)
+    assert st.position_stamp_s == pytest.approx(t_send - 0.5, abs=0.03)
 
 
 def test_mode_arm_and_unsupported_command(peer, link):
