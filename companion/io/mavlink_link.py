@@ -557,6 +557,8 @@ class MavlinkLink:
             raise LinkError(f"the link on {self.cfg.connection} replays a log and cannot send")
         if self._tracker.m.system_id is None and self.cfg.target_system == 0:
             raise LinkError("no autopilot heard yet: the system id to send as is unknown")
+        if self._conn.mav.srcSystem == 255:
+            raise LinkError("refusing to send as system 255 (a ground station's id)")
         with self._tx_lock:
             try:
                 self._conn.mav.send(msg)

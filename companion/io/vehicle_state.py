@@ -485,6 +485,8 @@ class VehicleStateTracker:
     def _is_vehicle_heartbeat(self, msg: Any) -> bool:
         if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type in _NON_VEHICLE_TYPES:
             return False
+        if msg.get_srcSystem() in (0, 255):
+            return False  # 255 is a ground station's id: we would then speak as one
         if self.target_system and msg.get_srcSystem() != self.target_system:
             return False
         return True

@@ -125,3 +125,14 @@ def test_unknown_mode_number_is_named_not_fatal(setup):
     assert st.mode == "UNKNOWN(99)"
     link.set_mode("HOLD")
     assert link.state.mode == "HOLD"
+
+
+def test_never_locks_onto_a_ground_station_id():
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    tr = VehicleStateTracker()
+    gcs_like = m2.MAVLink(None, srcSystem=255, srcComponent=1)
+    hb = m2.MAVLink_heartbeat_message(m2.MAV_TYPE_QUADROTOR, m2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 3, 3)
+    parsed = m2.MAVLink(None).parse_buffer(hb.pack(gcs_like))[0]
+    tr.handle(parsed, 1.0)
+    assert tr.m.system_id is None and tr.foreign == 1
