@@ -25,13 +25,18 @@ from pymavlink.dialects.v20 import ardupilotmega as m2  # noqa: E402
 
 class ScriptedAutopilot:
     def __init__(self, vehicle: str = "rover", loop_rate_hz: float = 50.0, sysid: int = 1,
-                 ack_commands: bool = True, timesync: bool = True) -> None:
+                 ack_commands: bool = True, timesync: bool = True, signing_key: bytes | None = None) -> None:
         self.vehicle = vehicle
         self.max_rate_hz = 0.8 * loop_rate_hz
         self.mav = m2.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.mav.robust_parsing = True
         self.parser = m2.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.parser.robust_parsing = True
+        if signing_key is not None:  # MAVLink 2 signing: sign everything, accept only signed input
+            for m in (self.mav, self.parser):
+                m.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100000)
         self.ack_commands = ack_commands
         self.answer_timesync = timesync
         self.custom_mode = 0
