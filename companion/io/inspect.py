@@ -62,6 +62,8 @@ def build_report(st: VehicleState, history: dict[str, Any], rates: dict[str, flo
         "imu_message": imu_msg,
         "imu_rate_hz": round(imu_rate, 2),
         "imu_ok_for_vio": imu_rate >= VIO_MIN_IMU_HZ,
+        "imu_gaps": st.imu_gaps,
+        "imu_max_gap_s": round(st.imu_max_gap_s, 4),
         "ekf_flags": None if st.ekf is None else st.ekf.flags,
         "ekf_flag_names": [] if st.ekf is None else list(st.ekf.flag_names),
         "ekf_ok": st.ekf_ok,
@@ -139,7 +141,8 @@ def format_text(r: dict[str, Any]) -> str:
         f"modes seen: {', '.join(r['modes_seen']) or '-'}",
         "armed: " + (", ".join(f"{a:.1f}-{'now' if b is None else f'{b:.1f}'} s" for a, b in r["armed_s"]) or "never"),
         f"IMU: {r['imu_message'] or 'none'} at {r['imu_rate_hz']:.1f} Hz -> "
-        + ("enough for VIO" if r["imu_ok_for_vio"] else f"NOT enough for VIO (needs >= {VIO_MIN_IMU_HZ:.0f} Hz)"),
+        + ("enough for VIO" if r["imu_ok_for_vio"] else f"NOT enough for VIO (needs >= {VIO_MIN_IMU_HZ:.0f} Hz)")
+        + f", {r['imu_gaps']} gaps (longest {r['imu_max_gap_s']:.3f} s)",
         f"EKF: flags {r['ekf_flags']} {r['ekf_flag_names']} ok={r['ekf_ok']}",
         f"home: {r['home']}",
         f"origin: {r['origin']}",

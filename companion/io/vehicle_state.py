@@ -89,6 +89,7 @@ EKF_FLAGS: dict[int, str] = {
 _EKF_NEEDED_FOR_GUIDED = 1 | 2 | 8 | 32  # attitude, horizontal velocity, relative horiz pos, vert pos
 _EKF_BAD = 128 | 2048  # constant-position mode (no aiding), accelerometer error
 
+IMU_GAP_FACTOR = 3.0  # an IMU step longer than this many periods is a gap
 REBOOT_DROP_S = 1.0  # a boot clock this far behind its prediction means a reboot [s]
 
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
@@ -362,6 +363,8 @@ class VehicleState:
     imu_source: str | None
     imu_count: int
     imu_rate_hz: float
+    imu_gaps: int  # steps of the IMU boot stamps longer than 3 typical periods
+    imu_max_gap_s: float  # the longest such step [s]
     message_rates_hz: dict[str, float] = field(default_factory=dict)
     statustexts: tuple[StatusText, ...] = ()
     rejected: dict[str, int] = field(default_factory=dict)
@@ -407,6 +410,8 @@ class _Mut:
     reboot_count: int = 0
     imu_count: int = 0
     imu_last_boot_s: float | None = None
+    imu_gaps: int = 0
+    imu_max_gap_s: float = 0.0
 
 
 class VehicleStateTracker:
@@ -447,6 +452,7 @@ class VehicleStateTracker:
         self.timesync_grace_s = timesync_grace_s
         self._sync_wait_since_s: float | None = None
         self._imu_last_stamp_s: float | None = None
+        self._imu_dt_ema: float | None = None
         self._boot_ref: tuple[float, float] | None = None  # (now_s, boot_s) of the last boot-clock evidence
         self.rates = RateMeter()
         self.joiner = StatusTextJoiner()
@@ -629,6 +635,16 @@ class VehicleStateTracker:
         self.m.velocity_ned_m_s = (float(msg.vx), float(msg.vy), float(msg.vz))
         self.m.position_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
 
+    def _imu_period(self, dt_s: float) -> None:
+        """Track the IMU period (EMA over normal steps) and count gaps (> 3 periods)."""
+        ema = self._imu_dt_ema
+        if ema is not None and dt_s > IMU_GAP_FACTOR * ema:
+            self.m.imu_gaps += 1
+            self.m.imu_max_gap_s = max(self.m.imu_max_gap_s, dt_s)
+            log.debug("IMU gap of %.3f s (period %.4f s)", dt_s, ema)
+            return
+        self._imu_dt_ema = dt_s if ema is None else 0.95 * ema + 0.05 * dt_s
+
     def _stamp_boot_ms(self, time_boot_ms: int, now_s: float) -> float:
         """The autopilot's sample time on our clock once TIMESYNC is good, else the arrival time."""
         if time_boot_ms > 0 and self.timesync.status().ok:
@@ -725,6 +741,8 @@ class VehicleStateTracker:
         if last is not None and boot_s <= last:
             self._reject(mtype, f"IMU stamp {boot_s:.6f} s not after previous {last:.6f} s")
             return
+        if last is not None:
+            self._imu_period(boot_s - last)
         self.m.imu_last_boot_s = boot_s
         self.timesync.observe_arrival(int(boot_s * 1e9), int(now_s * 1e9))
         if self.require_timesync and not self.timesync.status().ok:
@@ -793,6 +811,8 @@ class VehicleStateTracker:
             imu_source=self.imu_source,
             imu_count=m.imu_count,
             imu_rate_hz=imu_rate,
+            imu_gaps=m.imu_gaps,
+            imu_max_gap_s=m.imu_max_gap_s,
             message_rates_hz=rates,
             statustexts=tuple(self.statustexts),
             rejected=dict(self.rejected),

@@ -176,3 +176,27 @@ def test_reboot_seen_from_any_boot_clock_evidence():
     assert seen == [1] and tr.m.reboot_count == 1
     tr.observe_boot_clock(3.0, 17.0)  # the new clock advances normally
     assert seen == [1]
+
+
+def test_imu_gaps_duplicates_and_reordering_are_counted():
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = m2.MAVLink(None)
+    out = []
+    tr = VehicleStateTracker(on_imu=out.append)
+    hb = m2.MAVLink_heartbeat_message(10, 3, 1, 0, 3, 3)
+    tr.handle(parser.parse_buffer(hb.pack(mav))[0], 0.0)
+    stamps_us = [i * 25_000 for i in range(1, 21)]  # 40 Hz
+    stamps_us += [stamps_us[-1]]  # duplicate
+    stamps_us += [stamps_us[-1] - 25_000]  # going back
+    stamps_us += [stamps_us[-3] + 200_000]  # 0.2 s gap
+    stamps_us += [stamps_us[-1] + 25_000]
+    for k, t_us in enumerate(stamps_us):
+        msg = m2.MAVLink_raw_imu_message(t_us, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
+        tr.handle(parser.parse_buffer(msg.pack(mav))[0], 1.0 + 0.025 * k)
+    st = tr.snapshot(2.0)
+    assert len(out) == 22 and st.imu_count == 22
+    assert st.rejected["RAW_IMU"] == 2
+    assert st.imu_gaps == 1 and st.imu_max_gap_s == pytest.approx(0.2)
+    assert all(b.stamp_s > a.stamp_s for a, b in zip(out, out[1:]))
