@@ -130,6 +130,7 @@ class Autopilot:
     def reboot(self) -> None:
         """Power-cycle the flight controller: clocks, EKF, arming, mode and targets restart."""
         self.boot_s = 0.0
+        self._boot_steps = 0
         self.armed = False
         self.mode = "STABILIZE" if self.vehicle == "copter" else "MANUAL"
         self.home: tuple[float, float, float] | None = None
@@ -399,7 +400,9 @@ class Autopilot:
 
     # ------------------------------------------------------------------ step
     def step(self, dt_s: float) -> RigidState:
-        self.boot_s += dt_s
+        # boot time from a step count: no drift from summing floats
+        self._boot_steps += 1
+        self.boot_s = self._boot_steps * dt_s
         self._ekf_phases()
         if self.vehicle == "copter":
             accel, yaw_rate, motors = self._copter_control(dt_s)

@@ -90,9 +90,9 @@ class MavlinkServer:
 
     # ------------------------------------------------------------ links and streams
     def default_streams(self) -> dict[int, list[float]]:
-        s = {HEARTBEAT: [1.0, 0.0], SIMSTATE: [2.0, 0.0]}
+        s = {HEARTBEAT: [1.0, -1.0], SIMSTATE: [2.0, -1.0]}
         if self.vehicle == "rover":
-            s[SYS_STATUS] = [1.0, 0.0]
+            s[SYS_STATUS] = [1.0, -1.0]
         return s
 
     def on_new_link(self, link: Link) -> None:
@@ -169,8 +169,8 @@ class MavlinkServer:
                 step = interval
                 if mid in IMU_IDS:
                     step = interval / faults.imu_factor(sim_s)
-                # keep the phase (exact rates); after a stall, restart from now
-                slot[1] = due + step if due + step > now else now + step
+                # keep the phase (exact rates); a new stream (due < 0) or one after a stall starts now
+                slot[1] = due + step if (due >= 0 and due + step > now + 1e-9) else now + step
                 if mid in IMU_IDS and faults.imu_dropped(sim_s):
                     continue
                 if mid not in cache:
@@ -181,8 +181,8 @@ class MavlinkServer:
     # ------------------------------------------------------------ message builders
     def build(self, mid: int) -> Any | None:
         a = self.ap
-        boot_ms = int(a.boot_s * 1000) & 0xFFFFFFFF
-        boot_us = int(a.boot_s * 1e6)
+        boot_ms = int(a.boot_s * 1000 + 1e-6) & 0xFFFFFFFF
+        boot_us = int(round(a.boot_s * 1e6))
         st = a.truth
         if mid == HEARTBEAT:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
@@ -443,7 +443,7 @@ class MavlinkServer:
                 if msg.start_stop == 0 or rate <= 0:
                     link.streams.pop(mid, None)
                 elif rate <= 0.8 * self.loop_rate_hz:
-                    link.streams[mid] = [1.0 / rate, self.ap.boot_s]
+                    link.streams[mid] = [1.0 / rate, -1.0]
 
     def set_interval(self, link: Link, mid: float, interval_us: float) -> int:
         if not (math.isfinite(mid) and math.isfinite(interval_us)) or not 0 <= mid < 2**24:
@@ -469,7 +469,7 @@ class MavlinkServer:
             return DENIED
         # ArduPilot keeps intervals in whole milliseconds
         interval_s = (int(interval_us) // 1000) / 1000.0
-        link.streams[mid] = [interval_s, self.ap.boot_s]
+        link.streams[mid] = [interval_s, -1.0]
         return ACCEPTED
 
     @staticmethod
