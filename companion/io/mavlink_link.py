@@ -364,14 +364,20 @@ class MavlinkLink:
         last_replay_t: float | None = None
         replay_wall0 = time.monotonic()
         replay_t0: float | None = None
+        last_error: str | None = None
         while not self._stop.is_set():
             t_call = time.monotonic()
             try:
                 msg = self._conn.recv_match(blocking=not self.replay, timeout=0.05)
             except Exception as e:  # noqa: BLE001 - a transport fault must not kill the link
-                log.warning("MAVLink receive failed on %s: %s", self.cfg.connection, e)
+                if str(e) != last_error:
+                    log.warning("MAVLink receive failed on %s: %s (retrying)", self.cfg.connection, e)
+                    last_error = str(e)
                 self._stop.wait(0.2)
                 continue
+            if last_error is not None and msg is not None:
+                log.warning("MAVLink receive on %s works again", self.cfg.connection)
+                last_error = None
             if msg is None:
                 if self.replay:
                     self.replay_done.set()

@@ -60,6 +60,8 @@ class ScriptedAutopilot:
         self.port = self._srv.getsockname()[1]
         self._sock: socket.socket | None = None
         self._stop = threading.Event()
+        self._drop = threading.Event()
+        self.accepted = 0
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
@@ -98,20 +100,29 @@ class ScriptedAutopilot:
                 s.close()
 
     # -- the loop
+    def drop_client(self) -> None:
+        """Close the client's connection (as a restarting autopilot would); the peer accepts again."""
+        self._drop.set()
+
     def _run(self) -> None:
         self._srv.settimeout(0.05)
         while not self._stop.is_set():
             try:
                 sock, _ = self._srv.accept()
-                break
             except socket.timeout:
                 continue
-        else:
-            return
+            self.accepted += 1
+            self._serve(sock)
+            with self._lock:
+                self._sock = None
+            sock.close()
+            self._drop.clear()
+
+    def _serve(self, sock: socket.socket) -> None:
         sock.settimeout(0.005)
         with self._lock:
             self._sock = sock
-        while not self._stop.is_set():
+        while not self._stop.is_set() and not self._drop.is_set():
             now = time.monotonic()
             try:
                 if now >= self.next_hb:

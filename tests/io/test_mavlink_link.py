@@ -263,3 +263,13 @@ def test_blocking_command_from_a_callback_is_refused(peer, link):
     link.add_imu_listener(cb)
     link.wait_streams(10.0)
     assert done.wait(5.0) and errors and "callback" in str(errors[0])
+
+
+def test_tcp_link_reconnects_after_the_peer_drops_it(peer, link):
+    link.wait_streams(10.0)
+    n_hb = sum(1 for m in peer.received if m.get_type() == "HEARTBEAT")
+    peer.drop_client()
+    peer.wait_received(lambda m: peer.accepted >= 2 and m.get_type() == "HEARTBEAT" and
+                       sum(1 for x in peer.received if x.get_type() == "HEARTBEAT") > n_hb + 1, 10.0)
+    link.set_mode("GUIDED")  # commands work over the new connection
+    assert peer.custom_mode == 15
