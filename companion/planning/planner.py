@@ -23,6 +23,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -77,14 +78,16 @@ def copter_down_profile(costmap: Costmap, waypoints_ne: NDArray, cruise_height_m
     """
     g = costmap.grid
     r = max(int(math.ceil(radius_m / g.resolution_m)), 0)
+    known = np.isfinite(costmap.ground)
+    # highest known ground within the footprint square around every cell (unknown -> -1e6)
+    top = cv2.dilate(np.where(known, costmap.ground, np.float32(-1e6)).astype(np.float32),
+                     np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     out = np.empty(len(waypoints_ne))
     last = fallback_ground_elev_m
     for k, (n, e) in enumerate(waypoints_ne):
         i, j = g.cell_of(float(n), float(e))
-        win = costmap.ground[max(i - r, 0):min(i + r + 1, g.size), max(j - r, 0):min(j + r + 1, g.size)]
-        vals = win[np.isfinite(win)] if win.size else win
-        if vals.size:
-            last = float(vals.max())
+        if g.contains(i, j) and top[i, j] > -1e5:
+            last = float(top[i, j])
         out[k] = -(last + cruise_height_m)
     return out
 

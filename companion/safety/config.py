@@ -11,6 +11,8 @@ class SafetyConfig:
     depth_slow_age_s: float = 0.3  # depth older than this slows the vehicle [s]
     map_max_age_s: float = 0.7  # costmap built from depth older than this is stale: hold [s]
     pose_max_age_s: float = 0.3  # pose older than this is stale: hold [s]
+    scale_max_age_s: float = 0.7  # a scale-check consensus older than this is stale: hold [s]
+    vio_max_age_s: float = 0.5  # a VIO health report older than this is stale: hold [s]
     imu_min_rate_hz: float = 30.0  # IMU slower than this: hold [Hz]
     link_max_silence_s: float = 1.5  # no autopilot heartbeat for this long: hold [s]
     vio_min_features: int = 20  # fewer tracked features than this: slow [-]
@@ -33,7 +35,8 @@ class SafetyConfig:
     descent_radius_m: float = 1.0  # radius of the disc below the vehicle judged for descent [m]
 
     def validate(self) -> None:
-        for name in ("depth_max_age_s", "map_max_age_s", "pose_max_age_s", "link_max_silence_s"):
+        for name in ("depth_max_age_s", "map_max_age_s", "pose_max_age_s", "link_max_silence_s", "scale_max_age_s",
+                     "vio_max_age_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.depth_slow_age_s > self.depth_max_age_s:

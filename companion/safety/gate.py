@@ -151,12 +151,16 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
         hold.append("no IMU" if x.imu_rate_hz is None else f"IMU {x.imu_rate_hz:.0f}Hz")
     if x.vio is None:
         hold.append("no VIO")
+    elif now - x.vio.stamp_s > cfg.vio_max_age_s:
+        hold.append(f"VIO stale {now - x.vio.stamp_s:.1f}s")
     elif not x.vio.initialised:
         hold.append("VIO not initialised")
     elif x.vio.tracked_features < cfg.vio_min_features:
         slow.append(f"VIO {x.vio.tracked_features} feats")
     if x.scale is None:
         hold.append("no scale check")
+    elif now - x.scale.stamp_s > cfg.scale_max_age_s:
+        hold.append(f"scale check stale {now - x.scale.stamp_s:.1f}s")
     elif x.scale.verdict is Verdict.FAILED:
         hold.append("scale failed")
     elif x.scale.verdict is Verdict.DEGRADED:

@@ -142,11 +142,13 @@ class PipelineBenchResult:
     path_found_fraction: float
     latency_ms: float | None = None
     latency_note: str = "camera-to-setpoint latency is measured by the daemon loop"
+    stages_cpu_ms: dict[str, dict[str, float]] = field(default_factory=dict)  # thread CPU time, immune to load
 
     def to_dict(self) -> dict[str, object]:
         return {
             "scene": self.scene, "vehicle": self.vehicle, "resolution": f"{self.width}x{self.height}",
-            "frames": self.frames, "stages_ms": self.stages_ms, "total_ms": self.total_ms,
+            "frames": self.frames, "stages_ms": self.stages_ms, "stages_cpu_ms": self.stages_cpu_ms,
+            "total_ms": self.total_ms,
             "mapping_plan_total_ms": self.total_ms.get("mapping_plan_median"),
             "points_per_frame": self.points_per_frame, "path_found_fraction": self.path_found_fraction,
             "latency_ms": self.latency_ms, "latency_note": self.latency_note,
@@ -253,24 +255,30 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
     planner = Planner(pcfg, vehicle)
     gen = SetpointGenerator(pcfg, vehicle)
     times: dict[str, list[float]] = {s: [] for s in STAGES}
+    cpu: dict[str, list[float]] = {s: [] for s in STAGES}
     npts: list[int] = []
     found = 0
     for k, (T_wb, dm) in enumerate(seq):
         pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
         t = [time.perf_counter()]
+        c = [time.thread_time()]
         cloud = depth_to_cloud(dm, mcfg.cloud_stride_px, mcfg.min_range_m, mcfg.max_range_m, mcfg.max_point_sigma_m)
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         emap.recenter(pos[0], pos[1])
         seg = segment_ground(cloud, emap.grid, mcfg.ground_slope_limit_deg, mcfg.obstacle_threshold_m,
                              mcfg.ground_smoothing, mcfg.hidden_range_m, mcfg.hidden_min_gap_m,
                              mcfg.hidden_spacing_factor)
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         emap.fuse(seg, dm.stamp_s)
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         trav = assess(emap, vehicle, (pos[0], pos[1]))
         cm = build_costmap(trav, dm.stamp_s, vehicle.footprint_radius_m, pcfg.clearance_m, mcfg.sigma_inflation_k,
                            mcfg.inflation_decay_m, mcfg.inflation_weight)
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         try:
             res = planner.plan(cm, pos, goal_ne, dm.stamp_s)
             ok = True
@@ -278,12 +286,16 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
             log.debug("frame %d: %s", k, e)
             ok = False
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         if ok:
             gen.step(res.path, pos, dm.stamp_s, trusted_range_m(dm, pcfg.trusted_sigma_m))
         t.append(time.perf_counter())
+        c.append(time.thread_time())
         if k >= warmup:
             for s, a, b in zip(STAGES, t[:-1], t[1:]):
                 times[s].append((b - a) * 1e3)
+            for s, a, b in zip(STAGES, c[:-1], c[1:]):
+                cpu[s].append((b - a) * 1e3)
             npts.append(len(cloud))
             found += int(ok)
 
@@ -291,13 +303,16 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         return {"median": round(statistics.median(v), 3), "p90": round(float(np.percentile(v, 90)), 3)}
 
     totals = [sum(times[s][i] for s in MAPPING_STAGES) for i in range(frames)]
+    cpu_totals = [sum(cpu[s][i] for s in MAPPING_STAGES) for i in range(frames)]
     all_totals = [sum(times[s][i] for s in STAGES) for i in range(frames)]
     return PipelineBenchResult(
         used, vehicle_kind, K.width, K.height, frames, {s: stats(v) for s, v in times.items()},
         {"mapping_plan_median": round(statistics.median(totals), 3),
          "mapping_plan_p90": round(float(np.percentile(totals, 90)), 3),
-         "all_stages_median": round(statistics.median(all_totals), 3)},
-        float(statistics.median(npts)), found / frames, latency_ms)
+         "all_stages_median": round(statistics.median(all_totals), 3),
+         "mapping_plan_cpu_median": round(statistics.median(cpu_totals), 3)},
+        float(statistics.median(npts)), found / frames, latency_ms,
+        stages_cpu_ms={s: stats(v) for s, v in cpu.items()})
 
 
 def main(argv: list[str]) -> int:
@@ -320,8 +335,9 @@ def main(argv: list[str]) -> int:
         print(f"pipeline benchmark, {r.scene}, {r.vehicle}, {r.width}x{r.height}, {r.frames} frames, "
               f"{r.points_per_frame:.0f} points/frame, pid {os.getpid()}")
         for s in STAGES:
-            print(f"  {s:<9} median {r.stages_ms[s]['median']:7.3f} ms   p90 {r.stages_ms[s]['p90']:7.3f} ms")
+            print(f"  {s:<9} median {r.stages_ms[s]['median']:7.3f} ms   p90 {r.stages_ms[s]['p90']:7.3f} ms"
+                  f"   (cpu median {r.stages_cpu_ms[s]['median']:7.3f} ms)")
         print(f"  cloud+ground+map+costmap+plan: median {r.total_ms['mapping_plan_median']:.3f} ms, "
-              f"p90 {r.total_ms['mapping_plan_p90']:.3f} ms; path found in {100 * r.path_found_fraction:.0f} % of frames")
+              f"p90 {r.total_ms['mapping_plan_p90']:.3f} ms, cpu median {r.total_ms['mapping_plan_cpu_median']:.3f} ms; path found in {100 * r.path_found_fraction:.0f} % of frames")
         print(f"  latency_ms: {r.latency_ms if r.latency_ms is not None else 'n/a (measured by the daemon loop)'}")
     return 0

@@ -52,6 +52,8 @@ COPTER = VehicleConfig(kind="copter")
 FAILURES = [
     (dict(scale=ScaleConsensus(9.9, Verdict.FAILED, (), ("jump",))), "scale failed"),
     (dict(scale=None), "no scale check"),
+    (dict(scale=ScaleConsensus(8.0, Verdict.HEALTHY, (), ())), "scale check stale"),
+    (dict(vio=VioHealth(8.0, True, 120, 5.0, True, 200.0)), "VIO stale"),
     (dict(depth_stamp_s=9.0), "depth stale"),
     (dict(depth_stamp_s=None), "no depth"),
     (dict(map_stamp_s=9.0), "map stale"),
