@@ -4,22 +4,29 @@ Public API (what the daemon loop uses)::
 
     link = MavlinkLink.open(cfg.mavlink, vehicle_kind="rover")   # any pymavlink connection string
     state = link.wait_connected(timeout_s=10)      # VehicleState once the autopilot's HEARTBEAT arrived
+                                                   # (LinkError if it says copter and we are a rover)
     report = link.wait_streams(timeout_s=10)       # StreamReport: requested / accepted / DENIED fallbacks
-    link.verify_rates(window_s=2)                  # measured rates against the accepted ones
+    report = link.verify_rates(window_s=2)         # measured rates against the accepted ones
     link.state                                     # thread-safe VehicleState snapshot (vehicle_state.py)
+    link.wait_for(lambda s: s.ekf_ok, timeout_s=30)   # block on a state condition (LinkError on timeout)
     sample = link.imu_queue.get(timeout=1)         # companion.types.ImuSample, companion clock
     link.add_imu_listener(fn)                      # or a callback per ImuSample (receive thread)
+    link.add_statustext_listener(fn)               # joined STATUSTEXTs from the autopilot
+    link.add_message_listener("MISSION_ITEM_INT", fn)  # fn(fields: dict, stamp_s) for any message type
     link.set_mode("GUIDED"); link.arm(); link.takeoff(3.0); link.hold(); link.land(); link.disarm()
     link.command(MAV_CMD, params)                  # COMMAND_LONG with ack, timeout and retry
     link.send_setpoint(setpoint)                   # companion.types.Setpoint -> SET_POSITION_TARGET_LOCAL_NED
-    streamer = link.setpoint_streamer(); streamer.update(setpoint)   # steady resend from its own thread
+    streamer = link.setpoint_streamer(); streamer.update_setpoint(setpoint)  # steady resend, own thread
     link.statustext("scale check failed: holding", severity=4)
+    link.alive()                                   # each loop cycle, with cfg.heartbeat_watchdog_s > 0
     link.close()
 
 Identity: the autopilot's system id (``cfg.target_system``, or the first autopilot HEARTBEAT's) and
 component id ``cfg.source_component`` (191, MAV_COMP_ID_ONBOARD_COMPUTER); HEARTBEAT type 18
 (ONBOARD_CONTROLLER), autopilot 8 (INVALID) at 1 Hz. Nothing is sent before the system id is known,
-so the link never speaks as system 255 (which ArduPilot would treat as the ground station).
+and system 255 is never adopted nor used (ArduPilot would take us for the ground station). With
+``cfg.heartbeat_watchdog_s`` > 0 the HEARTBEAT stops when the daemon loop stops calling
+:meth:`MavlinkLink.alive`, so a hung daemon does not look alive.
 
 Callbacks must not call blocking methods (commands, ``set_mode``, ``wait_*``): they run on the
 receive thread that delivers the answers; doing so raises :class:`ContractError`.
@@ -37,9 +44,19 @@ from autopilots that do not fill the target), from the autopilot; IN_PROGRESS ex
 ``cfg.command_retries`` tries with ``confirmation`` counting up. :class:`CommandError` carries the
 command and the result on rejection or silence.
 
-Stream requests use MAV_CMD_SET_MESSAGE_INTERVAL. A DENIED rate (ArduPilot: above 0.8 x
-SCHED_LOOP_RATE) is retried down a ladder of common rates until one is accepted; the report says
-so. IMU message types are tried in ``cfg.imu_messages`` order until one is accepted.
+Stream requests use MAV_CMD_SET_MESSAGE_INTERVAL. ArduPilot answers DENIED both above 0.8 x
+SCHED_LOOP_RATE and for a message it cannot send; after a DENIED the link probes 1 Hz (DENIED
+again: the message is unavailable) and then walks a ladder of common rates down to the highest
+accepted one; the report says which ("fallback"). IMU message types are tried in
+``cfg.imu_messages`` order until one is accepted, and only that type becomes ImuSamples. The
+streams are requested again after an autopilot reboot (which forgets requested rates).
+
+Clocks: IMU samples, positions and attitudes carry the autopilot's sample time converted to the
+companion's monotonic clock through TIMESYNC (min-RTT filtered, :mod:`companion.io.timesync`).
+On a live link no IMU sample is emitted before the first TIMESYNC answer (unless none comes for
+``cfg.timesync_grace_s``; then arrival times are used, and logged); IMU stamps strictly increase.
+A reboot is detected when the boot clock (SYSTEM_TIME, TIMESYNC answers, IMU stamps) falls behind
+its prediction; ``VehicleState.reboot_count`` counts them.
 
 A ``.tlog`` connection string replays the log (paced by ``cfg.replay_speed``) through the same
 tracker, with the log's timestamps as the clock; such a link is read-only (sending raises
