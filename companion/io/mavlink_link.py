@@ -77,7 +77,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
-from companion.errors import CommandError, ContractError, LinkError
+from companion.errors import CommandError, ConfigError, ContractError, LinkError
 from companion.io.config import MavlinkConfig
 from companion.io.recorder import TlogRecorder
 from companion.io.timesync import TimeSync
@@ -251,7 +251,10 @@ class MavlinkLink:
         """
         if vehicle_kind not in ("rover", "copter"):
             raise ContractError(f"vehicle_kind must be 'rover' or 'copter', got {vehicle_kind!r}")
-        cfg.validate()
+        try:
+            cfg.validate()
+        except ValueError as e:
+            raise ConfigError(f"mavlink: {e}") from e
         mavutil, mavlink = _pymavlink()
         conn_str, baud = cfg.connection, cfg.baud
         replay = is_tlog(conn_str)

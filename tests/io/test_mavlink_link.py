@@ -273,3 +273,14 @@ def test_tcp_link_reconnects_after_the_peer_drops_it(peer, link):
                        sum(1 for x in peer.received if x.get_type() == "HEARTBEAT") > n_hb + 1, 10.0)
     link.set_mode("GUIDED")  # commands work over the new connection
     assert peer.custom_mode == 15
+
+
+def test_bad_config_and_unreachable_connection_are_named():
+    from companion.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="target_system must be 0..254"):
+        MavlinkLink.open(MavlinkConfig(target_system=255), "rover")
+    with pytest.raises(ContractError, match="vehicle_kind must be 'rover' or 'copter'"):
+        MavlinkLink.open(MavlinkConfig(), "boat")
+    with pytest.raises(LinkError, match="cannot open MAVLink connection '/dev/nonexistent_tty0'"):
+        MavlinkLink.open(MavlinkConfig(connection="/dev/nonexistent_tty0"), "rover")
