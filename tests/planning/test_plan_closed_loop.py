@@ -112,3 +112,32 @@ def test_gate_hold_stops_the_loop() -> None:
     assert out.setpoint is not None and out.setpoint.velocity_ned_m_s == (0.0, 0.0, 0.0)
     assert out.setpoint.position_ned_m == (1.0, 2.0, 0.0)
     assert "scale failed" in out.reasons
+
+
+def test_copter_flies_over_low_obstacles_and_around_tall_ones() -> None:
+    low = (4.0, 5.0, -4.0, 4.0, 1.0)  # too wide to go around cheaply
+    tall = (9.0, 10.0, -1.5, 1.5, 6.0)
+    scene = AnalyticScene(boxes=[low, tall], sigma_k=0.002)
+    vehicle = VehicleConfig(kind="copter", cruise_height_m=3.0)
+    mcfg = MappingConfig(resolution_m=0.2, size_m=30.0)
+    emap = ElevationMap(mcfg)
+    for north in (0.0, 0.5, 1.0):
+        for yaw in (-0.3, 0.0, 0.3):
+            emap.integrate(scene.depth_map(K, camera_pose(north, 0.0, 3.0, yaw, math.radians(25)), 0.0), (0.0, 0.0))
+    cm = build_costmap(assess(emap, vehicle, (0.0, 0.0)), 0.0, vehicle.footprint_radius_m, 0.3,
+                       mcfg.sigma_inflation_k)
+    res = Planner(PlanningConfig(), vehicle).plan(cm, (0.0, 0.0, -3.0), (13.0, 0.0), 0.0)
+    wp, down = res.path.waypoints_ne_m, res.path.down_m
+    dense = np.array([wp[k] + (wp[k + 1] - wp[k]) * t for k in range(len(wp) - 1) for t in np.linspace(0, 1, 50)])
+    # around the tall box: never over it, and off the straight line beside it
+    over_tall = (dense[:, 0] > tall[0] - 0.3) & (dense[:, 0] < tall[1] + 0.3)
+    assert np.all(np.abs(dense[over_tall, 1]) > tall[3] + vehicle.footprint_radius_m)
+    # over the low box (not around it), and high enough above its top
+    near_low = (dense[:, 0] > low[0]) & (dense[:, 0] < low[1])
+    assert near_low.any() and np.all(np.abs(dense[near_low, 1]) < low[3])
+    over_low = (wp[:, 0] >= low[0] - 0.5) & (wp[:, 0] <= low[1] + 0.5)
+    assert over_low.any()
+    assert np.all(-down[over_low] >= low[4] + mcfg.copter_vertical_clearance_m)
+    # and at cruise height above the flat ground where nothing is below
+    clear_ground = wp[:, 0] < low[0] - 1.0
+    assert np.allclose(down[clear_ground], -3.0, atol=0.1)
