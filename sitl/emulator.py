@@ -95,7 +95,8 @@ def _check_depth(depth_m: NDArray) -> NDArray[np.float32]:
 
 def noise_sigma_rel(depth_m: NDArray, near: float, per_m: float) -> NDArray[np.float32]:
     """Relative depth error 1-sigma at each depth: ``near + per_m * z``."""
-    return (near + per_m * np.asarray(depth_m, dtype=np.float32)).astype(np.float32)
+    out: NDArray[np.float32] = (near + per_m * np.asarray(depth_m, dtype=np.float32)).astype(np.float32)
+    return out
 
 
 def smear_inverse_depth(inv_depth: NDArray, sigma_px: float) -> NDArray[np.float32]:
@@ -104,7 +105,8 @@ def smear_inverse_depth(inv_depth: NDArray, sigma_px: float) -> NDArray[np.float
     inv = np.asarray(inv_depth, dtype=np.float32)
     if sigma_px <= 0:
         return inv.copy()
-    return cv2.GaussianBlur(inv, (0, 0), sigmaX=float(sigma_px), borderType=cv2.BORDER_REFLECT)
+    return np.asarray(cv2.GaussianBlur(inv, (0, 0), sigmaX=float(sigma_px), borderType=cv2.BORDER_REFLECT),
+                      dtype=np.float32)
 
 
 def fit_affine_inverse(pred: NDArray, depth_m: NDArray, mask: NDArray | None = None) -> tuple[float, float]:
@@ -249,7 +251,8 @@ class DepthNetworkEmulator:
         up = cv2.resize(self._smooth, (w, h), interpolation=cv2.INTER_CUBIC)
         # bicubic interpolation lowers the variance between grid nodes; renormalise to unit sigma
         std = float(up.std())
-        return up / std if std > 1e-6 else up
+        out: NDArray[np.float32] = (up / std if std > 1e-6 else up).astype(np.float32, copy=False)
+        return out
 
     def _apply_textureless(self, inv: NDArray[np.float32]) -> None:
         h, w = inv.shape

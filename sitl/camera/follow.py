@@ -246,7 +246,7 @@ class SimStateFollower:
         dn, de, dd = self.state.origin.to_ned(lat, lon, alt)
         n = float(self.world.start_ne_m[0] + dn)
         e = float(self.world.start_ne_m[1] + de)
-        R = R_from_quat([m.q1, m.q2, m.q3, m.q4])
+        R = R_from_quat(np.array([m.q1, m.q2, m.q3, m.q4], dtype=np.float64))
         if self.uses_terrain:
             d = float(self.world.terrain_down_m(n, e))
             _, _, yaw = euler_from_R(R)

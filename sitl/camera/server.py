@@ -49,14 +49,17 @@ log = logging.getLogger(__name__)
 
 
 class RenderResult(Protocol):
-    bgr: NDArray[np.uint8]
-    depth_m: NDArray[np.float32]
+    @property
+    def bgr(self) -> NDArray[np.uint8]: ...
+
+    @property
+    def depth_m(self) -> NDArray[np.float32]: ...
 
 
 class RendererLike(Protocol):
     """What the sensor needs from ``sitl.camera.render.Renderer``."""
 
-    def render(self, T_world_cam: NDArray[np.float64], exposure: float = 1.0, noise_sigma: float = ...,
+    def render(self, T_world_cam: NDArray[Any], *, exposure: float = 1.0, noise_sigma: float = ...,
                rng: np.random.Generator | None = None) -> RenderResult: ...
 
 

@@ -262,8 +262,10 @@ def test_camera_rides_on_the_simulated_vehicle(world, renderer) -> None:
         rig.close()
 
 
-def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world) -> None:
+def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world, renderer) -> None:
     from sitl.vehicle import Simulator, SimulatorConfig
+
+    renderer.render(np.eye(4))  # compiles (and caches) the ray caster here, not inside the child process
 
     sim = Simulator(SimulatorConfig(vehicle="rover", endpoints=["tcpin:127.0.0.1:0"], ekf_delay_s=0.0))
     sim.start()
@@ -284,7 +286,7 @@ def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world) -> Non
         src = SimStreamSource(f"tcp:127.0.0.1:{cam_port}", CAM.T_body_cam())
         src.open()
         try:
-            f = src.read(timeout_s=30.0)
+            f = src.read(timeout_s=60.0)
             assert f is not None
             assert fs.ATTACH_EMULATOR_INV_DEPTH in f.attachments
             assert 0.0 < f.capture_boot_s <= sim.boot_s + 0.2  # the vehicle's boot clock
