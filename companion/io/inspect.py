@@ -69,6 +69,7 @@ def build_report(st: VehicleState, history: dict[str, Any], rates: dict[str, flo
         "ekf_ok": st.ekf_ok,
         "home": _geo(st.home),
         "origin": _geo(st.origin),
+        "origin_source": st.origin_source,
         "landed_state": st.landed_state,
         "reboots": st.reboot_count,
         "streams": streams,

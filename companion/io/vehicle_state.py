@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from companion.geometry.geodetic import GeoOrigin
 from companion.io.timesync import TimeSync, TimeSyncStatus
 from companion.types import ImuSample
 
@@ -342,7 +343,8 @@ class VehicleState:
     ekf: EkfStatus | None
     home: GeoPoint | None
     home_ned_m: tuple[float, float, float] | None  # home in the local NED frame of the origin
-    origin: GeoPoint | None
+    origin: GeoPoint | None  # EKF origin: the geodetic point of local NED (0, 0, 0)
+    origin_source: str | None  # "GPS_GLOBAL_ORIGIN", or "HOME_POSITION" (derived from home and its local position)
     position_ned_m: tuple[float, float, float] | None
     velocity_ned_m_s: tuple[float, float, float] | None
     position_stamp_s: float | None  # autopilot sample time on our clock (TIMESYNC), else arrival [s]
@@ -392,6 +394,7 @@ class _Mut:
     home: GeoPoint | None = None
     home_ned_m: tuple[float, float, float] | None = None
     origin: GeoPoint | None = None
+    origin_source: str | None = None
     position_ned_m: tuple[float, float, float] | None = None
     velocity_ned_m_s: tuple[float, float, float] | None = None
     position_stamp_s: float | None = None
@@ -579,7 +582,7 @@ class VehicleStateTracker:
         log.warning("autopilot reboot detected: boot time %.1f s expected, %.1f s seen (reboot #%d)",
                     prev_ms * 1e-3, boot_ms * 1e-3, self.m.reboot_count)
         self.timesync.reset()
-        self.m.home = self.m.home_ned_m = self.m.origin = None
+        self.m.home = self.m.home_ned_m = self.m.origin = self.m.origin_source = None
         self.m.ekf = None
         self.m.position_ned_m = self.m.velocity_ned_m_s = self.m.position_stamp_s = None
         self.m.imu_last_boot_s = None
@@ -618,6 +621,13 @@ class VehicleStateTracker:
         self.m.home = g
         if _finite(msg.x, msg.y, msg.z):
             self.m.home_ned_m = (float(msg.x), float(msg.y), float(msg.z))
+            if self.m.origin_source != "GPS_GLOBAL_ORIGIN":
+                # HOME_POSITION carries home both geodetic and in the local frame: the origin is
+                # home moved back by its local position (for autopilots that do not send the origin)
+                lat, lon, alt = GeoOrigin(g.lat_deg, g.lon_deg, g.alt_m).to_geodetic(
+                    -self.m.home_ned_m[0], -self.m.home_ned_m[1], -self.m.home_ned_m[2])
+                self.m.origin = GeoPoint(lat, lon, alt)
+                self.m.origin_source = "HOME_POSITION"
 
     def _origin(self, msg: Any, now_s: float) -> None:
         g = self._geo(msg.latitude, msg.longitude, msg.altitude)
@@ -625,6 +635,7 @@ class VehicleStateTracker:
             self._reject("GPS_GLOBAL_ORIGIN", f"lat/lon {msg.latitude}, {msg.longitude} out of range")
             return
         self.m.origin = g
+        self.m.origin_source = "GPS_GLOBAL_ORIGIN"
 
     def _local_position(self, msg: Any, now_s: float) -> None:
         vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
@@ -791,6 +802,7 @@ class VehicleStateTracker:
             home=m.home,
             home_ned_m=m.home_ned_m,
             origin=m.origin,
+            origin_source=m.origin_source,
             position_ned_m=m.position_ned_m,
             velocity_ned_m_s=m.velocity_ned_m_s,
             position_stamp_s=m.position_stamp_s,

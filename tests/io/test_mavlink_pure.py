@@ -200,3 +200,28 @@ def test_imu_gaps_duplicates_and_reordering_are_counted():
     assert st.rejected["RAW_IMU"] == 2
     assert st.imu_gaps == 1 and st.imu_max_gap_s == pytest.approx(0.2)
     assert all(b.stamp_s > a.stamp_s for a, b in zip(out, out[1:]))
+
+
+def test_origin_from_home_position_until_gps_global_origin_arrives():
+    from companion.geometry.geodetic import GeoOrigin
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = m2.MAVLink(None)
+    tr = VehicleStateTracker()
+
+    def feed(msg, t):
+        tr.handle(parser.parse_buffer(msg.pack(mav))[0], t)
+
+    feed(m2.MAVLink_heartbeat_message(10, 3, 1, 0, 3, 3), 0.0)
+    # home 10 m north, 5 m east, 1 m below the origin (-35.0, 149.0, 500 m)
+    o = GeoOrigin(-35.0, 149.0, 500.0)
+    lat, lon, alt = o.to_geodetic(10.0, 5.0, 1.0)
+    feed(m2.MAVLink_home_position_message(round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 10.0, 5.0, 1.0,
+                                          (1, 0, 0, 0), 0, 0, 0), 1.0)
+    st = tr.snapshot(1.0)
+    assert st.origin_source == "HOME_POSITION"
+    assert o.to_ned(st.origin.lat_deg, st.origin.lon_deg, st.origin.alt_m) == pytest.approx((0, 0, 0), abs=0.02)
+    feed(m2.MAVLink_gps_global_origin_message(-350000000, 1490000000, 500000), 2.0)
+    st = tr.snapshot(2.0)
+    assert st.origin_source == "GPS_GLOBAL_ORIGIN" and st.origin.lat_deg == pytest.approx(-35.0)

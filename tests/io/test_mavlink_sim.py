@@ -205,6 +205,7 @@ def test_inspect_live_on_the_simulator(rover_sim, capsys):
     assert r["streams"]["streams"][r["imu_message"]]["accepted_hz"] == pytest.approx(40.0)
     assert 34.0 <= r["imu_rate_hz"] <= 44.0 and r["imu_ok_for_vio"] == (r["imu_rate_hz"] >= 38.0)
     assert r["home"] is not None and r["ekf_flags"] is not None
+    assert r["origin"] is not None and r["origin_source"] in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
 
 
 def test_copter_takeoff_setpoint_brake_land_and_link_loss(copter_sim):
