@@ -25,7 +25,9 @@ from pymavlink.dialects.v20 import ardupilotmega as m2  # noqa: E402
 
 class ScriptedAutopilot:
     def __init__(self, vehicle: str = "rover", loop_rate_hz: float = 50.0, sysid: int = 1,
-                 ack_commands: bool = True, timesync: bool = True, signing_key: bytes | None = None) -> None:
+                 ack_commands: bool = True, timesync: bool = True, signing_key: bytes | None = None,
+                 px4: bool = False) -> None:
+        self.px4 = px4  # PX4: autopilot 12, custom_mode = (main << 16) | (sub << 24)
         self.vehicle = vehicle
         self.max_rate_hz = 0.8 * loop_rate_hz
         self.mav = m2.MAVLink(None, srcSystem=sysid, srcComponent=1)
@@ -128,7 +130,7 @@ class ScriptedAutopilot:
                 if now >= self.next_hb:
                     self.next_hb = now + 1.0
                     base = m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m2.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-                    self.send(m2.MAVLink_heartbeat_message(self.heartbeat_type, m2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                    self.send(m2.MAVLink_heartbeat_message(self.heartbeat_type, 12 if self.px4 else 3,
                                                            base, self.custom_mode, m2.MAV_STATE_STANDBY, 3))
                 for mid, iv in list(self.intervals.items()):
                     if now >= self.next_due.get(mid, 0.0):
@@ -198,7 +200,7 @@ class ScriptedAutopilot:
             self.next_due[mid] = 0.0
             self._ack(msg, m2.MAV_RESULT_ACCEPTED)
         elif msg.command == m2.MAV_CMD_DO_SET_MODE:
-            self.custom_mode = int(msg.param2)
+            self.custom_mode = (int(msg.param2) << 16) | (int(msg.param3) << 24) if self.px4 else int(msg.param2)
             self._ack(msg, m2.MAV_RESULT_ACCEPTED)
             self.next_hb = 0.0
         elif msg.command == m2.MAV_CMD_COMPONENT_ARM_DISARM:

@@ -284,3 +284,17 @@ def test_bad_config_and_unreachable_connection_are_named():
         MavlinkLink.open(MavlinkConfig(), "boat")
     with pytest.raises(LinkError, match="cannot open MAVLink connection '/dev/nonexistent_tty0'"):
         MavlinkLink.open(MavlinkConfig(connection="/dev/nonexistent_tty0"), "rover")
+
+
+def test_px4_modes_by_name():
+    p = ScriptedAutopilot("copter", loop_rate_hz=400.0, px4=True)
+    try:
+        with MavlinkLink.open(_cfg(p.port, request_streams=False), "copter") as lk:
+            st = lk.wait_connected(5.0)
+            assert st.autopilot == "px4" and st.mode == "UNKNOWN(0)"  # custom_mode 0 is no PX4 mode
+            lk.set_mode("OFFBOARD")
+            assert p.custom_mode == 6 << 16 and lk.state.mode == "OFFBOARD"
+            lk.hold()
+            assert p.custom_mode == (4 << 16) | (3 << 24) and lk.state.mode == "AUTO.LOITER"
+    finally:
+        p.close()
