@@ -221,9 +221,10 @@ def _patch_root(h00: float, h10: float, h01: float, h11: float, u0: float, v0: f
     return math.inf
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def _terrain_in_block(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, ta: float, tb: float,
-                      I: int, J: int, bc: int, grid: np.ndarray, n0: float, e0: float, res: float) -> float:
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _terrain_in_block(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, id0: float, id1: float,
+                      ta: float, tb: float, I: int, J: int, bc: int, grid: np.ndarray, n0: float, e0: float,
+                      res: float) -> float:
     """Exact first terrain hit t in [ta, tb] within block (I, J), walking its cells; inf if none."""
     ni, nj = grid.shape
     i_lo = I * bc
@@ -232,34 +233,34 @@ def _terrain_in_block(o0: float, o1: float, o2: float, d0: float, d1: float, d2:
     j_hi = min(J * bc + bc, nj - 1) - 1
     pn = o0 + d0 * ta
     pe = o1 + d1 * ta
-    i = min(max(int(math.floor((pn - n0) / res)), i_lo), i_hi)
-    j = min(max(int(math.floor((pe - e0) / res)), j_lo), j_hi)
+    inv = 1.0 / res
+    i = min(max(int(math.floor((pn - n0) * inv)), i_lo), i_hi)
+    j = min(max(int(math.floor((pe - e0) * inv)), j_lo), j_hi)
     if d0 > 0:
         si = 1
-        tmi = (n0 + (i + 1) * res - o0) / d0
-        tdi = res / d0
+        tmi = (n0 + (i + 1) * res - o0) * id0
+        tdi = res * id0
     elif d0 < 0:
         si = -1
-        tmi = (n0 + i * res - o0) / d0
-        tdi = -res / d0
+        tmi = (n0 + i * res - o0) * id0
+        tdi = -res * id0
     else:
         si = 0
         tmi = math.inf
         tdi = math.inf
     if d1 > 0:
         sj = 1
-        tmj = (e0 + (j + 1) * res - o1) / d1
-        tdj = res / d1
+        tmj = (e0 + (j + 1) * res - o1) * id1
+        tdj = res * id1
     elif d1 < 0:
         sj = -1
-        tmj = (e0 + j * res - o1) / d1
-        tdj = -res / d1
+        tmj = (e0 + j * res - o1) * id1
+        tdj = -res * id1
     else:
         sj = 0
         tmj = math.inf
         tdj = math.inf
     t = ta
-    inv = 1.0 / res
     while True:
         te = min(tmi, tmj, tb)
         h00 = grid[i, j]
@@ -289,7 +290,7 @@ def _terrain_in_block(o0: float, o1: float, o2: float, d0: float, d1: float, d2:
                 return math.inf
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@nb.njit(cache=True, fastmath=_FM, inline="always")
 def trace(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, tmax: float,
           cyl: np.ndarray, sph: np.ndarray, cap: np.ndarray, grid: np.ndarray, n0: float, e0: float, res: float,
           bc: int, bs: float, nbi: int, nbj: int, ter_top: np.ndarray, obj_top: np.ndarray, obj_bot: np.ndarray,
@@ -300,48 +301,53 @@ def trace(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, tmax
     t1 = tmax
     n_hi = n0 + (grid.shape[0] - 1) * res
     e_hi = e0 + (grid.shape[1] - 1) * res
+    id0 = 1.0 / d0 if d0 != 0.0 else math.inf
+    id1 = 1.0 / d1 if d1 != 0.0 else math.inf
     if abs(d0) < 1e-12:
         if o0 < n0 or o0 > n_hi:
             return math.inf, KIND_SKY, -1
+        d0 = 0.0
     else:
-        ta = (n0 - o0) / d0
-        tb = (n_hi - o0) / d0
+        ta = (n0 - o0) * id0
+        tb = (n_hi - o0) * id0
         t0 = max(t0, min(ta, tb))
         t1 = min(t1, max(ta, tb))
     if abs(d1) < 1e-12:
         if o1 < e0 or o1 > e_hi:
             return math.inf, KIND_SKY, -1
+        d1 = 0.0
     else:
-        ta = (e0 - o1) / d1
-        tb = (e_hi - o1) / d1
+        ta = (e0 - o1) * id1
+        tb = (e_hi - o1) * id1
         t0 = max(t0, min(ta, tb))
         t1 = min(t1, max(ta, tb))
     if t0 >= t1:
         return math.inf, KIND_SKY, -1
+    ibs = 1.0 / bs
     pn = o0 + d0 * t0
     pe = o1 + d1 * t0
-    I = min(max(int(math.floor((pn - n0) / bs)), 0), nbi - 1)
-    J = min(max(int(math.floor((pe - e0) / bs)), 0), nbj - 1)
+    I = min(max(int(math.floor((pn - n0) * ibs)), 0), nbi - 1)
+    J = min(max(int(math.floor((pe - e0) * ibs)), 0), nbj - 1)
     if d0 > 0:
         si = 1
-        tmi = (n0 + (I + 1) * bs - o0) / d0
-        tdi = bs / d0
+        tmi = (n0 + (I + 1) * bs - o0) * id0
+        tdi = bs * id0
     elif d0 < 0:
         si = -1
-        tmi = (n0 + I * bs - o0) / d0
-        tdi = -bs / d0
+        tmi = (n0 + I * bs - o0) * id0
+        tdi = -bs * id0
     else:
         si = 0
         tmi = math.inf
         tdi = math.inf
     if d1 > 0:
         sj = 1
-        tmj = (e0 + (J + 1) * bs - o1) / d1
-        tdj = bs / d1
+        tmj = (e0 + (J + 1) * bs - o1) * id1
+        tdj = bs * id1
     elif d1 < 0:
         sj = -1
-        tmj = (e0 + J * bs - o1) / d1
-        tdj = -bs / d1
+        tmj = (e0 + J * bs - o1) * id1
+        tdj = -bs * id1
     else:
         sj = 0
         tmj = math.inf
@@ -386,7 +392,7 @@ def trace(o0: float, o1: float, o2: float, d0: float, d1: float, d2: float, tmax
         if tend > t:
             zl = max(zin, o2 + d2 * tend)
             if zl >= ter_top[I, J]:
-                th = _terrain_in_block(o0, o1, o2, d0, d1, d2, t, tend, I, J, bc, grid, n0, e0, res)
+                th = _terrain_in_block(o0, o1, o2, d0, d1, d2, id0, id1, t, tend, I, J, bc, grid, n0, e0, res)
                 if th < best:
                     best = th
                     kind = KIND_TERRAIN
@@ -545,12 +551,13 @@ def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: flo
         m = vnoise2(p0 * 0.33, p1 * 0.33, seed)
         w1 = _fade(1.6, footprint_m)
         w2 = _fade(6.5, footprint_m)
-        dA = vnoise2(p0 * 1.6, p1 * 1.6, seed + 7) - 0.5
-        dB = vnoise2(p0 * 6.5, p1 * 6.5, seed + 11) - 0.5
+        dA = vnoise2(p0 * 1.6, p1 * 1.6, seed + 7) - 0.5 if w1 > 0.0 else 0.0
+        dB = vnoise2(p0 * 6.5, p1 * 6.5, seed + 11) - 0.5 if w2 > 0.0 else 0.0
         det = 1.0 + 0.55 * w1 * dA + 0.9 * w2 * dB
         if label == LABEL_GRASS:
-            g = vnoise2(p0 * 9.0, p1 * 2.5, seed + 13) - 0.5
-            det = 1.0 + 0.5 * w1 * dA + 0.9 * _fade(9.0, footprint_m) * g
+            wg = _fade(9.0, footprint_m)
+            g = vnoise2(p0 * 9.0, p1 * 2.5, seed + 13) - 0.5 if wg > 0.0 else 0.0
+            det = 1.0 + 0.5 * w1 * dA + 0.9 * wg * g
             r, gg, b = 0.30, 0.45, 0.16
         elif label == LABEL_HOLE:
             r, gg, b = 0.26, 0.20, 0.15
@@ -631,17 +638,20 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                   bc: int, bs: float, nbi: int, nbj: int, ter_top: np.ndarray, obj_top: np.ndarray,
                   obj_bot: np.ndarray, cell_start: np.ndarray, items: np.ndarray, global_top: float,
                   sun: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, fog_m: float, seed: int,
-                  weight: float, accumulate: bool, write_geometry: bool,
+                  weight: float, accumulate: bool, write_geometry: bool, row_order: np.ndarray,
                   out_rgb: np.ndarray, out_depth: np.ndarray, out_label: np.ndarray) -> None:
     """Trace every pixel: radiance into ``out_rgb`` (RGB, [H, W, 3], += weight * value when ``accumulate``),
     z-depth [m] (NaN for sky) and labels when ``write_geometry``.
 
     ``rays`` ``[H, W, 2]``: normalised camera coordinates (x/z, y/z) of each pixel (distortion removed).
+    ``row_order`` ``[H]``: a permutation of the rows; interleaving them balances the threads' work
+    (rays above the horizon cost more than rays into the ground).
     """
     H = rays.shape[0]
     W = rays.shape[1]
     nan = np.float32(np.nan)
-    for row in nb.prange(H):
+    for ir in nb.prange(H):
+        row = row_order[ir]
         for col in range(W):
             x = rays[row, col, 0]
             y = rays[row, col, 1]
@@ -650,9 +660,10 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
             w1 = R[1, 0] * x + R[1, 1] * y + R[1, 2]
             w2 = R[2, 0] * x + R[2, 1] * y + R[2, 2]
             nrm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            d0 = w0 / nrm
-            d1 = w1 / nrm
-            d2 = w2 / nrm
+            inrm = 1.0 / nrm
+            d0 = w0 * inrm
+            d1 = w1 * inrm
+            d2 = w2 * inrm
             t, kind, k = trace(o[0], o[1], o[2], d0, d1, d2, tmax, cyl, sph, cap, grid, n0, e0, res, bc, bs,
                                nbi, nbj, ter_top, obj_top, obj_bot, cell_start, items, global_top)
             if kind == KIND_SKY:
@@ -660,7 +671,7 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                 lab = LABEL_SKY
                 z = nan
             else:
-                z = t / nrm
+                z = t * inrm
                 p0 = o[0] + d0 * t
                 p1 = o[1] + d1 * t
                 p2 = o[2] + d2 * t

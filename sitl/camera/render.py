@@ -23,6 +23,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -140,6 +141,8 @@ class Renderer:
                               world.grid_e0_m, world.grid_res_m)
         H, W = intrinsics.height, intrinsics.width
         self._rgb = np.zeros((H, W, 3), dtype=np.float32)
+        self._rows_for = 0
+        self._rows = np.arange(H, dtype=np.int64)
 
     def _trace(self, T_world_cam: NDArray, weight: float, accumulate: bool, write_geometry: bool,
                depth: NDArray[np.float32], labels: NDArray[np.uint8]) -> None:
@@ -152,8 +155,17 @@ class Renderer:
             w.grass_arr, w.hole_arr, w.ditch_arr,
             a.bc, a.bs, a.nbi, a.nbj, a.ter_top, a.obj_top, a.obj_bot, a.cell_start, a.items, a.global_top,
             self.sun, self.horizon, self.zenith, self.fog_m, self.texture_seed,
-            weight, accumulate, write_geometry, self._rgb, depth, labels,
+            weight, accumulate, write_geometry, self._row_order(), self._rgb, depth, labels,
         )
+
+    def _row_order(self) -> NDArray[np.int64]:
+        # rows dealt round-robin to the threads, so each gets sky, horizon and ground alike
+        n = max(1, numba.get_num_threads())
+        if self._rows_for != n:
+            H = self.intrinsics.height
+            self._rows = np.concatenate([np.arange(k, H, n) for k in range(n)]).astype(np.int64)
+            self._rows_for = n
+        return self._rows
 
     def render(self, T_world_cam: NDArray, *, exposure: float = 1.0, noise_sigma: float = 2.0,
                motion_blur_T_prev: NDArray | None = None, rng: np.random.Generator | None = None) -> RenderOutput:
