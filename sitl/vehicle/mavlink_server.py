@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 from typing import TYPE_CHECKING, Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -336,10 +337,12 @@ class MavlinkServer:
             return
         inbox = self.links.inbox
         down = self.sim.faults.link_down(self.sim.sim_s)
-        while True:
+        # only what had arrived when this step began: an answer to something sent during this
+        # drain waits for the next step, so effects (e.g. a reboot after its ack) keep their order
+        for _ in range(inbox.qsize()):
             try:
                 link, msg = inbox.get_nowait()
-            except Exception:
+            except queue.Empty:
                 break
             if down:
                 continue

@@ -83,12 +83,20 @@ class MavClient:
                 return out
         raise TimeoutError(f"{mtype} collection did not finish within {timeout_s} s ({len(out)} messages)")
 
-    def command(self, command: int, *params: float, timeout_s: float = 5.0) -> int:
-        """COMMAND_LONG to (1, 1); returns the MAV_RESULT of the matching COMMAND_ACK."""
+    def command(self, command: int, *params: float, timeout_s: float = 5.0, retries: int = 0) -> int:
+        """COMMAND_LONG to (1, 1); returns the MAV_RESULT of the matching COMMAND_ACK. With
+        ``retries`` the command is re-sent (confirmation counting up) each ``timeout_s``."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.mav.command_long_send(1, 1, command, 0, *p)
-        ack = self.wait("COMMAND_ACK", lambda m: m.command == command and m.target_system == self.sysid and m.target_component == self.compid, timeout_s)
-        return int(ack.result)
+        for attempt in range(retries + 1):
+            self.mav.command_long_send(1, 1, command, attempt, *p)
+            try:
+                ack = self.wait("COMMAND_ACK", lambda m: m.command == command and m.target_system == self.sysid
+                                and m.target_component == self.compid, timeout_s)
+                return int(ack.result)
+            except TimeoutError:
+                if attempt == retries:
+                    raise
+        raise AssertionError("unreachable")
 
     def command_int(self, command: int, frame: int, p1: float, p2: float, p3: float, p4: float, x: int, y: int, z: float, timeout_s: float = 5.0) -> int:
         self.mav.command_int_send(1, 1, frame, command, 0, 0, p1, p2, p3, p4, x, y, z)

@@ -190,8 +190,9 @@ def test_mission_upload_download_roundtrip(rover):
     wps = [(0, 0), (-353630000, 1491650000), (-353631000, 1491655000)]
     c.mav.mission_count_send(1, 1, len(wps), 0)
     for seq in range(len(wps)):
-        req = c.wait("MISSION_REQUEST_INT")
-        assert req.seq == seq and req.target_system == 255
+        # a slow answer gets the request repeated, so wait for the one for this seq
+        req = c.wait("MISSION_REQUEST_INT", lambda m, s=seq: m.seq == s)
+        assert req.target_system == 255 and req.target_component == 190
         c.mav.mission_item_int_send(1, 1, seq, 3, 16, 0, 1, 0, 0, 0, 0, wps[seq][0], wps[seq][1], 5.0 * seq, 0)
     assert c.wait("MISSION_ACK").type == 0
     c.mav.mission_request_list_send(1, 1, 0)
