@@ -19,13 +19,17 @@ Figures (medians/means over all frames after a 5-frame warm-up):
 - ``phantom_rate_masked`` / ``_unmasked``: share of back-projected valid pixels (stride 4) lying in
   free space more than 0.3 m from any surface, with and without the edge mask;
   ``phantom_removed_pct`` = 1 - masked phantom count / unmasked phantom count;
-  ``phantom_rate_truth`` is the same measure on the truth depth (the measure's own floor).
+  ``phantom_rate_truth`` is the same measure on the truth depth (the measure's own floor). Most
+  remaining phantoms are the emulator's depth noise on far surfaces, which no mask removes; so the
+  figures are also given for points within 6 m and for *mixed-depth* phantoms (``_mixed``: depth
+  strictly between the nearest and farthest true surface within 9 px, i.e. the edge-smear wall).
 - ``check_false_accept``: in a corruption suite where the sparse depths (and the VIO displacement)
   are scaled by a wrong factor, the number of frames whose depth scale error exceeds 10 % but whose
   scale consensus is HEALTHY; ``corrupted_frames_healthy`` counts every HEALTHY frame after the
   corruption started.
 - ``stage_ms``: per stage (mask, fit, filter, sigma, total) at 640x480, one thread (OpenCV set to 1
-  thread, numba kernels are serial).
+  thread, numba kernels are serial), medians over a replay of stored frames (``stage_ms_during_sequences``:
+  the same inside the sequence loop, noisier).
 """
 
 from __future__ import annotations
@@ -132,22 +136,45 @@ def depth_errors(dm: DepthMap, truth: NDArray, max_m: float) -> dict[str, float]
     }
 
 
-def phantoms(world, depth_m: NDArray, valid: NDArray, K, T_world_cam: NDArray, stride: int = 4,  # type: ignore[no-untyped-def]
-             near_m: float = 6.0) -> tuple[int, int, int, int]:
-    """(phantoms, points, phantoms nearer than ``near_m``, points nearer) of the back-projected valid
-    pixels on a ``stride`` grid."""
-    pts, _ = backproject_depth_image(K, depth_m, valid, stride=stride)
+def phantoms(world, depth_m: NDArray, valid: NDArray, K, T_world_cam: NDArray,  # type: ignore[no-untyped-def]
+             bands: dict[str, NDArray] | None = None, stride: int = 4, near_m: float = 6.0) -> dict[str, int]:
+    """Phantom counts of the back-projected valid pixels on a ``stride`` grid.
+
+    Returns counts ``{"": phantoms, "_n": points, "_near": ..., "_near_n": ...}`` (near: z <= ``near_m``)
+    plus the same for each named pixel mask in ``bands`` (e.g. the band around true depth edges).
+    """
+    pts, idx = backproject_depth_image(K, depth_m, valid, stride=stride)
+    out: dict[str, int] = {}
     if len(pts) == 0:
-        return 0, 0, 0, 0
+        return out
     pw = transform_points(T_world_cam, pts.astype(np.float64))
     ph = world.is_free(pw) & (world.distance_to_surface_m(pw) > PHANTOM_M)
-    near = pts[:, 2] <= near_m
-    return int(ph.sum()), int(len(pw)), int((ph & near).sum()), int(near.sum())
+    sel = {"": np.ones(len(pts), bool), "_near": pts[:, 2] <= near_m}
+    for name, m in (bands or {}).items():
+        if isinstance(m, tuple):  # (local truth min, local truth max): "mixed" = strictly between two surfaces
+            lo, hi = m[0].reshape(-1)[idx], m[1].reshape(-1)[idx]
+            z = pts[:, 2]
+            sel["_" + name] = (hi > 1.5 * lo) & (z > lo + PHANTOM_M) & (z < hi - PHANTOM_M)
+        else:
+            sel["_" + name] = np.asarray(m).reshape(-1)[idx]
+    for name, m in sel.items():
+        out[name] = int((ph & m).sum())
+        out[name + "_n"] = int(m.sum())
+    return out
 
 
-def _add_phantoms(acc: dict, key: str, counts: tuple[int, int, int, int]) -> None:
-    for suffix, v in zip(("", "_n", "_near", "_near_n"), counts):
+def _add_phantoms(acc: dict, key: str, counts: dict[str, int]) -> None:
+    for suffix, v in counts.items():
         acc[key + suffix] = acc.get(key + suffix, 0) + v
+
+
+def truth_local_range(truth_m: NDArray, radius_px: int = 9) -> tuple[NDArray, NDArray]:
+    """(min, max) of the true depth in a (2r+1)^2 window; sky counts as 1000 m. A point whose depth is
+    strictly between the two, where they differ by more than x1.5, sits *between* two surfaces: the
+    mixed-depth phantom that edge smear produces."""
+    z = np.where(np.isfinite(truth_m) & (truth_m > 0), truth_m, 1000.0).astype(np.float32)
+    k = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    return cv2.erode(z, k), cv2.dilate(z, k)
 
 
 def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corruption: float | None,
@@ -181,6 +208,7 @@ def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corr
             d_true = true_pos[k] - true_pos[k - VIO_WINDOW_FRAMES]
             ekf_d = d_true + 0.05 * rng.standard_normal(3)
             vio_d = factor * d_true + 0.02 * rng.standard_normal(3)
+        band = truth_local_range(ro.depth_m) if suite == "clean" else None
         for name, est in ests.items():
             dm = est.update(rel, pts, pose.T_world_cam, K)
             if k < warmup:
@@ -194,7 +222,8 @@ def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corr
                     stats["stage_ms"].append(dict(est.status.stage_ms))
                     if err:
                         stats["clean"]["errors"].append(err)
-                    _add_phantoms(stats["phantom"], "masked", phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam))
+                    _add_phantoms(stats["phantom"], "masked",
+                                  phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam, {"mixed": band}))
                     tv = np.isfinite(ro.depth_m) & (ro.depth_m <= cfg.max_range_m)
                     _add_phantoms(stats["phantom"], "truth", phantoms(world, ro.depth_m, tv, K, pose.T_world_cam))
                 elif k >= corrupt_from:
@@ -205,11 +234,36 @@ def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corr
                     stats["corrupt"]["false_accept"] += int(healthy and scale_err > 10.0)
                     stats["corrupt"]["bad_scale_frames"] += int(scale_err > 10.0)
             elif name == "unmasked":
-                _add_phantoms(stats["phantom"], "unmasked", phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam))
+                _add_phantoms(stats["phantom"], "unmasked",
+                              phantoms(world, dm.depth_m, dm.valid, K, pose.T_world_cam, {"mixed": band}))
             if suite == "clean":
                 err = depth_errors(dm, ro.depth_m, cfg.max_range_m)
                 if err:
                     stats["by_filter"].setdefault(name, []).append(err["abs_rel"])
+
+
+def time_stages(cfg: DepthConfig, n_frames: int = 5, repeats: int = 20) -> dict[str, float]:
+    """Median per-stage milliseconds of the estimator at 640x480, replaying a few stored frames."""
+    world = generate_world("forest", "medium", 0)
+    cam = CameraModel()
+    K = cam.intrinsics()
+    rend = Renderer(world, K)
+    emu = DepthNetworkEmulator(seed=0)
+    rng = np.random.default_rng(0)
+    frames = []
+    for k, pose in enumerate(rover_poses(world, cam, n_frames)):
+        ro = rend.render(pose.T_world_cam, rng=rng)
+        frames.append((RelativeDepth(k / FPS_HZ, emu.process(ro.depth_m), "emulator"),
+                       vio_like_points(ro.bgr, ro.depth_m, rng, k / FPS_HZ), pose.T_world_cam))
+    est = MetricDepthEstimator(cfg)
+    samples: list[dict[str, float]] = []
+    for r in range(repeats):
+        for k, (rel, pts, T) in enumerate(frames):
+            stamp = (r * n_frames + k) / FPS_HZ
+            est.update(RelativeDepth(stamp, rel.inv_depth, rel.source), pts, T, K)
+            if r > 0:  # the first pass compiles / warms caches
+                samples.append(dict(est.status.stage_ms))
+    return {key: round(statistics.median(s[key] for s in samples), 3) for key in samples[0]}
 
 
 def main(argv: list[str]) -> int:
@@ -234,6 +288,7 @@ def main(argv: list[str]) -> int:
             # corruption suite: a VIO scale failure mid-run (x1.5, x0.65) and one from the start (x1.3)
             for factor, start in ((1.5, args.frames // 3), (0.65, args.frames // 3), (1.3, 0)):
                 run_sequence(sc, seed, args.frames, cfg, factor, start, 0 if start == 0 else warmup, stats)
+    stage = time_stages(cfg)
     errs = stats["clean"]["errors"]
     ph = stats["phantom"]
 
@@ -243,7 +298,7 @@ def main(argv: list[str]) -> int:
     def mean(key: str) -> float:
         return round(statistics.fmean(e[key] for e in errs), 4) if errs else math.nan
 
-    stage = {k: round(statistics.median(s[k] for s in stats["stage_ms"]), 3) for k in stats["stage_ms"][0]} \
+    stage_seq = {k: round(statistics.median(s[k] for s in stats["stage_ms"]), 3) for k in stats["stage_ms"][0]} \
         if stats["stage_ms"] else {}
     rate = lambda a, n: round(a / n, 5) if n else math.nan  # noqa: E731
     verdicts = stats["clean"]["verdicts"]
@@ -264,12 +319,17 @@ def main(argv: list[str]) -> int:
         "phantom_rate_masked_within_6m": rate(ph.get("masked_near", 0), ph.get("masked_near_n", 0)),
         "phantom_rate_unmasked_within_6m": rate(ph.get("unmasked_near", 0), ph.get("unmasked_near_n", 0)),
         "phantom_removed_within_6m_pct": removed("_near"),
+        "phantom_rate_masked_mixed": rate(ph.get("masked_mixed", 0), ph.get("masked_n", 0)),
+        "phantom_rate_unmasked_mixed": rate(ph.get("unmasked_mixed", 0), ph.get("unmasked_n", 0)),
+        "phantom_removed_mixed_pct": removed("_mixed"),
+        "phantom_share_mixed_unmasked": rate(ph.get("unmasked_mixed", 0), ph.get("unmasked", 0)),
         "check_false_accept": stats["corrupt"]["false_accept"],
         "corrupted_frames": stats["corrupt"]["frames"],
         "corrupted_frames_bad_scale": stats["corrupt"]["bad_scale_frames"],
         "corrupted_frames_healthy": stats["corrupt"]["healthy"],
         "clean_verdicts": {v.value: verdicts.count(v.value) for v in Verdict},
         "stage_ms": stage,
+        "stage_ms_during_sequences": stage_seq,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     if args.json:
