@@ -731,6 +731,8 @@ class MavlinkLink:
         for seq, chunk in enumerate(chunks):
             self._send(self._mavlink.MAVLink_statustext_message(severity, chunk.encode("utf-8"), msg_id, seq))
 
+    send_statustext = statustext
+
     def send_position_target_local_ned(
         self,
         position_ned_m: Sequence[float] | None = None,

@@ -225,3 +225,23 @@ def test_origin_from_home_position_until_gps_global_origin_arrives():
     feed(m2.MAVLink_gps_global_origin_message(-350000000, 1490000000, 500000), 2.0)
     st = tr.snapshot(2.0)
     assert st.origin_source == "GPS_GLOBAL_ORIGIN" and st.origin.lat_deg == pytest.approx(-35.0)
+
+
+def test_downward_rangefinder_only():
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = m2.MAVLink(None)
+    tr = VehicleStateTracker()
+
+    def feed(msg, t):
+        tr.handle(parser.parse_buffer(msg.pack(mav))[0], t)
+
+    feed(m2.MAVLink_heartbeat_message(2, 3, 1, 0, 3, 3), 0.0)
+    feed(m2.MAVLink_distance_sensor_message(1, 20, 700, 150, 0, 0, 25, 0), 1.0)  # down, 1.5 m
+    feed(m2.MAVLink_distance_sensor_message(1, 20, 700, 300, 0, 1, 0, 0), 1.1)  # forward: not ours
+    r = tr.snapshot(1.2).rangefinder
+    assert r is not None and r.stamp_s == 1.0
+    assert (r.distance_m, r.min_m, r.max_m, r.in_range) == (1.5, 0.2, 7.0, True)
+    feed(m2.MAVLink_distance_sensor_message(2, 20, 700, 900, 0, 0, 25, 0), 2.0)  # beyond max
+    assert tr.snapshot(2.0).rangefinder.in_range is False
