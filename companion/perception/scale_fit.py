@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -116,11 +117,178 @@ def _unhealthy(n_points: int, reasons: list[str], s: float = math.nan, t: float 
                          residual=residual, healthy=False, reasons=tuple(reasons))
 
 
+def _fit_core_np(x, y, sig, ii, jj, scale_only, th, tukey, huber_k, tukey_c, irls_iters):  # type: ignore[no-untyped-def]
+    """RANSAC (vectorised over hypotheses, MSAC score) + IRLS + final WLS and covariance, numpy.
+
+    Returns (code, s, t, C00, C01, C11, n_inliers, residual_rel); code 0 = fitted, 1 = no positive-scale
+    hypothesis, 2 = RANSAC consensus < 2, 3 = too few final inliers.
+    """
+    nan = math.nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if scale_only:
+            s_h = y[ii] / x[ii]
+            t_h = np.zeros(len(ii))
+        else:
+            s_h = (y[ii] - y[jj]) / (x[ii] - x[jj])
+            t_h = y[ii] - s_h * x[ii]
+    good = np.isfinite(s_h) & (s_h > 0) & np.isfinite(t_h)
+    if not np.any(good):
+        return 1, nan, nan, nan, nan, nan, 0, nan
+    s_h, t_h = s_h[good], t_h[good]
+    res = (s_h[:, None] * x[None, :] + t_h[:, None] - y[None, :]) / sig[None, :]
+    cost = np.minimum(res * res, th * th).sum(axis=1)
+    best = int(np.argmin(cost))
+    inl = np.abs(res[best]) < th
+    if int(inl.sum()) < 2:
+        return 2, nan, nan, nan, nan, nan, int(inl.sum()), nan
+    w_sig = 1.0 / (sig * sig)
+    s, t, _ = _wls(x, y, w_sig * inl, scale_only)
+    scale_hat = 1.0
+    for _ in range(irls_iters):
+        u = (s * x + t - y) / sig
+        # robust scale of the standardised residuals: MAD over the RANSAC consensus set (a Huber
+        # support would include the gross outliers)
+        scale_hat = max(1.4826 * float(np.median(np.abs(u[inl]))), 1e-9)
+        w_new = _robust_weights(u / scale_hat, "tukey" if tukey else "huber", huber_k, tukey_c)
+        s_new, t_new, _ = _wls(x, y, w_sig * w_new, scale_only)
+        if not (math.isfinite(s_new) and math.isfinite(t_new)):
+            break
+        converged = abs(s_new - s) <= 1e-9 * abs(s) + 1e-15 and abs(t_new - t) <= 1e-9 * max(abs(t), abs(s)) + 1e-15
+        s, t = s_new, t_new
+        if converged:
+            break
+    u = (s * x + t - y) / sig
+    inliers = np.abs(u) < (tukey_c * scale_hat if tukey else th * max(scale_hat, 1.0))
+    n_in = int(inliers.sum())
+    p = 1 if scale_only else 2
+    if n_in <= p:
+        return 3, s, t, nan, nan, nan, n_in, nan
+    w_fin = w_sig * inliers
+    s, t, inv_n = _wls(x, y, w_fin, scale_only)
+    rr = s * x + t - y
+    # cov = sigma_hat^2 (A^T W A)^-1, sigma_hat^2 = sum(w r^2) / (n - p)
+    sigma2 = float(np.sum(w_fin * rr * rr)) / (n_in - p)
+    cov = sigma2 * inv_n
+    if scale_only:
+        cov[0, 1] = cov[1, 0] = cov[1, 1] = 0.0
+    rel_res = rr[inliers] / y[inliers]
+    residual = float(np.sqrt(np.mean(rel_res * rel_res)))
+    return 0, float(s), float(t), float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1]), n_in, residual
+
+
+@numba.njit(cache=True, nogil=True)
+def _wls_nb(x, y, w, scale_only):  # pragma: no cover - numba
+    sw = sx = sxx = sy = sxy = 0.0
+    for k in range(x.size):
+        wk = w[k]
+        sw += wk
+        sx += wk * x[k]
+        sxx += wk * x[k] * x[k]
+        sy += wk * y[k]
+        sxy += wk * x[k] * y[k]
+    if scale_only:
+        if sxx <= 0.0:
+            return math.nan, 0.0, math.nan, 0.0, 0.0
+        return sxy / sxx, 0.0, 1.0 / sxx, 0.0, 0.0
+    det = sxx * sw - sx * sx
+    if not det > 1e-300:
+        return math.nan, math.nan, math.nan, math.nan, math.nan
+    return (sw * sxy - sx * sy) / det, (sxx * sy - sx * sxy) / det, sw / det, -sx / det, sxx / det
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_core_nb(x, y, sig, ii, jj, scale_only, th, tukey, huber_k, tukey_c, irls_iters):  # pragma: no cover
+    """The numba statement of :func:`_fit_core_np` (same algorithm, same hypotheses, same outputs)."""
+    nan = math.nan
+    n = x.size
+    best_cost = np.inf
+    bs = bt = nan
+    for h in range(ii.size):
+        i = ii[h]
+        if scale_only:
+            sh = y[i] / x[i] if x[i] != 0.0 else nan
+            th_ = 0.0
+        else:
+            j = jj[h]
+            dx = x[i] - x[j]
+            sh = (y[i] - y[j]) / dx if dx != 0.0 else nan
+            th_ = y[i] - sh * x[i]
+        if not (math.isfinite(sh) and sh > 0.0 and math.isfinite(th_)):
+            continue
+        cost = 0.0
+        for k in range(n):
+            r = (sh * x[k] + th_ - y[k]) / sig[k]
+            cost += min(r * r, th * th)
+        if cost < best_cost:
+            best_cost, bs, bt = cost, sh, th_
+    if not math.isfinite(best_cost):
+        return 1, nan, nan, nan, nan, nan, 0, nan
+    inl = np.empty(n, np.bool_)
+    w_sig = np.empty(n)
+    w = np.empty(n)
+    n_inl = 0
+    for k in range(n):
+        inl[k] = abs((bs * x[k] + bt - y[k]) / sig[k]) < th
+        n_inl += inl[k]
+        w_sig[k] = 1.0 / (sig[k] * sig[k])
+        w[k] = w_sig[k] * inl[k]
+    if n_inl < 2:
+        return 2, nan, nan, nan, nan, nan, n_inl, nan
+    s, t, _, _, _ = _wls_nb(x, y, w, scale_only)
+    scale_hat = 1.0
+    core = np.empty(n_inl)
+    for _ in range(irls_iters):
+        m = 0
+        for k in range(n):
+            if inl[k]:
+                core[m] = abs((s * x[k] + t - y[k]) / sig[k])
+                m += 1
+        scale_hat = max(1.4826 * np.median(core), 1e-9)
+        for k in range(n):
+            a = (s * x[k] + t - y[k]) / sig[k] / scale_hat
+            if tukey:
+                q = a / tukey_c
+                rw = (1.0 - q * q) ** 2 if abs(a) < tukey_c else 0.0
+            else:
+                rw = 1.0 if abs(a) <= huber_k else huber_k / max(abs(a), 1e-12)
+            w[k] = w_sig[k] * rw
+        s_new, t_new, _, _, _ = _wls_nb(x, y, w, scale_only)
+        if not (math.isfinite(s_new) and math.isfinite(t_new)):
+            break
+        converged = abs(s_new - s) <= 1e-9 * abs(s) + 1e-15 and abs(t_new - t) <= 1e-9 * max(abs(t), abs(s)) + 1e-15
+        s, t = s_new, t_new
+        if converged:
+            break
+    lim = tukey_c * scale_hat if tukey else th * max(scale_hat, 1.0)
+    n_in = 0
+    for k in range(n):
+        inl[k] = abs((s * x[k] + t - y[k]) / sig[k]) < lim
+        n_in += inl[k]
+        w[k] = w_sig[k] * inl[k]
+    p = 1 if scale_only else 2
+    if n_in <= p:
+        return 3, s, t, nan, nan, nan, n_in, nan
+    s, t, i00, i01, i11 = _wls_nb(x, y, w, scale_only)
+    ssq = 0.0
+    rsq = 0.0
+    for k in range(n):
+        if inl[k]:
+            rr = s * x[k] + t - y[k]
+            ssq += w[k] * rr * rr
+            rsq += (rr / y[k]) ** 2
+    sigma2 = ssq / (n_in - p)
+    c00, c01, c11 = sigma2 * i00, sigma2 * i01, sigma2 * i11
+    if scale_only:
+        c01 = c11 = 0.0
+    return 0, s, t, c00, c01, c11, n_in, math.sqrt(rsq / n_in)
+
+
 def fit_scale_shift(
     rel: RelativeDepth | NDArray,
     points: SparsePoints,
     valid_mask: NDArray | None = None,
     cfg: ScaleFitConfig | None = None,
+    use_numba: bool = True,
 ) -> ScaleEstimate:
     """Fit metric inverse depth = ``s * rel + t`` to sparse metric points, robustly.
 
@@ -129,6 +297,7 @@ def fit_scale_shift(
     valid_mask: ``[H, W]`` bool, False at edge / invalid pixels (those never enter the fit).
     Returns a :class:`ScaleEstimate`; ``residual`` is the RMS relative inverse-depth residual of the
     inliers (``(s r + t) z - 1``, about the relative depth error). ``n_points`` counts the usable points.
+    ``use_numba=False`` runs the plain numpy statement of the same core (agreement tests).
     """
     cfg = cfg or ScaleFitConfig()
     inv = rel.inv_depth if isinstance(rel, RelativeDepth) else np.asarray(rel)
@@ -159,76 +328,26 @@ def fit_scale_shift(
         reasons.append(f"degenerate: relative depth spread {np.std(x):.3g} < {cfg.min_rel_spread:g} at the points")
         return _unhealthy(n, reasons)
 
-    # --- RANSAC (vectorised over hypotheses), MSAC score on sigma-normalised residuals ---
+    # hypotheses: index pairs drawn here (numpy's seeded generator), evaluated in the core
     rng = np.random.default_rng(cfg.ransac_seed)
     m = cfg.ransac_iterations
-    th = cfg.ransac_threshold
-    if scale_only:
-        i = rng.integers(0, n, size=m)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_h = y[i] / x[i]
-        t_h = np.zeros(m)
-    else:
-        i = rng.integers(0, n, size=m)
-        j = (i + rng.integers(1, n, size=m)) % n  # j != i
-        dx = x[i] - x[j]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_h = (y[i] - y[j]) / dx
-        t_h = y[i] - s_h * x[i]
-    good = np.isfinite(s_h) & (s_h > 0) & np.isfinite(t_h)
-    if not np.any(good):
+    ii = rng.integers(0, n, size=m)
+    jj = (ii + rng.integers(1, n, size=m)) % n  # j != i
+    core = _fit_core_nb if use_numba else _fit_core_np
+    code, s, t, c00, c01, c11, n_in, residual = core(
+        x, y, sig, ii, jj, scale_only, float(cfg.ransac_threshold), cfg.irls_loss == "tukey",
+        float(cfg.huber_k), float(cfg.tukey_c), int(cfg.irls_iterations))
+    if code == 1:
         reasons.append("no RANSAC hypothesis with a positive scale (relative depth not increasing with 1/z?)")
         return _unhealthy(n, reasons)
-    s_h, t_h = s_h[good], t_h[good]
-    res = (s_h[:, None] * x[None, :] + t_h[:, None] - y[None, :]) / sig[None, :]
-    cost = np.minimum(res * res, th * th).sum(axis=1)
-    best = int(np.argmin(cost))
-    inl = np.abs(res[best]) < th
-    if int(inl.sum()) < 2:
-        reasons.append(f"RANSAC found {int(inl.sum())} inliers")
+    if code == 2:
+        reasons.append(f"RANSAC found {n_in} inliers")
         return _unhealthy(n, reasons)
-
-    # --- IRLS refinement from the RANSAC inliers ---
-    w_sig = 1.0 / (sig * sig)
-    w_rob = inl.astype(np.float64)
-    s, t, _ = _wls(x, y, w_sig * w_rob, scale_only)
-    scale_hat = 1.0
-    for _ in range(cfg.irls_iterations):
-        u = (s * x + t - y) / sig
-        # robust scale of the standardised residuals: MAD over the RANSAC consensus set (a Huber
-        # support would include the gross outliers)
-        core = np.abs(u[inl])
-        scale_hat = max(1.4826 * float(np.median(core)), 1e-9) if core.size else 1.0
-        w_new = _robust_weights(u / scale_hat, cfg.irls_loss, cfg.huber_k, cfg.tukey_c)
-        s_new, t_new, _ = _wls(x, y, w_sig * w_new, scale_only)
-        if not (math.isfinite(s_new) and math.isfinite(t_new)):
-            break
-        converged = abs(s_new - s) <= 1e-9 * abs(s) + 1e-15 and abs(t_new - t) <= 1e-9 * max(abs(t), abs(s)) + 1e-15
-        s, t, w_rob = s_new, t_new, w_new
-        if converged:
-            break
-
-    u = (s * x + t - y) / sig
-    if cfg.irls_loss == "tukey":
-        inliers = np.abs(u) < cfg.tukey_c * scale_hat
-    else:
-        inliers = np.abs(u) < th * max(scale_hat, 1.0)
-    n_in = int(inliers.sum())
-    p = 1 if scale_only else 2
-    if n_in <= p:
+    if code == 3:
         reasons.append(f"too few inliers: {n_in} of {n}")
         return _unhealthy(n, reasons, s, t, n_in=n_in)
-    # final weighted LS on the inliers; covariance from their residuals
-    w_fin = w_sig * inliers
-    s, t, inv_n = _wls(x, y, w_fin, scale_only)
-    rr = (s * x + t - y)
-    sigma2 = float(np.sum(w_fin * rr * rr)) / (n_in - p)
-    cov = sigma2 * inv_n
-    if scale_only:
-        cov[1, 1] = cov[0, 1] = cov[1, 0] = 0.0
-    rel_res = rr[inliers] / y[inliers]
-    residual = float(np.sqrt(np.mean(rel_res * rel_res)))
-    cov_t = ((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1])))
+    cov = np.array([[c00, c01], [c01, c11]])
+    cov_t = ((c00, c01), (c01, c11))
 
     ratio = n_in / n
     if n_in < cfg.min_inliers:

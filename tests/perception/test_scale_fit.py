@@ -119,3 +119,19 @@ def test_rejects_a_relative_map_that_decreases_with_inverse_depth(rng):
     pts, _ = sparse_points(z, rng, n=100, outlier_share=0.0)
     est = fit_scale_shift(-relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig())
     assert not est.healthy
+
+
+@pytest.mark.parametrize("mode,loss", [("scale_shift", "tukey"), ("scale_shift", "huber"), ("scale_only", "tukey")])
+def test_numba_core_agrees_with_the_numpy_statement(mode, loss):
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, 0.0 if mode == "scale_only" else T0)
+    cfg = ScaleFitConfig(mode=mode, irls_loss=loss)
+    for seed in range(20):
+        pts, _ = sparse_points(z, np.random.default_rng(seed), n=120, outlier_share=0.3)
+        a = fit_scale_shift(relmap, pts, None, cfg, use_numba=True)
+        b = fit_scale_shift(relmap, pts, None, cfg, use_numba=False)
+        assert a.healthy == b.healthy and a.n_inliers == b.n_inliers and a.n_points == b.n_points
+        assert a.scale == pytest.approx(b.scale, rel=1e-9)
+        assert a.shift == pytest.approx(b.shift, rel=1e-7, abs=1e-12)
+        np.testing.assert_allclose(np.array(a.cov_2x2), np.array(b.cov_2x2), rtol=1e-6, atol=1e-18)
+        assert a.residual == pytest.approx(b.residual, rel=1e-9)
