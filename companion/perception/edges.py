@@ -29,13 +29,15 @@ def _disk(radius_px: int) -> NDArray[np.uint8]:
 
 
 @numba.njit(cache=True, nogil=True)
-def _sobel_edges(rho, thr, raw):  # pragma: no cover - numba
-    """raw[i, j] = |Sobel(rho)| / 8 > thr * rho, replicate borders; non-positive/non-finite rho read as 0."""
-    H, W = rho.shape
+def _sobel_edges(rel, a, b, thr, raw):  # pragma: no cover - numba
+    """raw = |Sobel(rho)| / 8 > thr * rho with rho = a rel + b, replicate borders; non-positive or
+    non-finite rho read as 0."""
+    H, W = rel.shape
     clean = np.empty((H, W), np.float32)
+    a32, b32 = np.float32(a), np.float32(b)
     for i in range(H):
         for j in range(W):
-            v = rho[i, j]
+            v = a32 * rel[i, j] + b32
             clean[i, j] = v if (v > 0.0 and v < np.inf) else np.float32(0.0)
     t2 = np.float32(thr * thr * 64.0)  # compare |Sobel|^2 with (8 thr rho)^2: no sqrt, no division
     two = np.float32(2.0)
@@ -59,9 +61,13 @@ def _sobel_edges(rho, thr, raw):  # pragma: no cover - numba
 
 
 def edge_mask(
-    inv_depth: NDArray, rel_threshold: float, dilate_radius_px: int
+    inv_depth: NDArray, rel_threshold: float, dilate_radius_px: int, affine: tuple[float, float] = (1.0, 0.0)
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Edge pixels of an inverse-depth image ``[H, W]`` (any positive scale).
+
+    ``affine`` = (a, b) evaluates the edges on ``a * inv_depth + b`` (e.g. the last metric scale and
+    shift applied to a network's relative output, which makes the relative threshold shift-invariant)
+    without materialising that image.
 
     Returns (raw ``[H, W]`` bool: the thresholded Sobel edges, dilated ``[H, W]`` bool: grown by a
     disk of ``dilate_radius_px``). The gradient is the 3x3 Sobel divided by 8 (a smoothed central
@@ -76,7 +82,7 @@ def edge_mask(
         raise ContractError(f"need rel_threshold > 0 and dilate_radius_px >= 0, got {rel_threshold}, {dilate_radius_px}")
     rho = np.ascontiguousarray(rho, dtype=np.float32)
     raw = np.empty(rho.shape, np.bool_)
-    _sobel_edges(rho, float(rel_threshold), raw)
+    _sobel_edges(rho, float(affine[0]), float(affine[1]), float(rel_threshold), raw)
     if dilate_radius_px == 0:
         return raw, raw.copy()
     dil = cv2.dilate(raw.view(np.uint8), _disk(int(dilate_radius_px))).view(bool)

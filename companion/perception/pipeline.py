@@ -106,12 +106,8 @@ class MetricDepthEstimator:
 
         # 1. edges, on a metric-like inverse depth when a scale is known (scale/shift invariant then)
         t0 = time.perf_counter()
-        if prev_ok:
-            assert prev is not None
-            rho = inv * np.float32(prev.scale) + np.float32(prev.shift)
-        else:
-            rho = inv
-        raw, dil = edge_mask(rho, cfg.edges.rel_threshold, cfg.edges.dilate_radius_px)
+        affine = (prev.scale, prev.shift) if prev_ok else (1.0, 0.0)  # type: ignore[union-attr]
+        raw, dil = edge_mask(inv, cfg.edges.rel_threshold, cfg.edges.dilate_radius_px, affine)
         # pixels that may carry depth at all: finite, not the network's sky plateau, not a given sky mask
         usable_px = inv > np.float32(cfg.edges.sky_rel_below)  # NaN compares False
         if sky is not None:

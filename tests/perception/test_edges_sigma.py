@@ -135,3 +135,11 @@ def test_half_resolution_distance_is_within_two_pixels():
     approx = distance_to_edges_px(raw, half_resolution=True)
     near = exact < 60
     assert np.abs(approx[near] - exact[near]).max() <= 2.0
+
+
+def test_affine_argument_equals_transforming_the_image_first():
+    rel = ((1.0 / scene_depth() - 0.015) / 0.04).astype(np.float32)
+    a, _ = edge_mask(rel, 0.05, 6, affine=(0.04, 0.015))
+    b, _ = edge_mask((rel * np.float32(0.04) + np.float32(0.015)).astype(np.float32), 0.05, 6)
+    assert (a != b).sum() <= 3
+    assert a.any()

@@ -1,0 +1,34 @@
+import math
+
+import numpy as np
+import pytest
+
+from companion.errors import ContractError
+from companion.geometry import R_body_cam_forward, R_from_euler, make_T
+from companion.perception.ground_prior import flat_ground_points
+from companion.types import CameraIntrinsics
+
+
+@pytest.mark.parametrize("pitch_deg,roll_deg", [(20.0, 0.0), (10.0, 5.0)])
+def test_points_lie_on_the_ground_plane(pitch_deg, roll_deg):
+    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    h = 0.6
+    R_wb = R_from_euler(math.radians(roll_deg), 0.0, math.radians(30))
+    T_wc = make_T(R_wb @ R_body_cam_forward(math.radians(pitch_deg)), (3.0, -2.0, -h))
+    pts = flat_ground_points(K, T_wc, h, 1.0)
+    assert len(pts) > 30
+    # back-project each pixel at its depth and check it lands on the ground (down = 0)
+    x = (pts.uv_px[:, 0] - K.cx) / K.fx * pts.depth_m
+    y = (pts.uv_px[:, 1] - K.cy) / K.fy * pts.depth_m
+    p_world = np.stack([x, y, pts.depth_m], 1) @ T_wc[:3, :3].T + T_wc[:3, 3]
+    np.testing.assert_allclose(p_world[:, 2], 0.0, atol=1e-9)
+    assert (pts.depth_m <= 8.0).all() and (pts.sigma_m > 0).all()
+    assert pts.source == "ground_prior"
+
+
+def test_camera_looking_up_gives_no_ground_and_bad_height_is_rejected():
+    K = CameraIntrinsics.from_fov(160, 120, 60.0)
+    T_wc = make_T(R_body_cam_forward(math.radians(-40)), (0, 0, -1.0))
+    assert len(flat_ground_points(K, T_wc, 1.0, 0.0)) == 0
+    with pytest.raises(ContractError, match="height above ground"):
+        flat_ground_points(K, T_wc, 0.0, 0.0)
