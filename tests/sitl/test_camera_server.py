@@ -38,7 +38,9 @@ def world():
 
 @pytest.fixture(scope="module")
 def renderer(world):
-    return Renderer(world, K)
+    r = Renderer(world, K)
+    r.render(np.eye(4))  # the first call compiles the ray caster (minutes on a cold cache): do it before any wait
+    return r
 
 
 def _truth(world, boot_s: float) -> VehicleTruth:
@@ -134,6 +136,22 @@ def test_lockstep_step_waits_for_the_ack(world, renderer) -> None:
         t.join(10.0)
         assert not t.is_alive() and rig.sensor.stats.ack_timeouts == 0
     finally:
+        rig.close()
+
+
+def test_two_clients_get_every_frame_and_only_lockstep_ones_are_waited_for(world, renderer) -> None:
+    rig = Rig(renderer, lockstep=True, ack_timeout_s=30.0)  # rig.source declares lockstep
+    viewer = SimStreamSource(rig.server.uri, CAM.T_body_cam())  # a second, free-running client
+    viewer.open()
+    try:
+        assert rig.server.wait_for_clients(2)
+        f1 = _step_read(rig, world, 3.0)  # returns once the lockstep client read, whatever the viewer does
+        f2 = viewer.read(timeout_s=10.0)
+        assert f1 is not None and f2 is not None and f1.frame_no == f2.frame_no == 0
+        np.testing.assert_array_equal(f1.image, f2.image)
+        assert rig.sensor.stats.ack_timeouts == 0
+    finally:
+        viewer.close()
         rig.close()
 
 
@@ -262,20 +280,42 @@ def test_camera_rides_on_the_simulated_vehicle(world, renderer) -> None:
         rig.close()
 
 
+def _drive_north(endpoint: str, speed_m_s: float, duration_s: float) -> None:
+    """GUIDED + arm + velocity targets over MAVLink, as a companion would drive the rover."""
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink_connection(endpoint, source_system=250, source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        for cmd, p1, p2 in ((176, 1, 15), (400, 1, 0)):  # DO_SET_MODE GUIDED, ARM
+            m.mav.command_long_send(1, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0)
+            ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.command == cmd and ack.result == 0
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end:
+            # LOCAL_NED velocity target (rover type_mask 3559), re-sent at 10 Hz
+            m.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3559, 0, 0, 0, speed_m_s, 0, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.1)
+        for _ in range(3):
+            m.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3559, 0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, 0)
+    finally:
+        m.close()
+
+
 def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world, renderer) -> None:
     from sitl.vehicle import Simulator, SimulatorConfig
 
-    renderer.render(np.eye(4))  # compiles (and caches) the ray caster here, not inside the child process
-
+    # the renderer fixture compiled (and cached) the ray caster, so the child process starts warm
     sim = Simulator(SimulatorConfig(vehicle="rover", endpoints=["tcpin:127.0.0.1:0"], ekf_delay_s=0.0))
     sim.start()
-    port = FrameServer("127.0.0.1", 0).start()
-    cam_port = port.port
-    port.close()
+    endpoint = sim.endpoints[0].replace("tcpin:", "tcp:")
+    probe = FrameServer("127.0.0.1", 0).start()
+    cam_port = probe.port
+    probe.close()
     summary = tmp_path / "summary.json"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl", "camera", "--follow", sim.endpoints[0].replace("tcpin:", "tcp:"),
+        [sys.executable, "-m", "sitl", "camera", "--follow", endpoint,
          "--scenario", "forest", "--difficulty", "medium", "--seed", "0", "--port", str(cam_port),
          "--width", "160", "--height", "120", "--rate-hz", "10", "--summary", str(summary)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=env,
@@ -283,7 +323,7 @@ def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world, render
     try:
         line = proc.stdout.readline().decode()
         assert "camera serving" in line, line
-        src = SimStreamSource(f"tcp:127.0.0.1:{cam_port}", CAM.T_body_cam())
+        src = SimStreamSource(f"tcp:127.0.0.1:{cam_port}", CAM.T_body_cam(), queue_size=1)
         src.open()
         try:
             f = src.read(timeout_s=60.0)
@@ -291,8 +331,14 @@ def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world, render
             assert fs.ATTACH_EMULATOR_INV_DEPTH in f.attachments
             assert 0.0 < f.capture_boot_s <= sim.boot_s + 0.2  # the vehicle's boot clock
             assert f.image.shape == (120, 160, 3)
+            _drive_north(endpoint, 1.0, 2.0)
+            assert _wait(lambda: np.linalg.norm(sim.truth().velocity_ned_m_s) < 1e-3)
+            stopped_boot_s = sim.boot_s
+            # a frame captured after the stop proves the follower has seen the final position
+            assert _wait(lambda: (g := src.read(timeout_s=1.0)) is not None and g.capture_boot_s > stopped_boot_s + 0.1)
         finally:
             src.close()
+        final_ned = sim.truth().position_ned_m.copy()
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, out.decode()
@@ -302,8 +348,40 @@ def test_follow_mode_against_the_simulated_vehicle(tmp_path: Path, world, render
         sim.stop()
     s = json.loads(summary.read_text())
     assert s["end_reason"] == "SIGTERM"
+    assert final_ned[0] > 1.0  # the rover did drive north
+    # judged in our world: the vehicle's local NED placed at the world's start
+    assert s["path_length_m"] == pytest.approx(float(np.hypot(*final_ned[:2])), abs=0.1)
+    end_ne = world.start_ne_m + final_ned[:2]
+    assert s["final_goal_distance_m"] == pytest.approx(float(np.hypot(*(world.goal_ne_m - end_ne))), abs=0.1)
     assert s["collisions"] == 0 and s["reached_goal"] is False
-    assert s["path_length_m"] < 0.05  # the rover stood still
-    n0, e0 = world.start_ne_m
-    assert s["min_clearance_m"] == pytest.approx(world.clearance_m(n0, e0) - world.vehicle_radius_m, abs=0.05)
-    assert s["samples"] > 0 and s["camera"]["frames_sent"] >= 1
+    assert s["min_clearance_m"] <= world.clearance_m(*world.start_ne_m) - world.vehicle_radius_m + 1e-6
+    assert s["samples"] > 0 and s["camera"]["frames_sent"] >= 2
+
+
+def test_follow_mode_ends_with_the_link(tmp_path: Path, world, renderer) -> None:
+    from sitl.vehicle import Simulator, SimulatorConfig
+
+    sim = Simulator(SimulatorConfig(vehicle="rover", endpoints=["tcpin:127.0.0.1:0"], ekf_delay_s=0.0))
+    sim.start()
+    summary = tmp_path / "s.json"
+    stopped = False
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl", "camera", "--follow", sim.endpoints[0].replace("tcpin:", "tcp:"),
+         "--port", "0", "--width", "80", "--height", "60", "--summary", str(summary), "-v"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    try:
+        for raw in proc.stdout:  # wait until the follower has the first truth
+            if b"follow origin" in raw:
+                break
+        sim.stop()  # the external SITL goes away
+        stopped = True
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if not stopped:
+            sim.stop()
+    assert proc.returncode == 0, out.decode()
+    s = json.loads(summary.read_text())
+    assert s["end_reason"].startswith("link ended") and s["samples"] > 0
