@@ -231,6 +231,7 @@ class MavlinkLink:
         self._statustext_id = 0
         self._boot_mono = time.monotonic()
         self.sent_heartbeats = 0
+        self.system_status = MAV_STATE_ACTIVE  # reported in our HEARTBEAT; see set_system_status()
         self._alive_mono = time.monotonic()
         self._watchdog_tripped = False
         self._recorder: TlogRecorder | None = None
@@ -549,7 +550,7 @@ class MavlinkLink:
         if now >= self._next_hb and not self._watchdog_tripped:
             self._next_hb = now + 1.0
             self._send(self._mavlink.MAVLink_heartbeat_message(
-                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
+                MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, self.system_status, 3))
             self.sent_heartbeats += 1
         if now >= self._next_ts:
             # fast rounds until the window has a few answers, then the configured period
@@ -562,6 +563,13 @@ class MavlinkLink:
             if reboot:
                 log.warning("autopilot rebooted: requesting the streams again")
             threading.Thread(target=self._request_streams_bg, name="mavlink-streams", daemon=True).start()
+
+    def set_system_status(self, mav_state: int) -> None:
+        """MAV_STATE for our HEARTBEAT: 3 STANDBY, 4 ACTIVE, 5 CRITICAL (e.g. holding on a failed
+        check), 6 EMERGENCY, 7 POWEROFF (shutting down)."""
+        if not 0 <= mav_state <= 8:
+            raise ContractError(f"MAV_STATE must be 0..8, got {mav_state}")
+        self.system_status = mav_state
 
     def alive(self) -> None:
         """Called by the daemon loop each cycle; with ``cfg.heartbeat_watchdog_s`` > 0 the HEARTBEAT

@@ -77,7 +77,10 @@ class ScriptedAutopilot:
     def send_raw(self, data: bytes) -> None:
         with self._lock:
             if self._sock is not None:
-                self._sock.sendall(data)
+                try:
+                    self._sock.sendall(data)
+                except OSError:
+                    pass  # the client went away; the serve loop notices
 
     def packed(self, msg: Any) -> bytes:
         return msg.pack(self.mav)
@@ -133,11 +136,15 @@ class ScriptedAutopilot:
                     self.send(m2.MAVLink_heartbeat_message(self.heartbeat_type, 12 if self.px4 else 3,
                                                            base, self.custom_mode, m2.MAV_STATE_STANDBY, 3))
                 for mid, iv in list(self.intervals.items()):
-                    if now >= self.next_due.get(mid, 0.0):
-                        self.next_due[mid] = max(self.next_due.get(mid, now) + iv, now)
+                    due = self.next_due.get(mid, 0.0)
+                    if due < now - 0.5:
+                        due = now  # far behind (just requested, or stalled): restart the schedule
+                    while due <= now:  # catch up after a late loop, so the mean rate stays exact
+                        due += iv
                         msg = self._stream_msg(mid)
                         if msg is not None:
                             self.send(msg)
+                    self.next_due[mid] = due
                 data = sock.recv(4096)
                 if not data:
                     return
