@@ -18,7 +18,6 @@ import pytest
 
 from companion.io import framestream as fs
 from companion.io.camera import SimStreamSource
-from companion.types import CameraIntrinsics
 from sitl.camera.follow import TruthJudge, static_truth
 from sitl.camera.render import CameraModel, Renderer
 from sitl.camera.server import CameraControlServer, CameraSensor, FrameServer
