@@ -277,18 +277,22 @@ class Simulator:
             raise
 
     def stop(self) -> None:
+        """Stop the loop, close the sensors (``close()`` must release a sensor blocked in
+        ``step()``; a sensor may still see one more ``step`` after it), then the sockets."""
         self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
-        if self._control is not None:
-            self._control.close()
-        if self.links is not None:
-            self.links.close()
         for s in self._sensors:
             try:
                 s.close()
             except Exception as exc:  # a sensor failing to close must not hide the others
                 log.warning("sensor close failed: %s", exc)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+            if self._thread.is_alive():
+                log.warning("simulator loop still running 5 s after stop (a sensor blocked in step?)")
+        if self._control is not None:
+            self._control.close()
+        if self.links is not None:
+            self.links.close()
 
     def __enter__(self) -> "Simulator":
         self.start()

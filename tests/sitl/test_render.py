@@ -174,18 +174,20 @@ def test_klt_tracks_follow_the_known_camera_motion():
     mask = ((jump == 0) & np.isfinite(f1.depth_m)).astype(np.uint8) * 255
     p1 = cv2.goodFeaturesToTrack(g1, 300, 0.01, 6, mask=mask)
     assert p1 is not None and len(p1) >= 100, "the textures must give corners"
-    p2, st, _ = cv2.calcOpticalFlowPyrLK(g1, g2, p1, None, winSize=(15, 15), maxLevel=3)
-    ok = st.ravel() == 1
-    assert ok.mean() > 0.9
-    uv1 = p1.reshape(-1, 2)[ok]
-    uv2 = p2.reshape(-1, 2)[ok]
+    uv1 = p1.reshape(-1, 2)
     # prediction: back-project with the rendered depth, move into the second camera, project
-    depth = cv2.remap(f1.depth_m, uv1[:, 0].astype(np.float32), uv1[:, 1].astype(np.float32), cv2.INTER_NEAREST)
-    depth = depth.ravel().astype(np.float64)
+    depth = f1.depth_m[np.round(uv1[:, 1]).astype(int), np.round(uv1[:, 0]).astype(int)].astype(np.float64)
     p_cam1 = np.stack([(uv1[:, 0] - K.cx) / K.fx * depth, (uv1[:, 1] - K.cy) / K.fy * depth, depth], axis=1)
     pred, _ = project(K, transform_points(invert(T2) @ T1, p_cam1))
-    err = np.linalg.norm(uv2 - pred, axis=1)
-    flow = np.linalg.norm(uv2 - uv1, axis=1)
+    # only features that stay well inside the second image can be tracked
+    keep = np.all((pred > 12) & (pred < [K.width - 12, K.height - 12]), axis=1)
+    assert keep.sum() >= 80
+    p2, st, _ = cv2.calcOpticalFlowPyrLK(g1, g2, p1[keep], None, winSize=(15, 15), maxLevel=3)
+    ok = st.ravel() == 1
+    assert ok.mean() > 0.9
+    uv2 = p2.reshape(-1, 2)[ok]
+    err = np.linalg.norm(uv2 - pred[keep][ok], axis=1)
+    flow = np.linalg.norm(uv2 - uv1[keep][ok], axis=1)
     assert np.median(flow) > 1.0, "the motion must be visible"
     assert np.median(err) < 0.3
     assert np.mean(err < 1.0) > 0.85

@@ -49,19 +49,17 @@ def test_control_socket_rejects_bad_requests(sim_and_client):
 def test_link_loss_silences_the_link_for_its_duration(sim_and_client):
     sim, c, port = sim_and_client
     c.set_interval(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 20)
-    before = c.wait("SYSTEM_TIME")
+    last = [c.wait("SYSTEM_TIME").time_boot_ms]
     assert control(port, {"fault": "link_loss", "duration_s": 2.0})["ok"]
-    # commands during the loss are lost too: no ack
-    c.drain("SYSTEM_TIME")
-    msgs = c.collect("SYSTEM_TIME", lambda m: True, timeout_s=10)
-    gaps = []
-    last = before.time_boot_ms
-    for m in msgs:
-        gaps.append(m.time_boot_ms - last)
-        last = m.time_boot_ms
-    after = c.wait("SYSTEM_TIME")
-    gaps.append(after.time_boot_ms - last)
-    assert max(gaps) >= 1900  # about 2 s of boot time with nothing
+
+    def hole(m) -> bool:
+        gap = m.time_boot_ms - last[0]
+        last[0] = m.time_boot_ms
+        return gap >= 1950  # about 2 s of boot time with nothing at 20 Hz
+    c.collect("SYSTEM_TIME", hole, timeout_s=10)
+    # and then the stream is back at its rate
+    a, b = c.wait("SYSTEM_TIME"), c.wait("SYSTEM_TIME")
+    assert b.time_boot_ms - a.time_boot_ms == 50
 
 
 def test_reboot_restarts_the_boot_clock_and_forgets_rates(sim_and_client):
@@ -95,17 +93,28 @@ def test_imu_dropout_and_rate_drop(sim_and_client):
     assert c.set_interval(mavlink.MAVLINK_MSG_ID_RAW_IMU, 100) == 0
     c.wait("RAW_IMU")
     assert control(port, {"fault": "imu_dropout", "duration_s": 1.0})["ok"]
-    c.drain("RAW_IMU")
-    first = c.wait("RAW_IMU")
-    seq = c.collect("RAW_IMU", lambda m: m.time_usec > first.time_usec + 2_000_000)
-    t = [first.time_usec] + [m.time_usec for m in seq]
-    gap = max(b - a for a, b in zip(t, t[1:]))
-    assert gap >= 900_000  # the dropout shows as a hole of about 1 s
+    last = [c.wait("RAW_IMU").time_usec]
+
+    def gap_seen(m) -> bool:
+        gap = m.time_usec - last[0]
+        last[0] = m.time_usec
+        return gap >= 1_000_000 - 10_000  # a hole of the dropout's length (within a step)
+
+    c.collect("RAW_IMU", gap_seen, timeout_s=10)
+    # back to 100 Hz after it
+    a, b = c.wait("RAW_IMU"), c.wait("RAW_IMU")
+    assert b.time_usec - a.time_usec == 10_000
     assert control(port, {"fault": "imu_rate", "factor": 0.25, "duration_s": 2.0})["ok"]
-    c.drain("RAW_IMU")
-    a = c.wait("RAW_IMU")
-    b = c.wait("RAW_IMU")
-    assert b.time_usec - a.time_usec == 40_000  # 100 Hz / 4
+    last = [c.wait("RAW_IMU").time_usec]
+
+    def slow(m) -> bool:
+        gap = m.time_usec - last[0]
+        last[0] = m.time_usec
+        return gap == 40_000  # 100 Hz / 4
+
+    c.collect("RAW_IMU", slow, timeout_s=10)
+    a, b = c.wait("RAW_IMU"), c.wait("RAW_IMU")
+    assert b.time_usec - a.time_usec == 40_000
 
 
 def test_gps_glitch_and_ekf_reset_show_in_messages(sim_and_client):
