@@ -427,61 +427,58 @@ def _hash(ix: int, iy: int, iz: int, seed: int) -> float:
     return h * 2.3283064365386963e-10
 
 
-@nb.njit(cache=True, fastmath=_FM, inline="always")
-def _smooth(x: float) -> float:
-    return x * x * (3.0 - 2.0 * x)
+TEX_SIZE = 256  # texels per side of the periodic texture tile
+TEX_LEVELS = 6  # blur levels (level l is blurred to about 2^l texels)
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def vnoise2(x: float, y: float, seed: int) -> float:
-    """Value noise in [0, 1) on the plane (lattice spacing 1)."""
-    fx = math.floor(x)
-    fy = math.floor(y)
-    ix = int(fx)
-    iy = int(fy)
-    u = _smooth(x - fx)
-    v = _smooth(y - fy)
-    a = _hash(ix, iy, 0, seed)
-    b = _hash(ix + 1, iy, 0, seed)
-    c = _hash(ix, iy + 1, 0, seed)
-    d = _hash(ix + 1, iy + 1, 0, seed)
-    return (a + (b - a) * u) * (1 - v) + (c + (d - c) * u) * v
+def make_texture_stack(seed: int, size: int = TEX_SIZE, levels: int = TEX_LEVELS) -> NDArray[np.float32]:
+    """Periodic pink-noise tile in [0, 1], ``[levels, size, size]`` float32, level l low-passed to ~2^l texels.
 
-
-@nb.njit(cache=True, fastmath=_FM)
-def vnoise3(x: float, y: float, z: float, seed: int) -> float:
-    """Value noise in [0, 1) in space (lattice spacing 1)."""
-    fx = math.floor(x)
-    fy = math.floor(y)
-    fz = math.floor(z)
-    ix = int(fx)
-    iy = int(fy)
-    iz = int(fz)
-    u = _smooth(x - fx)
-    v = _smooth(y - fy)
-    w = _smooth(z - fz)
-    c000 = _hash(ix, iy, iz, seed)
-    c100 = _hash(ix + 1, iy, iz, seed)
-    c010 = _hash(ix, iy + 1, iz, seed)
-    c110 = _hash(ix + 1, iy + 1, iz, seed)
-    c001 = _hash(ix, iy, iz + 1, seed)
-    c101 = _hash(ix + 1, iy, iz + 1, seed)
-    c011 = _hash(ix, iy + 1, iz + 1, seed)
-    c111 = _hash(ix + 1, iy + 1, iz + 1, seed)
-    x00 = c000 + (c100 - c000) * u
-    x10 = c010 + (c110 - c010) * u
-    x01 = c001 + (c101 - c001) * u
-    x11 = c011 + (c111 - c011) * u
-    y0 = x00 + (x10 - x00) * v
-    y1 = x01 + (x11 - x01) * v
-    return y0 + (y1 - y0) * w
+    Sampled at world coordinates by the shader, so texture is fixed to surfaces; the blurred levels
+    stand in for mip-maps (far surfaces pick a level matching their pixel footprint, no aliasing).
+    """
+    if size < 2 or size & (size - 1):
+        raise ValueError(f"texture size must be a power of two, got {size}")
+    rng = np.random.default_rng(seed)
+    white = rng.standard_normal((size, size))
+    f = np.fft.fftfreq(size)
+    fr = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2)
+    fr[0, 0] = 1.0
+    spec = np.fft.fft2(white) / fr ** 0.6  # between white and 1/f: contrast at every scale
+    spec[0, 0] = 0.0
+    out = np.empty((levels, size, size), dtype=np.float32)
+    for lv in range(levels):
+        sigma = 0.0 if lv == 0 else 0.5 * 2.0 ** lv  # texels
+        img = np.real(np.fft.ifft2(spec * np.exp(-2.0 * (np.pi * sigma * fr) ** 2)))
+        if lv == 0:
+            scale = 1.0 / (4.0 * img.std())
+        out[lv] = np.clip(0.5 + img * scale, 0.0, 1.0)
+    return out
 
 
 @nb.njit(cache=True, fastmath=_FM, inline="always")
-def _fade(freq_per_m: float, footprint_m: float) -> float:
-    """Weight of a texture octave: 1 when well resolved, 0 when its period is under ~3 pixels."""
-    x = freq_per_m * footprint_m
-    return min(max(1.5 - 4.5 * x, 0.0), 1.0)
+def tex(stack: np.ndarray, x: float, y: float, footprint_texels: float) -> float:
+    """Bilinear sample of the periodic tile at texel coordinates (x, y), level chosen by the footprint."""
+    lv = 0
+    f = footprint_texels
+    while f > 1.0 and lv < stack.shape[0] - 1:
+        f *= 0.5
+        lv += 1
+    S = stack.shape[1]
+    fx = math.floor(x)
+    fy = math.floor(y)
+    u = x - fx
+    v = y - fy
+    msk = S - 1  # S is a power of two, so & wraps negative coordinates too
+    ix = int(fx) & msk
+    iy = int(fy) & msk
+    ix1 = (ix + 1) & msk
+    iy1 = (iy + 1) & msk
+    a = stack[lv, iy, ix]
+    b = stack[lv, iy, ix1]
+    c = stack[lv, iy1, ix]
+    d = stack[lv, iy1, ix1]
+    return (a + (b - a) * u) * (1.0 - v) + (c + (d - c) * u) * v
 
 
 # --------------------------------------------------------------------------- shading
@@ -517,11 +514,16 @@ def _sky(d2: float, horizon: np.ndarray, zenith: np.ndarray) -> tuple[float, flo
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: float, d2: float, t: float,
-          footprint_m: float, cyl: np.ndarray, sph: np.ndarray, cap: np.ndarray, grid_normals: np.ndarray,
-          n0: float, e0: float, res: float, grass: np.ndarray, hole: np.ndarray, ditch: np.ndarray,
-          sun: np.ndarray, seed: int) -> tuple[float, float, float, int]:
-    """Lit RGB in [0, 1] (before exposure) and the label of a hit at p with textures fixed to the surface."""
+def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: float, d2: float,
+          footprint_m: float, cyl: np.ndarray,
+          sph: np.ndarray, cap: np.ndarray, grid_normals: np.ndarray, n0: float, e0: float, res: float,
+          grass: np.ndarray, hole: np.ndarray, ditch: np.ndarray, sun: np.ndarray,
+          texs: np.ndarray) -> tuple[float, float, float, int]:
+    """Lit RGB in [0, 1] (before exposure) and the label of a hit at p, textures fixed to the surface.
+
+    ``footprint_m``: size of one pixel at the hit's depth [m]; divided by the square root of the
+    incidence cosine (the geometric mean of the footprint's axes) it selects the texture level.
+    """
     if kind == KIND_TERRAIN:
         ni, nj = grid_normals.shape[0], grid_normals.shape[1]
         fu = min(max((p0 - n0) / res, 0.0), ni - 1.000001)
@@ -534,9 +536,13 @@ def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: flo
         w10 = u * (1 - v)
         w01 = (1 - u) * v
         w11 = u * v
-        nx = w00 * grid_normals[i, j, 0] + w10 * grid_normals[i + 1, j, 0] + w01 * grid_normals[i, j + 1, 0] + w11 * grid_normals[i + 1, j + 1, 0]
-        ny = w00 * grid_normals[i, j, 1] + w10 * grid_normals[i + 1, j, 1] + w01 * grid_normals[i, j + 1, 1] + w11 * grid_normals[i + 1, j + 1, 1]
-        nz = w00 * grid_normals[i, j, 2] + w10 * grid_normals[i + 1, j, 2] + w01 * grid_normals[i, j + 1, 2] + w11 * grid_normals[i + 1, j + 1, 2]
+        nx = (w00 * grid_normals[i, j, 0] + w10 * grid_normals[i + 1, j, 0] + w01 * grid_normals[i, j + 1, 0]
+              + w11 * grid_normals[i + 1, j + 1, 0])
+        ny = (w00 * grid_normals[i, j, 1] + w10 * grid_normals[i + 1, j, 1] + w01 * grid_normals[i, j + 1, 1]
+              + w11 * grid_normals[i + 1, j + 1, 1])
+        nz = (w00 * grid_normals[i, j, 2] + w10 * grid_normals[i + 1, j, 2] + w01 * grid_normals[i, j + 1, 2]
+              + w11 * grid_normals[i + 1, j + 1, 2])
+        fp = footprint_m / math.sqrt(max(abs(nx * d0 + ny * d1 + nz * d2), 0.02))
         label = LABEL_GROUND
         for q in range(grass.shape[0]):
             if (p0 - grass[q, 0]) ** 2 + (p1 - grass[q, 1]) ** 2 <= grass[q, 2] ** 2:
@@ -547,27 +553,22 @@ def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: flo
         for q in range(ditch.shape[0]):
             if _seg_d2(p0, p1, ditch[q, 0], ditch[q, 1], ditch[q, 2], ditch[q, 3]) < ditch[q, 4]:
                 label = LABEL_HOLE
-        # soil / litter mix at 3 m, detail at 0.6 m and 0.15 m, all on (north, east)
-        m = vnoise2(p0 * 0.33, p1 * 0.33, seed)
-        w1 = _fade(1.6, footprint_m)
-        w2 = _fade(6.5, footprint_m)
-        dA = vnoise2(p0 * 1.6, p1 * 1.6, seed + 7) - 0.5 if w1 > 0.0 else 0.0
-        dB = vnoise2(p0 * 6.5, p1 * 6.5, seed + 11) - 0.5 if w2 > 0.0 else 0.0
-        det = 1.0 + 0.55 * w1 * dA + 0.9 * w2 * dB
+        # soil / litter patches (texel 0.25 m) and detail (texel 0.025 m) on (north, east)
+        m = tex(texs, p0 * 4.0 + 91.0, p1 * 4.0 + 17.0, fp * 4.0)
         if label == LABEL_GRASS:
-            wg = _fade(9.0, footprint_m)
-            g = vnoise2(p0 * 9.0, p1 * 2.5, seed + 13) - 0.5 if wg > 0.0 else 0.0
-            det = 1.0 + 0.5 * w1 * dA + 0.9 * wg * g
-            r, gg, b = 0.30, 0.45, 0.16
-        elif label == LABEL_HOLE:
-            r, gg, b = 0.26, 0.20, 0.15
+            dt = tex(texs, p0 * 60.0, p1 * 15.0, fp * 60.0)
+            det = 0.3 + 1.4 * dt
+            r, gg, b = 0.30 * det, 0.45 * det, 0.16 * det
         else:
-            r = 0.44 * (1 - m) + 0.30 * m
-            gg = 0.36 * (1 - m) + 0.35 * m
-            b = 0.25 * (1 - m) + 0.17 * m
-        r *= det
-        gg *= det
-        b *= det
+            dt = tex(texs, p0 * 40.0, p1 * 40.0, fp * 40.0)
+            det = 0.25 + 1.5 * dt
+            if label == LABEL_HOLE:
+                r, gg, b = 0.24 * det, 0.19 * det, 0.14 * det
+            else:
+                mm = min(max(2.0 * m - 0.5, 0.0), 1.0)
+                r = (0.44 * (1 - mm) + 0.30 * mm) * det
+                gg = (0.36 * (1 - mm) + 0.35 * mm) * det
+                b = (0.25 * (1 - mm) + 0.17 * mm) * det
     elif kind == KIND_CYL:
         c = cyl[k]
         nx = (p0 - c[0]) / c[2]
@@ -575,38 +576,39 @@ def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: flo
         nz = 0.0
         if p2 < c[3] + 1e-6 and nx * nx + ny * ny < 0.98:
             nx, ny, nz = 0.0, 0.0, -1.0
-        # bark: ridges along the trunk (angle around the axis x height), fixed to the trunk
-        ang = math.atan2(ny, nx) * c[2]  # arc length [m]
-        w1 = _fade(14.0, footprint_m)
-        w2 = _fade(3.0, footprint_m)
-        bark = vnoise3(ang * 14.0, p2 * 1.3, k * 1.0, seed + 17) - 0.5
-        knots = vnoise3(ang * 3.0, p2 * 3.0, k * 1.0, seed + 19) - 0.5
-        det = 1.0 + 1.0 * w1 * bark + 0.6 * w2 * knots
+        fp = footprint_m / math.sqrt(max(abs(nx * d0 + ny * d1 + nz * d2), 0.02))
+        # bark: ridges along the trunk, on (arc length around the axis, height), fixed to the trunk
+        arc = math.atan2(ny, nx) * c[2]
+        dt = tex(texs, arc * 80.0 + 37.0 * k, p2 * 8.0, fp * 80.0)
+        det = 0.2 + 1.6 * dt
         r, gg, b = 0.30 * det, 0.22 * det, 0.15 * det
         label = LABEL_TRUNK
     elif kind == KIND_SPH:
-        s = sph[k]
-        nx = (p0 - s[0]) / (s[3] * s[3])
-        ny = (p1 - s[1]) / (s[3] * s[3])
-        nz = (p2 - s[2]) / (s[4] * s[4])
+        sp = sph[k]
+        nx = (p0 - sp[0]) / (sp[3] * sp[3])
+        ny = (p1 - sp[1]) / (sp[3] * sp[3])
+        nz = (p2 - sp[2]) / (sp[4] * sp[4])
         ln = math.sqrt(nx * nx + ny * ny + nz * nz)
         nx /= ln
         ny /= ln
         nz /= ln
-        label = int(s[5])
+        fp = footprint_m / math.sqrt(max(abs(nx * d0 + ny * d1 + nz * d2), 0.02))
+        label = int(sp[5])
+        # project on the plane facing the dominant normal axis
+        ax, ay, az = abs(nx), abs(ny), abs(nz)
+        if az >= ax and az >= ay:
+            s0, s1 = p0, p1
+        elif ax >= ay:
+            s0, s1 = p1, p2
+        else:
+            s0, s1 = p0, p2
         if label == 3:  # canopy: leafy clumps
-            w1 = _fade(1.5, footprint_m)
-            w2 = _fade(6.0, footprint_m)
-            a = vnoise3(p0 * 1.5, p1 * 1.5, p2 * 1.5, seed + 23) - 0.5
-            bq = vnoise3(p0 * 6.0, p1 * 6.0, p2 * 6.0, seed + 29) - 0.5
-            det = 1.0 + 0.8 * w1 * a + 1.0 * w2 * bq
+            dt = tex(texs, s0 * 20.0 + 5.0, s1 * 20.0 + 71.0, fp * 20.0)
+            det = 0.2 + 1.6 * dt
             r, gg, b = 0.15 * det, 0.30 * det, 0.11 * det
         else:  # rock
-            w1 = _fade(3.0, footprint_m)
-            w2 = _fade(12.0, footprint_m)
-            a = vnoise3(p0 * 3.0, p1 * 3.0, p2 * 3.0, seed + 31) - 0.5
-            bq = vnoise3(p0 * 12.0, p1 * 12.0, p2 * 12.0, seed + 37) - 0.5
-            det = 1.0 + 0.6 * w1 * a + 0.7 * w2 * bq
+            dt = tex(texs, s0 * 30.0 + 53.0, s1 * 30.0 + 11.0, fp * 30.0)
+            det = 0.35 + 1.3 * dt
             r, gg, b = 0.50 * det, 0.49 * det, 0.46 * det
     else:
         c = cap[k]
@@ -614,14 +616,14 @@ def shade(kind: int, k: int, p0: float, p1: float, p2: float, d0: float, d1: flo
         ba1 = c[4] - c[1]
         ba2 = c[5] - c[2]
         L2 = ba0 * ba0 + ba1 * ba1 + ba2 * ba2
-        sp = min(max(((p0 - c[0]) * ba0 + (p1 - c[1]) * ba1 + (p2 - c[2]) * ba2) / L2, 0.0), 1.0)
-        nx = (p0 - c[0] - sp * ba0) / c[6]
-        ny = (p1 - c[1] - sp * ba1) / c[6]
-        nz = (p2 - c[2] - sp * ba2) / c[6]
-        w1 = _fade(10.0, footprint_m)
-        a = vnoise3(p0 * 10.0, p1 * 10.0, p2 * 10.0, seed + 41) - 0.5
-        bq = vnoise3(sp * math.sqrt(L2) * 1.5, nz * 2.0, k * 1.0, seed + 43) - 0.5
-        det = 1.0 + 0.9 * w1 * a + 0.6 * _fade(1.5, footprint_m) * bq
+        sp_ = min(max(((p0 - c[0]) * ba0 + (p1 - c[1]) * ba1 + (p2 - c[2]) * ba2) / L2, 0.0), 1.0)
+        nx = (p0 - c[0] - sp_ * ba0) / c[6]
+        ny = (p1 - c[1] - sp_ * ba1) / c[6]
+        nz = (p2 - c[2] - sp_ * ba2) / c[6]
+        fp = footprint_m / math.sqrt(max(abs(nx * d0 + ny * d1 + nz * d2), 0.02))
+        # along the log x around it (the angle proxied by the normal's down component)
+        dt = tex(texs, sp_ * math.sqrt(L2) * 10.0 + 13.0 * k, (nz + nx * 0.5) * c[6] * 60.0, fp * 60.0)
+        det = 0.25 + 1.5 * dt
         r, gg, b = 0.36 * det, 0.29 * det, 0.21 * det
         label = LABEL_LOG
     # Lambert with a sun and a sky-dome ambient that is brighter on upward-facing surfaces
@@ -637,7 +639,7 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                   n0: float, e0: float, res: float, grass: np.ndarray, hole: np.ndarray, ditch: np.ndarray,
                   bc: int, bs: float, nbi: int, nbj: int, ter_top: np.ndarray, obj_top: np.ndarray,
                   obj_bot: np.ndarray, cell_start: np.ndarray, items: np.ndarray, global_top: float,
-                  sun: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, fog_m: float, seed: int,
+                  sun: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, fog_m: float, texs: np.ndarray,
                   weight: float, accumulate: bool, write_geometry: bool, row_order: np.ndarray,
                   out_rgb: np.ndarray, out_depth: np.ndarray, out_label: np.ndarray) -> None:
     """Trace every pixel: radiance into ``out_rgb`` (RGB, [H, W, 3], += weight * value when ``accumulate``),
@@ -675,8 +677,9 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                 p0 = o[0] + d0 * t
                 p1 = o[1] + d1 * t
                 p2 = o[2] + d2 * t
-                r, g, b, lab = shade(kind, k, p0, p1, p2, d0, d1, d2, t, z * inv_fx, cyl, sph, cap, grid_normals,
-                                     n0, e0, res, grass, hole, ditch, sun, seed)
+                r, g, b, lab = shade(kind, k, p0, p1, p2, d0, d1, d2, z * inv_fx, cyl, sph, cap, grid_normals,
+                                     n0, e0, res,
+                                     grass, hole, ditch, sun, texs)
                 # aerial perspective towards the horizon colour
                 f = 1.0 - math.exp(-t / fog_m)
                 r += (horizon[0] - r) * f

@@ -136,6 +136,7 @@ class Renderer:
         self.sun = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), -math.sin(el)])
         self.horizon = np.array([0.80, 0.85, 0.90])
         self.zenith = np.array([0.35, 0.55, 0.88])
+        self.textures = rc.make_texture_stack(self.texture_seed)
         self.rays = pixel_rays_distorted(intrinsics)
         self.accel = rc.Accel(world.cyl, world.sph, world.cap, world.grid_down_m, world.grid_n0_m,
                               world.grid_e0_m, world.grid_res_m)
@@ -154,7 +155,7 @@ class Renderer:
             w.cyl, w.sph, w.cap, w.grid_down_m, w.grid_normals, w.grid_n0_m, w.grid_e0_m, w.grid_res_m,
             w.grass_arr, w.hole_arr, w.ditch_arr,
             a.bc, a.bs, a.nbi, a.nbj, a.ter_top, a.obj_top, a.obj_bot, a.cell_start, a.items, a.global_top,
-            self.sun, self.horizon, self.zenith, self.fog_m, self.texture_seed,
+            self.sun, self.horizon, self.zenith, self.fog_m, self.textures,
             weight, accumulate, write_geometry, self._row_order(), self._rgb, depth, labels,
         )
 
