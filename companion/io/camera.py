@@ -379,15 +379,16 @@ class CameraSource(ABC):
 class SimStreamSource(CameraSource):
     """Frames from the simulator's frame server over TCP (``tcp:HOST:PORT``).
 
-    ``boot_to_local`` maps a capture time on the vehicle's boot clock [s] to the daemon clock (the
-    MAVLink time sync provides it); without it a frame is stamped on arrival. With ``lockstep`` each
+    ``boot_to_local`` maps a capture time on the vehicle's boot clock [s] to the daemon clock, e.g.
+    ``companion.io.timesync.TimeSync.boot_to_local_s``; while it returns None (not synchronised yet),
+    or without it, a frame is stamped on arrival. With ``lockstep`` each
     frame handed out by :meth:`read` is acknowledged, so a lockstep simulator waits for the daemon.
     """
 
     kind = "sim"
 
     def __init__(self, uri: str, T_body_cam: NDArray[np.float64], lockstep: bool = False,
-                 boot_to_local: Callable[[float], float] | None = None, **kw: object):
+                 boot_to_local: Callable[[float], float | None] | None = None, **kw: object):
         parse_tcp_uri(uri)
         # lockstep streams must not drop: the simulator holds the next frame until the ack
         kw.setdefault("replay", lockstep)
@@ -620,7 +621,7 @@ class FolderSource(CameraSource):
 # ------------------------------------------------------------------------------------------- factory
 
 
-def open_camera(cfg: CameraConfig, boot_to_local: Callable[[float], float] | None = None,
+def open_camera(cfg: CameraConfig, boot_to_local: Callable[[float], float | None] | None = None,
                 clock: Clock = time.monotonic, start: bool = True) -> CameraSource:
     """Build the source ``cfg`` names (and open it unless ``start`` is False).
 

@@ -100,6 +100,19 @@ def test_sim_stream_without_time_sync_stamps_on_arrival(server) -> None:
         src.close()
 
 
+def test_sim_stream_before_time_sync_stamps_on_arrival(server) -> None:
+    src = _sim_source(server, boot_to_local=lambda boot_s: None)  # a time sync without an offset yet
+    src.open()
+    try:
+        assert server.wait_for_clients(1)
+        before = time.monotonic()
+        server.broadcast(fs.encode_frame(0, 123, _img(0), K))
+        f = src.read(timeout_s=5.0)
+        assert f is not None and before <= f.stamp_s <= time.monotonic() and f.capture_boot_s == 123e-6
+    finally:
+        src.close()
+
+
 def test_stall_is_reported_and_clears(server) -> None:
     src = _sim_source(server, stall_timeout_s=0.2, reconnect_after_stall_s=0.0)
     src.open()
