@@ -108,7 +108,8 @@ def test_sim_stream_before_time_sync_stamps_on_arrival(server) -> None:
         before = time.monotonic()
         server.broadcast(fs.encode_frame(0, 123, _img(0), K))
         f = src.read(timeout_s=5.0)
-        assert f is not None and before <= f.stamp_s <= time.monotonic() and f.capture_boot_s == 123e-6
+        assert f is not None and before <= f.stamp_s <= time.monotonic()
+        assert f.capture_boot_s == pytest.approx(123e-6)
     finally:
         src.close()
 
