@@ -16,6 +16,7 @@ class VehicleConfig:
     max_slope_deg: float = 20.0  # steepest traversable slope (rover) [deg]
     turning_radius_m: float = 0.8  # minimum turning radius (rover) [m]
     cruise_height_m: float = 3.0  # flight height above mapped ground (copter) [m]
+    height_m: float = 0.8  # top of the vehicle above the ground (rover: what it can pass under) [m]
 
     def validate(self) -> None:
         for name in ("footprint_radius_m", "max_speed_m_s", "max_accel_m_s2", "cruise_height_m"):

@@ -17,6 +17,7 @@ class MappingConfig:
     # ground segmentation
     ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]
     obstacle_threshold_m: float = 0.12  # a point this far above the local ground is an obstacle [m]
+    overhead_margin_m: float = 0.4  # rover: points above ground + vehicle height + this are overhead (canopy) [m]
     ground_smoothing: bool = True  # 3x3 averaging of the ground estimate over observed cells
     # hidden ground (negative obstacles from missing observations)
     hidden_range_m: float = 10.0  # gaps in the observed ground are judged up to this range [m]
@@ -29,6 +30,8 @@ class MappingConfig:
     unknown_var_m2: float = 0.36  # a cell whose height variance exceeds this is unknown again [m^2]
     # traversability
     max_roughness_m: float = 0.08  # height std in a 3x3 window that counts as impassable (rover) [m]
+    hidden_cost: float = 3.0  # extra cost of hidden ground (negative-obstacle cue) far from the vehicle [-]
+    hidden_lethal_range_m: float = 4.0  # hidden ground nearer the vehicle than this is lethal (rover) [m]
     unknown_cost: float = 0.6  # extra cost of an unknown cell, relative to a free known cell [-]
     unknown_allowance_m: float = 0.8  # unknown cells this close to the vehicle cost nothing extra [m]
     copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block [m]

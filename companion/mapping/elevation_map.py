@@ -32,6 +32,7 @@ from companion.mapping.config import MappingConfig
 from companion.mapping.grid import GridSpec
 from companion.mapping.ground import GroundSegmentation, segment_ground
 from companion.types import DepthMap
+from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
 
@@ -139,9 +140,14 @@ def shift_layer(a: NDArray, di: int, dj: int, fill: float | int | bool) -> NDArr
 class ElevationMap:
     """The rolling map (see the module doc). Not thread-safe: one writer, readers take :meth:`snapshot`."""
 
-    def __init__(self, config: MappingConfig, north_m: float = 0.0, east_m: float = 0.0):
+    def __init__(self, config: MappingConfig, north_m: float = 0.0, east_m: float = 0.0,
+                 vehicle: VehicleConfig | None = None):
+        """``vehicle``: for a rover, points higher than its height + ``overhead_margin_m`` above the ground
+        (canopies it passes under) are not mapped; for a copter or None, everything is mapped."""
         config.validate()
         self.config = config
+        self.overhead_m = (vehicle.height_m + config.overhead_margin_m
+                           if vehicle is not None and vehicle.kind == "rover" else math.inf)
         n = config.size_cells
         self.grid = GridSpec.centred(north_m, east_m, n, config.resolution_m)
         self.elevation = np.full((n, n), np.nan, dtype=np.float32)
@@ -210,7 +216,7 @@ class ElevationMap:
         cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m)
         return segment_ground(cloud, self.grid, cfg.ground_slope_limit_deg, cfg.obstacle_threshold_m,
                               cfg.ground_smoothing, cfg.hidden_range_m, cfg.hidden_min_gap_m,
-                              cfg.hidden_spacing_factor)
+                              cfg.hidden_spacing_factor, self.overhead_m)
 
     def integrate(self, depth: DepthMap, vehicle_ne_m: tuple[float, float] | None = None) -> GroundSegmentation:
         """Re-centre on the vehicle (default: below the camera), then segment and fuse ``depth``."""

@@ -229,6 +229,38 @@ def _hidden_kernel(label, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta
     return hidden
 
 
+@numba.njit(cache=True, nogil=True)
+def _below_kernel(pts, ground, oi, oj, res, overhead):  # pragma: no cover - numba
+    """Per cell: count and robust highest elevation of the points below ground + overhead."""
+    n = ground.shape[0]
+    cnt = np.zeros((n, n), dtype=np.int32)
+    hi1 = np.full((n, n), -np.inf, dtype=np.float32)
+    hi2 = np.full((n, n), -np.inf, dtype=np.float32)
+    for k in range(pts.shape[0]):
+        i = int(math.floor(pts[k, 0] / res)) - oi
+        j = int(math.floor(pts[k, 1] / res)) - oj
+        if i < 0 or j < 0 or i >= n or j >= n:
+            continue
+        g = ground[i, j]
+        e = -pts[k, 2]
+        if not (g == g) or e > g + overhead:
+            continue
+        cnt[i, j] += 1
+        if e > hi1[i, j]:
+            hi2[i, j] = hi1[i, j]
+            hi1[i, j] = e
+        elif e > hi2[i, j]:
+            hi2[i, j] = e
+    high = np.full((n, n), np.nan, dtype=np.float32)
+    for i in range(n):
+        for j in range(n):
+            if cnt[i, j] >= 3:
+                high[i, j] = hi2[i, j]
+            elif cnt[i, j] > 0:
+                high[i, j] = hi1[i, j]
+    return cnt, high
+
+
 def camera_height_above_ground(cloud: PointCloud, seg_ground: NDArray, label: NDArray, grid: GridSpec) -> float:
     """Camera elevation minus the median observed ground within 3 m of it [m]; NaN without ground."""
     cam_e = -float(cloud.camera_ned_m[2])
@@ -254,14 +286,26 @@ def segment_ground(
     hidden_range_m: float = 10.0,
     hidden_min_gap_m: float = 0.5,
     hidden_spacing_factor: float = 3.0,
+    overhead_m: float = math.inf,
 ) -> GroundSegmentation:
-    """Split one frame's cloud into ground and obstacle cells on ``grid`` (see the module doc)."""
+    """Split one frame's cloud into ground and obstacle cells on ``grid`` (see the module doc).
+
+    Points more than ``overhead_m`` above their cell's ground (canopies over a rover) are dropped:
+    a cell seen only overhead counts as unobserved in this frame.
+    """
     cells = bin_cloud(cloud, grid)
     res = float(grid.resolution_m)
     tan_s = math.tan(math.radians(slope_limit_deg))
     ground, oh, label = _envelope_kernel(
         cells.low, cells.count, np.float32(res * tan_s), np.float32(res * math.sqrt(2.0) * tan_s),
         bool(smoothing), np.float32(obstacle_threshold_m), cells.high)
+    if math.isfinite(overhead_m):
+        cnt, high = _below_kernel(cloud.points_ned_m, ground, grid.origin_i, grid.origin_j, res, float(overhead_m))
+        seen = cnt > 0
+        ground = np.where(seen, ground, np.float32(np.nan)).astype(np.float32)
+        oh = (high - ground).astype(np.float32)
+        label = np.where(seen, np.where(oh > obstacle_threshold_m, LABEL_OBSTACLE, LABEL_GROUND), 0).astype(np.int8)
+        cells = FrameCells(grid, cnt, cells.low, high, cells.sigma)
     if hidden_range_m > 0 and len(cloud) > 0:
         cam_h = camera_height_above_ground(cloud, ground, label, grid)
         ci, cj = grid.frac_cell_of(float(cloud.camera_ned_m[0]), float(cloud.camera_ned_m[1]))

@@ -9,9 +9,12 @@ Per cell (``[size, size]`` arrays on the map grid):
   of the ratios is its traversal cost in [0, 1);
 - copter: it flies at ``cruise_height_m`` above the mapped ground, so only obstacles taller than that
   minus ``copter_vertical_clearance_m`` are lethal; lower ones cost in proportion to their height;
-- negative obstacles: *hidden* cells (ground that should have been visible but was not, see
-  :mod:`companion.mapping.ground`) and drops beyond the step limit are lethal for the rover and
-  costly for the copter; never free;
+- negative obstacles are never free: drops beyond the step limit are lethal for the rover; *hidden*
+  cells (ground that should have been visible but was not, see :mod:`companion.mapping.ground`) are
+  lethal for the rover within ``hidden_lethal_range_m`` of it, where the camera samples the ground
+  densely, and cost ``hidden_cost`` extra farther out, where a gap is as likely a valley behind a
+  crest or a shadow as a ditch (the flag clears as soon as the cell is seen); the copter pays a
+  small cost for them;
 - unknown cells are not lethal (the goal is usually beyond what has been seen) but cost
   ``unknown_cost`` extra, except within ``unknown_allowance_m`` of the vehicle, the camera's blind
   zone under and beside it.
@@ -56,7 +59,7 @@ class Traversability:
 
 @numba.njit(cache=True, nogil=True)
 def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_deg, max_rough, h_lethal,
-                   res, unknown_cost, vi, vj, allow_r2):  # pragma: no cover - numba
+                   res, unknown_cost, vi, vj, allow_r2, hidden_cost, hidden_r2):  # pragma: no cover - numba
     n0, n1 = elev.shape
     cost = np.zeros((n0, n1), dtype=np.float32)
     lethal = np.zeros((n0, n1), dtype=np.bool_)
@@ -72,17 +75,18 @@ def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_de
     for i in range(n0):
         for j in range(n1):
             if count[i, j] == 0:
+                di = i - vi
+                dj = j - vj
+                r2 = di * di + dj * dj
                 if hidden[i, j]:
                     negative[i, j] = True
-                    if rover:
+                    if rover and r2 <= hidden_r2:
                         lethal[i, j] = True
                     else:
-                        cost[i, j] = 0.5
+                        cost[i, j] = hidden_cost
                 else:
                     unknown[i, j] = True
-                    di = i - vi
-                    dj = j - vj
-                    if di * di + dj * dj > allow_r2:
+                    if r2 > allow_r2:
                         cost[i, j] = unknown_cost
                 continue
             g = gnd[i, j]
@@ -153,18 +157,21 @@ def assess_layers(
 ) -> Traversability:
     """Assess map layers (see :class:`~companion.mapping.elevation_map.ElevationMap`) for ``vehicle``."""
     res = float(grid.resolution_m)
-    if vehicle_ne_m is not None and cfg.unknown_allowance_m > 0:
+    if vehicle_ne_m is not None:
         vi, vj = grid.frac_cell_of(*vehicle_ne_m)
-        allow_r2 = (cfg.unknown_allowance_m / res) ** 2
+        allow_r2 = (cfg.unknown_allowance_m / res) ** 2 if cfg.unknown_allowance_m > 0 else -1.0
+        hidden_r2 = (cfg.hidden_lethal_range_m / res) ** 2
     else:
-        vi, vj, allow_r2 = 0.0, 0.0, -1.0
+        # without a vehicle position every hidden cell counts as near: lethal (rover)
+        vi, vj, allow_r2, hidden_r2 = 0.0, 0.0, -1.0, np.inf
     h_lethal = max(vehicle.cruise_height_m - cfg.copter_vertical_clearance_m, 0.05)
     out = _assess_kernel(
         np.ascontiguousarray(elevation, dtype=np.float32), np.ascontiguousarray(elevation_var, dtype=np.float32),
         np.ascontiguousarray(ground, dtype=np.float32), np.ascontiguousarray(count, dtype=np.int32),
         np.ascontiguousarray(hidden, dtype=np.bool_), vehicle.kind == "rover", float(vehicle.max_step_m),
         float(vehicle.max_slope_deg), float(cfg.max_roughness_m), float(h_lethal), res, float(cfg.unknown_cost),
-        float(vi), float(vj), float(allow_r2))
+        float(vi), float(vj), float(allow_r2), float(cfg.hidden_cost if vehicle.kind == "rover" else 0.5),
+        float(hidden_r2))
     cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g = out
     return Traversability(grid, cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g)
 

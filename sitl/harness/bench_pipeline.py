@@ -47,6 +47,8 @@ class AnalyticScene:
     slope_e: float = 0.0
     boxes: list[tuple[float, float, float, float, float]] = field(default_factory=list)
     ditches: list[tuple[float, float, float, float, float]] = field(default_factory=list)
+    # (north_min, north_max, east_min, east_max, bottom_m, top_m): slabs floating above the ground (canopies)
+    overhangs: list[tuple[float, float, float, float, float, float]] = field(default_factory=list)
     sigma0_m: float = 0.02
     sigma_k: float = 0.005
     max_range_m: float = 30.0
@@ -77,9 +79,15 @@ class AnalyticScene:
             t_exit = np.minimum(tn, te)
             t_new = np.where(tf <= t_exit, tf, t_exit)
             t = np.where(inside, t_new, t)
+        solids = []
         for n0, n1, e0, e1, height in self.boxes:
             base = float(self.ground_elev((n0 + n1) / 2, (e0 + e1) / 2)) - 1.0
             top = float(np.max(self.ground_elev(np.array([n0, n1, n0, n1]), np.array([e0, e0, e1, e1])))) + height
+            solids.append((n0, n1, e0, e1, base, top))
+        for n0, n1, e0, e1, bottom, top in self.overhangs:
+            g = float(self.ground_elev((n0 + n1) / 2, (e0 + e1) / 2))
+            solids.append((n0, n1, e0, e1, g + bottom, g + top))
+        for n0, n1, e0, e1, base, top in solids:
             lo = np.array([n0, e0, -top])
             hi = np.array([n1, e1, -base])
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -251,7 +259,7 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
     vehicle = VehicleConfig(kind=vehicle_kind)  # type: ignore[arg-type]
     mcfg, pcfg = MappingConfig(), PlanningConfig()
     T0 = seq[0][0]
-    emap = ElevationMap(mcfg, float(T0[0, 3]), float(T0[1, 3]))
+    emap = ElevationMap(mcfg, float(T0[0, 3]), float(T0[1, 3]), vehicle)
     planner = Planner(pcfg, vehicle)
     gen = SetpointGenerator(pcfg, vehicle)
     times: dict[str, list[float]] = {s: [] for s in STAGES}
@@ -268,7 +276,7 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         emap.recenter(pos[0], pos[1])
         seg = segment_ground(cloud, emap.grid, mcfg.ground_slope_limit_deg, mcfg.obstacle_threshold_m,
                              mcfg.ground_smoothing, mcfg.hidden_range_m, mcfg.hidden_min_gap_m,
-                             mcfg.hidden_spacing_factor)
+                             mcfg.hidden_spacing_factor, emap.overhead_m)
         t.append(time.perf_counter())
         c.append(time.thread_time())
         emap.fuse(seg, dm.stamp_s)

@@ -211,3 +211,24 @@ def test_copter_flies_over_low_obstacles_but_not_tall_ones() -> None:
     _, _, trav_r = _scene_map(AnalyticScene(boxes=boxes, sigma_k=0.002), VehicleConfig(kind="rover"), height_m=1.0)
     assert trav_r.lethal[g.cell_of(3.0, -1.4)[0]:g.cell_of(3.6, -1.0)[0] + 1,
                          g.cell_of(0, -1.6)[1]:g.cell_of(0, -1.0)[1]].any()
+
+
+def test_rover_passes_under_a_canopy_but_not_under_a_low_branch() -> None:
+    high = (3.0, 4.0, -1.0, 1.0, 1.6, 3.0)  # bottom 1.6 m: above a 0.8 m rover + 0.4 m margin
+    low = (3.0, 4.0, -1.0, 1.0, 0.5, 3.0)  # bottom 0.5 m: in the way
+    rover = VehicleConfig(kind="rover", height_m=0.8)
+    for slab, blocked in ((high, False), (low, True)):
+        scene = AnalyticScene(overhangs=[slab], sigma_k=0.002)
+        cfg = MappingConfig(resolution_m=0.2, size_m=24.0)
+        m = ElevationMap(cfg, vehicle=rover)
+        for north in (0.0, 0.5, 1.0, 1.5):
+            m.integrate(scene.depth_map(K, camera_pose(north, 0.0, 0.6, 0.0, math.radians(5)), 0.0), (0.0, 0.0))
+        trav = assess(m, rover, (0.0, 0.0))
+        g = m.grid
+        i0, j0 = g.cell_of(3.0, -0.9)
+        i1, j1 = g.cell_of(4.0, 0.9)
+        assert trav.lethal[i0:i1, j0:j1 + 1].any() == blocked, slab
+    # the copter maps everything: the high slab is an obstacle in its map
+    m = ElevationMap(MappingConfig(resolution_m=0.2, size_m=24.0), vehicle=VehicleConfig(kind="copter"))
+    m.integrate(AnalyticScene(overhangs=[high]).depth_map(K, camera_pose(0.0, 0.0, 0.6, 0.0, math.radians(5)), 0.0))
+    assert np.nanmax(m.elevation) > 1.5

@@ -123,8 +123,7 @@ def test_smoothed_path_never_crosses_a_blocked_cell(seed: int) -> None:
     cost[:3, :3] = 1.0
     cost[-3:, -3:] = 1.0
     gp = astar(cost, (1, 1), (n - 2, n - 2))
-    if gp is None:
-        pytest.skip(f"seed {seed}: forest has no passage")  # printed by -ra
+    assert gp is not None, f"seed {seed}: this seeded forest has a passage"
     sm = shortcut(cost, gp.cells)
     assert len(sm) < len(gp.cells)
     assert tuple(sm[0]) == (1, 1) and tuple(sm[-1]) == (n - 2, n - 2)

@@ -1,0 +1,93 @@
+"""Setpoint generation: the trusted-range speed limit, carrot following, type masks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.planning.config import PlanningConfig
+from companion.planning.setpoints import (
+    COPTER_MASK_POS_VEL_YAW,
+    ROVER_MASK_VEL_YAW,
+    SetpointGenerator,
+    max_safe_speed,
+    project_on_path,
+    trusted_range_m,
+)
+from companion.types import CameraIntrinsics, DepthMap, Path
+from companion.vehicle import VehicleConfig
+
+
+@pytest.mark.parametrize("R,L,a,m", [(10.0, 0.25, 1.5, 0.5), (3.0, 0.5, 2.0, 1.0), (50.0, 0.1, 3.0, 0.0)])
+def test_speed_limit_meets_the_stopping_budget_exactly(R, L, a, m) -> None:
+    v = max_safe_speed(R, L, a, m)
+    # latency x v + v^2 / 2a == R - margin
+    assert L * v + v * v / (2 * a) == pytest.approx(R - m, rel=1e-9)
+    assert max_safe_speed(R, L, a, m) > max_safe_speed(R - 1.0, L, a, m)
+
+
+def test_speed_limit_is_zero_without_room_and_unbounded_with_infinite_range() -> None:
+    assert max_safe_speed(0.4, 0.2, 1.0, 0.5) == 0.0
+    assert max_safe_speed(float("nan"), 0.2, 1.0, 0.5) == 0.0
+    assert max_safe_speed(math.inf, 0.2, 1.0, 0.5) == math.inf
+
+
+def test_trusted_range_is_where_sigma_stays_below_the_bound() -> None:
+    K = CameraIntrinsics.from_fov(64, 48, 90)
+    rows = np.linspace(1.0, 20.0, 48, dtype=np.float32)[:, None]
+    depth = np.repeat(rows, 64, axis=1)
+    sigma = 0.01 * depth**2  # sigma 0.3 at ~5.48 m
+    dm = DepthMap(0.0, depth, sigma.astype(np.float32), np.ones((48, 64), bool), K, np.eye(4), "t")
+    r = trusted_range_m(dm, 0.3, percentile=100.0)
+    assert math.sqrt(0.3 / 0.01) - 0.5 < r <= math.sqrt(0.3 / 0.01)
+    dm.valid[:] = False
+    assert trusted_range_m(dm, 0.3) == 0.0
+
+
+def _straight(n: float = 20.0) -> Path:
+    wp = np.array([[0.0, 0.0], [n, 0.0]])
+    return Path(0.0, wp, np.array([-3.0, -3.0]), n)
+
+
+def test_setpoint_speed_obeys_trusted_range_and_cruise_speed() -> None:
+    pc = PlanningConfig(latency_s=0.25, stop_margin_m=0.5, lookahead_m=1.5)
+    gen = SetpointGenerator(pc, VehicleConfig(kind="rover", max_speed_m_s=3.0, max_accel_m_s2=1.5))
+    for R in (1.0, 3.0, 6.0, 30.0):
+        sp = gen.step(_straight(), (2.0, 0.2, 0.0), 1.0, R)
+        v = math.hypot(*sp.velocity_ned_m_s[:2])
+        assert v == pytest.approx(min(3.0, max_safe_speed(R, 0.25, 1.5, 0.5)), rel=1e-6)
+        assert sp.type_mask == ROVER_MASK_VEL_YAW
+        assert sp.velocity_ned_m_s[2] == 0.0
+    # the carrot is lookahead ahead along the path, and the velocity points at it
+    assert sp.position_ned_m[0] == pytest.approx(3.5, abs=0.05)
+    assert abs(sp.yaw_rad) < 0.2
+
+
+def test_setpoint_brakes_to_the_goal_and_stops_there() -> None:
+    gen = SetpointGenerator(PlanningConfig(), VehicleConfig(kind="rover", max_speed_m_s=3.0, max_accel_m_s2=1.0))
+    sp = gen.step(_straight(10.0), (8.0, 0.0, 0.0), 0.0, 100.0)
+    assert math.hypot(*sp.velocity_ned_m_s[:2]) <= math.sqrt(2 * 1.0 * 2.0) + 1e-9
+    sp = gen.step(_straight(10.0), (9.8, 0.0, 0.0), 0.0, 100.0)
+    assert math.hypot(*sp.velocity_ned_m_s) == 0.0
+
+
+def test_copter_setpoint_carries_height_and_its_mask() -> None:
+    gen = SetpointGenerator(PlanningConfig(), VehicleConfig(kind="copter"))
+    sp = gen.step(_straight(), (1.0, 0.0, -2.0), 0.0, 20.0)
+    assert sp.type_mask == COPTER_MASK_POS_VEL_YAW
+    assert sp.position_ned_m[2] == pytest.approx(-3.0)
+    assert sp.velocity_ned_m_s[2] < 0.0  # climbing towards the path height
+
+
+def test_corner_ahead_limits_speed() -> None:
+    wp = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 0.5]])  # a sharp, tight corner at 5 m
+    path = Path(0.0, wp, np.zeros(3), 0.0)
+    pc = PlanningConfig(max_lateral_accel_m_s2=1.0)
+    gen = SetpointGenerator(pc, VehicleConfig(max_speed_m_s=3.0, max_accel_m_s2=1.0))
+    prog = project_on_path(wp, np.array([4.5, 0.0]))
+    assert prog.index == 0 and prog.s_m == pytest.approx(4.5)
+    v = gen.speed_limit(100.0, path, prog)
+    # radius 0.5 / tan(45 deg) = 0.5 m at the corner: v^2 <= a_lat R + 2 a d = 0.5 + 1.0
+    assert v == pytest.approx(math.sqrt(0.5 + 2 * 1.0 * 0.5), rel=1e-6)
