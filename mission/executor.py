@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 class Phase(enum.Enum):
     WAIT_LINK = "wait_link"
     WAIT_EKF = "wait_ekf"
+    IDLE = "idle"  # ready, but no goal yet: nothing is commanded
     GUIDED = "set_guided"
     ARM = "arm"
     TAKEOFF = "takeoff"
@@ -124,6 +125,12 @@ class MissionExecutor:
         self._last_issue_s = now_s
         return cmd
 
+    def add_goal(self, goal: Goal) -> None:
+        """Append a goal (e.g. from a ground station); an idle executor starts on the next tick."""
+        self.goals.append(goal)
+        if self.phase is Phase.DONE:
+            self._to(Phase.NAVIGATE if self._took_control else Phase.GUIDED)
+
     def tick(self, inp: MissionInputs) -> Command | None:
         """Advance the state machine; return the one command to issue now, if any."""
         if self.finished:
@@ -139,6 +146,10 @@ class MissionExecutor:
             return None  # the gate holds on link loss; the state machine waits
         if self.phase is Phase.WAIT_EKF:
             if inp.ekf_ok and inp.position_ned_m is not None:
+                self._to(Phase.GUIDED if self.goal is not None else Phase.IDLE)
+            return None
+        if self.phase is Phase.IDLE:
+            if self.goal is not None:
                 self._to(Phase.GUIDED)
             return None
         if self.phase is Phase.GUIDED:

@@ -109,3 +109,12 @@ def test_plan_file_waypoints_and_errors(tmp_path):
     p.write_text(json.dumps({"fileType": "KML"}))
     with pytest.raises(MissionError, match="fileType"):
         load_plan(p, o)
+
+
+def test_without_a_goal_nothing_is_commanded_until_one_arrives():
+    ex = MissionExecutor("rover", [])
+    cmds = [ex.tick(inputs(t * 0.1)) for t in range(50)]
+    assert all(c is None for c in cmds) and ex.phase is Phase.IDLE and not ex.navigating
+    ex.add_goal(Goal(3.0, 4.0))
+    ex.tick(inputs(6.0))
+    assert ex.tick(inputs(6.1)).kind is CommandKind.SET_MODE

@@ -1,0 +1,630 @@
+"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M | --plan FILE]``.
+
+Stages run concurrently and exchange only their newest outputs (:class:`companion.runtime.Latest`),
+each stamped with the *capture* time of the camera frame behind it:
+
+- ``perception`` (per camera frame): feature tracks -> sparse metric points (EKF triangulation or
+  VIO) ; relative depth (network, or the simulator's emulator) -> scale fit + filter + edge mask
+  -> :class:`DepthMap` ; scale checks -> :class:`ScaleConsensus`;
+- ``mapping`` (per depth map): elevation map -> traversability -> costmap -> plan (A*);
+- ``mission`` (5 Hz): the executor state machine; mode changes, arming, takeoff, landing (the
+  only blocking MAVLink commands, kept off the control loop);
+- the control loop (main thread, ``planning.setpoint_hz``): fills the safety gate's snapshot,
+  sends its decision changes as STATUSTEXT, and streams the gate-filtered setpoint or the hold.
+
+A slow or hung stage never blocks the control loop: its outputs go stale, the gate sees the stale
+capture stamps (and the stage's own health) and holds the vehicle. On exit, on SIGTERM and on any
+internal fault the vehicle is left holding (BRAKE / HOLD), never with a moving target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config, dump_config, load_config
+from companion.errors import CameraError, CompanionError, PlanningError
+from companion.geometry import R_body_cam_forward, R_from_quat, make_T
+from companion.geometry.trajectory import PoseHistory
+from companion.perception.ground_prior import flat_ground_points
+from companion.runtime import Latest, Stage, sd_notify
+from companion.types import (
+    Action,
+    DepthMap,
+    Frame,
+    Path as PlanPath,
+    Pose,
+    RelativeDepth,
+    ScaleConsensus,
+    Setpoint,
+    SparsePoints,
+    Verdict,
+    VioHealth,
+)
+
+log = logging.getLogger("companion.app")
+
+EMULATOR_ATTACHMENT = "emulator_inv_depth"
+ORACLE_ATTACHMENT = "oracle_depth_m"
+
+
+def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
+    """Camera mounting from ``camera.position_body_m`` and ``camera.pitch_down_deg``."""
+    return make_T(R_body_cam_forward(math.radians(cfg.camera.pitch_down_deg)), cfg.camera.position_body_m)
+
+
+# --------------------------------------------------------------------------------------------
+# depth backends: all return either RelativeDepth (to be scaled) or, for the oracle, a DepthMap
+# --------------------------------------------------------------------------------------------
+class DepthBackend:
+    name = "base"
+
+    def infer(self, frame: Frame) -> RelativeDepth:
+        raise NotImplementedError  # pragma: no cover - interface
+
+
+class EmulatorBackend(DepthBackend):
+    """Simulation only: the relative inverse depth the simulator's *depth-network emulator* attached
+    to the frame (the simulator degrades its truth the way a network would; the daemon never sees
+    the truth through this backend)."""
+
+    name = "emulator"
+
+    def infer(self, frame: Frame) -> RelativeDepth:
+        rel = frame.attachments.get(EMULATOR_ATTACHMENT)
+        if rel is None:
+            raise CameraError(
+                f"frame {frame.frame_no} carries no '{EMULATOR_ATTACHMENT}': depth.backend 'emulator' "
+                "needs the simulator's camera with its depth-network emulator"
+            )
+        return RelativeDepth(frame.stamp_s, np.asarray(rel, dtype=np.float32), "emulator")
+
+
+class OnnxBackend(DepthBackend):
+    """Depth Anything V2 (or any contract-conforming network) through onnxruntime."""
+
+    name = "onnx"
+
+    def __init__(self, cfg: Config) -> None:
+        from companion.io.onnx_model import load_depth_model
+
+        self.model = load_depth_model(cfg.depth)
+
+    def infer(self, frame: Frame) -> RelativeDepth:
+        image = frame.image if frame.image.ndim == 3 else np.repeat(frame.image[..., None], 3, axis=2)
+        return self.model.predict(image, frame.stamp_s)
+
+
+def oracle_depth_map(frame: Frame, T_world_cam: NDArray[np.float64], max_range_m: float) -> DepthMap:
+    """Simulation upper bound: the simulator's *true* depth, explicitly named ``oracle``."""
+    d = frame.attachments.get(ORACLE_ATTACHMENT)
+    if d is None:
+        raise CameraError(f"frame {frame.frame_no} carries no '{ORACLE_ATTACHMENT}': start the simulator with the oracle attached")
+    d = np.asarray(d, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0) & (d <= max_range_m)
+    depth = np.where(valid, d, np.nan).astype(np.float32)
+    sigma = np.where(valid, 0.01 * d, np.nan).astype(np.float32)
+    return DepthMap(frame.stamp_s, depth, sigma, valid, frame.intrinsics, T_world_cam, "oracle")
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Outputs:
+    """What the stages publish (newest only)."""
+
+    depth: Latest[DepthMap] = field(default_factory=Latest)
+    scale: Latest[ScaleConsensus] = field(default_factory=Latest)
+    vio: Latest[VioHealth] = field(default_factory=Latest)
+    costmap: Latest[Any] = field(default_factory=Latest)
+    path: Latest[PlanPath] = field(default_factory=Latest)
+    trusted_range_m: Latest[float] = field(default_factory=Latest)
+
+
+@dataclass
+class Stats:
+    frames: int = 0
+    depth_maps: int = 0
+    plans: int = 0
+    plan_failures: int = 0
+    setpoints: int = 0
+    holds: int = 0
+    latency_ms: list[float] = field(default_factory=list)  # camera capture -> first setpoint from it
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    gate_events: list[dict[str, Any]] = field(default_factory=list)
+    driven_ne_m: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def add_ms(self, name: str, ms: float) -> None:
+        lst = self.stage_ms.setdefault(name, [])
+        lst.append(ms)
+        if len(lst) > 2000:
+            del lst[:1000]
+
+
+class Daemon:
+    def __init__(self, cfg: Config, goals: list[Any], report_dir: Path | None = None, exit_when_done: bool = False):
+        from mission.executor import MissionExecutor
+
+        self.cfg = cfg
+        self.kind = cfg.vehicle.kind
+        self.report_dir = report_dir
+        self.exit_when_done = exit_when_done
+        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m)
+        self.T_body_cam = T_body_cam_from_config(cfg)
+        self.out = Outputs()
+        self.stats = Stats()
+        self.poses = PoseHistory(maxlen=2000, max_extrapolation_s=0.15)
+        self._stop = threading.Event()
+        self.stages: list[Stage] = []
+        self.link: Any = None
+        self.camera: Any = None
+        self._last_frame: Frame | None = None
+        self._last_path_seq = 0
+        self._fault: str = ""
+        self._last_hold: tuple[float, NDArray] | None = None
+        self._last_out: Any = None
+
+    # -- life cycle ------------------------------------------------------------------------------
+    def stop(self, reason: str = "") -> None:
+        if not self._stop.is_set():
+            log.info("stopping%s", f": {reason}" if reason else "")
+        self._stop.set()
+
+    def run(self) -> int:
+        from companion.io.camera import open_camera
+        from companion.io.mavlink_link import MavlinkLink
+
+        cfg = self.cfg
+        self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
+        try:
+            st = self.link.wait_connected(timeout_s=30.0)
+            log.info("autopilot: %s %s, system %s, mode %s", st.autopilot, st.vehicle_type, st.system_id, st.mode)
+            report = self.link.wait_streams(timeout_s=15.0)
+            log.info("streams: %s", report.as_dict() if hasattr(report, "as_dict") else report)
+            self.camera = open_camera(cfg.camera, boot_to_local=self.link.timesync.boot_to_local_s)
+            self._build_pipeline()
+            self.stages = [
+                Stage("perception", self._perception_step, hang_timeout_s=2.0).start(),
+                Stage("mapping", self._mapping_step, hang_timeout_s=2.0).start(),
+                Stage("mission", self._mission_step, period_s=0.2, hang_timeout_s=30.0).start(),
+            ]
+            sd_notify("READY=1")
+            self.link.statustext("companion: started", severity=6)
+            return self._control_loop()
+        except Exception as e:
+            self._fault = f"{type(e).__name__}: {e}"
+            log.exception("daemon fault")
+            raise
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        for s in self.stages:
+            s.stop()
+        link = self.link
+        if link is not None:
+            try:
+                st = link.state
+                if st.link_ok and st.armed and st.mode not in ("HOLD", "BRAKE", "LAND", "RTL"):
+                    cmd = self.gate.shutdown_command(self._yaw(st)) if hasattr(self, "gate") else None
+                    if cmd is not None and cmd.setpoint is not None:
+                        link.send_setpoint(cmd.setpoint, use_velocity=True)
+                    link.hold()
+                    log.info("left the vehicle holding (%s)", "BRAKE" if self.kind == "copter" else "HOLD")
+                why = f" ({self._fault})" if self._fault else ""
+                link.statustext(f"companion: stopped{why}"[:50], severity=4 if self._fault else 6)
+            except CompanionError as e:
+                log.error("could not command the hold at shutdown: %s", e)
+        if self.report_dir is not None:
+            try:
+                self._write_report(self.report_dir)
+            except Exception:  # the report must never hide the shutdown's own outcome
+                log.exception("writing the daemon report failed")
+        if self.camera is not None:
+            self.camera.close()
+        if link is not None:
+            link.close()
+
+    # -- pipeline construction --------------------------------------------------------------------
+    def _build_pipeline(self) -> None:
+        from companion.mapping.elevation_map import ElevationMap
+        from companion.perception.pipeline import MetricDepthEstimator
+        from companion.planning.planner import Planner
+        from companion.planning.setpoints import SetpointGenerator
+        from companion.safety.gate import SafetyGate
+
+        cfg = self.cfg
+        self.backend: DepthBackend | None
+        if cfg.depth.backend == "emulator":
+            self.backend = EmulatorBackend()
+        elif cfg.depth.backend == "onnx":
+            self.backend = OnnxBackend(cfg)
+        else:
+            self.backend = None  # oracle
+        self.estimator = MetricDepthEstimator(cfg.depth)
+        self.emap = ElevationMap(cfg.mapping)
+        self.planner = Planner(cfg.planning, cfg.vehicle)
+        self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
+        self.gate = SafetyGate(cfg.safety, cfg.vehicle)
+        self.tracker: Any = None
+        self.metric: Any = None
+        self._prev_T_world_cam: NDArray | None = None
+        self._ekf_window: list[tuple[float, NDArray]] = []
+        log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
+
+    def _metric_source(self, frame: Frame) -> None:
+        from companion.vio.ekf_triangulation import EkfTriangulator
+        from companion.vio.frontend import FeatureTracker
+
+        if self.tracker is None:
+            self.tracker = FeatureTracker(frame.intrinsics, self.cfg.vio.frontend)
+            if self.cfg.vio.source == "ekf":
+                self.metric = EkfTriangulator(frame.intrinsics, frame.T_body_cam, self.cfg.vio.ekf)
+            else:
+                from companion.vio.estimator import VioEstimator
+
+                self.metric = VioEstimator(self.cfg.vio, frame.intrinsics, frame.T_body_cam)
+                self.link.add_imu_listener(self.metric.add_imu)
+
+    def _camera_height_on_ground_m(self, st: Any) -> float | None:
+        """The camera's height above the ground while the vehicle stands on it (None when airborne or
+        when the mounting puts the camera at or below the body origin, which sits on the ground)."""
+        on_ground = self.kind == "rover" or st.landed_state == "on_ground"
+        h = -float(self.cfg.camera.position_body_m[2])
+        return h if on_ground and h > 0.05 else None
+
+    # -- stages -----------------------------------------------------------------------------------
+    def _perception_step(self) -> None:
+        cfg = self.cfg
+        try:
+            frame = self.camera.read(timeout_s=0.5)
+        except CameraError as e:
+            log.debug("camera: %s", e)
+            return
+        if frame is None:
+            return
+        t0 = time.monotonic()
+        self.stats.frames += 1
+        self._last_frame = frame
+        T_wb = self.poses.T_world_body_at(frame.stamp_s)
+        if T_wb is None:
+            log.debug("no EKF pose at frame %d (%.3f s): skipped", frame.frame_no, frame.stamp_s)
+            return
+        T_wc = T_wb @ frame.T_body_cam
+        st = self.link.state
+        ekf_ok = st.ekf_ok
+        self._metric_source(frame)
+        gray = frame.image if frame.image.ndim == 2 else _to_gray(frame.image)
+        R_cur_prev = None
+        if self._prev_T_world_cam is not None:
+            R_cur_prev = T_wc[:3, :3].T @ self._prev_T_world_cam[:3, :3]
+        self._prev_T_world_cam = T_wc
+        tracks = self.tracker.track(gray, R_cur_prev)
+        t1 = time.monotonic()
+        if cfg.vio.source == "ekf":
+            pose = Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf")
+            points: SparsePoints = self.metric.add(frame.stamp_s, pose, tracks.ids, tracks.uv_px, ekf_healthy=ekf_ok)
+            health = VioHealth(frame.stamp_s, ekf_ok, int(tracks.n_tracked + tracks.n_new), float(tracks.parallax_px),
+                               ekf_ok, float(st.imu_rate_hz), tuple(self.metric.reasons) if len(points) == 0 else ())
+        else:
+            vo = self.metric.add_tracks(frame.stamp_s, tracks.ids, tracks.uv_px)
+            points = vo.points
+            health = vo.health
+        self.out.vio.put(health, frame.stamp_s)
+        bootstrap = False
+        mount_h = self._camera_height_on_ground_m(st)
+        if len(points) < cfg.depth.fit.min_points and mount_h is not None:
+            # no parallax yet (standing still): scale from the flat ground under a vehicle on the ground
+            points = flat_ground_points(frame.intrinsics, T_wc, mount_h, frame.stamp_s)
+            bootstrap = True
+        t2 = time.monotonic()
+        if self.backend is None:
+            dm = oracle_depth_map(frame, T_wc, cfg.depth.max_range_m)
+        else:
+            rel = self.backend.infer(frame)
+            dm = self.estimator.update(rel, points, T_wc, frame.intrinsics)
+        t3 = time.monotonic()
+        if self.backend is None:
+            consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
+        else:
+            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok)
+            if bootstrap and consensus.verdict is Verdict.HEALTHY:
+                # the ground-plane check compared the prior with itself: not an independent vouch
+                consensus = replace(consensus, verdict=Verdict.DEGRADED,
+                                    reasons=consensus.reasons + ("scale from the flat-ground prior only",))
+        t4 = time.monotonic()
+        self.out.scale.put(consensus, frame.stamp_s)
+        self.out.depth.put(dm, frame.stamp_s)
+        self.stats.depth_maps += 1
+        self.stats.add_ms("frontend", (t1 - t0) * 1e3)
+        self.stats.add_ms("metric_points", (t2 - t1) * 1e3)
+        self.stats.add_ms("depth", (t3 - t2) * 1e3)
+        self.stats.add_ms("scale_checks", (t4 - t3) * 1e3)
+
+    def _mapping_step(self) -> None:
+        from companion.mapping.costmap import build_costmap
+        from companion.mapping.traversability import assess
+        from companion.planning.setpoints import trusted_range_m
+
+        item = self.out.depth.wait_newer(getattr(self, "_depth_seq", 0), timeout_s=0.5)
+        if item is None:
+            return
+        self._depth_seq = item.seq
+        dm = item.value
+        st = self.link.state
+        if st.position_ned_m is None:
+            return
+        t0 = time.monotonic()
+        ne = (st.position_ned_m[0], st.position_ned_m[1])
+        self.emap.integrate(dm, ne)
+        trav = assess(self.emap, self.cfg.vehicle, ne)
+        cm = build_costmap(trav, dm.stamp_s, self.cfg.vehicle.footprint_radius_m, self.cfg.planning.clearance_m,
+                           self.cfg.mapping.sigma_inflation_k)
+        t1 = time.monotonic()
+        self.out.costmap.put(cm, dm.stamp_s)
+        self.out.trusted_range_m.put(trusted_range_m(dm, self.cfg.planning.trusted_sigma_m), dm.stamp_s)
+        goal = self.executor.goal
+        if goal is not None:
+            try:
+                res = self.planner.plan(cm, st.position_ned_m, (goal.north_m, goal.east_m), dm.stamp_s)
+                self.out.path.put(res.path, dm.stamp_s)
+                self.stats.plans += 1
+            except PlanningError as e:
+                self.stats.plan_failures += 1
+                log.warning("no path: %s", e)
+        t2 = time.monotonic()
+        self.stats.add_ms("map_costmap", (t1 - t0) * 1e3)
+        self.stats.add_ms("plan", (t2 - t1) * 1e3)
+
+    def _mission_step(self) -> None:
+        from mission.executor import CommandKind, MissionInputs
+
+        st = self.link.state
+        home_down = st.home_ned_m[2] if st.home_ned_m is not None else 0.0
+        inp = MissionInputs(time.monotonic(), st.link_ok, st.ekf_ok, st.mode, st.armed,
+                            st.landed_state in (None, "on_ground"), st.position_ned_m, home_down,
+                            self.gate.may_land())
+        cmd = self.executor.tick(inp)
+        if cmd is None:
+            if self.exit_when_done and self.executor.finished:
+                self.stop(f"mission {self.executor.phase.value}: {self.executor.reason}")
+            return
+        try:
+            if cmd.kind is CommandKind.SET_MODE:
+                self.link.set_mode(cmd.mode)
+            elif cmd.kind is CommandKind.ARM:
+                self.link.arm()
+            elif cmd.kind is CommandKind.TAKEOFF:
+                self.link.takeoff(cmd.altitude_m)
+            elif cmd.kind is CommandKind.LAND:
+                if not self.gate.may_land():  # the gate has the last word, even over the executor
+                    return
+                self.link.land()
+            self.executor.report_result(cmd, True)
+        except CompanionError as e:
+            self.executor.report_result(cmd, False, str(e))
+
+    # -- the control loop ---------------------------------------------------------------------
+    def _sample_pose(self, st: Any) -> None:
+        if st.position_ned_m is not None and st.position_stamp_s is not None:
+            self.poses.add_position(st.position_stamp_s, np.asarray(st.position_ned_m))
+        if st.attitude_q_wxyz is not None and st.attitude_stamp_s is not None:
+            self.poses.add_attitude(st.attitude_stamp_s, np.asarray(st.attitude_q_wxyz))
+
+    @staticmethod
+    def _yaw(st: Any) -> float:
+        if st.attitude_q_wxyz is None:
+            return 0.0
+        R = R_from_quat(np.asarray(st.attitude_q_wxyz))
+        return math.atan2(R[1, 0], R[0, 0])
+
+    def _gate_inputs(self, now: float, st: Any) -> Any:
+        from companion.safety.gate import GateInputs
+
+        depth = self.out.depth.get()
+        scale = self.out.scale.get()
+        vio = self.out.vio.get()
+        cm = self.out.costmap.get()
+        faults = tuple(r for ok, r in (s.healthy(now) for s in self.stages) if not ok)
+        cam_health = self.camera.health()
+        if not cam_health.ok:
+            faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
+        ground = None
+        if st.position_ned_m is not None:
+            ground = self.emap.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
+        hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
+        return GateInputs(
+            stamp_s=now,
+            scale=scale.value if scale else None,
+            depth_stamp_s=depth.stamp_s if depth else None,
+            map_stamp_s=cm.stamp_s if cm else None,
+            pose_stamp_s=st.position_stamp_s,
+            vio=vio.value if vio else None,
+            imu_rate_hz=st.imu_rate_hz,
+            heartbeat_stamp_s=hb,
+            ekf_flags=st.ekf.flags if st.ekf is not None else None,
+            armed=st.armed,
+            mode=st.mode,
+            landed=None if st.landed_state is None else st.landed_state == "on_ground",
+            position_ned_m=st.position_ned_m,
+            ground_below=ground,
+            faults=faults,
+        )
+
+    def _send(self, out: Any) -> None:
+        from companion.safety.gate import HoldCommand
+
+        self._last_out = out
+        if isinstance(out, HoldCommand):
+            self.stats.holds += 1
+            if out.setpoint is None:
+                return
+            # a position target is held by the autopilot: resend it only when it moved or once a second
+            now = time.monotonic()
+            p = np.asarray(out.setpoint.position_ned_m)
+            last = self._last_hold
+            if last is not None and now - last[0] < 1.0 and float(np.linalg.norm(p - last[1])) < 0.05:
+                return
+            self._last_hold = (now, p)
+            self.link.send_setpoint(out.setpoint)
+            return
+        self._last_hold = None
+        self.link.send_setpoint(out)
+        self.stats.setpoints += 1
+
+    def _control_loop(self) -> int:
+        period = 1.0 / self.cfg.planning.setpoint_hz
+        next_t = time.monotonic()
+        last_progress = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            st = self.link.state
+            self._sample_pose(st)
+            decision = self.gate.update(self._gate_inputs(now, st))
+            for ev in self.gate.pop_events():
+                self.link.statustext(ev.text, severity=ev.severity)
+                self.stats.gate_events.append({"t_s": now, "text": ev.text, "action": decision.action.value,
+                                               "allow_descent": decision.allow_descent, "reasons": list(decision.reasons)})
+            if st.position_ned_m is not None:
+                self.stats.driven_ne_m.append((now, st.position_ned_m[0], st.position_ned_m[1]))
+            if self.executor.navigating and st.position_ned_m is not None:
+                path_item = self.out.path.get()
+                tr = self.out.trusted_range_m.get()
+                if path_item is None or tr is None:
+                    self._send(self.gate.hold(self._yaw(st)))
+                else:
+                    sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st))
+                    out = self.gate.filter_setpoint(sp)
+                    self._send(out)
+                    if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
+                        self._last_path_seq = path_item.seq
+                        self.stats.latency_ms.append((time.monotonic() - path_item.stamp_s) * 1e3)
+            sd_notify("WATCHDOG=1")
+            if now - last_progress > 5.0:
+                last_progress = now
+                self._log_progress(st, decision)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:
+                next_t = time.monotonic()
+            self._stop.wait(max(0.0, delay))
+        phase = self.executor.phase.value
+        log.info("mission ended in phase %s (%s)", phase, self.executor.reason)
+        return 0 if phase == "done" else 1
+
+    def _log_progress(self, st: Any, decision: Any) -> None:
+        g = self.executor.goal
+        dist = g.distance_m(st.position_ned_m[0], st.position_ned_m[1]) if g and st.position_ned_m else float("nan")
+        sp = getattr(self._last_out, "setpoint", self._last_out)
+        v = math.hypot(*sp.velocity_ned_m_s[:2]) if isinstance(sp, Setpoint) else float("nan")
+        tr = self.out.trusted_range_m.get()
+        log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
+                 "setpoint %.2f m/s, trusted range %.1f m",
+                 self.executor.phase.value, st.mode, st.armed, decision.action.value,
+                 "" if decision.allow_descent else " (no descent)", dist, self.stats.frames, self.stats.plans,
+                 v, tr.value if tr else float("nan"))
+
+    # -- report -------------------------------------------------------------------------------------
+    def _write_report(self, d: Path) -> None:
+        d.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, Any] = {}
+        em = self.emap if hasattr(self, "emap") else None
+        if em is not None:
+            for name in ("elevation", "ground", "count"):
+                if hasattr(em, name):
+                    arrays[f"map_{name}"] = np.asarray(getattr(em, name))
+            g = em.grid
+            arrays["map_origin_ij"] = np.array([g.origin_i, g.origin_j])
+            arrays["map_resolution_m"] = np.array(g.resolution_m)
+        cm = self.out.costmap.get()
+        if cm is not None:
+            arrays["costmap_blocked"] = ~np.isfinite(np.asarray(cm.value.cost))
+            arrays["costmap_origin_ij"] = np.array([cm.value.grid.origin_i, cm.value.grid.origin_j])
+        p = self.out.path.get()
+        if p is not None:
+            arrays["path_ne_m"] = p.value.waypoints_ne_m
+        if self.stats.driven_ne_m:
+            arrays["driven_ne_m"] = np.array(self.stats.driven_ne_m)
+        dep = self.out.depth.get()
+        if dep is not None:
+            arrays["depth_m"] = dep.value.depth_m
+        if self._last_frame is not None:
+            arrays["frame_bgr"] = self._last_frame.image
+        np.savez_compressed(d / "daemon_map.npz", **arrays)
+        summary = {
+            "phase": self.executor.phase.value,
+            "reason": self.executor.reason,
+            "fault": self._fault,
+            "frames": self.stats.frames,
+            "depth_maps": self.stats.depth_maps,
+            "plans": self.stats.plans,
+            "plan_failures": self.stats.plan_failures,
+            "setpoints": self.stats.setpoints,
+            "holds": self.stats.holds,
+            "latency_ms_median": float(np.median(self.stats.latency_ms)) if self.stats.latency_ms else None,
+            "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},
+            "gate_events": self.stats.gate_events,
+            "landing_refused": self.executor.landing_refused,
+        }
+        (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def _to_gray(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    import cv2
+
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+
+
+# --------------------------------------------------------------------------------------------
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def main(argv: list[str]) -> int:
+    from companion.errors import MissionError
+    from mission.goals import parse_cli_goal
+
+    ap = argparse.ArgumentParser(prog="companion run", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", help="YAML configuration file (defaults for every missing key)")
+    ap.add_argument("--goal", help="goal NORTH_M,EAST_M in local NED metres from the EKF origin")
+    ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
+    ap.add_argument("--exit-when-done", action="store_true", help="exit once the mission has ended")
+    ap.add_argument("--log-level", default="INFO")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        cfg = load_config(args.config)
+        goals = [parse_cli_goal(args.goal)] if args.goal else []
+    except (CompanionError, MissionError) as e:
+        log.error("%s", e)
+        return 2
+    log.info("configuration:\n%s", dump_config(cfg))
+    if not goals:
+        log.warning("no goal given: the daemon will hold the vehicle and wait")
+    daemon = Daemon(cfg, goals, args.report, args.exit_when_done)
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        daemon.stop(f"signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        return daemon.run()
+    except CompanionError as e:
+        log.error("daemon stopped: %s", e)
+        return 1

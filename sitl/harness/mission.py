@@ -1,0 +1,333 @@
+"""A whole simulated mission, judged from the truth: ``companion sim`` / ``python -m sitl mission``.
+
+This process hosts the simulated vehicle (MAVLink on loopback TCP), the world and the camera
+(rendering from the vehicle's true pose, with the depth-network emulator's output attached), and a
+truth judge. The daemon runs as a *separate process* (``companion run``) that sees only what a real
+vehicle would give it: MAVLink telemetry and camera frames. The harness gives it a goal in local
+NED metres from the EKF origin, exactly as an operator would, and judges the run from the truth:
+success, collisions, SPL, path length, time, minimum clearance, unsafe descents.
+
+Frames: the simulator's local NED has its origin at the vehicle's start (its home and EKF origin);
+the world's frame is offset from it by ``T_world_sim`` (the world's start point on its terrain).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from companion.app import T_body_cam_from_config
+from companion.config import Config, from_dict, to_dict
+from companion.geometry import make_T
+from companion.types import CameraIntrinsics
+from sitl.truth import VehicleTruth
+
+log = logging.getLogger("sitl.mission")
+
+
+@dataclass
+class MissionSpec:
+    vehicle: str = "rover"
+    scenario: str = "forest"
+    difficulty: str = "medium"
+    seed: int = 1
+    depth: str = "emulator"  # emulator | oracle
+    metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
+    edge_mask: bool = True
+    smoothing: bool = True
+    width: int = 320
+    height: int = 240
+    camera_hz: float = 10.0
+    timeout_s: float = 240.0  # wall-clock limit of the mission [s]
+    goal_radius_m: float = 1.0
+    max_goal_distance_m: float | None = None  # shorten the mission: goal at most this far from the start
+    speed_m_s: float | None = None  # override the daemon's cruise speed
+    # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}]
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    daemon_log_level: str = "INFO"
+
+
+class OffsetRenderer:
+    """Renders the world for camera poses given in the simulator's frame."""
+
+    def __init__(self, renderer: Any, T_world_sim: NDArray[np.float64]):
+        self.renderer = renderer
+        self.T_world_sim = T_world_sim
+
+    def render(self, T_sim_cam: NDArray[np.float64], **kw: Any) -> Any:
+        return self.renderer.render(self.T_world_sim @ T_sim_cam, **kw)
+
+
+class JudgeSensor:
+    """A SimSensor feeding the truth (in world coordinates) to the judge at ``rate_hz``."""
+
+    def __init__(self, judge: Any, T_world_sim: NDArray[np.float64], world: Any, cruise_height_m: float,
+                 rate_hz: float = 20.0, vehicle: str = "rover"):
+        self.judge = judge
+        self.T = T_world_sim
+        self.world = world
+        self.period_s = 1.0 / rate_hz
+        self._next = 0.0
+        self.vehicle = vehicle
+        self.cruise_height_m = cruise_height_m
+        self.lock = threading.Lock()
+        self.t_boot_s = 0.0
+        self.first_motion_s: float | None = None
+        self.goal_time_s: float | None = None
+        self.unsafe_descents = 0
+        self._low = False
+        self.airborne = False
+        self.truth_ne_m: list[tuple[float, float]] = []
+
+    def step(self, truth: VehicleTruth) -> None:
+        if truth.boot_s + 1e-9 < self._next:
+            return
+        self._next = truth.boot_s + self.period_s
+        p = self.T[:3, :3] @ truth.position_ned_m + self.T[:3, 3]
+        with self.lock:
+            self.t_boot_s = truth.boot_s
+            speed = float(np.linalg.norm(truth.velocity_ned_m_s[:2]))
+            if self.first_motion_s is None and speed > 0.1:
+                self.first_motion_s = truth.boot_s
+            height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
+            if self.vehicle == "copter":
+                # the judge's copter clearance is 3-D; only count airborne samples against the trees
+                if height > 0.5 * self.cruise_height_m:
+                    self.airborne = True
+                low = self.airborne and height < 0.4 * self.cruise_height_m
+                if low and not self._low:
+                    self.unsafe_descents += 1
+                    log.warning("truth: unsafe descent to %.2f m above ground at N %.1f E %.1f", height, p[0], p[1])
+                self._low = low
+                self.judge.update(p[0], p[1], p[2])
+            else:
+                self.judge.update(p[0], p[1], p[2])
+            self.truth_ne_m.append((float(p[0]), float(p[1])))
+            if self.judge.reached_goal and self.goal_time_s is None:
+                self.goal_time_s = truth.boot_s
+
+    def close(self) -> None:
+        pass
+
+
+def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Config:
+    """The daemon's configuration for this mission (everything a user would set for such a vehicle)."""
+    base = Config()
+    vehicle = replace(base.vehicle, kind=spec.vehicle)
+    if spec.speed_m_s is not None:
+        vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
+    depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing)
+    cam = replace(base.camera, source="sim", uri=f"tcp:127.0.0.1:{camera_port}")
+    if spec.vehicle == "copter":
+        cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
+    mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}")
+    vio = replace(base.vio, source=spec.metric)
+    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio)
+
+
+def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> dict[str, Any]:
+    from sitl.camera.follow import TruthJudge
+    from sitl.camera.render import Renderer
+    from sitl.camera.server import CameraSensor, FrameServer
+    from sitl.emulator import DepthNetworkEmulator
+    from sitl.vehicle.simulator import Simulator, SimulatorConfig
+    from sitl.world import generate_world
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    world = generate_world(spec.scenario, spec.difficulty, spec.seed)
+    start_n, start_e = (float(v) for v in world.start_ne_m)
+    if spec.max_goal_distance_m is not None:
+        g = np.asarray(world.goal_ne_m, dtype=np.float64)
+        d = g - world.start_ne_m
+        dist = float(np.linalg.norm(d))
+        if dist > spec.max_goal_distance_m:
+            world.goal_ne_m = world.start_ne_m + d * (spec.max_goal_distance_m / dist)
+    start_d = float(world.terrain_down_m(start_n, start_e))
+    T_world_sim = make_T(None, (start_n, start_e, start_d))
+    goal_sim = (float(world.goal_ne_m[0] - start_n), float(world.goal_ne_m[1] - start_e))
+
+    def terrain(n: float, e: float) -> float:
+        return float(world.terrain_down_m(n + start_n, e + start_e)) - start_d
+
+    sim = Simulator(
+        SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed,
+                        yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0),
+        terrain=terrain,
+    )
+    cfg0 = daemon_config(spec, 0, 0)
+    K = CameraIntrinsics.from_fov(spec.width, spec.height, 90.0)
+    server = FrameServer(port=0)
+    server.start()
+    camera = CameraSensor(
+        OffsetRenderer(Renderer(world, K), T_world_sim), K, T_body_cam_from_config(cfg0), server,
+        rate_hz=spec.camera_hz, emulator=DepthNetworkEmulator(seed=spec.seed),
+        attach_oracle=spec.depth == "oracle", seed=spec.seed,
+    )
+    judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
+    jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle)
+    sim.add_sensor(camera)
+    sim.add_sensor(jsensor)
+    sim.start()
+    mav_port = _port(sim.endpoints[0])
+    cfg = daemon_config(spec, mav_port, _port(server.uri))
+    cfg_path = report_dir / "daemon_config.yaml"
+    cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    from_dict(Config, yaml.safe_load(cfg_path.read_text()))  # what we wrote must load
+    daemon_log = open(report_dir / "daemon.log", "w")
+    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path),
+           "--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}", "--report", str(report_dir / "daemon"),
+           "--exit-when-done", "--log-level", spec.daemon_log_level]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    t_start = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
+    outcome = "timeout"
+    pending_faults = sorted(spec.faults, key=lambda f: f["at_s"])
+    try:
+        last_print = 0.0
+        while True:
+            time.sleep(0.2)
+            elapsed = time.monotonic() - t_start
+            with jsensor.lock:
+                collided = judge.collisions > 0
+                reached = judge.reached_goal
+                pos = jsensor.truth_ne_m[-1] if jsensor.truth_ne_m else (start_n, start_e)
+            while pending_faults and elapsed >= pending_faults[0]["at_s"]:
+                _apply_fault(pending_faults.pop(0), camera, sim)
+            if progress and elapsed - last_print >= 5.0:
+                last_print = elapsed
+                dist = math.hypot(world.goal_ne_m[0] - pos[0], world.goal_ne_m[1] - pos[1])
+                print(f"[{elapsed:6.1f} s] {spec.vehicle} at N {pos[0]:6.1f} E {pos[1]:6.1f}, "
+                      f"{dist:5.1f} m to goal, collisions {judge.collisions}", flush=True)
+            if collided:
+                outcome = "collision"
+                break
+            if proc.poll() is not None:
+                outcome = "goal" if reached else "daemon_exit"
+                break
+            if elapsed > spec.timeout_s:
+                outcome = "timeout"
+                break
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        daemon_log.close()
+        sim.stop()
+        camera.close()
+        server.close()
+    daemon_summary = _read_json(report_dir / "daemon" / "daemon_summary.json")
+    js = judge.summary()
+    shortest = float(world.shortest_path_length_m(world.vehicle_radius_m))
+    success = bool(js["reached_goal"] and js["collisions"] == 0)
+    travelled = float(js["path_length_m"])
+    spl = success * shortest / max(travelled, shortest) if math.isfinite(shortest) and shortest > 0 else 0.0
+    t_goal = None
+    if jsensor.goal_time_s is not None and jsensor.first_motion_s is not None:
+        t_goal = jsensor.goal_time_s - jsensor.first_motion_s
+    result = {
+        "vehicle": spec.vehicle,
+        "scenario": spec.scenario,
+        "difficulty": spec.difficulty,
+        "seed": spec.seed,
+        "depth": spec.depth,
+        "metric": spec.metric,
+        "edge_mask": spec.edge_mask,
+        "smoothing": spec.smoothing,
+        "outcome": outcome,
+        "success": success,
+        "collisions": js["collisions"],
+        "spl": round(float(spl), 4),
+        "path_length_m": round(travelled, 3),
+        "shortest_path_m": round(shortest, 3) if math.isfinite(shortest) else None,
+        "time_s": round(t_goal, 2) if t_goal is not None else None,
+        "wall_s": round(time.monotonic() - t_start, 1),
+        "min_clearance_m": js["min_clearance_m"],
+        "final_goal_distance_m": js["final_goal_distance_m"],
+        "unsafe_descents": jsensor.unsafe_descents,
+        "daemon_exit_code": proc.returncode,
+        "gate_events": (daemon_summary or {}).get("gate_events", []),
+        "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
+    }
+    (report_dir / "result.json").write_text(json.dumps(result, indent=1))
+    try:
+        from sitl.harness.report import draw_report
+
+        draw_report(world, T_world_sim, report_dir, np.array(jsensor.truth_ne_m))
+    except Exception:  # a picture must never turn a mission result into a crash
+        log.exception("drawing the report picture failed")
+    return result
+
+
+def _apply_fault(fault: dict[str, Any], camera: Any, sim: Any) -> None:
+    log.warning("injecting fault: %s", fault)
+    if "emulator_jump" in fault:  # the depth network's sudden affine jump
+        camera.emulator.trigger_affine_jump(**fault["emulator_jump"])
+    if "camera" in fault:
+        camera.set_faults(**fault["camera"])
+    if "vehicle" in fault:
+        sim.inject(fault["vehicle"])
+
+
+def _port(uri: str) -> int:
+    return int(str(uri).rsplit(":", 1)[1])
+
+
+def _read_json(p: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="companion sim", description="Run one simulated mission end to end.")
+    ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
+    ap.add_argument("--scenario", default="forest")
+    ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
+                    help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound)")
+    ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf", help="source of the sparse metric points")
+    ap.add_argument("--no-edge-mask", action="store_true")
+    ap.add_argument("--no-smoothing", action="store_true")
+    ap.add_argument("--timeout-s", type=float, default=240.0)
+    ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    ap.add_argument("--report", type=Path, default=Path("reports/sim"))
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
+    spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
+                       depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
+                       smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
+                       max_goal_distance_m=args.max_goal_distance_m)
+    res = run_mission(spec, args.report, progress=not args.json)
+    if args.json:
+        print(json.dumps(res, indent=1))
+    else:
+        print(f"{'SUCCESS' if res['success'] else 'FAILED'} ({res['outcome']}): collisions {res['collisions']}, "
+              f"SPL {res['spl']:.2f}, path {res['path_length_m']:.1f} m (shortest {res['shortest_path_m']}), "
+              f"time {res['time_s']} s, min clearance {res['min_clearance_m']} m; report in {args.report}")
+    return 0 if res["success"] else 1
