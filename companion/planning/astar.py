@@ -82,7 +82,8 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
     g = np.full(N, np.inf)
     parent = np.full(N, -1, dtype=np.int64)
     closed = np.zeros(N, dtype=np.bool_)
-    cap = 8 * n0 * n1 + 16
+    # the open list grows on demand (at most 8 pushes per cell); most searches need far less
+    cap = n0 * n1 + 16
     hf = np.empty(cap)
     hi = np.empty(cap, dtype=np.int64)
     # neighbour offsets: 4 straight then 4 diagonal; for a diagonal the two straight cells it passes
@@ -131,7 +132,13 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
                 else:
                     h = (aj + 0.41421356237309515 * ai) * hk
                 if n >= cap:
-                    return np.empty(0, dtype=np.int64), np.inf
+                    cap *= 2
+                    hf2 = np.empty(cap)
+                    hi2 = np.empty(cap, dtype=np.int64)
+                    hf2[:n] = hf[:n]
+                    hi2[:n] = hi[:n]
+                    hf = hf2
+                    hi = hi2
                 n = _heap_push(hf, hi, n, nd + h, v)
     if not closed[goal]:
         return np.empty(0, dtype=np.int64), np.inf

@@ -232,3 +232,20 @@ def test_rover_passes_under_a_canopy_but_not_under_a_low_branch() -> None:
     m = ElevationMap(MappingConfig(resolution_m=0.2, size_m=24.0), vehicle=VehicleConfig(kind="copter"))
     m.integrate(AnalyticScene(overhangs=[high]).depth_map(K, camera_pose(0.0, 0.0, 0.6, 0.0, math.radians(5)), 0.0))
     assert np.nanmax(m.elevation) > 1.5
+
+
+def test_mapper_builds_a_costmap_stamped_with_the_capture_time_and_judges_ground_below() -> None:
+    from companion.mapping.mapper import Mapper
+
+    scene = AnalyticScene(boxes=[(4.0, 5.0, -0.5, 0.5, 1.0)], sigma_k=0.002)
+    mapper = Mapper(MappingConfig(resolution_m=0.2, size_m=24.0), VehicleConfig(kind="copter"), 0.3)
+    for k, north in enumerate((0.0, 0.5, 1.0)):
+        cm = mapper.update(scene.depth_map(K, camera_pose(north, 0.0, 3.0, 0.0, math.radians(35)), 10.0 + k),
+                           (north, 0.0, -3.0))
+    assert cm.stamp_s == 12.0
+    assert cm.obstacle_height_m[cm.cell_of(4.1, 0.0)] > 0.5
+    flat = mapper.ground_below(3.0, 2.0, 1.0)
+    assert flat.known_fraction > 0.8 and flat.slope_deg < 2.0 and flat.max_obstacle_m < 0.1
+    on_box = mapper.ground_below(4.5, 0.0, 1.0)
+    assert on_box.max_obstacle_m > 0.5
+    assert set(mapper.timings_ms) >= {"cloud", "ground", "map", "costmap"}
