@@ -1,0 +1,91 @@
+"""``companion bench nav``: many simulated missions, success rate and SPL (the paper's metrics).
+
+Each seed is one full mission (:func:`sitl.harness.mission.run_mission`): the simulator and the
+daemon as separate processes over loopback MAVLink, judged from the truth. SPL is success weighted
+by shortest-path length / max(actual, shortest) (Anderson et al. 2018), with the shortest path from
+the world's own collision-free grid planner for the vehicle's footprint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+from sitl.harness.mission import MissionSpec, run_mission
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-20"``, ``"3"`` or ``"1,4,7-9"``."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    if not out:
+        raise ValueError(f"no seeds in {text!r}")
+    return out
+
+
+def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(results)
+    ok = [r for r in results if r["success"]]
+    times = [r["time_s"] for r in ok if r["time_s"] is not None]
+    return {
+        "missions": n,
+        "success_rate": round(len(ok) / n, 4) if n else 0.0,
+        "spl": round(sum(r["spl"] for r in results) / n, 4) if n else 0.0,
+        "collisions": sum(r["collisions"] for r in results),
+        "unsafe_descents": sum(r["unsafe_descents"] for r in results),
+        "mean_time_s": round(statistics.fmean(times), 2) if times else None,
+        "outcomes": {o: sum(r["outcome"] == o for r in results) for o in sorted({r["outcome"] for r in results})},
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench nav", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
+    ap.add_argument("--scenario", default="forest")
+    ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
+    ap.add_argument("--seeds", default="1-10")
+    ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
+                    help="emulator = the real pipeline on the depth-network emulator; oracle = true depth (upper bound)")
+    ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf")
+    ap.add_argument("--no-edge-mask", action="store_true")
+    ap.add_argument("--no-smoothing", action="store_true")
+    ap.add_argument("--timeout-s", type=float, default=240.0)
+    ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    results = []
+    for seed in parse_seeds(args.seeds):
+        spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
+                           depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
+                           smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
+                           max_goal_distance_m=args.max_goal_distance_m)
+        r = run_mission(spec, args.report / f"seed{seed:03d}", progress=False)
+        results.append({k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
+                                          "shortest_path_m", "time_s", "wall_s", "min_clearance_m",
+                                          "unsafe_descents")})
+        if not args.json:
+            print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
+                  f"time {r['time_s']} s (wall {r['wall_s']} s)", flush=True)
+    out = {"vehicle": args.vehicle, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
+           "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing, **aggregate(results),
+           "per_seed": results}
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        print(json.dumps({k: v for k, v in out.items() if k != "per_seed"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
