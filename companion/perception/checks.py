@@ -198,9 +198,15 @@ def rangefinder_check(
 
 
 def vio_ekf_check(
-    vio_displacement_m: NDArray | None, ekf_displacement_m: NDArray | None, ekf_healthy: bool, cfg: ChecksConfig
+    vio_displacement_m: NDArray | None, ekf_displacement_m: NDArray | None, ekf_healthy: bool, cfg: ChecksConfig,
+    sigma_m: float | None = None,
 ) -> ScaleCheck:
-    """Length of the VIO's displacement over a window vs the EKF's over the same window [m]."""
+    """Length of the VIO's displacement over a window vs the EKF's over the same window [m].
+
+    The tolerance on the ratio is ``vio_tolerance_rel + 3 sigma / |d_ekf|`` with ``sigma`` [m] the
+    1-sigma of the difference of the two displacements (default ``cfg.vio_ekf_sigma_m``), so a short
+    baseline with a noisy EKF does not fail a correct scale.
+    """
     name = "vio_vs_ekf"
     if vio_displacement_m is None or ekf_displacement_m is None:
         return ScaleCheck(name, CheckResult.UNAVAILABLE, "no displacement window")
@@ -212,8 +218,10 @@ def vio_ekf_check(
         return ScaleCheck(name, CheckResult.UNAVAILABLE,
                           f"EKF baseline {de:.2f} m < {cfg.vio_min_baseline_m} m", {"ekf_m": de, "vio_m": dv})
     ratio = dv / de
-    vals = {"vio_m": dv, "ekf_m": de, "ratio": ratio}
-    if abs(ratio - 1.0) > cfg.vio_tolerance_rel:
+    sig = cfg.vio_ekf_sigma_m if sigma_m is None else sigma_m
+    tol = cfg.vio_tolerance_rel + 3.0 * sig / de
+    vals = {"vio_m": dv, "ekf_m": de, "ratio": ratio, "tolerance": tol}
+    if abs(ratio - 1.0) > tol:
         return ScaleCheck(name, CheckResult.DISAGREE, f"VIO moved {dv:.2f} m, EKF {de:.2f} m (ratio {ratio:.3f})", vals)
     return ScaleCheck(name, CheckResult.AGREE, f"VIO {dv:.2f} m vs EKF {de:.2f} m", vals)
 

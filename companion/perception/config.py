@@ -103,7 +103,8 @@ class ChecksConfig:
     ground_tolerance_rel: float = 0.2  # |height ratio - 1| above this disagrees (rough ground: +-10 % is normal) [-]
     rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees [-]
     vio_min_baseline_m: float = 1.0  # EKF displacement shorter than this: unavailable [m]
-    vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this disagrees [-]
+    vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this (+ 3 sigma / baseline) disagrees [-]
+    vio_ekf_sigma_m: float = 0.05  # 1-sigma of the VIO - EKF displacement difference over the window [m]
     max_scale_jump_rel: float = 0.25  # |fit / filtered scale - 1| above this: unhealthy fit [-]
 
 

@@ -206,7 +206,7 @@ def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corr
         vio_d = ekf_d = None
         if k >= VIO_WINDOW_FRAMES:
             d_true = true_pos[k] - true_pos[k - VIO_WINDOW_FRAMES]
-            ekf_d = d_true + 0.05 * rng.standard_normal(3)
+            ekf_d = d_true + 0.03 * rng.standard_normal(3)  # GPS-aided EKF, 3 cm per axis over the window
             vio_d = factor * d_true + 0.02 * rng.standard_normal(3)
         band = truth_local_range(ro.depth_m) if suite == "clean" else None
         for name, est in ests.items():

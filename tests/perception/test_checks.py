@@ -83,6 +83,11 @@ def test_vio_vs_ekf():
     assert bad.result is CheckResult.DISAGREE and bad.values["ratio"] == pytest.approx(4 / 3)
     assert vio_ekf_check(np.array([4.0, 0, 0]), np.array([3.0, 0, 0]), False, cfg).result is CheckResult.UNAVAILABLE
     assert vio_ekf_check(np.array([0.4, 0, 0]), np.array([0.5, 0, 0]), True, cfg).result is CheckResult.UNAVAILABLE
+    # the tolerance widens with the EKF noise on a short baseline: 15 % off agrees over 1.5 m, not over 10 m
+    short = vio_ekf_check(np.array([1.725, 0, 0]), np.array([1.5, 0, 0]), True, cfg, sigma_m=0.05)
+    assert short.result is CheckResult.AGREE and short.values["tolerance"] == pytest.approx(0.2)
+    long = vio_ekf_check(np.array([11.5, 0, 0]), np.array([10.0, 0, 0]), True, cfg, sigma_m=0.05)
+    assert long.result is CheckResult.DISAGREE
 
 
 def test_fit_health():
