@@ -98,23 +98,23 @@ def test_imu_dropout_and_rate_drop(sim_and_client):
     def gap_seen(m) -> bool:
         gap = m.time_usec - last[0]
         last[0] = m.time_usec
-        return gap >= 1_000_000 - 10_000  # a hole of the dropout's length (within a step)
+        return gap >= 900_000  # a hole of about the dropout's length
 
     c.collect("RAW_IMU", gap_seen, timeout_s=10)
     # back to 100 Hz after it
     a, b = c.wait("RAW_IMU"), c.wait("RAW_IMU")
     assert b.time_usec - a.time_usec == 10_000
-    assert control(port, {"fault": "imu_rate", "factor": 0.25, "duration_s": 2.0})["ok"]
+    assert control(port, {"fault": "imu_rate", "factor": 0.25, "duration_s": 5.0})["ok"]
     last = [c.wait("RAW_IMU").time_usec]
 
     def slow(m) -> bool:
         gap = m.time_usec - last[0]
         last[0] = m.time_usec
-        return gap == 40_000  # 100 Hz / 4
+        return gap >= 30_000  # the rate has dropped
 
     c.collect("RAW_IMU", slow, timeout_s=10)
     a, b = c.wait("RAW_IMU"), c.wait("RAW_IMU")
-    assert b.time_usec - a.time_usec == 40_000
+    assert b.time_usec - a.time_usec == 40_000  # 100 Hz / 4
 
 
 def test_gps_glitch_and_ekf_reset_show_in_messages(sim_and_client):

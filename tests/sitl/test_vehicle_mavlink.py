@@ -101,8 +101,9 @@ def test_imu_units_at_rest(copter):
     # timestamps on the boot clock: SYSTEM_TIME and the IMU agree
     c.set_interval(2, 10)
     st = c.wait("SYSTEM_TIME")
-    raw2 = c.wait("RAW_IMU")
-    assert 0 <= raw2.time_usec / 1000 - st.time_boot_ms < 200
+    # the first IMU sample stamped at or after it follows within one 20 Hz period
+    raw2 = c.wait("RAW_IMU", lambda m: m.time_usec / 1000 >= st.time_boot_ms)
+    assert raw2.time_usec / 1000 - st.time_boot_ms <= 50
 
 
 def test_no_local_position_before_origin(copter):
