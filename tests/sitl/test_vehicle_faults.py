@@ -91,9 +91,8 @@ def test_reboot_command_reboots(sim_and_client):
 def test_imu_dropout_and_rate_drop(sim_and_client):
     sim, c, port = sim_and_client
     assert c.set_interval(mavlink.MAVLINK_MSG_ID_RAW_IMU, 100) == 0
-    c.wait("RAW_IMU")
+    last = [c.wait("RAW_IMU").time_usec]  # the hole may come right after this one
     assert control(port, {"fault": "imu_dropout", "duration_s": 1.0})["ok"]
-    last = [c.wait("RAW_IMU").time_usec]
 
     def gap_seen(m) -> bool:
         gap = m.time_usec - last[0]
@@ -104,8 +103,8 @@ def test_imu_dropout_and_rate_drop(sim_and_client):
     # back to 100 Hz after it
     a, b = c.wait("RAW_IMU"), c.wait("RAW_IMU")
     assert b.time_usec - a.time_usec == 10_000
+    last = [b.time_usec]
     assert control(port, {"fault": "imu_rate", "factor": 0.25, "duration_s": 5.0})["ok"]
-    last = [c.wait("RAW_IMU").time_usec]
 
     def slow(m) -> bool:
         gap = m.time_usec - last[0]
