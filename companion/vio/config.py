@@ -14,7 +14,7 @@ class ImuMonitorConfig:
     reboot_backjump_s: float = 0.5  # time going back by more than this means the autopilot rebooted [s]
     max_accel_m_s2: float = 160.0  # larger |specific force| is a corrupt sample [m/s^2]
     max_gyro_rad_s: float = 35.0  # larger |rate| is a corrupt sample [rad/s]
-    window_s: float = 2.0  # length of the recent history the verdict is computed over [s]
+    window_s: float = 1.0  # length of the recent history the verdict is computed over [s]
     buffer_s: float = 10.0  # samples older than this are dropped [s]
 
     def validate(self) -> None:
@@ -54,6 +54,7 @@ class EstimatorConfig:
     max_iterations: int = 4  # least-squares iterations per frame
     solver: Literal["lm_schur", "scipy"] = "lm_schur"  # lm_schur: LM with landmark Schur complement; scipy: least_squares trf/lsmr
     init_min_frames: int = 20  # frames needed before the initialisation is tried
+    init_attempt_every: int = 2  # frames between initialisation attempts (each costs a structure-from-motion)
     init_window_frames: int = 24  # frames (keyframes + newest) the initialisation window holds at most
     init_min_accel_std_m_s2: float = 0.15  # specific-force excitation below this: not exciting enough [m/s^2]
     init_max_scale_rel_sigma: float = 0.25  # linear-alignment scale 1-sigma above this (relative): refuse [-]

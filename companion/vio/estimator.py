@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -284,6 +285,7 @@ class VioEstimator:
         if len(self.window) < self.ec.init_min_frames:
             self._reasons.append(f"initialising: {len(self.window)}/{self.ec.init_min_frames} frames")
             return
+        self._init_cooldown = self.ec.init_attempt_every - 1
         w = self.window
         pres = [f.pre for f in w[1:]]
         res = initialise([f.obs for f in w], pres, self.T_bc, self.focal, self.ec, self.cfg.frontend.ransac_px,
@@ -515,34 +517,13 @@ class VioEstimator:
                     vals.append(J.ravel())
             # reprojection
             if nobs:
-                Ra, pa, Rj_, pj = R[oa], p[oa], R[oj], p[oj]
-                fb = bear[ol]
-                rl = rho[ol]
-                q = (fb @ R_bc.T) / rl[:, None] + t_bc
-                Pw = (Ra @ q[:, :, None])[:, :, 0] + pa
-                Pb = (np.transpose(Rj_, (0, 2, 1)) @ (Pw - pj)[:, :, None])[:, :, 0]
-                Pc = (Pb - t_bc) @ R_bc
-                z = Pc[:, 2]
-                zs = np.where(np.abs(z) > 1e-6, z, 1e-6)
-                e = (Pc[:, :2] / zs[:, None] - ox) * vis_scale
+                JrR_all = jr_cache["JrR"] if want_jac else np.zeros((K, 3, 3))
+                e, z, Jv = _reprojection_kernel(R, p, rho, bear, ol, oa, oj, ox, R_bc, t_bc, vis_scale, huber_w,
+                                                JrR_all, want_jac)
                 res[15 + 15 * P :] = (e * huber_w[:, None]).ravel()
                 cache["vis_err"] = e
                 cache["z"] = z
                 if want_jac:
-                    dpi = np.zeros((nobs, 2, 3))
-                    dpi[:, 0, 0] = 1.0 / zs
-                    dpi[:, 1, 1] = 1.0 / zs
-                    dpi[:, 0, 2] = -Pc[:, 0] / zs**2
-                    dpi[:, 1, 2] = -Pc[:, 1] / zs**2
-                    dpi *= (vis_scale * huber_w)[:, None, None]
-                    A = dpi @ R_bc.T  # d r / d Pb
-                    B = A @ np.transpose(Rj_, (0, 2, 1))  # d r / d Pw
-                    Jv = np.zeros((nobs, 2, 13))
-                    Jv[:, :, 0:3] = -B @ Ra @ skew_batch(q) @ JrR_sel(oa)
-                    Jv[:, :, 3:6] = B
-                    Jv[:, :, 6:9] = A @ skew_batch(Pb) @ JrR_sel(oj)
-                    Jv[:, :, 9:12] = -B
-                    Jv[:, :, 12] = (B @ Ra @ (fb @ R_bc.T)[:, :, None])[:, :, 0] * (-1.0 / rl**2)[:, None]
                     r0 = 15 + 15 * P + 2 * np.arange(nobs)
                     rr = r0[:, None, None] + np.arange(2)[None, :, None]
                     cc = np.concatenate(
@@ -553,7 +534,16 @@ class VioEstimator:
                     vals.append(Jv.ravel())
             if not want_jac:
                 return res, None
-            Jm = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_res, n_par))
+            vals_a = np.concatenate(vals)
+            if "perm" not in cache:
+                # the sparsity pattern is fixed during a solve: order COO -> CSR once
+                order = sp.csr_matrix(
+                    (np.arange(1, vals_a.size + 1, dtype=np.float64), (np.concatenate(rows), np.concatenate(cols))),
+                    shape=(n_res, n_par),
+                )
+                cache["perm"] = order.data.astype(np.int64) - 1
+                cache["indices"], cache["indptr"] = order.indices, order.indptr
+            Jm = sp.csr_matrix((vals_a[cache["perm"]], cache["indices"], cache["indptr"]), shape=(n_res, n_par))
             return res, Jm
 
         jr_cache: dict[str, NDArray] = {}
@@ -564,10 +554,13 @@ class VioEstimator:
         def fun(x):
             return evaluate(x, False)[0]
 
-        def jac(x):
+        def fun_jac(x):
             d = x[: NX * K].reshape(K, NX)
             jr_cache["JrR"] = jr_batch(d[:, 0:3])
-            return evaluate(x, True)[1]
+            return evaluate(x, True)
+
+        def jac(x):
+            return fun_jac(x)[1]
 
         x0 = np.zeros(n_par)
         if nobs:
@@ -581,7 +574,7 @@ class VioEstimator:
                                 x_scale="jac", xtol=1e-8, ftol=1e-6)
             x = sol.x
         else:
-            x = levenberg_marquardt_schur(fun, jac, x0, NX * K, iters)
+            x = levenberg_marquardt_schur(fun_jac, x0, NX * K, iters)
         d, R, p, v, bg, ba, rho = states(x)
         if not np.all(np.isfinite(x)):
             raise EstimatorError("non-finite solution")
@@ -767,18 +760,64 @@ class VioEstimator:
         return Pose(t_s, T, cov, v, source="vio-imu")
 
 
-def levenberg_marquardt_schur(fun, jac, x0: NDArray, n_pose: int, max_iterations: int,
+@njit(cache=True)
+def _reprojection_kernel(R, p, rho, bear, ol, oa, oj, ox, R_bc, t_bc, scale, huber_w, JrR, want_jac):
+    """Reprojection errors ``[N, 2]`` (whitened, before Huber), camera z ``[N]`` and the Jacobian
+    ``[N, 2, 13]`` (anchor dtheta, dp; target dtheta, dp; inverse depth), Huber weight included.
+
+    Point: ``P_w = R_a (R_bc f / rho + t_bc) + p_a``, ``P_b = R_j^T (P_w - p_j)``,
+    ``P_c = R_bc^T (P_b - t_bc)``; rotations perturbed on the right, chained through ``Jr`` of the increments.
+    """
+    n = ol.size
+    e = np.zeros((n, 2))
+    zz = np.zeros(n)
+    J = np.zeros((n, 2, 13))
+    for k in range(n):
+        l, a, j = ol[k], oa[k], oj[k]
+        f = bear[l]
+        rl = rho[l]
+        fc = R_bc @ f
+        q = fc / rl + t_bc
+        Pw = R[a] @ q + p[a]
+        RjT = R[j].T
+        Pb = RjT @ (Pw - p[j])
+        Pc = R_bc.T @ (Pb - t_bc)
+        z = Pc[2]
+        zs = z if abs(z) > 1e-6 else 1e-6
+        zz[k] = z
+        e[k, 0] = (Pc[0] / zs - ox[k, 0]) * scale
+        e[k, 1] = (Pc[1] / zs - ox[k, 1]) * scale
+        if want_jac:
+            w = scale * huber_w[k]
+            dpi = np.zeros((2, 3))
+            dpi[0, 0] = w / zs
+            dpi[1, 1] = w / zs
+            dpi[0, 2] = -w * Pc[0] / zs**2
+            dpi[1, 2] = -w * Pc[1] / zs**2
+            A = dpi @ R_bc.T
+            B = A @ RjT
+            BRa = B @ R[a]
+            sq = np.array([[0.0, -q[2], q[1]], [q[2], 0.0, -q[0]], [-q[1], q[0], 0.0]])
+            sP = np.array([[0.0, -Pb[2], Pb[1]], [Pb[2], 0.0, -Pb[0]], [-Pb[1], Pb[0], 0.0]])
+            J[k, :, 0:3] = -(BRa @ sq) @ JrR[a]
+            J[k, :, 3:6] = B
+            J[k, :, 6:9] = (A @ sP) @ JrR[j]
+            J[k, :, 9:12] = -B
+            J[k, :, 12] = (BRa @ fc) * (-1.0 / rl**2)
+    return e, zz, J
+
+
+def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations: int,
                               lam0: float = 1e-4, ftol: float = 1e-7) -> NDArray:
     """Levenberg-Marquardt for ``min |fun(x)|^2`` whose parameters after ``n_pose`` each touch
     their own residuals only (landmark inverse depths), so their block of ``J^T J`` is diagonal
     and is eliminated by the Schur complement: per iteration one dense ``n_pose`` solve.
 
-    ``fun(x) -> r [m]``, ``jac(x) -> sparse J [m, n]``. Returns the best ``x`` found.
+    ``fun_jac(x) -> (r [m], sparse J [m, n])``. Returns the best ``x`` found.
     """
     x = x0.copy()
-    r = fun(x)
+    r, J = fun_jac(x)
     cost = float(r @ r)
-    J = jac(x)
     lam = lam0
     for _ in range(max_iterations):
         H = (J.T @ J).toarray()
@@ -800,18 +839,17 @@ def levenberg_marquardt_schur(fun, jac, x0: NDArray, n_pose: int, max_iterations
                 continue
             dl = -(g[n_pose:] + Hpl.T @ dp) / hd
             xn = x + np.concatenate([dp, dl])
-            rn = fun(xn)
+            rn, Jn = fun_jac(xn)
             cn = float(rn @ rn)
             if np.isfinite(cn) and cn < cost:
                 improved = True
                 rel = (cost - cn) / max(cost, 1e-12)
-                x, r, cost = xn, rn, cn
+                x, r, J, cost = xn, rn, Jn, cn
                 lam = max(lam / 3.0, 1e-7)
                 break
             lam *= 4.0
         if not improved or rel < ftol:
             break
-        J = jac(x)
     return x
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from companion.errors import ContractError
@@ -26,6 +27,77 @@ from companion.geometry import skew, so3_exp, so3_log
 
 GRAVITY_M_S2 = 9.80665
 G_WORLD = np.array([0.0, 0.0, GRAVITY_M_S2])
+
+
+@njit(cache=True)
+def _skew_nb(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _integrate_kernel(t, g, a, bg, ba, ng2, na2, nbg2, nba2):
+    """Loop of :meth:`Preintegration._step` over a resampled segment (same equations, compiled)."""
+    dR = np.eye(3)
+    dv = np.zeros(3)
+    dp = np.zeros(3)
+    JRg = np.zeros((3, 3))
+    Jvg = np.zeros((3, 3))
+    Jva = np.zeros((3, 3))
+    Jpg = np.zeros((3, 3))
+    Jpa = np.zeros((3, 3))
+    cov = np.zeros((15, 15))
+    total = 0.0
+    I3 = np.eye(3)
+    for k in range(t.size - 1):
+        dt = t[k + 1] - t[k]
+        if dt <= 0:
+            continue
+        w = 0.5 * (g[k] + g[k + 1]) - bg
+        f = 0.5 * (a[k] + a[k + 1]) - ba
+        phi = w * dt
+        th = np.sqrt(phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2)
+        K = _skew_nb(phi)
+        KK = K @ K
+        if th < 1e-6:
+            Rinc = I3 + K + 0.5 * KK
+            Jr = I3 - 0.5 * K + KK / 6.0
+        else:
+            Rinc = I3 + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * KK
+            Jr = I3 - ((1.0 - np.cos(th)) / th**2) * K + ((th - np.sin(th)) / th**3) * KK
+        fx = _skew_nb(f)
+        dR_fx = dR @ fx
+        F = np.eye(15)
+        F[0:3, 0:3] = Rinc.T
+        F[0:3, 9:12] = -Jr * dt
+        F[3:6, 0:3] = -dR_fx * dt
+        F[3:6, 12:15] = -dR * dt
+        F[6:9, 0:3] = -0.5 * dR_fx * dt * dt
+        F[6:9, 3:6] = I3 * dt
+        F[6:9, 12:15] = -0.5 * dR * dt * dt
+        G = np.zeros((15, 6))
+        G[0:3, 0:3] = Jr * dt
+        G[3:6, 3:6] = dR * dt
+        G[6:9, 3:6] = 0.5 * dR * dt * dt
+        Qm = np.zeros((6, 6))
+        for i in range(3):
+            Qm[i, i] = ng2 / dt
+            Qm[3 + i, 3 + i] = na2 / dt
+        Q = G @ Qm @ G.T
+        for i in range(3):
+            Q[9 + i, 9 + i] += nbg2 * dt
+            Q[12 + i, 12 + i] += nba2 * dt
+        cov = F @ cov @ F.T + Q
+        Jpa = Jpa + Jva * dt - 0.5 * dR * dt * dt
+        Jpg = Jpg + Jvg * dt - 0.5 * dR_fx @ JRg * dt * dt
+        Jva = Jva - dR * dt
+        Jvg = Jvg - dR_fx @ JRg * dt
+        JRg = Rinc.T @ JRg - Jr * dt
+        acc_w = dR @ f
+        dp = dp + dv * dt + 0.5 * acc_w * dt * dt
+        dv = dv + acc_w * dt
+        dR = dR @ Rinc
+        total += dt
+    return total, dR, dv, dp, JRg, Jvg, Jva, Jpg, Jpa, cov
 
 
 def right_jacobian_so3(phi: NDArray) -> NDArray[np.float64]:
@@ -123,6 +195,18 @@ class Preintegration:
         return pre
 
     def _integrate_all(self) -> None:
+        """Integrate the stored samples from scratch (compiled loop; :meth:`_step` is the reference)."""
+        self._reset_state()
+        if self._t.size < 2:
+            return
+        n = self.noise
+        (self.dt_s, self.dR, self.dv, self.dp, self.J_R_bg, self.J_v_bg, self.J_v_ba, self.J_p_bg, self.J_p_ba,
+         self.cov) = _integrate_kernel(self._t, self._g, self._a, self.bg_lin, self.ba_lin, n.gyro_rad_s_rt_hz**2,
+                                       n.accel_m_s2_rt_hz**2, n.gyro_bias_rw**2, n.accel_bias_rw**2)
+        self._sqrt_info = None
+
+    def integrate_reference(self) -> None:
+        """Pure-numpy integration of the stored samples, step by step (agreement reference)."""
         self._reset_state()
         t, g, a = self._t, self._g, self._a
         for k in range(t.size - 1):

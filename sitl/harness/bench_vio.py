@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from companion.types import ImuSample
 from companion.vio.config import VioConfig
 from companion.vio.estimator import VioEstimator, VioOutput
+from companion.vio.threads import limit_blas_threads
 from sitl.harness.vio_sequences import ImuModel, Sequence, copter_trajectory, make_sequence, rover_trajectory
 
 
@@ -140,6 +141,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    limit_blas_threads(1)
     try:
         import cv2
 

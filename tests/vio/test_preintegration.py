@@ -123,3 +123,15 @@ def test_samples_not_bracketing_the_segment_raise():
     t = np.arange(0.0, 1.0, 0.01)
     with pytest.raises(ContractError, match="bracket"):
         Preintegration.from_samples(t, np.zeros((t.size, 3)), np.zeros((t.size, 3)), 0.5, 1.5, Z3, Z3, NOISE)
+
+
+def test_compiled_integration_agrees_with_reference_loop():
+    traj = copter_trajectory(40.0)
+    t = np.arange(0.0, 2.0, 0.005)
+    s = traj.state(t)
+    pre = Preintegration.from_samples(t, s["gyro"], s["accel"], 0.1, 0.9, np.array([0.01, 0.0, -0.01]), np.array([0.1, 0.0, 0.05]), NOISE)
+    ref = Preintegration.from_samples(t, s["gyro"], s["accel"], 0.1, 0.9, np.array([0.01, 0.0, -0.01]), np.array([0.1, 0.0, 0.05]), NOISE)
+    ref.integrate_reference()
+    for name in ("dR", "dv", "dp", "J_R_bg", "J_v_bg", "J_v_ba", "J_p_bg", "J_p_ba", "cov"):
+        np.testing.assert_allclose(getattr(pre, name), getattr(ref, name), rtol=1e-10, atol=1e-14, err_msg=name)
+    assert pre.dt_s == pytest.approx(ref.dt_s, abs=1e-12)

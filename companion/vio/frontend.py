@@ -1,0 +1,181 @@
+"""Feature front end: Shi-Tomasi corners over a grid, pyramidal KLT with a forward-backward check,
+essential-matrix RANSAC helped by the IMU-predicted rotation, persistent track ids, keyframe flag.
+
+OpenCV does the pixels; this module owns the bookkeeping. Conventions: pixels (u, v) with integer
+pixel centres; ``R_cur_prev`` rotates previous-camera vectors into the current camera (OpenCV
+optical frames), e.g. from the gyro: ``R_bc^T dR_prev_cur^T R_bc``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ContractError
+from companion.types import CameraIntrinsics
+from companion.vio.config import FrontendConfig
+
+log = logging.getLogger(__name__)
+
+_threads_set = False
+
+
+def set_opencv_threads(n: int) -> None:
+    """``cv2.setNumThreads`` once per process (1 keeps the front end from competing with other stages)."""
+    global _threads_set
+    if not _threads_set:
+        cv2.setNumThreads(int(n))
+        _threads_set = True
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Tracks of one frame: ids ``[N]`` (persistent), pixels ``[N, 2]``, age in frames ``[N]``, and stats."""
+
+    ids: NDArray[np.int64]
+    uv_px: NDArray[np.float64]
+    age: NDArray[np.int64]
+    keyframe: bool
+    parallax_px: float  # median rotation-compensated displacement since the last keyframe [px]
+    n_tracked: int  # survived KLT + checks from the previous frame
+    n_new: int  # newly detected this frame
+
+
+def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: FrontendConfig) -> NDArray[np.float64]:
+    """Shi-Tomasi corners ``[M, 2]`` spread over a ``grid_rows x grid_cols`` grid, away from existing tracks."""
+    H, W = gray.shape
+    mask = np.full((H, W), 255, dtype=np.uint8)
+    r = int(cfg.min_distance_px)
+    for u, v in np.asarray(existing_uv).reshape(-1, 2):
+        cv2.circle(mask, (int(round(u)), int(round(v))), r, 0, -1)
+    per_cell = max(1, int(np.ceil(n_wanted / (cfg.grid_rows * cfg.grid_cols))))
+    out = []
+    hs, ws = H / cfg.grid_rows, W / cfg.grid_cols
+    for i in range(cfg.grid_rows):
+        for j in range(cfg.grid_cols):
+            y0, y1, x0, x1 = int(i * hs), int((i + 1) * hs), int(j * ws), int((j + 1) * ws)
+            sub = gray[y0:y1, x0:x1]
+            c = cv2.goodFeaturesToTrack(sub, per_cell, cfg.quality_level, cfg.min_distance_px, mask=mask[y0:y1, x0:x1])
+            if c is not None:
+                out.append(c.reshape(-1, 2) + (x0, y0))
+    if not out:
+        return np.zeros((0, 2))
+    pts = np.concatenate(out).astype(np.float64)
+    return pts[:n_wanted]
+
+
+class FeatureTracker:
+    """Track corners frame to frame. ``track(gray, R_cur_prev)`` returns :class:`Tracks`."""
+
+    def __init__(self, intrinsics: CameraIntrinsics, cfg: FrontendConfig | None = None):
+        self.cfg = cfg or FrontendConfig()
+        self.K = intrinsics
+        set_opencv_threads(self.cfg.opencv_threads)
+        self._prev: NDArray | None = None
+        self._uv = np.zeros((0, 2))
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._age = np.zeros(0, dtype=np.int64)
+        self._next_id = 0
+        self._kf_uv: dict[int, NDArray] = {}
+        self._R_cur_kf = np.eye(3)
+        self._lk = dict(winSize=(self.cfg.klt_window_px, self.cfg.klt_window_px), maxLevel=self.cfg.klt_levels,
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+
+    def _normalised(self, uv: NDArray) -> NDArray:
+        return np.stack([(uv[:, 0] - self.K.cx) / self.K.fx, (uv[:, 1] - self.K.cy) / self.K.fy], axis=1)
+
+    def track(self, image: NDArray, R_cur_prev: NDArray | None = None) -> Tracks:
+        """Track into ``image`` (uint8 grey ``[H, W]`` or BGR ``[H, W, 3]``)."""
+        if image.dtype != np.uint8 or image.shape[:2] != (self.K.height, self.K.width):
+            raise ContractError(
+                f"image must be uint8 {self.K.height}x{self.K.width}, got {image.dtype} {image.shape}"
+            )
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        n_tracked = 0
+        if self._prev is not None and len(self._uv):
+            p0 = self._uv.astype(np.float32).reshape(-1, 1, 2)
+            guess = p0.copy()
+            flags = 0
+            if R_cur_prev is not None:
+                # IMU-predicted positions (rotation only) as the initial guess of KLT
+                f = np.concatenate([self._normalised(self._uv), np.ones((len(self._uv), 1))], axis=1) @ np.asarray(R_cur_prev).T
+                ok_z = f[:, 2] > 1e-3
+                pred = np.where(ok_z[:, None], f[:, :2] / np.where(ok_z, f[:, 2], 1.0)[:, None], 0.0)
+                guess = np.stack([pred[:, 0] * self.K.fx + self.K.cx, pred[:, 1] * self.K.fy + self.K.cy], axis=1)
+                guess = np.where(ok_z[:, None], guess, self._uv).astype(np.float32).reshape(-1, 1, 2)
+                flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, guess.copy(), flags=flags, **self._lk)
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
+            fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+            uv1 = p1.reshape(-1, 2).astype(np.float64)
+            inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= self.K.width - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= self.K.height - 1)
+            good = (st.ravel() == 1) & (stb.ravel() == 1) & (fb < self.cfg.fb_max_px) & inside
+            good &= self._geometric_inliers(self._uv, uv1, good, R_cur_prev)
+            self._uv, self._ids, self._age = uv1[good], self._ids[good], self._age[good] + 1
+            n_tracked = int(good.sum())
+            if R_cur_prev is not None:
+                self._R_cur_kf = np.asarray(R_cur_prev) @ self._R_cur_kf
+        # keyframe decision against the last keyframe's pixels
+        parallax = self._parallax()
+        keyframe = (
+            self._prev is None or parallax >= self.cfg.keyframe_parallax_px or n_tracked < self.cfg.keyframe_min_tracks
+        )
+        n_new = 0
+        want = self.cfg.max_features - len(self._uv)
+        if want > 0 and (keyframe or len(self._uv) < 0.7 * self.cfg.max_features):
+            new = grid_corners(gray, self._uv, want, self.cfg)
+            n_new = len(new)
+            ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
+            self._next_id += n_new
+            self._uv = np.concatenate([self._uv, new])
+            self._ids = np.concatenate([self._ids, ids])
+            self._age = np.concatenate([self._age, np.zeros(n_new, dtype=np.int64)])
+        if keyframe:
+            self._kf_uv = {int(i): u.copy() for i, u in zip(self._ids, self._uv)}
+            self._R_cur_kf = np.eye(3)
+        self._prev = gray
+        return Tracks(self._ids.copy(), self._uv.copy(), self._age.copy(), bool(keyframe), parallax, n_tracked, n_new)
+
+    def _parallax(self) -> float:
+        common = [(self._kf_uv[int(i)], u) for i, u in zip(self._ids, self._uv) if int(i) in self._kf_uv]
+        if not common:
+            return 0.0
+        a = np.array([c[0] for c in common])
+        b = np.array([c[1] for c in common])
+        f = np.concatenate([self._normalised(a), np.ones((len(a), 1))], axis=1) @ self._R_cur_kf.T
+        pa = f[:, :2] / f[:, 2:3]
+        pa = np.stack([pa[:, 0] * self.K.fx + self.K.cx, pa[:, 1] * self.K.fy + self.K.cy], axis=1)
+        return float(np.median(np.linalg.norm(pa - b, axis=1)))
+
+    def _geometric_inliers(self, uv0: NDArray, uv1: NDArray, good: NDArray, R_cur_prev: NDArray | None) -> NDArray:
+        """Essential-matrix RANSAC on the good tracks; with an IMU rotation, tracks that disagree with
+        it by more than ``rotation_check_px`` beyond the median translation flow are rejected too.
+        """
+        keep = good.copy()
+        idx = np.flatnonzero(good)
+        if idx.size < 8:
+            return keep
+        x0, x1 = self._normalised(uv0[idx]), self._normalised(uv1[idx])
+        f_px = 0.5 * (self.K.fx + self.K.fy)
+        if R_cur_prev is not None:
+            f = np.concatenate([x0, np.ones((len(x0), 1))], axis=1) @ np.asarray(R_cur_prev).T
+            pred = f[:, :2] / f[:, 2:3]
+            resid = np.linalg.norm(pred - x1, axis=1) * f_px
+            # the rotation-compensated flow is translation only: gross outliers stand far above its bulk
+            thr = max(self.cfg.rotation_check_px, 4.0 * float(np.median(resid)))
+            keep[idx[resid > thr]] = False
+            if np.median(resid) < 0.5:
+                return keep  # (almost) pure rotation: the essential matrix is degenerate, keep the rotation check only
+        sel = np.flatnonzero(keep[idx])
+        if sel.size < 8:
+            return keep
+        E, mask = cv2.findEssentialMat(x0[sel], x1[sel], np.eye(3), method=cv2.RANSAC, prob=0.999,
+                                       threshold=self.cfg.ransac_px / f_px)
+        if E is None or mask is None:
+            return keep
+        keep[idx[sel[mask.ravel() == 0]]] = False
+        return keep

@@ -1,0 +1,132 @@
+"""Visual-inertial estimator on synthetic sequences with analytic truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.geometry import so3_log
+from companion.types import ImuSample
+from sitl.harness.bench_vio import align_yaw_translation, metrics, run_sequence
+from sitl.harness.vio_sequences import (
+    ImuModel,
+    constant_velocity_trajectory,
+    copter_trajectory,
+    make_sequence,
+)
+from vio_helpers import feed
+
+
+@pytest.mark.parametrize("rate_hz", [200.0, 40.0])
+def test_converges_to_truth_on_noise_free_data(rate_hz):
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=rate_hz, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    res = run_sequence(seq)
+    m = metrics(seq, res)
+    assert m["initialised"] == 1.0
+    assert m["init_time_s"] < 3.0
+    assert m["scale_error_pct"] < 1.0, m
+    assert m["ate_rmse_m"] < 0.03, m
+    assert m["landmark_depth_err_pct"] < 1.0, m
+    # gravity direction (roll/pitch) is observable: compare with the truth after the yaw alignment
+    R_al, _ = align_yaw_translation(res.p_est, seq.T_world_body[res.frame_idx, :3, 3])
+    last = res.frame_idx[-1]
+    dR = (R_al @ res.R_est[-1]).T @ seq.T_world_body[last, :3, :3]
+    assert np.degrees(np.linalg.norm(so3_log(dR))) < 0.5
+    out = res.outputs[-1]
+    assert out.health.initialised and out.health.scale_observable
+    assert out.pose is not None and np.all(np.linalg.eigvalsh(out.pose.cov_6x6) > 0)
+
+
+def test_estimates_gyro_bias_on_noise_free_pixels():
+    imu = ImuModel(gyro_noise=0.0, accel_noise=0.0, gyro_bias_rw=0.0, accel_bias_rw=0.0,
+                   gyro_bias0=(0.004, -0.003, 0.005), accel_bias0=(0.0, 0.0, 0.0))
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=200.0, imu=imu, pixel_sigma_px=0.0, seed=2)
+    est, outs = feed(seq)
+    assert est.initialised
+    np.testing.assert_allclose(est.window[-1].bg, imu.gyro_bias0, atol=3e-4)
+
+
+def test_noisy_sequence_depths_have_honest_sigma():
+    seq = make_sequence(copter_trajectory(40.0), 5.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.7, seed=1)
+    res = run_sequence(seq)
+    m = metrics(seq, res)
+    assert m["initialised"] == 1.0
+    # 2.5 s after initialisation (accepted at a window scale 1-sigma <= 5 %) the scale is within 2 sigma
+    assert m["scale_error_pct"] < 10.0, m
+    assert m["landmark_depth_err_pct"] < 10.0, m
+    # reported sigmas are not overconfident: most errors within 3 sigma
+    assert m["landmark_depth_within_3sigma_pct"] > 90.0, m
+
+
+def test_constant_velocity_is_reported_unobservable_not_initialised():
+    seq = make_sequence(constant_velocity_trajectory(2.0), 4.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=3)
+    est, outs = feed(seq)
+    assert not est.initialised
+    assert all(o.pose is None for o in outs)
+    last = outs[-1].health
+    assert not last.initialised and not last.scale_observable
+    assert any("not exciting enough" in r for r in last.reasons), last.reasons
+
+
+def test_nan_samples_are_dropped_and_estimation_still_initialises():
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+
+    def nan_every_7th(k, t, g, a):
+        if k % 7 == 3:
+            return [ImuSample(t, (np.nan, 0.0, 0.0), tuple(a))]
+        return [ImuSample(t, tuple(g), tuple(a))]
+
+    est, outs = feed(seq, imu_fault=nan_every_7th)
+    assert est.imu.stats.non_finite > 50
+    assert est.initialised and outs[-1].pose is not None
+
+
+def test_imu_gap_gives_clear_health_then_recovers():
+    seq = make_sequence(copter_trajectory(40.0), 7.5, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+
+    def gap(k, t, g, a):
+        return [] if 3.0 <= t < 3.4 else [ImuSample(t, tuple(g), tuple(a))]
+
+    est, outs = feed(seq, imu_fault=gap)
+    stamps = seq.cam_t[: len(outs)]
+    during = [o for o, t in zip(outs, stamps) if 3.1 <= t < 3.4]
+    assert during and all(o.pose is None and not o.health.initialised for o in during)
+    assert any("IMU" in r and ("gappy" in r or "stale" in r) for o in during for r in o.health.reasons)
+    assert est.reset_counter >= 1
+    assert outs[-1].health.initialised and outs[-1].pose is not None  # re-initialised after the gap
+
+
+def test_autopilot_reboot_resets_and_recovers():
+    seq = make_sequence(copter_trajectory(40.0), 7.0, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    t_reboot, offset = 3.3, 1000.0  # stamps jump back: IMU and camera share the new time base
+
+    def shifted(k, t, g, a):
+        return [ImuSample(t + offset if t < t_reboot else t, tuple(g), tuple(a))]
+
+    cam_shift = lambda t: t + offset if t < t_reboot else t  # noqa: E731
+    est, outs = feed(seq, imu_fault=shifted, cam_time_shift=cam_shift)
+    assert est.imu.reset_counter == 1
+    before = [o for o, t in zip(outs, seq.cam_t) if 2.0 < t < t_reboot]
+    after = [o for o, t in zip(outs, seq.cam_t) if t_reboot <= t < t_reboot + 0.5]
+    assert before and before[-1].health.initialised
+    assert after and not after[0].health.initialised
+    assert any("reboot" in r for r in after[0].health.reasons), after[0].health.reasons
+    assert outs[-1].health.initialised  # recovered
+
+
+def test_imu_rate_propagation_between_frames_matches_truth():
+    seq = make_sequence(copter_trajectory(40.0), 4.0, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    est, outs = feed(seq)
+    assert est.initialised
+    f = est.window[-1]
+    t_q = f.stamp_s + 0.015
+    pose = est.propagate_to(t_q)
+    assert pose is not None
+    k = int(np.argmin(np.abs(seq.cam_t - f.stamp_s)))
+    st = seq.trajectory.state(np.array([seq.cam_t[k], t_q]))
+    # relative motion over 15 ms agrees with the truth to well under a millimetre
+    d_est = pose.T_world_body[:3, 3] - f.p
+    d_true = st["p"][1] - st["p"][0]
+    R_al, _ = align_yaw_translation(np.array([f.p, f.p + np.array([1.0, 0.0, 0.0])]), np.array([st["p"][0], st["p"][0] + f.R[:, 0] * 0 + np.array([1.0, 0.0, 0.0])]))
+    assert np.linalg.norm(d_est) == pytest.approx(np.linalg.norm(d_true), abs=5e-4)
+    assert pose.cov_6x6[3, 3] > outs[-1].pose.cov_6x6[3, 3]
