@@ -1,0 +1,101 @@
+"""Front end on images of a textured plane warped by the exact plane-induced homographies."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from companion.geometry import so3_exp
+from companion.types import CameraIntrinsics
+from companion.vio.config import FrontendConfig
+from companion.vio.frontend import FeatureTracker
+
+K = CameraIntrinsics.from_fov(320, 240, 80.0)
+
+
+def _texture(rng: np.random.Generator, size: int = 1400) -> np.ndarray:
+    img = rng.uniform(0, 255, (size, size)).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 3.0)
+    img = (img - img.min()) / (img.max() - img.min()) * 255
+    return img.astype(np.uint8)
+
+
+def _homography(R_cur_ref: np.ndarray, t_cur_ref: np.ndarray, depth_m: float) -> np.ndarray:
+    """Pixels of the reference camera -> current camera, for the plane z = depth_m in the reference camera."""
+    n = np.array([0.0, 0.0, 1.0])
+    H = K.K @ (R_cur_ref + np.outer(t_cur_ref, n) / depth_m) @ np.linalg.inv(K.K)
+    return H / H[2, 2]
+
+
+def _render(tex: np.ndarray, H_ref_to_cur: np.ndarray) -> np.ndarray:
+    # the reference image is the texture's centre crop, so the plane fills the view
+    c = (tex.shape[1] - K.width) / 2, (tex.shape[0] - K.height) / 2
+    T = np.array([[1.0, 0.0, -c[0]], [0.0, 1.0, -c[1]], [0.0, 0.0, 1.0]])
+    return cv2.warpPerspective(tex, H_ref_to_cur @ T, (K.width, K.height), flags=cv2.INTER_LINEAR)
+
+
+def _run(motions, predict: bool, rng_seed: int = 0):
+    rng = np.random.default_rng(rng_seed)
+    tex = _texture(rng)
+    tr = FeatureTracker(K, FrontendConfig(max_features=150))
+    first: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    errs, frames = [], []
+    R_prev = np.eye(3)
+    for R, t in motions:
+        H = _homography(R, t, 6.0)
+        out = tr.track(_render(tex, H), (R @ R_prev.T) if predict and frames else None)
+        for i, uv in zip(out.ids, out.uv_px):
+            if int(i) not in first:
+                first[int(i)] = (uv, np.linalg.inv(H))
+            else:
+                uv0, Hinv0 = first[int(i)]
+                p_ref = Hinv0 @ np.array([*uv0, 1.0])
+                p = H @ p_ref
+                errs.append(np.linalg.norm(p[:2] / p[2] - uv))
+        frames.append(out)
+        R_prev = R
+    return frames, np.array(errs)
+
+
+def test_tracks_follow_the_true_motion_with_persistent_ids():
+    motions = [(so3_exp([0.0, 0.01 * k, 0.0]), np.array([0.05 * k, 0.0, -0.08 * k])) for k in range(12)]
+    frames, errs = _run(motions, predict=True)
+    assert errs.size > 800
+    assert np.median(errs) < 0.2 and np.percentile(errs, 95) < 1.0, (np.median(errs), np.percentile(errs, 95))
+    assert frames[-1].n_tracked > 100
+    # ids persist: most of the first frame's ids are still tracked 5 frames later
+    assert len(set(frames[0].ids) & set(frames[5].ids)) > 0.8 * len(frames[0].ids)
+
+
+def test_imu_rotation_prediction_keeps_tracks_through_fast_rotation():
+    motions = [(so3_exp([0.0, 0.1 * k, 0.0]), np.zeros(3)) for k in range(5)]  # 5.7 deg per frame (~33 px)
+    with_pred, errs = _run(motions, predict=True)
+    # every track still in view survives (about 15 % per frame leave the image)
+    assert min(f.n_tracked / len(p.ids) for p, f in zip(with_pred, with_pred[1:])) > 0.75
+    assert np.percentile(errs, 95) < 1.0
+    # rotation-compensated parallax of a pure rotation stays small: no keyframe from rotation alone
+    assert all(f.parallax_px < 2.0 for f in with_pred[1:])
+
+
+def test_keyframe_when_translation_parallax_accumulates():
+    motions = [(np.eye(3), np.array([0.06 * k, 0.0, 0.0])) for k in range(10)]
+    frames, _ = _run(motions, predict=True)
+    kf = [f.keyframe for f in frames]
+    assert kf[0] and any(kf[3:]) and not all(kf[1:])
+
+
+def test_essential_matrix_rejects_outliers():
+    rng = np.random.default_rng(4)
+    tr = FeatureTracker(K)
+    P = np.c_[rng.uniform(-4, 4, 300), rng.uniform(-3, 3, 300), rng.uniform(4, 15, 300)]
+    R = so3_exp([0.01, 0.03, -0.02])
+    t = np.array([0.3, 0.05, 0.1])
+    uv0 = P[:, :2] / P[:, 2:3] * K.fx + (K.cx, K.cy)
+    P1 = P @ R.T + t
+    uv1 = P1[:, :2] / P1[:, 2:3] * K.fx + (K.cx, K.cy) + rng.normal(0, 0.3, (300, 2))
+    out = rng.choice(300, 60, replace=False)
+    uv1[out] += rng.uniform(8, 30, (60, 2)) * rng.choice([-1, 1], (60, 2))
+    keep = tr._geometric_inliers(uv0, uv1, np.ones(300, bool), R)
+    inl = np.setdiff1d(np.arange(300), out)
+    assert keep[out].mean() < 0.05
+    assert keep[inl].mean() > 0.95
