@@ -3,7 +3,9 @@
 A rover drives the first metres of a generated forest (default: medium, seed 0) with the default
 camera mounting; each resolution renders ``--frames`` frames along that path, ``--runs`` times, and
 the median run gives the figure. numba runs on ``--threads`` threads (default 2). Frames include
-sensor noise; no motion blur.
+sensor noise; no motion blur. Also printed: CPU milliseconds per frame summed over the threads
+(``cpu_ms_per_frame_*``) and the 1-minute load average, since wall-clock fps on a shared machine
+also measures whatever else runs there.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -67,19 +70,25 @@ def main(argv: list[str]) -> int:
         first_s = time.perf_counter() - t0
         rng = np.random.default_rng(0)
         fps_runs = []
+        cpu_ms = []
         sky = []
         for _ in range(args.runs):
             t0 = time.perf_counter()
+            c0 = time.process_time()
             for T in poses:
                 out = r.render(T @ T_body_cam, rng=rng)
             fps_runs.append(len(poses) / (time.perf_counter() - t0))
+            cpu_ms.append(1000.0 * (time.process_time() - c0) / len(poses))
             sky.append(float(np.isnan(out.depth_m).mean()))
         key = f"{w}x{h}"
         result[f"fps_{key}"] = round(float(np.median(fps_runs)), 1)
         result[f"fps_{key}_runs"] = [round(f, 1) for f in fps_runs]
         result[f"ms_per_frame_{key}"] = round(1000.0 / float(np.median(fps_runs)), 2)
+        # CPU time of all threads per frame: on a shared machine, wall-clock fps also measures the others
+        result[f"cpu_ms_per_frame_{key}"] = round(float(np.median(cpu_ms)), 2)
         result[f"first_frame_s_{key}"] = round(first_s, 3)
         result[f"sky_fraction_{key}"] = round(float(np.median(sky)), 3)
+    result["load_average_1min"] = round(os.getloadavg()[0], 2)
     if args.json:
         print(json.dumps(result))
     else:

@@ -641,9 +641,11 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                   obj_bot: np.ndarray, cell_start: np.ndarray, items: np.ndarray, global_top: float,
                   sun: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, fog_m: float, texs: np.ndarray,
                   weight: float, accumulate: bool, write_geometry: bool, row_order: np.ndarray,
-                  out_rgb: np.ndarray, out_depth: np.ndarray, out_label: np.ndarray) -> None:
+                  out_rgb: np.ndarray, out_depth: np.ndarray, out_label: np.ndarray,
+                  write_final: bool, gain: float, noise_sigma: float, noise_seed: int, out_bgr: np.ndarray) -> None:
     """Trace every pixel: radiance into ``out_rgb`` (RGB, [H, W, 3], += weight * value when ``accumulate``),
-    z-depth [m] (NaN for sky) and labels when ``write_geometry``.
+    z-depth [m] (NaN for sky) and labels when ``write_geometry``; with ``write_final`` also the sensor
+    image ``out_bgr`` (BGR uint8) from the (accumulated) radiance through :func:`_to_dn`.
 
     ``rays`` ``[H, W, 2]``: normalised camera coordinates (x/z, y/z) of each pixel (distortion removed).
     ``row_order`` ``[H]``: a permutation of the rows; interleaving them balances the threads' work
@@ -686,32 +688,34 @@ def render_kernel(rays: np.ndarray, R: np.ndarray, o: np.ndarray, tmax: float, i
                 g += (horizon[1] - g) * f
                 b += (horizon[2] - b) * f
             if accumulate:
-                out_rgb[row, col, 0] += weight * r
-                out_rgb[row, col, 1] += weight * g
-                out_rgb[row, col, 2] += weight * b
-            else:
-                out_rgb[row, col, 0] = r
-                out_rgb[row, col, 1] = g
-                out_rgb[row, col, 2] = b
+                r = out_rgb[row, col, 0] + weight * r
+                g = out_rgb[row, col, 1] + weight * g
+                b = out_rgb[row, col, 2] + weight * b
+            out_rgb[row, col, 0] = r
+            out_rgb[row, col, 1] = g
+            out_rgb[row, col, 2] = b
             if write_geometry:
                 out_depth[row, col] = z
                 out_label[row, col] = lab
+            if write_final:
+                out_bgr[row, col, 0] = _to_dn(b, gain, noise_sigma, (row * W + col) * 3, noise_seed)
+                out_bgr[row, col, 1] = _to_dn(g, gain, noise_sigma, (row * W + col) * 3 + 1, noise_seed)
+                out_bgr[row, col, 2] = _to_dn(r, gain, noise_sigma, (row * W + col) * 3 + 2, noise_seed)
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FM)
-def finalize_kernel(rgb: np.ndarray, gain: float, noise_sigma: float, seed: int, out_bgr: np.ndarray) -> None:
-    """BGR uint8 = clip(255 * gain * rgb + noise); noise ~ N(0, sigma^2) per channel (sum of 4 hashed uniforms)."""
-    H = rgb.shape[0]
-    W = rgb.shape[1]
-    # the four bytes of one hash are four U(0, 256) draws; their sum minus 510 has variance 4 * 65535 / 12
-    scale = noise_sigma / math.sqrt(4.0 * 65535.0 / 12.0)
-    for row in nb.prange(H):
-        for col in range(W):
-            for ch in range(3):
-                v = 255.0 * gain * rgb[row, col, 2 - ch]
-                if noise_sigma > 0.0:
-                    hb = int(_hash((row * W + col) * 3 + ch, 1, 0, seed) * 4294967296.0)
-                    nsum = (hb & 255) + ((hb >> 8) & 255) + ((hb >> 16) & 255) + ((hb >> 24) & 255) - 510.0
-                    v += scale * nsum
-                v = min(max(v + 0.5, 0.0), 255.0)
-                out_bgr[row, col, ch] = np.uint8(v)
+_NOISE_NORM = 1.0 / math.sqrt(4.0 * 65535.0 / 12.0)  # 1 / std of a sum of four uniform bytes
+
+
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _to_dn(v: float, gain: float, noise_sigma: float, index: int, seed: int) -> np.uint8:
+    """Digital number of radiance ``v``: clip(255 gain v + noise); noise ~ N(0, sigma^2) approximately.
+
+    The four bytes of one hash are four U(0, 256) draws; their sum minus 510 has variance 4 * 65535 / 12.
+    """
+    x = 255.0 * gain * v
+    if noise_sigma > 0.0:
+        hb = int(_hash(index, 1, 0, seed) * 4294967296.0)
+        nsum = (hb & 255) + ((hb >> 8) & 255) + ((hb >> 16) & 255) + ((hb >> 24) & 255) - 510.0
+        x += noise_sigma * nsum * _NOISE_NORM
+    x = min(max(x + 0.5, 0.0), 255.0)
+    return np.uint8(x)

@@ -116,11 +116,12 @@ class Renderer:
         fog_m: e-folding distance of the aerial-perspective haze [m].
         blur_samples: sub-frames averaged when motion blur is requested.
         texture_seed: seed of the world-fixed textures (default: the world's seed).
+        block_cells: terrain cells per side of an acceleration block (speed only, not the image).
     """
 
     def __init__(self, world: World, intrinsics: CameraIntrinsics, *, max_range_m: float = 200.0,
                  sun_azimuth_deg: float = 135.0, sun_elevation_deg: float = 50.0, fog_m: float = 150.0,
-                 blur_samples: int = 4, texture_seed: int | None = None) -> None:
+                 blur_samples: int = 4, texture_seed: int | None = None, block_cells: int = 8) -> None:
         if not isinstance(intrinsics, CameraIntrinsics):
             raise ContractError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
         if not (max_range_m > 0 and fog_m > 0 and blur_samples >= 1):
@@ -139,14 +140,16 @@ class Renderer:
         self.textures = rc.make_texture_stack(self.texture_seed)
         self.rays = pixel_rays_distorted(intrinsics)
         self.accel = rc.Accel(world.cyl, world.sph, world.cap, world.grid_down_m, world.grid_n0_m,
-                              world.grid_e0_m, world.grid_res_m)
+                              world.grid_e0_m, world.grid_res_m, block_cells=block_cells)
         H, W = intrinsics.height, intrinsics.width
         self._rgb = np.zeros((H, W, 3), dtype=np.float32)
         self._rows_for = 0
         self._rows = np.arange(H, dtype=np.int64)
 
     def _trace(self, T_world_cam: NDArray, weight: float, accumulate: bool, write_geometry: bool,
-               depth: NDArray[np.float32], labels: NDArray[np.uint8]) -> None:
+               depth: NDArray[np.float32], labels: NDArray[np.uint8], final: tuple[float, float, int] | None,
+               bgr: NDArray[np.uint8]) -> None:
+        gain, sigma, seed = final if final is not None else (1.0, 0.0, 0)
         w, a = self.world, self.accel
         R = np.ascontiguousarray(T_world_cam[:3, :3], dtype=np.float64)
         o = np.ascontiguousarray(T_world_cam[:3, 3], dtype=np.float64)
@@ -157,6 +160,7 @@ class Renderer:
             a.bc, a.bs, a.nbi, a.nbj, a.ter_top, a.obj_top, a.obj_bot, a.cell_start, a.items, a.global_top,
             self.sun, self.horizon, self.zenith, self.fog_m, self.textures,
             weight, accumulate, write_geometry, self._row_order(), self._rgb, depth, labels,
+            final is not None, gain, sigma, seed, bgr,
         )
 
     def _row_order(self) -> NDArray[np.int64]:
@@ -188,8 +192,11 @@ class Renderer:
         H, W = self.intrinsics.height, self.intrinsics.width
         depth = np.empty((H, W), dtype=np.float32)
         labels = np.empty((H, W), dtype=np.uint8)
+        bgr = np.empty((H, W, 3), dtype=np.uint8)
+        seed = int(rng.integers(0, 2**31 - 1)) if rng is not None else 1
+        final = (float(exposure), float(noise_sigma), seed)
         if motion_blur_T_prev is None or self.blur_samples == 1:
-            self._trace(T, 1.0, False, True, depth, labels)
+            self._trace(T, 1.0, False, True, depth, labels, final, bgr)
         else:
             Tp = np.asarray(motion_blur_T_prev, dtype=np.float64)
             if Tp.shape != (4, 4):
@@ -198,10 +205,9 @@ class Renderer:
             self._rgb[:] = 0.0
             for i in range(n):
                 s = (i + 1) / n
-                self._trace(interpolate_pose(Tp, T, s), 1.0 / n, True, i == n - 1, depth, labels)
-        seed = int(rng.integers(0, 2**31 - 1)) if rng is not None else 1
-        bgr = np.empty((H, W, 3), dtype=np.uint8)
-        rc.finalize_kernel(self._rgb, float(exposure), float(noise_sigma), seed, bgr)
+                last = i == n - 1
+                self._trace(interpolate_pose(Tp, T, s), 1.0 / n, True, last, depth, labels,
+                            final if last else None, bgr)
         return RenderOutput(bgr=bgr, depth_m=depth, labels=labels)
 
     def render_body(self, T_world_body: NDArray, T_body_cam: NDArray, **kw: object) -> RenderOutput:

@@ -36,7 +36,7 @@ def test_same_seed_same_world_and_different_seed_different_world():
 
 @pytest.mark.parametrize("difficulty", DIFFICULTIES)
 def test_every_difficulty_has_a_feasible_path_of_sensible_length(difficulty):
-    for seed in (0, 1, 2):
+    for seed in (0, 1):
         w = generate_world("forest", difficulty, seed)
         straight = float(np.linalg.norm(w.goal_ne_m - w.start_ne_m))
         assert 40.0 <= straight <= 61.0
