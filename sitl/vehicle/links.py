@@ -90,12 +90,13 @@ class Link:
             self.write(b"")
 
     def close(self) -> None:
+        """Mark closed and shut the TCP connection down; the reader thread releases the socket."""
         if self.closed:
             return
         self.closed = True
         if self.kind == "tcp":
             try:
-                self.sock.close()
+                self.sock.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
 
@@ -165,12 +166,32 @@ class LinkSet:
             self.links = [lk for lk in self.links if not lk.closed]
             return list(self.links)
 
+    def _release_closed(self) -> None:
+        for key in list(self._sel.get_map().values()):
+            what, obj = key.data
+            if what == "tcp" and obj.closed:
+                self._drop(obj)
+
+    def _drop(self, link: Link) -> None:
+        link.closed = True
+        try:
+            self._sel.unregister(link.sock)
+        except (KeyError, ValueError):
+            pass
+        try:
+            link.sock.close()
+        except OSError:
+            pass
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
+                self._release_closed()
                 events = self._sel.select(timeout=0.1)
-            except OSError:
-                return
+            except (OSError, ValueError) as exc:
+                log.error("MAVLink reader: select failed (%s); retrying", exc)
+                self._stop.wait(0.05)
+                continue
             for key, _ in events:
                 what, obj = key.data
                 try:
@@ -185,8 +206,7 @@ class LinkSet:
                         data = obj.sock.recv(65536)
                         if not data:
                             log.info("MAVLink channel closed by peer: %s", obj.name)
-                            self._sel.unregister(obj.sock)
-                            obj.close()
+                            self._drop(obj)
                             continue
                         self._parse(obj, data)
                     elif what == "udpout":
@@ -205,11 +225,11 @@ class LinkSet:
                 except OSError as exc:
                     if what == "tcp":
                         log.info("MAVLink channel %s failed (%s): closed", obj.name, exc)
-                        try:
-                            self._sel.unregister(obj.sock)
-                        except (KeyError, ValueError):
-                            pass
-                        obj.close()
+                        self._drop(obj)
+                    else:
+                        log.info("MAVLink %s socket error ignored: %s", what, exc)
+                except Exception as exc:  # the reader must outlive any single bad event
+                    log.error("MAVLink reader: %s on %s ignored: %s", type(exc).__name__, what, exc)
 
     def _parse(self, link: Link, data: bytes) -> None:
         link.bytes_in += len(data)
@@ -228,10 +248,15 @@ class LinkSet:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive() if hasattr(self, "_thread") else False:
+        if hasattr(self, "_thread") and self._thread.is_alive():
             self._thread.join(timeout=1.0)
         for lk in list(self.links):
             lk.close()
+            if lk.kind == "tcp":
+                try:
+                    lk.sock.close()
+                except OSError:
+                    pass
         for s in self._listeners:
             try:
                 s.close()

@@ -351,6 +351,9 @@ class MavlinkServer:
             except (ContractError, ValueError, TypeError, OverflowError, AttributeError) as exc:
                 self.ignored += 1
                 log.warning("%s from %s ignored: %s", msg.get_type(), link.name, exc)
+            except Exception:  # a handler bug must not take the vehicle down: log it loudly, go on
+                self.ignored += 1
+                log.exception("%s from %s: handler failed", msg.get_type(), link.name)
         self.mission.poll(self.sim.boot_s)
 
     def _for_us(self, msg: Any) -> bool:

@@ -35,16 +35,17 @@ async def _until(agen, pred, timeout_s: float):
 
 async def _arm_when_ready(action, timeout_s: float = 20.0) -> None:
     """Arming is refused (FAILED) until the EKF is ready; a GCS retries."""
-    from mavsdk.asyncio.plugins.action.action import ActionError  # noqa: F401 - the error MAVSDK raises
+    from mavsdk.asyncio.plugins.action.action import ActionError
 
     end = time.monotonic() + timeout_s
     while True:
         try:
             await action.arm()
             return
-        except Exception:
+        except ActionError as exc:
             if time.monotonic() > end:
                 raise
+            assert exc.result.name == "FAILED", exc  # MAV_RESULT_FAILED, as ArduPilot answers before the EKF is ready
             await asyncio.sleep(0.1)
 
 
