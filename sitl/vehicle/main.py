@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--home", type=_home, default=DEFAULT_HOME, metavar="LAT,LON,ALT")
     p.add_argument("--ekf-delay-s", type=float, default=3.0, help="boot to EKF ready [s] (ArduPilot SITL: about 40)")
     p.add_argument("--control", type=_control, default=None, metavar="[HOST:]PORT", help="fault-injection control socket")
+    p.add_argument("--wait-for-client", action="store_true", help="start time when the first client connects (as ArduPilot SITL)")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="initial heading [deg]")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -51,7 +52,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = SimulatorConfig(vehicle=args.vehicle, endpoints=args.mavlink or ["tcpin:127.0.0.1:5760"], speedup=args.speedup, lockstep=args.lockstep,
-                          seed=args.seed, home=args.home, ekf_delay_s=args.ekf_delay_s, control=args.control, yaw_deg=args.yaw_deg)
+                          seed=args.seed, home=args.home, ekf_delay_s=args.ekf_delay_s, control=args.control, yaw_deg=args.yaw_deg,
+                          wait_for_client=args.wait_for_client)
     try:
         sim = Simulator(cfg)
         sim.open()

@@ -55,6 +55,7 @@ class SimulatorConfig:
     unix_start_s: float = 1.7e9  # SYSTEM_TIME's unix time at sim_s = 0 [s]
     gps_noise_m: float = 0.2  # GPS_RAW_INT horizontal white noise, 1 sigma [m]
     imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
+    wait_for_client: bool = False  # like ArduPilot SITL: time starts when the first client connects (tcpin/udpin)
 
     def validate(self) -> None:
         if self.vehicle not in ("rover", "copter"):
@@ -251,7 +252,17 @@ class Simulator:
         self.open()
         self._run()
 
+    def _wait_for_client(self) -> None:
+        assert self.links is not None
+        while not self._stop.is_set():
+            if any(lk.kind == "tcp" or lk.name.startswith("udpin-peer") for lk in self.links.active_links()):
+                log.info("first client connected: time starts")
+                return
+            self._stop.wait(0.01)
+
     def _run(self) -> None:
+        if self.config.wait_for_client and self.steps == 0:
+            self._wait_for_client()
         speed = self.config.speedup
         t0 = time.monotonic()
         sim0 = self.sim_s

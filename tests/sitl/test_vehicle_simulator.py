@@ -141,3 +141,37 @@ def test_config_is_checked():
     with pytest.raises(ContractError, match="tcpin:HOST:PORT"):
         parse_endpoint("serial:/dev/ttyUSB0")
     assert parse_endpoint("udpout:127.0.0.1:14550") == ("udpout", "127.0.0.1", 14550)
+
+
+def test_time_starts_with_the_first_client_when_asked():
+    sim = Simulator(SimulatorConfig(vehicle="copter", endpoints=["tcpin:127.0.0.1:0"], speedup=8.0, wait_for_client=True))
+    sim.start()
+    try:
+        assert sim.steps == 0
+        c = MavClient(f"tcp:127.0.0.1:{tcp_port(sim)}")
+        c.set_interval(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 10)
+        first = c.wait("SYSTEM_TIME")
+        assert first.time_boot_ms < 1000  # the clock began at the connection
+        c.close()
+    finally:
+        sim.stop()
+
+
+def test_rover_drives_up_a_hill_on_the_terrain():
+    terrain = lambda n, e: -0.1 * n - 0.05 * math.sin(0.3 * e)  # noqa: E731
+    sim = Simulator(SimulatorConfig(vehicle="rover", endpoints=[], ekf_delay_s=1.0), terrain=terrain)
+    sim.run_for(1.1)
+    a = sim.autopilot
+    assert a.set_mode(15) == 0 and a.arm(True) == 0
+    from sitl.vehicle import guidance as gd
+
+    t = gd.resolve_local_target("rover", 1, 3580, (20.0, 5.0, 0.0), (0, 0, 0), (0, 0, 0), 0.0, 0.0, a.est_pos(), a.yaw(), a.boot_s)
+    assert not isinstance(t, str) and a.set_target(t)
+    assert sim.run_until(lambda s: any(k == "statustext" and p[1] == "Reached destination" for _, k, p in s.autopilot.history), 60.0)
+    tr = sim.truth()
+    assert tr.position_ned_m[2] == pytest.approx(terrain(tr.position_ned_m[0], tr.position_ned_m[1]), abs=1e-9)
+    # at rest on the slope, body z is the downward terrain normal and the IMU feels -g along it
+    sim.run_for(2.0)
+    tr = sim.truth()
+    np.testing.assert_allclose(tr.specific_force_m_s2, tr.R_world_body.T @ np.array([0.0, 0.0, -9.80665]), atol=1e-6)
+    assert tr.R_world_body[2, 2] < 0.999  # tilted by the slope
