@@ -20,6 +20,8 @@ import numba as nb
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl.world.geometry import LABEL_GRASS, LABEL_GROUND, LABEL_HOLE, LABEL_LOG, LABEL_SKY, LABEL_TRUNK
+
 KIND_SKY = 0
 KIND_TERRAIN = 1
 KIND_CYL = 2
@@ -482,12 +484,6 @@ def tex(stack: np.ndarray, x: float, y: float, footprint_texels: float) -> float
 
 
 # --------------------------------------------------------------------------- shading
-LABEL_SKY = 0
-LABEL_GROUND = 1
-LABEL_TRUNK = 2
-LABEL_LOG = 5
-LABEL_GRASS = 6
-LABEL_HOLE = 7
 
 
 @nb.njit(cache=True, fastmath=_FM, inline="always")

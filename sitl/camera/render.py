@@ -9,8 +9,14 @@ Why a numba ray caster over analytic primitives (and not a GL rasteriser or Embr
   harness's phantom-point counts are not polluted by tessellation error.
 - Nothing to install. numba is a Python wheel; a headless GL context needs Mesa's EGL libraries from
   the operating system, which a fresh machine or a CI box does not have.
-- Fast enough: measured with ``python -m sitl bench-render --json`` (2 threads, no GPU) on a medium
-  forest of several hundred primitives; see :mod:`sitl.camera.bench` for the figures.
+- Fast enough, and it scales with what is in view, not with a triangle count. Measured with
+  ``python -m sitl bench-render --json`` (2 numba threads, no GPU, a 2-core machine shared with other
+  jobs, 1-minute load average about 4; medium forest, 608 primitives, rover camera, RGB + depth +
+  labels + noise): 102 fps at 320x240 and 27 fps at 640x480 (median of 5 runs of 20 frames); the
+  copter view at 3 m, with more canopy in sight, about 33 and 17 fps under the same load. The two
+  threads were busy for 74 ms of CPU per 640x480 frame, so 640x480 falls a little short of the
+  30 fps aim on this kind of machine; 320x240 clears the 60 fps aim. Rays above the horizon cost
+  most: they pass many trunks and canopies before rising above the forest.
 
 Conventions: world = local NED, camera = OpenCV optical, ``T_world_cam`` maps camera points into the
 world; ``T_world_cam = T_world_body @ T_body_cam``. Pixel (row r, column c) is the ray through
