@@ -175,3 +175,10 @@ def test_rover_drives_up_a_hill_on_the_terrain():
     tr = sim.truth()
     np.testing.assert_allclose(tr.specific_force_m_s2, tr.R_world_body.T @ np.array([0.0, 0.0, -9.80665]), atol=1e-6)
     assert tr.R_world_body[2, 2] < 0.999  # tilted by the slope
+
+
+def test_cli_rejects_a_bad_endpoint(capsys):
+    from sitl.vehicle.main import main
+
+    assert main(["--mavlink", "serial:/dev/ttyUSB0:57600"]) == 2
+    assert "tcpin:HOST:PORT" in capsys.readouterr().err
