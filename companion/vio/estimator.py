@@ -574,7 +574,7 @@ class VioEstimator:
                                 x_scale="jac", xtol=1e-8, ftol=1e-6)
             x = sol.x
         else:
-            x = levenberg_marquardt_schur(fun_jac, x0, NX * K, iters)
+            x, _, J_sol = levenberg_marquardt_schur(fun_jac, x0, NX * K, iters)
         d, R, p, v, bg, ba, rho = states(x)
         if not np.all(np.isfinite(x)):
             raise EstimatorError("non-finite solution")
@@ -583,7 +583,7 @@ class VioEstimator:
         for l, i in enumerate(lms):
             self.landmarks[i].rho = float(rho[l])
         # covariance from J^T J (without the Huber down-weighting's effect on inliers: weights are 1 there)
-        J = jac(x)
+        J = jac(x) if self.ec.solver == "scipy" else J_sol
         H = (J.T @ J).toarray()
         npp = NX * K
         Hpp, Hpl, hll = H[:npp, :npp], H[:npp, npp:], np.diag(H)[npp:].copy()
@@ -761,6 +761,20 @@ class VioEstimator:
 
 
 @njit(cache=True)
+def _mv(M, v):
+    return np.array([M[0, 0] * v[0] + M[0, 1] * v[1] + M[0, 2] * v[2],
+                     M[1, 0] * v[0] + M[1, 1] * v[1] + M[1, 2] * v[2],
+                     M[2, 0] * v[0] + M[2, 1] * v[1] + M[2, 2] * v[2]])
+
+
+@njit(cache=True)
+def _mtv(M, v):
+    return np.array([M[0, 0] * v[0] + M[1, 0] * v[1] + M[2, 0] * v[2],
+                     M[0, 1] * v[0] + M[1, 1] * v[1] + M[2, 1] * v[2],
+                     M[0, 2] * v[0] + M[1, 2] * v[1] + M[2, 2] * v[2]])
+
+
+@njit(cache=True)
 def _reprojection_kernel(R, p, rho, bear, ol, oa, oj, ox, R_bc, t_bc, scale, huber_w, JrR, want_jac):
     """Reprojection errors ``[N, 2]`` (whitened, before Huber), camera z ``[N]`` and the Jacobian
     ``[N, 2, 13]`` (anchor dtheta, dp; target dtheta, dp; inverse depth), Huber weight included.
@@ -772,38 +786,63 @@ def _reprojection_kernel(R, p, rho, bear, ol, oa, oj, ox, R_bc, t_bc, scale, hub
     e = np.zeros((n, 2))
     zz = np.zeros(n)
     J = np.zeros((n, 2, 13))
+    A = np.zeros((2, 3))
+    B = np.zeros((2, 3))
+    BRa = np.zeros((2, 3))
+    T1 = np.zeros((2, 3))
     for k in range(n):
         l, a, j = ol[k], oa[k], oj[k]
-        f = bear[l]
         rl = rho[l]
-        fc = R_bc @ f
+        fc = _mv(R_bc, bear[l])
         q = fc / rl + t_bc
-        Pw = R[a] @ q + p[a]
-        RjT = R[j].T
-        Pb = RjT @ (Pw - p[j])
-        Pc = R_bc.T @ (Pb - t_bc)
+        Ra = R[a]
+        Rj = R[j]
+        Pw = _mv(Ra, q) + p[a]
+        Pb = _mtv(Rj, Pw - p[j])
+        Pc = _mtv(R_bc, Pb - t_bc)
         z = Pc[2]
         zs = z if abs(z) > 1e-6 else 1e-6
         zz[k] = z
         e[k, 0] = (Pc[0] / zs - ox[k, 0]) * scale
         e[k, 1] = (Pc[1] / zs - ox[k, 1]) * scale
-        if want_jac:
-            w = scale * huber_w[k]
-            dpi = np.zeros((2, 3))
-            dpi[0, 0] = w / zs
-            dpi[1, 1] = w / zs
-            dpi[0, 2] = -w * Pc[0] / zs**2
-            dpi[1, 2] = -w * Pc[1] / zs**2
-            A = dpi @ R_bc.T
-            B = A @ RjT
-            BRa = B @ R[a]
-            sq = np.array([[0.0, -q[2], q[1]], [q[2], 0.0, -q[0]], [-q[1], q[0], 0.0]])
-            sP = np.array([[0.0, -Pb[2], Pb[1]], [Pb[2], 0.0, -Pb[0]], [-Pb[1], Pb[0], 0.0]])
-            J[k, :, 0:3] = -(BRa @ sq) @ JrR[a]
-            J[k, :, 3:6] = B
-            J[k, :, 6:9] = (A @ sP) @ JrR[j]
-            J[k, :, 9:12] = -B
-            J[k, :, 12] = (BRa @ fc) * (-1.0 / rl**2)
+        if not want_jac:
+            continue
+        w = scale * huber_w[k]
+        # d r / d P_c
+        d00 = w / zs
+        d02 = -w * Pc[0] / (zs * zs)
+        d12 = -w * Pc[1] / (zs * zs)
+        # A = dpi R_bc^T  (d r / d P_b);  B = A R_j^T  (d r / d P_w);  BRa = B R_a
+        for c in range(3):
+            A[0, c] = d00 * R_bc[c, 0] + d02 * R_bc[c, 2]
+            A[1, c] = d00 * R_bc[c, 1] + d12 * R_bc[c, 2]
+        for r in range(2):
+            for c in range(3):
+                B[r, c] = A[r, 0] * Rj[c, 0] + A[r, 1] * Rj[c, 1] + A[r, 2] * Rj[c, 2]
+        for r in range(2):
+            for c in range(3):
+                BRa[r, c] = B[r, 0] * Ra[0, c] + B[r, 1] * Ra[1, c] + B[r, 2] * Ra[2, c]
+        # anchor rotation: -(BRa skew(q)) Jr_a ; skew(q) columns: [0,q2,-q1], [-q2,0,q0], [q1,-q0,0]
+        for r in range(2):
+            T1[r, 0] = BRa[r, 1] * q[2] - BRa[r, 2] * q[1]
+            T1[r, 1] = -BRa[r, 0] * q[2] + BRa[r, 2] * q[0]
+            T1[r, 2] = BRa[r, 0] * q[1] - BRa[r, 1] * q[0]
+        Ja = JrR[a]
+        for r in range(2):
+            for c in range(3):
+                J[k, r, c] = -(T1[r, 0] * Ja[0, c] + T1[r, 1] * Ja[1, c] + T1[r, 2] * Ja[2, c])
+                J[k, r, 3 + c] = B[r, c]
+                J[k, r, 9 + c] = -B[r, c]
+        # target rotation: (A skew(P_b)) Jr_j
+        for r in range(2):
+            T1[r, 0] = A[r, 1] * Pb[2] - A[r, 2] * Pb[1]
+            T1[r, 1] = -A[r, 0] * Pb[2] + A[r, 2] * Pb[0]
+            T1[r, 2] = A[r, 0] * Pb[1] - A[r, 1] * Pb[0]
+        Jj = JrR[j]
+        for r in range(2):
+            for c in range(3):
+                J[k, r, 6 + c] = T1[r, 0] * Jj[0, c] + T1[r, 1] * Jj[1, c] + T1[r, 2] * Jj[2, c]
+            J[k, r, 12] = (BRa[r, 0] * fc[0] + BRa[r, 1] * fc[1] + BRa[r, 2] * fc[2]) * (-1.0 / (rl * rl))
     return e, zz, J
 
 
@@ -813,7 +852,9 @@ def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations:
     their own residuals only (landmark inverse depths), so their block of ``J^T J`` is diagonal
     and is eliminated by the Schur complement: per iteration one dense ``n_pose`` solve.
 
-    ``fun_jac(x) -> (r [m], sparse J [m, n])``. Returns the best ``x`` found.
+    ``fun_jac(x) -> (r [m], sparse J [m, n])``. Returns the best ``(x, r, J)`` found; the last
+    call of ``fun_jac`` is at the returned ``x`` only when the last step was accepted, so callers
+    that depend on side effects of ``fun_jac`` re-evaluate.
     """
     x = x0.copy()
     r, J = fun_jac(x)
@@ -850,7 +891,7 @@ def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations:
             lam *= 4.0
         if not improved or rel < ftol:
             break
-    return x
+    return x, r, J
 
 
 def so3_log_safe(R: NDArray) -> NDArray:

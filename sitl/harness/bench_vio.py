@@ -133,12 +133,59 @@ def _sequence(vehicle: str, imu_rate_hz: float, seed: int) -> Sequence:
     return make_sequence(copter_trajectory(40.0), 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), pixel_sigma_px=0.7, seed=seed)
 
 
+def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0) -> dict[str, object]:
+    """Median front-end time [ms] on rendered forest frames along a forward drive (320x240).
+
+    The renderer lives in another part of the simulator; where it is missing this says so.
+    """
+    try:
+        from sitl.camera.render import Renderer
+        from sitl.world.generate import generate_world
+    except ImportError as e:  # renderer not built in this tree
+        return {"frontend_ms_per_frame": None, "frontend_timing": f"renderer unavailable: {e}"}
+    from companion.geometry import R_body_cam_forward, invert, make_T, so3_exp
+    from companion.types import CameraIntrinsics
+    from companion.vio.frontend import FeatureTracker
+
+    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    world = generate_world("forest", "medium", seed)
+    rend = Renderer(world, K)
+    T_bc = make_T(R_body_cam_forward(np.radians(10.0)), np.array([0.2, 0.0, -0.3]))
+    tracker = FeatureTracker(K)
+    times, tracked = [], []
+    T_prev = None
+    for k in range(n_frames):
+        T_wb = make_T(so3_exp([0.0, 0.0, 0.01 * k]), np.array([0.2 * k, 0.01 * k * k, -0.8]))
+        T_wc = T_wb @ T_bc
+        img = rend.render(T_wc).bgr
+        R_cur_prev = None if T_prev is None else (invert(T_wc) @ T_prev)[:3, :3]
+        t0 = time.perf_counter()
+        tr = tracker.track(img, R_cur_prev)
+        times.append((time.perf_counter() - t0) * 1e3)
+        tracked.append(tr.n_tracked)
+        T_prev = T_wc
+    return {
+        "frontend_ms_per_frame": float(np.median(times[1:])),
+        "frontend_timing": f"FeatureTracker on {n_frames} rendered 320x240 forest frames (tracks not fed to the back end)",
+        "frontend_median_tracked": float(np.median(tracked[1:])),
+    }
+
+
+def _clean(v: object) -> object:
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    return float(v) if isinstance(v, np.floating) else v
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench vio", description=__doc__.splitlines()[0])
     ap.add_argument("--vehicle", choices=["rover", "copter"], default="rover")
     ap.add_argument("--rates", default="40,200", help="IMU rates [Hz], comma separated")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-frontend-timing", action="store_true", help="skip timing the front end on rendered frames")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     limit_blas_threads(1)
@@ -150,7 +197,7 @@ def main(argv: list[str]) -> int:
         pass
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     report: dict[str, object] = {"vehicle": args.vehicle, "frontend": "synthetic",
-                                 "frontend_note": "back end fed projected landmark tracks (0.7 px noise); no rendered images",
+                                 "frontend_note": "back end fed projected landmark tracks (0.7 px noise, ids kept)",
                                  "runs": {}}
     for rate in [float(r) for r in args.rates.split(",")]:
         seq = _sequence(args.vehicle, rate, args.seed)
@@ -158,13 +205,16 @@ def main(argv: list[str]) -> int:
         res = run_sequence(seq)
         m = metrics(seq, res)
         m["wall_s"] = time.perf_counter() - t0
-        m["frontend_ms_per_frame"] = float("nan")
         report["runs"][f"imu_{int(rate)}hz"] = m  # type: ignore[index]
+    if not args.no_frontend_timing:
+        report.update(time_frontend_on_rendered())
+    report = _clean(report)  # type: ignore[assignment]
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         for k, m in report["runs"].items():  # type: ignore[union-attr]
-            print(k, " ".join(f"{a}={b:.3f}" for a, b in m.items()))
+            print(k, " ".join(f"{a}={b:.3f}" if isinstance(b, float) else f"{a}={b}" for a, b in m.items()))
+        print({k: v for k, v in report.items() if k != "runs"})
     return 0
 
 
