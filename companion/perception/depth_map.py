@@ -64,25 +64,32 @@ def _check(rel: NDArray, keep: NDArray, dist: NDArray) -> None:
 def metric_depth_arrays(
     rel: NDArray, scale: float, shift: float, cov_2x2: NDArray, keep: NDArray, dist_to_edge_px: NDArray,
     model_sigma_rel: float, edge_sigma_rel: float, edge_decay_px: float, min_range_m: float, max_range_m: float,
+    edge_prox: NDArray | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_]]:
     """(depth_m, sigma_m, valid), all ``[H, W]``, from relative inverse depth ``rel [H, W]``.
 
     keep: ``[H, W]`` bool, False for pixels masked upstream (edges, sky). dist_to_edge_px: ``[H, W]``
     float32 distance to the nearest edge [px]. ``cov_2x2`` is the covariance of (scale, shift).
+    ``edge_prox``: ``exp(-d / edge_decay_px)`` already computed (e.g. by
+    :func:`companion.perception.edges.edge_proximity`); ``dist_to_edge_px`` is then ignored (may be None).
     """
     rel = np.ascontiguousarray(rel, dtype=np.float32)
     keep = np.ascontiguousarray(keep, dtype=np.bool_)
-    dist = np.ascontiguousarray(dist_to_edge_px, dtype=np.float32)
-    _check(rel, keep, dist)
+    if edge_prox is not None:
+        prox = np.ascontiguousarray(edge_prox, dtype=np.float32)
+        _check(rel, keep, prox)
+    else:
+        dist = np.ascontiguousarray(dist_to_edge_px, dtype=np.float32)
+        _check(rel, keep, dist)
+        prox = np.empty(rel.shape, np.float32)
+        cv2.multiply(dist, -1.0 / float(edge_decay_px), dst=prox)
+        cv2.exp(prox, dst=prox)  # exp(-d / decay), the edge-proximity factor in [0, 1]
     C = np.asarray(cov_2x2, dtype=np.float64)
     if not np.all(np.isfinite(C)):
         raise ContractError(f"scale/shift covariance must be finite, got {C.tolist()}")
     depth = np.empty(rel.shape, np.float32)
     sigma = np.empty(rel.shape, np.float32)
     valid = np.empty(rel.shape, np.bool_)
-    prox = np.empty(rel.shape, np.float32)
-    cv2.multiply(dist, -1.0 / float(edge_decay_px), dst=prox)
-    cv2.exp(prox, dst=prox)  # exp(-d / decay), the edge-proximity factor in [0, 1]
     _kernel(rel, keep, prox, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
             float(model_sigma_rel), float(edge_sigma_rel), float(min_range_m), float(max_range_m),
             depth, sigma, valid)

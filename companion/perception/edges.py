@@ -23,6 +23,9 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 
 
+_BLOCK2 = np.ones((2, 2), np.uint8)
+
+
 @lru_cache(maxsize=8)
 def _disk(radius_px: int) -> NDArray[np.uint8]:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
@@ -120,6 +123,33 @@ def distance_to_edges_px(raw_edges: NDArray[np.bool_], half_resolution: bool = T
     pooled = cv2.dilate(pad, np.ones((2, 2), np.uint8), anchor=(0, 0))[::2, ::2]  # any edge in the 2x2 block
     d = cv2.distanceTransform((pooled == 0).view(np.uint8), cv2.DIST_L2, 3)
     d *= 2.0
+    return cv2.resize(d, (2 * w2, 2 * h2), interpolation=cv2.INTER_NEAREST)[:H, :W]
+
+
+def edge_proximity(raw_edges: NDArray[np.bool_], decay_px: float) -> NDArray[np.float32]:
+    """``exp(-d / decay_px)`` ``[H, W]`` float32 in [0, 1], d the distance to the nearest raw edge [px].
+
+    Computed on the 2x2 max-pooled edge map (distance, then the exponential, at half resolution) and
+    upsampled (nearest): within about 2 px of the full-resolution distance, at a fraction of the cost.
+    """
+    if decay_px <= 0:
+        raise ContractError(f"decay_px must be > 0, got {decay_px}")
+    e = np.asarray(raw_edges, dtype=bool)
+    H, W = e.shape
+    if min(H, W) < 4:
+        d = distance_to_edges_px(e, half_resolution=False)
+        return np.exp(-d / np.float32(decay_px)).astype(np.float32)
+    h2, w2 = (H + 1) // 2, (W + 1) // 2
+    if H % 2 or W % 2:
+        pad = np.zeros((2 * h2, 2 * w2), np.uint8)
+        pad[:H, :W] = e.view(np.uint8)
+    else:
+        pad = e.view(np.uint8)
+    # any edge in each 2x2 block: a 2x2 max (dilation anchored at the top-left), then every other pixel
+    pooled = cv2.dilate(pad, _BLOCK2, anchor=(0, 0))[::2, ::2]
+    d = cv2.distanceTransform((pooled == 0).view(np.uint8), cv2.DIST_L2, 3)
+    cv2.multiply(d, -2.0 / float(decay_px), dst=d)  # half-resolution distances count double
+    cv2.exp(d, dst=d)
     return cv2.resize(d, (2 * w2, 2 * h2), interpolation=cv2.INTER_NEAREST)[:H, :W]
 
 

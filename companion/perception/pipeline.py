@@ -27,7 +27,7 @@ from companion.errors import ContractError
 from companion.perception import checks as _checks
 from companion.perception.config import DepthConfig
 from companion.perception.depth_map import metric_depth_arrays
-from companion.perception.edges import distance_to_edges_px, edge_mask
+from companion.perception.edges import edge_mask, edge_proximity
 from companion.perception.scale_filter import (
     EmaScaleFilter,
     FilteredScale,
@@ -135,11 +135,11 @@ class MetricDepthEstimator:
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
         if usable:
-            dist = distance_to_edges_px(raw)
+            prox = edge_proximity(raw, cfg.sigma.edge_decay_px)
             s, t = filt.scale, filt.shift
             depth, sigma, valid = metric_depth_arrays(
-                inv, s, t, filt.cov_2x2, keep, dist, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
-                cfg.sigma.edge_decay_px, cfg.min_range_m, cfg.max_range_m)
+                inv, s, t, filt.cov_2x2, keep, None, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
+                cfg.sigma.edge_decay_px, cfg.min_range_m, cfg.max_range_m, edge_prox=prox)
         else:
             s = t = math.nan
             depth = np.full(shp, np.nan, np.float32)

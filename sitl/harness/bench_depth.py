@@ -28,8 +28,9 @@ Figures (medians/means over all frames after a 5-frame warm-up):
   scale consensus is HEALTHY; ``corrupted_frames_healthy`` counts every HEALTHY frame after the
   corruption started.
 - ``stage_ms``: per stage (mask, fit, filter, sigma, total) at 640x480, one thread (OpenCV set to 1
-  thread, numba kernels are serial), medians over a replay of stored frames (``stage_ms_during_sequences``:
-  the same inside the sequence loop, noisier).
+  thread, numba kernels are serial), wall-clock medians over a replay of stored frames, plus
+  ``cpu_total`` (median thread CPU time per frame: the one-core cost without preemption by other
+  processes) and ``wall_total_p25``; ``stage_ms_during_sequences`` is the same inside the sequence loop.
 """
 
 from __future__ import annotations
@@ -257,13 +258,22 @@ def time_stages(cfg: DepthConfig, n_frames: int = 5, repeats: int = 20) -> dict[
                        vio_like_points(ro.bgr, ro.depth_m, rng, k / FPS_HZ), pose.T_world_cam))
     est = MetricDepthEstimator(cfg)
     samples: list[dict[str, float]] = []
+    cpu: list[float] = []
     for r in range(repeats):
         for k, (rel, pts, T) in enumerate(frames):
             stamp = (r * n_frames + k) / FPS_HZ
+            c0 = time.thread_time()
             est.update(RelativeDepth(stamp, rel.inv_depth, rel.source), pts, T, K)
+            c1 = time.thread_time()
             if r > 0:  # the first pass compiles / warms caches
                 samples.append(dict(est.status.stage_ms))
-    return {key: round(statistics.median(s[key] for s in samples), 3) for key in samples[0]}
+                cpu.append((c1 - c0) * 1e3)
+    out = {key: round(statistics.median(s[key] for s in samples), 3) for key in samples[0]}
+    # wall-clock stages include time this process was preempted on a shared machine; the thread's
+    # CPU time per frame is the one-core cost itself
+    out["cpu_total"] = round(statistics.median(cpu), 3)
+    out["wall_total_p25"] = round(float(np.percentile([s["total"] for s in samples], 25)), 3)
+    return out
 
 
 def main(argv: list[str]) -> int:

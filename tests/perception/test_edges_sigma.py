@@ -143,3 +143,15 @@ def test_affine_argument_equals_transforming_the_image_first():
     b, _ = edge_mask((rel * np.float32(0.04) + np.float32(0.015)).astype(np.float32), 0.05, 6)
     assert (a != b).sum() <= 3
     assert a.any()
+
+
+def test_edge_proximity_matches_the_exponential_of_the_exact_distance():
+    from companion.perception.edges import edge_proximity
+
+    z = scene_depth()
+    raw, _ = edge_mask((1.0 / z).astype(np.float32), 0.08, 5)
+    exact = np.exp(-distance_to_edges_px(raw, half_resolution=False) / 6.0)
+    approx = edge_proximity(raw, 6.0)
+    # a distance error of <= 2 px changes exp(-d/6) by at most a factor exp(2/6)
+    np.testing.assert_array_less(np.abs(approx - exact), 0.4 * exact + 1e-6)
+    assert approx[raw].min() == pytest.approx(1.0)
