@@ -273,3 +273,28 @@ def test_same_seed_same_run():
     np.testing.assert_array_equal(p1, p2)
     np.testing.assert_array_equal(i1, i2)
     assert not np.array_equal(i1, i3)
+
+
+def test_global_int_targets_and_reposition_frames():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    sim = make("copter")
+    ready_and_armed(sim, 4)
+    a = sim.autopilot
+    a.takeoff(5.0)
+    sim.run_until(lambda s: s.autopilot.landed_state == LANDED_IN_AIR, 10.0)
+    lat, lon, _ = sim.origin.to_global(12.0, -7.0, 0.0)
+    # relative-to-home altitude 6 m (frame 6), position only
+    msg = mavlink.MAVLink_set_position_target_global_int_message(0, 1, 1, 6, 3576, int(round(lat * 1e7)), int(round(lon * 1e7)), 6.0,
+                                                                 0, 0, 0, 0, 0, 0, 0, 0)
+    msg._header = mavlink.MAVLink_header(msg.id, srcSystem=255, srcComponent=190)
+    sim.server.handle(None, msg)  # type: ignore[arg-type]
+    sim.run_for(15.0)
+    np.testing.assert_allclose(sim.truth().position_ned_m, (12.0, -7.0, -6.0), atol=0.05)
+    # DO_REPOSITION with an AMSL altitude (frame 5): 590 m = 6 m above the 584 m origin
+    lat2, lon2, _ = sim.origin.to_global(-5.0, 4.0, 0.0)
+    cmd = mavlink.MAVLink_command_int_message(1, 1, 5, 192, 0, 0, -1, 1, 0, math.nan, int(round(lat2 * 1e7)), int(round(lon2 * 1e7)), 590.0)
+    cmd._header = mavlink.MAVLink_header(cmd.id, srcSystem=255, srcComponent=190)
+    assert sim.server._reposition(cmd) == ACCEPTED
+    sim.run_for(15.0)
+    np.testing.assert_allclose(sim.truth().position_ned_m, (-5.0, 4.0, -6.0), atol=0.05)
