@@ -155,3 +155,14 @@ def test_edge_proximity_matches_the_exponential_of_the_exact_distance():
     # a distance error of <= 2 px changes exp(-d/6) by at most a factor exp(2/6)
     np.testing.assert_array_less(np.abs(approx - exact), 0.4 * exact + 1e-6)
     assert approx[raw].min() == pytest.approx(1.0)
+
+
+def test_edge_proximity_on_an_odd_sized_image():
+    from companion.perception.edges import edge_proximity
+
+    raw = np.zeros((61, 81), bool)
+    raw[30, 40] = raw[60, 80] = True
+    exact = np.exp(-distance_to_edges_px(raw, half_resolution=False) / 6.0)
+    approx = edge_proximity(raw, 6.0)
+    assert approx.shape == raw.shape
+    np.testing.assert_array_less(np.abs(approx - exact), 0.4 * exact + 1e-6)
