@@ -130,3 +130,36 @@ def test_imu_rate_propagation_between_frames_matches_truth():
     R_al, _ = align_yaw_translation(np.array([f.p, f.p + np.array([1.0, 0.0, 0.0])]), np.array([st["p"][0], st["p"][0] + f.R[:, 0] * 0 + np.array([1.0, 0.0, 0.0])]))
     assert np.linalg.norm(d_est) == pytest.approx(np.linalg.norm(d_true), abs=5e-4)
     assert pose.cov_6x6[3, 3] > outs[-1].pose.cov_6x6[3, 3]
+
+
+def test_analytic_jacobian_agrees_with_finite_differences():
+    """The sliding-window Jacobian (IMU, prior, reprojection blocks) equals central differences."""
+    import companion.vio.estimator as est_mod
+
+    seq = make_sequence(copter_trajectory(40.0), 3.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=1)
+    est, _ = feed(seq)
+    assert est.initialised
+    captured = {}
+    real = est_mod.levenberg_marquardt_schur
+
+    def capture(fun_jac, x0, n_pose, iters):
+        captured["fj"], captured["x0"] = fun_jac, x0
+        return real(fun_jac, x0, n_pose, iters)
+
+    est_mod.levenberg_marquardt_schur = capture
+    try:
+        est._solve(max_iterations=1)
+    finally:
+        est_mod.levenberg_marquardt_schur = real
+    fj, x0 = captured["fj"], captured["x0"]
+    x = x0 + np.random.default_rng(0).normal(0, 1e-3, x0.size)
+    J = fj(x)[1].toarray()
+    h = 1e-6
+    K = len(est.window)
+    cols = [*range(0, 30), *range(15 * (K - 1), 15 * K), *range(15 * K, min(x.size, 15 * K + 30))]
+    for c in cols:  # the first two frames, the newest, 30 inverse depths
+        xp, xm = x.copy(), x.copy()
+        xp[c] += h
+        xm[c] -= h
+        num = (fj(xp)[0] - fj(xm)[0]) / (2 * h)
+        assert np.max(np.abs(J[:, c] - num) / np.maximum(np.abs(num), 1.0)) < 1e-4, c

@@ -1,0 +1,60 @@
+"""The configured metric source: EKF triangulation selectable, same outputs as the VIO."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from companion.types import Frame, ImuSample, Pose
+from companion.vio.config import VioConfig
+from companion.vio.initialization import imu_excitation
+from companion.vio.preintegration import ImuNoise, Preintegration
+from companion.vio.source import MetricOdometry
+from sitl.harness.vio_sequences import ImuModel, constant_velocity_trajectory, copter_trajectory, make_sequence, rover_trajectory
+
+
+def test_ekf_source_gives_metric_points_with_the_ekf_pose():
+    seq = make_sequence(rover_trajectory(30.0), 2.0, pixel_sigma_px=0.5, seed=5)
+    cfg = VioConfig(source="ekf")
+    mo = MetricOdometry(cfg, seq.intrinsics, seq.T_body_cam)
+    out = None
+    for f, t in enumerate(seq.cam_t):
+        for j in np.flatnonzero((seq.imu_t > t - 0.1) & (seq.imu_t <= t)):
+            mo.add_imu(ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j])))
+        pose = Pose(float(t), seq.T_world_body[f], np.eye(6) * 1e-4)
+        out = mo.process_tracks(float(t), *seq.tracks[f], ekf_pose=pose, ekf_healthy=True)
+    assert out is not None and out.pose is not None and out.health.initialised
+    lookup = {tuple(u): d for u, d in zip(map(tuple, seq.tracks[-1][1]), seq.depths[-1])}
+    truth = np.array([lookup[tuple(u)] for u in out.points.uv_px])
+    assert len(truth) > 50
+    assert np.median(np.abs(out.points.depth_m - truth) / truth) < 0.03
+    bad = mo.process_tracks(float(seq.cam_t[-1]) + 0.1, *seq.tracks[-1], ekf_pose=None, ekf_healthy=False)
+    assert bad.pose is None and len(bad.points) == 0 and not bad.health.initialised
+
+
+def test_front_end_runs_on_frames_through_the_same_entry():
+    seq = make_sequence(copter_trajectory(40.0), 1.0, seed=6)
+    K = seq.intrinsics
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (K.height + 80, K.width + 80)).astype(np.float32), (0, 0), 3.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    mo = MetricOdometry(VioConfig(), K, seq.T_body_cam)
+    for j in range(seq.imu_t.size):
+        mo.add_imu(ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j])))
+    outs = []
+    for k in range(4):
+        img = np.ascontiguousarray(tex[20 + k : 20 + k + K.height, 40 + 2 * k : 40 + 2 * k + K.width])
+        outs.append(mo.add_frame(Frame(float(seq.cam_t[k]), k, img, K, seq.T_body_cam)))
+    assert outs[-1].health.tracked_features > 50
+    assert not outs[-1].health.initialised and any("initialising" in r for r in outs[-1].health.reasons)
+
+
+def test_excitation_separates_constant_velocity_from_manoeuvres():
+    noise = ImuNoise(2e-3, 2e-2, 2e-5, 5e-4)
+    out = {}
+    for name, traj in (("cv", constant_velocity_trajectory(2.0)), ("copter", copter_trajectory(40.0))):
+        seq = make_sequence(traj, 2.0, imu_rate_hz=200.0, imu=ImuModel(), seed=1)
+        pres = [Preintegration.from_samples(seq.imu_t, seq.imu_gyro, seq.imu_accel, a, b, np.zeros(3), np.zeros(3), noise)
+                for a, b in zip(seq.cam_t[:-1], seq.cam_t[1:])]
+        out[name] = imu_excitation(pres, noise.accel_m_s2_rt_hz)
+    assert out["cv"] < 0.05 < 0.2 < out["copter"], out
