@@ -30,7 +30,7 @@ Figures (medians/means over all frames after a 5-frame warm-up):
 - ``stage_ms``: per stage (mask, fit, filter, sigma, total) at 640x480, one thread (OpenCV set to 1
   thread, numba kernels are serial), wall-clock medians over a replay of stored frames, plus
   ``cpu_total`` (median thread CPU time per frame: the one-core cost without preemption by other
-  processes) and ``wall_total_p25``; ``stage_ms_during_sequences`` is the same inside the sequence loop.
+  processes), ``wall_total_p25`` and ``best_of_runs`` (per-stage minimum: the uncontended cost); ``stage_ms_during_sequences`` is the same inside the sequence loop.
 """
 
 from __future__ import annotations
@@ -273,6 +273,7 @@ def time_stages(cfg: DepthConfig, n_frames: int = 5, repeats: int = 20) -> dict[
     # CPU time per frame is the one-core cost itself
     out["cpu_total"] = round(statistics.median(cpu), 3)
     out["wall_total_p25"] = round(float(np.percentile([s["total"] for s in samples], 25)), 3)
+    out["best_of_runs"] = {key: round(min(s[key] for s in samples), 3) for key in samples[0]}
     return out
 
 
