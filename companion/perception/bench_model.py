@@ -19,6 +19,7 @@ import os
 import statistics
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +77,9 @@ def export_onnx(path: Path, input_hw: tuple[int, int], seed: int = 0) -> int:
     x = torch.randn(1, 3, h, w)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.onnx")
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # the tracer warns that the traced sizes become constants: intended, the export is per size
+        warnings.simplefilter("ignore")
         torch.onnx.export(Wrapper(model), (x,), str(tmp), input_names=["image"], output_names=["depth"],
                           opset_version=17, dynamo=False)
     tmp.replace(path)
