@@ -95,8 +95,9 @@ class VioOutput:
     pose: Pose | None
     points: SparsePoints
     health: VioHealth
-    backend_ms: float = 0.0
+    backend_ms: float = 0.0  # wall time of this frame's back-end work [ms]
     scale_rel_sigma: float = float("nan")
+    backend_cpu_ms: float = 0.0  # CPU time of the same work (one thread: BLAS limited, kernels serial) [ms]
 
 
 def _normalise(K: CameraIntrinsics, uv: NDArray) -> NDArray:
@@ -145,6 +146,7 @@ class VioEstimator:
         self._last_init_reasons: tuple[str, ...] = ()
         self._init_cooldown = 0
         self._cov_p_span: NDArray | None = None
+        self._cpu0 = 0.0
 
     # -- inputs --------------------------------------------------------------------------------
     def add_imu(self, s: ImuSample) -> PushResult:
@@ -169,6 +171,7 @@ class VioEstimator:
     def add_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray) -> VioOutput:
         """Process one frame's tracks; returns the output for this frame."""
         t0 = time.perf_counter()
+        self._cpu0 = time.process_time()
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         if uv.shape[0] != ids.shape[0]:
@@ -602,7 +605,7 @@ class VioEstimator:
         self._cov_pose = 0.5 * (self._cov_pose + self._cov_pose.T)
         if L:
             G = Hpl / hll  # [npp, L]
-            var = 1.0 / hll + np.einsum("il,ij,jl->l", G, Cpp, G)
+            var = 1.0 / hll + np.sum(G * (Cpp @ G), axis=0)  # diag(G^T Cpp G)
             for l, i in enumerate(lms):
                 self.landmarks[i].rho_var = float(var[l])
         # outliers and depth limits
@@ -732,7 +735,8 @@ class VioEstimator:
                 )
         health = VioHealth(stamp_s, self.initialised and pose is not None, tracked if tracked else n_tracks, par,
                            scale_obs, rate_hz, tuple(reasons))
-        return VioOutput(pose, pts, health, (time.perf_counter() - t0) * 1e3, self.scale_rel_sigma)
+        return VioOutput(pose, pts, health, (time.perf_counter() - t0) * 1e3, self.scale_rel_sigma,
+                         (time.process_time() - self._cpu0) * 1e3)
 
     def propagate_to(self, t_s: float) -> Pose | None:
         """IMU-rate pose at ``t_s`` (daemon clock) from the newest window state and buffered IMU; None before init.

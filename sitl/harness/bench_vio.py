@@ -43,6 +43,7 @@ class RunResult:
     depth_nerr: NDArray  # (d - d_true) / sigma
     backend_ms: NDArray
     init_time_s: float
+    backend_cpu_ms: NDArray
 
 
 def run_sequence(seq: Sequence, cfg: VioConfig | None = None, stop_after_s: float | None = None) -> RunResult:
@@ -76,6 +77,7 @@ def run_sequence(seq: Sequence, cfg: VioConfig | None = None, stop_after_s: floa
         np.array(stamps), np.array(fidx, dtype=int), np.array(ps).reshape(-1, 3), np.array(Rs).reshape(-1, 3, 3), outs,
         np.concatenate(rel) if rel else np.zeros(0), np.concatenate(nerr) if nerr else np.zeros(0), np.array(ms),
         float(est.init_time_s) if est.init_time_s is not None else float("nan"),
+        np.array([o.backend_cpu_ms for o in outs]),
     )
 
 
@@ -123,6 +125,8 @@ def metrics(seq: Sequence, res: RunResult) -> dict[str, float]:
         "landmark_depth_within_3sigma_pct": 100.0 * float(np.mean(np.abs(res.depth_nerr) < 3.0)) if res.depth_nerr.size else float("nan"),
         "backend_ms_per_frame": float(np.median(res.backend_ms)),
         "backend_ms_p95": float(np.percentile(res.backend_ms, 95)),
+        "backend_cpu_ms_per_frame": float(np.median(res.backend_cpu_ms)),
+        "backend_cpu_ms_p95": float(np.percentile(res.backend_cpu_ms, 95)),
     }
 
 
@@ -152,20 +156,22 @@ def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0) -> dict[str, ob
     rend = Renderer(world, K)
     T_bc = make_T(R_body_cam_forward(np.radians(10.0)), np.array([0.2, 0.0, -0.3]))
     tracker = FeatureTracker(K)
-    times, tracked = [], []
+    times, cpu, tracked = [], [], []
     T_prev = None
     for k in range(n_frames):
         T_wb = make_T(so3_exp([0.0, 0.0, 0.01 * k]), np.array([0.2 * k, 0.01 * k * k, -0.8]))
         T_wc = T_wb @ T_bc
         img = rend.render(T_wc).bgr
         R_cur_prev = None if T_prev is None else (invert(T_wc) @ T_prev)[:3, :3]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         tr = tracker.track(img, R_cur_prev)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
         tracked.append(tr.n_tracked)
         T_prev = T_wc
     return {
         "frontend_ms_per_frame": float(np.median(times[1:])),
+        "frontend_cpu_ms_per_frame": float(np.median(cpu[1:])),
         "frontend_timing": f"FeatureTracker on {n_frames} rendered 320x240 forest frames (tracks not fed to the back end)",
         "frontend_median_tracked": float(np.median(tracked[1:])),
     }

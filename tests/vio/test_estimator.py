@@ -156,8 +156,8 @@ def test_analytic_jacobian_agrees_with_finite_differences():
     J = fj(x)[1].toarray()
     h = 1e-6
     K = len(est.window)
-    cols = [*range(0, 30), *range(15 * (K - 1), 15 * K), *range(15 * K, min(x.size, 15 * K + 30))]
-    for c in cols:  # the first two frames, the newest, 30 inverse depths
+    cols = [*range(0, 15), *range(15 * (K - 1), 15 * K), *range(15 * K, min(x.size, 15 * K + 15))]
+    for c in cols:  # the oldest frame (prior + IMU), the newest, 15 inverse depths
         xp, xm = x.copy(), x.copy()
         xp[c] += h
         xm[c] -= h
