@@ -17,7 +17,7 @@ class MappingConfig:
     # ground segmentation
     ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]
     obstacle_threshold_m: float = 0.12  # a point this far above the local ground is an obstacle [m]
-    overhead_margin_m: float = 0.4  # rover: points above ground + vehicle height + this are overhead (canopy) [m]
+    overhead_margin_m: float = 0.4  # points this far above what the vehicle passes under are overhead (canopy) [m]
     ground_smoothing: bool = True  # 3x3 averaging of the ground estimate over observed cells
     # hidden ground (negative obstacles from missing observations)
     hidden_range_m: float = 10.0  # gaps in the observed ground are judged up to this range [m]

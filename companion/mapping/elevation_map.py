@@ -142,12 +142,17 @@ class ElevationMap:
 
     def __init__(self, config: MappingConfig, north_m: float = 0.0, east_m: float = 0.0,
                  vehicle: VehicleConfig | None = None):
-        """``vehicle``: for a rover, points higher than its height + ``overhead_margin_m`` above the ground
-        (canopies it passes under) are not mapped; for a copter or None, everything is mapped."""
+        """``vehicle``: points it passes under are not mapped: higher above the ground than its height
+        + ``overhead_margin_m`` (rover), or than its cruise height + half its height + the margin
+        (copter, e.g. canopies above the flight level). None maps everything."""
         config.validate()
         self.config = config
-        self.overhead_m = (vehicle.height_m + config.overhead_margin_m
-                           if vehicle is not None and vehicle.kind == "rover" else math.inf)
+        if vehicle is None:
+            self.overhead_m = math.inf
+        elif vehicle.kind == "rover":
+            self.overhead_m = vehicle.height_m + config.overhead_margin_m
+        else:
+            self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.overhead_margin_m
         n = config.size_cells
         self.grid = GridSpec.centred(north_m, east_m, n, config.resolution_m)
         self.elevation = np.full((n, n), np.nan, dtype=np.float32)
