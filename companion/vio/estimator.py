@@ -262,7 +262,6 @@ class VioEstimator:
             self.window[1].pre = None
         del self.window[k]
         # re-anchor landmarks anchored here; forget those no frame sees any more
-        serial_to_frame = {f.serial: f for f in self.window}
         for i, lm in list(self.landmarks.items()):
             seen = [f for f in self.window if i in f.obs]
             if not seen:
@@ -278,7 +277,6 @@ class VioEstimator:
                     lm.rho = float("nan")
                 lm.anchor = new.serial
                 lm.bearing = np.array([*new.obs[i], 1.0])
-        del serial_to_frame
 
     # -- initialisation ---------------------------------------------------------------------------
     def _last_reasons_init_text(self) -> list[str]:
@@ -616,12 +614,16 @@ class VioEstimator:
             # everywhere: only residuals far above the bulk are outliers
             thr = max(self.ec.outlier_px, 4.0 * float(np.median(err_px)))
             bad = (err_px > thr) | (cache["z"] <= 0)
+            n_bad = np.bincount(ol[bad], minlength=L)
+            n_all = np.bincount(ol, minlength=L)
             for n in np.flatnonzero(bad):
                 i = lms[ol[n]]
                 w[oj[n]].obs.pop(i, None)
+            for l in np.flatnonzero((n_bad >= 2) & (2 * n_bad >= n_all)):
+                self._drop_landmark(lms[l])  # mostly outliers: a mismatched or moving feature
         for i in lms:
-            lm = self.landmarks[i]
-            if not (1.0 / self.ec.max_depth_m < lm.rho < 1.0 / self.ec.min_depth_m):
+            lm = self.landmarks.get(i)
+            if lm is not None and not (1.0 / self.ec.max_depth_m < lm.rho < 1.0 / self.ec.min_depth_m):
                 lm.rho, lm.rho_var = float("nan"), float("inf")  # re-triangulated when it can be
         # re-linearise preintegrations whose bias moved
         for k, f in enumerate(w[1:]):

@@ -163,3 +163,15 @@ def test_analytic_jacobian_agrees_with_finite_differences():
         xm[c] -= h
         num = (fj(xp)[0] - fj(xm)[0]) / (2 * h)
         assert np.max(np.abs(J[:, c] - num) / np.maximum(np.abs(num), 1.0)) < 1e-4, c
+
+
+def test_gross_outlier_tracks_are_rejected():
+    seq = make_sequence(copter_trajectory(40.0), 4.0, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    rng = np.random.default_rng(9)
+    for f, (ids, uv) in enumerate(seq.tracks):
+        bad = rng.random(ids.size) < 0.05  # 5 % of observations jump 10-30 px
+        uv[bad] += rng.uniform(10, 30, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
+    res = run_sequence(seq)
+    m = metrics(seq, res)
+    assert m["scale_error_pct"] < 2.0, m
+    assert m["ate_rmse_m"] < 0.1, m
