@@ -243,3 +243,43 @@ def make_sequence(
         tracks.append((ids, uv))
         depths.append(z[ids])
     return Sequence(imu_t, gyro, accel, cam_t, T_wb, sc["v"], tracks, depths, landmarks, K, T_bc, traj, bg, ba)
+
+
+class NumericSignal:
+    """A smooth vector signal ``f(t) -> [N, 3]`` with derivatives by central differences (h = 1e-4 s).
+
+    Duck-types :class:`Sinusoids` for :class:`Trajectory`; the difference error (~1e-8 in the
+    second derivative for signals varying over seconds) is far below the IMU noise of the tests.
+    """
+
+    def __init__(self, f):
+        self.f = f
+
+    def eval(self, t: NDArray, order: int = 0) -> NDArray:
+        t = np.asarray(t, dtype=np.float64)
+        h = 1e-4
+        if order == 0:
+            return self.f(t)
+        if order == 1:
+            return (self.f(t + h) - self.f(t - h)) / (2 * h)
+        if order == 2:
+            return (self.f(t + h) - 2 * self.f(t) + self.f(t - h)) / (h * h)
+        raise ValueError(order)
+
+
+def excite_then_cruise_trajectory(t_cruise_s: float = 4.0, speed_m_s: float = 2.0) -> Trajectory:
+    """Weaving, speed and height changes until ``t_cruise_s``, then straight, level and at constant velocity."""
+
+    def fade(t):
+        return 1.0 / (1.0 + np.exp((t - t_cruise_s) / 0.25))
+
+    def pos(t):
+        b = fade(t)
+        return np.stack([speed_m_s * t + b * 1.2 * np.sin(1.3 * t), b * 1.5 * np.sin(0.9 * t + 0.3),
+                         -3.0 + b * 0.6 * np.sin(1.7 * t)], axis=1)
+
+    def eul(t):
+        b = fade(t)
+        return np.stack([b * 0.05 * np.sin(2.1 * t), b * 0.05 * np.sin(1.9 * t + 1.0), b * 0.3 * np.sin(0.8 * t)], axis=1)
+
+    return Trajectory(NumericSignal(pos), NumericSignal(eul))  # type: ignore[arg-type]

@@ -175,3 +175,17 @@ def test_gross_outlier_tracks_are_rejected():
     m = metrics(seq, res)
     assert m["scale_error_pct"] < 2.0, m
     assert m["ate_rmse_m"] < 0.1, m
+
+
+def test_scale_reported_unobservable_once_motion_becomes_constant_velocity():
+    from sitl.harness.vio_sequences import excite_then_cruise_trajectory
+
+    seq = make_sequence(excite_then_cruise_trajectory(4.0), 10.5, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=4)
+    est, outs = feed(seq)
+    by_t = dict(zip(seq.cam_t[: len(outs)], outs))
+    excited = [o for t, o in by_t.items() if 3.0 < t < 3.8 and o.health.initialised]
+    # the window (keyframes every ~0.5 s when cruising) keeps the manoeuvre for ~4 s, then only cruise
+    cruise = [o for t, o in by_t.items() if t > 9.5]
+    assert excited and all(o.health.scale_observable for o in excited)
+    assert cruise and all(o.health.initialised and not o.health.scale_observable for o in cruise)
+    assert all(any("scale not observable" in r for r in o.health.reasons) for o in cruise)
