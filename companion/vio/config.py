@@ -44,6 +44,7 @@ class FrontendConfig:
 @dataclass
 class EstimatorConfig:
     window_size: int = 10  # frames in the sliding window
+    max_pending_frames: int = 3  # frames waiting for the IMU to reach them (link latency)
     gyro_noise_rad_s_rt_hz: float = 2.0e-3  # gyro white noise density [rad/s/sqrt(Hz)]
     accel_noise_m_s2_rt_hz: float = 2.0e-2  # accelerometer white noise density [m/s^2/sqrt(Hz)]
     gyro_bias_rw_rad_s2_rt_hz: float = 2.0e-5  # gyro bias random walk [rad/s^2/sqrt(Hz)]

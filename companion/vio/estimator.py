@@ -147,6 +147,7 @@ class VioEstimator:
         self._init_cooldown = 0
         self._cov_p_span: NDArray | None = None
         self._cpu0 = 0.0
+        self._pending: list[tuple[float, NDArray, NDArray]] = []
 
     # -- inputs --------------------------------------------------------------------------------
     def add_imu(self, s: ImuSample) -> PushResult:
@@ -162,6 +163,7 @@ class VioEstimator:
             log.warning("VIO reset: %s", reason)
             self.reset_counter += 1
         self.window.clear()
+        self._pending.clear()
         self.landmarks.clear()
         self._bad_ids.clear()
         self.prior = None
@@ -169,13 +171,40 @@ class VioEstimator:
         self._reasons = [f"reset: {reason}"]
 
     def add_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray) -> VioOutput:
-        """Process one frame's tracks; returns the output for this frame."""
-        t0 = time.perf_counter()
-        self._cpu0 = time.process_time()
+        """Queue one frame's tracks and process every queued frame the IMU now reaches.
+
+        IMU samples usually arrive after the frame they bracket (link latency): a frame waits in a
+        queue of ``max_pending_frames`` until the IMU covers it (beyond that the oldest is processed
+        anyway, and a stalled IMU then shows in the health). Returns the output of the newest frame
+        processed (its ``health.stamp_s`` says which), or a "waiting for IMU" output for this frame.
+        """
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         if uv.shape[0] != ids.shape[0]:
             raise ContractError(f"ids [N] and uv_px [N,2] disagree: {ids.shape} vs {uv.shape}")
+        last = self._pending[-1][0] if self._pending else (self.window[-1].stamp_s if self.window else -np.inf)
+        if stamp_s <= last:
+            raise ContractError(f"frame stamp {stamp_s:.4f} s not after the previous {last:.4f} s")
+        self._pending.append((float(stamp_s), ids, uv))
+        out = None
+        while self._pending:
+            st = self._pending[0][0]
+            if self.imu.newest_s < st and len(self._pending) <= self.ec.max_pending_frames:
+                break
+            s_, i_, u_ = self._pending.pop(0)
+            out = self._process(s_, i_, u_)
+        if out is None:
+            t0 = time.perf_counter()
+            self._cpu0 = time.process_time()
+            saved = list(self._reasons)
+            self._reasons = [f"waiting for IMU to reach the frame at {stamp_s:.3f} s (newest {self.imu.newest_s:.3f} s)"]
+            out = self._output(stamp_s, self.imu.assess(now_s=stamp_s).rate_hz, t0, ids.size)
+            self._reasons = saved
+        return out
+
+    def _process(self, stamp_s: float, ids: NDArray, uv: NDArray) -> VioOutput:
+        t0 = time.perf_counter()
+        self._cpu0 = time.process_time()
         self._reasons = [r for r in self._reasons if r.startswith("reset")]
         assess = self.imu.assess(now_s=stamp_s)
         if assess.verdict is not ImuVerdict.OK:
@@ -185,8 +214,6 @@ class VioEstimator:
             return self._output(stamp_s, assess.rate_hz, t0, ids.size)
         if self.window:
             prev = self.window[-1]
-            if stamp_s <= prev.stamp_s:
-                raise ContractError(f"frame stamp {stamp_s:.4f} s not after the previous {prev.stamp_s:.4f} s")
             if not self.imu.covers(prev.stamp_s, stamp_s):
                 self._reasons.append(f"IMU does not reach the frame at {stamp_s:.3f} s yet (newest {self.imu.newest_s:.3f} s)")
                 return self._output(stamp_s, assess.rate_hz, t0, ids.size)

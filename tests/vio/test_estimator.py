@@ -89,7 +89,8 @@ def test_imu_gap_gives_clear_health_then_recovers():
 
     est, outs = feed(seq, imu_fault=gap)
     stamps = seq.cam_t[: len(outs)]
-    during = [o for o, t in zip(outs, stamps) if 3.1 <= t < 3.4]
+    during = [o for o, t in zip(outs, stamps) if 3.1 <= t < 3.6]
+    # frames first wait for the IMU, then the stalled stream is named: no pose meanwhile
     assert during and all(o.pose is None and not o.health.initialised for o in during)
     assert any("IMU" in r and ("gappy" in r or "stale" in r) for o in during for r in o.health.reasons)
     assert est.reset_counter >= 1
@@ -189,3 +190,12 @@ def test_scale_reported_unobservable_once_motion_becomes_constant_velocity():
     assert excited and all(o.health.scale_observable for o in excited)
     assert cruise and all(o.health.initialised and not o.health.scale_observable for o in cruise)
     assert all(any("scale not observable" in r for r in o.health.reasons) for o in cruise)
+
+
+def test_frames_wait_for_late_imu_and_are_processed_in_order():
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    est, outs = feed(seq, imu_lead_s=-0.06)  # IMU arrives 60 ms after the frame it brackets
+    assert any("waiting for IMU" in r for r in outs[0].health.reasons)
+    processed = [o.health.stamp_s for o in outs[1:]]
+    assert processed == pytest.approx(list(seq.cam_t[: len(processed)]))  # one frame behind, none lost
+    assert est.initialised and outs[-1].pose is not None
