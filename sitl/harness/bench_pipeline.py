@@ -323,6 +323,89 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         stages_cpu_ms={s: stats(v) for s, v in cpu.items()})
 
 
+def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
+                          max_time_s: float = 120.0, dt_s: float = 0.1) -> dict[str, object]:
+    """One forest mission with the *oracle* depth (rendered truth, nominal sigma) and an ideal vehicle
+    (unicycle: turns at <= 1.5 rad/s towards the setpoint velocity, no MAVLink, no latency).
+
+    An upper bound for mapping + planning alone, not the product's navigation benchmark. Returns
+    ``success``, ``spl``, ``path_length_m``, ``shortest_m``, ``collisions`` (steps in collision),
+    ``min_clearance_m``, ``time_s``.
+    """
+    from sitl.camera.render import CameraModel, Renderer
+    from sitl.world import generate_world
+
+    from companion.errors import PlanningError
+    from companion.mapping.config import MappingConfig
+    from companion.mapping.mapper import Mapper
+    from companion.planning.config import PlanningConfig
+    from companion.planning.planner import Planner
+    from companion.planning.setpoints import SetpointGenerator, trusted_range_m
+    from companion.vehicle import VehicleConfig
+
+    w = generate_world("forest", difficulty, seed)
+    cam = CameraModel()
+    K = cam.intrinsics()
+    renderer = Renderer(w, K, max_range_m=30.0)
+    v = VehicleConfig(kind=vehicle_kind, footprint_radius_m=max(0.35, w.vehicle_radius_m))  # type: ignore[arg-type]
+    pc = PlanningConfig()
+    mapper = Mapper(MappingConfig(), v, pc.clearance_m, float(w.start_ne_m[0]), float(w.start_ne_m[1]))
+    planner = Planner(pc, v)
+    gen = SetpointGenerator(pc, v)
+    pos = np.array([w.start_ne_m[0], w.start_ne_m[1], 0.0])
+    yaw = float(w.start_yaw_rad)
+    goal = (float(w.goal_ne_m[0]), float(w.goal_ne_m[1]))
+    fly_h = v.cruise_height_m if vehicle_kind == "copter" else 0.1
+    path = None
+    dist, coll, min_clr, k = 0.0, 0, math.inf, 0
+    for k in range(int(max_time_s / dt_s)):
+        now = k * dt_s
+        gd = float(w.terrain_down_m(pos[0], pos[1]))
+        pos[2] = gd - fly_h
+        T_world_body = make_T(R_from_euler(0.0, 0.0, yaw), pos)
+        T = T_world_body @ cam.T_body_cam()
+        d = renderer.render(T, noise_sigma=0.0).depth_m
+        ok = np.isfinite(d) & (d > 0)
+        dm = DepthMap(now, np.where(ok, d, np.nan).astype(np.float32),
+                      np.where(ok, _sigma_model(d), np.nan).astype(np.float32), ok, K, T, "oracle")
+        cm = mapper.update(dm, (float(pos[0]), float(pos[1]), float(pos[2])))
+        if planner.due(now) or path is None:
+            try:
+                path = planner.plan(cm, (float(pos[0]), float(pos[1]), float(pos[2])), goal, now).path
+            except PlanningError:
+                path = None
+        if path is None:
+            continue
+        sp = gen.step(path, (float(pos[0]), float(pos[1]), float(pos[2])), now, trusted_range_m(dm, pc.trusted_sigma_m),
+                      yaw)
+        vel = np.array(sp.velocity_ned_m_s[:2])
+        if float(np.hypot(*vel)) > 1e-3:
+            dy = (math.atan2(vel[1], vel[0]) - yaw + math.pi) % (2 * math.pi) - math.pi
+            yaw += float(np.clip(dy, -1.5 * dt_s, 1.5 * dt_s))
+            step = float(np.hypot(*vel)) * max(math.cos(dy), 0.0) * dt_s
+            pos[:2] += step * np.array([math.cos(yaw), math.sin(yaw)])
+            dist += step
+        down = None if vehicle_kind == "rover" else gd - fly_h
+        min_clr = min(min_clr, float(w.clearance_m(pos[0], pos[1], down)))
+        coll += int(bool(w.collides(pos[0], pos[1], 0.3, down)))
+        if math.hypot(pos[0] - goal[0], pos[1] - goal[1]) < 1.0:
+            break
+    shortest = float(w.shortest_path_length_m())
+    success = math.hypot(pos[0] - goal[0], pos[1] - goal[1]) < 1.0 and coll == 0
+    return {"seed": seed, "vehicle": vehicle_kind, "success": success,
+            "spl": round(float(success) * shortest / max(dist, shortest), 3), "path_length_m": round(dist, 2),
+            "shortest_m": round(shortest, 2), "collisions": coll, "min_clearance_m": round(min_clr, 3),
+            "time_s": round(k * dt_s, 1)}
+
+
+def _seed_range(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b or a) + 1))
+    return out
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench pipeline", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON")
@@ -333,7 +416,22 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--difficulty", default="medium")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
     ap.add_argument("--latency-ms", type=float, default=None, help="end-to-end latency measured elsewhere [ms]")
+    ap.add_argument("--oracle-loop-seeds", default=None, metavar="N-M",
+                    help="instead: kinematic missions with oracle depth on these forest seeds (mapping+planning bound)")
     a = ap.parse_args(argv)
+    if a.oracle_loop_seeds:
+        runs = [kinematic_oracle_loop(s, a.vehicle, a.difficulty) for s in _seed_range(a.oracle_loop_seeds)]
+        summary = {"depth": "oracle", "vehicle_model": "kinematic unicycle (no MAVLink)",
+                   "success_rate": sum(bool(r["success"]) for r in runs) / len(runs),
+                   "spl": round(sum(float(r["spl"]) for r in runs) / len(runs), 3),  # type: ignore[arg-type]
+                   "collisions": sum(int(r["collisions"]) for r in runs), "runs": runs}  # type: ignore[call-overload]
+        if a.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            for r in runs:
+                print(r)
+            print(f"success_rate {summary['success_rate']:.2f}  spl {summary['spl']:.3f}  collisions {summary['collisions']}")
+        return 0
     if a.frames < 1 or a.warmup < 0:
         ap.error("--frames must be >= 1 and --warmup >= 0")
     r = run_benchmark(a.frames, a.warmup, a.scene, a.seed, a.difficulty, a.vehicle, a.latency_ms)
