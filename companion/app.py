@@ -295,6 +295,7 @@ class Daemon:
         if frame is None:
             return
         t0 = time.monotonic()
+        self.stats.add_ms("frame_age_at_arrival", (t0 - frame.stamp_s) * 1e3)
         self.stats.frames += 1
         self._last_frame = frame
         T_wb = self.poses.T_world_body_at(frame.stamp_s)
@@ -322,12 +323,13 @@ class Daemon:
             points = vo.points
             health = vo.health
         self.out.vio.put(health, frame.stamp_s)
-        bootstrap = False
+        # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
+        # the fit where motion gives no parallax yet (standing still, driving straight at the points)
+        bootstrap = len(points) < cfg.depth.fit.min_points
         mount_h = self._camera_height_on_ground_m(st)
-        if len(points) < cfg.depth.fit.min_points and mount_h is not None:
-            # no parallax yet (standing still): scale from the flat ground under a vehicle on the ground
-            points = flat_ground_points(frame.intrinsics, T_wc, mount_h, frame.stamp_s)
-            bootstrap = True
+        if mount_h is not None:
+            prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s)
+            points = _concat_points(points, prior)
         t2 = time.monotonic()
         if self.backend is None:
             dm = oracle_depth_map(frame, T_wc, cfg.depth.max_range_m)
@@ -340,7 +342,8 @@ class Daemon:
         else:
             consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok)
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
-                # the ground-plane check compared the prior with itself: not an independent vouch
+                # without points from motion the ground-plane check compares the prior with itself:
+                # not an independent vouch, so slow motion only until parallax gives points
                 consensus = replace(consensus, verdict=Verdict.DEGRADED,
                                     reasons=consensus.reasons + ("scale from the flat-ground prior only",))
         t4 = time.monotonic()
@@ -529,6 +532,11 @@ class Daemon:
         sp = getattr(self._last_out, "setpoint", self._last_out)
         v = math.hypot(*sp.velocity_ned_m_s[:2]) if isinstance(sp, Setpoint) else float("nan")
         tr = self.out.trusted_range_m.get()
+        es = self.estimator.status if hasattr(self, "estimator") else None
+        if es is not None and es.fit is not None:
+            log.info("scale: used s=%.4f t=%.4f (fit s=%.4f t=%.4f, %d/%d inliers), verdict %s",
+                     es.scale_used, es.shift_used, es.fit.scale, es.fit.shift, es.fit.n_inliers, es.fit.n_points,
+                     self.out.scale.get().value.verdict.value if self.out.scale.get() else "none")
         log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",
                  self.executor.phase.value, st.mode, st.armed, decision.action.value,
@@ -578,6 +586,13 @@ class Daemon:
             "landing_refused": self.executor.landing_refused,
         }
         (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def _concat_points(a: SparsePoints, b: SparsePoints) -> SparsePoints:
+    if len(a) == 0:
+        return b
+    return SparsePoints(a.stamp_s, np.concatenate([a.uv_px, b.uv_px]), np.concatenate([a.depth_m, b.depth_m]),
+                        np.concatenate([a.sigma_m, b.sigma_m]), source=f"{a.source}+{b.source}")
 
 
 def _to_gray(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:

@@ -770,9 +770,19 @@ class MavlinkLink:
         return mask
 
     def send_setpoint(self, sp: Setpoint, use_velocity: bool = True, use_yaw: bool = True) -> int:
-        """A :class:`companion.types.Setpoint` (local NED) as a position(+velocity)(+yaw) target."""
+        """A :class:`companion.types.Setpoint` (local NED) as a position(+velocity)(+yaw) target.
+
+        A setpoint that carries a ``type_mask`` sends only the fields that mask uses (set bit =
+        ignore: bits 0-2 position, 3-5 velocity, 10 yaw), e.g. velocity + yaw for a rover, whose
+        GUIDED mode would treat a near position target as already reached.
+        """
+        m = sp.type_mask
+        use_pos = m is None or (m & 0b111) != 0b111
+        use_velocity = use_velocity and (m is None or (m & 0b111000) != 0b111000)
+        use_yaw = use_yaw and (m is None or not m & 1024)
         return self.send_position_target_local_ned(
-            sp.position_ned_m, sp.velocity_ned_m_s if use_velocity else None, sp.yaw_rad if use_yaw else None)
+            sp.position_ned_m if use_pos else None, sp.velocity_ned_m_s if use_velocity else None,
+            sp.yaw_rad if use_yaw else None)
 
     def setpoint_streamer(self, rate_hz: float | None = None, max_age_s: float | None = None) -> "SetpointStreamer":
         s = SetpointStreamer(self, self.cfg.setpoint_rate_hz if rate_hz is None else rate_hz,

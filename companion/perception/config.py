@@ -60,8 +60,8 @@ class ScaleFilterConfig:
     ema_alpha: float = 0.2  # EMA weight of the new value [-]
     process_logs_per_sqrt_s: float = 0.03  # random-walk density of log(scale) (~1 %/frame at 10 Hz) [1/sqrt(s)]
     process_shift_per_sqrt_s: float = 0.003  # random-walk density of the shift [1/m/sqrt(s)]
-    meas_floor_logs: float = 0.01  # added 1-sigma of a measured log(scale) (correlated network error) [-]
-    meas_floor_shift: float = 0.002  # added 1-sigma of a measured shift [1/m]
+    meas_floor_logs: float = 0.04  # added 1-sigma of a measured log(scale): frame-to-frame fit scatter from biased sparse points (triangulation, ground prior) [-]
+    meas_floor_shift: float = 0.02  # added 1-sigma of a measured shift: its fits scatter most (near points only) [1/m]
     gate_chi2: float = 13.8  # Mahalanobis^2 above this rejects a measurement (2 dof, 99.9 %) [-]
     reset_after_rejections: int = 5  # this many consecutive rejections: re-initialise on the new value
     max_age_s: float = 1.0  # no accepted measurement for this long: the scale is stale and unusable [s]

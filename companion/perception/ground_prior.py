@@ -2,7 +2,8 @@
 
 A camera at a known height ``h`` above locally flat ground sees the ground along pixel ray ``r``
 (camera frame, unit z) at z-depth ``z = h / (n . r)``, where ``n`` is the ground's downward normal in
-the camera frame, taken from gravity (the attitude) as ``n = R_world_cam^T e_down``. Sampled in the
+the camera frame. A ground vehicle rests on the ground, so near it the ground's normal is the body's
+down axis: ``n = R_body_cam^T e_z`` (on a slope this is better than gravity). Sampled in the
 lower image, those points give a metric scale before the vehicle has moved (EKF triangulation and
 VIO need parallax, i.e. motion). Obstacle pixels in the sample are outliers for the robust fit.
 
@@ -22,14 +23,14 @@ from companion.types import CameraIntrinsics, SparsePoints
 
 def flat_ground_points(
     K: CameraIntrinsics,
-    T_world_cam: NDArray[np.float64],
+    R_body_cam: NDArray[np.float64],
     height_m: float,
     stamp_s: float,
     *,
     lower_fraction: float = 0.4,
     stride_px: int = 16,
     min_ray_dot: float = 0.08,
-    max_depth_m: float = 8.0,
+    max_depth_m: float = 6.0,
     slope_sigma_rad: float = 0.05,
 ) -> SparsePoints:
     """Flat-ground depths on a ``stride_px`` grid over the lower ``lower_fraction`` of the image.
@@ -40,9 +41,9 @@ def flat_ground_points(
     """
     if not (np.isfinite(height_m) and height_m > 0):
         raise ContractError(f"camera height above ground must be > 0 m, got {height_m}")
-    if np.shape(T_world_cam) != (4, 4):
-        raise ContractError(f"T_world_cam must be 4x4, got {np.shape(T_world_cam)}")
-    n_cam = np.asarray(T_world_cam)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    if np.shape(R_body_cam) != (3, 3):
+        raise ContractError(f"R_body_cam must be 3x3, got {np.shape(R_body_cam)}")
+    n_cam = np.asarray(R_body_cam, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
     v0 = int(K.height * (1.0 - lower_fraction))
     vs = np.arange(v0 + stride_px // 2, K.height, stride_px, dtype=np.float64)
     us = np.arange(stride_px // 2, K.width, stride_px, dtype=np.float64)

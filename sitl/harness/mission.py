@@ -125,6 +125,22 @@ class JudgeSensor:
         pass
 
 
+def shorten_mission(world: Any, max_distance_m: float) -> Any:
+    """The same world with the goal moved to where its shortest path first gets ``max_distance_m``
+    (straight line) from the start: a shorter mission whose goal is known to be reachable."""
+    from sitl.world import World
+    from sitl.world.spec import Pose2D
+
+    length, waypoints = world.shortest_path()
+    if not np.isfinite(length) or len(waypoints) < 2:
+        return world
+    far = np.linalg.norm(waypoints - world.start_ne_m, axis=1) >= max_distance_m
+    if not far.any():
+        return world
+    n, e = (float(v) for v in waypoints[int(np.argmax(far))])
+    return World(replace(world.spec, goal=Pose2D(n, e)))
+
+
 def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Config:
     """The daemon's configuration for this mission (everything a user would set for such a vehicle)."""
     base = Config()
@@ -150,13 +166,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
 
     report_dir.mkdir(parents=True, exist_ok=True)
     world = generate_world(spec.scenario, spec.difficulty, spec.seed)
-    start_n, start_e = (float(v) for v in world.start_ne_m)
     if spec.max_goal_distance_m is not None:
-        g = np.asarray(world.goal_ne_m, dtype=np.float64)
-        d = g - world.start_ne_m
-        dist = float(np.linalg.norm(d))
-        if dist > spec.max_goal_distance_m:
-            world.goal_ne_m = world.start_ne_m + d * (spec.max_goal_distance_m / dist)
+        world = shorten_mission(world, spec.max_goal_distance_m)
+    start_n, start_e = (float(v) for v in world.start_ne_m)
     start_d = float(world.terrain_down_m(start_n, start_e))
     T_world_sim = make_T(None, (start_n, start_e, start_d))
     goal_sim = (float(world.goal_ne_m[0] - start_n), float(world.goal_ne_m[1] - start_e))
@@ -213,6 +225,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 dist = math.hypot(world.goal_ne_m[0] - pos[0], world.goal_ne_m[1] - pos[1])
                 print(f"[{elapsed:6.1f} s] {spec.vehicle} at N {pos[0]:6.1f} E {pos[1]:6.1f}, "
                       f"{dist:5.1f} m to goal, collisions {judge.collisions}", flush=True)
+                a, b = camera.emulator.affine
+                log.info("truth: emulator inverse-depth affine 1/z = %.4f rel %+.4f", 1.0 / a, -b / a)
             if collided:
                 outcome = "collision"
                 break

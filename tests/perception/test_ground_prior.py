@@ -13,22 +13,25 @@ from companion.types import CameraIntrinsics
 def test_points_lie_on_the_ground_plane(pitch_deg, roll_deg):
     K = CameraIntrinsics.from_fov(320, 240, 90.0)
     h = 0.6
+    # the vehicle stands on a slope (rolled): the ground under it is its own body plane
     R_wb = R_from_euler(math.radians(roll_deg), 0.0, math.radians(30))
-    T_wc = make_T(R_wb @ R_body_cam_forward(math.radians(pitch_deg)), (3.0, -2.0, -h))
-    pts = flat_ground_points(K, T_wc, h, 1.0)
+    R_bc = R_body_cam_forward(math.radians(pitch_deg))
+    T_wc = make_T(R_wb @ R_bc, (3.0, -2.0, 0.0))
+    pts = flat_ground_points(K, R_bc, h, 1.0)
     assert len(pts) > 30
     # back-project each pixel at its depth and check it lands on the ground (down = 0)
     x = (pts.uv_px[:, 0] - K.cx) / K.fx * pts.depth_m
     y = (pts.uv_px[:, 1] - K.cy) / K.fy * pts.depth_m
-    p_world = np.stack([x, y, pts.depth_m], 1) @ T_wc[:3, :3].T + T_wc[:3, 3]
-    np.testing.assert_allclose(p_world[:, 2], 0.0, atol=1e-9)
+    p_body = np.stack([x, y, pts.depth_m], 1) @ R_bc.T
+    np.testing.assert_allclose(p_body[:, 2], h, atol=1e-9)  # body z = down: h below the camera
+    assert np.isfinite(T_wc).all()
     assert (pts.depth_m <= 8.0).all() and (pts.sigma_m > 0).all()
     assert pts.source == "ground_prior"
 
 
 def test_camera_looking_up_gives_no_ground_and_bad_height_is_rejected():
     K = CameraIntrinsics.from_fov(160, 120, 60.0)
-    T_wc = make_T(R_body_cam_forward(math.radians(-40)), (0, 0, -1.0))
-    assert len(flat_ground_points(K, T_wc, 1.0, 0.0)) == 0
+    R_bc = R_body_cam_forward(math.radians(-40))
+    assert len(flat_ground_points(K, R_bc, 1.0, 0.0)) == 0
     with pytest.raises(ContractError, match="height above ground"):
-        flat_ground_points(K, T_wc, 0.0, 0.0)
+        flat_ground_points(K, R_bc, 0.0, 0.0)
