@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from companion.geometry import R_body_cam_forward, R_from_euler, make_T
 from companion.types import CameraIntrinsics, DepthMap
+from companion.vehicle import VehicleConfig as VehicleConfigDefaults
 
 log = logging.getLogger(__name__)
 
@@ -324,7 +325,7 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
 
 
 def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
-                          max_time_s: float = 120.0, dt_s: float = 0.1) -> dict[str, object]:
+                          max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15) -> dict[str, object]:
     """One forest mission with the *oracle* depth (rendered truth, nominal sigma) and an ideal vehicle
     (unicycle: turns at <= 1.5 rad/s towards the setpoint velocity, no MAVLink, no latency).
 
@@ -347,7 +348,7 @@ def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: st
     cam = CameraModel()
     K = cam.intrinsics()
     renderer = Renderer(w, K, max_range_m=30.0)
-    v = VehicleConfig(kind=vehicle_kind, footprint_radius_m=max(0.35, w.vehicle_radius_m))  # type: ignore[arg-type]
+    v = VehicleConfig(kind=vehicle_kind, footprint_radius_m=max(0.35, w.vehicle_radius_m), max_step_m=max_step_m)  # type: ignore[arg-type]
     pc = PlanningConfig()
     mapper = Mapper(MappingConfig(), v, pc.clearance_m, float(w.start_ne_m[0]), float(w.start_ne_m[1]))
     planner = Planner(pc, v)
@@ -416,11 +417,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--difficulty", default="medium")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
     ap.add_argument("--latency-ms", type=float, default=None, help="end-to-end latency measured elsewhere [ms]")
+    ap.add_argument("--max-step-m", type=float, default=VehicleConfigDefaults.max_step_m,
+                    help="rover step limit for the oracle loop [m]")
     ap.add_argument("--oracle-loop-seeds", default=None, metavar="N-M",
                     help="instead: kinematic missions with oracle depth on these forest seeds (mapping+planning bound)")
     a = ap.parse_args(argv)
     if a.oracle_loop_seeds:
-        runs = [kinematic_oracle_loop(s, a.vehicle, a.difficulty) for s in _seed_range(a.oracle_loop_seeds)]
+        runs = [kinematic_oracle_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m)
+                for s in _seed_range(a.oracle_loop_seeds)]
         summary = {"depth": "oracle", "vehicle_model": "kinematic unicycle (no MAVLink)",
                    "success_rate": sum(bool(r["success"]) for r in runs) / len(runs),
                    "spl": round(sum(float(r["spl"]) for r in runs) / len(runs), 3),  # type: ignore[arg-type]
