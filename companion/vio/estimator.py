@@ -487,62 +487,25 @@ class VioEstimator:
                 Jp = np.eye(15)
                 Jp[0:3, 0:3] = jr_inv_batch(rp[None, 0:3])[0] @ jr_batch(d[None, 0, 0:3])[0]
                 blk = pr.sqrt_info @ Jp
-                rr, cc = np.meshgrid(np.arange(15), np.arange(15), indexing="ij")
-                rows.append(rr.ravel())
-                cols.append(cc.ravel())
+                if "perm" not in cache:
+                    rr, cc = np.meshgrid(np.arange(15), np.arange(15), indexing="ij")
+                    rows.append(rr.ravel())
+                    cols.append(cc.ravel())
                 vals.append(blk.ravel())
             # IMU factors between k and k+1
             if P:
-                Ri, Rj = R[:-1], R[1:]
-                dbg = bg[:-1] - bgl
-                dba = ba[:-1] - bal
-                corr = JRg @ dbg[:, :, None]
-                Ecorr = exp_batch(corr[:, :, 0])
-                dRc = dR @ Ecorr
-                RiT = np.transpose(Ri, (0, 2, 1))
-                E = np.transpose(dRc, (0, 2, 1)) @ RiT @ Rj
-                rR = log_batch(E)
-                dvc = dv + (Jvg @ dbg[:, :, None])[:, :, 0] + (Jva @ dba[:, :, None])[:, :, 0]
-                dpc = dp + (Jpg @ dbg[:, :, None])[:, :, 0] + (Jpa @ dba[:, :, None])[:, :, 0]
-                av = v[1:] - v[:-1] - G_WORLD[None] * dts[:, None]
-                ap = p[1:] - p[:-1] - v[:-1] * dts[:, None] - 0.5 * G_WORLD[None] * dts[:, None] ** 2
-                avb = (RiT @ av[:, :, None])[:, :, 0]
-                apb = (RiT @ ap[:, :, None])[:, :, 0]
-                r = np.concatenate([rR, avb - dvc, apb - dpc, bg[1:] - bg[:-1], ba[1:] - ba[:-1]], axis=1)
-                res[15 : 15 + 15 * P] = (S @ r[:, :, None])[:, :, 0].ravel()
+                JrR_all = jr_cache["JrR"] if want_jac else np.zeros((K, 3, 3))
+                r_w, J_w = _imu_kernel(R, p, v, bg, ba, dR, dv, dp, JRg, Jvg, Jva, Jpg, Jpa, bgl, bal, dts, S,
+                                       JrR_all, G_WORLD, want_jac)
+                res[15 : 15 + 15 * P] = r_w.ravel()
                 if want_jac:
-                    J = np.zeros((P, 15, 30))
-                    Jri = jr_inv_batch(rR)
-                    JrR = jr_batch(d[:, 0:3])  # right Jacobians of the parameter increments
-                    I3 = np.eye(3)[None]
-                    J[:, 0:3, 0:3] = -Jri @ np.transpose(Rj, (0, 2, 1)) @ Ri
-                    J[:, 0:3, 15:18] = Jri
-                    J[:, 0:3, 9:12] = -Jri @ np.transpose(E, (0, 2, 1)) @ jr_batch(corr[:, :, 0]) @ JRg
-                    J[:, 3:6, 0:3] = skew_batch(avb)
-                    J[:, 3:6, 6:9] = -RiT
-                    J[:, 3:6, 21:24] = RiT
-                    J[:, 3:6, 9:12] = -Jvg
-                    J[:, 3:6, 12:15] = -Jva
-                    J[:, 6:9, 0:3] = skew_batch(apb)
-                    J[:, 6:9, 3:6] = -RiT
-                    J[:, 6:9, 18:21] = RiT
-                    J[:, 6:9, 6:9] = -RiT * dts[:, None, None]
-                    J[:, 6:9, 9:12] = -Jpg
-                    J[:, 6:9, 12:15] = -Jpa
-                    J[:, 9:12, 9:12] = -I3
-                    J[:, 9:12, 24:27] = I3
-                    J[:, 12:15, 12:15] = -I3
-                    J[:, 12:15, 27:30] = I3
-                    # chain through R = R0 Exp(d): dtheta_right = Jr(d) dd
-                    J[:, :, 0:3] = J[:, :, 0:3] @ JrR[:-1]
-                    J[:, :, 15:18] = J[:, :, 15:18] @ JrR[1:]
-                    J = S @ J
-                    k = np.arange(P)
-                    rr = 15 + 15 * k[:, None, None] + np.arange(15)[None, :, None]
-                    cc = NX * k[:, None, None] + np.arange(30)[None, None, :]
-                    rows.append(np.broadcast_to(rr, J.shape).ravel())
-                    cols.append(np.broadcast_to(cc, J.shape).ravel())
-                    vals.append(J.ravel())
+                    if "perm" not in cache:
+                        k = np.arange(P)
+                        rr = 15 + 15 * k[:, None, None] + np.arange(15)[None, :, None]
+                        cc = NX * k[:, None, None] + np.arange(30)[None, None, :]
+                        rows.append(np.broadcast_to(rr, J_w.shape).ravel())
+                        cols.append(np.broadcast_to(cc, J_w.shape).ravel())
+                    vals.append(J_w.ravel())
             # reprojection
             if nobs:
                 JrR_all = jr_cache["JrR"] if want_jac else np.zeros((K, 3, 3))
@@ -552,13 +515,14 @@ class VioEstimator:
                 cache["vis_err"] = e
                 cache["z"] = z
                 if want_jac:
-                    r0 = 15 + 15 * P + 2 * np.arange(nobs)
-                    rr = r0[:, None, None] + np.arange(2)[None, :, None]
-                    cc = np.concatenate(
-                        [NX * oa[:, None] + np.arange(6)[None], NX * oj[:, None] + np.arange(6)[None], (NX * K + ol)[:, None]], axis=1
-                    )[:, None, :]
-                    rows.append(np.broadcast_to(rr, Jv.shape).ravel())
-                    cols.append(np.broadcast_to(cc, Jv.shape).ravel())
+                    if "perm" not in cache:
+                        r0 = 15 + 15 * P + 2 * np.arange(nobs)
+                        rr = r0[:, None, None] + np.arange(2)[None, :, None]
+                        cc = np.concatenate(
+                            [NX * oa[:, None] + np.arange(6)[None], NX * oj[:, None] + np.arange(6)[None], (NX * K + ol)[:, None]], axis=1
+                        )[:, None, :]
+                        rows.append(np.broadcast_to(rr, Jv.shape).ravel())
+                        cols.append(np.broadcast_to(cc, Jv.shape).ravel())
                     vals.append(Jv.ravel())
             if not want_jac:
                 return res, None
@@ -791,6 +755,104 @@ class VioEstimator:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, p
         return Pose(t_s, T, cov, v, source="vio-imu")
+
+
+@njit(cache=True)
+def _skew3(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@njit(cache=True)
+def _exp3(phi):
+    th = np.sqrt(phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2)
+    K = _skew3(phi)
+    if th < 1e-6:
+        return np.eye(3) + K + 0.5 * (K @ K)
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
+
+@njit(cache=True)
+def _log3(R):
+    c = min(max((R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5, -1.0), 1.0)
+    th = np.arccos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return (0.5 + th * th / 12.0) * w
+    return th / (2.0 * np.sin(th)) * w
+
+
+@njit(cache=True)
+def _jr3(phi, inverse):
+    th = np.sqrt(phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2)
+    K = _skew3(phi)
+    KK = K @ K
+    if inverse:
+        if th < 1e-5:
+            return np.eye(3) + 0.5 * K + KK / 12.0
+        return np.eye(3) + 0.5 * K + (1.0 / th**2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))) * KK
+    if th < 1e-5:
+        return np.eye(3) - 0.5 * K + KK / 6.0
+    return np.eye(3) - ((1.0 - np.cos(th)) / th**2) * K + ((th - np.sin(th)) / th**3) * KK
+
+
+@njit(cache=True)
+def _imu_kernel(R, p, v, bg, ba, dR, dv, dp, JRg, Jvg, Jva, Jpg, Jpa, bgl, bal, dts, S, JrR, g, want_jac):
+    """Whitened IMU residuals ``[P, 15]`` and Jacobians ``[P, 15, 30]`` (frames i = k, j = k + 1).
+
+    Same equations as :meth:`Preintegration.residual`; Jacobian columns (dtheta, dp, dv, dbg, dba)
+    of frame i then frame j, rotations chained through ``Jr`` of the increments.
+    """
+    P = dts.size
+    rw = np.zeros((P, 15))
+    Jw = np.zeros((P, 15, 30))
+    for k in range(P):
+        Ri, Rj = R[k], R[k + 1]
+        dt = dts[k]
+        dbg = bg[k] - bgl[k]
+        dba = ba[k] - bal[k]
+        corr = JRg[k] @ dbg
+        dRc = dR[k] @ _exp3(corr)
+        RiT = Ri.T.copy()
+        E = dRc.T @ RiT @ Rj
+        rR = _log3(E)
+        dvc = dv[k] + Jvg[k] @ dbg + Jva[k] @ dba
+        dpc = dp[k] + Jpg[k] @ dbg + Jpa[k] @ dba
+        av = v[k + 1] - v[k] - g * dt
+        ap = p[k + 1] - p[k] - v[k] * dt - 0.5 * g * dt * dt
+        avb = RiT @ av
+        apb = RiT @ ap
+        r = np.zeros(15)
+        r[0:3] = rR
+        r[3:6] = avb - dvc
+        r[6:9] = apb - dpc
+        r[9:12] = bg[k + 1] - bg[k]
+        r[12:15] = ba[k + 1] - ba[k]
+        rw[k] = S[k] @ r
+        if not want_jac:
+            continue
+        J = np.zeros((15, 30))
+        Jri = _jr3(rR, True)
+        J[0:3, 0:3] = -(Jri @ Rj.T @ Ri) @ JrR[k]
+        J[0:3, 15:18] = Jri @ JrR[k + 1]
+        J[0:3, 9:12] = -Jri @ E.T @ _jr3(corr, False) @ JRg[k]
+        J[3:6, 0:3] = _skew3(avb) @ JrR[k]
+        J[3:6, 6:9] = -RiT
+        J[3:6, 21:24] = RiT
+        J[3:6, 9:12] = -Jvg[k]
+        J[3:6, 12:15] = -Jva[k]
+        J[6:9, 0:3] = _skew3(apb) @ JrR[k]
+        J[6:9, 3:6] = -RiT
+        J[6:9, 18:21] = RiT
+        J[6:9, 6:9] = -RiT * dt
+        J[6:9, 9:12] = -Jpg[k]
+        J[6:9, 12:15] = -Jpa[k]
+        for i in range(3):
+            J[9 + i, 9 + i] = -1.0
+            J[9 + i, 24 + i] = 1.0
+            J[12 + i, 12 + i] = -1.0
+            J[12 + i, 27 + i] = 1.0
+        Jw[k] = S[k] @ J
+    return rw, Jw
 
 
 @njit(cache=True)
