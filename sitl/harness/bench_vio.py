@@ -81,6 +81,57 @@ def run_sequence(seq: Sequence, cfg: VioConfig | None = None, stop_after_s: floa
     )
 
 
+def run_rendered(seq: Sequence, world: object, cfg: VioConfig | None = None) -> RunResult:
+    """Render every frame of ``seq`` in ``world``, track it with the front end, run the back end.
+
+    Landmark depth truth comes from the rendered depth image at each reported pixel.
+    """
+    from companion.types import Frame
+    from companion.vio.source import MetricOdometry
+    from sitl.camera.render import Renderer
+
+    cfg = cfg or VioConfig()
+    rend = Renderer(world, seq.intrinsics)  # type: ignore[arg-type]
+    mo = MetricOdometry(cfg, seq.intrinsics, seq.T_body_cam)
+    j = 0
+    stamps, fidx, ps, Rs, outs, rel, nerr, ms, cpu, fe = [], [], [], [], [], [], [], [], [], []
+    depth_by_stamp: dict[float, NDArray] = {}
+    frame_of_stamp = {float(t): f for f, t in enumerate(seq.cam_t)}
+    for f, t in enumerate(seq.cam_t):
+        while j < seq.imu_t.size and seq.imu_t[j] <= t + 0.02:
+            mo.add_imu(ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j])))
+            j += 1
+        img = rend.render(seq.T_world_body[f] @ seq.T_body_cam, rng=np.random.default_rng(f))
+        depth_by_stamp[float(t)] = img.depth_m
+        out = mo.add_frame(Frame(float(t), f, img.bgr, seq.intrinsics, seq.T_body_cam, source="render"))
+        outs.append(out)
+        ms.append(out.backend_ms)
+        cpu.append(out.backend_cpu_ms)
+        fe.append(mo.frontend_ms)
+        if out.pose is not None:
+            st = float(out.health.stamp_s)
+            stamps.append(st)
+            fidx.append(frame_of_stamp[st])
+            ps.append(out.pose.T_world_body[:3, 3].copy())
+            Rs.append(out.pose.T_world_body[:3, :3].copy())
+            if len(out.points):
+                d = depth_by_stamp[st]
+                uv = np.round(out.points.uv_px).astype(int)
+                dt = d[uv[:, 1], uv[:, 0]].astype(np.float64)
+                ok = np.isfinite(dt) & (dt > 0)
+                rel.append(np.abs(out.points.depth_m[ok] - dt[ok]) / dt[ok])
+                nerr.append((out.points.depth_m[ok] - dt[ok]) / out.points.sigma_m[ok])
+        depth_by_stamp = {k: v for k, v in depth_by_stamp.items() if k > t - 1.0}
+    est = mo.vio
+    res = RunResult(
+        np.array(stamps), np.array(fidx, dtype=int), np.array(ps).reshape(-1, 3), np.array(Rs).reshape(-1, 3, 3), outs,
+        np.concatenate(rel) if rel else np.zeros(0), np.concatenate(nerr) if nerr else np.zeros(0), np.array(ms),
+        float(est.init_time_s) if est.init_time_s is not None else float("nan"), np.array(cpu),
+    )
+    res.frontend_ms = np.array(fe)  # type: ignore[attr-defined]
+    return res
+
+
 def align_yaw_translation(p_est: NDArray, p_true: NDArray) -> tuple[NDArray, NDArray]:
     """Yaw rotation ``R`` and translation ``t`` minimising ``|R p_est + t - p_true|`` (gravity axis kept)."""
     me, mt = p_est.mean(axis=0), p_true.mean(axis=0)
@@ -128,6 +179,31 @@ def metrics(seq: Sequence, res: RunResult) -> dict[str, float]:
         "backend_cpu_ms_per_frame": float(np.median(res.backend_cpu_ms)),
         "backend_cpu_ms_p95": float(np.percentile(res.backend_cpu_ms, 95)),
     }
+
+
+def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int):
+    """(sequence, world) in a meadow world at 320x240: the rover about 0.8 m above the ground, the copter 6 m."""
+    import dataclasses
+
+    from companion.types import CameraIntrinsics
+    from sitl.harness.vio_sequences import Trajectory
+    from sitl.world.generate import generate_world
+
+    world = generate_world("meadow", "easy", seed)
+    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    n0, e0 = world.start_ne_m
+    gd = float(world.terrain_down_m(n0, e0))
+    if vehicle == "rover":
+        tr = rover_trajectory(100.0, 2.0)
+        tr = Trajectory(dataclasses.replace(tr.pos, c=np.array([n0, e0, gd - 0.9])), tr.euler, tr.yaw_from_velocity)
+        seq = make_sequence(tr, 50.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K, cam_pitch_down_rad=0.3,
+                            seed=seed, max_tracks=1)
+    else:
+        tr = copter_trajectory(40.0)
+        tr = Trajectory(dataclasses.replace(tr.pos, c=np.array([n0, e0, gd - 6.0])), tr.euler)
+        seq = make_sequence(tr, 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K, cam_pitch_down_rad=0.35,
+                            seed=seed, max_tracks=1)
+    return seq, world
 
 
 def _sequence(vehicle: str, imu_rate_hz: float, seed: int) -> Sequence:
@@ -192,6 +268,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-frontend-timing", action="store_true", help="skip timing the front end on rendered frames")
+    ap.add_argument("--frontend", choices=["auto", "rendered", "synthetic"], default="auto",
+                    help="rendered: images from the simulator's renderer through the front end; "
+                         "synthetic: projected landmark tracks; auto: rendered when the renderer is available")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     limit_blas_threads(1)
@@ -202,17 +281,32 @@ def main(argv: list[str]) -> int:
     except ImportError:
         pass
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": "synthetic",
-                                 "frontend_note": "back end fed projected landmark tracks (0.7 px noise, ids kept)",
-                                 "runs": {}}
+    mode = args.frontend
+    if mode == "auto":
+        try:
+            import sitl.camera.render  # noqa: F401
+            import sitl.world.generate  # noqa: F401
+
+            mode = "rendered"
+        except ImportError:
+            mode = "synthetic"
+    note = ("320x240 frames rendered in a meadow world -> FeatureTracker -> estimator; depth truth from the renderer"
+            if mode == "rendered" else "back end fed projected landmark tracks (0.7 px noise, ids kept)")
+    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": mode, "frontend_note": note, "runs": {}}
     for rate in [float(r) for r in args.rates.split(",")]:
-        seq = _sequence(args.vehicle, rate, args.seed)
         t0 = time.perf_counter()
-        res = run_sequence(seq)
+        if mode == "rendered":
+            seq, world = _rendered_sequence(args.vehicle, rate, args.seed)
+            res = run_rendered(seq, world)
+        else:
+            seq = _sequence(args.vehicle, rate, args.seed)
+            res = run_sequence(seq)
         m = metrics(seq, res)
+        if mode == "rendered":
+            m["frontend_ms_per_frame"] = float(np.median(res.frontend_ms))  # type: ignore[attr-defined]
         m["wall_s"] = time.perf_counter() - t0
         report["runs"][f"imu_{int(rate)}hz"] = m  # type: ignore[index]
-    if not args.no_frontend_timing:
+    if not args.no_frontend_timing and mode == "synthetic":
         report.update(time_frontend_on_rendered())
     report = _clean(report)  # type: ignore[assignment]
     if args.json:
