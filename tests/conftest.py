@@ -1,18 +1,9 @@
-"""Shared fixtures: free loopback ports and a seeded RNG."""
+"""Shared fixtures: a seeded RNG. Loopback port helpers live in ``netutil``."""
 
 from __future__ import annotations
 
-import socket
-
 import numpy as np
 import pytest
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A currently free loopback port (TCP by default)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

@@ -110,7 +110,7 @@ class ChecksConfig:
 
 @dataclass
 class DepthConfig:
-    backend: Literal["onnx", "emulator", "oracle"] = "emulator"  # emulator/oracle exist in simulation only
+    backend: Literal["onnx", "emulator", "oracle"] = "onnx"  # onnx: the network; emulator/oracle exist in simulation only (set by `companion sim`)
     model_path: str = ""  # ONNX file of Depth Anything V2 (backend onnx)
     max_range_m: float = 20.0  # depth beyond this is not used [m]
     min_range_m: float = 0.2  # depth nearer than this is not used [m]

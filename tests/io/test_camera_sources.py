@@ -229,7 +229,7 @@ def test_malformed_stream_disconnects_then_reconnects() -> None:
 
 
 def test_sim_source_open_fails_clearly_without_a_server() -> None:
-    from conftest import free_port
+    from netutil import free_port
 
     with pytest.raises(CameraError, match="cannot connect to frame server"):
         open_camera(CameraConfig(source="sim", uri=f"tcp:127.0.0.1:{free_port()}"))

@@ -189,7 +189,7 @@ def test_bad_addresses_and_refused_connection() -> None:
     with pytest.raises(CameraError, match="tcp:127.0.0.1:5600"):
         fs.parse_tcp_uri("udp:1.2.3.4:5")
     assert fs.parse_tcp_uri("tcp://localhost:5601") == ("localhost", 5601)
-    from conftest import free_port
+    from netutil import free_port
 
     c = fs.FrameStreamClient(f"tcp:127.0.0.1:{free_port()}")
     with pytest.raises(CameraError, match="cannot connect to frame server"):

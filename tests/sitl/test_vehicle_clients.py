@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import free_port
+from netutil import free_port
 from sitl.vehicle.testing import MavClient, running_simulator, tcp_port
 
 M_PER_DEG_LAT = 111_319.5

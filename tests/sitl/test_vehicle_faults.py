@@ -9,7 +9,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from conftest import free_port
+from netutil import free_port
 from sitl.vehicle.testing import MavClient, running_simulator, tcp_port
 
 

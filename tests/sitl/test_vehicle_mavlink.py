@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.vehicle.testing import MavClient, running_simulator, tcp_port
-from conftest import free_port
+from netutil import free_port
 
 FAST = dict(speedup=8.0, ekf_delay_s=1.0)
 

@@ -38,3 +38,10 @@ def test_bad_yaml_and_missing_file(tmp_path):
         load_config(p)
     with pytest.raises(ConfigError, match="cannot read config file"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_shipped_example_config_loads_and_matches_the_defaults():
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[2] / "systemd" / "config.example.yaml"
+    assert load_config(example) == Config()
