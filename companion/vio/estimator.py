@@ -576,7 +576,7 @@ class VioEstimator:
             self.landmarks[i].rho = float(rho[l])
         # covariance from J^T J (without the Huber down-weighting's effect on inliers: weights are 1 there)
         J = jac(x) if self.ec.solver == "scipy" else J_sol
-        H = (J.T @ J).toarray()
+        H = jtj_dense(J)
         npp = NX * K
         Hpp, Hpl, hll = H[:npp, :npp], H[:npp, npp:], np.diag(H)[npp:].copy()
         hll = np.maximum(hll, 1e-12)
@@ -941,6 +941,27 @@ def _reprojection_kernel(R, p, rho, bear, ol, oa, oj, ox, R_bc, t_bc, scale, hub
     return e, zz, J
 
 
+@njit(cache=True)
+def _jtj_dense(indptr, indices, data, n):
+    """Dense ``J^T J`` ``[n, n]`` of a CSR matrix (rows with few non-zeros: sum of row outer products)."""
+    H = np.zeros((n, n))
+    for r in range(indptr.size - 1):
+        a, b = indptr[r], indptr[r + 1]
+        for u in range(a, b):
+            cu = indices[u]
+            du = data[u]
+            if du == 0.0:
+                continue
+            for w in range(a, b):
+                H[cu, indices[w]] += du * data[w]
+    return H
+
+
+def jtj_dense(J: sp.csr_matrix) -> NDArray[np.float64]:
+    """``(J^T J).toarray()`` for the estimator's CSR Jacobians, without forming the sparse product."""
+    return _jtj_dense(J.indptr, J.indices, J.data, J.shape[1])
+
+
 def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations: int,
                               lam0: float = 1e-4, ftol: float = 1e-7) -> NDArray:
     """Levenberg-Marquardt for ``min |fun(x)|^2`` whose parameters after ``n_pose`` each touch
@@ -956,7 +977,7 @@ def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations:
     cost = float(r @ r)
     lam = lam0
     for _ in range(max_iterations):
-        H = (J.T @ J).toarray()
+        H = jtj_dense(J)
         g = J.T @ r
         Hpp = H[:n_pose, :n_pose]
         Hpl = H[:n_pose, n_pose:]

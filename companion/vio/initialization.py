@@ -88,26 +88,41 @@ def sfm_window(
 
     ``obs[k]``: landmark id -> normalised (x, y) in frame k; ``R_cam_pred[k]``: IMU-predicted
     ``R_c0_ck`` used only for the parallax check. Returns (R_c0_ck ``[F,3,3]``, centres
-    ``[F,3]`` with ``|c_last| = 1``, points id -> ``[3]`` in c0, reasons) — reasons empty on success.
+    ``[F,3]`` with ``|c_ref| = 1`` for the reference frame, points id -> ``[3]`` in c0, reasons) —
+    reasons empty on success. The reference pair is frame 0 and the latest frame sharing >= 25
+    features and enough parallax with it; frames beyond it are registered by PnP on the growing
+    structure, so tracks may be shorter than the window.
     """
     F = len(obs)
-    last = F - 1
+    # reference pair (0, k): the latest frame that still shares enough features with frame 0 and
+    # has enough rotation-compensated parallax (tracks may be shorter than the window)
+    best_n, best_par = 0, 0.0
+    k_ref = -1
+    for k in range(F - 1, 0, -1):
+        ids, x0, x1 = _common(obs[0], obs[k])
+        if len(ids) < 25:
+            best_n = max(best_n, len(ids))
+            continue
+        par = rotation_compensated_parallax_px(x0, x1, R_cam_pred[k].T @ R_cam_pred[0], focal_px)
+        best_par = max(best_par, par)
+        if par >= min_parallax_px:
+            k_ref = k
+            break
+    if k_ref < 0:
+        if best_par == 0.0:
+            return np.zeros(0), np.zeros(0), {}, (f"{best_n} features common to the first and any later frame < 25",)
+        return np.zeros(0), np.zeros(0), {}, (f"parallax {best_par:.1f} px < {min_parallax_px:.1f} px: not enough translation",)
+    last = k_ref
     ids, x0, x1 = _common(obs[0], obs[last])
-    if len(ids) < 25:
-        return np.zeros(0), np.zeros(0), {}, (f"{len(ids)} features common to the first and last frame < 25",)
-    R_pred = R_cam_pred[last].T  # R_clast_c0
-    par = rotation_compensated_parallax_px(x0, x1, R_pred, focal_px)
-    if par < min_parallax_px:
-        return np.zeros(0), np.zeros(0), {}, (f"parallax {par:.1f} px < {min_parallax_px:.1f} px: not enough translation",)
     E, inl = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=ransac_px / focal_px)
     if E is None or E.shape != (3, 3):
         return np.zeros(0), np.zeros(0), {}, ("essential matrix estimation failed",)
     n_in, R, t, inl2 = cv2.recoverPose(E, x0, x1, np.eye(3), mask=inl.copy())
     if n_in < 20:
         return np.zeros(0), np.zeros(0), {}, (f"{n_in} inliers of the essential matrix < 20",)
-    # x1 = R x0 + t (cam0 -> cam_last);  R_c0_clast = R^T, centre = -R^T t
-    Rs = [None] * F
-    cs = [None] * F
+    # x_ref = R x0 + t (cam0 -> cam_ref);  R_c0_cref = R^T, centre = -R^T t
+    Rs: list[NDArray | None] = [None] * F
+    cs: list[NDArray | None] = [None] * F
     Rs[0], cs[0] = np.eye(3), np.zeros(3)
     Rs[last], cs[last] = R.T, (-R.T @ t).reshape(3)
     points: dict[int, NDArray] = {}
@@ -138,7 +153,8 @@ def sfm_window(
 
     inlier_ids = {i for i, m in zip(ids, inl2.ravel()) if m}
     triangulate(inlier_ids)
-    for k in range(1, last):
+    all_ids = set().union(*[set(o) for o in obs])
+    for k in [m for m in range(1, F) if m != last]:
         pid = [i for i in obs[k] if i in points]
         if len(pid) < 12:
             return np.zeros(0), np.zeros(0), {}, (f"frame {k} sees {len(pid)} triangulated points < 12",)
@@ -153,7 +169,8 @@ def sfm_window(
         ok, rvec, tvec = cv2.solvePnP(X[inl_p.ravel()], x[inl_p.ravel()], np.eye(3), None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
         Rk, _ = cv2.Rodrigues(rvec)
         Rs[k], cs[k] = Rk.T, (-Rk.T @ tvec).reshape(3)
-    all_ids = set().union(*[set(o) for o in obs])
+        if k > last:
+            triangulate(all_ids - set(points))  # beyond the reference pair: grow the structure
     triangulate(all_ids - set(points))
     R_arr, c_arr = bundle_adjust(np.array(Rs), np.array(cs), points, obs, focal_px)
     return R_arr, c_arr, points, ()

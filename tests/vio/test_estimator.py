@@ -199,3 +199,14 @@ def test_frames_wait_for_late_imu_and_are_processed_in_order():
     processed = [o.health.stamp_s for o in outs[1:]]
     assert processed == pytest.approx(list(seq.cam_t[: len(processed)]))  # one frame behind, none lost
     assert est.initialised and outs[-1].pose is not None
+
+
+def test_dense_normal_matrix_agrees_with_sparse_product():
+    import scipy.sparse as sp
+
+    from companion.vio.estimator import jtj_dense
+
+    rng = np.random.default_rng(0)
+    J = sp.random(400, 60, density=0.05, random_state=1, format="csr")
+    J.data[:] = rng.normal(size=J.data.size)
+    np.testing.assert_allclose(jtj_dense(J), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
