@@ -142,10 +142,13 @@ def align_yaw_translation(p_est: NDArray, p_true: NDArray) -> tuple[NDArray, NDA
     return R, mt - R @ me
 
 
-def metrics(seq: Sequence, res: RunResult) -> dict[str, float]:
+def metrics(seq: Sequence, res: RunResult) -> dict[str, object]:
     """ATE/RPE/scale/depth/timing figures of one run (see the module docstring)."""
     if res.p_est.shape[0] < 5:
-        return {"initialised": 0.0}
+        from collections import Counter
+
+        common = Counter(r for o in res.outputs for r in o.health.reasons if "waiting" not in r).most_common(1)
+        return {"initialised": 0.0, "reason": common[0][0] if common else "unknown"}  # type: ignore[dict-item]
     p_true = seq.T_world_body[res.frame_idx, :3, 3]
     R, t = align_yaw_translation(res.p_est, p_true)
     p_al = res.p_est @ R.T + t
@@ -281,18 +284,39 @@ def main(argv: list[str]) -> int:
     except ImportError:
         pass
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    mode = args.frontend
-    if mode == "auto":
+    modes = [args.frontend]
+    if args.frontend == "auto":
         try:
             import sitl.camera.render  # noqa: F401
             import sitl.world.generate  # noqa: F401
 
-            mode = "rendered"
+            modes = ["synthetic", "rendered"]
         except ImportError:
-            mode = "synthetic"
-    note = ("320x240 frames rendered in a meadow world -> FeatureTracker -> estimator; depth truth from the renderer"
-            if mode == "rendered" else "back end fed projected landmark tracks (0.7 px noise, ids kept)")
-    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": mode, "frontend_note": note, "runs": {}}
+            modes = ["synthetic"]
+    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": modes[-1]}
+    for mode in modes:
+        note = ("320x240 frames rendered in a meadow world -> FeatureTracker -> estimator; depth truth from the renderer"
+                if mode == "rendered" else "back end fed projected landmark tracks (0.7 px noise, ids kept)")
+        key = "runs" if mode == modes[0] else f"runs_{mode}"
+        report[key] = _run_mode(args, mode)
+        report[f"{key}_frontend"] = note
+    if not args.no_frontend_timing and "rendered" not in modes:
+        report.update(time_frontend_on_rendered())
+    report = _clean(report)  # type: ignore[assignment]
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for k, runs in report.items():  # type: ignore[union-attr]
+            if isinstance(runs, dict):
+                for r, m in runs.items():
+                    print(k, r, " ".join(f"{a}={b:.3f}" if isinstance(b, float) else f"{a}={b}" for a, b in m.items()))
+            else:
+                print(k, runs)
+    return 0
+
+
+def _run_mode(args: argparse.Namespace, mode: str) -> dict[str, object]:
+    runs: dict[str, object] = {}
     for rate in [float(r) for r in args.rates.split(",")]:
         t0 = time.perf_counter()
         if mode == "rendered":
@@ -305,17 +329,8 @@ def main(argv: list[str]) -> int:
         if mode == "rendered":
             m["frontend_ms_per_frame"] = float(np.median(res.frontend_ms))  # type: ignore[attr-defined]
         m["wall_s"] = time.perf_counter() - t0
-        report["runs"][f"imu_{int(rate)}hz"] = m  # type: ignore[index]
-    if not args.no_frontend_timing and mode == "synthetic":
-        report.update(time_frontend_on_rendered())
-    report = _clean(report)  # type: ignore[assignment]
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        for k, m in report["runs"].items():  # type: ignore[union-attr]
-            print(k, " ".join(f"{a}={b:.3f}" if isinstance(b, float) else f"{a}={b}" for a, b in m.items()))
-        print({k: v for k, v in report.items() if k != "runs"})
-    return 0
+        runs[f"imu_{int(rate)}hz"] = m
+    return runs
 
 
 if __name__ == "__main__":
