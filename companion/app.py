@@ -253,7 +253,7 @@ class Daemon:
         else:
             self.backend = None  # oracle
         self.estimator = MetricDepthEstimator(cfg.depth)
-        self.emap = ElevationMap(cfg.mapping)
+        self.emap = ElevationMap(cfg.mapping, vehicle=cfg.vehicle)
         self.planner = Planner(cfg.planning, cfg.vehicle)
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)

@@ -123,6 +123,7 @@ depth:
     rel_threshold: 0.05
     dilate_radius_px: 6
     sky_rel_below: 0.0
+    reference_width_px: 640
   sigma:
     model_sigma_rel: 0.05
     edge_sigma_rel: 0.2
@@ -203,7 +204,7 @@ mapping:
   size_m: 40.0
   cloud_stride_px: 4
   max_range_m: 15.0
-  max_point_sigma_m: 0.6
+  max_point_sigma_m: 0.3
   min_range_m: 0.2
   ground_slope_limit_deg: 35.0
   obstacle_threshold_m: 0.12
@@ -222,7 +223,7 @@ mapping:
   unknown_cost: 0.6
   unknown_allowance_m: 0.8
   copter_vertical_clearance_m: 0.8
-  sigma_inflation_k: 2.0
+  sigma_inflation_k: 1.0
   inflation_decay_m: 0.6
   inflation_weight: 1.0
 planning:

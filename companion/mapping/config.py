@@ -12,7 +12,7 @@ class MappingConfig:
     # point cloud
     cloud_stride_px: int = 4  # keep every n-th pixel in rows and columns [px]
     max_range_m: float = 15.0  # depth beyond this is not mapped [m]
-    max_point_sigma_m: float = 0.6  # points whose depth 1-sigma exceeds this are not mapped [m]
+    max_point_sigma_m: float = 0.3  # points whose depth 1-sigma exceeds this are not mapped: far, uncertain points land in the wrong cells and linger [m]
     min_range_m: float = 0.2  # depth nearer than this is not mapped (lens, own body) [m]
     # ground segmentation
     ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]
@@ -36,7 +36,7 @@ class MappingConfig:
     unknown_allowance_m: float = 0.8  # unknown cells this close to the vehicle cost nothing extra [m]
     copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block [m]
     # costmap
-    sigma_inflation_k: float = 2.0  # inflation grows by k x the obstacle's height 1-sigma [-]
+    sigma_inflation_k: float = 1.0  # inflation grows by k x the obstacle's height 1-sigma [-]
     inflation_decay_m: float = 0.6  # soft cost beyond the lethal radius falls off over this [m]
     inflation_weight: float = 1.0  # peak of the soft inflation cost [-]
 

@@ -79,8 +79,13 @@ class EdgeConfig:
     rel_threshold: float = 0.05  # edge where |Sobel grad of 1/z| / (1/z) exceeds this [1/px]
     dilate_radius_px: int = 6  # edge mask grown by this radius (the emulator bench: 0.05 / 6 px removes ~95 % of mixed-depth phantoms) [px]
     sky_rel_below: float = 0.0  # relative values <= this are sky (the network's far plateau) [-]
+    # the pixel figures above (and sigma.edge_decay_px) hold for an image this wide; other widths
+    # scale them (threshold / k, radius * k, k = width / this), so the mask covers the same angles [px]
+    reference_width_px: int = 640
 
     def validate(self) -> None:
+        if self.reference_width_px <= 0:
+            raise ValueError(f"reference_width_px must be > 0, got {self.reference_width_px}")
         if self.rel_threshold <= 0 or self.dilate_radius_px < 0:
             raise ValueError("rel_threshold must be > 0 and dilate_radius_px >= 0")
 

@@ -107,7 +107,13 @@ class MetricDepthEstimator:
         # 1. edges, on a metric-like inverse depth when a scale is known (scale/shift invariant then)
         t0 = time.perf_counter()
         affine = (prev.scale, prev.shift) if prev_ok else (1.0, 0.0)  # type: ignore[union-attr]
-        raw, dil = edge_mask(inv, cfg.edges.rel_threshold, cfg.edges.dilate_radius_px, affine)
+        # thresholds and radii are given for a reference image width: a pixel of a smaller image
+        # spans more angle, so the per-pixel gradient of a smooth surface (the ground) is larger
+        px_scale = intrinsics.width / cfg.edges.reference_width_px
+        rel_threshold = cfg.edges.rel_threshold / px_scale
+        radius_px = max(1, round(cfg.edges.dilate_radius_px * px_scale)) if cfg.edges.dilate_radius_px else 0
+        decay_px = cfg.sigma.edge_decay_px * px_scale
+        raw, dil = edge_mask(inv, rel_threshold, radius_px, affine)
         # pixels that may carry depth at all: finite, not the network's sky plateau, not a given sky mask
         usable_px = inv > np.float32(cfg.edges.sky_rel_below)  # NaN compares False
         if sky is not None:
@@ -135,11 +141,11 @@ class MetricDepthEstimator:
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
         if usable:
-            prox = edge_proximity(raw, cfg.sigma.edge_decay_px)
+            prox = edge_proximity(raw, decay_px)
             s, t = filt.scale, filt.shift
             depth, sigma, valid = metric_depth_arrays(
                 inv, s, t, filt.cov_2x2, keep, None, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
-                cfg.sigma.edge_decay_px, cfg.min_range_m, cfg.max_range_m, edge_prox=prox)
+                decay_px, cfg.min_range_m, cfg.max_range_m, edge_prox=prox)
         else:
             s = t = math.nan
             depth = np.full(shp, np.nan, np.float32)

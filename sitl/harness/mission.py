@@ -48,6 +48,10 @@ class MissionSpec:
     seed: int = 1
     depth: str = "emulator"  # emulator | oracle
     metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
+    # scale_only: near-field sparse points (triangulation over short baselines, the flat-ground
+    # prior) pin the scale but hardly the shift; a wrong shift bends the ground into phantom slopes
+    fit_mode: str = "scale_only"
+    mapping_overrides: dict[str, Any] = field(default_factory=dict)  # MappingConfig fields to change
     edge_mask: bool = True
     smoothing: bool = True
     width: int = 320
@@ -147,13 +151,15 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     vehicle = replace(base.vehicle, kind=spec.vehicle)
     if spec.speed_m_s is not None:
         vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
-    depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing)
+    depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing,
+                    fit=replace(base.depth.fit, mode=spec.fit_mode))
     cam = replace(base.camera, source="sim", uri=f"tcp:127.0.0.1:{camera_port}")
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
     mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}")
     vio = replace(base.vio, source=spec.metric)
-    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio)
+    mapping = replace(base.mapping, **spec.mapping_overrides)
+    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping)
 
 
 def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> dict[str, Any]:
@@ -279,6 +285,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "unsafe_descents": jsensor.unsafe_descents,
         "daemon_exit_code": proc.returncode,
         "gate_events": (daemon_summary or {}).get("gate_events", []),
+        # what a ground station behind the autopilot was told by the companion
+        "statustexts": [{"boot_s": round(t, 2), "severity": sev, "text": text}
+                        for t, sev, text in sim.server.received_statustexts],
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
@@ -327,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    ap.add_argument("--set-mapping", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a mapping setting of the daemon, e.g. sigma_inflation_k=1.0")
     return ap
 
 
@@ -336,7 +347,8 @@ def main(argv: list[str]) -> int:
     spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
-                       max_goal_distance_m=args.max_goal_distance_m)
+                       max_goal_distance_m=args.max_goal_distance_m,
+                       mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)
     if args.json:
         print(json.dumps(res, indent=1))

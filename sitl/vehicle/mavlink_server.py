@@ -8,6 +8,8 @@ malformed, foreign or nonsensical input is logged and ignored.
 
 from __future__ import annotations
 
+import collections
+
 import logging
 import math
 import queue
@@ -86,6 +88,9 @@ class MavlinkServer:
         self.mav_type = mavlink.MAV_TYPE_QUADROTOR if self.vehicle == "copter" else mavlink.MAV_TYPE_GROUND_ROVER
         self.loop_rate_hz = self.params.get("SCHED_LOOP_RATE")
         self.ignored = 0  # messages dropped as foreign, malformed or out of range
+        # STATUSTEXTs other systems/components sent us (a companion's reasons), as a ground station
+        # routed through the autopilot would see them: (boot_s, severity, text), bounded
+        self.received_statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=500)
         self._statustext_id = 0
         self._unix_start_us = int(sim.config.unix_start_s * 1e6)
 
@@ -405,6 +410,11 @@ class MavlinkServer:
             self._request_data_stream(link, msg)
         elif t == "HEARTBEAT":
             pass
+        elif t == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+            text = text.rstrip("\x00")
+            self.received_statustexts.append((self.sim.boot_s, int(msg.severity), text))
+            log.info("statustext from %d/%d [%d]: %s", msg.get_srcSystem(), msg.get_srcComponent(), msg.severity, text)
         else:
             log.debug("%s from %d/%d: not handled", t, msg.get_srcSystem(), msg.get_srcComponent())
 

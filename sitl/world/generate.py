@@ -23,6 +23,8 @@ from companion.errors import ConfigError
 from sitl.world.model import World
 from sitl.world.spec import Ditch, Grass, Hole, Log, Pose2D, Rock, ScenarioSpec, TerrainSpec, Tree, Wave
 
+
+MIN_SOLID_HEIGHT_M = 0.2  # no generated obstacle is lower than this [m]
 log = logging.getLogger(__name__)
 
 SCENARIOS = ("forest", "meadow")
@@ -145,7 +147,10 @@ def _draw(scenario: str, difficulty: str, seed: int, attempt: int) -> ScenarioSp
     def rock_maker(r_min: float, r_max: float, h_min: float, h_max: float):  # type: ignore[no-untyped-def]
         def make(n: float, e: float) -> tuple[Rock, list[tuple[float, float]], float]:
             r = float(rng.uniform(r_min, r_max))
-            return Rock(n, e, r, float(rng.uniform(h_min, h_max) * r)), [(n, e)], r
+            # every rock stands at least MIN_SOLID_HEIGHT_M tall: lower ones would be driven over
+            # (the rover's step limit is 0.15 m) yet still count as collisions in the truth
+            h = max(MIN_SOLID_HEIGHT_M, float(rng.uniform(h_min, h_max) * r))
+            return Rock(n, e, r, h), [(n, e)], r
         return make
 
     drive_area = (nmax - nmin) * (emax - emin)
