@@ -184,8 +184,12 @@ class Daemon:
     def run(self) -> int:
         from companion.io.camera import open_camera
         from companion.io.mavlink_link import MavlinkLink
+        from companion.vio.threads import limit_blas_threads
 
         cfg = self.cfg
+        # one BLAS thread: the stages already run concurrently, and multi-threaded BLAS on a few
+        # shared cores is several times slower for the small solves of VIO and the scale fit
+        limit_blas_threads(1)
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         try:
             st = self.link.wait_connected(timeout_s=30.0)
