@@ -288,6 +288,14 @@ class Daemon:
         h = -float(self.cfg.camera.position_body_m[2])
         return h if on_ground and h > 0.05 else None
 
+    @staticmethod
+    def _camera_height_above_home_m(st: Any, T_world_cam: NDArray) -> float | None:
+        """Camera height above the home point's level [m] (None without home or outside 0.5-15 m)."""
+        if st.home_ned_m is None:
+            return None
+        h = float(st.home_ned_m[2] - T_world_cam[2, 3])
+        return h if 0.5 <= h <= 15.0 else None
+
     # -- stages -----------------------------------------------------------------------------------
     def _perception_step(self) -> None:
         cfg = self.cfg
@@ -334,6 +342,13 @@ class Daemon:
         if mount_h is not None:
             prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s)
             points = _concat_points(points, prior)
+        elif bootstrap:
+            # airborne without parallax (hovering): the ground near home as a flat plane under
+            # gravity, a weaker prior (terrain relief), used only until tracks give points again
+            h_home = self._camera_height_above_home_m(st, T_wc)
+            if h_home is not None:
+                points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
+                                            max_depth_m=3.0 * h_home, slope_sigma_rad=0.15)
         t2 = time.monotonic()
         if self.backend is None:
             dm = oracle_depth_map(frame, T_wc, cfg.depth.max_range_m)

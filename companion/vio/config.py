@@ -73,7 +73,7 @@ class EkfTriangulationConfig:
     min_observations: int = 3  # frames a feature must be seen in
     min_parallax_deg: float = 1.0  # ray angle below this: depth not reported [deg]
     max_rel_sigma: float = 0.2  # depth 1-sigma/depth above this: not reported [-]
-    max_frames: int = 12  # most recent frames of a track used
+    max_frames: int = 12  # observations of a track used: its first (longest baseline) and the most recent
     pixel_sigma_px: float = 1.0  # feature position noise [px]
     pose_sigma_m: float = 0.02  # relative position noise of the EKF poses between frames [m]
     max_reproj_px: float = 3.0  # rms reprojection above this rejects the point [px]

@@ -7,7 +7,7 @@ the triangulation geometry) and is independent of the VIO's scale, so it also se
 reference.
 
 Method per track (vectorised over tracks): linear midpoint/DLT triangulation in the world frame
-from its last ``max_frames`` observations, then Gauss-Newton on the reprojection error. The
+from its first and last ``max_frames - 1`` observations, then Gauss-Newton on the reprojection error. The
 covariance of the point is ``(J^T W J)^-1`` with each observation's variance
 ``sigma_px^2 + (f * pose_sigma_m / range)^2`` (pixel noise plus the EKF's relative position
 noise mapped into pixels); the depth sigma is that covariance projected on the current optical
@@ -153,7 +153,9 @@ class EkfTriangulator:
             lst = self._obs.setdefault(tid, [])
             lst.append((fno, x))
             if len(lst) > self.cfg.max_frames:
-                del lst[0]
+                # keep the track's first observation: it has the longest baseline to the newest one,
+                # so a track keeps its depth while the vehicle hovers or stands after moving
+                del lst[1]
         # drop frames no track refers to
         oldest = min((lst[0][0] for lst in self._obs.values()), default=fno)
         for k in list(self._frames):

@@ -97,6 +97,7 @@ class JudgeSensor:
         self._low = False
         self.airborne = False
         self.truth_ne_m: list[tuple[float, float]] = []
+        self.track: list[tuple[float, float, float, float]] = []  # (boot_s, north, east, down) in the world
 
     def step(self, truth: VehicleTruth) -> None:
         if truth.boot_s + 1e-9 < self._next:
@@ -110,7 +111,9 @@ class JudgeSensor:
                 self.first_motion_s = truth.boot_s
             height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
             if self.vehicle == "copter":
-                # the judge's copter clearance is 3-D; only count airborne samples against the trees
+                # the copter's clearance is 3-D and includes the ground it stands on before takeoff:
+                # judge it once it has climbed clear; after that a low pass counts as an unsafe
+                # descent (no mission here commands a landing) and touching anything as a collision
                 if height > 0.5 * self.cruise_height_m:
                     self.airborne = True
                 low = self.airborne and height < 0.4 * self.cruise_height_m
@@ -118,10 +121,12 @@ class JudgeSensor:
                     self.unsafe_descents += 1
                     log.warning("truth: unsafe descent to %.2f m above ground at N %.1f E %.1f", height, p[0], p[1])
                 self._low = low
-                self.judge.update(p[0], p[1], p[2])
+                if self.airborne:
+                    self.judge.update(p[0], p[1], p[2])
             else:
                 self.judge.update(p[0], p[1], p[2])
             self.truth_ne_m.append((float(p[0]), float(p[1])))
+            self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
             if self.judge.reached_goal and self.goal_time_s is None:
                 self.goal_time_s = truth.boot_s
 
@@ -291,6 +296,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
+    np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
     try:
         from sitl.harness.report import draw_report
 
