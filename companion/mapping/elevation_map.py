@@ -11,7 +11,9 @@ Layers, all ``[size, size]`` on a :class:`~companion.mapping.grid.GridSpec` (ele
 
 Fusion is a scalar Kalman update per cell, ``h += k (z - h)``, ``v = (1 - k) v`` with
 ``k = v / (v + r)``; a measurement more than ``fusion_gate_sigma`` combined sigma away replaces the
-cell (something moved, or the old estimate was wrong). Every cell's variance grows by
+cell (something moved, or the old estimate was wrong). A frame with fewer than
+``top_lower_min_points`` points in a cell cannot lower its top surface (a sparse sample of a small
+obstacle often misses its top: such a value is a lower bound, not a measurement). Every cell's variance grows by
 ``decay_var_rate_m2_s`` per second of age; above ``unknown_var_m2`` the cell becomes unknown again.
 The map re-centres on the vehicle by an integer shift of all layers, keeping the overlap.
 """
@@ -59,7 +61,7 @@ class GroundBelow:
 
 @numba.njit(cache=True, nogil=True)
 def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
-                 f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate):  # pragma: no cover
+                 f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate, lower_min_pts):  # pragma: no cover
     n0, n1 = elev.shape
     g2 = gate * gate
     for i in range(n0):
@@ -81,10 +83,15 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
                 gvar[i, j] = r
                 count[i, j] = 1
                 continue
-            # top surface: S = v + r; reject-and-replace outside the gate
+            # top surface: S = v + r; reject-and-replace outside the gate. A frame that put only a
+            # few points in the cell samples its lower part as often as its top (a small rock, the
+            # thin top of a log): a lower value from it is only a lower bound, so it leaves the top
+            # alone; a densely sampled cell lowers (or clears) it as usual
             v = evar[i, j]
             d = z - elev[i, j]
-            if d * d > g2 * (v + r):
+            if d < 0.0 and f_count[i, j] < lower_min_pts:
+                pass
+            elif d * d > g2 * (v + r):
                 elev[i, j] = z
                 evar[i, j] = r
             else:
@@ -212,7 +219,7 @@ class ElevationMap:
         _fuse_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
                      self.last_update_s, self.hidden, c.count, c.high, c.sigma, seg.ground, seg.hidden,
                      float(stamp_s), np.float32(self.config.min_height_var_m2),
-                     np.float32(self.config.fusion_gate_sigma))
+                     np.float32(self.config.fusion_gate_sigma), int(self.config.top_lower_min_points))
         self.stamp_s = max(self.stamp_s, stamp_s)
 
     def segment(self, depth: DepthMap) -> GroundSegmentation:

@@ -40,7 +40,9 @@ def test_fusion_variance_decreases_and_estimate_converges(rng) -> None:
     vars_, ests = [], []
     for k in range(40):
         z = true_h + sigma * rng.standard_normal()
-        seg = segment_ground(_cloud_at([[1.05, 1.05, z]], sigma), m.grid, hidden_range_m=0.0)
+        # a densely sampled cell (as many points as it takes to lower a top surface), all at z
+        pts = [[1.05, 1.05, z]] * cfg.top_lower_min_points
+        seg = segment_ground(_cloud_at(pts, sigma), m.grid, hidden_range_m=0.0)
         m.fuse(seg, float(k) * 0.1)
         vars_.append(float(m.elevation_var[i, j]))
         ests.append(float(m.elevation[i, j]))
@@ -60,6 +62,27 @@ def test_measurement_outside_the_gate_replaces_the_cell() -> None:
     m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 1.0]], 0.05), m.grid, hidden_range_m=0.0), 1.1)
     assert m.elevation[i, j] == pytest.approx(1.0)
     assert m.elevation_var[i, j] == pytest.approx(0.05**2)
+
+
+def test_sparse_lower_samples_keep_a_small_obstacles_top() -> None:
+    # a small rock's top seen once; later frames put only a couple of points in the cell, lower
+    # down (its face, not its top): they must not average the top away. A densely sampled
+    # frame that sees the cell low lowers it (a phantom is cleared).
+    cfg = _small_cfg(decay_var_rate_m2_s=0.0)
+    m = ElevationMap(cfg)
+    i, j = m.grid.cell_of(0.5, 0.5)
+    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.2], [0.45, 0.5, 0.2]], 0.03), m.grid, hidden_range_m=0.0), 0.0)
+    for k in range(1, 20):
+        sparse = [[0.5, 0.5, 0.14], [0.45, 0.5, 0.12]]
+        m.fuse(segment_ground(_cloud_at(sparse, 0.03), m.grid, hidden_range_m=0.0), k * 0.1)
+    assert m.elevation[i, j] == pytest.approx(0.2)
+    assert m.count[i, j] == 20
+    # a higher sparse sample still raises it (within the gate: fused)
+    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.22], [0.45, 0.5, 0.22]], 0.03), m.grid, hidden_range_m=0.0), 2.0)
+    assert 0.2 < m.elevation[i, j] < 0.22
+    dense = [[0.5, 0.5, 0.0]] * cfg.top_lower_min_points
+    m.fuse(segment_ground(_cloud_at(dense, 0.03), m.grid, hidden_range_m=0.0), 2.1)
+    assert m.elevation[i, j] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_recentering_keeps_overlapping_content() -> None:
