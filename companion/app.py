@@ -526,7 +526,9 @@ class Daemon:
                 if path_item is None or tr is None:
                     self._send(self.gate.hold(self._yaw(st)))
                 else:
-                    sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st))
+                    cm_item = self.out.costmap.get()
+                    sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
+                                                       costmap=cm_item.value if cm_item is not None else None)
                     out = self.gate.filter_setpoint(sp)
                     self._send(out)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:

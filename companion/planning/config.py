@@ -14,6 +14,7 @@ class PlanningConfig:
     escape_radius_m: float = 2.0  # start/goal inside an obstacle: search this far for a free cell [m]
     smoothing: bool = True  # shortcut the grid path with line-of-sight checks on the costmap
     lookahead_m: float = 1.5  # carrot distance along the path (pure pursuit) [m]
+    min_lookahead_m: float = 0.4  # shortest carrot distance, used where a longer chord would cut through an inflated obstacle [m]
     trusted_sigma_m: float = 0.3  # depth counts as trusted while its 1-sigma stays below this [m]
     stop_margin_m: float = 0.5  # distance kept in reserve beyond latency + braking [m]
     latency_s: float = 0.25  # camera-to-actuation latency assumed by the speed limit [s]

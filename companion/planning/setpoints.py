@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +34,10 @@ from companion.errors import ContractError
 from companion.planning.astar import corner_radii
 from companion.planning.config import PlanningConfig
 from companion.types import DepthMap, Path, Setpoint
+
+if TYPE_CHECKING:
+    from companion.mapping.costmap import Costmap
+    from companion.mapping.grid import GridSpec
 from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -132,6 +137,30 @@ def point_at(waypoints_ne: NDArray, down_m: NDArray, s_m: float) -> tuple[NDArra
     return p, float(d), tangent
 
 
+def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray) -> bool:
+    """True when the straight segment from ``a_ne`` to ``b_ne`` [m] crosses no blocked (non-finite) cell
+    of ``cost`` on ``grid`` once it has left the blocked cells it may start in (a vehicle escaping from
+    an inflated obstacle starts inside one). Sampled every half cell; outside the grid counts as clear
+    (the planner keeps the path itself in the map).
+    """
+    a = np.asarray(a_ne, dtype=np.float64)
+    b = np.asarray(b_ne, dtype=np.float64)
+    L = float(np.hypot(*(b - a)))
+    n = max(int(math.ceil(L / (0.5 * grid.resolution_m))), 1)
+    left_start = False
+    for k in range(n + 1):
+        q = a + (b - a) * (k / n)
+        i, j = grid.cell_of(float(q[0]), float(q[1]))
+        if not grid.contains(i, j):
+            continue
+        free = bool(np.isfinite(cost[i, j]))
+        if free:
+            left_start = True
+        elif left_start:
+            return False
+    return True
+
+
 class SetpointGenerator:
     """Carrot-following setpoints along the latest path (see the module doc). Pure apart from config."""
 
@@ -162,12 +191,32 @@ class SetpointGenerator:
                     v = min(v, math.sqrt(v_corner**2 + 2.0 * a * d_ahead))
         return max(v, 0.0)
 
+    def lookahead_for(self, path_ne: NDArray, down_m: NDArray, p_ne: NDArray, s_m: float,
+                      costmap: "Costmap | None") -> float:
+        """The carrot distance [m]: ``lookahead_m``, halved (down to ``min_lookahead_m``) while the
+        straight chord from the vehicle to the carrot crosses a blocked cell of ``costmap``. Pure pursuit
+        cuts the inside of every corner by up to the lookahead; next to an inflated obstacle that cut
+        takes the body into it, so the carrot comes closer there and the vehicle follows the path itself.
+        """
+        L = self.planning.lookahead_m
+        if costmap is None:
+            return L
+        L_min = min(self.planning.min_lookahead_m, L)
+        while L > L_min:
+            c, _, _ = point_at(path_ne, down_m, s_m + L)
+            if chord_is_clear(costmap.cost, costmap.grid, p_ne, c):
+                return L
+            L = max(0.5 * L, L_min)
+        return L
+
     def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
-             trusted_range: float, yaw_rad: float | None = None) -> Setpoint:
+             trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None) -> Setpoint:
         """The setpoint for the vehicle at ``position_ned_m`` following ``path``.
 
         ``trusted_range`` [m] from :func:`trusted_range_m`; ``yaw_rad`` (current yaw) is held when the
-        path gives no direction. Raises ContractError on an empty path.
+        path gives no direction; ``costmap`` (optional, the latest) shortens the lookahead where the
+        chord to the carrot would cut through an inflated obstacle (:meth:`lookahead_for`). Raises
+        ContractError on an empty path.
         """
         w = np.asarray(path.waypoints_ne_m, dtype=np.float64)
         if w.ndim != 2 or w.shape[1] != 2 or len(w) == 0:
@@ -175,13 +224,14 @@ class SetpointGenerator:
         p = np.asarray(position_ned_m, dtype=np.float64)
         prog = project_on_path(w, p[:2])
         v = self.speed_limit(trusted_range, path, prog)
-        carrot_ne, carrot_down, tangent = point_at(w, path.down_m, prog.s_m + self.planning.lookahead_m)
+        lookahead = self.lookahead_for(w, path.down_m, p[:2], prog.s_m, costmap)
+        carrot_ne, carrot_down, tangent = point_at(w, path.down_m, prog.s_m + lookahead)
         to_carrot = carrot_ne - p[:2]
         dist = float(np.hypot(*to_carrot))
         if prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m:
             v = 0.0
         direction = to_carrot / dist if dist > 1e-6 else tangent
-        v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < self.planning.lookahead_m else v
+        v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
         vel_ne = direction * v_h
         if self.vehicle.kind == "copter":
             dz = carrot_down - p[2]

@@ -91,3 +91,50 @@ def test_corner_ahead_limits_speed() -> None:
     v = gen.speed_limit(100.0, path, prog)
     # radius 0.5 / tan(45 deg) = 0.5 m at the corner: v^2 <= a_lat R + 2 a d = 0.5 + 1.0
     assert v == pytest.approx(math.sqrt(0.5 + 2 * 1.0 * 0.5), rel=1e-6)
+
+
+def _block_costmap(blocked_ne_boxes: list[tuple[float, float, float, float]]):
+    """A 10 m x 10 m costmap (0.1 m cells, origin at the corner) of free cells with blocked boxes
+    (n0, n1, e0, e1) [m]."""
+    from companion.mapping.costmap import Costmap
+    from companion.mapping.grid import GridSpec
+
+    g = GridSpec.centred(5.0, 5.0, 100, 0.1)
+    cost = np.ones((100, 100), np.float32)
+    cn = g.centres_ne(np.stack(np.meshgrid(np.arange(100), np.arange(100), indexing="ij"), -1).reshape(-1, 2))
+    n, e = cn[:, 0].reshape(100, 100), cn[:, 1].reshape(100, 100)
+    for n0, n1, e0, e1 in blocked_ne_boxes:
+        cost[(n >= n0) & (n <= n1) & (e >= e0) & (e <= e1)] = np.inf
+    z = np.zeros((100, 100), np.float32)
+    return Costmap(0.0, g, cost, z, z, z, np.zeros((100, 100), bool), 0.65)
+
+
+def test_carrot_comes_closer_where_the_chord_would_cut_an_inflated_obstacle() -> None:
+    # the path turns left around a blocked block at its inside corner: a 1.5 m chord from the
+    # vehicle cuts through the block, so the carrot moves in until the chord is clear
+    wp = np.array([[1.0, 2.0], [5.0, 2.0], [5.0, 6.0]])
+    path = Path(0.0, wp, np.zeros(3), 0.0)
+    cm = _block_costmap([(4.0, 4.8, 2.2, 3.0)])
+    gen = SetpointGenerator(PlanningConfig(lookahead_m=1.5, min_lookahead_m=0.3), VehicleConfig(max_speed_m_s=2.0))
+    pos = (4.4, 2.0, 0.0)
+    from companion.planning.setpoints import chord_is_clear
+
+    far, _, _ = __import__("companion.planning.setpoints", fromlist=["point_at"]).point_at(wp, path.down_m, 0.6 + 3.4 + 1.5)
+    assert not chord_is_clear(cm.cost, cm.grid, np.array(pos[:2]), far)
+    sp_free = gen.step(path, pos, 0.0, 100.0)
+    sp = gen.step(path, pos, 0.0, 100.0, costmap=cm)
+    assert sp_free.position_ned_m[1] == pytest.approx(2.9, abs=0.05)  # 1.5 m ahead: past the corner
+    carrot = np.array(sp.position_ned_m[:2])
+    assert chord_is_clear(cm.cost, cm.grid, np.array(pos[:2]), carrot)
+    assert float(np.hypot(*(carrot - np.array(pos[:2])))) < 1.0
+    # with no obstacle near, the costmap changes nothing
+    sp_open = gen.step(path, pos, 0.0, 100.0, costmap=_block_costmap([]))
+    assert sp_open.position_ned_m == pytest.approx(sp_free.position_ned_m)
+
+
+def test_chord_starting_inside_a_blocked_cell_is_judged_after_it_leaves() -> None:
+    from companion.planning.setpoints import chord_is_clear
+
+    cm = _block_costmap([(0.0, 2.0, 0.0, 2.0), (4.0, 5.0, 0.0, 10.0)])
+    assert chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([3.5, 1.0]))
+    assert not chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([6.0, 1.0]))
