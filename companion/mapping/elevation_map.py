@@ -12,8 +12,9 @@ Layers, all ``[size, size]`` on a :class:`~companion.mapping.grid.GridSpec` (ele
 Fusion is a scalar Kalman update per cell, ``h += k (z - h)``, ``v = (1 - k) v`` with
 ``k = v / (v + r)``; a measurement more than ``fusion_gate_sigma`` combined sigma away replaces the
 cell (something moved, or the old estimate was wrong). A frame with fewer than
-``top_lower_min_points`` points in a cell cannot lower its top surface (a sparse sample of a small
-obstacle often misses its top: such a value is a lower bound, not a measurement). Every cell's variance grows by
+``top_lower_min_points`` points in a cell lowers its top surface only as a fraction
+``1 / top_lower_sparse_weight_inv`` of a measurement, and never replaces it (a sparse sample of a
+small obstacle often misses its top: such a value is closer to a lower bound than a measurement). Every cell's variance grows by
 ``decay_var_rate_m2_s`` per second of age; above ``unknown_var_m2`` the cell becomes unknown again.
 The map re-centres on the vehicle by an integer shift of all layers, keeping the overlap.
 """
@@ -61,7 +62,8 @@ class GroundBelow:
 
 @numba.njit(cache=True, nogil=True)
 def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
-                 f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate, lower_min_pts):  # pragma: no cover
+                 f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate, lower_min_pts,
+                 lower_weight_inv):  # pragma: no cover
     n0, n1 = elev.shape
     g2 = gate * gate
     for i in range(n0):
@@ -85,12 +87,17 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
                 continue
             # top surface: S = v + r; reject-and-replace outside the gate. A frame that put only a
             # few points in the cell samples its lower part as often as its top (a small rock, the
-            # thin top of a log): a lower value from it is only a lower bound, so it leaves the top
-            # alone; a densely sampled cell lowers (or clears) it as usual
+            # thin top of a log): a lower value from it counts as 1/lower_weight_inv of a measurement
+            # and never replaces the cell, so an occasionally missed top is not averaged away while
+            # a phantom seen low frame after frame still sinks; a densely sampled cell lowers (or
+            # clears) it as usual
             v = evar[i, j]
             d = z - elev[i, j]
             if d < 0.0 and f_count[i, j] < lower_min_pts:
-                pass
+                rs = r * lower_weight_inv
+                k = v / (v + rs)
+                elev[i, j] += k * d
+                evar[i, j] = (1.0 - k) * v
             elif d * d > g2 * (v + r):
                 elev[i, j] = z
                 evar[i, j] = r
@@ -219,7 +226,8 @@ class ElevationMap:
         _fuse_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
                      self.last_update_s, self.hidden, c.count, c.high, c.sigma, seg.ground, seg.hidden,
                      float(stamp_s), np.float32(self.config.min_height_var_m2),
-                     np.float32(self.config.fusion_gate_sigma), int(self.config.top_lower_min_points))
+                     np.float32(self.config.fusion_gate_sigma), int(self.config.top_lower_min_points),
+                     np.float32(self.config.top_lower_sparse_weight_inv))
         self.stamp_s = max(self.stamp_s, stamp_s)
 
     def segment(self, depth: DepthMap) -> GroundSegmentation:

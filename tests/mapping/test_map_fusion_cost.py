@@ -65,21 +65,28 @@ def test_measurement_outside_the_gate_replaces_the_cell() -> None:
 
 
 def test_sparse_lower_samples_keep_a_small_obstacles_top() -> None:
-    # a small rock's top seen once; later frames put only a couple of points in the cell, lower
-    # down (its face, not its top): they must not average the top away. A densely sampled
-    # frame that sees the cell low lowers it (a phantom is cleared).
+    # a small rock's top (0.2 m) is hit in every other frame; the frames in between put only a
+    # couple of points in the cell, lower down (its face): a plain average would settle near
+    # 0.165, below a 0.15 m step limit once the ground is subtracted noisily; the top must stay.
     cfg = _small_cfg(decay_var_rate_m2_s=0.0)
     m = ElevationMap(cfg)
     i, j = m.grid.cell_of(0.5, 0.5)
-    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.2], [0.45, 0.5, 0.2]], 0.03), m.grid, hidden_range_m=0.0), 0.0)
-    for k in range(1, 20):
-        sparse = [[0.5, 0.5, 0.14], [0.45, 0.5, 0.12]]
-        m.fuse(segment_ground(_cloud_at(sparse, 0.03), m.grid, hidden_range_m=0.0), k * 0.1)
-    assert m.elevation[i, j] == pytest.approx(0.2)
+    top = [[0.5, 0.5, 0.2], [0.45, 0.5, 0.2]]
+    face = [[0.5, 0.5, 0.14], [0.45, 0.5, 0.13]]
+    for k in range(20):
+        m.fuse(segment_ground(_cloud_at(top if k % 2 == 0 else face, 0.03), m.grid, hidden_range_m=0.0), k * 0.1)
+    assert m.elevation[i, j] > 0.19
     assert m.count[i, j] == 20
-    # a higher sparse sample still raises it (within the gate: fused)
-    m.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.22], [0.45, 0.5, 0.22]], 0.03), m.grid, hidden_range_m=0.0), 2.0)
-    assert 0.2 < m.elevation[i, j] < 0.22
+    # a phantom top seen once and then only low (sparsely) sinks, if slowly, and is never replaced
+    m2 = ElevationMap(cfg)
+    m2.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.4], [0.45, 0.5, 0.4]], 0.03), m2.grid, hidden_range_m=0.0), 0.0)
+    heights = []
+    for k in range(1, 40):
+        m2.fuse(segment_ground(_cloud_at([[0.5, 0.5, 0.0], [0.45, 0.5, 0.0]], 0.03), m2.grid, hidden_range_m=0.0), k * 0.1)
+        heights.append(float(m2.elevation[i, j]))
+    assert all(b < a for a, b in zip(heights, heights[1:]))
+    assert heights[0] > 0.35 and heights[-1] < 0.15
+    # a densely sampled frame that sees the cell low replaces it at once (outside the gate)
     dense = [[0.5, 0.5, 0.0]] * cfg.top_lower_min_points
     m.fuse(segment_ground(_cloud_at(dense, 0.03), m.grid, hidden_range_m=0.0), 2.1)
     assert m.elevation[i, j] == pytest.approx(0.0, abs=1e-6)
