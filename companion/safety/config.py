@@ -19,8 +19,8 @@ class SafetyConfig:
     slow_speed_m_s: float = 0.5  # speed limit while SLOW [m/s]
     ekf_required_flags: int = 0x002F  # EKF_STATUS_REPORT bits that must be set (att, vel h/v, pos rel, pos v)
     ekf_bad_flags: int = 0x8480  # bits that must be clear (const-pos mode, uninitialised, GPS glitch)
-    good_ticks_to_release: int = 5  # consecutive good evaluations before leaving HOLD or SLOW [-]
-    min_hold_s: float = 1.0  # the gate stays in HOLD at least this long [s]
+    good_ticks_to_release: int = 10  # consecutive good evaluations before leaving HOLD or SLOW (1 s at 10 Hz) [-]
+    min_hold_s: float = 2.0  # the gate stays in HOLD at least this long: long enough to come to a stop from cruise speed [s]
     descent_good_ticks: int = 5  # consecutive good evaluations before descent is allowed again [-]
     descent_max_slope_deg: float = 8.0  # ground below steeper than this refuses descent [deg]
     descent_max_roughness_m: float = 0.05  # ground below rougher than this refuses descent [m]

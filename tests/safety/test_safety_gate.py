@@ -83,10 +83,10 @@ def test_each_failing_input_holds_with_its_reason(change, reason) -> None:
     assert a.action is Action.HOLD
     assert any(r.startswith(reason) for r in a.hold), a.hold
     gate = SafetyGate(CFG, COPTER)
-    for k in range(15):
+    for k in range(30):  # past the initial HOLD's minimum hold time and release ticks
         gate.update(good(10.0 + k * 0.1))
     assert gate.decision.action is Action.PROCEED
-    d = gate.update(good(11.5, **change))
+    d = gate.update(good(13.0, **change))
     assert d.action is Action.HOLD and d.speed_limit_m_s == 0.0 and not d.allow_descent
     ev = gate.pop_events()[-1]
     assert ev.action is Action.HOLD and ev.text.startswith("HOLD: ") and len(ev.text) <= STATUSTEXT_MAX
@@ -137,10 +137,10 @@ def test_hysteresis_needs_consecutive_good_ticks_and_minimum_hold_time() -> None
 
 def test_descent_refused_while_scale_is_not_healthy_or_ground_unfit() -> None:
     gate = SafetyGate(SafetyConfig(descent_good_ticks=3), COPTER)
-    for k in range(15):
+    for k in range(30):
         gate.update(good(k * 0.1))
     assert gate.decision.allow_descent and gate.may_land()
-    d = gate.update(good(1.5, scale=ScaleConsensus(1.0, Verdict.DEGRADED, (), ())))
+    d = gate.update(good(3.0, scale=ScaleConsensus(3.0, Verdict.DEGRADED, (), ())))
     assert d.action is Action.SLOW and not d.allow_descent and not gate.may_land()
     assert "scale not healthy" in d.reasons
     ev = gate.pop_events()[-1]

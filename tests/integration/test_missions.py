@@ -1,0 +1,71 @@
+"""Whole missions end to end: the simulated vehicle, world and camera in this process, the real daemon
+as a separate process over loopback MAVLink, judged from the truth (sitl.harness.mission).
+
+They run in real time (about 20-60 s each) on the real pipeline: the depth-network emulator,
+scale recovery from EKF-triangulated tracks and the flat-ground prior, mapping, planning and the gate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sitl.harness.mission import MissionSpec, run_mission
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def _texts(result: dict) -> list[str]:
+    return [t["text"] for t in result["statustexts"]]
+
+
+def test_short_rover_mission_reaches_the_goal_without_collision(tmp_path):
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="medium", seed=1, max_goal_distance_m=12.0,
+                                  timeout_s=120.0), tmp_path, progress=False)
+    assert res["success"], res["outcome"]
+    assert res["collisions"] == 0 and res["min_clearance_m"] > 0
+    assert 0.5 < res["spl"] <= 1.0
+    assert res["daemon_exit_code"] == 0
+    # the ground station heard the companion start and its gate decisions
+    texts = _texts(res)
+    assert "companion: started" in texts
+    assert any(t.startswith("PROCEED") for t in texts)
+    assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):
+    res = run_mission(MissionSpec(vehicle="copter", difficulty="medium", seed=1, max_goal_distance_m=12.0,
+                                  timeout_s=120.0), tmp_path, progress=False)
+    assert res["success"], res["outcome"]
+    assert res["collisions"] == 0 and res["unsafe_descents"] == 0
+    track = np.load(tmp_path / "truth_track.npy")
+    assert (-track[-20:, 3]).min() > 1.5  # still flying at the end (no landing was asked for)
+
+
+def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_checks_agree(tmp_path):
+    """The emulator's depth network suddenly changes its affine (x1.7): the scale checks must fail, the
+    gate must hold the rover and say why to the ground station, and motion must resume once the
+    checks agree again on the new scale."""
+    spec = MissionSpec(vehicle="rover", difficulty="medium", seed=1, max_goal_distance_m=18.0, timeout_s=150.0,
+                       faults=[{"at_s": 12.0, "emulator_jump": {"scale_factor": 1.7}}])
+    res = run_mission(spec, tmp_path, progress=False)
+    texts = res["statustexts"]
+    holds = [t for t in texts if t["text"].startswith("HOLD") and "scale" in t["text"]]
+    assert holds, f"no scale HOLD reported; texts: {[t['text'] for t in texts]}"
+    t_hold = holds[0]["boot_s"]
+    track = np.load(tmp_path / "truth_track.npy")
+    t, ne = track[:, 0], track[:, 1:3]
+
+    def speed_at(ts: float) -> float:
+        i = int(np.searchsorted(t, ts))
+        j = int(np.searchsorted(t, ts + 0.5))
+        return float(np.linalg.norm(ne[min(j, len(t) - 1)] - ne[min(i, len(t) - 1)]) / 0.5)
+
+    resumed = [x for x in texts if x["boot_s"] > t_hold and not x["text"].startswith("HOLD")]
+    assert resumed, "the gate never released the hold"
+    t_resume = resumed[0]["boot_s"]
+    assert t_resume - t_hold >= 1.9  # the gate's minimum hold
+    # the rover came to a stop during the hold (braking from at most 2 m/s at 1.5 m/s^2)
+    assert min(speed_at(ts) for ts in np.arange(t_hold, t_resume, 0.1)) < 0.15
+    assert res["collisions"] == 0
+    assert res["success"], f"motion did not resume to the goal: {res['outcome']}"
