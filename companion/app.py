@@ -261,25 +261,18 @@ class Daemon:
         self.planner = Planner(cfg.planning, cfg.vehicle)
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
-        self.tracker: Any = None
-        self.metric: Any = None
-        self._prev_T_world_cam: NDArray | None = None
-        self._ekf_window: list[tuple[float, NDArray]] = []
+        self.odometry: Any = None
         log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
 
-    def _metric_source(self, frame: Frame) -> None:
-        from companion.vio.ekf_triangulation import EkfTriangulator
-        from companion.vio.frontend import FeatureTracker
+    def _odometry_for(self, frame: Frame) -> Any:
+        """The metric-odometry stage (EKF triangulation or VIO, per ``vio.source``), made on the first
+        frame (it needs the frame's intrinsics and mounting); it gets every IMU sample from then on."""
+        if self.odometry is None:
+            from companion.vio.source import MetricOdometry
 
-        if self.tracker is None:
-            self.tracker = FeatureTracker(frame.intrinsics, self.cfg.vio.frontend)
-            if self.cfg.vio.source == "ekf":
-                self.metric = EkfTriangulator(frame.intrinsics, frame.T_body_cam, self.cfg.vio.ekf)
-            else:
-                from companion.vio.estimator import VioEstimator
-
-                self.metric = VioEstimator(self.cfg.vio, frame.intrinsics, frame.T_body_cam)
-                self.link.add_imu_listener(self.metric.add_imu)
+            self.odometry = MetricOdometry(self.cfg.vio, frame.intrinsics, frame.T_body_cam)
+            self.link.add_imu_listener(self.odometry.add_imu)
+        return self.odometry
 
     def _camera_height_on_ground_m(self, st: Any) -> float | None:
         """The camera's height above the ground while the vehicle stands on it (None when airborne or
@@ -317,24 +310,11 @@ class Daemon:
         T_wc = T_wb @ frame.T_body_cam
         st = self.link.state
         ekf_ok = st.ekf_ok
-        self._metric_source(frame)
-        gray = frame.image if frame.image.ndim == 2 else _to_gray(frame.image)
-        R_cur_prev = None
-        if self._prev_T_world_cam is not None:
-            R_cur_prev = T_wc[:3, :3].T @ self._prev_T_world_cam[:3, :3]
-        self._prev_T_world_cam = T_wc
-        tracks = self.tracker.track(gray, R_cur_prev)
+        odometry = self._odometry_for(frame)
+        vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"), ekf_healthy=ekf_ok)
+        points: SparsePoints = vo.points
         t1 = time.monotonic()
-        if cfg.vio.source == "ekf":
-            pose = Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf")
-            points: SparsePoints = self.metric.add(frame.stamp_s, pose, tracks.ids, tracks.uv_px, ekf_healthy=ekf_ok)
-            health = VioHealth(frame.stamp_s, ekf_ok, int(tracks.n_tracked + tracks.n_new), float(tracks.parallax_px),
-                               ekf_ok, float(st.imu_rate_hz), tuple(self.metric.reasons) if len(points) == 0 else ())
-        else:
-            vo = self.metric.add_tracks(frame.stamp_s, tracks.ids, tracks.uv_px)
-            points = vo.points
-            health = vo.health
-        self.out.vio.put(health, frame.stamp_s)
+        self.out.vio.put(vo.health, frame.stamp_s)
         # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
@@ -369,8 +349,8 @@ class Daemon:
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
         self.stats.depth_maps += 1
-        self.stats.add_ms("frontend", (t1 - t0) * 1e3)
-        self.stats.add_ms("metric_points", (t2 - t1) * 1e3)
+        self.stats.add_ms("odometry", (t1 - t0) * 1e3)
+        self.stats.add_ms("ground_prior", (t2 - t1) * 1e3)
         self.stats.add_ms("depth", (t3 - t2) * 1e3)
         self.stats.add_ms("scale_checks", (t4 - t3) * 1e3)
 
@@ -614,12 +594,6 @@ def _concat_points(a: SparsePoints, b: SparsePoints) -> SparsePoints:
         return b
     return SparsePoints(a.stamp_s, np.concatenate([a.uv_px, b.uv_px]), np.concatenate([a.depth_m, b.depth_m]),
                         np.concatenate([a.sigma_m, b.sigma_m]), source=f"{a.source}+{b.source}")
-
-
-def _to_gray(bgr: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    import cv2
-
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("companion.app", "run the daemon against an autopilot (simulator, ArduPilot SITL or a real vehicle)"),
     "inspect": ("companion.io.inspect", "connect to a MAVLink link or .tlog and report what it provides"),
     "calibrate": ("companion.io.calibrate", "write a camera calibration file from chessboard images"),
+    "config": ("companion.config", "print the effective configuration (a file's, or the defaults)"),
 }
 # name -> (arguments for `python -m sitl`, one-line help)
 SIM_COMMANDS: dict[str, tuple[list[str], str]] = {

@@ -160,3 +160,27 @@ def to_dict(obj: Any) -> Any:
 
 def dump_config(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+EXAMPLE_HEADER = """# Example configuration of the companion daemon (every key shown with its default).
+# Copy to /etc/companion/config.yaml and edit at least mavlink.connection, camera.* and
+# depth.model_path. Units are in the key names; unknown keys are rejected at start-up.
+# Regenerate with: companion config --example > systemd/config.example.yaml
+"""
+
+
+def main(argv: list[str]) -> int:
+    """``companion config [--file FILE] [--example]``: print the effective configuration as YAML."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="companion config", description="print the effective configuration")
+    ap.add_argument("--file", help="YAML file to load (default: all defaults)")
+    ap.add_argument("--example", action="store_true", help="the commented example file (defaults)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as e:
+        print(f"companion config: {e}")
+        return 2
+    print((EXAMPLE_HEADER if args.example else "") + dump_config(cfg), end="")
+    return 0

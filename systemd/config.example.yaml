@@ -1,6 +1,7 @@
 # Example configuration of the companion daemon (every key shown with its default).
 # Copy to /etc/companion/config.yaml and edit at least mavlink.connection, camera.* and
 # depth.model_path. Units are in the key names; unknown keys are rejected at start-up.
+# Regenerate with: companion config --example > systemd/config.example.yaml
 vehicle:
   kind: rover
   footprint_radius_m: 0.35
@@ -214,6 +215,8 @@ mapping:
   hidden_min_gap_m: 0.5
   hidden_spacing_factor: 3.0
   fusion_gate_sigma: 3.0
+  top_lower_min_points: 8
+  top_lower_sparse_weight_inv: 10.0
   min_height_var_m2: 0.0004
   decay_var_rate_m2_s: 0.002
   unknown_var_m2: 0.36
@@ -234,6 +237,7 @@ planning:
   escape_radius_m: 2.0
   smoothing: true
   lookahead_m: 1.5
+  min_lookahead_m: 0.4
   trusted_sigma_m: 0.3
   stop_margin_m: 0.5
   latency_s: 0.25
@@ -253,8 +257,8 @@ safety:
   slow_speed_m_s: 0.5
   ekf_required_flags: 47
   ekf_bad_flags: 33920
-  good_ticks_to_release: 5
-  min_hold_s: 1.0
+  good_ticks_to_release: 10
+  min_hold_s: 2.0
   descent_good_ticks: 5
   descent_max_slope_deg: 8.0
   descent_max_roughness_m: 0.05

@@ -17,7 +17,6 @@ the agreement test.
 
 from __future__ import annotations
 
-import math
 
 import cv2
 import numba

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as m2  # noqa: E402
 
 from companion.errors import ContractError
 from companion.io.mavlink_link import fallback_rates_hz, statustext_chunks, type_mask_for
-from companion.io.timesync import TimeSync, min_rtt_offset_ns, round_offset_ns
+from companion.io.timesync import TimeSync, round_offset_ns
 from companion.io.vehicle_state import (
     GRAVITY_M_S2,
     StatusTextJoiner,

@@ -44,4 +44,17 @@ def test_shipped_example_config_loads_and_matches_the_defaults():
     from pathlib import Path
 
     example = Path(__file__).resolve().parents[2] / "systemd" / "config.example.yaml"
-    assert load_config(example) == Config()
+    assert load_config(example) == Config(), "stale: companion config --example > systemd/config.example.yaml"
+
+
+def test_config_command_prints_a_loadable_file(tmp_path, capsys):
+    from companion.config import main
+
+    assert main(["--example"]) == 0
+    p = tmp_path / "c.yaml"
+    p.write_text(capsys.readouterr().out)
+    assert load_config(p) == Config()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("planning: {replan_hz: fast}\n")
+    assert main(["--file", str(bad)]) == 2
+    assert "planning.replan_hz: must be a number" in capsys.readouterr().out
