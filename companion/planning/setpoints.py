@@ -16,6 +16,9 @@ below ``trusted_sigma_m``), after the latency has passed and with a margin:
     latency_s v + v^2 / (2 a) <= R_trusted - margin
     =>  v_max = a (-latency_s + sqrt(latency_s^2 + 2 (R_trusted - margin) / a))
 
+where ``margin = stop_margin_m + footprint radius + clearance_m``: an obstacle at the trusted range
+is a lethal cell, and the vehicle's centre has to stop where its inflation begins, not at the cell.
+
 and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``) and by
 the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`).
 """
@@ -171,11 +174,17 @@ class SetpointGenerator:
         self.vehicle = vehicle
         self.type_mask = type_mask_for(vehicle.kind)
 
+    @property
+    def stop_reserve_m(self) -> float:
+        """Distance [m] the stopping budget keeps short of the trusted range: the vehicle's centre must
+        stop outside the obstacle's inflation (footprint radius + clearance margin), plus the margin."""
+        return self.planning.stop_margin_m + self.vehicle.footprint_radius_m + self.planning.clearance_m
+
     def speed_limit(self, trusted_range: float, path: Path | None = None, progress: PathProgress | None = None) -> float:
         """The speed limit [m/s] from trusted range, cruise speed, path end and corners ahead."""
         a = self.vehicle.max_accel_m_s2
         v = min(self.vehicle.max_speed_m_s,
-                max_safe_speed(trusted_range, self.planning.latency_s, a, self.planning.stop_margin_m))
+                max_safe_speed(trusted_range, self.planning.latency_s, a, self.stop_reserve_m))
         if path is not None and progress is not None:
             v = min(v, math.sqrt(2.0 * a * max(progress.remaining_m, 0.0)))
             radii = corner_radii(path.waypoints_ne_m)

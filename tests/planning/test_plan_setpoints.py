@@ -54,12 +54,17 @@ def _straight(n: float = 20.0) -> Path:
 def test_setpoint_speed_obeys_trusted_range_and_cruise_speed() -> None:
     pc = PlanningConfig(latency_s=0.25, stop_margin_m=0.5, lookahead_m=1.5)
     gen = SetpointGenerator(pc, VehicleConfig(kind="rover", max_speed_m_s=3.0, max_accel_m_s2=1.5))
-    for R in (1.0, 3.0, 6.0, 30.0):
+    for R in (1.4, 3.0, 6.0, 30.0):
         sp = gen.step(_straight(), (2.0, 0.2, 0.0), 1.0, R)
         v = math.hypot(*sp.velocity_ned_m_s[:2])
-        assert v == pytest.approx(min(3.0, max_safe_speed(R, 0.25, 1.5, 0.5)), rel=1e-6)
+        # the stopping budget ends where the inflation begins: margin + footprint + clearance
+        reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
+        assert v == pytest.approx(min(3.0, max_safe_speed(R, 0.25, 1.5, reserve)), rel=1e-6)
         assert sp.type_mask == ROVER_MASK_VEL_YAW
         assert sp.velocity_ned_m_s[2] == 0.0
+    # an obstacle at the trusted range leaves no room once its inflation is counted: stop
+    reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
+    assert gen.speed_limit(reserve - 0.01) == 0.0 and gen.speed_limit(reserve + 0.2) > 0.0
     # the carrot is lookahead ahead along the path, and the velocity points at it
     assert sp.position_ned_m[0] == pytest.approx(3.5, abs=0.05)
     assert abs(sp.yaw_rad) < 0.2
