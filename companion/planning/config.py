@@ -13,6 +13,7 @@ class PlanningConfig:
     goal_tolerance_m: float = 0.5  # the goal counts as reached within this distance [m]
     escape_radius_m: float = 2.0  # start/goal inside an obstacle: search this far for a free cell [m]
     smoothing: bool = True  # shortcut the grid path with line-of-sight checks on the costmap
+    path_hysteresis: float = 0.3  # extra cost per metre off the previous path: a new route must be this much cheaper to replace it [-]
     lookahead_m: float = 1.5  # carrot distance along the path (pure pursuit) [m]
     min_lookahead_m: float = 0.4  # shortest carrot distance, used where a longer chord would cut through an inflated obstacle [m]
     trusted_sigma_m: float = 0.3  # depth counts as trusted while its 1-sigma stays below this [m]
@@ -26,6 +27,6 @@ class PlanningConfig:
         for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m"):
+        for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -137,6 +137,30 @@ class Planner:
         self.last = result
         return result
 
+    def _with_hysteresis(self, costmap: Costmap) -> NDArray[np.float32]:
+        """The cost A* searches: ``costmap.cost`` plus ``path_hysteresis`` per metre on free cells more
+        than a cell away from the previous path (none without one). Two routes of nearly equal cost
+        round an obstacle (left or right of a trunk) otherwise swap from one replan to the next as the
+        map's noise moves their costs, and a car that is told to turn the other way mid-manoeuvre swings
+        its body towards the obstacle between them; the new route now has to be cheaper by that much.
+        The surcharge keeps every cost >= 1 per metre, so A*'s heuristic stays admissible; blocked cells
+        stay blocked and the previous path's blocked cells are not made free.
+        """
+        h = self.planning.path_hysteresis
+        last = self.last
+        if h <= 0 or last is None or len(last.path.waypoints_ne_m) < 2:
+            return costmap.cost
+        g = costmap.grid
+        pts = np.array([g.frac_cell_of(float(n), float(e)) for n, e in last.path.waypoints_ne_m])
+        near = np.zeros(costmap.cost.shape, np.uint8)
+        # (i, j) -> cv2's (x = j, y = i); fixed point with 4 fractional bits for sub-cell vertices
+        poly = np.round(pts[:, ::-1] * 16).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(near, [poly], False, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
+        cost = costmap.cost.copy()
+        off = (near == 0) & np.isfinite(cost)
+        cost[off] += np.float32(h)
+        return cost
+
     def _plan(self, costmap: Costmap, start_ned_m: tuple[float, float, float], goal_ne_m: tuple[float, float],
               stamp_s: float) -> PlanResult:
         g = costmap.grid
@@ -170,7 +194,7 @@ class Planner:
             if in_map and dist_m > self.planning.goal_tolerance_m:
                 in_map = False
             g_ij = free
-        gp = astar(costmap.cost, s_ij, g_ij, res)
+        gp = astar(self._with_hysteresis(costmap), s_ij, g_ij, res)
         if gp is None:
             raise PlanningError(f"no path from cell {s_ij} to cell {g_ij}: every route is blocked")
         cells = shortcut(costmap.cost, gp.cells) if self.planning.smoothing else gp.cells

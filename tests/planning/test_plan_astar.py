@@ -199,3 +199,34 @@ def test_copter_path_height_follows_ground_plus_cruise_height() -> None:
     wp, down = res.path.waypoints_ne_m, res.path.down_m
     assert np.all(down[wp[:, 0] < 0.0] == pytest.approx(-3.0))
     assert np.all(down[wp[:, 0] > 1.6] == pytest.approx(-4.0))
+
+
+def test_replanning_keeps_its_side_of_an_obstacle_unless_the_other_is_clearly_cheaper() -> None:
+    # a block in the middle of a corridor: round it on the left (east) or the right (west) costs
+    # the same; the first plan picks a side, then the other side becomes 10 % cheaper (the map's
+    # noise): the planner stays on its side; once the other side is much cheaper, it switches
+    cost = np.ones((60, 60), np.float32)
+    cost[20:40, 25:36] = np.inf
+    cm = _costmap_from(cost)
+    p = Planner(PlanningConfig(path_hysteresis=0.3), VehicleConfig(kind="rover", turning_radius_m=0.0))
+    start, goal = cm.grid.centres_ne(np.array([[5, 30]]))[0], cm.grid.centres_ne(np.array([[55, 30]]))[0]
+
+    def side(res) -> float:
+        j = np.array([cm.grid.cell_of(n, e)[1] for n, e in res.path.waypoints_ne_m])
+        return float(np.mean(j[(j < 25) | (j >= 36)]) - 30.0)
+
+    first = side(p.plan(cm, (*start, 0.0), tuple(goal), 0.0))
+    mine = slice(36, 60) if first > 0 else slice(0, 25)
+    slightly = cost.copy()
+    slightly[:, mine] = 1.1  # the planned side is now 10 % dearer than the other
+    slightly[20:40, 25:36] = np.inf
+    cm2 = _costmap_from(slightly)
+    assert np.sign(side(p.plan(cm2, (*start, 0.0), tuple(goal), 0.2))) == np.sign(first)
+    # without hysteresis the cheaper side wins at once
+    q = Planner(PlanningConfig(path_hysteresis=0.0), VehicleConfig(kind="rover", turning_radius_m=0.0))
+    assert np.sign(side(q.plan(cm2, (*start, 0.0), tuple(goal), 0.2))) == -np.sign(first)
+    # a much cheaper other side (the planned side is costly now) wins even with hysteresis
+    costly = cost.copy()
+    costly[:, mine] = 3.0
+    costly[20:40, 25:36] = np.inf
+    assert np.sign(side(p.plan(_costmap_from(costly), (*start, 0.0), tuple(goal), 0.4))) == -np.sign(first)
