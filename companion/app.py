@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import deque
 import logging
 import math
 import signal
@@ -262,6 +263,7 @@ class Daemon:
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
         self.odometry: Any = None
+        self._imu_queue: deque[Any] = deque(maxlen=10000)
         log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
 
     def _odometry_for(self, frame: Frame) -> Any:
@@ -271,7 +273,12 @@ class Daemon:
             from companion.vio.source import MetricOdometry
 
             self.odometry = MetricOdometry(self.cfg.vio, frame.intrinsics, frame.T_body_cam)
-            self.link.add_imu_listener(self.odometry.add_imu)
+            # the link's reader thread only queues the samples (deque.append is atomic and never
+            # blocks it); the perception thread hands them over before each frame, so the odometry
+            # (not thread-safe: its IMU buffer was consolidated mid-append and raised) has one user
+            self.link.add_imu_listener(self._imu_queue.append)
+        while self._imu_queue:
+            self.odometry.add_imu(self._imu_queue.popleft())
         return self.odometry
 
     def _camera_height_on_ground_m(self, st: Any) -> float | None:
