@@ -32,6 +32,11 @@ class MappingConfig:
     unknown_var_m2: float = 0.36  # a cell whose height variance exceeds this is unknown again [m^2]
     # traversability
     max_roughness_m: float = 0.08  # height std in a 3x3 window that counts as impassable (rover) [m]
+    # an object standing on the ground (top minus ground) this tall is lethal for the rover, below its
+    # step limit because the map reads small objects low: network depth blurs their tops into the
+    # background and the slope-limited ground rises under them (a 0.20 m rock maps at 0.12-0.15 m
+    # from 1-3 m with the depth emulator, which the 0.15 m step limit let the rover drive into) [m]
+    max_obstacle_height_m: float = 0.10
     hidden_cost: float = 3.0  # extra cost of hidden ground (negative-obstacle cue) far from the vehicle [-]
     hidden_lethal_range_m: float = 4.0  # hidden ground nearer the vehicle than this is lethal (rover) [m]
     unknown_cost: float = 0.6  # extra cost of an unknown cell, relative to a free known cell [-]

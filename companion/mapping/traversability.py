@@ -5,7 +5,8 @@ Per cell (``[size, size]`` arrays on the map grid):
 - rover: step height (largest ground difference to a 3x3 neighbour, up *or down*: ground dropping
   away is a step too), slope of the ground (Sobel on 3x3 all-known windows), roughness (std of the top
   surface in a 3x3 window) and obstacle height (top minus ground) against ``max_step_m``,
-  ``max_slope_deg`` and ``max_roughness_m``; beyond any limit the cell is lethal, below it the largest
+  ``max_slope_deg``, ``max_roughness_m`` and ``max_obstacle_height_m`` (no higher than the step limit:
+  the map reads a small object's height low, see the config); beyond any limit the cell is lethal, below it the largest
   of the ratios is its traversal cost in [0, 1);
 - copter: it flies at ``cruise_height_m`` above the mapped ground, so only obstacles taller than that
   minus ``copter_vertical_clearance_m`` are lethal; lower ones cost in proportion to their height;
@@ -59,7 +60,7 @@ class Traversability:
 
 @numba.njit(cache=True, nogil=True)
 def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_deg, max_rough, h_lethal,
-                   res, unknown_cost, vi, vj, allow_r2, hidden_cost, hidden_r2):  # pragma: no cover - numba
+                   res, unknown_cost, vi, vj, allow_r2, hidden_cost, hidden_r2, max_obst):  # pragma: no cover - numba
     n0, n1 = elev.shape
     cost = np.zeros((n0, n1), dtype=np.float32)
     lethal = np.zeros((n0, n1), dtype=np.bool_)
@@ -133,7 +134,7 @@ def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_de
             if rover:
                 if down > max_step:
                     negative[i, j] = True
-                ratio = max(max(st, h) / max_step, max(sl / max_slope_deg, ro / max_rough))
+                ratio = max(max(st / max_step, h / max_obst), max(sl / max_slope_deg, ro / max_rough))
                 if ratio > 1.0 or negative[i, j]:
                     lethal[i, j] = True
             else:
@@ -171,7 +172,7 @@ def assess_layers(
         np.ascontiguousarray(hidden, dtype=np.bool_), vehicle.kind == "rover", float(vehicle.max_step_m),
         float(vehicle.max_slope_deg), float(cfg.max_roughness_m), float(h_lethal), res, float(cfg.unknown_cost),
         float(vi), float(vj), float(allow_r2), float(cfg.hidden_cost if vehicle.kind == "rover" else 0.5),
-        float(hidden_r2))
+        float(hidden_r2), float(min(cfg.max_obstacle_height_m, vehicle.max_step_m)))
     cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g = out
     return Traversability(grid, cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g)
 

@@ -161,6 +161,32 @@ def test_ditch_is_not_free_for_the_rover() -> None:
     assert not trav0.lethal[i0:i1 + 1, j0:j1 + 1].any()
 
 
+def test_small_object_is_lethal_below_the_step_limit_but_a_ground_step_is_not() -> None:
+    from companion.mapping.traversability import assess_layers
+
+    cfg = _small_cfg(max_obstacle_height_m=0.10)
+    g = GridSpec.centred(0.0, 0.0, 20, 0.2)
+    n = g.size
+    ground = np.zeros((n, n), np.float32)
+    elev = ground.copy()
+    count = np.ones((n, n), np.int32)
+    var = np.full((n, n), 1e-4, np.float32)
+    hidden = np.zeros((n, n), bool)
+    rover = VehicleConfig(kind="rover", max_step_m=0.15)
+    # a 0.12 m object standing on flat ground: lethal (below the 0.15 m step limit)
+    elev[10, 10] = 0.12
+    t = assess_layers(g, elev, var, ground, count, hidden, rover, cfg)
+    assert t.lethal[10, 10] and t.obstacle_height_m[10, 10] == pytest.approx(0.12)
+    # an 0.08 m one is not, and costs in proportion to its height
+    elev[10, 10] = 0.08
+    t = assess_layers(g, elev, var, ground, count, hidden, rover, cfg)
+    assert not t.lethal[10, 10] and t.cost[10, 10] == pytest.approx(0.8, abs=1e-5)
+    # a 0.12 m step of the ground itself (a kerb: top = ground on both sides) is driven over
+    ground2 = np.where(np.arange(n)[:, None] >= 10, np.float32(0.12), np.float32(0.0)) * np.ones((1, n), np.float32)
+    t = assess_layers(g, ground2.copy(), var, ground2, count, hidden, rover, cfg)
+    assert not t.lethal[8:12, 5:15].any()
+
+
 def test_hidden_ground_behind_an_obstacle_is_a_shadow_not_a_ditch() -> None:
     box = (3.0, 3.6, -0.6, 0.6, 0.8)
     m, seg, trav = _scene_map(AnalyticScene(boxes=[box], sigma_k=0.002), VehicleConfig(kind="rover"))
