@@ -335,7 +335,7 @@ class Daemon:
             h_home = self._camera_height_above_home_m(st, T_wc)
             if h_home is not None:
                 points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
-                                            max_depth_m=3.0 * h_home, slope_sigma_rad=0.15)
+                                            max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
         t2 = time.monotonic()
         if self.backend is None:
             dm = oracle_depth_map(frame, T_wc, cfg.depth.max_range_m)
