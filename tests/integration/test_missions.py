@@ -43,11 +43,13 @@ def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):
 
 
 def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_checks_agree(tmp_path):
-    """The emulator's depth network suddenly changes its affine (x1.7): the scale checks must fail, the
+    """The emulator's depth network suddenly changes its scale (x1.7): the scale checks must fail, the
     gate must hold the rover and say why to the ground station, and motion must resume once the
-    checks agree again on the new scale."""
+    checks agree again on the new scale. (A jump that also moves the inverse-depth shift holds the
+    rover until the shift drifts back: the missions' scale-only fit cannot represent it, and its
+    residual check keeps failing, which is the safe outcome.)"""
     spec = MissionSpec(vehicle="rover", difficulty="medium", seed=1, max_goal_distance_m=18.0, timeout_s=150.0,
-                       faults=[{"at_s": 12.0, "emulator_jump": {"scale_factor": 1.7}}])
+                       faults=[{"at_s": 12.0, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}])
     res = run_mission(spec, tmp_path, progress=False)
     texts = res["statustexts"]
     holds = [t for t in texts if t["text"].startswith("HOLD") and "scale" in t["text"]]
