@@ -76,6 +76,20 @@ class _Client:
         self.alive = True
 
 
+def _listen(host: str, port: int, backlog: int, what: str) -> socket.socket:
+    """A listening TCP socket with a short accept timeout (port 0 picks a free one)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        s.bind((host, port))
+    except OSError as e:
+        s.close()
+        raise CameraError(f"{what} cannot listen on {host}:{port}: {e}") from e
+    s.listen(backlog)
+    s.settimeout(0.2)
+    return s
+
+
 class FrameServer:
     """TCP frame server for one or more clients on ``host:port`` (port 0 = pick a free one).
 
@@ -97,15 +111,7 @@ class FrameServer:
 
     def start(self) -> "FrameServer":
         """Listen (port 0 picks a free port, kept for later restarts). Raises :class:`CameraError`."""
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((self.host, self.port))
-        except OSError as e:
-            s.close()
-            raise CameraError(f"frame server cannot listen on {self.host}:{self.port}: {e}") from e
-        s.listen(8)
-        s.settimeout(0.2)
+        s = _listen(self.host, self.port, 8, "frame server")
         self.port = int(s.getsockname()[1])
         self._listener = s
         self._thread = threading.Thread(target=self._accept_loop, args=(s,), name="frame-server", daemon=True)
@@ -468,15 +474,7 @@ class CameraControlServer:
         self._thread: threading.Thread | None = None
 
     def start(self) -> "CameraControlServer":
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((self.host, self.port))
-        except OSError as e:
-            s.close()
-            raise CameraError(f"camera control cannot listen on {self.host}:{self.port}: {e}") from e
-        s.listen(4)
-        s.settimeout(0.2)
+        s = _listen(self.host, self.port, 4, "camera control")
         self.port = int(s.getsockname()[1])
         self._sock = s
         self._thread = threading.Thread(target=self._accept, name="camera-control", daemon=True)
