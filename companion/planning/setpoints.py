@@ -7,11 +7,8 @@ the MAVLink layer transports them.
 type_mask (ArduPilot; set bit = ignore):
 
 - copter: position + velocity + yaw (2496); the velocity is ArduPilot's feed-forward;
-- rover: velocity only (3559): the rover heads along the vector at its length. With a position
-  ArduPilot Rover ignores velocity and yaw, and a velocity target stops the rover by itself 3 s after
-  the stream ends, which is the safer failure. Not velocity + yaw (2535): with a yaw the speed takes
-  the sign of the velocity's x (north in LOCAL_NED), so every southward command drove the rover
-  backwards, its body swinging through what it had just passed.
+- rover: velocity + yaw (2535): with a position ArduPilot Rover ignores velocity and yaw, and a
+  velocity target stops the rover by itself 3 s after the stream ends, which is the safer failure.
 
 Speed limit: the vehicle must be able to stop within the range in which depth is trusted (1-sigma
 below ``trusted_sigma_m``), after the latency has passed and with a margin:
@@ -52,7 +49,6 @@ COPTER_MASK_POS_VEL_YAW = 2496
 COPTER_MASK_POS_YAW = 2552
 COPTER_MASK_VEL_YAW = 2503
 ROVER_MASK_VEL_YAW = 2535
-ROVER_MASK_VELOCITY = 3559
 ROVER_MASK_POSITION = 3580
 MAV_FRAME_LOCAL_NED = 1
 
@@ -62,7 +58,7 @@ def type_mask_for(kind: str) -> int:
     if kind == "copter":
         return COPTER_MASK_POS_VEL_YAW
     if kind == "rover":
-        return ROVER_MASK_VELOCITY
+        return ROVER_MASK_VEL_YAW
     raise ContractError(f"vehicle kind must be 'rover' or 'copter', got {kind!r}")
 
 

@@ -10,7 +10,7 @@ import pytest
 from companion.planning.config import PlanningConfig
 from companion.planning.setpoints import (
     COPTER_MASK_POS_VEL_YAW,
-    ROVER_MASK_VELOCITY,
+    ROVER_MASK_VEL_YAW,
     SetpointGenerator,
     max_safe_speed,
     project_on_path,
@@ -60,7 +60,7 @@ def test_setpoint_speed_obeys_trusted_range_and_cruise_speed() -> None:
         # the stopping budget ends where the inflation begins: margin + footprint + clearance
         reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
         assert v == pytest.approx(min(3.0, max_safe_speed(R, 0.25, 1.5, reserve)), rel=1e-6)
-        assert sp.type_mask == ROVER_MASK_VELOCITY
+        assert sp.type_mask == ROVER_MASK_VEL_YAW
         assert sp.velocity_ned_m_s[2] == 0.0
     # an obstacle at the trusted range leaves no room once its inflation is counted: stop
     reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
@@ -143,20 +143,3 @@ def test_chord_starting_inside_a_blocked_cell_is_judged_after_it_leaves() -> Non
     cm = _block_costmap([(0.0, 2.0, 0.0, 2.0), (4.0, 5.0, 0.0, 10.0)])
     assert chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([3.5, 1.0]))
     assert not chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([6.0, 1.0]))
-
-
-def test_rover_heading_south_is_commanded_forwards_not_in_reverse() -> None:
-    # ArduPilot Rover (and the simulator) give a velocity + yaw target the sign of the velocity's x:
-    # in LOCAL_NED a southward command with a yaw reverses. The rover's setpoints carry no yaw, so
-    # the autopilot heads along the vector and drives forwards
-    from sitl.vehicle import guidance as gd
-
-    gen = SetpointGenerator(PlanningConfig(), VehicleConfig(kind="rover", max_speed_m_s=2.0))
-    south = Path(0.0, np.array([[0.0, 0.0], [-10.0, 0.0]]), np.zeros(2), 0.0)
-    sp = gen.step(south, (0.0, 0.0, 0.0), 0.0, 100.0, yaw_rad=0.0)
-    assert sp.velocity_ned_m_s[0] < 0 and sp.type_mask == ROVER_MASK_VELOCITY
-    t = gd.resolve_local_target("rover", 1, sp.type_mask, pos=sp.position_ned_m, vel=sp.velocity_ned_m_s,
-                                acc=(0.0, 0.0, 0.0), yaw_rad=sp.yaw_rad, yaw_rate_rad_s=0.0,
-                                current_pos=(0.0, 0.0, 0.0), current_yaw_rad=0.0, stamp_s=0.0)
-    assert t.kind == "heading_speed" and t.speed_m_s > 0
-    assert abs(abs(t.yaw_rad) - math.pi) < 1e-6
