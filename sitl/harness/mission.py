@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
     ap.add_argument("--scenario", default="forest")
     ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
                     help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound)")
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf", help="source of the sparse metric points")
