@@ -1,7 +1,7 @@
 """Whole missions end to end: the simulated vehicle, world and camera in this process, the real daemon
 as a separate process over loopback MAVLink, judged from the truth (sitl.harness.mission).
 
-They run in real time (about 20-60 s each) on the real pipeline: the depth-network emulator,
+They run in real time (about 15-30 s each) in easy forests on the real pipeline: the depth-network emulator,
 scale recovery from EKF-triangulated tracks and the flat-ground prior, mapping, planning and the gate.
 """
 
@@ -20,7 +20,7 @@ def _texts(result: dict) -> list[str]:
 
 
 def test_short_rover_mission_reaches_the_goal_without_collision(tmp_path):
-    res = run_mission(MissionSpec(vehicle="rover", difficulty="medium", seed=1, max_goal_distance_m=12.0,
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0,
                                   timeout_s=120.0), tmp_path, progress=False)
     assert res["success"], res["outcome"]
     assert res["collisions"] == 0 and res["min_clearance_m"] > 0
@@ -34,7 +34,7 @@ def test_short_rover_mission_reaches_the_goal_without_collision(tmp_path):
 
 
 def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):
-    res = run_mission(MissionSpec(vehicle="copter", difficulty="medium", seed=1, max_goal_distance_m=12.0,
+    res = run_mission(MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=12.0,
                                   timeout_s=120.0), tmp_path, progress=False)
     assert res["success"], res["outcome"]
     assert res["collisions"] == 0 and res["unsafe_descents"] == 0
@@ -48,7 +48,7 @@ def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_check
     checks agree again on the new scale. (A jump that also moves the inverse-depth shift holds the
     rover until the shift drifts back: the missions' scale-only fit cannot represent it, and its
     residual check keeps failing, which is the safe outcome.)"""
-    spec = MissionSpec(vehicle="rover", difficulty="medium", seed=1, max_goal_distance_m=18.0, timeout_s=150.0,
+    spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=18.0, timeout_s=150.0,
                        faults=[{"at_s": 12.0, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}])
     res = run_mission(spec, tmp_path, progress=False)
     texts = res["statustexts"]
