@@ -331,8 +331,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="companion sim", description="Run one simulated mission end to end.")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
     ap.add_argument("--scenario", default="forest")
-    ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
-    ap.add_argument("--seed", type=int, default=2)
+    # the default is the scene class the pipeline crosses reliably today (3 of 3 runs); medium is the
+    # benchmark's target (companion bench nav), where it succeeds in a minority of seeds so far
+    ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="easy")
+    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
                     help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound)")
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf", help="source of the sparse metric points")
