@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,14 +69,15 @@ def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
 # --------------------------------------------------------------------------------------------
 # depth backends: all return either RelativeDepth (to be scaled) or, for the oracle, a DepthMap
 # --------------------------------------------------------------------------------------------
-class DepthBackend:
-    name = "base"
+class DepthBackend(Protocol):
+    """Turns a camera frame into the network's relative inverse depth."""
 
-    def infer(self, frame: Frame) -> RelativeDepth:
-        raise NotImplementedError  # pragma: no cover - interface
+    name: str
+
+    def infer(self, frame: Frame) -> RelativeDepth: ...
 
 
-class EmulatorBackend(DepthBackend):
+class EmulatorBackend:
     """Simulation only: the relative inverse depth the simulator's *depth-network emulator* attached
     to the frame (the simulator degrades its truth the way a network would; the daemon never sees
     the truth through this backend)."""
@@ -93,7 +94,7 @@ class EmulatorBackend(DepthBackend):
         return RelativeDepth(frame.stamp_s, np.asarray(rel, dtype=np.float32), "emulator")
 
 
-class OnnxBackend(DepthBackend):
+class OnnxBackend:
     """Depth Anything V2 (or any contract-conforming network) through onnxruntime."""
 
     name = "onnx"

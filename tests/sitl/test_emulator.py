@@ -188,12 +188,10 @@ def test_bad_input_is_rejected() -> None:
         DepthNetworkEmulator(EmulatorParams(smooth_noise_share=2.0))
 
 
-def test_on_rendered_forest_when_renderer_exists() -> None:
-    try:
-        from sitl.camera.render import Renderer
-        from sitl.world import generate_world
-    except ImportError as e:
-        pytest.skip(f"renderer not available in this tree yet ({e}); synthetic scenes cover the claim")
+def test_on_rendered_forest() -> None:
+    from sitl.camera.render import Renderer
+    from sitl.world import generate_world
+
     from companion.geometry import R_body_cam_forward, make_T
     from companion.types import CameraIntrinsics
 
