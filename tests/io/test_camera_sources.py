@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from netutil import wait_until
 
 from companion.errors import CameraError
 from companion.io import framestream as fs
@@ -38,13 +39,7 @@ def _img(i: int) -> np.ndarray:
 
 
 def _wait(pred, timeout_s: float = 5.0) -> bool:
-    """Poll a condition (health is a snapshot, there is no event to wait on) until it holds."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
+    return wait_until(pred, timeout_s)
 
 
 @pytest.fixture

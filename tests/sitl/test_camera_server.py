@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from netutil import wait_until
 
 from companion.io import framestream as fs
 from companion.io.camera import SimStreamSource
@@ -47,12 +48,7 @@ def _truth(world, boot_s: float) -> VehicleTruth:
 
 
 def _wait(pred, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
+    return wait_until(pred, timeout_s)
 
 
 class Rig:
