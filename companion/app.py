@@ -59,6 +59,8 @@ log = logging.getLogger("companion.app")
 
 EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
+# how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
+POSE_WAIT_S = 0.1
 
 
 def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
@@ -193,6 +195,7 @@ class Daemon:
         # shared cores is several times slower for the small solves of VIO and the scale fit
         limit_blas_threads(1)
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
+        self.link.add_pose_listener(self._on_pose_sample)
         try:
             st = self.link.wait_connected(timeout_s=30.0)
             log.info("autopilot: %s %s, system %s, mode %s", st.autopilot, st.vehicle_type, st.system_id, st.mode)
@@ -311,6 +314,9 @@ class Daemon:
         self.stats.add_ms("frame_age_at_arrival", (t0 - frame.stamp_s) * 1e3)
         self.stats.frames += 1
         self._last_frame = frame
+        # interpolate the pose at the capture time: wait for the telemetry sample after it (it is
+        # usually in flight while the frame arrives) rather than hold the one before
+        self.poses.wait_covering(frame.stamp_s, timeout_s=POSE_WAIT_S)
         T_wb = self.poses.T_world_body_at(frame.stamp_s)
         if T_wb is None:
             log.debug("no EKF pose at frame %d (%.3f s): skipped", frame.frame_no, frame.stamp_s)
@@ -426,11 +432,12 @@ class Daemon:
             self.executor.report_result(cmd, False, str(e))
 
     # -- the control loop ---------------------------------------------------------------------
-    def _sample_pose(self, st: Any) -> None:
-        if st.position_ned_m is not None and st.position_stamp_s is not None:
-            self.poses.add_position(st.position_stamp_s, np.asarray(st.position_ned_m))
-        if st.attitude_q_wxyz is not None and st.attitude_stamp_s is not None:
-            self.poses.add_attitude(st.attitude_stamp_s, np.asarray(st.attitude_q_wxyz))
+    def _on_pose_sample(self, kind: str, stamp_s: float, value: tuple[float, ...]) -> None:
+        """Every position and attitude sample goes into the trajectory (receive thread)."""
+        if kind == "position":
+            self.poses.add_position(stamp_s, np.asarray(value))
+        else:
+            self.poses.add_attitude(stamp_s, np.asarray(value))
 
     @staticmethod
     def _yaw(st: Any) -> float:
@@ -500,7 +507,6 @@ class Daemon:
         while not self._stop.is_set():
             now = time.monotonic()
             st = self.link.state
-            self._sample_pose(st)
             decision = self.gate.update(self._gate_inputs(now, st))
             for ev in self.gate.pop_events():
                 self.link.statustext(ev.text, severity=ev.severity)

@@ -72,15 +72,33 @@ class PoseHistory:
         self._pos = _Series(maxlen)
         self._att = _Series(maxlen)
         self._lock = threading.Lock()
+        self._added = threading.Condition(self._lock)
         self.max_extrapolation_s = max_extrapolation_s
 
     def add_position(self, stamp_s: float, position_ned_m: NDArray) -> None:
         with self._lock:
             self._pos.add(stamp_s, position_ned_m)
+            self._added.notify_all()
 
     def add_attitude(self, stamp_s: float, q_wxyz: NDArray) -> None:
         with self._lock:
             self._att.add(stamp_s, q_wxyz)
+            self._added.notify_all()
+
+    def wait_covering(self, stamp_s: float, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` until both position and attitude have a sample at or after
+        ``stamp_s`` (so the pose at ``stamp_s`` is interpolated, not held from an older sample).
+
+        A camera frame usually arrives before the telemetry sample that follows its capture; holding
+        the older attitude instead tilts the whole cloud by whatever the vehicle pitched meanwhile (a
+        rover on rough ground: degrees in 50 ms, decimetres of phantom height at 10 m). Returns
+        whether the stamp is covered.
+        """
+        def covered() -> bool:
+            return bool(self._pos.t and self._att.t and min(self._pos.t[-1], self._att.t[-1]) >= stamp_s)
+
+        with self._lock:
+            return self._added.wait_for(covered, timeout=max(timeout_s, 0.0))
 
     def T_world_body_at(self, stamp_s: float) -> NDArray[np.float64] | None:
         with self._lock:

@@ -216,11 +216,12 @@ class MavlinkLink:
         self._imu_listeners: list[Callable[[ImuSample], None]] = []
         self._msg_listeners: dict[str, list[Callable[[dict[str, Any], float], None]]] = {}
         self._statustext_listeners: list[Callable[[StatusText], None]] = []
+        self._pose_listeners: list[Callable[[str, float, tuple[float, ...]], None]] = []
         self.timesync = TimeSync()
         self._tracker = VehicleStateTracker(
             target_system=cfg.target_system, heartbeat_timeout_s=cfg.heartbeat_timeout_s,
             timesync=self.timesync, on_imu=self._on_imu, on_reboot=self._on_reboot,
-            on_statustext=self._on_statustext, require_timesync=not replay,
+            on_statustext=self._on_statustext, on_pose=self._on_pose, require_timesync=not replay,
             timesync_grace_s=cfg.timesync_grace_s)
         self._pending_cmd: int | None = None
         self._ack: Any = None
@@ -372,6 +373,11 @@ class MavlinkLink:
         """Call ``fn(sample)`` for every ImuSample (on the receive thread)."""
         self._imu_listeners.append(fn)
 
+    def add_pose_listener(self, fn: Callable[[str, float, tuple[float, ...]], None]) -> None:
+        """Call ``fn(kind, stamp_s, value)`` for every position ("position", NED m) and attitude
+        ("attitude", quaternion wxyz) sample, stamped on the autopilot's clock mapped to ours (receive thread)."""
+        self._pose_listeners.append(fn)
+
     def add_statustext_listener(self, fn: Callable[[StatusText], None]) -> None:
         self._statustext_listeners.append(fn)
 
@@ -491,6 +497,13 @@ class MavlinkLink:
                  msg.command, msg.get_srcSystem(), msg.get_srcComponent())
         return self._mavlink.MAVLink_command_ack_message(
             msg.command, MAV_RESULT_UNSUPPORTED, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _on_pose(self, kind: str, stamp_s: float, value: tuple[float, ...]) -> None:
+        for fn in self._pose_listeners:
+            try:
+                fn(kind, stamp_s, value)
+            except Exception:  # a listener must not kill the receive thread
+                log.exception("pose listener failed")
 
     def _on_imu(self, sample: ImuSample) -> None:
         try:

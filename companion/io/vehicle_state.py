@@ -423,7 +423,9 @@ class VehicleStateTracker:
     ``target_system``: lock onto this system id (0 = the first autopilot HEARTBEAT).
     ``heartbeat_timeout_s``: the link is reported lost after this long without a HEARTBEAT.
     ``imu_source``: the IMU message type turned into samples (None = the first one seen).
-    ``on_imu``, ``on_reboot``, ``on_statustext``: callbacks (called with the tracker's caller's lock held).
+    ``on_imu``, ``on_reboot``, ``on_statustext``: callbacks (called with the tracker's caller's lock held);
+    ``on_pose``: ``fn(kind, stamp_s, value)`` for every accepted pose sample, ``kind`` "position" (NED
+    metres) or "attitude" (quaternion w, x, y, z), so a trajectory can keep every sample, not only the latest.
     ``require_timesync``: emit IMU samples only once a TIMESYNC round gives the clock offset (live
     links), so the switch from the arrival-time fallback cannot make stamps jump; replays use the
     fallback, and so does a live link whose autopilot leaves TIMESYNC unanswered for
@@ -439,6 +441,7 @@ class VehicleStateTracker:
         on_imu: Callable[[ImuSample], None] | None = None,
         on_reboot: Callable[[int], None] | None = None,
         on_statustext: Callable[[StatusText], None] | None = None,
+        on_pose: Callable[[str, float, tuple[float, ...]], None] | None = None,
         statustext_keep: int = 50,
         require_timesync: bool = False,
         timesync_grace_s: float = 3.0,
@@ -450,6 +453,7 @@ class VehicleStateTracker:
         self.on_imu = on_imu
         self.on_reboot = on_reboot
         self.on_statustext = on_statustext
+        self.on_pose = on_pose
         self.require_timesync = require_timesync
         self.imu_waiting_sync = 0  # samples dropped before the first TIMESYNC round (live links)
         self.timesync_grace_s = timesync_grace_s
@@ -645,6 +649,8 @@ class VehicleStateTracker:
         self.m.position_ned_m = (float(msg.x), float(msg.y), float(msg.z))
         self.m.velocity_ned_m_s = (float(msg.vx), float(msg.vy), float(msg.vz))
         self.m.position_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
+        if self.on_pose is not None:
+            self.on_pose("position", self.m.position_stamp_s, self.m.position_ned_m)
 
     def _imu_period(self, dt_s: float) -> None:
         """Track the IMU period (EMA over normal steps) and count gaps (> 3 periods)."""
@@ -676,6 +682,8 @@ class VehicleStateTracker:
         self.m.attitude_q = tuple(float(c) / n for c in q)  # type: ignore[assignment]
         self.m.attitude_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
         self.m.quat_seen = True
+        if self.on_pose is not None:
+            self.on_pose("attitude", self.m.attitude_stamp_s, self.m.attitude_q)
 
     def _attitude(self, msg: Any, now_s: float) -> None:
         if self.m.quat_seen:
@@ -686,6 +694,8 @@ class VehicleStateTracker:
             return
         self.m.attitude_q = quat_from_euler(*rpy)
         self.m.attitude_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
+        if self.on_pose is not None:
+            self.on_pose("attitude", self.m.attitude_stamp_s, self.m.attitude_q)
 
     def _global_position(self, msg: Any, now_s: float) -> None:
         g = self._geo(msg.lat, msg.lon, msg.alt)

@@ -245,3 +245,24 @@ def test_downward_rangefinder_only():
     assert (r.distance_m, r.min_m, r.max_m, r.in_range) == (1.5, 0.2, 7.0, True)
     feed(m2.MAVLink_distance_sensor_message(2, 20, 700, 900, 0, 0, 25, 0), 2.0)  # beyond max
     assert tr.snapshot(2.0).rangefinder.in_range is False
+
+
+def test_every_pose_sample_reaches_the_pose_listener_and_bad_ones_do_not():
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = m2.MAVLink(None)
+    seen = []
+    tr = VehicleStateTracker(on_pose=lambda kind, t, v: seen.append((kind, t, v)))
+
+    def feed(msg, t):
+        tr.handle(parser.parse_buffer(msg.pack(mav))[0], t)
+
+    feed(m2.MAVLink_heartbeat_message(10, 3, 1, 0, 3, 3), 0.0)
+    for k in range(3):  # three samples between two snapshots: a trajectory needs all three
+        feed(m2.MAVLink_local_position_ned_message(1000 + 50 * k, 1.0 * k, 0.0, 0.0, 0, 0, 0), 1.0 + 0.05 * k)
+        feed(m2.MAVLink_attitude_quaternion_message(1000 + 50 * k, 1.0, 0.0, 0.0, 0.0, 0, 0, 0), 1.0 + 0.05 * k)
+    feed(m2.MAVLink_attitude_quaternion_message(1200, float("nan"), 0.0, 0.0, 0.0, 0, 0, 0), 1.2)  # rejected
+    assert [s[0] for s in seen] == ["position", "attitude"] * 3
+    assert [s[2][0] for s in seen if s[0] == "position"] == [0.0, 1.0, 2.0]
+    assert [s[1] for s in seen if s[0] == "position"] == pytest.approx([1.0, 1.05, 1.1])  # no TIMESYNC yet: arrival

@@ -33,3 +33,21 @@ def test_slerp_halfway_is_half_the_angle():
     q1 = quat_from_R(R_from_euler(0, 0, 1.0))
     q = slerp(q0, q1, 0.5)
     np.testing.assert_allclose(q, quat_from_R(R_from_euler(0, 0, 0.5)), atol=1e-12)
+
+
+def test_wait_covering_returns_once_a_later_sample_arrives_and_times_out_otherwise():
+    import threading
+
+    h = PoseHistory()
+    h.add_position(1.0, [0, 0, 0])
+    h.add_attitude(1.0, [1, 0, 0, 0])
+    assert h.wait_covering(1.0, timeout_s=0.0)
+    assert not h.wait_covering(1.05, timeout_s=0.05)  # nothing after 1.05 s arrives
+
+    def later():
+        h.add_position(1.1, [1, 0, 0])
+        h.add_attitude(1.1, [1, 0, 0, 0])
+
+    threading.Timer(0.05, later).start()
+    assert h.wait_covering(1.05, timeout_s=5.0)
+    np.testing.assert_allclose(h.T_world_body_at(1.05)[:3, 3], [0.5, 0, 0], atol=1e-9)  # interpolated, not held
