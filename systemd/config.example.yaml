@@ -162,6 +162,8 @@ vio:
     min_distance_px: 15.0
     klt_window_px: 21
     klt_levels: 3
+    klt_levels_predicted: 1
+    predict_flow: true
     fb_max_px: 1.0
     ransac_px: 1.0
     rotation_check_px: 25.0
@@ -206,6 +208,7 @@ mapping:
   cloud_stride_px: 4
   max_range_m: 15.0
   max_point_sigma_m: 0.3
+  attitude_sigma_rad: 0.005
   min_range_m: 0.2
   ground_slope_limit_deg: 35.0
   obstacle_threshold_m: 0.12
@@ -221,6 +224,7 @@ mapping:
   decay_var_rate_m2_s: 0.002
   unknown_var_m2: 0.36
   max_roughness_m: 0.08
+  max_obstacle_height_m: 0.1
   hidden_cost: 3.0
   hidden_lethal_range_m: 4.0
   unknown_cost: 0.6
@@ -236,6 +240,7 @@ planning:
   goal_tolerance_m: 0.5
   escape_radius_m: 2.0
   smoothing: true
+  path_hysteresis: 0.3
   lookahead_m: 1.5
   min_lookahead_m: 0.4
   trusted_sigma_m: 0.3

@@ -12,7 +12,8 @@ class MappingConfig:
     # point cloud
     cloud_stride_px: int = 4  # keep every n-th pixel in rows and columns [px]
     max_range_m: float = 15.0  # depth beyond this is not mapped [m]
-    max_point_sigma_m: float = 0.3  # points whose depth 1-sigma exceeds this are not mapped: far, uncertain points land in the wrong cells and linger [m]
+    max_point_sigma_m: float = 0.3  # points whose depth 1-sigma, projected on the horizontal or the vertical, exceeds this are not mapped: far, uncertain points land in the wrong cells and linger [m]
+    attitude_sigma_rad: float = 0.005  # attitude 1-sigma behind each point's height sigma (times its range) [rad]
     min_range_m: float = 0.2  # depth nearer than this is not mapped (lens, own body) [m]
     # ground segmentation
     ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]

@@ -233,7 +233,8 @@ class ElevationMap:
     def segment(self, depth: DepthMap) -> GroundSegmentation:
         """Cloud + ground split of ``depth`` on the current grid (no state change)."""
         cfg = self.config
-        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m)
+        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m,
+                              cfg.attitude_sigma_rad)
         return segment_ground(cloud, self.grid, cfg.ground_slope_limit_deg, cfg.obstacle_threshold_m,
                               cfg.ground_smoothing, cfg.hidden_range_m, cfg.hidden_min_gap_m,
                               cfg.hidden_spacing_factor, self.overhead_m)

@@ -45,7 +45,8 @@ class Mapper:
         cfg = self.config
         t0 = time.thread_time()
         self.map.recenter(float(vehicle_ned_m[0]), float(vehicle_ned_m[1]))
-        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m)
+        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m,
+                              cfg.attitude_sigma_rad)
         t1 = time.thread_time()
         seg = segment_ground(cloud, self.map.grid, cfg.ground_slope_limit_deg, cfg.obstacle_threshold_m,
                              cfg.ground_smoothing, cfg.hidden_range_m, cfg.hidden_min_gap_m,

@@ -35,7 +35,32 @@ def test_fronto_parallel_plane_lands_at_its_depth_and_extent() -> None:
     half = 4.0 * (K.width - 1) / 2 / K.fx
     assert p[:, 0].min() == pytest.approx(10.0 - half, abs=1e-4)
     assert p[:, 0].max() == pytest.approx(10.0 + half, abs=1e-4)
-    np.testing.assert_allclose(cloud.sigma_m, 0.05)
+    # camera z is world down here: the depth sigma projects fully on the height, plus range x attitude sigma
+    rng = np.linalg.norm(p - np.array([10.0, -3.0, -2.0]), axis=1)
+    np.testing.assert_allclose(cloud.sigma_m, np.hypot(0.05, 0.005 * rng), rtol=1e-4)
+
+
+def test_height_sigma_is_the_vertical_projection_and_acceptance_bounds_both_projections() -> None:
+    # a camera looking horizontally north (optical z = north, y = down), 0.5 m above flat ground
+    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    T = make_T(R, [0.0, 0.0, -0.5])
+    d = np.full((K.height, K.width), np.nan, np.float32)
+    rows = np.arange(K.height)
+    below = (rows - K.cy) / K.fy  # ray down per metre of z-depth
+    ground_rows = below > 0.02
+    d[ground_rows, :] = (0.5 / below[ground_rows])[:, None]
+    ok = np.isfinite(d) & (d <= 12.0)
+    sig = np.where(ok, 0.05 * d, np.nan).astype(np.float32)  # 5 % of depth
+    dm = DepthMap(1.0, np.where(ok, d, np.nan).astype(np.float32), sig, ok, K, T, "t")
+    cloud = depth_to_cloud(dm, stride_px=1, max_range_m=12.0, max_sigma_m=0.3, attitude_sigma_rad=0.0)
+    p = cloud.points_ned_m
+    np.testing.assert_allclose(p[:, 2], 0.0, atol=1e-4)  # on the ground
+    # height sigma = depth sigma x ray_down: at z 4 m the depth sigma is 0.2 m, the height's 0.025 m
+    near4 = np.abs(p[:, 0] - 4.0) < 0.2
+    assert near4.any()
+    np.testing.assert_allclose(cloud.sigma_m[near4], 0.05 * 0.5, rtol=0.05)
+    # accepted only while the horizontal projection (~ the depth sigma here) stays <= 0.3 m: z <= 6 m
+    assert 5.8 < p[:, 0].max() <= 6.0 + 1e-3
 
 
 def test_cloud_filters_invalid_far_and_uncertain_pixels_and_strides() -> None:
