@@ -7,8 +7,14 @@ the MAVLink layer transports them.
 type_mask (ArduPilot; set bit = ignore):
 
 - copter: position + velocity + yaw (2496); the velocity is ArduPilot's feed-forward;
-- rover: velocity + yaw (2535): with a position ArduPilot Rover ignores velocity and yaw, and a
-  velocity target stops the rover by itself 3 s after the stream ends, which is the safer failure.
+- rover: velocity only (3559) while moving, velocity + yaw (2535) with zero velocity when stopped.
+  With a position ArduPilot Rover ignores velocity and yaw, and a velocity target stops the rover by
+  itself 3 s after the stream ends, which is the safer failure. Velocity *with* a yaw (or yaw rate)
+  makes ArduPilot Rover drive backwards whenever the velocity's north component is negative (it
+  signs the speed with ``vx``, even in LOCAL_NED): a path heading anywhere south of east-west would
+  reverse the rover into what it has not seen. Velocity alone gives heading = the velocity's
+  direction and a positive speed. A zero velocity carries the current yaw, so a skid-steer rover
+  does not pivot to north (the heading of a zero vector).
 
 Speed limit: the vehicle must be able to stop within the range in which depth is trusted (1-sigma
 below ``trusted_sigma_m``), after the latency has passed and with a margin:
@@ -49,6 +55,7 @@ COPTER_MASK_POS_VEL_YAW = 2496
 COPTER_MASK_POS_YAW = 2552
 COPTER_MASK_VEL_YAW = 2503
 ROVER_MASK_VEL_YAW = 2535
+ROVER_MASK_VELOCITY = 3559
 ROVER_MASK_POSITION = 3580
 MAV_FRAME_LOCAL_NED = 1
 
@@ -58,7 +65,7 @@ def type_mask_for(kind: str) -> int:
     if kind == "copter":
         return COPTER_MASK_POS_VEL_YAW
     if kind == "rover":
-        return ROVER_MASK_VEL_YAW
+        return ROVER_MASK_VELOCITY
     raise ContractError(f"vehicle kind must be 'rover' or 'copter', got {kind!r}")
 
 
@@ -256,4 +263,8 @@ class SetpointGenerator:
             yaw = float(yaw_rad)
         else:
             yaw = math.atan2(tangent[1], tangent[0])
-        return Setpoint(stamp_s, target, (float(vel_ne[0]), float(vel_ne[1]), vd), yaw, self.type_mask)
+        mask = self.type_mask
+        if self.vehicle.kind == "rover" and not v_h > 1e-3:
+            vel_ne = np.zeros(2)
+            mask = ROVER_MASK_VEL_YAW
+        return Setpoint(stamp_s, target, (float(vel_ne[0]), float(vel_ne[1]), vd), yaw, mask)

@@ -11,6 +11,7 @@ from companion.planning.config import PlanningConfig
 from companion.planning.setpoints import (
     COPTER_MASK_POS_VEL_YAW,
     ROVER_MASK_VEL_YAW,
+    ROVER_MASK_VELOCITY,
     SetpointGenerator,
     max_safe_speed,
     project_on_path,
@@ -60,7 +61,8 @@ def test_setpoint_speed_obeys_trusted_range_and_cruise_speed() -> None:
         # the stopping budget ends where the inflation begins: margin + footprint + clearance
         reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
         assert v == pytest.approx(min(3.0, max_safe_speed(R, 0.25, 1.5, reserve)), rel=1e-6)
-        assert sp.type_mask == ROVER_MASK_VEL_YAW
+        # moving: velocity only; stopped: zero velocity with a yaw (see the setpoints module doc)
+        assert sp.type_mask == (ROVER_MASK_VELOCITY if v > 0 else ROVER_MASK_VEL_YAW)
         assert sp.velocity_ned_m_s[2] == 0.0
     # an obstacle at the trusted range leaves no room once its inflation is counted: stop
     reserve = 0.5 + gen.vehicle.footprint_radius_m + pc.clearance_m
@@ -143,3 +145,24 @@ def test_chord_starting_inside_a_blocked_cell_is_judged_after_it_leaves() -> Non
     cm = _block_costmap([(0.0, 2.0, 0.0, 2.0), (4.0, 5.0, 0.0, 10.0)])
     assert chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([3.5, 1.0]))
     assert not chord_is_clear(cm.cost, cm.grid, np.array([1.0, 1.0]), np.array([6.0, 1.0]))
+
+
+def test_rover_heading_south_gets_velocity_only_so_ardupilot_does_not_reverse_it() -> None:
+    """ArduPilot Rover signs the speed of a velocity+yaw target with vx: south would mean reverse."""
+    from sitl.vehicle.guidance import resolve_local_target
+
+    gen = SetpointGenerator(PlanningConfig(), VehicleConfig(kind="rover"))
+    south = Path(0.0, np.array([[0.0, 0.0], [-10.0, 1.0]]), np.zeros(2), 10.05)
+    sp = gen.step(south, (0.0, 0.0, 0.0), 1.0, 30.0, math.pi)
+    assert sp.type_mask == ROVER_MASK_VELOCITY and sp.velocity_ned_m_s[0] < -0.5
+    # the simulated autopilot, which follows ArduPilot's rule, drives it forward heading south
+    t = resolve_local_target("rover", 1, sp.type_mask, sp.position_ned_m, sp.velocity_ned_m_s, (0.0, 0.0, 0.0),
+                             sp.yaw_rad, 0.0, (0.0, 0.0, 0.0), math.pi, 1.0)
+    assert t.kind == "heading_speed" and t.speed_m_s > 0.5 and abs(abs(t.yaw_rad) - math.pi) < 0.2
+    # the same velocity with a yaw would have reversed it
+    t2 = resolve_local_target("rover", 1, ROVER_MASK_VEL_YAW, sp.position_ned_m, sp.velocity_ned_m_s,
+                              (0.0, 0.0, 0.0), sp.yaw_rad, 0.0, (0.0, 0.0, 0.0), math.pi, 1.0)
+    assert t2.speed_m_s < 0
+    # at the goal: zero velocity, with the current yaw
+    stop = gen.step(south, (-10.0, 1.0, 0.0), 2.0, 30.0, 3.0)
+    assert stop.type_mask == ROVER_MASK_VEL_YAW and stop.velocity_ned_m_s[:2] == (0.0, 0.0)
