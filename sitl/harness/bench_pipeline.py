@@ -271,7 +271,8 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
         t = [time.perf_counter()]
         c = [time.thread_time()]
-        cloud = depth_to_cloud(dm, mcfg.cloud_stride_px, mcfg.min_range_m, mcfg.max_range_m, mcfg.max_point_sigma_m)
+        cloud = depth_to_cloud(dm, mcfg.cloud_stride_px, mcfg.min_range_m, mcfg.max_range_m, mcfg.max_point_sigma_m,
+                               mcfg.attitude_sigma_rad)
         t.append(time.perf_counter())
         c.append(time.thread_time())
         emap.recenter(pos[0], pos[1])
@@ -324,12 +325,18 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         stages_cpu_ms={s: stats(v) for s, v in cpu.items()})
 
 
-def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
-                          max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15) -> dict[str, object]:
-    """One forest mission with the *oracle* depth (rendered truth, nominal sigma) and an ideal vehicle
-    (unicycle: turns at <= 1.5 rad/s towards the setpoint velocity, no MAVLink, no latency).
+def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
+                   max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15,
+                   depth: str = "oracle", width: int = 320, height: int = 240,
+                   mapping_overrides: dict[str, object] | None = None) -> dict[str, object]:
+    """One forest mission with an ideal vehicle (unicycle resting on the terrain: turns at <= 1.5
+    rad/s towards the setpoint velocity, no MAVLink, no latency, true pose).
 
-    An upper bound for mapping + planning alone, not the product's navigation benchmark. Returns
+    ``depth``: ``oracle`` (rendered truth, nominal sigma: a bound for mapping + planning alone) or
+    ``emulator`` (the depth-network emulator's relative depth through the daemon's scale recovery,
+    with ~150 truth-sampled metric points of 3 % noise standing in for the EKF triangulation, plus
+    the flat-ground prior the daemon adds on the ground). Not the product's navigation benchmark
+    (``companion bench nav`` is): a fast, deterministic probe of mapping + planning. Returns
     ``success``, ``spl``, ``path_length_m``, ``shortest_m``, ``collisions`` (steps in collision),
     ``min_clearance_m``, ``time_s``.
     """
@@ -344,13 +351,30 @@ def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: st
     from companion.planning.setpoints import SetpointGenerator, trusted_range_m
     from companion.vehicle import VehicleConfig
 
+    from dataclasses import replace
+
+    from companion.perception.config import DepthConfig
+    from companion.perception.ground_prior import flat_ground_points
+    from companion.perception.pipeline import MetricDepthEstimator
+    from companion.types import RelativeDepth, SparsePoints
+    from sitl.emulator import DepthNetworkEmulator
+    from sitl.vehicle.dynamics import terrain_frame
+
+    if depth not in ("oracle", "emulator"):
+        raise ValueError(f"depth must be 'oracle' or 'emulator', got {depth!r}")
     w = generate_world("forest", difficulty, seed)
-    cam = CameraModel()
+    cam = CameraModel(width=width, height=height)
     K = cam.intrinsics()
     renderer = Renderer(w, K, max_range_m=30.0)
     v = VehicleConfig(kind=vehicle_kind, footprint_radius_m=max(0.35, w.vehicle_radius_m), max_step_m=max_step_m)  # type: ignore[arg-type]
     pc = PlanningConfig()
-    mapper = Mapper(MappingConfig(), v, pc.clearance_m, float(w.start_ne_m[0]), float(w.start_ne_m[1]))
+    mapper = Mapper(replace(MappingConfig(), **(mapping_overrides or {})), v, pc.clearance_m,
+                    float(w.start_ne_m[0]), float(w.start_ne_m[1]))
+    dcfg = DepthConfig()
+    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode="scale_only")))
+    emulator = DepthNetworkEmulator(seed=seed)
+    rng = np.random.default_rng(seed)
+    T_body_cam = cam.T_body_cam()
     planner = Planner(pc, v)
     gen = SetpointGenerator(pc, v)
     pos = np.array([w.start_ne_m[0], w.start_ne_m[1], 0.0])
@@ -363,12 +387,27 @@ def kinematic_oracle_loop(seed: int, vehicle_kind: str = "rover", difficulty: st
         now = k * dt_s
         gd = float(w.terrain_down_m(pos[0], pos[1]))
         pos[2] = gd - fly_h
-        T_world_body = make_T(R_from_euler(0.0, 0.0, yaw), pos)
-        T = T_world_body @ cam.T_body_cam()
+        R_wb = terrain_frame(w.terrain_down_m, float(pos[0]), float(pos[1]), yaw) if vehicle_kind == "rover" \
+            else R_from_euler(0.0, 0.0, yaw)
+        T = make_T(R_wb, pos) @ T_body_cam
         d = renderer.render(T, noise_sigma=0.0).depth_m
         ok = np.isfinite(d) & (d > 0)
-        dm = DepthMap(now, np.where(ok, d, np.nan).astype(np.float32),
-                      np.where(ok, _sigma_model(d), np.nan).astype(np.float32), ok, K, T, "oracle")
+        if depth == "oracle":
+            dm = DepthMap(now, np.where(ok, d, np.nan).astype(np.float32),
+                          np.where(ok, _sigma_model(d), np.nan).astype(np.float32), ok, K, T, "oracle")
+        else:
+            rr, cc = np.nonzero(ok & (d < 12.0))
+            pick = rng.choice(len(rr), size=min(150, len(rr)), replace=False) if len(rr) else np.zeros(0, int)
+            z = d[rr[pick], cc[pick]].astype(np.float64)
+            sig = 0.03 * z
+            pts = SparsePoints(now, np.stack([cc[pick], rr[pick]], 1).astype(np.float64),
+                               z * (1.0 + 0.03 * rng.standard_normal(len(z))), sig, "truth-sampled")
+            if vehicle_kind == "rover":
+                prior = flat_ground_points(K, T_body_cam[:3, :3], -float(T_body_cam[2, 3]), now)
+                pts = SparsePoints(now, np.vstack([pts.uv_px, prior.uv_px]),
+                                   np.concatenate([pts.depth_m, prior.depth_m]),
+                                   np.concatenate([pts.sigma_m, prior.sigma_m]), "truth-sampled+prior")
+            dm = estimator.update(RelativeDepth(now, emulator.process(d), "emulator"), pts, T, K)
         cm = mapper.update(dm, (float(pos[0]), float(pos[1]), float(pos[2])))
         if planner.due(now) or path is None:
             try:
@@ -419,13 +458,15 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--latency-ms", type=float, default=None, help="end-to-end latency measured elsewhere [ms]")
     ap.add_argument("--max-step-m", type=float, default=VehicleConfigDefaults.max_step_m,
                     help="rover step limit for the oracle loop [m]")
-    ap.add_argument("--oracle-loop-seeds", default=None, metavar="N-M",
-                    help="instead: kinematic missions with oracle depth on these forest seeds (mapping+planning bound)")
+    ap.add_argument("--kinematic-seeds", default=None, metavar="N-M",
+                    help="instead: kinematic missions on these forest seeds (a fast probe of mapping+planning)")
+    ap.add_argument("--loop-depth", choices=("oracle", "emulator"), default="oracle",
+                    help="depth of the kinematic missions: true depth, or the emulator through scale recovery")
     a = ap.parse_args(argv)
-    if a.oracle_loop_seeds:
-        runs = [kinematic_oracle_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m)
-                for s in _seed_range(a.oracle_loop_seeds)]
-        summary = {"depth": "oracle", "vehicle_model": "kinematic unicycle (no MAVLink)",
+    if a.kinematic_seeds:
+        runs = [kinematic_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m, depth=a.loop_depth)
+                for s in _seed_range(a.kinematic_seeds)]
+        summary = {"depth": a.loop_depth, "vehicle_model": "kinematic unicycle (no MAVLink), true pose",
                    "success_rate": sum(bool(r["success"]) for r in runs) / len(runs),
                    "spl": round(sum(float(r["spl"]) for r in runs) / len(runs), 3),  # type: ignore[arg-type]
                    "collisions": sum(int(r["collisions"]) for r in runs), "runs": runs}  # type: ignore[call-overload]

@@ -154,6 +154,11 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     """The daemon's configuration for this mission (everything a user would set for such a vehicle)."""
     base = Config()
     vehicle = replace(base.vehicle, kind=spec.vehicle)
+    if spec.vehicle == "rover":
+        from sitl.vehicle.dynamics import RoverLimits
+
+        # what its owner would configure: the simulated car brakes at 1 m/s^2, not the default 1.5
+        vehicle = replace(vehicle, max_accel_m_s2=min(RoverLimits().decel_m_s2, RoverLimits().accel_m_s2))
     if spec.speed_m_s is not None:
         vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
     depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing,
