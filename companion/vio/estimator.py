@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import cv2
@@ -36,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 from numpy.typing import NDArray
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from scipy.optimize import least_squares
 
 from companion.errors import ContractError, EstimatorError
@@ -289,13 +291,13 @@ class VioEstimator:
             self.window[1].pre = None
         del self.window[k]
         # re-anchor landmarks anchored here; forget those no frame sees any more
+        still = set().union(*(f.obs.keys() for f in self.window)) if self.window else set()
         for i, lm in list(self.landmarks.items()):
-            seen = [f for f in self.window if i in f.obs]
-            if not seen:
+            if i not in still:
                 del self.landmarks[i]
                 continue
             if lm.anchor == fr.serial:
-                new = seen[0]
+                new = next(f for f in self.window if i in f.obs)
                 if self.initialised and np.isfinite(lm.rho) and lm.rho > 0:
                     P_w = fr.R @ (self.R_bc @ (lm.bearing / lm.rho) + self.t_bc) + fr.p
                     P_c = self.R_bc.T @ (new.R.T @ (P_w - new.p) - self.t_bc)
@@ -415,23 +417,30 @@ class VioEstimator:
         K = len(w)
         idx = {f.serial: k for k, f in enumerate(w)}
         lms = []
+        count = self._obs_count()
         for i, lm in self.landmarks.items():
             if not (np.isfinite(lm.rho) and lm.rho > 0) or lm.anchor not in idx:
                 continue
-            n = sum(1 for f in w if i in f.obs)
+            n = count.get(i, 0)
             if n >= self.ec.min_landmark_obs:
                 lms.append((n, i))
         lms.sort(reverse=True)
         lms = [i for _, i in lms[: self.ec.max_landmarks]]
         ol, oa, oj, ox = [], [], [], []
-        for l, i in enumerate(lms):
-            a = idx[self.landmarks[i].anchor]
-            for k, f in enumerate(w):
-                if k != a and i in f.obs:
+        lidx = {i: l for l, i in enumerate(lms)}
+        anchor_k = [idx[self.landmarks[i].anchor] for i in lms]
+        for k, f in enumerate(w):
+            for i, x in f.obs.items():
+                l = lidx.get(i)
+                if l is not None and anchor_k[l] != k:
                     ol.append(l)
-                    oa.append(a)
+                    oa.append(anchor_k[l])
                     oj.append(k)
-                    ox.append(f.obs[i])
+                    ox.append(x)
+        if ol:  # landmark-major order, as the Jacobian's sparsity bookkeeping expects nothing else
+            order = np.lexsort((np.array(oj), np.array(ol)))
+            ol, oa, oj = [ol[n] for n in order], [oa[n] for n in order], [oj[n] for n in order]
+            ox = [ox[n] for n in order]
         return K, lms, np.array(ol, dtype=np.int64), np.array(oa, dtype=np.int64), np.array(oj, dtype=np.int64), np.array(ox).reshape(-1, 2)
 
     def _solve(self, max_iterations: int | None = None) -> None:
@@ -580,21 +589,27 @@ class VioEstimator:
         npp = NX * K
         Hpp, Hpl, hll = H[:npp, :npp], H[:npp, npp:], np.diag(H)[npp:].copy()
         hll = np.maximum(hll, 1e-12)
-        Spp = Hpp - (Hpl / hll) @ Hpl.T
+        G = Hpl / hll  # [npp, L]
+        Spp = Hpp - G @ Hpl.T
+        # covariance blocks through the Cholesky factor Spp = C C^T, never the full inverse:
+        # cov(a, b) = (C^-1 e_a)^T (C^-1 e_b), diag(G^T Spp^-1 G) = column norms of C^-1 G
         try:
-            Cpp = np.linalg.inv(Spp + np.eye(npp) * 1e-12)
+            C = np.linalg.cholesky(Spp + np.eye(npp) * 1e-12)
         except np.linalg.LinAlgError as e:
             raise EstimatorError(f"singular window information: {e}") from None
         kN = K - 1
-        blk = np.r_[NX * kN : NX * kN + 6]
-        self._cov_pose = Cpp[np.ix_(blk, blk)]
+        sel = np.r_[NX * kN : NX * kN + 6, 3:6]  # newest pose (dtheta, dp), oldest position
+        E = np.zeros((npp, sel.size))
+        E[sel, np.arange(sel.size)] = 1.0
+        Z = solve_triangular(C, E, lower=True, check_finite=False)
+        Csel = Z.T @ Z
+        self._cov_pose = 0.5 * (Csel[:6, :6] + Csel[:6, :6].T)
         # covariance of p_newest - p_oldest (scale uncertainty of the window)
-        a0, a1 = np.r_[3:6], np.r_[NX * kN + 3 : NX * kN + 6]
-        self._cov_p_span = Cpp[np.ix_(a1, a1)] + Cpp[np.ix_(a0, a0)] - Cpp[np.ix_(a1, a0)] - Cpp[np.ix_(a0, a1)]
-        self._cov_pose = 0.5 * (self._cov_pose + self._cov_pose.T)
+        a1, a0 = np.r_[3:6], np.r_[6:9]
+        self._cov_p_span = Csel[np.ix_(a1, a1)] + Csel[np.ix_(a0, a0)] - Csel[np.ix_(a1, a0)] - Csel[np.ix_(a0, a1)]
         if L:
-            G = Hpl / hll  # [npp, L]
-            var = 1.0 / hll + np.sum(G * (Cpp @ G), axis=0)  # diag(G^T Cpp G)
+            Y = solve_triangular(C, G, lower=True, check_finite=False)
+            var = 1.0 / hll + np.sum(Y * Y, axis=0)  # diag(G^T Spp^-1 G)
             for l, i in enumerate(lms):
                 self.landmarks[i].rho_var = float(var[l])
         # outliers and depth limits
@@ -622,6 +637,13 @@ class VioEstimator:
             if np.linalg.norm(prev.bg - f.pre.bg_lin) > 2e-3 or np.linalg.norm(prev.ba - f.pre.ba_lin) > 5e-2:
                 f.pre.repropagate(prev.bg, prev.ba)
         self._n_landmarks = L
+
+    def _obs_count(self) -> Counter:
+        """Landmark id -> number of window frames observing it."""
+        c: Counter = Counter()
+        for f in self.window:
+            c.update(f.obs.keys())
+        return c
 
     def _drop_landmark(self, i: int) -> None:
         self.landmarks.pop(i, None)
@@ -701,12 +723,14 @@ class VioEstimator:
             T[:3, :3], T[:3, 3] = f.R, f.p
             pose = Pose(stamp_s, T, self._cov_pose.copy(), f.v.copy(), source="vio")
             uv, dep, sig = [], [], []
+            count = self._obs_count()
+            by_serial = {g.serial: g for g in self.window}
             for i, x in f.obs.items():
                 lm = self.landmarks.get(i)
                 if lm is None or not (np.isfinite(lm.rho) and lm.rho > 0) or not np.isfinite(lm.rho_var):
                     continue
-                a = next((g for g in self.window if g.serial == lm.anchor), None)
-                if a is None or sum(1 for g in self.window if i in g.obs) < self.ec.min_landmark_obs:
+                a = by_serial.get(lm.anchor)
+                if a is None or count.get(i, 0) < self.ec.min_landmark_obs:
                     continue
                 P_w = a.R @ (self.R_bc @ (lm.bearing / lm.rho) + self.t_bc) + a.p
                 P_c = self.R_bc.T @ (f.R.T @ (P_w - f.p) - self.t_bc)
@@ -990,7 +1014,7 @@ def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations:
             Sc = Hd - G @ Hpl.T
             bS = g[:n_pose] - G @ g[n_pose:]
             try:
-                dp = -np.linalg.solve(Sc, bS)
+                dp = -cho_solve(cho_factor(Sc, check_finite=False), bS, check_finite=False)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
