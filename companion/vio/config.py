@@ -33,6 +33,8 @@ class FrontendConfig:
     min_distance_px: float = 15.0  # minimum spacing between corners [px]
     klt_window_px: int = 21  # KLT window side [px]
     klt_levels: int = 3  # pyramid levels above the base image
+    klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction
+    predict_flow: bool = True  # KLT starts from each track's last rotation-compensated flow (rotation-only retry on failure)
     fb_max_px: float = 1.0  # forward-backward disagreement above this rejects a track [px]
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold [px]
     rotation_check_px: float = 25.0  # tracks this far from the IMU-rotation prediction + epipolar fit are outliers [px]

@@ -53,6 +53,10 @@ def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: Fronte
     for u, v in np.asarray(existing_uv).reshape(-1, 2):
         cv2.circle(mask, (int(round(u)), int(round(v))), r, 0, -1)
     per_cell = max(1, int(np.ceil(n_wanted / (cfg.grid_rows * cfg.grid_cols))))
+    # the corner quality is judged against the best corner of the whole image, not of each cell:
+    # in a textureless cell (sky) the cell's best "corner" is pixel noise, which KLT cannot follow
+    eig = cv2.cornerMinEigenVal(gray, 3)
+    thr = cfg.quality_level * float(eig.max())
     out = []
     hs, ws = H / cfg.grid_rows, W / cfg.grid_cols
     for i in range(cfg.grid_rows):
@@ -61,7 +65,10 @@ def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: Fronte
             sub = gray[y0:y1, x0:x1]
             c = cv2.goodFeaturesToTrack(sub, per_cell, cfg.quality_level, cfg.min_distance_px, mask=mask[y0:y1, x0:x1])
             if c is not None:
-                out.append(c.reshape(-1, 2) + (x0, y0))
+                c = c.reshape(-1, 2)
+                ok = eig[y0 + np.round(c[:, 1]).astype(int).clip(0, y1 - y0 - 1),
+                         x0 + np.round(c[:, 0]).astype(int).clip(0, x1 - x0 - 1)] >= thr
+                out.append(c[ok] + (x0, y0))
     if not out:
         return np.zeros((0, 2))
     pts = np.concatenate(out).astype(np.float64)
@@ -79,9 +86,11 @@ class FeatureTracker:
         self._uv = np.zeros((0, 2))
         self._ids = np.zeros(0, dtype=np.int64)
         self._age = np.zeros(0, dtype=np.int64)
+        self._flow = np.zeros((0, 2))  # translational (rotation-compensated) flow of the last frame [px], NaN: new
         self._next_id = 0
         self._kf_uv: dict[int, NDArray] = {}
         self._R_cur_kf = np.eye(3)
+        self.last_losses: dict[str, int] = {}  # tracks lost in the last frame, by the check that dropped them
         self._lk = dict(winSize=(self.cfg.klt_window_px, self.cfg.klt_window_px), maxLevel=self.cfg.klt_levels,
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
@@ -98,23 +107,28 @@ class FeatureTracker:
         n_tracked = 0
         if self._prev is not None and len(self._uv):
             p0 = self._uv.astype(np.float32).reshape(-1, 1, 2)
-            guess = p0.copy()
-            flags = 0
-            if R_cur_prev is not None:
-                # IMU-predicted positions (rotation only) as the initial guess of KLT
-                f = np.concatenate([self._normalised(self._uv), np.ones((len(self._uv), 1))], axis=1) @ np.asarray(R_cur_prev).T
-                ok_z = f[:, 2] > 1e-3
-                pred = np.where(ok_z[:, None], f[:, :2] / np.where(ok_z, f[:, 2], 1.0)[:, None], 0.0)
-                guess = np.stack([pred[:, 0] * self.K.fx + self.K.cx, pred[:, 1] * self.K.fy + self.K.cy], axis=1)
-                guess = np.where(ok_z[:, None], guess, self._uv).astype(np.float32).reshape(-1, 1, 2)
-                flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, guess.copy(), flags=flags, **self._lk)
-            pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **self._lk)
-            fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-            uv1 = p1.reshape(-1, 2).astype(np.float64)
-            inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= self.K.width - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= self.K.height - 1)
-            good = (st.ravel() == 1) & (stb.ravel() == 1) & (fb < self.cfg.fb_max_px) & inside
+            # IMU-predicted positions (rotation only), plus each track's translational flow of the
+            # previous frame (or its neighbours' for a new corner) as the initial guess of KLT: driving
+            # over the ground, near features move tens of pixels a frame, beyond what KLT finds alone
+            rot = self._rotate(self._uv, R_cur_prev)
+            guesses = [rot + self._predicted_flow(rot), rot] if self.cfg.predict_flow else [rot]
+            # a flow guess is near the answer: few pyramid levels, so coarse levels (whose window spans
+            # ground, horizon and sky alike) cannot pull it away; the rotation-only retry uses all levels
+            uv1, klt_ok, fb = self._klt(gray, p0, guesses[0], self.cfg.klt_levels_predicted if len(guesses) > 1 else None)
+            for alt in guesses[1:]:  # tracks lost with the flow guess get a second try from the rotation alone
+                retry = np.flatnonzero(~klt_ok | (fb >= self.cfg.fb_max_px))
+                if retry.size:
+                    u2, k2, f2 = self._klt(gray, p0[retry], alt[retry])
+                    better = k2 & (~klt_ok[retry] | (f2 < fb[retry]))
+                    sel = retry[better]
+                    uv1[sel], klt_ok[sel], fb[sel] = u2[better], True, f2[better]
+            good = klt_ok & (fb < self.cfg.fb_max_px)
+            n_fb = int(good.sum())
             good &= self._geometric_inliers(self._uv, uv1, good, R_cur_prev)
+            flow = uv1 - rot
+            self._flow = np.where(good[:, None], flow, np.nan)[good]
+            self.last_losses = {"klt": int(len(good) - klt_ok.sum()), "forward_backward": int(klt_ok.sum() - n_fb),
+                                "geometry": int(n_fb - good.sum())}
             self._uv, self._ids, self._age = uv1[good], self._ids[good], self._age[good] + 1
             n_tracked = int(good.sum())
             if R_cur_prev is not None:
@@ -134,11 +148,54 @@ class FeatureTracker:
             self._uv = np.concatenate([self._uv, new])
             self._ids = np.concatenate([self._ids, ids])
             self._age = np.concatenate([self._age, np.zeros(n_new, dtype=np.int64)])
+            self._flow = np.concatenate([self._flow, np.full((n_new, 2), np.nan)])
         if keyframe:
             self._kf_uv = {int(i): u.copy() for i, u in zip(self._ids, self._uv)}
             self._R_cur_kf = np.eye(3)
         self._prev = gray
         return Tracks(self._ids.copy(), self._uv.copy(), self._age.copy(), bool(keyframe), parallax, n_tracked, n_new)
+
+    def _rotate(self, uv: NDArray, R_cur_prev: NDArray | None) -> NDArray:
+        """Pixels ``uv`` moved by the camera rotation ``R_cur_prev`` alone (unchanged without one)."""
+        if R_cur_prev is None:
+            return uv.copy()
+        f = np.concatenate([self._normalised(uv), np.ones((len(uv), 1))], axis=1) @ np.asarray(R_cur_prev).T
+        ok_z = f[:, 2] > 1e-3
+        pred = f[:, :2] / np.where(ok_z, f[:, 2], 1.0)[:, None]
+        out = np.stack([pred[:, 0] * self.K.fx + self.K.cx, pred[:, 1] * self.K.fy + self.K.cy], axis=1)
+        return np.where(ok_z[:, None], out, uv)
+
+    def _predicted_flow(self, at_uv: NDArray, k: int = 5) -> NDArray:
+        """Translational flow expected this frame: each track's last one; a new corner takes the median of
+        its ``k`` nearest tracked neighbours' (zero when no track has a flow yet)."""
+        flow = self._flow.copy()
+        known = np.isfinite(flow[:, 0])
+        unknown = np.flatnonzero(~known)
+        if unknown.size == 0:
+            return flow
+        if not known.any():
+            flow[unknown] = 0.0
+            return flow
+        kn = np.flatnonzero(known)
+        d2 = np.sum((at_uv[unknown, None, :] - at_uv[None, kn, :]) ** 2, axis=2)
+        m = min(k, kn.size)
+        nearest = np.argpartition(d2, m - 1, axis=1)[:, :m]
+        flow[unknown] = np.median(flow[kn][nearest], axis=1)
+        return flow
+
+    def _klt(self, gray: NDArray, p0: NDArray, guess: NDArray, levels: int | None = None) -> tuple[NDArray, NDArray, NDArray]:
+        """Pyramidal KLT from ``guess`` and back: positions ``[N, 2]``, found-both-ways-and-inside ``[N]``,
+        forward-backward disagreement ``[N]`` [px]."""
+        g = guess.astype(np.float32).reshape(-1, 1, 2)
+        lk = dict(self._lk)
+        if levels is not None:
+            lk["maxLevel"] = int(levels)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, g, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+        uv1 = p1.reshape(-1, 2).astype(np.float64)
+        inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= self.K.width - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= self.K.height - 1)
+        return uv1, (st.ravel() == 1) & (stb.ravel() == 1) & inside, fb
 
     def _parallax(self) -> float:
         common = [(self._kf_uv[int(i)], u) for i, u in zip(self._ids, self._uv) if int(i) in self._kf_uv]
