@@ -184,12 +184,17 @@ def metrics(seq: Sequence, res: RunResult) -> dict[str, object]:
     }
 
 
-def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int):
-    """(sequence, world) in a meadow world at 320x240: the rover about 0.8 m above the ground, the copter 6 m."""
+def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int, duration_s: float | None = None):
+    """(sequence, world) in a meadow world at 320x240.
+
+    Rover: the simulator's rover and camera mounting (body on the ground, camera 0.5 m above it,
+    0.2 m forward, pitched 10 deg down) driving :func:`rover_loop_trajectory` (speeding up, braking,
+    turning, about 100 m in 50 s, inside the world) over the world's terrain. Copter: 6 m above the start, the figure-eight.
+    """
     import dataclasses
 
     from companion.types import CameraIntrinsics
-    from sitl.harness.vio_sequences import Trajectory
+    from sitl.harness.vio_sequences import Trajectory, rover_loop_trajectory, terrain_following_trajectory
     from sitl.world.generate import generate_world
 
     world = generate_world("meadow", "easy", seed)
@@ -197,15 +202,16 @@ def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int):
     n0, e0 = world.start_ne_m
     gd = float(world.terrain_down_m(n0, e0))
     if vehicle == "rover":
-        tr = rover_trajectory(100.0, 2.0)
-        tr = Trajectory(dataclasses.replace(tr.pos, c=np.array([n0, e0, gd - 0.9])), tr.euler, tr.yaw_from_velocity)
-        seq = make_sequence(tr, 50.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K, cam_pitch_down_rad=0.3,
+        T = duration_s or 50.0
+        tr = terrain_following_trajectory(rover_loop_trajectory(start_ne_m=(n0, e0)), world.terrain_down_m, T)
+        seq = make_sequence(tr, T, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K,
+                            cam_pitch_down_rad=np.radians(10.0), cam_position_body_m=(0.2, 0.0, -0.5),
                             seed=seed, max_tracks=1)
     else:
         tr = copter_trajectory(40.0)
         tr = Trajectory(dataclasses.replace(tr.pos, c=np.array([n0, e0, gd - 6.0])), tr.euler)
-        seq = make_sequence(tr, 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K, cam_pitch_down_rad=0.35,
-                            seed=seed, max_tracks=1)
+        seq = make_sequence(tr, duration_s or 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), intrinsics=K,
+                            cam_pitch_down_rad=0.35, seed=seed, max_tracks=1)
     return seq, world
 
 

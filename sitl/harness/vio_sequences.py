@@ -119,6 +119,32 @@ def rover_trajectory(distance_m: float = 100.0, speed_m_s: float = 2.0) -> Traje
     return Trajectory(pos, euler, yaw_from_velocity=True)
 
 
+def rover_loop_trajectory(semi_axes_m: tuple[float, float] = (26.0, 18.0), cruise_m_s: float = 2.0,
+                          start_ne_m: tuple[float, float] = (0.0, 0.0)) -> Trajectory:
+    """A rover drive as the simulator's rover drives (cruise 2 m/s, about 1 m/s^2), on a loop that stays
+    inside a world of modest size: an ellipse (``semi_axes_m`` north, east; about 140 m around) starting
+    at ``start_ne_m``, speeding up and braking between about 0.45 and 1.55 x ``cruise_m_s`` every 12 s,
+    weaving +-0.8 m across it, with rough-ground heave and pitch/roll vibration on top (terrain height
+    and slope come from :func:`terrain_following_trajectory`)."""
+    A, B = float(semi_axes_m[0]), float(semi_axes_m[1])
+    r_eff = 0.5 * (A + B)
+    w_s = 2 * np.pi / 12.0
+    n0, e0 = float(start_ne_m[0]) + A, float(start_ne_m[1])
+
+    def pos(t):
+        th = np.pi + (cruise_m_s * t + 0.55 * cruise_m_s / w_s * np.sin(w_s * t)) / r_eff
+        return np.stack([n0 + A * np.cos(th), e0 + B * np.sin(th) + 0.8 * np.sin(0.9 * t + 0.5),
+                         0.01 * np.sin(5.1 * t) + 0.005 * np.sin(11.3 * t + 0.5)], axis=1)
+
+    euler = _s(
+        c=[0.0, 0.0, 0.0], r=[0.0, 0.0, 0.0],
+        a=[[0.01, 0.005], [0.01, 0.005], [0.0, 0.0]],
+        w=[[4.1, 9.3], [3.7, 8.1], [1.0, 1.0]],
+        phi=[[0.0, 1.0], [0.5, 0.2], [0.0, 0.0]],
+    )
+    return Trajectory(NumericSignal(pos), euler, yaw_from_velocity=True)  # type: ignore[arg-type]
+
+
 def constant_velocity_trajectory(speed_m_s: float = 2.0) -> Trajectory:
     """Straight, level, constant velocity north: the degenerate case for monocular scale."""
     z = np.zeros((3, 1))
@@ -195,6 +221,7 @@ def make_sequence(
     intrinsics: CameraIntrinsics | None = None,
     cam_pitch_down_rad: float = 0.15,
     landmarks: NDArray | None = None,
+    cam_position_body_m: tuple[float, float, float] = (0.1, 0.0, -0.05),
     ground_down_m: float | None = None,
 ) -> Sequence:
     """Sample IMU and camera tracks along ``traj`` for ``duration_s`` seconds (seeded)."""
@@ -203,7 +230,7 @@ def make_sequence(
     K = intrinsics or CameraIntrinsics.from_fov(640, 480, 90.0)
     T_bc = np.eye(4)
     T_bc[:3, :3] = R_body_cam_forward(cam_pitch_down_rad)
-    T_bc[:3, 3] = (0.1, 0.0, -0.05)
+    T_bc[:3, 3] = cam_position_body_m
     # IMU
     dt = 1.0 / imu_rate_hz
     imu_t = np.arange(0.0, duration_s + 0.5 + 1e-9, dt)
@@ -283,3 +310,47 @@ def excite_then_cruise_trajectory(t_cruise_s: float = 4.0, speed_m_s: float = 2.
         return np.stack([b * 0.05 * np.sin(2.1 * t), b * 0.05 * np.sin(1.9 * t + 1.0), b * 0.3 * np.sin(0.8 * t)], axis=1)
 
     return Trajectory(NumericSignal(pos), NumericSignal(eul))  # type: ignore[arg-type]
+
+
+def terrain_following_trajectory(base: Trajectory, terrain_down_m, duration_s: float, origin_ne_m=(0.0, 0.0),
+                                 wheelbase_m: float = 0.6, dt_s: float = 0.05) -> Trajectory:
+    """A ground vehicle driving ``base``'s horizontal path (offset by ``origin_ne_m``) on real terrain.
+
+    The body origin rides on the terrain averaged over the wheelbase (the height a suspension gives;
+    body FRD at ground level, like the simulator's rover), pitch and roll follow the terrain slope
+    under the wheels, and ``base``'s own heave, pitch and roll ride on top as vibration. Height and
+    slopes are sampled every ``dt_s`` along the path and interpolated by cubic splines (continuous
+    acceleration, so the IMU stays physical). ``terrain_down_m(north, east)`` is vectorised.
+    """
+    from scipy.interpolate import CubicSpline
+
+    t = np.arange(-1.0, duration_s + 2.0, dt_s)
+    p = base.pos.eval(t)
+    v = base.pos.eval(t, 1)
+    n0, e0 = float(origin_ne_m[0]), float(origin_ne_m[1])
+    n, e = p[:, 0] + n0, p[:, 1] + e0
+    yaw = np.arctan2(v[:, 1], v[:, 0])
+    fwd = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+    lat = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
+    h = 0.5 * wheelbase_m
+
+    def at(dn, de):
+        return np.asarray(terrain_down_m(n + dn, e + de), dtype=np.float64)
+
+    d_f, d_b = at(h * fwd[:, 0], h * fwd[:, 1]), at(-h * fwd[:, 0], -h * fwd[:, 1])
+    d_r, d_l = at(h * lat[:, 0], h * lat[:, 1]), at(-h * lat[:, 0], -h * lat[:, 1])
+    down = 0.25 * (d_f + d_b + d_r + d_l)
+    pitch = np.arctan2(d_b - d_f, wheelbase_m)  # uphill ahead (down decreasing) = nose up
+    roll = np.arctan2(d_r - d_l, wheelbase_m)
+    cs_d, cs_p, cs_r = CubicSpline(t, down), CubicSpline(t, pitch), CubicSpline(t, roll)
+    base_pos, base_eul = base.pos, base.euler
+
+    def pos(tt):
+        b = base_pos.eval(tt)
+        return np.stack([b[:, 0] + n0, b[:, 1] + e0, cs_d(tt) + b[:, 2]], axis=1)
+
+    def eul(tt):
+        b = base_eul.eval(tt)
+        return np.stack([cs_r(tt) + b[:, 0], cs_p(tt) + b[:, 1], b[:, 2]], axis=1)
+
+    return Trajectory(NumericSignal(pos), NumericSignal(eul), yaw_from_velocity=base.yaw_from_velocity)  # type: ignore[arg-type]
