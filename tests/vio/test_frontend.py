@@ -34,10 +34,10 @@ def _render(tex: np.ndarray, H_ref_to_cur: np.ndarray) -> np.ndarray:
     return cv2.warpPerspective(tex, H_ref_to_cur @ T, (K.width, K.height), flags=cv2.INTER_LINEAR)
 
 
-def _run(motions, predict: bool, rng_seed: int = 0):
+def _run(motions, predict: bool, rng_seed: int = 0, cfg: FrontendConfig | None = None):
     rng = np.random.default_rng(rng_seed)
     tex = _texture(rng)
-    tr = FeatureTracker(K, FrontendConfig(max_features=150))
+    tr = FeatureTracker(K, cfg or FrontendConfig(max_features=150))
     first: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     errs, frames = [], []
     R_prev = np.eye(3)
@@ -99,3 +99,28 @@ def test_essential_matrix_rejects_outliers():
     inl = np.setdiff1d(np.arange(300), out)
     assert keep[out].mean() < 0.05
     assert keep[inl].mean() > 0.95
+
+
+def test_no_corners_in_textureless_noise_beside_texture():
+    """The top half is flat grey with pixel noise (sky), the bottom textured: corners come from the texture
+    only, although every grid cell of the sky has a locally 'best' corner."""
+    from companion.vio.frontend import grid_corners
+
+    rng = np.random.default_rng(3)
+    img = np.clip(150 + rng.normal(0, 2.0, (K.height, K.width)), 0, 255).astype(np.uint8)
+    img[K.height // 2 :] = _texture(rng)[: K.height - K.height // 2, : K.width]
+    pts = grid_corners(img, np.zeros((0, 2)), 150, FrontendConfig())
+    assert len(pts) > 30
+    in_sky = np.mean(pts[:, 1] < K.height // 2 - 8)
+    assert in_sky < 0.03, in_sky  # judged per cell, half of them would be there
+
+
+def test_flow_prediction_recovers_tracks_under_large_translation():
+    """About 50 px of translation a frame, beyond what the pyramid finds from the rotation guess alone:
+    with each track's previous flow as KLT's guess the tracks come back within a few frames."""
+    motions = [(np.eye(3), np.array([0.0, -1.6 * k, 0.0])) for k in range(6)]
+    with_pred, errs = _run(motions, predict=True)
+    assert with_pred[-1].n_tracked > 60, [f.n_tracked for f in with_pred]
+    assert np.median(errs) < 0.5, np.median(errs)
+    without = [f.n_tracked for f in _run(motions, predict=True, cfg=FrontendConfig(max_features=150, predict_flow=False))[0]]
+    assert max(without[1:]) < 30, without

@@ -58,3 +58,38 @@ def test_excitation_separates_constant_velocity_from_manoeuvres():
                 for a, b in zip(seq.cam_t[:-1], seq.cam_t[1:])]
         out[name] = imu_excitation(pres, noise.accel_m_s2_rt_hz)
     assert out["cv"] < 0.05 < 0.2 < out["copter"], out
+
+
+def test_terrain_following_drive_rides_the_terrain_and_its_imu_integrates_to_the_truth():
+    from companion.vio.preintegration import predict_state
+    from sitl.harness.vio_sequences import rover_loop_trajectory, terrain_following_trajectory
+
+    def terrain(n, e):  # rolling ground, down [m]
+        return 0.4 * np.sin(0.3 * np.asarray(n)) + 0.2 * np.cos(0.5 * np.asarray(e))
+
+    tr = terrain_following_trajectory(rover_loop_trajectory(), terrain, 12.0)
+    seq = make_sequence(tr, 12.0, imu_rate_hz=400.0, imu=ImuModel.perfect(), seed=1, max_tracks=1)
+    p = seq.T_world_body[:, :3, 3]
+    assert np.max(np.abs(p[:, 2] - terrain(p[:, 0], p[:, 1]))) < 0.05  # on the ground (wheelbase-averaged)
+    noise = ImuNoise(2e-3, 2e-2, 2e-5, 5e-4)
+    for k in range(0, len(seq.cam_t) - 5, 20):  # 0.5 s of IMU reproduces the true motion
+        a, b = seq.cam_t[k], seq.cam_t[k + 5]
+        pre = Preintegration.from_samples(seq.imu_t, seq.imu_gyro, seq.imu_accel, a, b, np.zeros(3), np.zeros(3), noise)
+        R, pj, _ = predict_state(seq.T_world_body[k, :3, :3], p[k], seq.velocity[k], pre, np.zeros(3), np.zeros(3))
+        assert np.linalg.norm(pj - p[k + 5]) < 2e-3
+        assert np.linalg.norm(R - seq.T_world_body[k + 5, :3, :3]) < 1e-3
+
+
+def test_blas_thread_limit_reaches_scipy_too():
+    import os
+
+    import scipy
+
+    from companion.vio.threads import _set_in, limit_blas_threads
+
+    assert limit_blas_threads(1)
+    libdir = os.path.join(os.path.dirname(os.path.dirname(scipy.__file__)), "scipy.libs")
+    if not os.path.isdir(libdir):
+        print(f"scipy without a bundled OpenBLAS ({libdir} missing): nothing to limit")
+        return
+    assert _set_in(libdir, 1)
