@@ -31,7 +31,7 @@ class FrontendConfig:
     grid_cols: int = 8  # detection grid, columns
     quality_level: float = 0.01  # Shi-Tomasi quality relative to the best corner [-]
     min_distance_px: float = 15.0  # minimum spacing between corners [px]
-    klt_window_px: int = 21  # KLT window side [px]
+    klt_window_px: int = 15  # KLT window side [px] (15 beat 21 on rendered rover and copter frames: less patch deformation over the ground)
     klt_levels: int = 3  # pyramid levels above the base image
     klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction
     predict_flow: bool = True  # KLT starts from each track's last rotation-compensated flow (rotation-only retry on failure)
