@@ -22,11 +22,15 @@ class PlanningConfig:
     min_trusted_range_m: float = 0.0  # below this trusted range the speed limit is zero [m]
     max_lateral_accel_m_s2: float = 1.0  # speed at a corner <= sqrt(a_lat x radius) [m/s^2]
     max_climb_m_s: float = 1.0  # copter vertical speed limit [m/s]
+    # rover: a heading error beyond this is a turn the car sweeps at its turning radius, checked against the costmap [deg]
+    sharp_turn_deg: float = 45.0
+    sharp_turn_speed_m_s: float = 0.5  # speed limit through such a turn [m/s]
 
     def validate(self) -> None:
         for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis"):
+        for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis",
+                     "sharp_turn_deg", "sharp_turn_speed_m_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -27,6 +27,14 @@ is a lethal cell, and the vehicle's centre has to stop where its inflation begin
 
 and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``) and by
 the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`).
+
+Sharp turns (rover): a car cannot turn on the spot. When the direction to the carrot is more than
+``sharp_turn_deg`` off the heading (the path doubles back, the vehicle escapes an obstacle), the
+body sweeps an arc of the turning radius before it points there, and that arc is not the path the
+planner checked. The generator checks the arc on the costmap, the short way round first, then the
+long way (commanded as a heading a right angle round, so the autopilot turns that way); it drives the
+turn at ``sharp_turn_speed_m_s``, and stops when both arcs are blocked (the planner and the map then
+have to offer something else; a stop is the safe failure).
 """
 
 from __future__ import annotations
@@ -171,6 +179,35 @@ def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray
     return True
 
 
+def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: float, turn_rad: float,
+                   radius_m: float) -> bool:
+    """True when a car at ``p_ne`` heading ``yaw_rad`` can turn by ``turn_rad`` (> 0: right, i.e. yaw
+    increasing; < 0: left) on a circle of ``radius_m`` without its centre entering a blocked cell of
+    ``cost`` (the costmap is inflated by the footprint, so the centre's cells stand for the body).
+    Blocked cells the vehicle starts in are ignored until it has left them, as in :func:`chord_is_clear`.
+    """
+    side = 1.0 if turn_rad >= 0 else -1.0
+    # centre of the turning circle: a radius to the right (side +1) or left of the heading
+    c = np.asarray(p_ne, dtype=np.float64) + side * radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
+    n = max(int(math.ceil(abs(turn_rad) * radius_m / (0.5 * grid.resolution_m))), 1)
+    left_start = False
+    for k in range(n + 1):
+        psi = yaw_rad + turn_rad * (k / n)
+        q = c - side * radius_m * np.array([-math.sin(psi), math.cos(psi)])
+        i, j = grid.cell_of(float(q[0]), float(q[1]))
+        if not grid.contains(i, j):
+            continue
+        if np.isfinite(cost[i, j]):
+            left_start = True
+        elif left_start:
+            return False
+    return True
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
 class SetpointGenerator:
     """Carrot-following setpoints along the latest path (see the module doc). Pure apart from config."""
 
@@ -225,6 +262,24 @@ class SetpointGenerator:
             L = max(0.5 * L, L_min)
         return L
 
+    def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float,
+                    costmap: "Costmap") -> tuple[NDArray, float]:
+        """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold."""
+        err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
+        if abs(err) <= math.radians(self.planning.sharp_turn_deg):
+            return direction, v
+        v = min(v, self.planning.sharp_turn_speed_m_s)
+        R = self.vehicle.turning_radius_m
+        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, err, R):
+            return direction, v
+        long_way = err - math.copysign(2.0 * math.pi, err)
+        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, long_way, R):
+            psi = yaw + math.copysign(math.pi / 2, long_way)
+            log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
+            return np.array([math.cos(psi), math.sin(psi)]), v
+        log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
+        return direction, 0.0
+
     def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
              trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None) -> Setpoint:
         """The setpoint for the vehicle at ``position_ned_m`` following ``path``.
@@ -247,6 +302,8 @@ class SetpointGenerator:
         if prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m:
             v = 0.0
         direction = to_carrot / dist if dist > 1e-6 else tangent
+        if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
+            direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap)
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
         vel_ne = direction * v_h
         if self.vehicle.kind == "copter":

@@ -157,8 +157,10 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     if spec.vehicle == "rover":
         from sitl.vehicle.dynamics import RoverLimits
 
-        # what its owner would configure: the simulated car brakes at 1 m/s^2, not the default 1.5
-        vehicle = replace(vehicle, max_accel_m_s2=min(RoverLimits().decel_m_s2, RoverLimits().accel_m_s2))
+        # what its owner would configure: the simulated car brakes at 1 m/s^2 (not the default 1.5)
+        # and turns on a 0.9 m radius (not 0.8)
+        lim = RoverLimits()
+        vehicle = replace(vehicle, max_accel_m_s2=min(lim.decel_m_s2, lim.accel_m_s2), turning_radius_m=lim.turn_radius_m)
     if spec.speed_m_s is not None:
         vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
     depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing,

@@ -166,3 +166,42 @@ def test_rover_heading_south_gets_velocity_only_so_ardupilot_does_not_reverse_it
     # at the goal: zero velocity, with the current yaw
     stop = gen.step(south, (-10.0, 1.0, 0.0), 2.0, 30.0, 3.0)
     assert stop.type_mask == ROVER_MASK_VEL_YAW and stop.velocity_ned_m_s[:2] == (0.0, 0.0)
+
+
+def test_turn_arc_check_follows_the_car_circle() -> None:
+    from companion.planning.setpoints import turn_arc_clear
+
+    # heading north at (5, 5): a right turn circles about (5, 5.8) (radius 0.8) and reaches (5.8, 5.8)
+    # after 90 deg and (5, 6.6) after 180 deg; a left turn mirrors it to the west
+    east_block = _block_costmap([(5.6, 6.0, 5.6, 6.0)])
+    assert not turn_arc_clear(east_block.cost, east_block.grid, np.array([5.0, 5.0]), 0.0, math.pi / 2, 0.8)
+    assert turn_arc_clear(east_block.cost, east_block.grid, np.array([5.0, 5.0]), 0.0, -math.pi / 2, 0.8)
+    # a block the 90 deg arc does not reach, but the 180 deg one does
+    behind = _block_costmap([(4.8, 5.2, 6.4, 6.8)])
+    assert turn_arc_clear(behind.cost, behind.grid, np.array([5.0, 5.0]), 0.0, math.pi / 2, 0.8)
+    assert not turn_arc_clear(behind.cost, behind.grid, np.array([5.0, 5.0]), 0.0, math.pi, 0.8)
+
+
+def test_rover_turning_back_takes_the_free_side_slowly_or_stops() -> None:
+    gen = SetpointGenerator(PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5),
+                            VehicleConfig(kind="rover", turning_radius_m=0.8, max_speed_m_s=2.0))
+    # heading north at (5, 5); the path goes back south-east: the short way round is to the right
+    back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
+    free = _block_costmap([])
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=free)
+    v = np.array(sp.velocity_ned_m_s[:2])
+    assert np.linalg.norm(v) == pytest.approx(0.5, rel=1e-6)  # slowed for the turn
+    assert v[0] < 0 and v[1] > 0  # towards the carrot, the short (right) way
+    # a block east of the vehicle closes the right-hand circle: turn the long way (left, west first)
+    right_blocked = _block_costmap([(5.2, 6.2, 5.4, 6.8)])
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=right_blocked)
+    v = np.array(sp.velocity_ned_m_s[:2])
+    assert v[1] < -0.4 and abs(v[0]) < 0.05  # heading west: the autopilot turns left
+    # both circles blocked: stop with the current yaw
+    both = _block_costmap([(5.2, 6.2, 5.4, 6.8), (5.2, 6.2, 3.2, 4.6)])
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=both)
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0) and sp.yaw_rad == 0.0
+    # a gentle bend is not a sharp turn: full speed, no detour
+    ahead = Path(0.0, np.array([[5.0, 5.0], [9.0, 6.0]]), np.zeros(2), 4.1)
+    sp = gen.step(ahead, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=both)
+    assert np.linalg.norm(sp.velocity_ned_m_s[:2]) > 1.0
