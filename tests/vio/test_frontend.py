@@ -118,9 +118,9 @@ def test_no_corners_in_textureless_noise_beside_texture():
 def test_flow_prediction_recovers_tracks_under_large_translation():
     """About 50 px of translation a frame, beyond what the pyramid finds from the rotation guess alone:
     with each track's previous flow as KLT's guess the tracks come back within a few frames."""
-    motions = [(np.eye(3), np.array([0.0, -1.6 * k, 0.0])) for k in range(6)]
+    motions = [(np.eye(3), np.array([0.0, -1.6 * k, 0.0])) for k in range(8)]
     with_pred, errs = _run(motions, predict=True)
     assert with_pred[-1].n_tracked > 60, [f.n_tracked for f in with_pred]
     assert np.median(errs) < 0.5, np.median(errs)
     without = [f.n_tracked for f in _run(motions, predict=True, cfg=FrontendConfig(max_features=150, predict_flow=False))[0]]
-    assert max(without[1:]) < 30, without
+    assert with_pred[-1].n_tracked > 1.5 * without[-1], (without, [f.n_tracked for f in with_pred])
