@@ -64,6 +64,7 @@ class EstimatorConfig:
     init_max_window_scale_rel_sigma: float = 0.05  # after the window solve: scale 1-sigma above this refuses the initialisation [-]
     init_min_parallax_px: float = 15.0  # parallax of the SfM reference pair [px]
     scale_min_accel_std_m_s2: float = 0.1  # window excitation below this: scale reported unobservable [m/s^2]
+    scale_max_rel_sigma: float = 0.2  # window scale 1-sigma (from the window's covariance) above this: scale reported unobservable [-]
     min_landmark_obs: int = 3  # frames that must see a landmark before it enters the optimisation
     max_landmarks: int = 150  # landmarks in the optimisation (the best-tracked first)
     min_depth_m: float = 0.3  # landmarks nearer than this are rejected [m]

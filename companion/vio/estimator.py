@@ -19,8 +19,12 @@ Covariances come from ``J^T J`` at the solution (Schur complement over the landm
 newest pose's 6x6 block and each landmark's inverse-depth variance.
 
 Scale observability: the health reports it only while the IMU shows excitation in the window
-(noise-corrected spread of the per-frame mean specific force); at constant velocity (or constant
-body acceleration) scale is carried from earlier estimates only, and the health says so.
+(noise-corrected spread of the per-frame mean specific force) and the window's own scale
+uncertainty is small. That uncertainty (``VioOutput.scale_rel_sigma``, recomputed after every
+solve) is the marginal 1-sigma of the oldest-to-newest displacement along itself over its length,
+from the window's covariance; the prior of the marginalised frames holds no visual information,
+so it measures what the current window observes: at constant velocity (or constant body
+acceleration) it grows, scale is carried from earlier estimates only, and the health says so.
 
 Frames: world = local NED with gravity along +z; body FRD; camera OpenCV optical.
 """
@@ -170,6 +174,8 @@ class VioEstimator:
         self._bad_ids.clear()
         self.prior = None
         self.initialised = False
+        self.scale_rel_sigma = float("nan")
+        self._cov_p_span = None
         self._reasons = [f"reset: {reason}"]
 
     def add_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray) -> VioOutput:
@@ -248,6 +254,7 @@ class VioEstimator:
             try:
                 self._triangulate_new()
                 self._solve()
+                self.scale_rel_sigma = self._window_scale_rel_sigma()
             except (np.linalg.LinAlgError, EstimatorError) as e:
                 self.reset(f"optimisation failed: {e}")
         out = self._output(stamp_s, assess.rate_hz, t0, ids.size)
@@ -359,6 +366,7 @@ class VioEstimator:
             self._marginalise_oldest()
             self._remove_frame(0)
         self._solve(max_iterations=10)
+        self.scale_rel_sigma = self._window_scale_rel_sigma()
 
     def _abandon_init(self, reason: str) -> None:
         self.initialised = False
@@ -744,11 +752,19 @@ class VioEstimator:
             tracked = len(f.obs)
             if uv:
                 pts = SparsePoints(stamp_s, np.array(uv), np.array(dep), np.array(sig), source="vio")
-            scale_obs = excitation >= self.ec.scale_min_accel_std_m_s2
-            if not scale_obs:
+            excited = excitation >= self.ec.scale_min_accel_std_m_s2
+            sig = self.scale_rel_sigma
+            known = bool(np.isfinite(sig) and sig <= self.ec.scale_max_rel_sigma)
+            scale_obs = excited and known
+            if not excited:
                 reasons.append(
                     f"scale not observable now: specific-force spread {excitation:.3f} m/s^2 < "
                     f"{self.ec.scale_min_accel_std_m_s2:.3f} (constant velocity); scale carried from earlier motion"
+                )
+            if not known:
+                reasons.append(
+                    f"scale not observable now: window scale 1-sigma {100 * sig:.1f} % > "
+                    f"{100 * self.ec.scale_max_rel_sigma:.1f} %; scale carried from earlier motion"
                 )
         health = VioHealth(stamp_s, self.initialised and pose is not None, tracked if tracked else n_tracks, par,
                            scale_obs, rate_hz, tuple(reasons))
