@@ -496,33 +496,20 @@ class VioEstimator:
         def evaluate(x, want_jac: bool):
             d, R, p, v, bg, ba, rho = states(x)
             res = np.empty(n_res)
-            rows, cols, vals = [], [], []
             # prior on frame 0
             rp = np.concatenate([log_batch((pr.R.T @ R[0])[None])[0], p[0] - pr.p, v[0] - pr.v, bg[0] - pr.bg, ba[0] - pr.ba])
             res[0:15] = pr.sqrt_info @ rp
+            blk = J_w = Jv = None
             if want_jac:
                 Jp = np.eye(15)
                 Jp[0:3, 0:3] = jr_inv_batch(rp[None, 0:3])[0] @ jr_batch(d[None, 0, 0:3])[0]
                 blk = pr.sqrt_info @ Jp
-                if "perm" not in cache:
-                    rr, cc = np.meshgrid(np.arange(15), np.arange(15), indexing="ij")
-                    rows.append(rr.ravel())
-                    cols.append(cc.ravel())
-                vals.append(blk.ravel())
             # IMU factors between k and k+1
             if P:
                 JrR_all = jr_cache["JrR"] if want_jac else np.zeros((K, 3, 3))
                 r_w, J_w = _imu_kernel(R, p, v, bg, ba, dR, dv, dp, JRg, Jvg, Jva, Jpg, Jpa, bgl, bal, dts, S,
                                        JrR_all, G_WORLD, want_jac)
                 res[15 : 15 + 15 * P] = r_w.ravel()
-                if want_jac:
-                    if "perm" not in cache:
-                        k = np.arange(P)
-                        rr = 15 + 15 * k[:, None, None] + np.arange(15)[None, :, None]
-                        cc = NX * k[:, None, None] + np.arange(30)[None, None, :]
-                        rows.append(np.broadcast_to(rr, J_w.shape).ravel())
-                        cols.append(np.broadcast_to(cc, J_w.shape).ravel())
-                    vals.append(J_w.ravel())
             # reprojection
             if nobs:
                 JrR_all = jr_cache["JrR"] if want_jac else np.zeros((K, 3, 3))
@@ -531,34 +518,15 @@ class VioEstimator:
                 res[15 + 15 * P :] = (e * huber_w[:, None]).ravel()
                 cache["vis_err"] = e
                 cache["z"] = z
-                if want_jac:
-                    if "perm" not in cache:
-                        r0 = 15 + 15 * P + 2 * np.arange(nobs)
-                        rr = r0[:, None, None] + np.arange(2)[None, :, None]
-                        cc = np.concatenate(
-                            [NX * oa[:, None] + np.arange(6)[None], NX * oj[:, None] + np.arange(6)[None], (NX * K + ol)[:, None]], axis=1
-                        )[:, None, :]
-                        rows.append(np.broadcast_to(rr, Jv.shape).ravel())
-                        cols.append(np.broadcast_to(cc, Jv.shape).ravel())
-                    vals.append(Jv.ravel())
             if not want_jac:
                 return res, None
-            vals_a = np.concatenate(vals)
-            if "perm" not in cache:
-                # the sparsity pattern is fixed during a solve: order COO -> CSR once
-                order = sp.csr_matrix(
-                    (np.arange(1, vals_a.size + 1, dtype=np.float64), (np.concatenate(rows), np.concatenate(cols))),
-                    shape=(n_res, n_par),
-                )
-                cache["perm"] = order.data.astype(np.int64) - 1
-                cache["indices"], cache["indptr"] = order.indices, order.indptr
-            Jm = sp.csr_matrix((vals_a[cache["perm"]], cache["indices"], cache["indptr"]), shape=(n_res, n_par))
-            return res, Jm
+            if J_w is None:
+                J_w = np.zeros((0, 15, 30))
+            if Jv is None:
+                Jv = np.zeros((0, 2, 13))
+            return res, WindowJacobian(K, L, blk, J_w, Jv, oa, oj, ol)
 
         jr_cache: dict[str, NDArray] = {}
-
-        def JrR_sel(ix):
-            return jr_cache["JrR"][ix]
 
         def fun(x):
             return evaluate(x, False)[0]
@@ -569,7 +537,7 @@ class VioEstimator:
             return evaluate(x, True)
 
         def jac(x):
-            return fun_jac(x)[1]
+            return fun_jac(x)[1].tocsr()
 
         x0 = np.zeros(n_par)
         if nobs:
@@ -592,10 +560,9 @@ class VioEstimator:
         for l, i in enumerate(lms):
             self.landmarks[i].rho = float(rho[l])
         # covariance from J^T J (without the Huber down-weighting's effect on inliers: weights are 1 there)
-        J = jac(x) if self.ec.solver == "scipy" else J_sol
-        H = jtj_dense(J)
         npp = NX * K
-        Hpp, Hpl, hll = H[:npp, :npp], H[:npp, npp:], np.diag(H)[npp:].copy()
+        J = fun_jac(x)[1] if self.ec.solver == "scipy" else J_sol
+        Hpp, Hpl, hll, _ = normal_equations(J, None, npp)
         hll = np.maximum(hll, 1e-12)
         G = Hpl / hll  # [npp, L]
         Spp = Hpp - G @ Hpl.T
@@ -1002,13 +969,137 @@ def jtj_dense(J: sp.csr_matrix) -> NDArray[np.float64]:
     return _jtj_dense(J.indptr, J.indices, J.data, J.shape[1])
 
 
+@njit(cache=True)
+def _normal_kernel(npp, L, Jp, Jw, Jv, oa, oj, ol, r, want_g):
+    """``J^T J`` blocks (pose-pose ``[npp, npp]``, pose-landmark ``[npp, L]``, landmark diagonal ``[L]``) and
+    ``J^T r`` straight from the factor blocks: prior (frame 0), IMU (frames k, k+1), reprojection (anchor
+    pose, target pose, inverse depth); ``r`` ordered prior, IMU, reprojection as in the residual vector."""
+    Hpp = np.zeros((npp, npp))
+    Hpl = np.zeros((npp, L))
+    hll = np.zeros(L)
+    g = np.zeros(npp + L)
+    for a in range(15):
+        for b in range(a, 15):
+            s = 0.0
+            for q in range(15):
+                s += Jp[q, a] * Jp[q, b]
+            Hpp[a, b] += s
+            if b != a:
+                Hpp[b, a] += s
+        if want_g:
+            s = 0.0
+            for q in range(15):
+                s += Jp[q, a] * r[q]
+            g[a] += s
+    P = Jw.shape[0]
+    for k in range(P):
+        o = NX * k
+        ro = 15 + 15 * k
+        Jk = Jw[k]
+        for a in range(30):
+            for b in range(a, 30):
+                s = 0.0
+                for q in range(15):
+                    s += Jk[q, a] * Jk[q, b]
+                if s != 0.0:
+                    Hpp[o + a, o + b] += s
+                    if b != a:
+                        Hpp[o + b, o + a] += s
+            if want_g:
+                s = 0.0
+                for q in range(15):
+                    s += Jk[q, a] * r[ro + q]
+                g[o + a] += s
+    rv0 = 15 + 15 * P
+    idx = np.empty(12, dtype=np.int64)
+    for n in range(ol.size):
+        a0, j0, l = NX * oa[n], NX * oj[n], ol[n]
+        for c in range(6):
+            idx[c] = a0 + c
+            idx[6 + c] = j0 + c
+        Jn = Jv[n]
+        r0, r1 = r[rv0 + 2 * n], r[rv0 + 2 * n + 1]
+        for u in range(12):
+            x0, x1 = Jn[0, u], Jn[1, u]
+            iu = idx[u]
+            Hpp[iu, iu] += x0 * x0 + x1 * x1
+            for w in range(u + 1, 12):
+                s = x0 * Jn[0, w] + x1 * Jn[1, w]
+                Hpp[iu, idx[w]] += s
+                Hpp[idx[w], iu] += s
+            Hpl[iu, l] += x0 * Jn[0, 12] + x1 * Jn[1, 12]
+            if want_g:
+                g[iu] += x0 * r0 + x1 * r1
+        hll[l] += Jn[0, 12] * Jn[0, 12] + Jn[1, 12] * Jn[1, 12]
+        if want_g:
+            g[npp + l] += Jn[0, 12] * r0 + Jn[1, 12] * r1
+    return Hpp, Hpl, hll, g
+
+
+class WindowJacobian:
+    """The sliding window's Jacobian as its factor blocks (never assembled for the solver).
+
+    ``prior [15, 15]`` on frame 0's columns; ``imu [P, 15, 30]`` on frames k and k + 1; ``vis [N, 2, 13]`` on
+    the anchor pose (6), the target pose (6) and the landmark's inverse depth. Rows: prior, IMU, reprojection.
+    ``normal_equations`` gives ``J^T J`` blocks and ``J^T r``; ``tocsr`` / ``toarray`` the assembled matrix.
+    """
+
+    def __init__(self, K: int, L: int, prior: NDArray, imu: NDArray, vis: NDArray, oa: NDArray, oj: NDArray, ol: NDArray):
+        self.K, self.L = K, L
+        self.prior, self.imu, self.vis = prior, imu, vis
+        self.oa, self.oj, self.ol = oa, oj, ol
+        self.shape = (15 + 15 * imu.shape[0] + 2 * vis.shape[0], NX * K + L)
+
+    def normal_equations(self, r: NDArray | None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        want_g = r is not None
+        rr = np.asarray(r, dtype=np.float64) if want_g else np.zeros(self.shape[0])
+        return _normal_kernel(NX * self.K, self.L, self.prior, self.imu, self.vis, self.oa, self.oj, self.ol, rr, want_g)
+
+    def tocsr(self) -> sp.csr_matrix:
+        P, N = self.imu.shape[0], self.vis.shape[0]
+        rr, cc = np.meshgrid(np.arange(15), np.arange(15), indexing="ij")
+        rows, cols, vals = [rr.ravel()], [cc.ravel()], [self.prior.ravel()]
+        if P:
+            k = np.arange(P)
+            r_ = 15 + 15 * k[:, None, None] + np.arange(15)[None, :, None]
+            c_ = NX * k[:, None, None] + np.arange(30)[None, None, :]
+            rows.append(np.broadcast_to(r_, self.imu.shape).ravel())
+            cols.append(np.broadcast_to(c_, self.imu.shape).ravel())
+            vals.append(self.imu.ravel())
+        if N:
+            r0 = 15 + 15 * P + 2 * np.arange(N)
+            r_ = r0[:, None, None] + np.arange(2)[None, :, None]
+            c_ = np.concatenate([NX * self.oa[:, None] + np.arange(6)[None], NX * self.oj[:, None] + np.arange(6)[None],
+                                 (NX * self.K + self.ol)[:, None]], axis=1)[:, None, :]
+            rows.append(np.broadcast_to(r_, self.vis.shape).ravel())
+            cols.append(np.broadcast_to(c_, self.vis.shape).ravel())
+            vals.append(self.vis.ravel())
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=self.shape)
+
+    def toarray(self) -> NDArray:
+        return self.tocsr().toarray()
+
+    @property
+    def T(self):
+        return self.tocsr().T
+
+
+def normal_equations(J, r: NDArray | None, n_pose: int) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """``(H_pp, H_pl, diag H_ll, J^T r)`` of a :class:`WindowJacobian` or of a sparse matrix (``J^T r`` zero without ``r``)."""
+    if isinstance(J, WindowJacobian):
+        return J.normal_equations(r)
+    H = jtj_dense(J)
+    g = J.T @ r if r is not None else np.zeros(J.shape[1])
+    return H[:n_pose, :n_pose], H[:n_pose, n_pose:], np.diag(H)[n_pose:].copy(), g
+
+
 def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations: int,
                               lam0: float = 1e-4, ftol: float = 1e-7) -> NDArray:
     """Levenberg-Marquardt for ``min |fun(x)|^2`` whose parameters after ``n_pose`` each touch
     their own residuals only (landmark inverse depths), so their block of ``J^T J`` is diagonal
     and is eliminated by the Schur complement: per iteration one dense ``n_pose`` solve.
 
-    ``fun_jac(x) -> (r [m], sparse J [m, n])``. Returns the best ``(x, r, J)`` found; the last
+    ``fun_jac(x) -> (r [m], J)``, J a sparse ``[m, n]`` matrix or a :class:`WindowJacobian`. Returns the best ``(x, r, J)`` found; the last
     call of ``fun_jac`` is at the returned ``x`` only when the last step was accepted, so callers
     that depend on side effects of ``fun_jac`` re-evaluate.
     """
@@ -1017,11 +1108,7 @@ def levenberg_marquardt_schur(fun_jac, x0: NDArray, n_pose: int, max_iterations:
     cost = float(r @ r)
     lam = lam0
     for _ in range(max_iterations):
-        H = jtj_dense(J)
-        g = J.T @ r
-        Hpp = H[:n_pose, :n_pose]
-        Hpl = H[:n_pose, n_pose:]
-        hll = np.diag(H)[n_pose:]
+        Hpp, Hpl, hll, g = normal_equations(J, r, n_pose)
         improved = False
         for _try in range(6):
             Hd = Hpp + np.diag(lam * np.diag(Hpp) + 1e-9)

@@ -220,3 +220,39 @@ def test_dense_normal_matrix_agrees_with_sparse_product():
     J = sp.random(400, 60, density=0.05, random_state=1, format="csr")
     J.data[:] = rng.normal(size=J.data.size)
     np.testing.assert_allclose(jtj_dense(J), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
+
+
+def test_normal_equations_from_factor_blocks_agree_with_the_assembled_jacobian():
+    """The solver's J^T J and J^T r, built from the prior/IMU/reprojection blocks, equal the sparse product."""
+    import companion.vio.estimator as est_mod
+    from companion.vio.estimator import NX, jtj_dense
+
+    seq = make_sequence(copter_trajectory(40.0), 3.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=1)
+    est, _ = feed(seq)
+    assert est.initialised
+    captured = {}
+    real = est_mod.levenberg_marquardt_schur
+
+    def capture(fun_jac, x0, n_pose, iters):
+        captured["fj"], captured["x0"], captured["n"] = fun_jac, x0, n_pose
+        return real(fun_jac, x0, n_pose, iters)
+
+    est_mod.levenberg_marquardt_schur = capture
+    try:
+        est._solve(max_iterations=1)
+    finally:
+        est_mod.levenberg_marquardt_schur = real
+    x = captured["x0"] + np.random.default_rng(1).normal(0, 1e-3, captured["x0"].size)
+    r, Jb = captured["fj"](x)
+    n = captured["n"]
+    assert n == NX * len(est.window) and Jb.vis.shape[0] > 100
+    J = Jb.tocsr()
+    H = jtj_dense(J)
+    Hpp, Hpl, hll, g = Jb.normal_equations(r)
+    scale = np.abs(H).max()
+    np.testing.assert_allclose(Hpp, H[:n, :n], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(Hpl, H[:n, n:], rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(hll, np.diag(H)[n:], rtol=1e-10)
+    np.testing.assert_allclose(np.diag(H[n:, n:]), np.linalg.norm(H[n:, n:], axis=1), rtol=1e-12)  # landmark block diagonal
+    gs = J.T @ r
+    np.testing.assert_allclose(g, gs, rtol=0, atol=1e-10 * np.abs(gs).max())
