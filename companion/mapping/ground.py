@@ -1,7 +1,8 @@
 """Ground segmentation of one frame's cloud: robust lowest surface per cell, slope-limited and smoothed.
 
 Per map cell the frame's points give a robust lowest and highest elevation (second-lowest /
-second-highest once a cell has three points, so one stray point does not move them). The ground is
+second-highest once a cell has three points, so one stray point does not move them; their mean when
+their scatter is what their height sigmas explain, i.e. one surface seen through noise). The ground is
 the lower envelope of the lowest surface under a slope limit: ``g(c) = min(low(c), min_n g(n) + d(c, n)
 tan(slope_limit))``, computed with two chamfer passes. On the top of a box, where the ground itself is
 not seen, this puts the ground at the neighbouring ground plus at most the slope limit, so the box
@@ -66,8 +67,10 @@ class GroundSegmentation:
 
 
 @numba.njit(cache=True, nogil=True)
-def _bin_kernel(pts, sig, oi, oj, n, res):  # pragma: no cover - numba
+def _bin_kernel(pts, sig, oi, oj, n, res, noise_k):  # pragma: no cover - numba
     count = np.zeros((n, n), dtype=np.int32)
+    esum = np.zeros((n, n), dtype=np.float64)
+    esq = np.zeros((n, n), dtype=np.float64)
     lo1 = np.full((n, n), np.inf, dtype=np.float32)
     lo2 = np.full((n, n), np.inf, dtype=np.float32)
     hi1 = np.full((n, n), -np.inf, dtype=np.float32)
@@ -82,6 +85,8 @@ def _bin_kernel(pts, sig, oi, oj, n, res):  # pragma: no cover - numba
         e = -pts[k, 2]
         count[i, j] += 1
         ssum[i, j] += sig[k]
+        esum[i, j] += e
+        esq[i, j] += e * e
         if e < lo1[i, j]:
             lo2[i, j] = lo1[i, j]
             lo1[i, j] = e
@@ -100,20 +105,33 @@ def _bin_kernel(pts, sig, oi, oj, n, res):  # pragma: no cover - numba
             c = count[i, j]
             if c == 0:
                 continue
+            sigma[i, j] = ssum[i, j] / c
             if c >= 3:
-                low[i, j] = lo2[i, j]
-                high[i, j] = hi2[i, j]
+                m = esum[i, j] / c
+                sd = math.sqrt(max(esq[i, j] / c - m * m, 0.0))
+                if sd <= noise_k * sigma[i, j]:
+                    # one surface seen through its points' noise: its height is their mean (the
+                    # extremes of noisy samples of flat ground would read as a low obstacle)
+                    low[i, j] = m
+                    high[i, j] = m
+                else:
+                    low[i, j] = lo2[i, j]
+                    high[i, j] = hi2[i, j]
             else:
                 low[i, j] = lo1[i, j]
                 high[i, j] = hi1[i, j]
-            sigma[i, j] = ssum[i, j] / c
     return count, low, high, sigma
 
 
-def bin_cloud(cloud: PointCloud, grid: GridSpec) -> FrameCells:
-    """Bin ``cloud`` on ``grid``; points outside the grid are dropped."""
+def bin_cloud(cloud: PointCloud, grid: GridSpec, surface_noise_k: float = 1.5) -> FrameCells:
+    """Bin ``cloud`` on ``grid``; points outside the grid are dropped.
+
+    A cell of three or more points whose elevations scatter no more than ``surface_noise_k`` times
+    their mean height sigma is one surface: ``low`` and ``high`` are then the points' mean.
+    """
     count, low, high, sigma = _bin_kernel(
-        cloud.points_ned_m, cloud.sigma_m, grid.origin_i, grid.origin_j, grid.size, float(grid.resolution_m))
+        cloud.points_ned_m, cloud.sigma_m, grid.origin_i, grid.origin_j, grid.size, float(grid.resolution_m),
+        float(surface_noise_k))
     return FrameCells(grid, count, low, high, sigma)
 
 

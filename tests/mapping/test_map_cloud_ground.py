@@ -124,3 +124,31 @@ def test_ground_segmentation_on_slope_with_boxes() -> None:
     elev = -cloud.points_ned_m[:, 2]
     # points flagged as obstacles are really above the slope
     assert np.all(elev[pts_obst] - slope * cloud.points_ned_m[pts_obst, 0] > 0.05)
+
+
+def test_noisy_flat_ground_is_one_surface_but_a_real_step_is_not() -> None:
+    from companion.mapping.cloud import PointCloud
+    from companion.mapping.grid import GridSpec
+    from companion.mapping.ground import bin_cloud, segment_ground
+
+    rng = np.random.default_rng(3)
+    g = GridSpec.centred(0.0, 0.0, 20, 0.2)
+    # 40 points per cell over 4 m x 4 m of flat ground, height noise 0.05 m (what the points say)
+    n = 400 * 40
+    ne = rng.uniform(-2.0, 2.0, (n, 2))
+    elev = rng.normal(0.0, 0.05, n)
+    # one cell holds a 0.3 m step: half its points on the ground, half on top
+    box = (ne[:, 0] >= 0.0) & (ne[:, 0] < 0.2) & (ne[:, 1] >= 0.0) & (ne[:, 1] < 0.2)
+    elev[box & (np.arange(n) % 2 == 0)] += 0.3
+    pts = np.column_stack([ne, -elev]).astype(np.float32)
+    cloud = PointCloud(0.0, pts, np.full(n, 0.05, np.float32), np.array([0.0, 0.0, -3.0]), 4, 300.0)
+    cells = bin_cloud(cloud, g)
+    i, j = g.cell_of(0.1, 0.1)
+    flat = cells.count > 0
+    flat[i, j] = False
+    # flat cells: low = high = the mean (not the noise extremes, ~+-2 sigma apart)
+    np.testing.assert_allclose(cells.low[flat], cells.high[flat])
+    assert np.abs(cells.high[flat]).max() < 0.05
+    assert cells.high[i, j] - cells.low[i, j] > 0.25  # the step keeps its extremes
+    seg = segment_ground(cloud, g, obstacle_threshold_m=0.12, hidden_range_m=0.0)
+    assert seg.label[i, j] == 2 and (seg.label[flat] == 1).all()
