@@ -191,7 +191,8 @@ def rangefinder_check(
         how = "via the ground plane"
     ratio = distance_m / est if est > 0 else math.inf
     vals = {"range_ref_m": distance_m, "range_est_m": est, "ratio": ratio}
-    if abs(ratio - 1.0) > cfg.rangefinder_tolerance_rel:
+    tol = cfg.rangefinder_tolerance_rel if how == "in view" else cfg.rangefinder_plane_tolerance_rel
+    if abs(ratio - 1.0) > tol:
         return ScaleCheck(name, CheckResult.DISAGREE,
                           f"rangefinder {distance_m:.2f} m vs depth {est:.2f} m {how} (ratio {ratio:.3f})", vals)
     return ScaleCheck(name, CheckResult.AGREE, f"rangefinder {distance_m:.2f} m vs depth {est:.2f} m {how}", vals)

@@ -106,7 +106,11 @@ class ChecksConfig:
     ground_inlier_m: float = 0.05  # plane RANSAC inlier distance, relative to the mounting height [-]
     ground_max_tilt_deg: float = 15.0  # plane normal farther than this from gravity: not the ground [deg]
     ground_tolerance_rel: float = 0.2  # |height ratio - 1| above this disagrees (rough ground: +-10 % is normal) [-]
-    rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees [-]
+    rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees, axis in view [-]
+    # the same when the axis is out of view and the depth is extrapolated to it along the ground plane
+    # fitted ahead: relief between there and the ground below adds its own error (a 4-6 m extrapolation
+    # over gentle terrain misses by 10-15 %); a scale failure (tens of %) still disagrees [-]
+    rangefinder_plane_tolerance_rel: float = 0.25
     vio_min_baseline_m: float = 1.0  # EKF displacement shorter than this: unavailable [m]
     vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this (+ 3 sigma / baseline) disagrees [-]
     vio_ekf_sigma_m: float = 0.05  # 1-sigma of the VIO - EKF displacement difference over the window [m]

@@ -166,6 +166,7 @@ class MetricDepthEstimator:
     def check_scale(
         self, depth: DepthMap, *, mounting_height_m: float | None = None, rangefinder_m: float | None = None,
         rangefinder_ray_cam: NDArray | None = None, rangefinder_limits_m: tuple[float, float] = (0.0, math.inf),
+        rangefinder_origin_cam_m: NDArray | None = None,
         vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
         ekf_healthy: bool = False, include_vio: bool = False,
     ) -> ScaleConsensus:
@@ -184,7 +185,7 @@ class MetricDepthEstimator:
             plane = _checks.fit_ground_plane(depth, cc, scale_hint_m=h) if depth.valid.any() else None
             out.append(_checks.ground_plane_check(depth, cc, h, plane=plane))
         if rangefinder_ray_cam is not None:
-            out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam,
+            out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,
                                                  min_distance_m=rangefinder_limits_m[0],
                                                  max_distance_m=rangefinder_limits_m[1], plane=plane))
         if include_vio:

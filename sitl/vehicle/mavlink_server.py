@@ -36,6 +36,7 @@ ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 HEARTBEAT, SYS_STATUS, SYSTEM_TIME, GPS_RAW_INT = 0, 1, 2, 24
 SCALED_IMU, RAW_IMU, ATTITUDE, ATTITUDE_QUATERNION = 26, 27, 30, 31
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, MISSION_CURRENT, VFR_HUD = 32, 33, 42, 74
+DISTANCE_SENSOR = 132
 POSITION_TARGET_LOCAL_NED, POSITION_TARGET_GLOBAL_INT, HIGHRES_IMU, SIM_STATE = 85, 87, 105, 108
 AUTOPILOT_VERSION, SIMSTATE, EKF_STATUS_REPORT, HOME_POSITION, EXTENDED_SYS_STATE = 148, 164, 193, 242, 245
 IMU_IDS = (SCALED_IMU, RAW_IMU, HIGHRES_IMU)
@@ -289,6 +290,13 @@ class MavlinkServer:
         if mid == EXTENDED_SYS_STATE:
             landed = a.landed_state if self.vehicle == "copter" else ap.LANDED_ON_GROUND
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
+        if mid == DISTANCE_SENSOR:
+            d = self.sim.rangefinder_m()
+            if d is None:
+                return None
+            # laser, id 0, pointing down (MAV_SENSOR_ROTATION_PITCH_270), 20 cm minimum, covariance unknown
+            return mavlink.MAVLink_distance_sensor_message(boot_ms, 20, int(round(self.sim.config.rangefinder_max_m * 100)),
+                                                           int(round(d * 100)), 0, 0, 25, 255)
         if mid == AUTOPILOT_VERSION:
             return mavlink.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5740,
                                                              0x5349544C00000001, [0] * 18)
@@ -488,11 +496,13 @@ class MavlinkServer:
         link.streams[mid] = [interval_s, -1.0]
         return ACCEPTED
 
-    @staticmethod
-    def build_supported(mid: int) -> bool:
+    def build_supported(self, mid: int) -> bool:
+        if mid == DISTANCE_SENSOR:  # only with a rangefinder fitted
+            return self.sim.config.rangefinder_max_m > 0
         return mid in (HEARTBEAT, SYS_STATUS, SYSTEM_TIME, GPS_RAW_INT, SCALED_IMU, RAW_IMU, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
                        GLOBAL_POSITION_INT, MISSION_CURRENT, VFR_HUD, POSITION_TARGET_LOCAL_NED, POSITION_TARGET_GLOBAL_INT, HIGHRES_IMU,
-                       SIM_STATE, AUTOPILOT_VERSION, SIMSTATE, EKF_STATUS_REPORT, HOME_POSITION, EXTENDED_SYS_STATE)
+                       SIM_STATE, AUTOPILOT_VERSION, SIMSTATE, EKF_STATUS_REPORT, HOME_POSITION, EXTENDED_SYS_STATE,
+                       DISTANCE_SENSOR)
 
     # -- commands
     def _ack(self, link: Link, msg: Any, command: int, result: int) -> None:

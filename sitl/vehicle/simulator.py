@@ -56,6 +56,10 @@ class SimulatorConfig:
     gps_noise_m: float = 0.2  # GPS_RAW_INT horizontal white noise, 1 sigma [m]
     imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
     wait_for_client: bool = False  # like ArduPilot SITL: time starts when the first client connects (tcpin/udpin)
+    # a downward rangefinder (DISTANCE_SENSOR, orientation PITCH_270, like ArduPilot SITL's RNGFND1_TYPE
+    # 100) reading up to this range [m]; 0 = none fitted (the stream is then DENIED, as on ArduPilot)
+    rangefinder_max_m: float = 0.0
+    rangefinder_noise_m: float = 0.02  # white noise of its reading, 1 sigma [m]
 
     def validate(self) -> None:
         if self.vehicle not in ("rover", "copter"):
@@ -101,6 +105,7 @@ class Simulator:
         self._thread: threading.Thread | None = None
         self._control: ControlServer | None = None
         self._gps_noise = np.zeros(3)
+        self._rf_noise = 0.0
         self.links: LinkSet | None = None
         self.autopilot = Autopilot(config.vehicle, self.params, self.origin, EkfTiming(config.ekf_delay_s), terrain, self._mission_items)
         if config.yaw_deg:
@@ -166,6 +171,22 @@ class Simulator:
             p = p + np.asarray(self.faults.gps_glitch_offset_m)
         return self.origin.to_global(float(p[0]), float(p[1]), float(p[2]))
 
+    def rangefinder_m(self) -> float | None:
+        """The downward rangefinder's reading [m] (None when none is fitted): the distance along the
+        body's down axis to the terrain (locally flat), plus noise; beyond its range it reads its maximum
+        (as ArduPilot reports out-of-range readings)."""
+        cfg = self.config
+        if cfg.rangefinder_max_m <= 0:
+            return None
+        st = self.autopilot.truth
+        p = st.position_ned_m
+        ground = 0.0 if self.autopilot.terrain is None else float(self.autopilot.terrain(float(p[0]), float(p[1])))
+        height = ground - float(p[2])
+        cos_tilt = float(st.R_world_body[2, 2])  # body z . world down
+        if cos_tilt < 0.2:
+            return cfg.rangefinder_max_m
+        return float(min(max(height / cos_tilt + self._rf_noise, 0.0), cfg.rangefinder_max_m))
+
     # ------------------------------------------------------------ stepping
     def step(self) -> None:
         """One physics step (with MAVLink I/O if started)."""
@@ -178,6 +199,8 @@ class Simulator:
             self.imu.step(self.dt_s, st.gyro_rad_s, st.specific_force_m_s2)
             if self.steps % max(1, int(round(0.2 / self.dt_s))) == 0:  # GPS noise at 5 Hz
                 self._gps_noise = self.rng.normal(0.0, 1.0, 3) * np.array([self.config.gps_noise_m, self.config.gps_noise_m, 2 * self.config.gps_noise_m])
+            if self.config.rangefinder_max_m > 0 and self.steps % max(1, int(round(0.05 / self.dt_s))) == 0:
+                self._rf_noise = float(self.rng.normal(0.0, self.config.rangefinder_noise_m))  # 20 Hz
             sensors = list(self._sensors)
             truth = self._truth() if sensors else None
             self.server.flush_events()

@@ -66,12 +66,15 @@ def test_rangefinder_through_the_ground_plane_and_in_view():
     assert ok.result is CheckResult.AGREE and ok.values["range_est_m"] == pytest.approx(1.0, rel=0.02)
     assert "ground plane" in ok.detail
     assert rangefinder_check(dm, cfg, 1.3, DOWN_CAM, max_distance_m=10.0).result is CheckResult.DISAGREE
+    # extrapolated along the plane the tolerance is wider (25 %) than in view (12 %): 18 % off agrees there
+    assert rangefinder_check(dm, cfg, 1.18, DOWN_CAM, max_distance_m=10.0).result is CheckResult.AGREE
     # an axis 30 deg below the optical axis is in view: range to the ground = h / sin(30 deg)
     ray = np.array([0.0, math.sin(math.radians(30)), math.cos(math.radians(30))])
     rng_true = CAM_HEIGHT_M / math.sin(math.radians(30))
     inview = rangefinder_check(dm, cfg, rng_true, ray, max_distance_m=10.0)
     assert inview.result is CheckResult.AGREE and "in view" in inview.detail
     assert inview.values["range_est_m"] == pytest.approx(rng_true, rel=0.02)
+    assert rangefinder_check(dm, cfg, 1.18 * rng_true, ray, max_distance_m=10.0).result is CheckResult.DISAGREE
     assert rangefinder_check(dm, cfg, None, DOWN_CAM).result is CheckResult.UNAVAILABLE
     assert rangefinder_check(dm, cfg, 12.0, DOWN_CAM, max_distance_m=10.0).result is CheckResult.UNAVAILABLE
 

@@ -298,3 +298,23 @@ def test_global_int_targets_and_reposition_frames():
     assert sim.server._reposition(cmd) == ACCEPTED
     sim.run_for(15.0)
     np.testing.assert_allclose(sim.truth().position_ned_m, (-5.0, 4.0, -6.0), atol=0.05)
+
+
+def test_downward_rangefinder_reads_height_above_the_terrain_only_when_fitted():
+    from sitl.vehicle.mavlink_server import DISTANCE_SENSOR
+
+    bare = make("copter")
+    assert not bare.server.build_supported(DISTANCE_SENSOR) and bare.rangefinder_m() is None
+    # terrain rising 0.1 m per metre north: 1 m higher at 10 m north of home
+    sim = Simulator(SimulatorConfig(vehicle="copter", endpoints=[], ekf_delay_s=1.0, rangefinder_max_m=20.0,
+                                    rangefinder_noise_m=0.0), terrain=lambda n, e: -0.1 * n)
+    ready_and_armed(sim, 4)
+    a = sim.autopilot
+    assert a.takeoff(5.0) == ACCEPTED
+    assert sim.run_until(lambda s: s.autopilot.landed_state == LANDED_IN_AIR, 10.0)
+    assert a.set_target(local_target(sim, 1, 3576, pos=(10.0, 0.0, -5.0)))
+    sim.run_for(15.0)
+    msg = sim.server.build(DISTANCE_SENSOR)
+    assert msg.orientation == 25 and msg.min_distance == 20 and msg.max_distance == 2000
+    # 5 m above home is 4 m above the ground there
+    assert msg.current_distance == pytest.approx(400, abs=3)
