@@ -1,4 +1,4 @@
-"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M | --plan FILE]``.
+"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M [--land]]``.
 
 Stages run concurrently and exchange only their newest outputs (:class:`companion.runtime.Latest`),
 each stamped with the *capture* time of the camera frame behind it:
@@ -40,6 +40,7 @@ from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.perception.ground_prior import flat_ground_points
+from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
 from companion.types import (
     Action,
@@ -61,6 +62,8 @@ EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
 POSE_WAIT_S = 0.1
+# a copter waiting to land hovers this far short of the goal, so that its camera sees the spot [m]
+LAND_VIEW_OFFSET_M = 2.5
 
 
 def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
@@ -178,6 +181,8 @@ class Daemon:
         self._fault: str = ""
         self._last_hold: tuple[float, NDArray] | None = None
         self._last_out: Any = None
+        self._landing_view_yaw: float | None = None
+        self._landing_over_spot = False
 
     # -- life cycle ------------------------------------------------------------------------------
     def stop(self, reason: str = "") -> None:
@@ -285,6 +290,18 @@ class Daemon:
             self.odometry.add_imu(self._imu_queue.popleft())
         return self.odometry
 
+    @staticmethod
+    def _rangefinder_args(st: Any, frame: Frame, max_age_s: float = 0.5) -> dict[str, Any]:
+        """The downward rangefinder for the scale check (none without a fresh reading): its axis (the
+        body's down axis) and position (the body origin) in the camera frame, its reading and limits."""
+        rf = st.rangefinder
+        if rf is None or abs(frame.stamp_s - rf.stamp_s) > max_age_s:
+            return {}
+        R_cb = frame.T_body_cam[:3, :3].T
+        return {"rangefinder_m": rf.distance_m, "rangefinder_ray_cam": R_cb @ np.array([0.0, 0.0, 1.0]),
+                "rangefinder_origin_cam_m": -R_cb @ frame.T_body_cam[:3, 3],
+                "rangefinder_limits_m": (rf.min_m, rf.max_m)}
+
     def _camera_height_on_ground_m(self, st: Any) -> float | None:
         """The camera's height above the ground while the vehicle stands on it (None when airborne or
         when the mounting puts the camera at or below the body origin, which sits on the ground)."""
@@ -353,7 +370,8 @@ class Daemon:
         if self.backend is None:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
-            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok)
+            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
+                                                   **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
                 # not an independent vouch, so slow motion only until parallax gives points
@@ -411,7 +429,12 @@ class Daemon:
         inp = MissionInputs(time.monotonic(), st.link_ok, st.ekf_ok, st.mode, st.armed,
                             st.landed_state in (None, "on_ground"), st.position_ned_m, home_down,
                             self.gate.may_land())
+        was_refused = self.executor.landing_refused
         cmd = self.executor.tick(inp)
+        if self.executor.landing_refused and not was_refused:
+            # the ground station hears why the copter is not landing (the gate's reasons)
+            why = ", ".join(self.gate.decision.reasons) or "descent not allowed"
+            self.link.statustext(f"LAND refused: {why}", severity=4)
         if cmd is None:
             if self.exit_when_done and self.executor.finished:
                 self.stop(f"mission {self.executor.phase.value}: {self.executor.reason}")
@@ -432,6 +455,30 @@ class Daemon:
             self.executor.report_result(cmd, False, str(e))
 
     # -- the control loop ---------------------------------------------------------------------
+    def _landing_hover(self, now: float, st: Any, decision: Any) -> Setpoint:
+        """Where a copter waiting to land hovers (the goal's ground is what the gate judges then).
+
+        The forward camera cannot see the ground under the vehicle, and the map there decays: a copter
+        held over the spot (while a scale failure is sorted out, say) could never have it confirmed. So
+        it waits ``LAND_VIEW_OFFSET_M`` short of the goal, facing it, with the spot in view, and moves
+        over it once the gate allows descent there (and stays over it unless the gate holds); the
+        executor lands when it is over it. The target
+        is a position: the last carrot and its velocity feed-forward would carry the copter on past.
+        """
+        g = self.executor.goal
+        if self._landing_view_yaw is None:
+            self._landing_view_yaw = self._yaw(st)  # the approach direction
+        yaw = self._landing_view_yaw
+        n, e = g.north_m, g.east_m
+        if decision.action is Action.HOLD:
+            self._landing_over_spot = False
+        elif decision.allow_descent:
+            self._landing_over_spot = True
+        if not self._landing_over_spot:
+            n -= LAND_VIEW_OFFSET_M * math.cos(yaw)
+            e -= LAND_VIEW_OFFSET_M * math.sin(yaw)
+        return Setpoint(now, (n, e, float(st.position_ned_m[2])), (0.0, 0.0, 0.0), yaw, COPTER_MASK_POS_VEL_YAW)
+
     def _on_pose_sample(self, kind: str, stamp_s: float, value: tuple[float, ...]) -> None:
         """Every position and attitude sample goes into the trajectory (receive thread)."""
         if kind == "position":
@@ -458,7 +505,11 @@ class Daemon:
         if not cam_health.ok:
             faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
         ground = None
-        if st.position_ned_m is not None:
+        g = self.executor.goal
+        if self.executor.hovering_at_goal and g is not None:
+            # waiting to land: the descent the gate judges is the one at the goal
+            ground = self.emap.ground_below(g.north_m, g.east_m, self.cfg.vehicle.footprint_radius_m)
+        elif st.position_ned_m is not None:
             ground = self.emap.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
         return GateInputs(
@@ -528,6 +579,11 @@ class Daemon:
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
                         self._last_path_seq = path_item.seq
                         self.stats.latency_ms.append((time.monotonic() - path_item.stamp_s) * 1e3)
+            elif self.executor.hovering_at_goal and st.position_ned_m is not None and self.executor.goal is not None:
+                self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
+            else:
+                self._landing_view_yaw = None
+                self._landing_over_spot = False
             sd_notify("WATCHDOG=1")
             if now - last_progress > 5.0:
                 last_progress = now
@@ -626,6 +682,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion run", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML configuration file (defaults for every missing key)")
     ap.add_argument("--goal", help="goal NORTH_M,EAST_M in local NED metres from the EKF origin")
+    ap.add_argument("--land", action="store_true",
+                    help="copter: land at the goal (only once the safety gate allows descent there)")
     ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
     ap.add_argument("--exit-when-done", action="store_true", help="exit once the mission has ended")
     ap.add_argument("--log-level", default="INFO")
@@ -633,7 +691,9 @@ def main(argv: list[str]) -> int:
     setup_logging(args.log_level)
     try:
         cfg = load_config(args.config)
-        goals = [parse_cli_goal(args.goal)] if args.goal else []
+        goals = [replace(parse_cli_goal(args.goal), land_at_goal=args.land)] if args.goal else []
+        if args.land and not args.goal:
+            raise MissionError("--land needs a --goal to land at")
     except (CompanionError, MissionError) as e:
         log.error("%s", e)
         return 2

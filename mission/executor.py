@@ -8,8 +8,9 @@ true the daemon's control loop streams (through the gate); otherwise it streams 
 Rules it keeps:
 - it never fights the operator: if the mode leaves GUIDED after we took control, the executor goes
   to ``OVERRIDDEN`` and issues nothing more;
-- a landing is only commanded when the gate allows descent; otherwise the vehicle holds at the goal
-  and the refusal is reported;
+- a landing is only commanded after the vehicle has hovered ``land_settle_s`` at the goal, while the
+  gate allows descent there, and with the vehicle within ``land_tolerance_m`` of it; otherwise the
+  vehicle holds near the goal and the refusal is reported;
 - retries are rate-limited and bounded; running out of them ends in ``FAILED`` with the reason.
 """
 
@@ -73,6 +74,8 @@ class MissionExecutor:
         cruise_height_m: float = 3.0,
         retry_interval_s: float = 2.0,
         max_retries: int = 10,
+        land_settle_s: float = 2.0,
+        land_tolerance_m: float = 0.4,
     ) -> None:
         if vehicle_kind not in ("rover", "copter"):
             raise ValueError(f"vehicle_kind must be rover or copter, got {vehicle_kind!r}")
@@ -88,6 +91,10 @@ class MissionExecutor:
         self._tries = 0
         self._took_control = False
         self._landing_refused = False
+        self.land_settle_s = land_settle_s
+        self.land_tolerance_m = land_tolerance_m
+        self._at_goal_since_s: float | None = None
+        self._land_commanded = False
 
     # -- queries -----------------------------------------------------------------------------
     @property
@@ -98,6 +105,12 @@ class MissionExecutor:
     def navigating(self) -> bool:
         """True while the control loop should stream setpoints toward :attr:`goal`."""
         return self.phase is Phase.NAVIGATE
+
+    @property
+    def hovering_at_goal(self) -> bool:
+        """True while a copter waits at its goal to land (settling, or the landing refused): the control
+        loop then holds it over the goal itself."""
+        return self.phase is Phase.LAND and not self._land_commanded
 
     @property
     def finished(self) -> bool:
@@ -183,16 +196,23 @@ class MissionExecutor:
             if goal.distance_m(inp.position_ned_m[0], inp.position_ned_m[1]) <= goal.acceptance_radius_m:
                 if goal.land_at_goal and self.vehicle_kind == "copter":
                     self._to(Phase.LAND)
+                    self._at_goal_since_s = inp.now_s
                     return None
                 self.goal_index += 1
                 if self.goal is None:
                     self._to(Phase.DONE, "goal reached")
             return None
         if self.phase is Phase.LAND:
+            goal = self.goal
+            over_spot = goal is not None and goal.distance_m(inp.position_ned_m[0], inp.position_ned_m[1]) <= self.land_tolerance_m
             if inp.landed:
                 self.goal_index += 1
                 self._to(Phase.DONE, "landed at goal")
                 return None
+            if self._land_commanded:
+                return None  # the autopilot is landing
+            if self._at_goal_since_s is not None and inp.now_s - self._at_goal_since_s < self.land_settle_s:
+                return None  # let the hover settle (and the gate judge the ground below) first
             if not inp.allow_descent:
                 # hold at the goal; say why once, then keep asking the gate every tick
                 if not self._landing_refused:
@@ -200,10 +220,16 @@ class MissionExecutor:
                 self._landing_refused = True
                 return None
             self._landing_refused = False
-            return self._issue(inp.now_s, Command(CommandKind.LAND))
+            if not over_spot:
+                return None  # descent allowed at the goal: the daemon brings the vehicle over it first
+            cmd = self._issue(inp.now_s, Command(CommandKind.LAND))
+            self._land_commanded = self._land_commanded or cmd is not None
+            return cmd
         return None
 
     def report_result(self, cmd: Command, ok: bool, detail: str = "") -> None:
         """Tell the executor how a command it issued went (for logging; progress is judged from state)."""
         if not ok:
             log.warning("mission: %s failed: %s", cmd.kind.value, detail)
+            if cmd.kind is CommandKind.LAND:
+                self._land_commanded = False  # ask again (rate-limited, bounded like every retry)

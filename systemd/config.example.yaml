@@ -138,6 +138,7 @@ depth:
     ground_max_tilt_deg: 15.0
     ground_tolerance_rel: 0.2
     rangefinder_tolerance_rel: 0.12
+    rangefinder_plane_tolerance_rel: 0.25
     vio_min_baseline_m: 1.0
     vio_tolerance_rel: 0.1
     vio_ekf_sigma_m: 0.05
@@ -160,7 +161,7 @@ vio:
     grid_cols: 8
     quality_level: 0.01
     min_distance_px: 15.0
-    klt_window_px: 21
+    klt_window_px: 15
     klt_levels: 3
     klt_levels_predicted: 1
     predict_flow: true
@@ -190,6 +191,7 @@ vio:
     init_max_window_scale_rel_sigma: 0.05
     init_min_parallax_px: 15.0
     scale_min_accel_std_m_s2: 0.1
+    scale_max_rel_sigma: 0.2
     min_landmark_obs: 3
     max_landmarks: 150
     min_depth_m: 0.3
@@ -249,6 +251,8 @@ planning:
   min_trusted_range_m: 0.0
   max_lateral_accel_m_s2: 1.0
   max_climb_m_s: 1.0
+  sharp_turn_deg: 45.0
+  sharp_turn_speed_m_s: 0.5
 safety:
   depth_max_age_s: 0.5
   depth_slow_age_s: 0.3

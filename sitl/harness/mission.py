@@ -40,6 +40,9 @@ from sitl.truth import VehicleTruth
 log = logging.getLogger("sitl.mission")
 
 
+FIT_MODES = {"rover": "scale_only", "copter": "scale_shift"}  # see MissionSpec.fit_mode
+
+
 @dataclass
 class MissionSpec:
     vehicle: str = "rover"
@@ -48,9 +51,11 @@ class MissionSpec:
     seed: int = 1
     depth: str = "emulator"  # emulator | oracle
     metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
-    # scale_only: near-field sparse points (triangulation over short baselines, the flat-ground
-    # prior) pin the scale but hardly the shift; a wrong shift bends the ground into phantom slopes
-    fit_mode: str = "scale_only"
+    # None: per vehicle. Rover scale_only: its near-field sparse points (triangulation over short
+    # baselines, the flat-ground prior) pin the scale but hardly the shift, and a wrong shift bends the
+    # ground into phantom slopes. Copter scale_shift: from 3 m up its points span 3-15 m, which pins
+    # the shift too, and a scale-only fit of a shifted network is off by 10-15 % away from its points
+    fit_mode: str | None = None
     mapping_overrides: dict[str, Any] = field(default_factory=dict)  # MappingConfig fields to change
     edge_mask: bool = True
     smoothing: bool = True
@@ -61,8 +66,10 @@ class MissionSpec:
     goal_radius_m: float = 1.0
     max_goal_distance_m: float | None = None  # shorten the mission: goal at most this far from the start
     speed_m_s: float | None = None  # override the daemon's cruise speed
-    # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}]
+    # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}];
+    # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead
     faults: list[dict[str, Any]] = field(default_factory=list)
+    land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
     daemon_log_level: str = "INFO"
 
 
@@ -81,7 +88,7 @@ class JudgeSensor:
     """A SimSensor feeding the truth (in world coordinates) to the judge at ``rate_hz``."""
 
     def __init__(self, judge: Any, T_world_sim: NDArray[np.float64], world: Any, cruise_height_m: float,
-                 rate_hz: float = 20.0, vehicle: str = "rover"):
+                 rate_hz: float = 20.0, vehicle: str = "rover", landing_radius_m: float = 0.0):
         self.judge = judge
         self.T = T_world_sim
         self.world = world
@@ -89,6 +96,8 @@ class JudgeSensor:
         self._next = 0.0
         self.vehicle = vehicle
         self.cruise_height_m = cruise_height_m
+        self.landing_radius_m = landing_radius_m  # > 0: a descent within this of the goal is the asked-for landing
+        self.landed_at_goal = False
         self.lock = threading.Lock()
         self.t_boot_s = 0.0
         self.first_motion_s: float | None = None
@@ -116,6 +125,15 @@ class JudgeSensor:
                 # descent (no mission here commands a landing) and touching anything as a collision
                 if height > 0.5 * self.cruise_height_m:
                     self.airborne = True
+                at_goal = self.landing_radius_m > 0 and math.hypot(
+                    p[0] - self.world.goal_ne_m[0], p[1] - self.world.goal_ne_m[1]) <= self.landing_radius_m
+                if at_goal and self.airborne and height < 0.4 * self.cruise_height_m:
+                    # the landing that was asked for: neither an unsafe descent nor (touching the
+                    # ground) a collision; judged no further
+                    self.landed_at_goal = self.landed_at_goal or height < 0.3
+                    self.truth_ne_m.append((float(p[0]), float(p[1])))
+                    self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
+                    return
                 low = self.airborne and height < 0.4 * self.cruise_height_m
                 if low and not self._low:
                     self.unsafe_descents += 1
@@ -164,7 +182,7 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     if spec.speed_m_s is not None:
         vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
     depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing,
-                    fit=replace(base.depth.fit, mode=spec.fit_mode))
+                    fit=replace(base.depth.fit, mode=spec.fit_mode or FIT_MODES[spec.vehicle]))
     cam = replace(base.camera, source="sim", uri=f"tcp:127.0.0.1:{camera_port}")
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
@@ -196,7 +214,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
 
     sim = Simulator(
         SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed,
-                        yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0),
+                        yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
+                        # a copter carries a downward rangefinder, as most do: an independent scale reference
+                        rangefinder_max_m=20.0 if spec.vehicle == "copter" else 0.0),
         terrain=terrain,
     )
     cfg0 = daemon_config(spec, 0, 0)
@@ -209,7 +229,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         attach_oracle=spec.depth == "oracle", seed=spec.seed,
     )
     judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
-    jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle)
+    jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle,
+                          landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0)
     sim.add_sensor(camera)
     sim.add_sensor(jsensor)
     sim.start()
@@ -221,12 +242,13 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     daemon_log = open(report_dir / "daemon.log", "w")
     cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path),
            "--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}", "--report", str(report_dir / "daemon"),
-           "--exit-when-done", "--log-level", spec.daemon_log_level]
+           "--exit-when-done", "--log-level", spec.daemon_log_level] + (["--land"] if spec.land_at_goal else [])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t_start = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
-    pending_faults = sorted(spec.faults, key=lambda f: f["at_s"])
+    pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
+    goal_faults = [f for f in spec.faults if f.get("at_goal")]
     try:
         last_print = 0.0
         while True:
@@ -238,6 +260,10 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 pos = jsensor.truth_ne_m[-1] if jsensor.truth_ne_m else (start_n, start_e)
             while pending_faults and elapsed >= pending_faults[0]["at_s"]:
                 _apply_fault(pending_faults.pop(0), camera, sim)
+            if reached and goal_faults:
+                for f in goal_faults:
+                    _apply_fault(f, camera, sim)
+                goal_faults = []
             if progress and elapsed - last_print >= 5.0:
                 last_print = elapsed
                 dist = math.hypot(world.goal_ne_m[0] - pos[0], world.goal_ne_m[1] - pos[1])
@@ -295,6 +321,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "min_clearance_m": js["min_clearance_m"],
         "final_goal_distance_m": js["final_goal_distance_m"],
         "unsafe_descents": jsensor.unsafe_descents,
+        "landed_at_goal": jsensor.landed_at_goal,
         "daemon_exit_code": proc.returncode,
         "gate_events": (daemon_summary or {}).get("gate_events", []),
         # what a ground station behind the autopilot was told by the companion

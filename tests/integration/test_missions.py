@@ -75,3 +75,36 @@ def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_check
     assert min(speed_at(ts) for ts in np.arange(t_hold, t_resume, 0.1)) < 0.15
     assert res["collisions"] == 0
     assert res["success"], f"motion did not resume to the goal: {res['outcome']}"
+
+
+def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_lands(tmp_path):
+    """Copter on the real pipeline, asked to land at the goal. As it arrives, the emulator's depth
+    network jumps in scale (x1.7): the gate must hold (STATUSTEXT with the reason), the copter must
+    keep its height while the landing is refused, and land at the goal once the checks agree again."""
+    spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=10.0, timeout_s=150.0,
+                       land_at_goal=True,
+                       faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}])
+    res = run_mission(spec, tmp_path, progress=False)
+    texts = res["statustexts"]
+    holds = [t for t in texts if t["text"].startswith("HOLD") and "scale" in t["text"]]
+    assert holds, f"no scale HOLD reported; texts: {[t['text'] for t in texts]}"
+    t_hold = holds[0]["boot_s"]
+    released = [x for x in texts if x["boot_s"] > t_hold and not x["text"].startswith("HOLD")]
+    assert released, "the gate never released the hold"
+    t_release = released[0]["boot_s"]
+    # the gate's 2 s minimum hold, as the autopilot received the texts (arrival jitter of a loaded machine)
+    assert t_release - t_hold >= 1.5
+    track = np.load(tmp_path / "truth_track.npy")
+    during = (track[:, 0] >= t_hold) & (track[:, 0] <= t_release)
+    assert during.any()
+    # height kept while the landing was refused: no descent below 80 % of the 3 m cruise height
+    cruise = 3.0
+    from sitl.world import generate_world
+
+    world = generate_world("forest", "easy", 1)
+    height = world.terrain_down_m(track[during, 1], track[during, 2]) - track[during, 3]
+    assert height.min() > 0.8 * cruise, f"descended to {height.min():.2f} m during the hold"
+    refusals = [t for t in texts if t["text"].startswith("LAND refused")]
+    assert refusals and "scale" in refusals[0]["text"], f"no LAND refusal with its reason: {[t['text'] for t in texts]}"
+    assert res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
+    assert res["success"], res["outcome"]

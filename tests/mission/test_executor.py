@@ -50,9 +50,16 @@ def test_copter_takes_off_then_refuses_to_land_without_descent_permission():
     at_goal = dict(mode="GUIDED", armed=True, landed=False, position_ned_m=(5.0, 0.0, -3.0))
     ex.tick(inputs(t + 6, **at_goal))
     assert ex.phase is Phase.LAND
-    assert ex.tick(inputs(t + 7, allow_descent=False, **at_goal)) is None
+    # the hover settles for land_settle_s (2 s) before any landing, even with descent allowed
+    assert ex.tick(inputs(t + 7, allow_descent=True, **at_goal)) is None and not ex.landing_refused
+    assert ex.tick(inputs(t + 8.5, allow_descent=False, **at_goal)) is None
     assert ex.landing_refused
-    assert ex.tick(inputs(t + 8, allow_descent=True, **at_goal)).kind is CommandKind.LAND
+    assert ex.hovering_at_goal  # the daemon holds it near the goal meanwhile
+    # descent allowed, but the vehicle waits 2.5 m short of the goal (its camera on the spot): no landing there
+    short = {**at_goal, "position_ned_m": (2.5, 0.0, -3.0)}
+    assert ex.tick(inputs(t + 9, allow_descent=True, **short)) is None
+    assert ex.tick(inputs(t + 9.5, allow_descent=True, **at_goal)).kind is CommandKind.LAND
+    assert not ex.hovering_at_goal  # the autopilot's LAND mode has it now
     ex.tick(inputs(t + 12, **{**at_goal, "mode": "LAND", "landed": True}))
     assert ex.phase is Phase.DONE
 
