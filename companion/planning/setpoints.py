@@ -33,8 +33,12 @@ Sharp turns (rover): a car cannot turn on the spot. When the direction to the ca
 body sweeps an arc of the turning radius before it points there, and that arc is not the path the
 planner checked. The generator checks the arc on the costmap, the short way round first, then the
 long way (commanded as a heading a right angle round, so the autopilot turns that way); it drives the
-turn at ``sharp_turn_speed_m_s``, and stops when both arcs are blocked (the planner and the map then
-have to offer something else; a stop is the safe failure).
+turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along its own heading (the
+ground behind it is where it came from), if the costmap is clear there, to make room for the turn;
+else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
+ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
+heading: a reverse is sent as velocity ``(-v, 0, 0)`` with the current yaw (2535), which reads
+"back up at v holding this heading".
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ COPTER_MASK_POS_YAW = 2552
 COPTER_MASK_VEL_YAW = 2503
 ROVER_MASK_VEL_YAW = 2535
 ROVER_MASK_VELOCITY = 3559
+REVERSE_STEP_M = 1.0  # a rover backs up only where this much of its track behind it is clear [m]
 ROVER_MASK_POSITION = 3580
 MAV_FRAME_LOCAL_NED = 1
 
@@ -264,7 +269,8 @@ class SetpointGenerator:
 
     def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float,
                     costmap: "Costmap") -> tuple[NDArray, float]:
-        """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold."""
+        """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold.
+        A negative speed means: back up along the heading."""
         err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
         if abs(err) <= math.radians(self.planning.sharp_turn_deg):
             return direction, v
@@ -277,6 +283,10 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
+        back = p_ne - REVERSE_STEP_M * np.array([math.cos(yaw), math.sin(yaw)])
+        if chord_is_clear(costmap.cost, costmap.grid, p_ne, back):
+            log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
+            return direction, -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
         return direction, 0.0
 
@@ -304,6 +314,9 @@ class SetpointGenerator:
         direction = to_carrot / dist if dist > 1e-6 else tangent
         if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
             direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap)
+            if v < 0:  # back up, holding the heading (see the module doc for the encoding)
+                return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
+                                ROVER_MASK_VEL_YAW)
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
         vel_ne = direction * v_h
         if self.vehicle.kind == "copter":

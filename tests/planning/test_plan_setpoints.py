@@ -197,11 +197,22 @@ def test_rover_turning_back_takes_the_free_side_slowly_or_stops() -> None:
     sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=right_blocked)
     v = np.array(sp.velocity_ned_m_s[:2])
     assert v[1] < -0.4 and abs(v[0]) < 0.05  # heading west: the autopilot turns left
-    # both circles blocked: stop with the current yaw
+    # both circles blocked, the track behind clear: back up holding the heading; ArduPilot's encoding
+    # of that is a negative north velocity with the current yaw (the simulated autopilot agrees)
+    from sitl.vehicle.guidance import resolve_local_target
+
     both = _block_costmap([(5.2, 6.2, 5.4, 6.8), (5.2, 6.2, 3.2, 4.6)])
     sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=both)
+    assert sp.type_mask == ROVER_MASK_VEL_YAW and sp.yaw_rad == 0.0
+    assert sp.velocity_ned_m_s == pytest.approx((-0.5, 0.0, 0.0))
+    t = resolve_local_target("rover", 1, sp.type_mask, sp.position_ned_m, sp.velocity_ned_m_s, (0.0, 0.0, 0.0),
+                             sp.yaw_rad, 0.0, (5.0, 5.0, 0.0), 0.0, 1.0)
+    assert t.speed_m_s == pytest.approx(-0.5) and t.yaw_rad == 0.0
+    # ... and with the track behind blocked too: stop with the current yaw
+    boxed = _block_costmap([(5.2, 6.2, 5.4, 6.8), (5.2, 6.2, 3.2, 4.6), (4.2, 4.6, 4.6, 5.4)])
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=boxed)
     assert sp.velocity_ned_m_s[:2] == (0.0, 0.0) and sp.yaw_rad == 0.0
     # a gentle bend is not a sharp turn: full speed, no detour
     ahead = Path(0.0, np.array([[5.0, 5.0], [9.0, 6.0]]), np.zeros(2), 4.1)
-    sp = gen.step(ahead, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=both)
+    sp = gen.step(ahead, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_block_costmap([(5.2, 6.2, 3.2, 4.6)]))
     assert np.linalg.norm(sp.velocity_ned_m_s[:2]) > 1.0
