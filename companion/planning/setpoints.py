@@ -33,8 +33,8 @@ Sharp turns (rover): a car cannot turn on the spot. When the direction to the ca
 body sweeps an arc of the turning radius before it points there, and that arc is not the path the
 planner checked. The generator checks the arc on the costmap, the short way round first, then the
 long way (commanded as a heading a right angle round, so the autopilot turns that way); it drives the
-turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along its own heading (the
-ground behind it is where it came from), if the costmap is clear there, to make room for the turn;
+turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along its own heading, if the
+map has seen the track behind it and it is clear (no camera looks backwards), to make room for the turn;
 else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
 heading: a reverse is sent as velocity ``(-v, 0, 0)`` with the current yaw (2535), which reads
@@ -283,12 +283,29 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        back = p_ne - REVERSE_STEP_M * np.array([math.cos(yaw), math.sin(yaw)])
-        if chord_is_clear(costmap.cost, costmap.grid, p_ne, back):
+        if self._behind_known_and_clear(costmap, p_ne, yaw):
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
             return direction, -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
         return direction, 0.0
+
+    @staticmethod
+    def _behind_known_and_clear(costmap: "Costmap", p_ne: NDArray, yaw: float) -> bool:
+        """True when the track straight behind the vehicle, ``REVERSE_STEP_M`` plus the blocking radius,
+        is free on the costmap and *seen* beyond the first half metre (no camera looks backwards: only
+        what the map saw earlier counts, never unknown ground)."""
+        h = np.array([math.cos(yaw), math.sin(yaw)])
+        g = costmap.grid
+        L = REVERSE_STEP_M + costmap.robot_radius_m
+        n = max(int(math.ceil(L / (0.5 * g.resolution_m))), 1)
+        for k in range(n + 1):
+            d = L * k / n
+            i, j = g.cell_of(*(p_ne - d * h))
+            if not g.contains(i, j):
+                return False
+            if d > 0.5 and (not np.isfinite(costmap.cost[i, j]) or costmap.unknown[i, j]):
+                return False
+        return True
 
     def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
              trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None) -> Setpoint:

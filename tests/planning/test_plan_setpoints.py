@@ -208,6 +208,13 @@ def test_rover_turning_back_takes_the_free_side_slowly_or_stops() -> None:
     t = resolve_local_target("rover", 1, sp.type_mask, sp.position_ned_m, sp.velocity_ned_m_s, (0.0, 0.0, 0.0),
                              sp.yaw_rad, 0.0, (5.0, 5.0, 0.0), 0.0, 1.0)
     assert t.speed_m_s == pytest.approx(-0.5) and t.yaw_rad == 0.0
+    # ... not into ground the map has never seen: stop
+    from dataclasses import replace as _replace
+
+    unseen = both.unknown.copy()
+    unseen[:45, :] = True  # everything south of 4.5 m north
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_replace(both, unknown=unseen))
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
     # ... and with the track behind blocked too: stop with the current yaw
     boxed = _block_costmap([(5.2, 6.2, 5.4, 6.8), (5.2, 6.2, 3.2, 4.6), (4.2, 4.6, 4.6, 5.4)])
     sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=boxed)
