@@ -185,27 +185,35 @@ def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray
 
 
 def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: float, turn_rad: float,
-                   radius_m: float) -> bool:
+                   radius_m: float, clearance: NDArray | None = None) -> bool:
     """True when a car at ``p_ne`` heading ``yaw_rad`` can turn by ``turn_rad`` (> 0: right, i.e. yaw
     increasing; < 0: left) on a circle of ``radius_m`` without its centre entering a blocked cell of
     ``cost`` (the costmap is inflated by the footprint, so the centre's cells stand for the body).
-    Blocked cells the vehicle starts in are ignored until it has left them, as in :func:`chord_is_clear`.
+    Blocked cells the vehicle starts in are ignored until it has left them, as in :func:`chord_is_clear`,
+    but with ``clearance`` (the costmap's distance to the nearest lethal cell) only while the arc does
+    not bring it closer to the obstacle than where it starts (inside an inflation, turning *into* the
+    obstacle must not count as clear).
     """
     side = 1.0 if turn_rad >= 0 else -1.0
     # centre of the turning circle: a radius to the right (side +1) or left of the heading
     c = np.asarray(p_ne, dtype=np.float64) + side * radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
     n = max(int(math.ceil(abs(turn_rad) * radius_m / (0.5 * grid.resolution_m))), 1)
     left_start = False
+    c0 = None
     for k in range(n + 1):
         psi = yaw_rad + turn_rad * (k / n)
         q = c - side * radius_m * np.array([-math.sin(psi), math.cos(psi)])
         i, j = grid.cell_of(float(q[0]), float(q[1]))
         if not grid.contains(i, j):
             continue
+        if clearance is not None and c0 is None:
+            c0 = float(clearance[i, j])
         if np.isfinite(cost[i, j]):
             left_start = True
         elif left_start:
             return False
+        elif c0 is not None and float(clearance[i, j]) < c0 - 0.5 * grid.resolution_m:
+            return False  # still inside the inflation, and closing in on the obstacle
     return True
 
 
@@ -276,10 +284,10 @@ class SetpointGenerator:
             return direction, v
         v = min(v, self.planning.sharp_turn_speed_m_s)
         R = self.vehicle.turning_radius_m
-        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, err, R):
+        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, err, R, costmap.clearance_m):
             return direction, v
         long_way = err - math.copysign(2.0 * math.pi, err)
-        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, long_way, R):
+        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, long_way, R, costmap.clearance_m):
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v

@@ -328,7 +328,8 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
 def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
                    max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15,
                    depth: str = "oracle", width: int = 320, height: int = 240,
-                   mapping_overrides: dict[str, object] | None = None) -> dict[str, object]:
+                   mapping_overrides: dict[str, object] | None = None,
+                   depth_overrides: dict[str, object] | None = None) -> dict[str, object]:
     """One forest mission with an ideal vehicle (unicycle resting on the terrain: turns at <= 1.5
     rad/s towards the setpoint velocity, no MAVLink, no latency, true pose).
 
@@ -370,7 +371,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     pc = PlanningConfig()
     mapper = Mapper(replace(MappingConfig(), **(mapping_overrides or {})), v, pc.clearance_m,
                     float(w.start_ne_m[0]), float(w.start_ne_m[1]))
-    dcfg = DepthConfig()
+    dcfg = replace(DepthConfig(), **(depth_overrides or {}))  # e.g. {"edge_mask": False} for an ablation
     estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode="scale_only")))
     emulator = DepthNetworkEmulator(seed=seed)
     rng = np.random.default_rng(seed)
@@ -462,11 +463,15 @@ def main(argv: list[str]) -> int:
                     help="instead: kinematic missions on these forest seeds (a fast probe of mapping+planning)")
     ap.add_argument("--loop-depth", choices=("oracle", "emulator"), default="oracle",
                     help="depth of the kinematic missions: true depth, or the emulator through scale recovery")
+    ap.add_argument("--no-edge-mask", action="store_true", help="kinematic missions: ablate the depth-edge mask")
+    ap.add_argument("--no-smoothing", action="store_true", help="kinematic missions: ablate the temporal scale filter")
     a = ap.parse_args(argv)
     if a.kinematic_seeds:
-        runs = [kinematic_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m, depth=a.loop_depth)
+        overrides = {"edge_mask": not a.no_edge_mask, "smoothing": not a.no_smoothing}
+        runs = [kinematic_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m, depth=a.loop_depth,
+                               depth_overrides=overrides)
                 for s in _seed_range(a.kinematic_seeds)]
-        summary = {"depth": a.loop_depth, "vehicle_model": "kinematic unicycle (no MAVLink), true pose",
+        summary = {"depth": a.loop_depth, "vehicle_model": "kinematic unicycle (no MAVLink), true pose", **overrides,
                    "success_rate": sum(bool(r["success"]) for r in runs) / len(runs),
                    "spl": round(sum(float(r["spl"]) for r in runs) / len(runs), 3),  # type: ignore[arg-type]
                    "collisions": sum(int(r["collisions"]) for r in runs), "runs": runs}  # type: ignore[call-overload]

@@ -223,3 +223,20 @@ def test_rover_turning_back_takes_the_free_side_slowly_or_stops() -> None:
     ahead = Path(0.0, np.array([[5.0, 5.0], [9.0, 6.0]]), np.zeros(2), 4.1)
     sp = gen.step(ahead, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_block_costmap([(5.2, 6.2, 3.2, 4.6)]))
     assert np.linalg.norm(sp.velocity_ned_m_s[:2]) > 1.0
+
+
+def test_turn_arc_inside_an_inflation_may_not_close_in_on_the_obstacle() -> None:
+    from companion.planning.setpoints import turn_arc_clear
+
+    # a wall east of x = 6 m; cells within 0.65 m of it are blocked; clearance = distance to it
+    cm = _block_costmap([(0.0, 10.0, 6.0, 10.0)])
+    g = cm.grid
+    cn = g.centres_ne(np.stack(np.meshgrid(np.arange(100), np.arange(100), indexing="ij"), -1).reshape(-1, 2))
+    clr = np.maximum(6.0 - cn[:, 1], 0.0).reshape(100, 100).astype(np.float32)
+    cost = np.where(clr < 0.65, np.float32(np.inf), cm.cost).astype(np.float32)
+    p = np.array([5.0, 5.5])  # 0.5 m from the wall: inside its inflation, heading north
+    # turning right goes into the wall through blocked cells only: not clear (the old rule said clear)
+    assert not turn_arc_clear(cost, g, p, 0.0, math.pi / 2, 0.8, clr)
+    assert turn_arc_clear(cost, g, p, 0.0, math.pi / 2, 0.8)  # without the clearance: the old answer
+    # turning left moves away from it: clear
+    assert turn_arc_clear(cost, g, p, 0.0, -math.pi / 2, 0.8, clr)
