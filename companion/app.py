@@ -572,8 +572,10 @@ class Daemon:
                     self._send(self.gate.hold(self._yaw(st)))
                 else:
                     cm_item = self.out.costmap.get()
+                    track = np.array([d[1:] for d in self.stats.driven_ne_m[-300:]])  # the last 30 s
                     sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
-                                                       costmap=cm_item.value if cm_item is not None else None)
+                                                       costmap=cm_item.value if cm_item is not None else None,
+                                                       track_ne_m=track if len(track) else None)
                     out = self.gate.filter_setpoint(sp)
                     self._send(out)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:

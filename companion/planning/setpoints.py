@@ -34,7 +34,8 @@ body sweeps an arc of the turning radius before it points there, and that arc is
 planner checked. The generator checks the arc on the costmap, the short way round first, then the
 long way (commanded as a heading a right angle round, so the autopilot turns that way); it drives the
 turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along its own heading, if the
-map has seen the track behind it and it is clear (no camera looks backwards), to make room for the turn;
+map has seen the track behind it and it is clear (no camera looks backwards) or the vehicle itself
+came along that track (``track_ne_m``), to make room for the turn;
 else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
 heading: a reverse is sent as velocity ``(-v, 0, 0)`` with the current yaw (2535), which reads
@@ -276,7 +277,7 @@ class SetpointGenerator:
         return L
 
     def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float,
-                    costmap: "Costmap") -> tuple[NDArray, float]:
+                    costmap: "Costmap", track_ne_m: NDArray | None = None) -> tuple[NDArray, float]:
         """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold.
         A negative speed means: back up along the heading."""
         err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
@@ -291,7 +292,7 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        if self._behind_known_and_clear(costmap, p_ne, yaw):
+        if self._behind_known_and_clear(costmap, p_ne, yaw) or self._behind_on_own_track(track_ne_m, p_ne, yaw):
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
             return direction, -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
@@ -315,8 +316,24 @@ class SetpointGenerator:
                 return False
         return True
 
+    @staticmethod
+    def _behind_on_own_track(track_ne_m: NDArray | None, p_ne: NDArray, yaw: float, tol_m: float = 0.25) -> bool:
+        """True when every point of the ``REVERSE_STEP_M`` straight behind the vehicle lies within
+        ``tol_m`` of where the vehicle itself has been (``track_ne_m`` ``[N, 2]``, recent positions): it
+        drove there, so it can back up there, whatever the map now says of an inflation or unseen cells."""
+        if track_ne_m is None or len(track_ne_m) < 2:
+            return False
+        tr = np.asarray(track_ne_m, dtype=np.float64)[:, :2]
+        h = np.array([math.cos(yaw), math.sin(yaw)])
+        for d in np.linspace(0.25, REVERSE_STEP_M, 4):
+            q = p_ne - d * h
+            if float(np.min(np.hypot(tr[:, 0] - q[0], tr[:, 1] - q[1]))) > tol_m:
+                return False
+        return True
+
     def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
-             trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None) -> Setpoint:
+             trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None,
+             track_ne_m: NDArray | None = None) -> Setpoint:
         """The setpoint for the vehicle at ``position_ned_m`` following ``path``.
 
         ``trusted_range`` [m] from :func:`trusted_range_m`; ``yaw_rad`` (current yaw) is held when the
@@ -338,7 +355,7 @@ class SetpointGenerator:
             v = 0.0
         direction = to_carrot / dist if dist > 1e-6 else tangent
         if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
-            direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap)
+            direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap, track_ne_m)
             if v < 0:  # back up, holding the heading (see the module doc for the encoding)
                 return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
                                 ROVER_MASK_VEL_YAW)

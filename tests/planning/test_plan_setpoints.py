@@ -215,6 +215,13 @@ def test_rover_turning_back_takes_the_free_side_slowly_or_stops() -> None:
     unseen[:45, :] = True  # everything south of 4.5 m north
     sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_replace(both, unknown=unseen))
     assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
+    # ... unless it came along that very track itself: it can back up where it has been
+    came = np.column_stack([np.linspace(2.0, 5.0, 31), np.full(31, 5.0)])
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_replace(both, unknown=unseen), track_ne_m=came)
+    assert sp.velocity_ned_m_s == pytest.approx((-0.5, 0.0, 0.0))
+    sideways = np.column_stack([np.full(31, 5.0), np.linspace(2.0, 5.0, 31)])  # it came from the west
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_replace(both, unknown=unseen), track_ne_m=sideways)
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
     # ... and with the track behind blocked too: stop with the current yaw
     boxed = _block_costmap([(5.2, 6.2, 5.4, 6.8), (5.2, 6.2, 3.2, 4.6), (4.2, 4.6, 4.6, 5.4)])
     sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=boxed)
