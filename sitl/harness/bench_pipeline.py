@@ -349,7 +349,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     from companion.mapping.mapper import Mapper
     from companion.planning.config import PlanningConfig
     from companion.planning.planner import Planner
-    from companion.planning.setpoints import SetpointGenerator, trusted_range_m
+    from companion.planning.setpoints import ROVER_MASK_VEL_YAW, SetpointGenerator, trusted_range_m
     from companion.vehicle import VehicleConfig
 
     from dataclasses import replace
@@ -417,10 +417,16 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
                 path = None
         if path is None:
             continue
+        # no costmap: the unicycle turns on the spot, so the car's sharp-turn arcs do not apply to it
         sp = gen.step(path, (float(pos[0]), float(pos[1]), float(pos[2])), now, trusted_range_m(dm, pc.trusted_sigma_m),
                       yaw)
         vel = np.array(sp.velocity_ned_m_s[:2])
-        if float(np.hypot(*vel)) > 1e-3:
+        if vehicle_kind == "rover" and sp.type_mask == ROVER_MASK_VEL_YAW and vel[0] < 0:
+            # ArduPilot's reading of a velocity+yaw target with vx < 0: back up, holding the yaw
+            step = float(np.hypot(*vel)) * dt_s
+            pos[:2] -= step * np.array([math.cos(yaw), math.sin(yaw)])
+            dist += step
+        elif float(np.hypot(*vel)) > 1e-3:
             dy = (math.atan2(vel[1], vel[0]) - yaw + math.pi) % (2 * math.pi) - math.pi
             yaw += float(np.clip(dy, -1.5 * dt_s, 1.5 * dt_s))
             step = float(np.hypot(*vel)) * max(math.cos(dy), 0.0) * dt_s
