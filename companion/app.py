@@ -352,7 +352,7 @@ class Daemon:
         mount_h = self._camera_height_on_ground_m(st)
         if mount_h is not None:
             prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s)
-            points = _concat_points(points, prior)
+            points = points.concat(prior)
         elif bootstrap:
             # airborne without parallax (hovering): the ground near home as a flat plane under
             # gravity, a weaker prior (terrain relief), used only until tracks give points again
@@ -659,13 +659,6 @@ class Daemon:
             "landing_refused": self.executor.landing_refused,
         }
         (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
-
-
-def _concat_points(a: SparsePoints, b: SparsePoints) -> SparsePoints:
-    if len(a) == 0:
-        return b
-    return SparsePoints(a.stamp_s, np.concatenate([a.uv_px, b.uv_px]), np.concatenate([a.depth_m, b.depth_m]),
-                        np.concatenate([a.sigma_m, b.sigma_m]), source=f"{a.source}+{b.source}")
 
 
 # --------------------------------------------------------------------------------------------

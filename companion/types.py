@@ -139,6 +139,14 @@ class SparsePoints:
     def __len__(self) -> int:
         return len(self.depth_m)
 
+    def concat(self, other: "SparsePoints") -> "SparsePoints":
+        """These points followed by ``other``'s (with this stamp; ``other`` itself when these are none)."""
+        if len(self) == 0:
+            return other
+        return SparsePoints(self.stamp_s, np.concatenate([self.uv_px, other.uv_px]),
+                            np.concatenate([self.depth_m, other.depth_m]),
+                            np.concatenate([self.sigma_m, other.sigma_m]), source=f"{self.source}+{other.source}")
+
 
 @dataclass(frozen=True, eq=False)
 class RelativeDepth:

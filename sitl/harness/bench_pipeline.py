@@ -404,10 +404,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
             pts = SparsePoints(now, np.stack([cc[pick], rr[pick]], 1).astype(np.float64),
                                z * (1.0 + 0.03 * rng.standard_normal(len(z))), sig, "truth-sampled")
             if vehicle_kind == "rover":
-                prior = flat_ground_points(K, T_body_cam[:3, :3], -float(T_body_cam[2, 3]), now)
-                pts = SparsePoints(now, np.vstack([pts.uv_px, prior.uv_px]),
-                                   np.concatenate([pts.depth_m, prior.depth_m]),
-                                   np.concatenate([pts.sigma_m, prior.sigma_m]), "truth-sampled+prior")
+                pts = pts.concat(flat_ground_points(K, T_body_cam[:3, :3], -float(T_body_cam[2, 3]), now))
             dm = estimator.update(RelativeDepth(now, emulator.process(d), "emulator"), pts, T, K)
         cm = mapper.update(dm, (float(pos[0]), float(pos[1]), float(pos[2])))
         if planner.due(now) or path is None:

@@ -119,6 +119,8 @@ class JudgeSensor:
             if self.first_motion_s is None and speed > 0.1:
                 self.first_motion_s = truth.boot_s
             height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
+            self.truth_ne_m.append((float(p[0]), float(p[1])))
+            self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
             if self.vehicle == "copter":
                 # the copter's clearance is 3-D and includes the ground it stands on before takeoff:
                 # judge it once it has climbed clear; after that a low pass counts as an unsafe
@@ -131,8 +133,6 @@ class JudgeSensor:
                     # the landing that was asked for: neither an unsafe descent nor (touching the
                     # ground) a collision; judged no further
                     self.landed_at_goal = self.landed_at_goal or height < 0.3
-                    self.truth_ne_m.append((float(p[0]), float(p[1])))
-                    self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
                     return
                 low = self.airborne and height < 0.4 * self.cruise_height_m
                 if low and not self._low:
@@ -143,8 +143,6 @@ class JudgeSensor:
                     self.judge.update(p[0], p[1], p[2])
             else:
                 self.judge.update(p[0], p[1], p[2])
-            self.truth_ne_m.append((float(p[0]), float(p[1])))
-            self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
             if self.judge.reached_goal and self.goal_time_s is None:
                 self.goal_time_s = truth.boot_s
 

@@ -133,8 +133,9 @@ def test_imu_rate_propagation_between_frames_matches_truth():
     assert pose.cov_6x6[3, 3] > outs[-1].pose.cov_6x6[3, 3]
 
 
-def test_analytic_jacobian_agrees_with_finite_differences():
-    """The sliding-window Jacobian (IMU, prior, reprojection blocks) equals central differences."""
+def _window_problem():
+    """An initialised copter estimator and what its solver is handed for one window: the residual +
+    Jacobian function ``fj``, the state ``x0`` and the pose-block size ``n``."""
     import companion.vio.estimator as est_mod
 
     seq = make_sequence(copter_trajectory(40.0), 3.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=1)
@@ -144,7 +145,7 @@ def test_analytic_jacobian_agrees_with_finite_differences():
     real = est_mod.levenberg_marquardt_schur
 
     def capture(fun_jac, x0, n_pose, iters):
-        captured["fj"], captured["x0"] = fun_jac, x0
+        captured["fj"], captured["x0"], captured["n"] = fun_jac, x0, n_pose
         return real(fun_jac, x0, n_pose, iters)
 
     est_mod.levenberg_marquardt_schur = capture
@@ -152,6 +153,12 @@ def test_analytic_jacobian_agrees_with_finite_differences():
         est._solve(max_iterations=1)
     finally:
         est_mod.levenberg_marquardt_schur = real
+    return est, captured
+
+
+def test_analytic_jacobian_agrees_with_finite_differences():
+    """The sliding-window Jacobian (IMU, prior, reprojection blocks) equals central differences."""
+    est, captured = _window_problem()
     fj, x0 = captured["fj"], captured["x0"]
     x = x0 + np.random.default_rng(0).normal(0, 1e-3, x0.size)
     J = fj(x)[1].toarray()
@@ -224,24 +231,9 @@ def test_dense_normal_matrix_agrees_with_sparse_product():
 
 def test_normal_equations_from_factor_blocks_agree_with_the_assembled_jacobian():
     """The solver's J^T J and J^T r, built from the prior/IMU/reprojection blocks, equal the sparse product."""
-    import companion.vio.estimator as est_mod
     from companion.vio.estimator import NX, jtj_dense
 
-    seq = make_sequence(copter_trajectory(40.0), 3.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=1)
-    est, _ = feed(seq)
-    assert est.initialised
-    captured = {}
-    real = est_mod.levenberg_marquardt_schur
-
-    def capture(fun_jac, x0, n_pose, iters):
-        captured["fj"], captured["x0"], captured["n"] = fun_jac, x0, n_pose
-        return real(fun_jac, x0, n_pose, iters)
-
-    est_mod.levenberg_marquardt_schur = capture
-    try:
-        est._solve(max_iterations=1)
-    finally:
-        est_mod.levenberg_marquardt_schur = real
+    est, captured = _window_problem()
     x = captured["x0"] + np.random.default_rng(1).normal(0, 1e-3, captured["x0"].size)
     r, Jb = captured["fj"](x)
     n = captured["n"]
