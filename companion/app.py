@@ -44,6 +44,7 @@ from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
 from companion.types import (
     Action,
+    CameraIntrinsics,
     DepthMap,
     Frame,
     Path as PlanPath,
@@ -62,8 +63,23 @@ EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
 POSE_WAIT_S = 0.1
-# a copter waiting to land hovers this far short of the goal, so that its camera sees the spot [m]
-LAND_VIEW_OFFSET_M = 2.5
+# a copter waiting to land looks at the spot this far from the image centre towards the bottom edge
+# (the band of ground a forward camera sees best: near enough for small sigmas, clear of the edge)
+LAND_VIEW_ROW_FRACTION = 0.6
+
+
+def landing_view_offset_m(camera_height_m: float, pitch_down_rad: float, K: CameraIntrinsics,
+                          row_fraction: float = LAND_VIEW_ROW_FRACTION) -> float:
+    """How far short of a landing spot a hovering copter must be for its forward camera to see the
+    spot ``row_fraction`` of the way from the image centre to its bottom edge [m].
+
+    ``camera_height_m`` above the spot, ``pitch_down_rad`` the camera's tilt below the horizontal.
+    The result is at least 0.5 m; ValueError when that row does not look down at all.
+    """
+    depression = pitch_down_rad + math.atan(row_fraction * (K.height - K.cy) / K.fy)
+    if depression <= math.radians(1.0):
+        raise ValueError(f"the camera (tilt {math.degrees(pitch_down_rad):.0f} deg) does not see the ground ahead")
+    return max(camera_height_m / math.tan(depression), 0.5)
 
 
 def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
@@ -143,6 +159,7 @@ class Outputs:
 class Stats:
     frames: int = 0
     depth_maps: int = 0
+    depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
     plans: int = 0
     plan_failures: int = 0
     setpoints: int = 0
@@ -182,7 +199,6 @@ class Daemon:
         self._last_hold: tuple[float, NDArray] | None = None
         self._last_out: Any = None
         self._landing_view_yaw: float | None = None
-        self._landing_over_spot = False
 
     # -- life cycle ------------------------------------------------------------------------------
     def stop(self, reason: str = "") -> None:
@@ -399,6 +415,13 @@ class Daemon:
         st = self.link.state
         if st.position_ned_m is None:
             return
+        scale = self.out.scale.get()
+        if scale is not None and scale.stamp_s >= dm.stamp_s and scale.value.verdict is Verdict.FAILED:
+            # depth whose metric scale the checks refute would put obstacles and ground at the wrong
+            # ranges and heights, and the cells it wrote would outlive the failure (the gate holds
+            # meanwhile, on the scale and then on the map's age)
+            self.stats.depth_maps_unmapped += 1
+            return
         t0 = time.monotonic()
         ne = (st.position_ned_m[0], st.position_ned_m[1])
         self.emap.integrate(dm, ne)
@@ -458,26 +481,40 @@ class Daemon:
     def _landing_hover(self, now: float, st: Any, decision: Any) -> Setpoint:
         """Where a copter waiting to land hovers (the goal's ground is what the gate judges then).
 
-        The forward camera cannot see the ground under the vehicle, and the map there decays: a copter
-        held over the spot (while a scale failure is sorted out, say) could never have it confirmed. So
-        it waits ``LAND_VIEW_OFFSET_M`` short of the goal, facing it, with the spot in view, and moves
-        over it once the gate allows descent there (and stays over it unless the gate holds); the
-        executor lands when it is over it. The target
-        is a position: the last carrot and its velocity feed-forward would carry the copter on past.
+        The forward camera cannot see the ground under the vehicle, and the map there is not renewed:
+        a copter held over the spot (while a scale failure is sorted out, say) could never have it
+        confirmed or cleared. So it waits short of the goal, facing it, with the spot in the best-seen
+        band of the image (:func:`landing_view_offset_m`), moves over it while the gate allows descent
+        there, and goes back to look again whenever the gate stops allowing it; the executor lands
+        when it is over it. The target is a position: the last carrot and its velocity feed-forward
+        would carry the copter on past.
         """
         g = self.executor.goal
         if self._landing_view_yaw is None:
             self._landing_view_yaw = self._yaw(st)  # the approach direction
         yaw = self._landing_view_yaw
         n, e = g.north_m, g.east_m
-        if decision.action is Action.HOLD:
-            self._landing_over_spot = False
-        elif decision.allow_descent:
-            self._landing_over_spot = True
-        if not self._landing_over_spot:
-            n -= LAND_VIEW_OFFSET_M * math.cos(yaw)
-            e -= LAND_VIEW_OFFSET_M * math.sin(yaw)
+        if decision.action is Action.HOLD or not decision.allow_descent:
+            offset = self._landing_view_offset_m()
+            if offset is None:  # no frame to place the spot in: stay
+                n, e = float(st.position_ned_m[0]), float(st.position_ned_m[1])
+                offset = 0.0
+            n -= offset * math.cos(yaw)
+            e -= offset * math.sin(yaw)
         return Setpoint(now, (n, e, float(st.position_ned_m[2])), (0.0, 0.0, 0.0), yaw, COPTER_MASK_POS_VEL_YAW)
+
+    def _landing_view_offset_m(self) -> float | None:
+        frame = self._last_frame
+        cam = self.cfg.camera
+        if frame is None:
+            return None
+        # the camera sits -position_body_m[2] above the body origin (FRD), which flies at cruise height
+        h = self.cfg.vehicle.cruise_height_m - float(cam.position_body_m[2])
+        try:
+            return landing_view_offset_m(h, math.radians(cam.pitch_down_deg), frame.intrinsics)
+        except ValueError as e:
+            log.warning("landing: %s; waiting where it is", e)
+            return None
 
     def _on_pose_sample(self, kind: str, stamp_s: float, value: tuple[float, ...]) -> None:
         """Every position and attitude sample goes into the trajectory (receive thread)."""
@@ -507,8 +544,10 @@ class Daemon:
         ground = None
         g = self.executor.goal
         if self.executor.hovering_at_goal and g is not None:
-            # waiting to land: the descent the gate judges is the one at the goal
-            ground = self.emap.ground_below(g.north_m, g.east_m, self.cfg.vehicle.footprint_radius_m)
+            # waiting to land: the descent the gate judges is the one at the goal, over every spot
+            # the vehicle may touch down on (its footprint anywhere within the landing tolerance)
+            ground = self.emap.ground_below(g.north_m, g.east_m,
+                                            self.cfg.vehicle.footprint_radius_m + self.executor.land_tolerance_m)
         elif st.position_ned_m is not None:
             ground = self.emap.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
@@ -585,7 +624,6 @@ class Daemon:
                 self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
             else:
                 self._landing_view_yaw = None
-                self._landing_over_spot = False
             sd_notify("WATCHDOG=1")
             if now - last_progress > 5.0:
                 last_progress = now
@@ -649,6 +687,7 @@ class Daemon:
             "fault": self._fault,
             "frames": self.stats.frames,
             "depth_maps": self.stats.depth_maps,
+            "depth_maps_unmapped": self.stats.depth_maps_unmapped,
             "plans": self.stats.plans,
             "plan_failures": self.stats.plan_failures,
             "setpoints": self.stats.setpoints,

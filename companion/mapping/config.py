@@ -26,7 +26,7 @@ class MappingConfig:
     hidden_spacing_factor: float = 3.0  # a gap must exceed this x the expected ground sample spacing
     # fusion and decay
     fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
-    top_lower_min_points: int = 8  # a frame with fewer points in a cell lowers its top surface only weakly [-]
+    top_lower_min_points: int = 8  # ground vehicles: a frame with fewer points in a cell lowers its top surface only weakly [-]
     top_lower_sparse_weight_inv: float = 10.0  # such a sparse, lower sample counts as 1/this of a measurement [-]
     min_height_var_m2: float = 0.0004  # floor of a measurement's height variance [m^2]
     decay_var_rate_m2_s: float = 0.002  # height variance added per second without observation [m^2/s]

@@ -14,7 +14,10 @@ Fusion is a scalar Kalman update per cell, ``h += k (z - h)``, ``v = (1 - k) v``
 cell (something moved, or the old estimate was wrong). A frame with fewer than
 ``top_lower_min_points`` points in a cell lowers its top surface only as a fraction
 ``1 / top_lower_sparse_weight_inv`` of a measurement, and never replaces it (a sparse sample of a
-small obstacle often misses its top: such a value is closer to a lower bound than a measurement). Every cell's variance grows by
+small obstacle often misses its top: such a value is closer to a lower bound than a measurement).
+That rule is for a ground vehicle, which must not drive into a low rock; it also ratchets the top of
+noisy flat ground upwards (by about twice the noise), so a copter's map, whose only judgement of low
+things is whether a landing spot is clear, fuses every frame alike. Every cell's variance grows by
 ``decay_var_rate_m2_s`` per second of age; above ``unknown_var_m2`` the cell becomes unknown again.
 The map re-centres on the vehicle by an integer shift of all layers, keeping the overlap.
 """
@@ -167,6 +170,8 @@ class ElevationMap:
             self.overhead_m = vehicle.height_m + config.overhead_margin_m
         else:
             self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.overhead_margin_m
+        # the sparse-lower-sample rule (module doc) protects a ground vehicle from low rocks
+        self.top_lower_min_points = 0 if vehicle is not None and vehicle.kind == "copter" else config.top_lower_min_points
         n = config.size_cells
         self.grid = GridSpec.centred(north_m, east_m, n, config.resolution_m)
         self.elevation = np.full((n, n), np.nan, dtype=np.float32)
@@ -226,7 +231,7 @@ class ElevationMap:
         _fuse_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
                      self.last_update_s, self.hidden, c.count, c.high, c.sigma, seg.ground, seg.hidden,
                      float(stamp_s), np.float32(self.config.min_height_var_m2),
-                     np.float32(self.config.fusion_gate_sigma), int(self.config.top_lower_min_points),
+                     np.float32(self.config.fusion_gate_sigma), int(self.top_lower_min_points),
                      np.float32(self.config.top_lower_sparse_weight_inv))
         self.stamp_s = max(self.stamp_s, stamp_s)
 

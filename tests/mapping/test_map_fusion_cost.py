@@ -307,3 +307,23 @@ def test_mapper_builds_a_costmap_stamped_with_the_capture_time_and_judges_ground
     on_box = mapper.ground_below(4.5, 0.0, 1.0)
     assert on_box.max_obstacle_m > 0.5
     assert set(mapper.timings_ms) >= {"cloud", "ground", "map", "costmap"}
+
+
+def test_noisy_flat_ground_reads_flat_in_a_copters_map_and_ratchets_up_in_a_rovers(rng) -> None:
+    # flat ground at 0 m seen sparsely (three points per cell per frame) through 5 cm of noise: the
+    # rover's map keeps the top of what it saw (a low rock must not be averaged away) and so reads the
+    # noise as a few centimetres of obstacle; the copter's, which judges landing spots, averages it out
+    sigma = 0.05
+    heights = {}
+    for kind in ("rover", "copter"):
+        m = ElevationMap(_small_cfg(decay_var_rate_m2_s=0.0), vehicle=VehicleConfig(kind=kind))
+        i, j = m.grid.cell_of(0.5, 0.5)
+        for k in range(60):
+            z = sigma * rng.standard_normal(3)
+            pts = [[0.5, 0.5, z[0]], [0.45, 0.5, z[1]], [0.5, 0.45, z[2]]]
+            seg = segment_ground(_cloud_at(pts, sigma), m.grid, hidden_range_m=0.0)
+            m.fuse(seg, k * 0.1)
+        heights[kind] = float(m.elevation[i, j])
+    frame_sigma = sigma / math.sqrt(3)  # each frame's cell height is the mean of its three points
+    assert abs(heights["copter"]) < 3 * frame_sigma / math.sqrt(60)
+    assert heights["rover"] > 0.5 * frame_sigma
