@@ -87,6 +87,25 @@ def export_onnx(path: Path, input_hw: tuple[int, int], seed: int = 0) -> int:
     return n_params
 
 
+def cached_dav2_small(input_hw: tuple[int, int], cache_dir: Path | None = None, quiet: bool = False) -> tuple[Path, int]:
+    """The random DAv2-Small network exported at ``input_hw`` (exported once into ``cache_dir``):
+    its path and parameter count. ModelError with the install hint when it must be exported and the
+    ``bench`` extra is missing."""
+    from companion.errors import ModelError
+
+    path = (cache_dir or default_cache_dir()) / f"dav2_small_random_{input_hw[0]}x{input_hw[1]}.onnx"
+    if path.is_file() and path.with_suffix(".params").is_file():
+        return path, int(path.with_suffix(".params").read_text())
+    try:
+        import torch  # noqa: F401
+        import transformers  # noqa: F401
+    except ImportError as e:
+        raise ModelError(EXTRA_HINT) from e
+    if not quiet:
+        print(f"exporting {input_hw[0]}x{input_hw[1]} to {path} (once) ...", file=sys.stderr)
+    return path, export_onnx(path, input_hw)
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench depth-model", description=__doc__.splitlines()[0])
     ap.add_argument("--input", action="append", default=None,
@@ -105,7 +124,6 @@ def main(argv: list[str]) -> int:
     except (CompanionError, ValueError) as e:
         print(f"companion bench depth-model: {e}", file=sys.stderr)
         return 2
-    cache = args.cache_dir or default_cache_dir()
     from companion.io.onnx_model import OnnxDepthModel
 
     rng = np.random.default_rng(0)
@@ -115,19 +133,11 @@ def main(argv: list[str]) -> int:
     n_params = None
     for hw in sizes:
         key = f"{hw[0]}x{hw[1]}"
-        path = cache / f"dav2_small_random_{key}.onnx"
-        if path.is_file() and path.with_suffix(".params").is_file():
-            n_params = int(path.with_suffix(".params").read_text())
-        else:
-            try:
-                import torch  # noqa: F401
-                import transformers  # noqa: F401
-            except ImportError:
-                print(EXTRA_HINT, file=sys.stderr)
-                return 2
-            if not args.json:
-                print(f"exporting {key} to {path} (once) ...", file=sys.stderr)
-            n_params = export_onnx(path, hw)
+        try:
+            path, n_params = cached_dav2_small(hw, args.cache_dir, quiet=args.json)
+        except CompanionError as e:
+            print(e, file=sys.stderr)
+            return 2
         try:
             m = OnnxDepthModel(path, hw, args.providers.split(","), intra_op_threads=args.threads)
         except CompanionError as e:

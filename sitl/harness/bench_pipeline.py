@@ -4,9 +4,9 @@ Stages timed on one core: cloud (depth -> world points), ground (binning + groun
 ground), map (fusion into the rolling elevation map), costmap (traversability + inflation), plan
 (A* + smoothing + turning check) and setpoint (carrot + speed limit). The scene is the simulator's
 rendered forest when ``sitl.world`` / ``sitl.camera.render`` are importable, else an analytic
-scene (sloped ground, boxes and a ditch) ray-cast here. ``latency_ms`` is the end-to-end
-camera-to-setpoint latency measured by the daemon loop; this benchmark leaves it ``null`` unless a
-measurement is handed to :func:`run_benchmark`.
+scene (sloped ground, boxes and a ditch) ray-cast here. ``latency_ms`` is the camera-to-setpoint
+processing latency of a frame through the daemon's stage code (:func:`measure_latency`), with the
+depth-network emulator and with a Depth Anything V2 Small-shaped network on the CPU.
 """
 
 from __future__ import annotations
@@ -134,11 +134,7 @@ MAPPING_STAGES = ("cloud", "ground", "map", "costmap", "plan")  # the <= 8 ms bu
 
 @dataclass
 class PipelineBenchResult:
-    """Per-stage milliseconds (median / p90 over the timed frames) and the end-to-end latency.
-
-    ``latency_ms`` is the camera-capture-to-setpoint latency measured by the daemon loop; the
-    daemon's benchmark fills it (``None`` here when no measurement was handed in).
-    """
+    """Per-stage milliseconds of mapping and planning (median / p90 over the timed frames)."""
 
     scene: str
     vehicle: str
@@ -149,8 +145,6 @@ class PipelineBenchResult:
     total_ms: dict[str, float]
     points_per_frame: float
     path_found_fraction: float
-    latency_ms: float | None = None
-    latency_note: str = "camera-to-setpoint latency is measured by the daemon loop"
     stages_cpu_ms: dict[str, dict[str, float]] = field(default_factory=dict)  # thread CPU time, immune to load
 
     def to_dict(self) -> dict[str, object]:
@@ -160,7 +154,6 @@ class PipelineBenchResult:
             "total_ms": self.total_ms,
             "mapping_plan_total_ms": self.total_ms.get("mapping_plan_median"),
             "points_per_frame": self.points_per_frame, "path_found_fraction": self.path_found_fraction,
-            "latency_ms": self.latency_ms, "latency_note": self.latency_note,
         }
 
 
@@ -222,7 +215,7 @@ def _analytic_frames(n_frames: int, K: CameraIntrinsics, kind: str):
 
 
 def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: int = 1, difficulty: str = "medium",
-                  vehicle_kind: str = "rover", latency_ms: float | None = None) -> PipelineBenchResult:
+                  vehicle_kind: str = "rover") -> PipelineBenchResult:
     """Time the mapping and planning stages on ``frames`` frames after ``warmup`` untimed ones."""
     import cv2
     import numba
@@ -321,8 +314,142 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
          "mapping_plan_p90": round(float(np.percentile(totals, 90)), 3),
          "all_stages_median": round(statistics.median(all_totals), 3),
          "mapping_plan_cpu_median": round(statistics.median(cpu_totals), 3)},
-        float(statistics.median(npts)), found / frames, latency_ms,
+        float(statistics.median(npts)), found / frames,
         stages_cpu_ms={s: stats(v) for s, v in cpu.items()})
+
+
+LATENCY_STAGES = ("odometry", "network", "metric", "checks", "mapping", "plan", "setpoint")
+
+
+def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, seed: int = 1,
+                    difficulty: str = "medium", width: int = 640, height: int = 480,
+                    model_input_hw: tuple[int, int] = (308, 406), cache_dir: object = None) -> dict[str, object]:
+    """Camera-to-setpoint processing latency of one frame through the daemon's own stage code.
+
+    A rover drives the forest's shortest path (rendered frames 0.1 m apart; the true pose stands in
+    for the autopilot's EKF). Each frame goes, in order and on this thread, through what the daemon's
+    stages do with it: the metric odometry (EKF triangulation front end), the depth network
+    (``emulator``: the simulator's depth-network emulator output, attached to the frame as the
+    simulator's camera does, costing the daemon nothing; ``dav2-small``: a Depth Anything V2
+    Small-shaped network with random weights through onnxruntime on the CPU), scale recovery, the
+    scale checks, cloud + ground + map + costmap, the plan and the setpoint. ``latency_ms`` is the
+    sum per frame (median, p90); ``setpoints`` counts the timed frames that ended in one. The daemon adds waits this does not: the telemetry sample after the
+    capture (half the position period on average) and the next control tick (half the setpoint
+    period); missions measure those too (``latency_ms`` in the daemon summary).
+    """
+    import cv2
+    import numba
+    from dataclasses import replace
+
+    from sitl.camera.render import CameraModel, Renderer
+    from sitl.emulator import DepthNetworkEmulator
+    from sitl.world import generate_world
+
+    from companion.app import EMULATOR_ATTACHMENT, EmulatorBackend
+    from companion.errors import PlanningError
+    from companion.mapping.config import MappingConfig
+    from companion.mapping.costmap import build_costmap
+    from companion.mapping.elevation_map import ElevationMap
+    from companion.mapping.traversability import assess
+    from companion.perception.config import DepthConfig
+    from companion.perception.ground_prior import flat_ground_points
+    from companion.perception.pipeline import MetricDepthEstimator
+    from companion.planning.config import PlanningConfig
+    from companion.planning.planner import Planner
+    from companion.planning.setpoints import SetpointGenerator, trusted_range_m
+    from companion.types import Frame, Pose
+    from companion.vio.config import VioConfig
+    from companion.vio.source import MetricOdometry
+    from companion.vehicle import VehicleConfig
+
+    cv2.setNumThreads(1)
+    numba.set_num_threads(1)
+    if depth == "emulator":
+        backend = EmulatorBackend()
+        note = "depth-network emulator (simulation; the network's own cost is not in it)"
+    elif depth == "dav2-small":
+        from companion.io.onnx_model import OnnxDepthModel
+        from companion.perception.bench_model import cached_dav2_small
+
+        path, n_params = cached_dav2_small(model_input_hw, cache_dir, quiet=True)  # type: ignore[arg-type]
+        model = OnnxDepthModel(path, model_input_hw, ("CPU",))
+
+        class _Onnx:
+            name = "onnx"
+
+            def infer(self, frame: Frame):  # type: ignore[no-untyped-def]
+                return model.predict(frame.image, frame.stamp_s)
+
+        backend = _Onnx()  # type: ignore[assignment]
+        note = (f"Depth Anything V2 Small-shaped network ({n_params / 1e6:.1f} M parameters, random weights), "
+                f"input {model_input_hw[0]}x{model_input_hw[1]}, onnxruntime {model.provider}")
+    else:
+        raise ValueError(f"depth must be 'emulator' or 'dav2-small', got {depth!r}")
+    world = generate_world("forest", difficulty, seed)
+    cam = CameraModel(width=width, height=height)
+    K = cam.intrinsics()
+    renderer = Renderer(world, K, max_range_m=30.0)
+    length, wp = world.shortest_path(resolution_m=0.2)
+    seg = np.diff(wp, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    T_body_cam = cam.T_body_cam()
+    vehicle = VehicleConfig(kind="rover")
+    mcfg, pcfg, dcfg = MappingConfig(), PlanningConfig(), DepthConfig()
+    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode="scale_only")))
+    odometry = MetricOdometry(VioConfig(), K, T_body_cam)
+    emulator = DepthNetworkEmulator(seed=seed)
+    mount_h = -float(T_body_cam[2, 3])
+    emap = ElevationMap(mcfg, float(wp[0][0]), float(wp[0][1]), vehicle)
+    planner = Planner(pcfg, vehicle)
+    gen = SetpointGenerator(pcfg, vehicle)
+    goal = (float(world.goal_ne_m[0]), float(world.goal_ne_m[1]))
+    times: dict[str, list[float]] = {st: [] for st in LATENCY_STAGES}
+    totals: list[float] = []
+    setpoints = 0
+    for k in range(warmup + frames):
+        dist = min(2.0 + 0.1 * k, cum[-1] - 0.1)
+        i = int(min(np.searchsorted(cum, dist, side="right") - 1, len(seg) - 1))
+        p = wp[i] + seg[i] * (dist - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+        yaw = math.atan2(seg[i][1], seg[i][0])
+        T_wb = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], float(world.terrain_down_m(p[0], p[1]))])
+        T_wc = T_wb @ T_body_cam
+        r = renderer.render(T_wc, noise_sigma=0.0)
+        stamp = 0.1 * k
+        # what the simulator's camera hands over (the emulator's output rides along as an attachment)
+        frame = Frame(stamp, k, r.bgr, K, T_body_cam, "sim",
+                      {EMULATOR_ATTACHMENT: emulator.process(r.depth_m)} if depth == "emulator" else {})
+        pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
+        t = [time.perf_counter()]
+        vo = odometry.add_frame(frame, Pose(stamp, T_wb, np.eye(6) * 1e-4, source="ekf"), ekf_healthy=True)
+        t.append(time.perf_counter())
+        rel = backend.infer(frame)
+        t.append(time.perf_counter())
+        points = vo.points.concat(flat_ground_points(K, T_body_cam[:3, :3], mount_h, stamp))
+        dm = estimator.update(rel, points, T_wc, K)
+        t.append(time.perf_counter())
+        estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=True)
+        t.append(time.perf_counter())
+        emap.integrate(dm, pos[:2])
+        cm = build_costmap(assess(emap, vehicle, pos[:2]), stamp, vehicle.footprint_radius_m, pcfg.clearance_m,
+                           mcfg.sigma_inflation_k)
+        t.append(time.perf_counter())
+        try:
+            path = planner.plan(cm, pos, goal, stamp).path
+        except PlanningError:
+            path = None
+        t.append(time.perf_counter())
+        if path is not None:
+            gen.step(path, pos, stamp, trusted_range_m(dm, pcfg.trusted_sigma_m), yaw, costmap=cm)
+        t.append(time.perf_counter())
+        if k >= warmup:
+            for st, a, b in zip(LATENCY_STAGES, t[:-1], t[1:]):
+                times[st].append((b - a) * 1e3)
+            totals.append((t[-1] - t[0]) * 1e3)
+            setpoints += int(path is not None)
+    return {"depth": depth, "note": note, "resolution": f"{width}x{height}", "frames": frames, "setpoints": setpoints,
+            "latency_ms": round(statistics.median(totals), 1),
+            "latency_p90_ms": round(float(np.percentile(totals, 90)), 1),
+            "stages_ms": {st: round(statistics.median(v), 2) for st, v in times.items()}}
 
 
 def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
@@ -459,7 +586,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--difficulty", default="medium")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
-    ap.add_argument("--latency-ms", type=float, default=None, help="end-to-end latency measured elsewhere [ms]")
+    ap.add_argument("--latency-frames", type=int, default=20,
+                    help="frames timed through the daemon's whole chain per depth source (0: skip the latency)")
     ap.add_argument("--max-step-m", type=float, default=VehicleConfigDefaults.max_step_m,
                     help="rover step limit for the oracle loop [m]")
     ap.add_argument("--kinematic-seeds", default=None, metavar="N-M",
@@ -487,9 +615,19 @@ def main(argv: list[str]) -> int:
         return 0
     if a.frames < 1 or a.warmup < 0:
         ap.error("--frames must be >= 1 and --warmup >= 0")
-    r = run_benchmark(a.frames, a.warmup, a.scene, a.seed, a.difficulty, a.vehicle, a.latency_ms)
+    r = run_benchmark(a.frames, a.warmup, a.scene, a.seed, a.difficulty, a.vehicle)
+    latency: dict[str, dict[str, object]] = {}
+    if a.latency_frames > 0:
+        from companion.errors import CompanionError
+
+        for src in ("emulator", "dav2-small"):
+            try:
+                latency[src] = measure_latency(src, a.latency_frames, seed=a.seed, difficulty=a.difficulty)
+            except (CompanionError, ImportError) as e:  # no renderer, or no network without the bench extra
+                latency[src] = {"depth": src, "latency_ms": None, "note": str(e)}
+    out = {**r.to_dict(), "latency_ms": {k: v["latency_ms"] for k, v in latency.items()}, "latency": latency}
     if a.json:
-        print(json.dumps(r.to_dict(), indent=2))
+        print(json.dumps(out, indent=2))
     else:
         print(f"pipeline benchmark, {r.scene}, {r.vehicle}, {r.width}x{r.height}, {r.frames} frames, "
               f"{r.points_per_frame:.0f} points/frame, pid {os.getpid()}")
@@ -498,5 +636,8 @@ def main(argv: list[str]) -> int:
                   f"   (cpu median {r.stages_cpu_ms[s]['median']:7.3f} ms)")
         print(f"  cloud+ground+map+costmap+plan: median {r.total_ms['mapping_plan_median']:.3f} ms, "
               f"p90 {r.total_ms['mapping_plan_p90']:.3f} ms, cpu median {r.total_ms['mapping_plan_cpu_median']:.3f} ms; path found in {100 * r.path_found_fraction:.0f} % of frames")
-        print(f"  latency_ms: {r.latency_ms if r.latency_ms is not None else 'n/a (measured by the daemon loop)'}")
+        for src, v in latency.items():
+            print(f"  camera-to-setpoint latency, {src}: {v['latency_ms']} ms median ({v['note']})")
+            if v.get("stages_ms"):
+                print("    " + ", ".join(f"{k} {ms:.1f}" for k, ms in v["stages_ms"].items()) + " ms")
     return 0
