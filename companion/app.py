@@ -268,7 +268,7 @@ class Daemon:
 
     # -- pipeline construction --------------------------------------------------------------------
     def _build_pipeline(self) -> None:
-        from companion.mapping.elevation_map import ElevationMap
+        from companion.mapping.mapper import Mapper
         from companion.perception.pipeline import MetricDepthEstimator
         from companion.planning.planner import Planner
         from companion.planning.setpoints import SetpointGenerator
@@ -283,7 +283,7 @@ class Daemon:
         else:
             self.backend = None  # oracle
         self.estimator = MetricDepthEstimator(cfg.depth)
-        self.emap = ElevationMap(cfg.mapping, vehicle=cfg.vehicle)
+        self.mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
         self.planner = Planner(cfg.planning, cfg.vehicle)
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
@@ -403,8 +403,6 @@ class Daemon:
         self.stats.add_ms("scale_checks", (t4 - t3) * 1e3)
 
     def _mapping_step(self) -> None:
-        from companion.mapping.costmap import build_costmap
-        from companion.mapping.traversability import assess
         from companion.planning.setpoints import trusted_range_m
 
         item = self.out.depth.wait_newer(getattr(self, "_depth_seq", 0), timeout_s=0.5)
@@ -423,11 +421,7 @@ class Daemon:
             self.stats.depth_maps_unmapped += 1
             return
         t0 = time.monotonic()
-        ne = (st.position_ned_m[0], st.position_ned_m[1])
-        self.emap.integrate(dm, ne)
-        trav = assess(self.emap, self.cfg.vehicle, ne)
-        cm = build_costmap(trav, dm.stamp_s, self.cfg.vehicle.footprint_radius_m, self.cfg.planning.clearance_m,
-                           self.cfg.mapping.sigma_inflation_k)
+        cm = self.mapper.update(dm, st.position_ned_m)
         t1 = time.monotonic()
         self.out.costmap.put(cm, dm.stamp_s)
         self.out.trusted_range_m.put(trusted_range_m(dm, self.cfg.planning.trusted_sigma_m), dm.stamp_s)
@@ -546,10 +540,10 @@ class Daemon:
         if self.executor.hovering_at_goal and g is not None:
             # waiting to land: the descent the gate judges is the one at the goal, over every spot
             # the vehicle may touch down on (its footprint anywhere within the landing tolerance)
-            ground = self.emap.ground_below(g.north_m, g.east_m,
+            ground = self.mapper.ground_below(g.north_m, g.east_m,
                                             self.cfg.vehicle.footprint_radius_m + self.executor.land_tolerance_m)
         elif st.position_ned_m is not None:
-            ground = self.emap.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
+            ground = self.mapper.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
         return GateInputs(
             stamp_s=now,
@@ -658,7 +652,7 @@ class Daemon:
     def _write_report(self, d: Path) -> None:
         d.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, Any] = {}
-        em = self.emap if hasattr(self, "emap") else None
+        em = self.mapper.map if hasattr(self, "mapper") else None
         if em is not None:
             for name in ("elevation", "ground", "count"):
                 if hasattr(em, name):

@@ -348,9 +348,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     from companion.app import EMULATOR_ATTACHMENT, EmulatorBackend
     from companion.errors import PlanningError
     from companion.mapping.config import MappingConfig
-    from companion.mapping.costmap import build_costmap
-    from companion.mapping.elevation_map import ElevationMap
-    from companion.mapping.traversability import assess
+    from companion.mapping.mapper import Mapper
     from companion.perception.config import DepthConfig
     from companion.perception.ground_prior import flat_ground_points
     from companion.perception.pipeline import MetricDepthEstimator
@@ -399,7 +397,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     odometry = MetricOdometry(VioConfig(), K, T_body_cam)
     emulator = DepthNetworkEmulator(seed=seed)
     mount_h = -float(T_body_cam[2, 3])
-    emap = ElevationMap(mcfg, float(wp[0][0]), float(wp[0][1]), vehicle)
+    mapper = Mapper(mcfg, vehicle, pcfg.clearance_m, float(wp[0][0]), float(wp[0][1]))
     planner = Planner(pcfg, vehicle)
     gen = SetpointGenerator(pcfg, vehicle)
     goal = (float(world.goal_ne_m[0]), float(world.goal_ne_m[1]))
@@ -429,9 +427,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
         t.append(time.perf_counter())
         estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=True)
         t.append(time.perf_counter())
-        emap.integrate(dm, pos[:2])
-        cm = build_costmap(assess(emap, vehicle, pos[:2]), stamp, vehicle.footprint_radius_m, pcfg.clearance_m,
-                           mcfg.sigma_inflation_k)
+        cm = mapper.update(dm, pos)
         t.append(time.perf_counter())
         try:
             path = planner.plan(cm, pos, goal, stamp).path
@@ -456,7 +452,8 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
                    max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15,
                    depth: str = "oracle", width: int = 320, height: int = 240,
                    mapping_overrides: dict[str, object] | None = None,
-                   depth_overrides: dict[str, object] | None = None) -> dict[str, object]:
+                   depth_overrides: dict[str, object] | None = None,
+                   trace: list[tuple[float, float, float, float]] | None = None) -> dict[str, object]:
     """One forest mission with an ideal vehicle (unicycle resting on the terrain: turns at <= 1.5
     rad/s towards the setpoint velocity, no MAVLink, no latency, true pose).
 
@@ -466,7 +463,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     the flat-ground prior the daemon adds on the ground). Not the product's navigation benchmark
     (``companion bench nav`` is): a fast, deterministic probe of mapping + planning. Returns
     ``success``, ``spl``, ``path_length_m``, ``shortest_m``, ``collisions`` (steps in collision),
-    ``min_clearance_m``, ``time_s``.
+    ``min_clearance_m``, ``time_s``. ``trace``, when given, gets (time, north, east, yaw) per step.
     """
     from sitl.camera.render import CameraModel, Renderer
     from sitl.world import generate_world
@@ -556,6 +553,8 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
             step = float(np.hypot(*vel)) * max(math.cos(dy), 0.0) * dt_s
             pos[:2] += step * np.array([math.cos(yaw), math.sin(yaw)])
             dist += step
+        if trace is not None:
+            trace.append((now, float(pos[0]), float(pos[1]), yaw))
         down = None if vehicle_kind == "rover" else gd - fly_h
         min_clr = min(min_clr, float(w.clearance_m(pos[0], pos[1], down)))
         coll += int(bool(w.collides(pos[0], pos[1], 0.3, down)))
