@@ -35,6 +35,14 @@ class FrontendConfig:
     klt_levels: int = 3  # pyramid levels above the base image
     klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction
     predict_flow: bool = True  # KLT starts from each track's last rotation-compensated flow (rotation-only retry on failure)
+    affine_refine: bool = True  # refine each KLT position by affine LK against the track's own template (no drift on expanding ground)
+    affine_window_px: int = 15  # template side [px] (odd)
+    affine_iterations: int = 15  # inverse-compositional iterations per track and frame
+    affine_eps_px: float = 0.02  # converged when an iteration moves the centre less than this [px]
+    affine_max_rms: float = 12.0  # rms template residual (offset removed) above this rejects a track [grey levels]
+    affine_max_shift_px: float = 3.0  # refinement moving a KLT position farther than this rejects the track [px]
+    affine_max_stretch: float = 3.0  # warp singular values beyond [1/x, x] reject the track [-]
+    affine_reanchor_stretch: float = 1.3  # warp singular values beyond [1/x, x] take a new template [-]
     fb_max_px: float = 1.0  # forward-backward disagreement above this rejects a track [px]
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold [px]
     rotation_check_px: float = 25.0  # tracks this far from the IMU-rotation prediction + epipolar fit are outliers [px]

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from companion.errors import ContractError
 from companion.types import CameraIntrinsics
+from companion.vio.affine_klt import refine_affine, sample_templates
 from companion.vio.config import FrontendConfig
 
 log = logging.getLogger(__name__)
@@ -87,6 +88,11 @@ class FeatureTracker:
         self._ids = np.zeros(0, dtype=np.int64)
         self._age = np.zeros(0, dtype=np.int64)
         self._flow = np.zeros((0, 2))  # translational (rotation-compensated) flow of the last frame [px], NaN: new
+        self._half_px = self.cfg.affine_window_px // 2
+        P = 2 * self._half_px + 1
+        self._tpl = np.zeros((0, P, P), dtype=np.float32)  # each track's template (affine refinement)
+        self._A = np.zeros((0, 2, 2))  # each track's affine warp, template -> current image
+        self._dA = np.zeros((0, 2, 2))  # each track's last frame-to-frame deformation (predicts the next warp)
         self._next_id = 0
         self._kf_uv: dict[int, NDArray] = {}
         self._R_cur_kf = np.eye(3)
@@ -104,6 +110,7 @@ class FeatureTracker:
                 f"image must be uint8 {self.K.height}x{self.K.width}, got {image.dtype} {image.shape}"
             )
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        gray_f = gray.astype(np.float32)
         n_tracked = 0
         if self._prev is not None and len(self._uv):
             p0 = self._uv.astype(np.float32).reshape(-1, 1, 2)
@@ -124,12 +131,16 @@ class FeatureTracker:
                     uv1[sel], klt_ok[sel], fb[sel] = u2[better], True, f2[better]
             good = klt_ok & (fb < self.cfg.fb_max_px)
             n_fb = int(good.sum())
+            if self.cfg.affine_refine:
+                good &= self._refine(gray_f, uv1, good)
+            n_affine = int(good.sum())
             good &= self._geometric_inliers(self._uv, uv1, good, R_cur_prev)
             flow = uv1 - rot
             self._flow = np.where(good[:, None], flow, np.nan)[good]
             self.last_losses = {"klt": int(len(good) - klt_ok.sum()), "forward_backward": int(klt_ok.sum() - n_fb),
-                                "geometry": int(n_fb - good.sum())}
+                                "affine": n_fb - n_affine, "geometry": int(n_affine - good.sum())}
             self._uv, self._ids, self._age = uv1[good], self._ids[good], self._age[good] + 1
+            self._tpl, self._A, self._dA = self._tpl[good], self._A[good], self._dA[good]
             n_tracked = int(good.sum())
             if R_cur_prev is not None:
                 self._R_cur_kf = np.asarray(R_cur_prev) @ self._R_cur_kf
@@ -149,11 +160,40 @@ class FeatureTracker:
             self._ids = np.concatenate([self._ids, ids])
             self._age = np.concatenate([self._age, np.zeros(n_new, dtype=np.int64)])
             self._flow = np.concatenate([self._flow, np.full((n_new, 2), np.nan)])
+            self._tpl = np.concatenate([self._tpl, sample_templates(gray_f, new, self._half_px)])
+            self._A = np.concatenate([self._A, np.tile(np.eye(2), (n_new, 1, 1))])
+            self._dA = np.concatenate([self._dA, np.tile(np.eye(2), (n_new, 1, 1))])
         if keyframe:
             self._kf_uv = {int(i): u.copy() for i, u in zip(self._ids, self._uv)}
             self._R_cur_kf = np.eye(3)
         self._prev = gray
         return Tracks(self._ids.copy(), self._uv.copy(), self._age.copy(), bool(keyframe), parallax, n_tracked, n_new)
+
+    def _refine(self, gray_f: NDArray, uv1: NDArray, good: NDArray) -> NDArray:
+        """Affine refinement of the ``good`` KLT positions ``uv1`` (updated in place) against each track's
+        template; returns the tracks that pass it ``[N]``. Warps far from a unit-scale similarity are
+        re-anchored: the template is taken anew from this frame at the refined position."""
+        idx = np.flatnonzero(good)
+        keep = np.zeros(len(uv1), dtype=bool)
+        if idx.size == 0:
+            return keep
+        # the warp is predicted with the track's last frame-to-frame deformation (ground ahead keeps expanding)
+        A0 = self._dA[idx] @ self._A[idx]
+        A, uv, rms, ok = refine_affine(gray_f, self._tpl[idx], A0, uv1[idx], self.cfg.affine_iterations,
+                                       self.cfg.affine_eps_px)
+        sv = np.linalg.svd(A, compute_uv=False)
+        ok &= (rms < self.cfg.affine_max_rms) & (np.linalg.norm(uv - uv1[idx], axis=1) < self.cfg.affine_max_shift_px)
+        ok &= (sv[:, 1] > 1.0 / self.cfg.affine_max_stretch) & (sv[:, 0] < self.cfg.affine_max_stretch)
+        uv1[idx[ok]] = uv[ok]
+        self._dA[idx[ok]] = A[ok] @ np.linalg.inv(self._A[idx[ok]])
+        self._A[idx[ok]] = A[ok]
+        keep[idx[ok]] = True
+        # re-anchor warps that stretch or shrink the template beyond the re-anchor limit
+        sel = idx[ok][(sv[ok, 0] > self.cfg.affine_reanchor_stretch) | (sv[ok, 1] < 1.0 / self.cfg.affine_reanchor_stretch)]
+        if sel.size:
+            self._tpl[sel] = sample_templates(gray_f, uv1[sel], self._half_px)
+            self._A[sel] = np.eye(2)
+        return keep
 
     def _rotate(self, uv: NDArray, R_cur_prev: NDArray | None) -> NDArray:
         """Pixels ``uv`` moved by the camera rotation ``R_cur_prev`` alone (unchanged without one)."""
