@@ -60,9 +60,10 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
     """Inverse-compositional affine LK of every template into ``img`` (float32 ``[H, W]``).
 
     ``A`` ``[N, 2, 2]`` and ``uv_px`` ``[N, 2]`` are the initial warps (template centre -> pixel);
-    returns the refined ``A``, ``uv_px``, the rms photometric residual ``[N]`` [grey levels] after
-    removing the mean offset, and a converged flag ``[N]`` (last update moved the centre less than
-    ``eps_px``, the warp stayed invertible and the patch inside the image).
+    iterates until an update moves the centre less than ``eps_px``. Returns the refined ``A``,
+    ``uv_px``, the rms photometric residual ``[N]`` [grey levels] after removing the mean offset, and
+    the centre's move in the last iteration ``[N]`` [px] (both inf where the warp became singular,
+    the template's Hessian is singular or the centre left the image).
     """
     n, P = templates.shape[0], templates.shape[1]
     h = (P - 1) // 2
@@ -70,7 +71,7 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
     A_out = A.copy()
     uv_out = uv_px.copy()
     rms = np.full(n, np.inf)
-    ok = np.zeros(n, dtype=np.bool_)
+    last_step = np.full(n, np.inf)
     npx = (P - 2) * (P - 2)
     sd = np.empty((npx, 7))
     for k in range(n):
@@ -96,7 +97,7 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
         Hinv = np.linalg.inv(Hs)
         a11, a12, a21, a22 = A_out[k, 0, 0], A_out[k, 0, 1], A_out[k, 1, 0], A_out[k, 1, 1]
         pu, pv = uv_out[k, 0], uv_out[k, 1]
-        converged = False
+        step = np.inf
         inside = True
         for _ in range(max_iterations):
             b = np.zeros(7)
@@ -130,8 +131,8 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
             if not (0.0 <= pu <= Ww - 1.0 and 0.0 <= pv <= Hh - 1.0):
                 inside = False
                 break
-            if math.sqrt(du * du + dv * dv) < eps_px:
-                converged = True
+            step = math.sqrt(du * du + dv * dv)
+            if step < eps_px:
                 break
         if not inside:
             continue
@@ -147,5 +148,5 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
         rms[k] = math.sqrt(max(s2 / npx - mean * mean, 0.0))
         A_out[k, 0, 0], A_out[k, 0, 1], A_out[k, 1, 0], A_out[k, 1, 1] = a11, a12, a21, a22
         uv_out[k, 0], uv_out[k, 1] = pu, pv
-        ok[k] = converged
-    return A_out, uv_out, rms, ok
+        last_step[k] = step
+    return A_out, uv_out, rms, last_step

@@ -31,6 +31,8 @@ class FrontendConfig:
     grid_cols: int = 8  # detection grid, columns
     quality_level: float = 0.01  # Shi-Tomasi quality relative to the best corner [-]
     min_distance_px: float = 15.0  # minimum spacing between corners [px]
+    flat_gradient_grey_px: float = 1.8  # rms image gradient below this is textureless (sensor noise only) [grey levels/px]
+    max_flat_fraction: float = 0.1  # a KLT window more textureless than this is on a silhouette: no corner, track dropped [-]
     klt_window_px: int = 15  # KLT window side [px] (15 beat 21 on rendered rover and copter frames: less patch deformation over the ground)
     klt_levels: int = 3  # pyramid levels above the base image
     klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction
@@ -39,6 +41,7 @@ class FrontendConfig:
     affine_window_px: int = 15  # template side [px] (odd)
     affine_iterations: int = 15  # inverse-compositional iterations per track and frame
     affine_eps_px: float = 0.02  # converged when an iteration moves the centre less than this [px]
+    affine_max_last_step_px: float = 0.1  # not converged, the last iteration moving the centre more than this rejects the track [px]
     affine_max_rms: float = 12.0  # rms template residual (offset removed) above this rejects a track [grey levels]
     affine_max_shift_px: float = 3.0  # refinement moving a KLT position farther than this rejects the track [px]
     affine_max_stretch: float = 3.0  # warp singular values beyond [1/x, x] reject the track [-]

@@ -46,10 +46,30 @@ class Tracks:
     n_new: int  # newly detected this frame
 
 
-def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: FrontendConfig) -> NDArray[np.float64]:
-    """Shi-Tomasi corners ``[M, 2]`` spread over a ``grid_rows x grid_cols`` grid, away from existing tracks."""
+def flat_fraction(gray: NDArray, cfg: FrontendConfig) -> NDArray[np.float32]:
+    """Share ``[H, W]`` of each pixel's KLT window that is textureless (rms gradient below
+    ``flat_gradient_grey_px``, i.e. sensor noise only: sky, a blank wall).
+
+    A window that is part textureless sits on the silhouette of a surface against it (the horizon,
+    a tree against the sky): its corner is a T-junction that slides along the outline as the camera
+    moves, not a fixed point, and KLT follows it happily.
+    """
+    g = gray.astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)  # grey levels per pixel
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    energy = cv2.boxFilter(gx * gx + gy * gy, -1, (5, 5))
+    flat = (energy < cfg.flat_gradient_grey_px**2).astype(np.float32)
+    return cv2.boxFilter(flat, -1, (cfg.klt_window_px, cfg.klt_window_px), borderType=cv2.BORDER_REPLICATE)
+
+
+def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: FrontendConfig,
+                 flat: NDArray | None = None) -> NDArray[np.float64]:
+    """Shi-Tomasi corners ``[M, 2]`` spread over a ``grid_rows x grid_cols`` grid, away from existing tracks
+    and from windows more than ``max_flat_fraction`` textureless (``flat``: :func:`flat_fraction`)."""
     H, W = gray.shape
-    mask = np.full((H, W), 255, dtype=np.uint8)
+    if flat is None:
+        flat = flat_fraction(gray, cfg)
+    mask = np.where(flat > cfg.max_flat_fraction, 0, 255).astype(np.uint8)
     r = int(cfg.min_distance_px)
     for u, v in np.asarray(existing_uv).reshape(-1, 2):
         cv2.circle(mask, (int(round(u)), int(round(v))), r, 0, -1)
@@ -111,6 +131,7 @@ class FeatureTracker:
             )
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         gray_f = gray.astype(np.float32)
+        flat = flat_fraction(gray, self.cfg)
         n_tracked = 0
         if self._prev is not None and len(self._uv):
             p0 = self._uv.astype(np.float32).reshape(-1, 1, 2)
@@ -134,11 +155,16 @@ class FeatureTracker:
             if self.cfg.affine_refine:
                 good &= self._refine(gray_f, uv1, good)
             n_affine = int(good.sum())
+            iu = np.round(uv1[:, 0]).astype(int).clip(0, self.K.width - 1)
+            iv = np.round(uv1[:, 1]).astype(int).clip(0, self.K.height - 1)
+            good &= flat[iv, iu] <= self.cfg.max_flat_fraction
+            n_flat = int(good.sum())
             good &= self._geometric_inliers(self._uv, uv1, good, R_cur_prev)
             flow = uv1 - rot
             self._flow = np.where(good[:, None], flow, np.nan)[good]
             self.last_losses = {"klt": int(len(good) - klt_ok.sum()), "forward_backward": int(klt_ok.sum() - n_fb),
-                                "affine": n_fb - n_affine, "geometry": int(n_affine - good.sum())}
+                                "affine": n_fb - n_affine, "silhouette": n_affine - n_flat,
+                                "geometry": int(n_flat - good.sum())}
             self._uv, self._ids, self._age = uv1[good], self._ids[good], self._age[good] + 1
             self._tpl, self._A, self._dA = self._tpl[good], self._A[good], self._dA[good]
             n_tracked = int(good.sum())
@@ -152,7 +178,7 @@ class FeatureTracker:
         n_new = 0
         want = self.cfg.max_features - len(self._uv)
         if want > 0 and (keyframe or len(self._uv) < 0.7 * self.cfg.max_features):
-            new = grid_corners(gray, self._uv, want, self.cfg)
+            new = grid_corners(gray, self._uv, want, self.cfg, flat)
             n_new = len(new)
             ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
             self._next_id += n_new
@@ -179,10 +205,10 @@ class FeatureTracker:
             return keep
         # the warp is predicted with the track's last frame-to-frame deformation (ground ahead keeps expanding)
         A0 = self._dA[idx] @ self._A[idx]
-        A, uv, rms, ok = refine_affine(gray_f, self._tpl[idx], A0, uv1[idx], self.cfg.affine_iterations,
-                                       self.cfg.affine_eps_px)
+        A, uv, rms, last_step = refine_affine(gray_f, self._tpl[idx], A0, uv1[idx], self.cfg.affine_iterations,
+                                              self.cfg.affine_eps_px)
         sv = np.linalg.svd(A, compute_uv=False)
-        ok &= (rms < self.cfg.affine_max_rms) & (np.linalg.norm(uv - uv1[idx], axis=1) < self.cfg.affine_max_shift_px)
+        ok = (last_step < self.cfg.affine_max_last_step_px) & (rms < self.cfg.affine_max_rms) & (np.linalg.norm(uv - uv1[idx], axis=1) < self.cfg.affine_max_shift_px)
         ok &= (sv[:, 1] > 1.0 / self.cfg.affine_max_stretch) & (sv[:, 0] < self.cfg.affine_max_stretch)
         uv1[idx[ok]] = uv[ok]
         self._dA[idx[ok]] = A[ok] @ np.linalg.inv(self._A[idx[ok]])
