@@ -92,7 +92,8 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
                 sd[q, 6] = 1.0
                 q += 1
         Hs = sd.T @ sd
-        if np.linalg.cond(Hs) > 1e9:
+        ev = np.linalg.eigvalsh(Hs)
+        if not ev[0] > 1e-9 * ev[-1]:  # textureless or degenerate template
             continue
         Hinv = np.linalg.inv(Hs)
         a11, a12, a21, a22 = A_out[k, 0, 0], A_out[k, 0, 1], A_out[k, 1, 0], A_out[k, 1, 1]
@@ -100,18 +101,21 @@ def refine_affine(img: NDArray, templates: NDArray, A: NDArray, uv_px: NDArray, 
         step = np.inf
         inside = True
         for _ in range(max_iterations):
-            b = np.zeros(7)
+            b0 = b1 = b2 = b3 = b4 = b5 = b6 = 0.0
             q = 0
             for r in range(1, P - 1):
                 for c in range(1, P - 1):
                     x, y = c - h, r - h
-                    u = a11 * x + a12 * y + pu
-                    v = a21 * x + a22 * y + pv
-                    e = _bilinear(img, u, v) - T[r, c]
-                    for m in range(7):
-                        b[m] += sd[q, m] * e
+                    e = _bilinear(img, a11 * x + a12 * y + pu, a21 * x + a22 * y + pv) - T[r, c]
+                    b0 += sd[q, 0] * e
+                    b1 += sd[q, 1] * e
+                    b2 += sd[q, 2] * e
+                    b3 += sd[q, 3] * e
+                    b4 += sd[q, 4] * e
+                    b5 += sd[q, 5] * e
+                    b6 += sd[q, 6] * e
                     q += 1
-            d = Hinv @ b
+            d = Hinv @ np.array([b0, b1, b2, b3, b4, b5, b6])
             # W <- W o W_d^-1, W_d(x) = (I + dA) x + dp
             m11, m12, m21, m22 = 1.0 + d[0], d[1], d[2], 1.0 + d[3]
             det = m11 * m22 - m12 * m21

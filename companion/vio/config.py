@@ -32,7 +32,7 @@ class FrontendConfig:
     quality_level: float = 0.01  # Shi-Tomasi quality relative to the best corner [-]
     min_distance_px: float = 15.0  # minimum spacing between corners [px]
     flat_gradient_grey_px: float = 1.8  # rms image gradient below this is textureless (sensor noise only) [grey levels/px]
-    max_flat_fraction: float = 0.1  # a KLT window more textureless than this is on a silhouette: no corner, track dropped [-]
+    max_flat_fraction: float = 0.05  # a KLT window more textureless than this is on a silhouette: no corner, track dropped [-]
     klt_window_px: int = 15  # KLT window side [px] (15 beat 21 on rendered rover and copter frames: less patch deformation over the ground)
     klt_levels: int = 3  # pyramid levels above the base image
     klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction

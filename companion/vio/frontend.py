@@ -57,7 +57,7 @@ def flat_fraction(gray: NDArray, cfg: FrontendConfig) -> NDArray[np.float32]:
     g = gray.astype(np.float32)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)  # grey levels per pixel
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    energy = cv2.boxFilter(gx * gx + gy * gy, -1, (5, 5))
+    energy = cv2.boxFilter(gx * gx + gy * gy, -1, (3, 3))
     flat = (energy < cfg.flat_gradient_grey_px**2).astype(np.float32)
     return cv2.boxFilter(flat, -1, (cfg.klt_window_px, cfg.klt_window_px), borderType=cv2.BORDER_REPLICATE)
 

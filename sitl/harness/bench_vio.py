@@ -81,10 +81,30 @@ def run_sequence(seq: Sequence, cfg: VioConfig | None = None, stop_after_s: floa
     )
 
 
+def depth_at_subpixel(depth_m: NDArray, uv_px: NDArray) -> NDArray[np.float64]:
+    """True z-depth ``[N]`` [m] at sub-pixel positions ``uv_px`` ``[N, 2]`` of a rendered depth image
+    (integer pixel centres): inverse depth interpolated bilinearly (exact on a plane, where z is not
+    linear in the pixel but 1/z is); NaN where any of the four pixels sees sky.
+
+    Rounding to the nearest pixel instead is wrong by up to half a pixel's depth step, which on
+    ground seen at a grazing angle is several per cent (about 0.2 m a row at 5 m from a rover camera).
+    """
+    H, W = depth_m.shape
+    u = np.clip(uv_px[:, 0], 0.0, W - 1.001)
+    v = np.clip(uv_px[:, 1], 0.0, H - 1.001)
+    j, i = u.astype(int), v.astype(int)
+    b, a = u - j, v - i
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / depth_m.astype(np.float64)
+        w = ((1 - a) * ((1 - b) * inv[i, j] + b * inv[i, j + 1]) + a * ((1 - b) * inv[i + 1, j] + b * inv[i + 1, j + 1]))
+        return 1.0 / w
+
+
 def run_rendered(seq: Sequence, world: object, cfg: VioConfig | None = None) -> RunResult:
     """Render every frame of ``seq`` in ``world``, track it with the front end, run the back end.
 
-    Landmark depth truth comes from the rendered depth image at each reported pixel.
+    Landmark depth truth comes from the rendered depth image at each reported (sub-)pixel
+    (:func:`depth_at_subpixel`).
     """
     from companion.types import Frame
     from companion.vio.source import MetricOdometry
@@ -115,9 +135,7 @@ def run_rendered(seq: Sequence, world: object, cfg: VioConfig | None = None) -> 
             ps.append(out.pose.T_world_body[:3, 3].copy())
             Rs.append(out.pose.T_world_body[:3, :3].copy())
             if len(out.points):
-                d = depth_by_stamp[st]
-                uv = np.round(out.points.uv_px).astype(int)
-                dt = d[uv[:, 1], uv[:, 0]].astype(np.float64)
+                dt = depth_at_subpixel(depth_by_stamp[st], out.points.uv_px)
                 ok = np.isfinite(dt) & (dt > 0)
                 rel.append(np.abs(out.points.depth_m[ok] - dt[ok]) / dt[ok])
                 nerr.append((out.points.depth_m[ok] - dt[ok]) / out.points.sigma_m[ok])

@@ -124,3 +124,79 @@ def test_flow_prediction_recovers_tracks_under_large_translation():
     assert np.median(errs) < 0.5, np.median(errs)
     without = [f.n_tracked for f in _run(motions, predict=True, cfg=FrontendConfig(max_features=150, predict_flow=False))[0]]
     assert with_pred[-1].n_tracked > 1.5 * without[-1], (without, [f.n_tracked for f in with_pred])
+
+
+def _ground_homography(R_cur_ref: np.ndarray, t_cur_ref: np.ndarray, height_m: float, texels_per_m: float,
+                       tex_size: int) -> np.ndarray:
+    """Texture pixels -> current camera pixels for a ground plane ``height_m`` below the reference camera
+    (its y axis points down), the texture laid on it at ``texels_per_m``, centred under the camera."""
+    a0 = tex_size / 2
+    M = np.array([[1 / texels_per_m, 0, -a0 / texels_per_m], [0, 0, height_m], [0, 1 / texels_per_m, -a0 / texels_per_m]])
+    H = K.K @ (R_cur_ref @ M + np.outer(t_cur_ref, [0.0, 0.0, 1.0]))
+    return H / H[2, 2]
+
+
+def _drive_over_ground(cfg: FrontendConfig) -> np.ndarray:
+    """Camera 0.5 m above textured ground, pitched 40 deg down, driving 6 cm a frame: ground patches
+    grow up to about 3x over a track's life. Returns the errors [px] of tracks 4 or more frames old
+    against the true position of the ground point each was detected on."""
+    rng = np.random.default_rng(0)
+    tex = _texture(rng)
+    a = np.radians(40.0)
+    R0 = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    tr = FeatureTracker(K, cfg)
+    first: dict[int, np.ndarray] = {}
+    errs = []
+    for k in range(12):
+        centre = np.array([0.0, 0.0, 0.06 * k])  # forward along the ground, in the reference camera
+        H = _ground_homography(R0, -R0 @ centre, 0.5, 300.0, tex.shape[0])
+        img = cv2.warpPerspective(tex, H, (K.width, K.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        out = tr.track(img, np.eye(3) if k else None)
+        for i, uv, age in zip(out.ids, out.uv_px, out.age):
+            if int(i) not in first:
+                first[int(i)] = np.linalg.inv(H) @ np.array([*uv, 1.0])
+            elif age >= 4:
+                p = H @ first[int(i)]
+                errs.append(np.linalg.norm(p[:2] / p[2] - uv))
+    return np.array(errs)
+
+
+def test_affine_refinement_keeps_expanding_ground_tracks_on_their_surface_point():
+    """Translational KLT follows the gradient-weighted centroid of an expanding patch, so it slides
+    over the ground; the affine refinement against each track's template stays on the detected point."""
+    errs = _drive_over_ground(FrontendConfig(max_features=150))
+    assert errs.size > 300
+    assert np.median(errs) < 0.15 and np.percentile(errs, 90) < 0.4, (np.median(errs), np.percentile(errs, 90))
+    translational = _drive_over_ground(FrontendConfig(max_features=150, affine_refine=False))
+    assert np.median(translational) > 4 * np.median(errs), (np.median(translational), np.median(errs))
+
+
+def test_no_corner_or_track_on_the_outline_of_texture_against_a_flat_background():
+    """Texture below, flat noisy grey above (the sky over a horizon): a window straddling the outline
+    holds a T-junction that slides as the camera moves. No corner is placed there, and tracks that the
+    texture's motion carries onto the outline are dropped."""
+    from companion.vio.frontend import grid_corners
+
+    rng = np.random.default_rng(5)
+    tex = _texture(rng)
+    half = FrontendConfig().klt_window_px // 2
+    edge = K.height // 2
+
+    def frame(shift_px: int) -> np.ndarray:
+        img = np.clip(150 + rng.normal(0, 2.0, (K.height, K.width)), 0, 255).astype(np.uint8)
+        img[edge:] = tex[shift_px : shift_px + K.height - edge, : K.width]
+        return img
+
+    pts = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig())
+    assert len(pts) > 30
+    # the gradient operators (Sobel, 3x3 box) spread the outline by 2 px
+    assert np.all(pts[:, 1] > edge + half - 3), np.sort(pts[:, 1])[:5]
+    unmasked = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig(max_flat_fraction=1.0))
+    assert np.any(np.abs(unmasked[:, 1] - edge) < half)  # the outline has corners a plain detector takes
+    tr = FeatureTracker(K, FrontendConfig(max_features=150))
+    dropped = 0
+    for k in range(8):  # the texture scrolls up into the outline, 3 px a frame
+        out = tr.track(frame(3 * k), np.eye(3) if k else None)
+        dropped += tr.last_losses.get("silhouette", 0)
+        assert np.all(out.uv_px[:, 1] > edge + half - 3)
+    assert dropped > 0
