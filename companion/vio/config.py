@@ -38,7 +38,7 @@ class FrontendConfig:
     klt_levels_predicted: int = 1  # pyramid levels when starting from a flow prediction
     predict_flow: bool = True  # KLT starts from each track's last rotation-compensated flow (rotation-only retry on failure)
     affine_refine: bool = True  # refine each KLT position by affine LK against the track's own template (no drift on expanding ground)
-    affine_window_px: int = 15  # template side [px] (odd)
+    affine_window_px: int = 15  # template side [px] (an even value is rounded up to odd)
     affine_iterations: int = 15  # inverse-compositional iterations per track and frame
     affine_eps_px: float = 0.02  # converged when an iteration moves the centre less than this [px]
     affine_max_last_step_px: float = 0.1  # not converged, the last iteration moving the centre more than this rejects the track [px]

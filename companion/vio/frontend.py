@@ -1,5 +1,7 @@
 """Feature front end: Shi-Tomasi corners over a grid, pyramidal KLT with a forward-backward check,
-essential-matrix RANSAC helped by the IMU-predicted rotation, persistent track ids, keyframe flag.
+affine refinement of every track against its own template (:mod:`companion.vio.affine_klt`),
+no corners or tracks on silhouettes against textureless background, essential-matrix RANSAC
+helped by the IMU-predicted rotation, persistent track ids, keyframe flag.
 
 OpenCV does the pixels; this module owns the bookkeeping. Conventions: pixels (u, v) with integer
 pixel centres; ``R_cur_prev`` rotates previous-camera vectors into the current camera (OpenCV
@@ -208,14 +210,16 @@ class FeatureTracker:
         A, uv, rms, last_step = refine_affine(gray_f, self._tpl[idx], A0, uv1[idx], self.cfg.affine_iterations,
                                               self.cfg.affine_eps_px)
         sv = np.linalg.svd(A, compute_uv=False)
-        ok = (last_step < self.cfg.affine_max_last_step_px) & (rms < self.cfg.affine_max_rms) & (np.linalg.norm(uv - uv1[idx], axis=1) < self.cfg.affine_max_shift_px)
-        ok &= (sv[:, 1] > 1.0 / self.cfg.affine_max_stretch) & (sv[:, 0] < self.cfg.affine_max_stretch)
+        c = self.cfg
+        ok = (last_step < c.affine_max_last_step_px) & (rms < c.affine_max_rms)
+        ok &= np.linalg.norm(uv - uv1[idx], axis=1) < c.affine_max_shift_px
+        ok &= (sv[:, 1] > 1.0 / c.affine_max_stretch) & (sv[:, 0] < c.affine_max_stretch)
         uv1[idx[ok]] = uv[ok]
         self._dA[idx[ok]] = A[ok] @ np.linalg.inv(self._A[idx[ok]])
         self._A[idx[ok]] = A[ok]
         keep[idx[ok]] = True
         # re-anchor warps that stretch or shrink the template beyond the re-anchor limit
-        sel = idx[ok][(sv[ok, 0] > self.cfg.affine_reanchor_stretch) | (sv[ok, 1] < 1.0 / self.cfg.affine_reanchor_stretch)]
+        sel = idx[ok][(sv[ok, 0] > c.affine_reanchor_stretch) | (sv[ok, 1] < 1.0 / c.affine_reanchor_stretch)]
         if sel.size:
             self._tpl[sel] = sample_templates(gray_f, uv1[sel], self._half_px)
             self._A[sel] = np.eye(2)
