@@ -253,6 +253,7 @@ planning:
   max_climb_m_s: 1.0
   sharp_turn_deg: 45.0
   sharp_turn_speed_m_s: 0.5
+  stuck_relax_after_s: 3.0
 safety:
   depth_max_age_s: 0.5
   depth_slow_age_s: 0.3

@@ -25,12 +25,13 @@ class PlanningConfig:
     # rover: a heading error beyond this is a turn the car sweeps at its turning radius, checked against the costmap [deg]
     sharp_turn_deg: float = 45.0
     sharp_turn_speed_m_s: float = 0.5  # speed limit through such a turn [m/s]
+    stuck_relax_after_s: float = 3.0  # boxed in on a sharp turn this long, a car tries its bare footprint's clearance (no margin) [s]
 
     def validate(self) -> None:
         for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis",
-                     "sharp_turn_deg", "sharp_turn_speed_m_s"):
+                     "sharp_turn_deg", "sharp_turn_speed_m_s", "stuck_relax_after_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -1,8 +1,8 @@
 """Setpoints along a path: a carrot (pure-pursuit lookahead) with a trusted-range speed limit.
 
-The generator is pure: it returns :class:`~companion.types.Setpoint` objects for
-SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED), never sends them; the safety gate filters them and
-the MAVLink layer transports them.
+The generator returns :class:`~companion.types.Setpoint` objects for SET_POSITION_TARGET_LOCAL_NED
+(frame LOCAL_NED), never sends them; the safety gate filters them and the MAVLink layer transports
+them. Its only state is how long the current sharp turn has found every way blocked.
 
 type_mask (ArduPilot; set bit = ignore):
 
@@ -37,6 +37,10 @@ turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along i
 map has seen the track behind it and it is clear (no camera looks backwards) or the vehicle itself
 came along that track (``track_ne_m``), to make room for the turn;
 else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
+A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the bare
+footprint's clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
+than the footprint radius, without the clearance margin and the uncertainty inflation (a rover
+boxed in by inflated phantoms otherwise waited out its mission there).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
 heading: a reverse is sent as velocity ``(-v, 0, 0)`` with the current yaw (2535), which reads
 "back up at v holding this heading".
@@ -223,7 +227,7 @@ def _wrap(a: float) -> float:
 
 
 class SetpointGenerator:
-    """Carrot-following setpoints along the latest path (see the module doc). Pure apart from config."""
+    """Carrot-following setpoints along the latest path (see the module doc)."""
 
     def __init__(self, planning: PlanningConfig, vehicle: VehicleConfig):
         planning.validate()
@@ -231,6 +235,7 @@ class SetpointGenerator:
         self.planning = planning
         self.vehicle = vehicle
         self.type_mask = type_mask_for(vehicle.kind)
+        self._boxed_in_since_s: float | None = None  # when the current sharp turn found every way blocked
 
     @property
     def stop_reserve_m(self) -> float:
@@ -276,32 +281,57 @@ class SetpointGenerator:
             L = max(0.5 * L, L_min)
         return L
 
-    def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float,
-                    costmap: "Costmap", track_ne_m: NDArray | None = None) -> tuple[NDArray, float]:
+    def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float, costmap: "Costmap",
+                    track_ne_m: NDArray | None, stamp_s: float) -> tuple[NDArray, float]:
         """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold.
-        A negative speed means: back up along the heading."""
+        A negative speed means: back up along the heading.
+
+        Boxed in on the inflated costmap (no arc either way, no way back), the vehicle waits
+        ``stuck_relax_after_s`` for the map to change its mind, then tries the same manoeuvres with
+        its bare footprint's clearance (the margin and the uncertainty inflation dropped): slowly,
+        and still never through a cell nearer a lethal one than the footprint radius. The wait
+        restarts with the next sharp turn.
+        """
         err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
         if abs(err) <= math.radians(self.planning.sharp_turn_deg):
+            self._boxed_in_since_s = None
             return direction, v
         v = min(v, self.planning.sharp_turn_speed_m_s)
+        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, costmap.cost, track_ne_m)
+        if s != 0.0:
+            return d, s
+        if self._boxed_in_since_s is None:
+            self._boxed_in_since_s = stamp_s
+        if stamp_s - self._boxed_in_since_s < self.planning.stuck_relax_after_s:
+            return direction, 0.0
+        bare = np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
+                        np.float32(np.inf)).astype(np.float32)
+        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, bare, track_ne_m)
+        if s != 0.0:
+            log.info("boxed in for %.1f s: turning with the bare footprint's clearance", stamp_s - self._boxed_in_since_s)
+        return d, s
+
+    def _turn_options(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float, err: float,
+                      costmap: "Costmap", cost: NDArray, track_ne_m: NDArray | None) -> tuple[NDArray, float]:
+        """The short way round, the long way, backing up, or stopping (speed 0), judged on ``cost``."""
         R = self.vehicle.turning_radius_m
-        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, err, R, costmap.clearance_m):
+        if turn_arc_clear(cost, costmap.grid, p_ne, yaw, err, R, costmap.clearance_m):
             return direction, v
         long_way = err - math.copysign(2.0 * math.pi, err)
-        if turn_arc_clear(costmap.cost, costmap.grid, p_ne, yaw, long_way, R, costmap.clearance_m):
+        if turn_arc_clear(cost, costmap.grid, p_ne, yaw, long_way, R, costmap.clearance_m):
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        if self._behind_known_and_clear(costmap, p_ne, yaw) or self._behind_on_own_track(track_ne_m, p_ne, yaw):
+        if self._behind_known_and_clear(costmap, cost, p_ne, yaw) or self._behind_on_own_track(track_ne_m, p_ne, yaw):
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
             return direction, -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
         return direction, 0.0
 
     @staticmethod
-    def _behind_known_and_clear(costmap: "Costmap", p_ne: NDArray, yaw: float) -> bool:
+    def _behind_known_and_clear(costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:
         """True when the track straight behind the vehicle, ``REVERSE_STEP_M`` plus the blocking radius,
-        is free on the costmap and *seen* beyond the first half metre (no camera looks backwards: only
+        is free on ``cost`` and *seen* beyond the first half metre (no camera looks backwards: only
         what the map saw earlier counts, never unknown ground)."""
         h = np.array([math.cos(yaw), math.sin(yaw)])
         g = costmap.grid
@@ -312,7 +342,7 @@ class SetpointGenerator:
             i, j = g.cell_of(*(p_ne - d * h))
             if not g.contains(i, j):
                 return False
-            if d > 0.5 and (not np.isfinite(costmap.cost[i, j]) or costmap.unknown[i, j]):
+            if d > 0.5 and (not np.isfinite(cost[i, j]) or costmap.unknown[i, j]):
                 return False
         return True
 
@@ -355,7 +385,7 @@ class SetpointGenerator:
             v = 0.0
         direction = to_carrot / dist if dist > 1e-6 else tangent
         if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
-            direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap, track_ne_m)
+            direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap, track_ne_m, stamp_s)
             if v < 0:  # back up, holding the heading (see the module doc for the encoding)
                 return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
                                 ROVER_MASK_VEL_YAW)

@@ -247,3 +247,49 @@ def test_turn_arc_inside_an_inflation_may_not_close_in_on_the_obstacle() -> None
     assert turn_arc_clear(cost, g, p, 0.0, math.pi / 2, 0.8)  # without the clearance: the old answer
     # turning left moves away from it: clear
     assert turn_arc_clear(cost, g, p, 0.0, -math.pi / 2, 0.8, clr)
+
+
+def _lethal_costmap(lethal_ne_boxes: list[tuple[float, float, float, float]], robot_radius_m: float = 0.65):
+    """A 10 m x 10 m costmap (0.1 m cells) built the costmap's way from lethal boxes (n0, n1, e0, e1) [m]:
+    clearance = distance to the nearest lethal cell (less half a cell), blocked below ``robot_radius_m``."""
+    from scipy.ndimage import distance_transform_edt
+
+    from companion.mapping.costmap import Costmap
+    from companion.mapping.grid import GridSpec
+
+    g = GridSpec.centred(5.0, 5.0, 100, 0.1)
+    cn = g.centres_ne(np.stack(np.meshgrid(np.arange(100), np.arange(100), indexing="ij"), -1).reshape(-1, 2))
+    n, e = cn[:, 0].reshape(100, 100), cn[:, 1].reshape(100, 100)
+    lethal = np.zeros((100, 100), bool)
+    for n0, n1, e0, e1 in lethal_ne_boxes:
+        lethal |= (n >= n0) & (n <= n1) & (e >= e0) & (e <= e1)
+    clearance = (distance_transform_edt(~lethal) * 0.1 - 0.05).astype(np.float32)
+    cost = np.where(clearance < robot_radius_m, np.float32(np.inf), np.float32(1.0)).astype(np.float32)
+    z = np.zeros((100, 100), np.float32)
+    return Costmap(0.0, g, cost, clearance, z, z, np.zeros((100, 100), bool), robot_radius_m)
+
+
+def test_a_rover_boxed_in_by_the_inflation_turns_with_its_bare_footprint_after_a_pause() -> None:
+    # heading north at (5, 5), the path goes back south-east (a 162 deg right turn). The right-hand
+    # circle passes 0.45-0.55 m from a rock to the north (inside the 0.65 m inflation, clear of the 0.35 m
+    # footprint); a wall 0.1 m from the left-hand circle and a rock behind close the other ways
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
+    rocks = [(6.4, 6.5, 5.8, 6.0), (3.0, 7.0, 3.0, 3.1), (3.4, 3.5, 4.9, 5.1)]
+    cm = _lethal_costmap(rocks)
+    gen = SetpointGenerator(planning, vehicle)
+    for t in (0.0, 1.0, 2.9):  # the margin is kept for a while: the map may yet clear
+        sp = gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=cm)
+        assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
+    sp = gen.step(back, (5.0, 5.0, 0.0), 3.0, 30.0, 0.0, costmap=cm)
+    v = np.array(sp.velocity_ned_m_s[:2])
+    assert np.linalg.norm(v) == pytest.approx(0.5, rel=1e-6) and v[0] < 0 and v[1] > 0  # the right-hand turn
+    # the turn done, the next boxed-in turn waits again
+    gen.step(back, (5.0, 5.0, 0.0), 4.0, 30.0, math.atan2(1.0, -3.0), costmap=cm)
+    assert gen.step(back, (5.0, 5.0, 0.0), 5.0, 30.0, 0.0, costmap=cm).velocity_ned_m_s[:2] == (0.0, 0.0)
+    # a rock on the right-hand circle itself: the bare footprint does not pass either, so it stays put
+    blocked = _lethal_costmap(rocks + [(5.5, 5.6, 5.8, 6.0)])
+    gen = SetpointGenerator(planning, vehicle)
+    for t in (0.0, 3.0, 10.0):
+        assert gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=blocked).velocity_ned_m_s[:2] == (0.0, 0.0)
