@@ -200,3 +200,28 @@ def test_no_corner_or_track_on_the_outline_of_texture_against_a_flat_background(
         dropped += tr.last_losses.get("silhouette", 0)
         assert np.all(out.uv_px[:, 1] > edge + half - 3)
     assert dropped > 0
+
+
+def test_affine_lk_recovers_a_known_warp_and_flags_what_it_cannot_fit():
+    """A patch warped by a known affine map (1.25x scale, shear, 3 px shift): the refinement starts from
+    the identity and recovers the centre to a few hundredths of a pixel (bilinear resampling limits it);
+    a template of another texture does not fit."""
+    from companion.vio.affine_klt import refine_affine, sample_templates
+
+    rng = np.random.default_rng(2)
+    tex = _texture(rng, 400).astype(np.float32)
+    centre = np.array([[200.0, 200.0]])
+    tpl = sample_templates(tex, centre, 7)
+    A_true = np.array([[1.25, 0.10], [-0.05, 1.20]])
+    uv_true = np.array([123.4, 117.8])
+    # warped image: pixel x maps back into the texture at centre + A_true^-1 (x - uv_true)
+    M = np.linalg.inv(A_true)
+    affine = np.hstack([M, (centre[0] - M @ uv_true)[:, None]])
+    img = cv2.warpAffine(tex, affine, (320, 240), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    A, uv, rms, last_step = refine_affine(img, tpl, np.eye(2)[None], (uv_true + [2.0, -2.0])[None], 30, 0.005)
+    assert np.linalg.norm(uv[0] - uv_true) < 0.05, uv[0]
+    assert np.allclose(A[0], A_true, atol=0.03), A[0]
+    assert rms[0] < 2.0 and last_step[0] < 0.005
+    other = sample_templates(_texture(np.random.default_rng(9), 400).astype(np.float32), centre, 7)
+    _, _, rms_other, _ = refine_affine(img, other, np.eye(2)[None], uv_true[None], 30, 0.005)
+    assert rms_other[0] > 5 * rms[0]
