@@ -1,9 +1,10 @@
 """``companion bench vio``: VIO accuracy and cost on simulated rover and copter sequences.
 
 Sequences come from :mod:`sitl.harness.vio_sequences` (analytic trajectories, simulator-like IMU
-noise and bias random walk, landmarks projected into a pinhole camera with pixel noise). When the
-camera renderer is available the front end could run on rendered images; until then the back end
-is fed the projected tracks directly and the JSON says ``"frontend": "synthetic"``.
+noise and bias random walk). ``synthetic`` (``runs``): the back end is fed landmarks projected into
+a pinhole camera with pixel noise, ids kept. ``rendered`` (``runs_rendered``, when the camera
+renderer is available): every frame is rendered in a meadow world and tracked by the front end, so
+the tracks carry the front end's errors; landmark depth truth comes from the rendered depth.
 
 Metrics (after aligning the estimate to the truth by yaw + translation, the 4 unobservable
 degrees of freedom of VIO): ``ate_rmse_m``, ``ate_pct_of_distance``, ``rpe_m_per_10m``,
