@@ -161,10 +161,21 @@ vio:
     grid_cols: 8
     quality_level: 0.01
     min_distance_px: 15.0
+    flat_gradient_grey_px: 1.8
+    max_flat_fraction: 0.05
     klt_window_px: 15
     klt_levels: 3
     klt_levels_predicted: 1
     predict_flow: true
+    affine_refine: true
+    affine_window_px: 15
+    affine_iterations: 15
+    affine_eps_px: 0.02
+    affine_max_last_step_px: 0.1
+    affine_max_rms: 12.0
+    affine_max_shift_px: 3.0
+    affine_max_stretch: 3.0
+    affine_reanchor_stretch: 1.3
     fb_max_px: 1.0
     ransac_px: 1.0
     rotation_check_px: 25.0
