@@ -63,6 +63,9 @@ EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
 POSE_WAIT_S = 0.1
+# the recent track handed to the setpoint generator: a point every 0.1 m, the last 30 m
+TRACK_SPACING_M = 0.1
+TRACK_POINTS = 300
 # a copter waiting to land looks at the spot this far from the image centre towards the bottom edge
 # (the band of ground a forward camera sees best: near enough for small sigmas, clear of the edge)
 LAND_VIEW_ROW_FRACTION = 0.6
@@ -80,6 +83,15 @@ def landing_view_offset_m(camera_height_m: float, pitch_down_rad: float, K: Came
     if depression <= math.radians(1.0):
         raise ValueError(f"the camera (tilt {math.degrees(pitch_down_rad):.0f} deg) does not see the ground ahead")
     return max(camera_height_m / math.tan(depression), 0.5)
+
+
+def note_track(track: deque[tuple[float, float]], position_ned_m: Any, spacing_m: float = TRACK_SPACING_M) -> None:
+    """Append the vehicle's north/east to ``track`` when it is ``spacing_m`` from the last point kept:
+    where it has driven, which standing still does not wear away (the setpoint generator may back up
+    over it)."""
+    p = (float(position_ned_m[0]), float(position_ned_m[1]))
+    if not track or math.hypot(p[0] - track[-1][0], p[1] - track[-1][1]) >= spacing_m:
+        track.append(p)
 
 
 def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
@@ -199,6 +211,7 @@ class Daemon:
         self._last_hold: tuple[float, NDArray] | None = None
         self._last_out: Any = None
         self._landing_view_yaw: float | None = None
+        self._track_ne_m: deque[tuple[float, float]] = deque(maxlen=TRACK_POINTS)
 
     # -- life cycle ------------------------------------------------------------------------------
     def stop(self, reason: str = "") -> None:
@@ -598,6 +611,7 @@ class Daemon:
                                                "allow_descent": decision.allow_descent, "reasons": list(decision.reasons)})
             if st.position_ned_m is not None:
                 self.stats.driven_ne_m.append((now, st.position_ned_m[0], st.position_ned_m[1]))
+                note_track(self._track_ne_m, st.position_ned_m)
             if self.executor.navigating and st.position_ned_m is not None:
                 path_item = self.out.path.get()
                 tr = self.out.trusted_range_m.get()
@@ -605,7 +619,7 @@ class Daemon:
                     self._send(self.gate.hold(self._yaw(st)))
                 else:
                     cm_item = self.out.costmap.get()
-                    track = np.array([d[1:] for d in self.stats.driven_ne_m[-300:]])  # the last 30 s
+                    track = np.array(self._track_ne_m)
                     sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
                                                        costmap=cm_item.value if cm_item is not None else None,
                                                        track_ne_m=track if len(track) else None)

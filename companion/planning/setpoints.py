@@ -236,6 +236,7 @@ class SetpointGenerator:
         self.vehicle = vehicle
         self.type_mask = type_mask_for(vehicle.kind)
         self._boxed_in_since_s: float | None = None  # when the current sharp turn found every way blocked
+        self._relaxed_logged = False
 
     @property
     def stop_reserve_m(self) -> float:
@@ -295,6 +296,7 @@ class SetpointGenerator:
         err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
         if abs(err) <= math.radians(self.planning.sharp_turn_deg):
             self._boxed_in_since_s = None
+            self._relaxed_logged = False
             return direction, v
         v = min(v, self.planning.sharp_turn_speed_m_s)
         d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, costmap.cost, track_ne_m)
@@ -307,7 +309,8 @@ class SetpointGenerator:
         bare = np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
                         np.float32(np.inf)).astype(np.float32)
         d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, bare, track_ne_m)
-        if s != 0.0:
+        if s != 0.0 and not self._relaxed_logged:
+            self._relaxed_logged = True
             log.info("boxed in for %.1f s: turning with the bare footprint's clearance", stamp_s - self._boxed_in_since_s)
         return d, s
 
