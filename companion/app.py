@@ -416,8 +416,6 @@ class Daemon:
         self.stats.add_ms("scale_checks", (t4 - t3) * 1e3)
 
     def _mapping_step(self) -> None:
-        from companion.planning.setpoints import trusted_range_m
-
         item = self.out.depth.wait_newer(getattr(self, "_depth_seq", 0), timeout_s=0.5)
         if item is None:
             return
@@ -437,7 +435,7 @@ class Daemon:
         cm = self.mapper.update(dm, st.position_ned_m)
         t1 = time.monotonic()
         self.out.costmap.put(cm, dm.stamp_s)
-        self.out.trusted_range_m.put(trusted_range_m(dm, self.cfg.planning.trusted_sigma_m), dm.stamp_s)
+        self.out.trusted_range_m.put(self._sensing_range_m(dm, st), dm.stamp_s)
         goal = self.executor.goal
         if goal is not None:
             try:
@@ -485,6 +483,21 @@ class Daemon:
             self.executor.report_result(cmd, False, str(e))
 
     # -- the control loop ---------------------------------------------------------------------
+    def _sensing_range_m(self, dm: DepthMap, st: Any) -> float:
+        """The range the speed limit lets the vehicle stop within: where depth is trusted, and for a
+        rover no further than where a ditch ``mapping.negative_obstacle_width_m`` wide is first flagged
+        as hidden ground (a forward camera low over the ground sees one late)."""
+        from companion.mapping.ground import hidden_ground_range_m
+        from companion.planning.setpoints import trusted_range_m
+
+        r = trusted_range_m(dm, self.cfg.planning.trusted_sigma_m)
+        h = self._camera_height_on_ground_m(st) if self.kind == "rover" else None
+        if h is not None:
+            m = self.cfg.mapping
+            r = min(r, hidden_ground_range_m(m.negative_obstacle_width_m, h, m.cloud_stride_px / dm.intrinsics.fy,
+                                             m.hidden_min_gap_m, m.hidden_spacing_factor))
+        return r
+
     def _landing_hover(self, now: float, st: Any, decision: Any) -> Setpoint:
         """Where a copter waiting to land hovers (the goal's ground is what the gate judges then).
 

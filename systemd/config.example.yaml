@@ -230,6 +230,7 @@ mapping:
   hidden_range_m: 10.0
   hidden_min_gap_m: 0.5
   hidden_spacing_factor: 3.0
+  negative_obstacle_width_m: 0.8
   fusion_gate_sigma: 3.0
   top_lower_min_points: 8
   top_lower_sparse_weight_inv: 10.0

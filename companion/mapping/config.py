@@ -24,6 +24,9 @@ class MappingConfig:
     hidden_range_m: float = 10.0  # gaps in the observed ground are judged up to this range [m]
     hidden_min_gap_m: float = 0.5  # shortest unobserved gap in the ground that counts as hidden [m]
     hidden_spacing_factor: float = 3.0  # a gap must exceed this x the expected ground sample spacing
+    # rover: the narrowest ditch it must be able to stop for; its speed is capped so that it can stop
+    # within the range at which the hidden-ground rule flags one this wide (mapping.ground) [m]
+    negative_obstacle_width_m: float = 0.8
     # fusion and decay
     fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
     top_lower_min_points: int = 8  # ground vehicles: a frame with fewer points in a cell lowers its top surface only weakly [-]
@@ -59,6 +62,9 @@ class MappingConfig:
                      "unknown_var_m2", "inflation_decay_m"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.negative_obstacle_width_m <= self.hidden_min_gap_m:
+            raise ValueError(f"negative_obstacle_width_m ({self.negative_obstacle_width_m}) must exceed "
+                             f"hidden_min_gap_m ({self.hidden_min_gap_m}): narrower gaps are never flagged")
         if self.cloud_stride_px < 1:
             raise ValueError(f"cloud_stride_px must be >= 1, got {self.cloud_stride_px}")
         if not 0 < self.ground_slope_limit_deg < 89:

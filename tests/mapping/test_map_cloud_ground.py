@@ -152,3 +152,27 @@ def test_noisy_flat_ground_is_one_surface_but_a_real_step_is_not() -> None:
     assert cells.high[i, j] - cells.low[i, j] > 0.25  # the step keeps its extremes
     seg = segment_ground(cloud, g, obstacle_threshold_m=0.12, hidden_range_m=0.0)
     assert seg.label[i, j] == 2 and (seg.label[flat] == 1).all()
+
+
+def test_hidden_ground_range_is_where_a_ditch_that_wide_is_first_flagged() -> None:
+    from companion.mapping.ground import hidden_ground_range_m
+
+    # analytic: at the returned range the gap rule's threshold (factor x sample spacing) equals the width
+    h, step, factor, width = 0.5, 4 / 160.0, 3.0, 0.8
+    d = hidden_ground_range_m(width, h, step, 0.5, factor)
+    assert factor * (d * d + h * h) / h * step == pytest.approx(width, rel=1e-9)
+    assert hidden_ground_range_m(0.5, h, step, 0.5, factor) == 0.0  # no wider than the minimum gap: never
+    # the segmentation itself: a 0.8 m wide, 0.5 m deep ditch across the way is flagged as hidden
+    # ground from inside that range and not from well beyond it (camera 0.5 m up, stride 4 px)
+    flagged = {}
+    for dist in (0.8 * d, 1.3 * d):
+        scene = AnalyticScene(ditches=[(dist, dist + width, -2.0, 2.0, 0.5)], sigma_k=0.002)
+        T = camera_pose(0.0, 0.0, h, pitch_down_rad=math.radians(10.0))
+        cloud = depth_to_cloud(scene.depth_map(K, T, 0.0), stride_px=4)
+        g = GridSpec.centred(0.0, 0.0, 100, 0.2)
+        seg = segment_ground(cloud, g, hidden_range_m=10.0, hidden_min_gap_m=0.5, hidden_spacing_factor=factor)
+        i0, i1 = g.cell_of(dist + 0.1, 0.0)[0], g.cell_of(dist + width - 0.1, 0.0)[0]
+        j0, j1 = g.cell_of(0.0, -0.6)[1], g.cell_of(0.0, 0.6)[1]
+        flagged[dist] = float(seg.hidden[i0:i1 + 1, j0:j1 + 1].mean())
+    near, far = flagged[0.8 * d], flagged[1.3 * d]
+    assert near > 0.5 and far < 0.1, flagged
