@@ -633,9 +633,15 @@ class Daemon:
                 else:
                     cm_item = self.out.costmap.get()
                     track = np.array(self._track_ne_m)
-                    sp: Setpoint = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
-                                                       costmap=cm_item.value if cm_item is not None else None,
-                                                       track_ne_m=track if len(track) else None)
+                    cm_now = cm_item.value if cm_item is not None else None
+                    no_route = now - path_item.stamp_s > self.cfg.planning.no_route_back_up_after_s
+                    if self.kind == "rover" and no_route and cm_now is not None:
+                        # the planner has found no route from here for a while: back out along the track
+                        sp: Setpoint = self.setpoints.back_out(st.position_ned_m, now, self._yaw(st), cm_now,
+                                                               track if len(track) else None)
+                    else:
+                        sp = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
+                                                 costmap=cm_now, track_ne_m=track if len(track) else None)
                     out = self.gate.filter_setpoint(sp)
                     self._send(out)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:

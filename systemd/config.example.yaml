@@ -266,6 +266,8 @@ planning:
   sharp_turn_deg: 45.0
   sharp_turn_speed_m_s: 0.5
   stuck_relax_after_s: 3.0
+  no_route_back_up_after_s: 3.0
+  no_route_back_up_m: 2.0
 safety:
   depth_max_age_s: 0.5
   depth_slow_age_s: 0.3

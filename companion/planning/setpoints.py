@@ -237,6 +237,7 @@ class SetpointGenerator:
         self.type_mask = type_mask_for(vehicle.kind)
         self._boxed_in_since_s: float | None = None  # when the current sharp turn found every way blocked
         self._relaxed_logged = False
+        self._back_out_from_ne: NDArray | None = None  # where backing out (no route) began
 
     @property
     def stop_reserve_m(self) -> float:
@@ -331,6 +332,27 @@ class SetpointGenerator:
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
         return direction, 0.0
 
+    def back_out(self, position_ned_m: tuple[float, float, float], stamp_s: float, yaw_rad: float,
+                 costmap: "Costmap", track_ne_m: NDArray | None = None) -> Setpoint:
+        """A rover with no route from where it stands (the planner has failed for a while): back up,
+        holding the heading, along its own track or over seen ground clear of its bare footprint, at
+        most ``no_route_back_up_m`` since the planner last found a route, then stop. Near obstacles
+        and unseen (hidden) ground are judged relative to the vehicle, so a metre or two back often
+        reopens a route that the map closed around it.
+        """
+        p = np.asarray(position_ned_m, dtype=np.float64)
+        if self._back_out_from_ne is None:
+            self._back_out_from_ne = p[:2].copy()
+        v = 0.0
+        if float(np.hypot(*(p[:2] - self._back_out_from_ne))) < self.planning.no_route_back_up_m:
+            bare = np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
+                            np.float32(np.inf)).astype(np.float32)
+            if self._behind_on_own_track(track_ne_m, p[:2], yaw_rad) or self._behind_known_and_clear(
+                    costmap, bare, p[:2], yaw_rad):
+                v = -self.planning.sharp_turn_speed_m_s
+        return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
+                        ROVER_MASK_VEL_YAW)
+
     @staticmethod
     def _behind_known_and_clear(costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:
         """True when the track straight behind the vehicle, ``REVERSE_STEP_M`` plus the blocking radius,
@@ -377,6 +399,7 @@ class SetpointGenerator:
         w = np.asarray(path.waypoints_ne_m, dtype=np.float64)
         if w.ndim != 2 or w.shape[1] != 2 or len(w) == 0:
             raise ContractError(f"path waypoints must be [N>=1, 2], got {w.shape}")
+        self._back_out_from_ne = None
         p = np.asarray(position_ned_m, dtype=np.float64)
         prog = project_on_path(w, p[:2])
         v = self.speed_limit(trusted_range, path, prog)

@@ -293,3 +293,30 @@ def test_a_rover_boxed_in_by_the_inflation_turns_with_its_bare_footprint_after_a
     gen = SetpointGenerator(planning, vehicle)
     for t in (0.0, 3.0, 10.0):
         assert gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=blocked).velocity_ned_m_s[:2] == (0.0, 0.0)
+
+
+def test_a_rover_with_no_route_backs_out_along_its_track_for_a_while_then_stops() -> None:
+    from dataclasses import replace as _replace
+
+    planning = PlanningConfig(sharp_turn_speed_m_s=0.5, no_route_back_up_m=2.0)
+    gen = SetpointGenerator(planning, VehicleConfig(kind="rover", footprint_radius_m=0.35))
+    cm = _lethal_costmap([(6.0, 6.2, 4.0, 6.0)])  # something ahead; behind is clear
+    unseen = cm.unknown.copy()
+    unseen[:48, :] = True  # the map has never seen the ground behind (no camera looks back)
+    blind = _replace(cm, unknown=unseen)
+    came = np.column_stack([np.linspace(1.0, 5.0, 41), np.full(41, 5.0)])  # it drove north to (5, 5)
+    north = Path(0.0, np.array([[5.0, 5.0], [9.0, 5.5]]), np.zeros(2), 4.0)
+    sp = gen.step(north, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=cm)  # a route: it drives it
+    assert sp.velocity_ned_m_s[0] >= 0
+    # no route: back up along its own track, holding the heading (ArduPilot's reverse encoding)
+    sp = gen.back_out((5.0, 5.0, 0.0), 1.0, 0.0, blind, came)
+    assert sp.type_mask == ROVER_MASK_VEL_YAW and sp.velocity_ned_m_s == pytest.approx((-0.5, 0.0, 0.0))
+    assert gen.back_out((4.0, 5.0, 0.0), 3.0, 0.0, blind, came).velocity_ned_m_s[0] == pytest.approx(-0.5)
+    # ... 2 m back from where it began: enough, it stops and waits for the planner
+    assert gen.back_out((2.9, 5.0, 0.0), 5.0, 0.0, blind, came).velocity_ned_m_s[:2] == (0.0, 0.0)
+    # a route again resets it; next time, no track and no seen ground behind: it stays put
+    gen.step(north, (2.9, 5.0, 0.0), 6.0, 30.0, 0.0, costmap=cm)
+    assert gen.back_out((2.9, 5.0, 0.0), 7.0, 0.0, blind, None).velocity_ned_m_s[:2] == (0.0, 0.0)
+    # ... while ground the map has seen clear behind it is enough without a track
+    gen.step(north, (5.0, 5.0, 0.0), 8.0, 30.0, 0.0, costmap=cm)
+    assert gen.back_out((5.0, 5.0, 0.0), 9.0, 0.0, cm, None).velocity_ned_m_s[0] == pytest.approx(-0.5)
