@@ -212,6 +212,7 @@ class Daemon:
         self._last_out: Any = None
         self._landing_view_yaw: float | None = None
         self._track_ne_m: deque[tuple[float, float]] = deque(maxlen=TRACK_POINTS)
+        self._planner_failing = False  # the newest planning attempt found no route
 
     # -- life cycle ------------------------------------------------------------------------------
     def stop(self, reason: str = "") -> None:
@@ -442,8 +443,10 @@ class Daemon:
                 res = self.planner.plan(cm, st.position_ned_m, (goal.north_m, goal.east_m), dm.stamp_s)
                 self.out.path.put(res.path, dm.stamp_s)
                 self.stats.plans += 1
+                self._planner_failing = False
             except PlanningError as e:
                 self.stats.plan_failures += 1
+                self._planner_failing = True
                 log.warning("no path: %s", e)
         t2 = time.monotonic()
         self.stats.add_ms("map_costmap", (t1 - t0) * 1e3)
@@ -634,7 +637,10 @@ class Daemon:
                     cm_item = self.out.costmap.get()
                     track = np.array(self._track_ne_m)
                     cm_now = cm_item.value if cm_item is not None else None
-                    no_route = now - path_item.stamp_s > self.cfg.planning.no_route_back_up_after_s
+                    # the planner itself says there is no route (not merely no new map: a scale hold
+                    # stops the mapping, and the vehicle must not back out when it ends)
+                    no_route = (self._planner_failing
+                                and now - path_item.stamp_s > self.cfg.planning.no_route_back_up_after_s)
                     if self.kind == "rover" and no_route and cm_now is not None:
                         # the planner has found no route from here for a while: back out along the track
                         sp: Setpoint = self.setpoints.back_out(st.position_ned_m, now, self._yaw(st), cm_now,
