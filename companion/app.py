@@ -132,10 +132,8 @@ class OnnxBackend:
 
     name = "onnx"
 
-    def __init__(self, cfg: Config) -> None:
-        from companion.io.onnx_model import load_depth_model
-
-        self.model = load_depth_model(cfg.depth)
+    def __init__(self, model: Any) -> None:
+        self.model = model  # an OnnxDepthModel (companion.io.onnx_model.load_depth_model)
 
     def infer(self, frame: Frame) -> RelativeDepth:
         image = frame.image if frame.image.ndim == 3 else np.repeat(frame.image[..., None], 3, axis=2)
@@ -293,7 +291,9 @@ class Daemon:
         if cfg.depth.backend == "emulator":
             self.backend = EmulatorBackend()
         elif cfg.depth.backend == "onnx":
-            self.backend = OnnxBackend(cfg)
+            from companion.io.onnx_model import load_depth_model
+
+            self.backend = OnnxBackend(load_depth_model(cfg.depth))
         else:
             self.backend = None  # oracle
         self.estimator = MetricDepthEstimator(cfg.depth)

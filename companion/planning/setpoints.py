@@ -2,7 +2,8 @@
 
 The generator returns :class:`~companion.types.Setpoint` objects for SET_POSITION_TARGET_LOCAL_NED
 (frame LOCAL_NED), never sends them; the safety gate filters them and the MAVLink layer transports
-them. Its only state is how long the current sharp turn has found every way blocked.
+them. Its only state is how long the current sharp turn has found every way blocked and where
+backing out (no route) began.
 
 type_mask (ArduPilot; set bit = ignore):
 
@@ -222,6 +223,13 @@ def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: floa
     return True
 
 
+def _reverse_setpoint(stamp_s: float, p_ned: NDArray, v: float, yaw_rad: float) -> Setpoint:
+    """A rover's "move at ``v`` along the heading, holding it" (v < 0: back up; 0: stop) in ArduPilot's
+    encoding: velocity ``(v, 0, 0)`` with the current yaw (see the module doc)."""
+    return Setpoint(stamp_s, (float(p_ned[0]), float(p_ned[1]), float(p_ned[2])), (v, 0.0, 0.0), float(yaw_rad),
+                    ROVER_MASK_VEL_YAW)
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -307,9 +315,8 @@ class SetpointGenerator:
             self._boxed_in_since_s = stamp_s
         if stamp_s - self._boxed_in_since_s < self.planning.stuck_relax_after_s:
             return direction, 0.0
-        bare = np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
-                        np.float32(np.inf)).astype(np.float32)
-        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, bare, track_ne_m)
+        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, self._bare_footprint_cost(costmap),
+                                  track_ne_m)
         if s != 0.0 and not self._relaxed_logged:
             self._relaxed_logged = True
             log.info("boxed in for %.1f s: turning with the bare footprint's clearance", stamp_s - self._boxed_in_since_s)
@@ -345,13 +352,16 @@ class SetpointGenerator:
             self._back_out_from_ne = p[:2].copy()
         v = 0.0
         if float(np.hypot(*(p[:2] - self._back_out_from_ne))) < self.planning.no_route_back_up_m:
-            bare = np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
-                            np.float32(np.inf)).astype(np.float32)
             if self._behind_on_own_track(track_ne_m, p[:2], yaw_rad) or self._behind_known_and_clear(
-                    costmap, bare, p[:2], yaw_rad):
+                    costmap, self._bare_footprint_cost(costmap), p[:2], yaw_rad):
                 v = -self.planning.sharp_turn_speed_m_s
-        return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
-                        ROVER_MASK_VEL_YAW)
+        return _reverse_setpoint(stamp_s, p, v, yaw_rad)
+
+    def _bare_footprint_cost(self, costmap: "Costmap") -> NDArray[np.float32]:
+        """``costmap`` blocked only nearer a lethal cell than the footprint radius (no margin, no sigma
+        inflation): what a boxed-in vehicle's recoveries are judged on."""
+        return np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
+                        np.float32(np.inf)).astype(np.float32)
 
     @staticmethod
     def _behind_known_and_clear(costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:
@@ -413,8 +423,7 @@ class SetpointGenerator:
         if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
             direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap, track_ne_m, stamp_s)
             if v < 0:  # back up, holding the heading (see the module doc for the encoding)
-                return Setpoint(stamp_s, (float(p[0]), float(p[1]), float(p[2])), (v, 0.0, 0.0), float(yaw_rad),
-                                ROVER_MASK_VEL_YAW)
+                return _reverse_setpoint(stamp_s, p, v, float(yaw_rad))
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
         vel_ne = direction * v_h
         if self.vehicle.kind == "copter":

@@ -161,6 +161,16 @@ def _sigma_model(depth_m: NDArray, sigma0_m: float = 0.02, k: float = 0.005) -> 
     return (sigma0_m + k * depth_m * depth_m).astype(np.float32)
 
 
+def _along_path(wp: NDArray, s_m: float) -> tuple[NDArray, float]:
+    """North/east and heading [rad] at arc length ``s_m`` along the polyline ``wp`` (clamped short of its end)."""
+    seg = np.diff(wp, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    s = min(s_m, cum[-1] - 0.1)
+    i = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
+    p = wp[i] + seg[i] * (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+    return p, math.atan2(seg[i][1], seg[i][0])
+
+
 def _forest_frames(n_frames: int, seed: int, difficulty: str, K: CameraIntrinsics, kind: str):
     """(poses, depth maps, goal) along the world's shortest path at 0.1 m spacing (rendered depth)."""
     from sitl.camera.render import CameraModel, Renderer
@@ -173,15 +183,10 @@ def _forest_frames(n_frames: int, seed: int, difficulty: str, K: CameraIntrinsic
     length, wp = world.shortest_path(resolution_m=0.2)
     if not math.isfinite(length) or len(wp) < 2:
         raise RuntimeError("forest world has no path")
-    seg = np.diff(wp, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
     T_body_cam = cam.T_body_cam()
     out = []
     for k in range(n_frames):
-        s = min(2.0 + 0.1 * k, cum[-1] - 0.1)
-        i = int(min(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1))
-        p = wp[i] + seg[i] * (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
-        yaw = math.atan2(seg[i][1], seg[i][0])
+        p, yaw = _along_path(wp, 2.0 + 0.1 * k)
         ground_down = float(world.terrain_down_m(p[0], p[1]))
         height = 3.0 if kind == "copter" else 0.1
         T_world_body = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], ground_down - height])
@@ -345,7 +350,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     from sitl.emulator import DepthNetworkEmulator
     from sitl.world import generate_world
 
-    from companion.app import EMULATOR_ATTACHMENT, EmulatorBackend
+    from companion.app import EMULATOR_ATTACHMENT, EmulatorBackend, OnnxBackend
     from companion.errors import PlanningError
     from companion.mapping.config import MappingConfig
     from companion.mapping.mapper import Mapper
@@ -371,14 +376,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
 
         path, n_params = cached_dav2_small(model_input_hw, cache_dir, quiet=True)  # type: ignore[arg-type]
         model = OnnxDepthModel(path, model_input_hw, ("CPU",))
-
-        class _Onnx:
-            name = "onnx"
-
-            def infer(self, frame: Frame):  # type: ignore[no-untyped-def]
-                return model.predict(frame.image, frame.stamp_s)
-
-        backend = _Onnx()  # type: ignore[assignment]
+        backend = OnnxBackend(model)  # type: ignore[assignment]
         note = (f"Depth Anything V2 Small-shaped network ({n_params / 1e6:.1f} M parameters, random weights), "
                 f"input {model_input_hw[0]}x{model_input_hw[1]}, onnxruntime {model.provider}")
     else:
@@ -387,9 +385,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     cam = CameraModel(width=width, height=height)
     K = cam.intrinsics()
     renderer = Renderer(world, K, max_range_m=30.0)
-    length, wp = world.shortest_path(resolution_m=0.2)
-    seg = np.diff(wp, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*seg.T))])
+    _, wp = world.shortest_path(resolution_m=0.2)
     T_body_cam = cam.T_body_cam()
     vehicle = VehicleConfig(kind="rover")
     mcfg, pcfg, dcfg = MappingConfig(), PlanningConfig(), DepthConfig()
@@ -405,10 +401,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     totals: list[float] = []
     setpoints = 0
     for k in range(warmup + frames):
-        dist = min(2.0 + 0.1 * k, cum[-1] - 0.1)
-        i = int(min(np.searchsorted(cum, dist, side="right") - 1, len(seg) - 1))
-        p = wp[i] + seg[i] * (dist - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
-        yaw = math.atan2(seg[i][1], seg[i][0])
+        p, yaw = _along_path(wp, 2.0 + 0.1 * k)
         T_wb = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], float(world.terrain_down_m(p[0], p[1]))])
         T_wc = T_wb @ T_body_cam
         r = renderer.render(T_wc, noise_sigma=0.0)
