@@ -39,7 +39,9 @@ from companion.config import Config, dump_config, load_config
 from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
+from companion.mapping.grid import CellHistory
 from companion.perception.ground_prior import flat_ground_points
+from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
 from companion.types import (
@@ -58,6 +60,7 @@ from companion.types import (
 )
 
 log = logging.getLogger("companion.app")
+PATH_RECORD_S = 2.0  # the report keeps a planned path this often [s]
 
 EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
@@ -178,6 +181,7 @@ class Stats:
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     gate_events: list[dict[str, Any]] = field(default_factory=list)
     driven_ne_m: list[tuple[float, float, float]] = field(default_factory=list)
+    paths_ne_m: list[NDArray[np.float64]] = field(default_factory=list)  # a planned path every PATH_RECORD_S
 
     def add_ms(self, name: str, ms: float) -> None:
         lst = self.stage_ms.setdefault(name, [])
@@ -210,7 +214,9 @@ class Daemon:
         self._last_out: Any = None
         self._landing_view_yaw: float | None = None
         self._track_ne_m: deque[tuple[float, float]] = deque(maxlen=TRACK_POINTS)
+        self._progress = ProgressWatch(cfg.planning.no_progress_report_s)
         self._planner_failing = False  # the newest planning attempt found no route
+        self._path_recorded_s = -math.inf
 
     # -- life cycle ------------------------------------------------------------------------------
     def stop(self, reason: str = "") -> None:
@@ -298,6 +304,7 @@ class Daemon:
             self.backend = None  # oracle
         self.estimator = MetricDepthEstimator(cfg.depth)
         self.mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
+        self.blocked_history = CellHistory()  # every cell any costmap blocked (for the report)
         self.planner = Planner(cfg.planning, cfg.vehicle)
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
@@ -436,6 +443,7 @@ class Daemon:
         cm = self.mapper.update(dm, st.position_ned_m)
         t1 = time.monotonic()
         self.out.costmap.put(cm, dm.stamp_s)
+        self.blocked_history.mark(cm.grid, ~np.isfinite(cm.cost))
         self.out.trusted_range_m.put(self._sensing_range_m(dm, st), dm.stamp_s)
         goal = self.executor.goal
         if goal is not None:
@@ -443,6 +451,9 @@ class Daemon:
                 res = self.planner.plan(cm, st.position_ned_m, (goal.north_m, goal.east_m), dm.stamp_s)
                 self.out.path.put(res.path, dm.stamp_s)
                 self.stats.plans += 1
+                if dm.stamp_s - self._path_recorded_s >= PATH_RECORD_S:
+                    self._path_recorded_s = dm.stamp_s
+                    self.stats.paths_ne_m.append(np.asarray(res.path.waypoints_ne_m, dtype=np.float64))
                 self._planner_failing = False
             except PlanningError as e:
                 self.stats.plan_failures += 1
@@ -650,6 +661,7 @@ class Daemon:
                                                  costmap=cm_now, track_ne_m=track if len(track) else None)
                     out = self.gate.filter_setpoint(sp)
                     self._send(out)
+                    self._watch_progress(now, st, decision)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
                         self._last_path_seq = path_item.seq
                         self.stats.latency_ms.append((time.monotonic() - path_item.stamp_s) * 1e3)
@@ -669,6 +681,16 @@ class Daemon:
         phase = self.executor.phase.value
         log.info("mission ended in phase %s (%s)", phase, self.executor.reason)
         return 0 if phase == "done" else 1
+
+    def _watch_progress(self, now: float, st: Any, decision: Any) -> None:
+        """Tell the ground station, once per episode, that the vehicle is free to move yet stays put,
+        and why as far as the setpoint generator knows (boxed in, no route, no trusted range)."""
+        stalled = self._progress.update(now, st.position_ned_m[:2], decision.action is not Action.HOLD)
+        if stalled is not None:
+            why = self.setpoints.stop_reason or ("no route" if self._planner_failing else "reason unknown")
+            text = f"STUCK {stalled:.0f}s: {why}"
+            log.warning("%s", text)
+            self.link.statustext(text, severity=4)
 
     def _log_progress(self, st: Any, decision: Any) -> None:
         g = self.executor.goal
@@ -703,11 +725,16 @@ class Daemon:
         if cm is not None:
             arrays["costmap_blocked"] = ~np.isfinite(np.asarray(cm.value.cost))
             arrays["costmap_origin_ij"] = np.array([cm.value.grid.origin_i, cm.value.grid.origin_j])
+        if hasattr(self, "blocked_history"):
+            arrays["ever_blocked_ne_m"] = self.blocked_history.flagged_ne()
         p = self.out.path.get()
         if p is not None:
             arrays["path_ne_m"] = p.value.waypoints_ne_m
         if self.stats.driven_ne_m:
             arrays["driven_ne_m"] = np.array(self.stats.driven_ne_m)
+        if self.stats.paths_ne_m:  # one [N, 2] array, paths separated by a NaN row
+            nan = np.full((1, 2), np.nan)
+            arrays["paths_ne_m"] = np.concatenate([q for p in self.stats.paths_ne_m for q in (p, nan)])
         dep = self.out.depth.get()
         if dep is not None:
             arrays["depth_m"] = dep.value.depth_m

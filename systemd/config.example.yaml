@@ -268,6 +268,7 @@ planning:
   stuck_relax_after_s: 3.0
   no_route_back_up_after_s: 3.0
   no_route_back_up_m: 2.0
+  no_progress_report_s: 10.0
 safety:
   depth_max_age_s: 0.5
   depth_slow_age_s: 0.3

@@ -28,9 +28,11 @@ class PlanningConfig:
     stuck_relax_after_s: float = 3.0  # boxed in on a sharp turn this long, a car tries its bare footprint's clearance (no margin) [s]
     no_route_back_up_after_s: float = 3.0  # rover: the planner finding no route this long, back up along the track [s]
     no_route_back_up_m: float = 2.0  # ... at most this far since the last route [m]
+    no_progress_report_s: float = 10.0  # free to move but not 0.5 m further this long: the ground station is told why [s]
 
     def validate(self) -> None:
-        for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2"):
+        for name in ("replan_hz", "setpoint_hz", "lookahead_m", "trusted_sigma_m", "max_lateral_accel_m_s2",
+                     "no_progress_report_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis",

@@ -34,17 +34,17 @@ Sharp turns (rover): a car cannot turn on the spot. When the direction to the ca
 body sweeps an arc of the turning radius before it points there, and that arc is not the path the
 planner checked. The generator checks the arc on the costmap, the short way round first, then the
 long way (commanded as a heading a right angle round, so the autopilot turns that way); it drives the
-turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up along its own heading, if the
-map has seen the track behind it and it is clear (no camera looks backwards) or the vehicle itself
-came along that track (``track_ne_m``), to make room for the turn;
-else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
+turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up to make room for the turn:
+straight back, if the map has seen the ground behind it and it is clear (no camera looks backwards),
+or back along the track the vehicle itself came in on (``track_ne_m``), steering to follow it when it
+curved; else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
 A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the bare
 footprint's clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
 than the footprint radius, without the clearance margin and the uncertainty inflation (a rover
 boxed in by inflated phantoms otherwise waited out its mission there).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
-heading: a reverse is sent as velocity ``(-v, 0, 0)`` with the current yaw (2535), which reads
-"back up at v holding this heading".
+heading: a reverse is sent as velocity ``(-v, 0, 0)`` with a yaw (2535), which reads "back up at v,
+steering to (or holding) this heading".
 """
 
 from __future__ import annotations
@@ -246,6 +246,7 @@ class SetpointGenerator:
         self._boxed_in_since_s: float | None = None  # when the current sharp turn found every way blocked
         self._relaxed_logged = False
         self._back_out_from_ne: NDArray | None = None  # where backing out (no route) began
+        self.stop_reason: str | None = None  # why the latest setpoint stands still, when it is known
 
     @property
     def stop_reserve_m(self) -> float:
@@ -294,7 +295,7 @@ class SetpointGenerator:
     def _sharp_turn(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float, costmap: "Costmap",
                     track_ne_m: NDArray | None, stamp_s: float) -> tuple[NDArray, float]:
         """Direction and speed through a sharp turn (see the module doc); unchanged below the threshold.
-        A negative speed means: back up along the heading.
+        A negative speed means: back up, steering to the returned direction's heading.
 
         Boxed in on the inflated costmap (no arc either way, no way back), the vehicle waits
         ``stuck_relax_after_s`` for the map to change its mind, then tries the same manoeuvres with
@@ -333,16 +334,27 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        if self._behind_known_and_clear(costmap, cost, p_ne, yaw) or self._behind_on_own_track(track_ne_m, p_ne, yaw):
+        back_yaw = self._reverse_heading(costmap, cost, p_ne, yaw, track_ne_m)
+        if back_yaw is not None:
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
-            return direction, -min(v, self.planning.sharp_turn_speed_m_s)
+            return np.array([math.cos(back_yaw), math.sin(back_yaw)]), -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
+        self.stop_reason = f"boxed in: a {abs(math.degrees(err)):.0f} deg turn blocked both ways, no way back"
         return direction, 0.0
+
+    def _reverse_heading(self, costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float,
+                         track_ne_m: NDArray | None) -> float | None:
+        """The heading to hold while backing up, or None where the vehicle may not back up: its own
+        heading over seen ground clear on ``cost`` straight behind it, else the heading that takes its
+        rear back along its own track (see :meth:`_reverse_along_track`)."""
+        if self._behind_known_and_clear(costmap, cost, p_ne, yaw):
+            return yaw
+        return self._reverse_along_track(track_ne_m, p_ne, yaw, math.radians(self.planning.sharp_turn_deg))
 
     def back_out(self, position_ned_m: tuple[float, float, float], stamp_s: float, yaw_rad: float,
                  costmap: "Costmap", track_ne_m: NDArray | None = None) -> Setpoint:
-        """A rover with no route from where it stands (the planner has failed for a while): back up,
-        holding the heading, along its own track or over seen ground clear of its bare footprint, at
+        """A rover with no route from where it stands (the planner has failed for a while): back up
+        along its own track or straight back over seen ground clear of its bare footprint, at
         most ``no_route_back_up_m`` since the planner last found a route, then stop. Near obstacles
         and unseen (hidden) ground are judged relative to the vehicle, so a metre or two back often
         reopens a route that the map closed around it.
@@ -350,12 +362,14 @@ class SetpointGenerator:
         p = np.asarray(position_ned_m, dtype=np.float64)
         if self._back_out_from_ne is None:
             self._back_out_from_ne = p[:2].copy()
-        v = 0.0
+        v, yaw = 0.0, yaw_rad
+        self.stop_reason = f"no route: backed out {self.planning.no_route_back_up_m:.1f} m"
         if float(np.hypot(*(p[:2] - self._back_out_from_ne))) < self.planning.no_route_back_up_m:
-            if self._behind_on_own_track(track_ne_m, p[:2], yaw_rad) or self._behind_known_and_clear(
-                    costmap, self._bare_footprint_cost(costmap), p[:2], yaw_rad):
-                v = -self.planning.sharp_turn_speed_m_s
-        return _reverse_setpoint(stamp_s, p, v, yaw_rad)
+            back_yaw = self._reverse_heading(costmap, self._bare_footprint_cost(costmap), p[:2], yaw_rad, track_ne_m)
+            self.stop_reason = "no route, and no way back" if back_yaw is None else None
+            if back_yaw is not None:
+                v, yaw = -self.planning.sharp_turn_speed_m_s, back_yaw
+        return _reverse_setpoint(stamp_s, p, v, yaw)
 
     def _bare_footprint_cost(self, costmap: "Costmap") -> NDArray[np.float32]:
         """``costmap`` blocked only nearer a lethal cell than the footprint radius (no margin, no sigma
@@ -382,19 +396,34 @@ class SetpointGenerator:
         return True
 
     @staticmethod
-    def _behind_on_own_track(track_ne_m: NDArray | None, p_ne: NDArray, yaw: float, tol_m: float = 0.25) -> bool:
-        """True when every point of the ``REVERSE_STEP_M`` straight behind the vehicle lies within
-        ``tol_m`` of where the vehicle itself has been (``track_ne_m`` ``[N, 2]``, recent positions): it
-        drove there, so it can back up there, whatever the map now says of an inflation or unseen cells."""
+    def _reverse_along_track(track_ne_m: NDArray | None, p_ne: NDArray, yaw: float, max_turn_rad: float,
+                             tol_m: float = 0.25) -> float | None:
+        """The heading that backs the vehicle along its own recent track (``track_ne_m`` ``[N, 2]``,
+        oldest first), or None. It drove there, so it can back up there, whatever the map now says of
+        an inflation or unseen cells; a car that came in on a curve reverses on it, steering.
+
+        The target is the newest track point ``REVERSE_STEP_M`` or more behind the vehicle (within 60
+        degrees of straight back); the straight chord to it must stay within ``tol_m`` of the track
+        (the vehicle is on it and the track does not bend away), and the heading that points the rear
+        at it, ``atan2(p - q)``, may differ from the current one by at most ``max_turn_rad`` (the nose
+        swings out by no more than a sharp turn's worth).
+        """
         if track_ne_m is None or len(track_ne_m) < 2:
-            return False
+            return None
         tr = np.asarray(track_ne_m, dtype=np.float64)[:, :2]
-        h = np.array([math.cos(yaw), math.sin(yaw)])
-        for d in np.linspace(0.25, REVERSE_STEP_M, 4):
-            q = p_ne - d * h
-            if float(np.min(np.hypot(tr[:, 0] - q[0], tr[:, 1] - q[1]))) > tol_m:
-                return False
-        return True
+        rel = tr - p_ne
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        back = -(rel @ np.array([math.cos(yaw), math.sin(yaw)]))  # distance behind the vehicle
+        cand = np.flatnonzero((dist >= REVERSE_STEP_M) & (back >= 0.5 * dist))
+        if not len(cand):
+            return None
+        q = tr[cand[-1]]
+        for f in np.linspace(0.0, 1.0, 9):
+            x = p_ne + f * (q - p_ne)
+            if float(np.min(np.hypot(tr[:, 0] - x[0], tr[:, 1] - x[1]))) > tol_m:
+                return None
+        heading = math.atan2(p_ne[1] - q[1], p_ne[0] - q[0])
+        return heading if abs(_wrap(heading - yaw)) <= max_turn_rad else None
 
     def step(self, path: Path, position_ned_m: tuple[float, float, float], stamp_s: float,
              trusted_range: float, yaw_rad: float | None = None, costmap: "Costmap | None" = None,
@@ -413,18 +442,26 @@ class SetpointGenerator:
         p = np.asarray(position_ned_m, dtype=np.float64)
         prog = project_on_path(w, p[:2])
         v = self.speed_limit(trusted_range, path, prog)
+        self.stop_reason = None
+        if not v > 0:
+            self.stop_reason = ("at the end of the path" if prog.remaining_m <= self.planning.goal_tolerance_m
+                                else f"trusted depth range {trusted_range:.1f} m leaves no room to move")
         lookahead = self.lookahead_for(w, path.down_m, p[:2], prog.s_m, costmap)
         carrot_ne, carrot_down, tangent = point_at(w, path.down_m, prog.s_m + lookahead)
         to_carrot = carrot_ne - p[:2]
         dist = float(np.hypot(*to_carrot))
         if prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m:
             v = 0.0
+            self.stop_reason = "at the end of the path"
         direction = to_carrot / dist if dist > 1e-6 else tangent
         if self.vehicle.kind == "rover" and yaw_rad is not None and costmap is not None and v > 0:
             direction, v = self._sharp_turn(direction, v, p[:2], float(yaw_rad), costmap, track_ne_m, stamp_s)
-            if v < 0:  # back up, holding the heading (see the module doc for the encoding)
-                return _reverse_setpoint(stamp_s, p, v, float(yaw_rad))
+            if v < 0:  # back up, holding ``direction``'s heading (see the module doc for the encoding)
+                self.stop_reason = None
+                return _reverse_setpoint(stamp_s, p, v, math.atan2(direction[1], direction[0]))
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
+        if v_h > 1e-3:
+            self.stop_reason = None
         vel_ne = direction * v_h
         if self.vehicle.kind == "copter":
             dz = carrot_down - p[2]

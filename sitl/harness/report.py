@@ -45,8 +45,9 @@ def _depth_panel(depth_m: NDArray | None, frame: NDArray | None, height_px: int)
 
 
 def draw_report(world: Any, T_world_sim: NDArray, report_dir: Path, truth_ne_m: NDArray, px_per_m: float = 10.0) -> Path:
-    """Write ``report.png``: terrain and obstacles (truth), the daemon's blocked costmap cells (red),
-    its last planned path (cyan), its own estimate of where it drove (magenta), the true path (yellow),
+    """Write ``report.png``: terrain and obstacles (truth), every cell the daemon's costmaps blocked
+    during the mission (pale red), its last costmap's blocked cells (red), a planned path every 2 s
+    (faint cyan), its last planned path (cyan), its own estimate of where it drove (magenta), the true path (yellow),
     and the last camera frame with its metric depth (near = red, far = blue, invalid = black)."""
     from sitl.world.draw import draw_top_view
 
@@ -58,6 +59,23 @@ def draw_report(world: Any, T_world_sim: NDArray, report_dir: Path, truth_ne_m: 
     depth = frame = None
     if dm_path.is_file():
         z = np.load(dm_path)
+        if "ever_blocked_ne_m" in z and len(z["ever_blocked_ne_m"]):
+            overlay = img.copy()
+            half = max(1, int(0.5 * float(z["map_resolution_m"]) * px_per_m))
+            for n, e in z["ever_blocked_ne_m"] + off:
+                u, v = px(n, e)
+                cv2.rectangle(overlay, (u - half, v - half), (u + half, v + half), (160, 160, 255), -1)
+            img = cv2.addWeighted(overlay, 0.35, img, 0.65, 0)
+        if "paths_ne_m" in z:
+            q = z["paths_ne_m"]
+            breaks = np.flatnonzero(np.isnan(q[:, 0]))
+            overlay = img.copy()
+            for seg in np.split(q, breaks):
+                seg = seg[np.isfinite(seg[:, 0])]
+                if len(seg) > 1:
+                    cv2.polylines(overlay, [np.array([px(*(p + off)) for p in seg], np.int32)], False,
+                                  (200, 200, 0), 1, cv2.LINE_AA)
+            img = cv2.addWeighted(overlay, 0.5, img, 0.5, 0)
         if "costmap_blocked" in z and "costmap_origin_ij" in z:
             blocked = z["costmap_blocked"]
             oi, oj = (int(v) for v in z["costmap_origin_ij"])

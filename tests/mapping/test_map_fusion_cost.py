@@ -12,7 +12,7 @@ from companion.mapping.cloud import PointCloud
 from companion.mapping.config import MappingConfig
 from companion.mapping.costmap import build_costmap, clearance_map
 from companion.mapping.elevation_map import ElevationMap, shift_layer
-from companion.mapping.grid import GridSpec
+from companion.mapping.grid import CellHistory, GridSpec
 from companion.mapping.ground import segment_ground
 from companion.mapping.traversability import assess
 from companion.types import CameraIntrinsics
@@ -109,6 +109,27 @@ def test_recentering_keeps_overlapping_content() -> None:
     assert m.count.sum() == 0
     with pytest.raises(ContractError):
         m.fuse(segment_ground(_cloud_at(pts, 0.05), GridSpec(0, 0, m.grid.size, 0.2), hidden_range_m=0.0), 1.0)
+
+
+def test_cell_history_keeps_what_moving_grids_flagged_in_world_cells() -> None:
+    h = CellHistory(half_size=50)
+    a = GridSpec.centred(0.0, 0.0, 20, 0.1)
+    fa = np.zeros((20, 20), bool)
+    fa[3, 4] = True
+    h.mark(a, fa)
+    b = GridSpec.centred(1.0, -0.5, 20, 0.1)  # the vehicle moved: a shifted window
+    fb = np.zeros((20, 20), bool)
+    fb[10, 10] = True
+    h.mark(b, fb)
+    h.mark(b, np.zeros((20, 20), bool))  # a later clear grid does not erase the record
+    got = sorted(map(tuple, np.round(h.flagged_ne(), 3)))
+    want = sorted(tuple(np.round(g.centre_ne(i, j), 3)) for g, (i, j) in ((a, (3, 4)), (b, (10, 10))))
+    assert got == want
+    far = GridSpec.centred(100.0, 100.0, 20, 0.1)  # outside the record's square: dropped, no error
+    h.mark(far, np.ones((20, 20), bool))
+    assert len(h.flagged_ne()) == 2
+    with pytest.raises(ValueError, match="resolution"):
+        h.mark(GridSpec.centred(0.0, 0.0, 20, 0.2), fa)
 
 
 def test_shift_layer_is_an_integer_translation() -> None:

@@ -320,3 +320,83 @@ def test_a_rover_with_no_route_backs_out_along_its_track_for_a_while_then_stops(
     # ... while ground the map has seen clear behind it is enough without a track
     gen.step(north, (5.0, 5.0, 0.0), 8.0, 30.0, 0.0, costmap=cm)
     assert gen.back_out((5.0, 5.0, 0.0), 9.0, 0.0, cm, None).velocity_ned_m_s[0] == pytest.approx(-0.5)
+
+
+def test_a_boxed_in_rover_that_came_in_on_a_curve_backs_out_along_it_steering() -> None:
+    # it drove north and then curved 40 deg to the left into a dead end (trees ahead and on both
+    # sides, 0.65 m inflation); the path doubles back. Straight back along its heading leaves its
+    # track by more than the tolerance and the map has not seen that ground (no camera looks back):
+    # the old rule stopped it there for good. Its rear can go back along the curve it came in on.
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    yaw_end = math.radians(-40.0)
+    s = np.linspace(0.0, 1.0, 11)
+    straight = np.column_stack([3.0 + 1.5 * s, np.full(11, 5.0)])  # north, (3, 5) -> (4.5, 5)
+    arc_t = np.linspace(0.0, -yaw_end, 13)  # then a left curve of 1.5 m radius through 40 deg
+    R = 1.5
+    arc = np.column_stack([4.5 + R * np.sin(arc_t), 5.0 - R * (1.0 - np.cos(arc_t))])
+    track = np.vstack([straight, arc[1:]])
+    p = track[-1]
+    walls = [(p[0] + 1.0, p[0] + 1.2, p[1] - 2.0, p[1] + 1.0),  # ahead
+             (p[0] - 1.5, p[0] + 1.2, p[1] - 1.2, p[1] - 1.0),  # left
+             (p[0] - 0.2, p[0] + 1.2, p[1] + 0.9, p[1] + 1.1)]  # right, up to beside the vehicle
+    cm = _lethal_costmap(walls)
+    unseen = cm.unknown.copy()
+    gi, gj = cm.grid.cell_of(*p)
+    unseen[: gi - 4, :] = True  # nothing behind the vehicle was ever seen
+    from dataclasses import replace as _replace
+
+    blind = _replace(cm, unknown=unseen)
+    back = Path(0.0, np.array([p, [p[0] - 3.0, p[1] + 0.2]]), np.zeros(2), 3.0)
+    gen = SetpointGenerator(planning, vehicle)
+    # straight back leaves the track: the old own-track rule had nothing to offer
+    h = np.array([math.cos(yaw_end), math.sin(yaw_end)])
+    assert float(np.min(np.hypot(*(track - (p - h)).T))) > 0.25
+    sp = gen.step(back, (p[0], p[1], 0.0), 0.0, 30.0, yaw_end, costmap=blind, track_ne_m=track)
+    assert sp.type_mask == ROVER_MASK_VEL_YAW and sp.velocity_ned_m_s[0] == pytest.approx(-0.5)
+    # the yaw it steers to points its rear back along the curve: between the end heading and north
+    assert yaw_end < sp.yaw_rad < 0.0
+    q = p - 1.0 * np.array([math.cos(sp.yaw_rad), math.sin(sp.yaw_rad)])
+    assert float(np.min(np.hypot(*(track - q).T))) < 0.25
+    # without the track it may not back into unseen ground: it stops
+    gen = SetpointGenerator(planning, vehicle)
+    sp = gen.step(back, (p[0], p[1], 0.0), 0.0, 30.0, yaw_end, costmap=blind, track_ne_m=None)
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
+    # a track that ends in a hairpin (the chord behind leaves it) or that lies ahead is no way back
+    hairpin = np.vstack([track, track[-1] + np.array([[0.05, 0.3], [0.1, 0.6]])])
+    gen = SetpointGenerator(planning, vehicle)
+    assert gen._reverse_along_track(track[:2] + np.array([2.0, 0.0]), p, yaw_end, math.radians(45)) is None
+    assert gen._reverse_along_track(hairpin, hairpin[-1], yaw_end, math.radians(45)) is None
+
+
+def test_progress_watch_reports_a_stall_once_per_episode() -> None:
+    from companion.planning.progress import ProgressWatch
+
+    w = ProgressWatch(10.0, progress_m=0.5)
+    assert w.update(0.0, (0.0, 0.0), True) is None
+    assert w.update(9.9, (0.3, 0.0), True) is None  # creeping within 0.5 m is no progress, not yet 10 s
+    assert w.update(10.0, (0.3, 0.1), True) == pytest.approx(10.0)
+    assert w.update(30.0, (0.3, 0.1), True) is None  # told once
+    assert w.update(31.0, (1.0, 0.0), True) is None  # it moved: a new episode
+    assert w.update(40.0, (1.0, 0.0), False) is None  # held by the gate: not a stall of its own
+    assert w.update(49.0, (1.0, 0.0), True) is None
+    assert w.update(59.0, (1.0, 0.0), True) == pytest.approx(19.0)  # since the hold ended
+    with pytest.raises(ValueError):
+        ProgressWatch(0.0)
+
+
+def test_the_setpoint_generator_says_why_it_stands_still() -> None:
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    gen = SetpointGenerator(planning, vehicle)
+    ahead = Path(0.0, np.array([[5.0, 5.0], [9.0, 5.0]]), np.zeros(2), 4.0)
+    gen.step(ahead, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0)
+    assert gen.stop_reason is None
+    gen.step(ahead, (5.0, 5.0, 0.0), 0.1, 0.5, 0.0)  # 0.5 m of trusted depth: inside the stop reserve
+    assert "trusted depth range 0.5 m" in gen.stop_reason
+    back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
+    boxed = _lethal_costmap([(6.4, 6.5, 3.0, 7.0), (3.0, 7.0, 3.0, 3.1), (3.0, 7.0, 6.0, 6.1), (3.4, 3.5, 4.0, 6.0)])
+    gen.step(back, (5.0, 5.0, 0.0), 0.2, 30.0, 0.0, costmap=boxed)
+    assert gen.stop_reason is not None and gen.stop_reason.startswith("boxed in")
+    gen.step(ahead, (5.0, 5.0, 0.0), 0.3, 30.0, 0.0)
+    assert gen.stop_reason is None
