@@ -64,7 +64,9 @@ def _heap_pop(hf, hi, n):  # pragma: no cover - numba
 
 
 @numba.njit(cache=True, nogil=True)
-def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
+def _astar_kernel(cost, si, sj, gi, gj, res, exits):  # pragma: no cover - numba
+    # exits: the goal (gi, gj: fractional cell coordinates) lies beyond the map; every free border
+    # cell is an exit whose rest of the way is the straight line to the goal at the map's least cost
     n0, n1 = cost.shape
     # padded copy with a blocked border: neighbours need no bounds checks
     w = n1 + 2
@@ -91,12 +93,13 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
     side_a = np.array([0, 0, 0, 0, -w, -w, w, w])
     side_b = np.array([0, 0, 0, 0, -1, 1, -1, 1])
     s = (si + 1) * w + sj + 1
-    goal = (gi + 1) * w + gj + 1
-    gi1 = gi + 1
-    gj1 = gj + 1
+    gi1 = gi + 1.0
+    gj1 = gj + 1.0
+    goal = -1 if exits else int(round(gi1)) * w + int(round(gj1))
     rs = res
     rd = 1.4142135623730951 * res
     hk = res * cmin
+    best = np.inf  # exits: the cheapest way out found so far (in-map cost + straight rest)
     g[s] = 0.0
     n = 0
     n = _heap_push(hf, hi, n, 0.0, s)
@@ -104,9 +107,19 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
         f, u, n = _heap_pop(hf, hi, n)
         if closed[u]:
             continue
+        if exits and f >= best:
+            break  # the heuristic is consistent: nothing still open can leave more cheaply
         closed[u] = True
         if u == goal:
             break
+        if exits:
+            ui = u // w
+            uj = u - ui * w
+            if ui == 1 or ui == n0 or uj == 1 or uj == n1:
+                rest = math.sqrt((ui - gi1) ** 2 + (uj - gj1) ** 2) * hk
+                if g[u] + rest < best:
+                    best = g[u] + rest
+                    goal = u
         cu = c[u]
         gu = g[u]
         for k in range(8):
@@ -127,7 +140,9 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
                 vj = v - vi * w
                 ai = abs(vi - gi1)
                 aj = abs(vj - gj1)
-                if ai > aj:
+                if exits:  # straight line: the exits' rest is one, so octile would overestimate
+                    h = math.sqrt(ai * ai + aj * aj) * hk
+                elif ai > aj:
                     h = (ai + 0.41421356237309515 * aj) * hk
                 else:
                     h = (aj + 0.41421356237309515 * ai) * hk
@@ -140,7 +155,7 @@ def _astar_kernel(cost, si, sj, gi, gj, res):  # pragma: no cover - numba
                     hf = hf2
                     hi = hi2
                 n = _heap_push(hf, hi, n, nd + h, v)
-    if not closed[goal]:
+    if goal < 0 or not closed[goal]:
         return np.empty(0, dtype=np.int64), np.inf
     m = 0
     v = goal
@@ -187,7 +202,33 @@ def astar(cost: NDArray, start: tuple[int, int], goal: tuple[int, int], resoluti
     """
     c = np.ascontiguousarray(cost, dtype=np.float64)
     _check_query(c, start, goal)
-    idx, total = _astar_kernel(c, int(start[0]), int(start[1]), int(goal[0]), int(goal[1]), float(resolution_m))
+    idx, total = _astar_kernel(c, int(start[0]), int(start[1]), float(goal[0]), float(goal[1]), float(resolution_m),
+                               False)
+    if idx.size == 0:
+        return None
+    cells = np.stack(np.divmod(idx, c.shape[1]), axis=1)
+    return GridPath(cells, float(total))
+
+
+def astar_to_beyond(cost: NDArray, start: tuple[int, int], goal_ij: tuple[float, float],
+                    resolution_m: float = 1.0) -> GridPath | None:
+    """Optimal path from ``start`` towards a goal *beyond* the map (fractional cell coordinates
+    ``goal_ij`` outside it), or None when no border cell can be reached.
+
+    Every free border cell is an exit, whose rest of the way is the straight line to the goal at the
+    map's least cost per metre (what is beyond the map is unknown: the cheapest it could be). The
+    path ends at the exit minimising in-map cost + rest, so the route round an obstacle is chosen by
+    where it leads, not by which side is shorter to one fixed point on the edge. ``cost`` of the
+    result is the in-map part. The heuristic (straight line at the least cost) stays consistent, so
+    the result is optimal for that objective.
+    """
+    c = np.ascontiguousarray(cost, dtype=np.float64)
+    gi, gj = float(goal_ij[0]), float(goal_ij[1])
+    if 0 <= gi < c.shape[0] and 0 <= gj < c.shape[1]:
+        raise PlanningError(f"goal cell ({gi:.1f}, {gj:.1f}) lies inside the map: use astar")
+    i, j = int(start[0]), int(start[1])
+    _check_query(c, (i, j), (i, j))
+    idx, total = _astar_kernel(c, i, j, gi, gj, float(resolution_m), True)
     if idx.size == 0:
         return None
     cells = np.stack(np.divmod(idx, c.shape[1]), axis=1)

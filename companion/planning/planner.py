@@ -5,9 +5,10 @@ Each :meth:`Planner.plan` call:
 1. finds the start cell under the vehicle; if it is blocked (the vehicle is inside an inflated
    obstacle, e.g. after the map learnt something new), escapes to the nearest free cell within
    ``escape_radius_m`` (the path then starts with that escape segment);
-2. finds the goal cell; a goal outside the map is brought to the map's edge along the line from the
-   vehicle (an intermediate goal: the map will move); a blocked goal moves to the nearest free cell
-   within ``escape_radius_m`` (an intermediate goal is searched for more widely);
+2. finds the goal cell; for a goal beyond the map every free border cell is an exit whose rest of the
+   way is the straight line to the goal (:func:`~companion.planning.astar.astar_to_beyond`: the path
+   ends at the best exit, an intermediate goal, as the map will move); a blocked goal moves to the
+   nearest free cell within ``escape_radius_m``;
 3. runs A*, shortcuts the grid path with line-of-sight checks (optional), checks the rover's
    turning radius on the result, and for the copter sets each waypoint's height to the cruise height
    above the highest mapped ground within the footprint (obstacles taller than the flight height are
@@ -29,7 +30,8 @@ from numpy.typing import NDArray
 
 from companion.errors import PlanningError
 from companion.mapping.costmap import Costmap
-from companion.planning.astar import TurnCheck, astar, check_turning_radius, nearest_free_cell, shortcut
+from companion.planning.astar import (TurnCheck, astar, astar_to_beyond, check_turning_radius, nearest_free_cell,
+                                      shortcut)
 from companion.planning.config import PlanningConfig
 from companion.types import Path
 from companion.vehicle import VehicleConfig
@@ -51,22 +53,6 @@ class PlanResult:
     escaped: bool
     turn: TurnCheck
     costmap_stamp_s: float
-
-
-def _edge_goal(costmap: Costmap, start_ij: tuple[int, int], goal_ne: tuple[float, float]) -> tuple[int, int]:
-    """The goal's cell clipped to one cell inside the map edge along the line from the start."""
-    g = costmap.grid
-    gi, gj = g.frac_cell_of(*goal_ne)
-    si, sj = start_ij
-    lo, hi = 1.0, g.size - 2.0
-    t = 1.0
-    di, dj = gi - si, gj - sj
-    for d, s in ((di, si), (dj, sj)):
-        if d > 0 and s + d * t > hi:
-            t = (hi - s) / d
-        elif d < 0 and s + d * t < lo:
-            t = (lo - s) / d
-    return int(round(si + di * t)), int(round(sj + dj * t))
 
 
 def copter_down_profile(costmap: Costmap, waypoints_ne: NDArray, cruise_height_m: float, radius_m: float,
@@ -180,23 +166,26 @@ class Planner:
             log.info("start cell %s blocked, escaping to %s", s_ij, free)
             s_ij = free
             escaped = True
-        in_map = True
+        cost = self._with_hysteresis(costmap)
         g_ij = g.cell_of(*goal_ne_m)
-        if not g.contains(*g_ij):
-            g_ij = _edge_goal(costmap, s_ij, goal_ne_m)
-            in_map = False
-        if not np.isfinite(costmap.cost[g_ij]):
-            radius = escape_cells if in_map else g.size // 4
-            free = nearest_free_cell(costmap.cost, g_ij, radius)
-            if free is None:
-                raise PlanningError(f"goal {goal_ne_m} is blocked and no free cell lies within {radius * res:.1f} m")
-            dist_m = math.hypot(free[0] - g_ij[0], free[1] - g_ij[1]) * res
-            if in_map and dist_m > self.planning.goal_tolerance_m:
-                in_map = False
-            g_ij = free
-        gp = astar(self._with_hysteresis(costmap), s_ij, g_ij, res)
-        if gp is None:
-            raise PlanningError(f"no path from cell {s_ij} to cell {g_ij}: every route is blocked")
+        in_map = g.contains(*g_ij)
+        if not in_map:
+            gp = astar_to_beyond(cost, s_ij, g.frac_cell_of(*goal_ne_m), res)
+            if gp is None:
+                raise PlanningError(f"no path from cell {s_ij} to the map's edge towards goal {goal_ne_m}: "
+                                    "every route is blocked")
+        else:
+            if not np.isfinite(costmap.cost[g_ij]):
+                free = nearest_free_cell(costmap.cost, g_ij, escape_cells)
+                if free is None:
+                    raise PlanningError(f"goal {goal_ne_m} is blocked and no free cell lies within "
+                                        f"{escape_cells * res:.1f} m")
+                if math.hypot(free[0] - g_ij[0], free[1] - g_ij[1]) * res > self.planning.goal_tolerance_m:
+                    in_map = False
+                g_ij = free
+            gp = astar(cost, s_ij, g_ij, res)
+            if gp is None:
+                raise PlanningError(f"no path from cell {s_ij} to cell {g_ij}: every route is blocked")
         cells = shortcut(costmap.cost, gp.cells) if self.planning.smoothing else gp.cells
         wp = g.centres_ne(cells)
         # the path starts at the vehicle itself, and ends exactly at the goal when it is reachable

@@ -11,7 +11,7 @@ import pytest
 from companion.errors import PlanningError
 from companion.mapping.costmap import Costmap
 from companion.mapping.grid import GridSpec
-from companion.planning.astar import astar, check_turning_radius, corner_radii, shortcut
+from companion.planning.astar import astar, astar_to_beyond, check_turning_radius, corner_radii, shortcut
 from companion.planning.config import PlanningConfig
 from companion.planning.planner import Planner
 from companion.vehicle import VehicleConfig
@@ -178,6 +178,51 @@ def test_planner_raises_with_a_reason_when_boxed_in_or_blocked() -> None:
     cost[:, 40] = np.inf
     with pytest.raises(PlanningError, match="no path"):
         p.plan(_costmap_from(cost), (0.0, 0.0, 0.0), (0.0, 4.0), 0.0)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_goal_beyond_the_map_leaves_by_the_border_cell_with_the_least_cost_plus_straight_rest(seed: int) -> None:
+    # brute force: the reference Dijkstra to every free border cell, plus the straight line from
+    # there to the goal at the map's least cost per metre
+    rng = np.random.default_rng(seed)
+    n, res = 18, 0.5
+    cost = 1.0 + 2.0 * rng.random((n, n))
+    cost[rng.random((n, n)) < 0.2] = np.inf
+    cost[9, 9] = 1.0
+    goal = (40.0, 30.0) if seed % 2 else (-25.0, 4.0)  # fractional cells beyond the map
+    cmin = float(cost[np.isfinite(cost)].min())
+    best = math.inf
+    for i in range(n):
+        for j in range(n):
+            if (i in (0, n - 1) or j in (0, n - 1)) and np.isfinite(cost[i, j]):
+                best = min(best, dijkstra_reference(cost, (9, 9), (i, j), res)
+                           + math.hypot(i - goal[0], j - goal[1]) * res * cmin)
+    gp = astar_to_beyond(cost, (9, 9), goal, res)
+    if math.isinf(best):
+        assert gp is None
+        return
+    assert gp is not None
+    e = gp.cells[-1]
+    assert e[0] in (0, n - 1) or e[1] in (0, n - 1)
+    assert gp.cost + math.hypot(e[0] - goal[0], e[1] - goal[1]) * res * cmin == pytest.approx(best, rel=1e-9)
+    assert _path_cost(cost, gp.cells, res) == pytest.approx(gp.cost, rel=1e-9)
+    with pytest.raises(PlanningError, match="inside the map"):
+        astar_to_beyond(cost, (9, 9), (3.0, 4.0), res)
+
+
+def test_a_goal_beyond_the_map_is_approached_round_the_side_that_leads_there() -> None:
+    # a wall across the map with equal gaps at both ends, the start in the middle below it: the goal
+    # far beyond the top right takes the path through the right-hand gap, the top left the left one
+    n = 60
+    cost = np.ones((n, n))
+    cost[30, 5:55] = np.inf
+    for goal, right in (((150.0, 90.0), True), ((150.0, -30.0), False)):
+        gp = astar_to_beyond(cost, (10, 30), goal, 1.0)
+        assert gp is not None
+        crossing = gp.cells[np.argmin(np.abs(gp.cells[:, 0] - 30))]
+        assert (crossing[1] >= 55) if right else (crossing[1] < 5)
+        e = gp.cells[-1]
+        assert e[0] == n - 1 or e[1] == (n - 1 if right else 0)  # by the top or the goal's side
 
 
 def test_goal_outside_the_map_gives_an_intermediate_goal_at_the_edge() -> None:
