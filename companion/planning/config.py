@@ -27,7 +27,7 @@ class PlanningConfig:
     sharp_turn_speed_m_s: float = 0.5  # speed limit through such a turn [m/s]
     stuck_relax_after_s: float = 3.0  # boxed in on a sharp turn this long, a car tries its bare footprint's clearance (no margin) [s]
     no_route_back_up_after_s: float = 3.0  # rover: the planner finding no route this long, back up along the track [s]
-    no_route_back_up_m: float = 2.0  # ... at most this far since the last route [m]
+    no_route_back_up_m: float = 2.0  # ... at most this far since the last route (and per blocked sharp turn) [m]
     no_progress_report_s: float = 10.0  # free to move but not 0.5 m further this long: the ground station is told why [s]
 
     def validate(self) -> None:

@@ -26,8 +26,12 @@ below ``trusted_sigma_m``), after the latency has passed and with a margin:
 where ``margin = stop_margin_m + footprint radius + clearance_m``: an obstacle at the trusted range
 is a lethal cell, and the vehicle's centre has to stop where its inflation begins, not at the cell.
 
-and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``) and by
-the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`).
+and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``), by
+the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`),
+and by what the newest costmap has straight ahead: the same stopping rule with ``R`` = the distance the
+body can move along the commanded direction before it touches a lethal cell, and ``stop_margin_m`` as
+the margin (the path was planned on an older map; a ditch flagged late, or a route that now doubles
+back, must not be driven into while the planner turns the vehicle away).
 
 Sharp turns (rover): a car cannot turn on the spot. When the direction to the carrot is more than
 ``sharp_turn_deg`` off the heading (the path doubles back, the vehicle escapes an obstacle), the
@@ -37,7 +41,9 @@ long way (commanded as a heading a right angle round, so the autopilot turns tha
 turn at ``sharp_turn_speed_m_s``. When both arcs are blocked it backs up to make room for the turn:
 straight back, if the map has seen the ground behind it and it is clear (no camera looks backwards),
 or back along the track the vehicle itself came in on (``track_ne_m``), steering to follow it when it
-curved; else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
+curved; at most ``no_route_back_up_m`` from where the backing began, until the vehicle has driven on
+a metre beyond that (a route that flips between ahead and behind must not shuttle it to and fro
+along its track); else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
 A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the bare
 footprint's clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
 than the footprint radius, without the clearance margin and the uncertainty inflation (a rover
@@ -190,6 +196,31 @@ def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray
     return True
 
 
+def free_run_m(clearance: NDArray, grid: "GridSpec", p_ne: NDArray, direction_ne: NDArray, body_radius_m: float,
+               max_m: float) -> float:
+    """Distance [m] the body (radius ``body_radius_m``) can move from ``p_ne`` along the unit
+    ``direction_ne`` before it touches a lethal cell (``clearance``: the costmap's distance to the
+    nearest one), up to ``max_m``. A body already nearer than its radius may move while it does not
+    close in (leaving is allowed, as in :func:`turn_arc_clear`). Sampled every half cell; outside the
+    grid counts as free.
+    """
+    p = np.asarray(p_ne, dtype=np.float64)
+    d = np.asarray(direction_ne, dtype=np.float64)
+    step = 0.5 * grid.resolution_m
+    limit = None
+    for k in range(int(math.ceil(max_m / step)) + 1):
+        s = min(k * step, max_m)
+        i, j = grid.cell_of(float(p[0] + s * d[0]), float(p[1] + s * d[1]))
+        if not grid.contains(i, j):
+            continue
+        c = float(clearance[i, j])
+        if limit is None:
+            limit = min(body_radius_m, c - step)
+        if c < limit:
+            return s
+    return max_m
+
+
 def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: float, turn_rad: float,
                    radius_m: float, clearance: NDArray | None = None) -> bool:
     """True when a car at ``p_ne`` heading ``yaw_rad`` can turn by ``turn_rad`` (> 0: right, i.e. yaw
@@ -247,6 +278,7 @@ class SetpointGenerator:
         self._relaxed_logged = False
         self._back_out_from_ne: NDArray | None = None  # where backing out (no route) began
         self.stop_reason: str | None = None  # why the latest setpoint stands still, when it is known
+        self._turn_reverse_from_ne: NDArray | None = None  # where backing up for a blocked turn began
 
     @property
     def stop_reserve_m(self) -> float:
@@ -273,6 +305,21 @@ class SetpointGenerator:
                     # brake from v to v_corner over d_ahead: v^2 <= v_corner^2 + 2 a d
                     v = min(v, math.sqrt(v_corner**2 + 2.0 * a * d_ahead))
         return max(v, 0.0)
+
+    def _mapped_stop_speed(self, costmap: "Costmap", p_ne: NDArray, direction: NDArray) -> float:
+        """The speed [m/s] from which the vehicle stops, after the latency and with ``stop_margin_m``
+        to spare, before its body touches a lethal cell of ``costmap`` straight along ``direction``.
+        The path keeps clear of what the map knew when it was planned; this holds for what the newest
+        map knows now, before the planner has turned the vehicle away (a ditch seen late, a route that
+        now doubles back)."""
+        a = self.vehicle.max_accel_m_s2
+        reach = self.planning.latency_s * self.vehicle.max_speed_m_s + self.vehicle.max_speed_m_s ** 2 / (2.0 * a)
+        run = free_run_m(costmap.clearance_m, costmap.grid, p_ne, direction, self.vehicle.footprint_radius_m,
+                         reach + self.planning.stop_margin_m)
+        v = max_safe_speed(run, self.planning.latency_s, a, self.planning.stop_margin_m)
+        if v <= 1e-3:
+            self.stop_reason = f"mapped obstacle {run:.1f} m ahead"
+        return v
 
     def lookahead_for(self, path_ne: NDArray, down_m: NDArray, p_ne: NDArray, s_m: float,
                       costmap: "Costmap | None") -> float:
@@ -334,9 +381,13 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        back_yaw = self._reverse_heading(costmap, cost, p_ne, yaw, track_ne_m)
+        a = self._turn_reverse_from_ne
+        budget_left = a is None or float(np.hypot(*(p_ne - a))) < self.planning.no_route_back_up_m
+        back_yaw = self._reverse_heading(costmap, cost, p_ne, yaw, track_ne_m) if budget_left else None
         if back_yaw is not None:
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
+            if a is None:
+                self._turn_reverse_from_ne = np.array(p_ne, dtype=np.float64)
             return np.array([math.cos(back_yaw), math.sin(back_yaw)]), -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
         self.stop_reason = f"boxed in: a {abs(math.degrees(err)):.0f} deg turn blocked both ways, no way back"
@@ -440,6 +491,9 @@ class SetpointGenerator:
             raise ContractError(f"path waypoints must be [N>=1, 2], got {w.shape}")
         self._back_out_from_ne = None
         p = np.asarray(position_ned_m, dtype=np.float64)
+        a = self._turn_reverse_from_ne
+        if a is not None and float(np.hypot(*(p[:2] - a))) > self.planning.no_route_back_up_m + REVERSE_STEP_M:
+            self._turn_reverse_from_ne = None  # it drove on: the next blocked turn may back up again
         prog = project_on_path(w, p[:2])
         v = self.speed_limit(trusted_range, path, prog)
         self.stop_reason = None
@@ -460,6 +514,8 @@ class SetpointGenerator:
                 self.stop_reason = None
                 return _reverse_setpoint(stamp_s, p, v, math.atan2(direction[1], direction[0]))
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
+        if costmap is not None and v_h > 0:
+            v_h = min(v_h, self._mapped_stop_speed(costmap, p[:2], direction))
         if v_h > 1e-3:
             self.stop_reason = None
         vel_ne = direction * v_h

@@ -400,3 +400,56 @@ def test_the_setpoint_generator_says_why_it_stands_still() -> None:
     assert gen.stop_reason is not None and gen.stop_reason.startswith("boxed in")
     gen.step(ahead, (5.0, 5.0, 0.0), 0.3, 30.0, 0.0)
     assert gen.stop_reason is None
+
+
+def test_speed_is_limited_by_the_newest_maps_obstacle_straight_ahead() -> None:
+    from companion.planning.setpoints import free_run_m, max_safe_speed
+
+    planning = PlanningConfig(latency_s=0.25, stop_margin_m=0.5)
+    vehicle = VehicleConfig(kind="rover", max_speed_m_s=2.0, max_accel_m_s2=1.0, footprint_radius_m=0.35)
+    gen = SetpointGenerator(planning, vehicle)
+    # a path straight north (planned before the ditch was seen); the newest map has it lethal from 7.0 m
+    ahead = Path(0.0, np.array([[2.0, 5.0], [9.5, 5.0]]), np.zeros(2), 7.5)
+    cm = _lethal_costmap([(7.0, 7.6, 3.0, 7.0)])
+    run = free_run_m(cm.clearance_m, cm.grid, np.array([4.0, 5.0]), np.array([1.0, 0.0]), 0.35, 5.0)
+    assert run == pytest.approx(7.0 - 0.35 - 4.0, abs=0.1)  # the body touches 0.35 m short of it
+    sp = gen.step(ahead, (4.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=cm)
+    v = float(np.hypot(*sp.velocity_ned_m_s[:2]))
+    assert v == pytest.approx(max_safe_speed(run, 0.25, 1.0, 0.5), rel=0.05) and v < 1.9
+    # closer than the margin: it stops and says why; without the map it would not have
+    sp = gen.step(ahead, (6.2, 5.0, 0.0), 0.1, 30.0, 0.0, costmap=cm)
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0) and "mapped obstacle" in gen.stop_reason
+    assert float(np.hypot(*gen.step(ahead, (6.2, 5.0, 0.0), 0.2, 30.0, 0.0).velocity_ned_m_s[:2])) > 0.5
+    # inside the inflation already, moving away is not limited
+    run_away = free_run_m(cm.clearance_m, cm.grid, np.array([6.5, 5.0]), np.array([-1.0, 0.0]), 0.35, 3.0)
+    assert run_away == pytest.approx(3.0)
+
+
+def test_backing_up_for_blocked_turns_is_budgeted_until_the_vehicle_drives_on() -> None:
+    # boxed in heading north with the path doubling back and its own straight track behind it: it
+    # backs up, but not farther than no_route_back_up_m from where it began (the route may flip and
+    # call it forward again), until it has driven on beyond that
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=30.0,
+                              no_route_back_up_m=2.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, footprint_radius_m=0.35)
+    gen = SetpointGenerator(planning, vehicle)
+    walls = [(6.0, 6.2, 3.0, 7.0), (1.0, 6.2, 3.9, 4.0), (1.0, 6.2, 6.0, 6.1)]  # ahead, left, right
+    cm = _lethal_costmap(walls)
+    from dataclasses import replace as _replace
+
+    unseen = cm.unknown.copy()
+    unseen[:50, :] = True  # never seen behind
+    cm = _replace(cm, unknown=unseen)
+    track = np.column_stack([np.linspace(0.5, 5.5, 51), np.full(51, 5.0)])
+
+    def back_path(n: float) -> Path:
+        return Path(0.0, np.array([[n, 5.0], [n - 3.0, 5.3]]), np.zeros(2), 3.0)
+
+    assert gen.step(back_path(5.5), (5.5, 5.0, 0.0), 0.0, 30.0, 0.0, cm, track).velocity_ned_m_s[0] < 0
+    assert gen.step(back_path(4.0), (4.0, 5.0, 0.0), 3.0, 30.0, 0.0, cm, track).velocity_ned_m_s[0] < 0
+    # 2 m from where it began: no more backing for this turn
+    assert gen.step(back_path(3.4), (3.4, 5.0, 0.0), 5.0, 30.0, 0.0, cm, track).velocity_ned_m_s[:2] == (0.0, 0.0)
+    # driving on forward elsewhere, more than 3 m from there, renews the budget
+    far = Path(0.0, np.array([[0.5, 5.0], [0.0, 5.0]]), np.zeros(2), 0.5)
+    gen.step(far, (0.5, 5.0, 0.0), 6.0, 30.0, math.pi, cm, track)
+    assert gen.step(back_path(4.0), (4.0, 5.0, 0.0), 9.0, 30.0, 0.0, cm, track).velocity_ned_m_s[0] < 0
