@@ -203,8 +203,23 @@ def metrics(seq: Sequence, res: RunResult) -> dict[str, object]:
     }
 
 
-def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int, duration_s: float | None = None):
-    """(sequence, world) in a meadow world at 320x240.
+DEFAULT_SIZE = (640, 480)  # rendered VIO frames: the simulator's camera and the depth and pipeline benchmarks' size
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"640x480"`` -> ``(640, 480)``."""
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 640x480, got {text!r}") from None
+    if w < 64 or h < 48:
+        raise argparse.ArgumentTypeError(f"size must be at least 64x48, got {text!r}")
+    return w, h
+
+
+def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int, duration_s: float | None = None,
+                       size: tuple[int, int] = DEFAULT_SIZE):
+    """(sequence, world) in a meadow world, frames ``size`` (width, height) with a 90 deg horizontal field of view.
 
     Rover: the simulator's rover and camera mounting (body on the ground, camera 0.5 m above it,
     0.2 m forward, pitched 10 deg down) driving :func:`rover_loop_trajectory` (speeding up, braking,
@@ -217,7 +232,7 @@ def _rendered_sequence(vehicle: str, imu_rate_hz: float, seed: int, duration_s: 
     from sitl.world.generate import generate_world
 
     world = generate_world("meadow", "easy", seed)
-    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    K = CameraIntrinsics.from_fov(size[0], size[1], 90.0)
     n0, e0 = world.start_ne_m
     gd = float(world.terrain_down_m(n0, e0))
     if vehicle == "rover":
@@ -241,8 +256,8 @@ def _sequence(vehicle: str, imu_rate_hz: float, seed: int) -> Sequence:
     return make_sequence(copter_trajectory(40.0), 40.0, imu_rate_hz=imu_rate_hz, imu=ImuModel(), pixel_sigma_px=0.7, seed=seed)
 
 
-def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0) -> dict[str, object]:
-    """Median front-end time [ms] on rendered forest frames along a forward drive (320x240).
+def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0, size: tuple[int, int] = DEFAULT_SIZE) -> dict[str, object]:
+    """Median front-end time [ms] on rendered forest frames along a forward drive (frames ``size``).
 
     The renderer lives in another part of the simulator; where it is missing this says so.
     """
@@ -255,7 +270,7 @@ def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0) -> dict[str, ob
     from companion.types import CameraIntrinsics
     from companion.vio.frontend import FeatureTracker
 
-    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    K = CameraIntrinsics.from_fov(size[0], size[1], 90.0)
     world = generate_world("forest", "medium", seed)
     rend = Renderer(world, K)
     T_bc = make_T(R_body_cam_forward(np.radians(10.0)), np.array([0.2, 0.0, -0.3]))
@@ -276,7 +291,7 @@ def time_frontend_on_rendered(n_frames: int = 40, seed: int = 0) -> dict[str, ob
     return {
         "frontend_ms_per_frame": float(np.median(times[1:])),
         "frontend_cpu_ms_per_frame": float(np.median(cpu[1:])),
-        "frontend_timing": f"FeatureTracker on {n_frames} rendered 320x240 forest frames (tracks not fed to the back end)",
+        "frontend_timing": f"FeatureTracker on {n_frames} rendered {size[0]}x{size[1]} forest frames (tracks not fed to the back end)",
         "frontend_median_tracked": float(np.median(tracked[1:])),
     }
 
@@ -294,6 +309,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--vehicle", choices=["rover", "copter"], default="rover")
     ap.add_argument("--rates", default="40,200", help="IMU rates [Hz], comma separated")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--size", type=parse_size, default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}", metavar="WxH",
+                    help="rendered frames' size (90 deg horizontal field of view); default %(default)s: "
+                         "the simulator's camera; 320x240 is the earlier, coarser setting")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-frontend-timing", action="store_true", help="skip timing the front end on rendered frames")
     ap.add_argument("--frontend", choices=["auto", "rendered", "synthetic"], default="auto",
@@ -318,15 +336,16 @@ def main(argv: list[str]) -> int:
             modes = ["synthetic", "rendered"]
         except ImportError:
             modes = ["synthetic"]
-    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": modes[-1]}
+    w, h = args.size
+    report: dict[str, object] = {"vehicle": args.vehicle, "frontend": modes[-1], "rendered_size": f"{w}x{h}"}
     for mode in modes:
-        note = ("320x240 frames rendered in a meadow world -> FeatureTracker -> estimator; depth truth from the renderer"
+        note = (f"{w}x{h} frames (90 deg hfov) rendered in a meadow world -> FeatureTracker -> estimator; depth truth from the renderer"
                 if mode == "rendered" else "back end fed projected landmark tracks (0.7 px noise, ids kept)")
         key = "runs" if mode == modes[0] else f"runs_{mode}"
         report[key] = _run_mode(args, mode)
         report[f"{key}_frontend"] = note
     if not args.no_frontend_timing and "rendered" not in modes:
-        report.update(time_frontend_on_rendered())
+        report.update(time_frontend_on_rendered(size=args.size))
     report = _clean(report)  # type: ignore[assignment]
     if args.json:
         print(json.dumps(report, indent=2))
@@ -345,7 +364,7 @@ def _run_mode(args: argparse.Namespace, mode: str) -> dict[str, object]:
     for rate in [float(r) for r in args.rates.split(",")]:
         t0 = time.perf_counter()
         if mode == "rendered":
-            seq, world = _rendered_sequence(args.vehicle, rate, args.seed)
+            seq, world = _rendered_sequence(args.vehicle, rate, args.seed, size=args.size)
             res = run_rendered(seq, world)
         else:
             seq = _sequence(args.vehicle, rate, args.seed)
