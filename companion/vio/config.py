@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from companion.types import CameraIntrinsics
+
+# The geometric pixel parameters (corner spacing, keyframe parallax, the rotation check's outlier
+# flow, ``EstimatorConfig.init_min_parallax_px``) are given at this focal length, 320 px wide with a
+# 90 deg field of view, where they were tuned; a camera with another focal length uses them scaled by
+# :func:`pixel_scale`, so they span the same angle at any resolution (:func:`frontend_pixels`).
+REFERENCE_FOCAL_PX = 160.0
 
 
 @dataclass
@@ -26,6 +36,9 @@ class ImuMonitorConfig:
 
 @dataclass
 class FrontendConfig:
+    """Front-end settings. ``min_distance_px``, ``rotation_check_px`` and ``keyframe_parallax_px`` are pixels at
+    ``REFERENCE_FOCAL_PX`` (scaled to the camera); the other ``[px]`` values are image pixels (:func:`frontend_pixels`)."""
+
     max_features: int = 200  # tracked corners per frame
     grid_rows: int = 6  # detection grid, rows
     grid_cols: int = 8  # detection grid, columns
@@ -56,6 +69,10 @@ class FrontendConfig:
 
 @dataclass
 class EstimatorConfig:
+    """Back-end settings; the reprojection noise and thresholds (``pixel_sigma_px``, ``huber_px``,
+    ``outlier_px``) are image pixels (a tracker's noise is about constant in pixels), while
+    ``init_min_parallax_px`` is pixels at ``REFERENCE_FOCAL_PX`` (a geometric threshold, scaled)."""
+
     window_size: int = 10  # frames in the sliding window
     max_pending_frames: int = 3  # frames waiting for the IMU to reach them (link latency)
     gyro_noise_rad_s_rt_hz: float = 2.0e-3  # gyro white noise density [rad/s/sqrt(Hz)]
@@ -80,6 +97,69 @@ class EstimatorConfig:
     max_landmarks: int = 150  # landmarks in the optimisation (the best-tracked first)
     min_depth_m: float = 0.3  # landmarks nearer than this are rejected [m]
     max_depth_m: float = 80.0  # landmarks farther than this are rejected [m]
+
+
+def pixel_scale(intrinsics: CameraIntrinsics) -> float:
+    """Image pixels per reference pixel: the camera's mean focal length over ``REFERENCE_FOCAL_PX``."""
+    return 0.5 * (float(intrinsics.fx) + float(intrinsics.fy)) / REFERENCE_FOCAL_PX
+
+
+@dataclass(frozen=True)
+class FrontendPixels:
+    """:class:`FrontendConfig`'s pixel parameters for one camera, in its image pixels (:func:`frontend_pixels`)."""
+
+    scale: float  # image pixels per reference pixel (:func:`pixel_scale`) [-]
+    # geometric: angles, scaled
+    min_distance_px: float
+    rotation_check_px: float
+    keyframe_parallax_px: float
+    # the tracker's patches and precision: image pixels, as configured
+    klt_window_px: int
+    klt_levels: int
+    klt_levels_predicted: int
+    affine_window_px: int  # odd
+    affine_eps_px: float
+    affine_max_last_step_px: float
+    affine_max_shift_px: float
+    fb_max_px: float
+    ransac_px: float
+
+
+def frontend_pixels(cfg: FrontendConfig, intrinsics: CameraIntrinsics) -> FrontendPixels:
+    """``cfg``'s pixel parameters at ``intrinsics``: the geometric ones scaled by ``s =`` :func:`pixel_scale`.
+
+    Scaled by ``s`` (they stand for angles: the same corner layout, keyframe spacing and outlier
+    flow at any resolution): ``min_distance_px``, ``keyframe_parallax_px``, ``rotation_check_px``
+    (and the back end scales ``EstimatorConfig.init_min_parallax_px`` the same way).
+
+    Kept in image pixels (they describe the tracker's patches and its sub-pixel precision, which are
+    about constant in pixels): the KLT and affine windows, the pyramid depths, the forward-backward,
+    RANSAC and affine convergence thresholds. Measured on the rendered rover drive at 640x480
+    (150 frames, tracks against the rendered truth): with these in image pixels the tracks' median
+    error is 0.18 px (0.22 px at 320x240, so half the angle) and 74 tracks a frame survive; scaled
+    by 2 (31 px windows, 4 pyramid levels, 2 px thresholds) the error grows to 0.54 px and 36
+    survive (a larger patch deforms more over the ground, and more windows reach into the sky and
+    are dropped as silhouettes); one more pyramid level alone loses more tracks to KLT, not fewer (the flow
+    prediction already starts KLT near the answer).
+    """
+    s = pixel_scale(intrinsics)
+    if not s > 0:
+        raise ValueError(f"focal length must be > 0, got {intrinsics.fx}, {intrinsics.fy}")
+    return FrontendPixels(
+        scale=s,
+        min_distance_px=cfg.min_distance_px * s,
+        rotation_check_px=cfg.rotation_check_px * s,
+        keyframe_parallax_px=cfg.keyframe_parallax_px * s,
+        klt_window_px=int(cfg.klt_window_px),
+        klt_levels=cfg.klt_levels,
+        klt_levels_predicted=cfg.klt_levels_predicted,
+        affine_window_px=2 * (int(cfg.affine_window_px) // 2) + 1,
+        affine_eps_px=cfg.affine_eps_px,
+        affine_max_last_step_px=cfg.affine_max_last_step_px,
+        affine_max_shift_px=cfg.affine_max_shift_px,
+        fb_max_px=cfg.fb_max_px,
+        ransac_px=cfg.ransac_px,
+    )
 
 
 @dataclass

@@ -46,7 +46,7 @@ from scipy.optimize import least_squares
 
 from companion.errors import ContractError, EstimatorError
 from companion.types import CameraIntrinsics, ImuSample, Pose, SparsePoints, VioHealth
-from companion.vio.config import VioConfig
+from companion.vio.config import VioConfig, frontend_pixels
 from companion.vio.ekf_triangulation import triangulate_batch
 from companion.vio.imu_buffer import ImuBuffer, ImuVerdict, PushResult
 from companion.vio.initialization import imu_excitation, initialise, rotation_compensated_parallax_px
@@ -130,6 +130,7 @@ class VioEstimator:
         self.ec = cfg.estimator
         self.K = intrinsics
         self.focal = 0.5 * (intrinsics.fx + intrinsics.fy)
+        self.px = frontend_pixels(cfg.frontend, intrinsics)  # the front end's pixel thresholds at this camera
         self.T_bc = np.asarray(T_body_cam, dtype=np.float64)
         self.R_bc, self.t_bc = self.T_bc[:3, :3].copy(), self.T_bc[:3, 3].copy()
         self.initial_yaw_rad = initial_yaw_rad
@@ -276,7 +277,7 @@ class VioEstimator:
         xb = np.array([fr.obs[i] for i in common])
         fr_par = rotation_compensated_parallax_px(xa, xb, R_cn_ck, self.focal)
         self._last_parallax_px = fr_par
-        return fr_par >= self.cfg.frontend.keyframe_parallax_px
+        return fr_par >= self.px.keyframe_parallax_px
 
     def _slide(self) -> None:
         limit = self.ec.window_size if self.initialised else self.ec.init_window_frames
@@ -325,7 +326,8 @@ class VioEstimator:
         self._init_cooldown = self.ec.init_attempt_every - 1
         w = self.window
         pres = [f.pre for f in w[1:]]
-        res = initialise([f.obs for f in w], pres, self.T_bc, self.focal, self.ec, self.cfg.frontend.ransac_px,
+        res = initialise([f.obs for f in w], pres, self.T_bc, self.focal, self.ec, self.px.ransac_px,
+                         self.ec.init_min_parallax_px * self.px.scale,
                          self.initial_yaw_rad, self.origin)
         self._last_init_reasons = res.reasons
         self.scale_rel_sigma = res.scale_rel_sigma

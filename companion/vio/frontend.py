@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 from companion.types import CameraIntrinsics
 from companion.vio.affine_klt import refine_affine, sample_templates
-from companion.vio.config import FrontendConfig
+from companion.vio.config import FrontendConfig, FrontendPixels, frontend_pixels
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +48,8 @@ class Tracks:
     n_new: int  # newly detected this frame
 
 
-def flat_fraction(gray: NDArray, cfg: FrontendConfig) -> NDArray[np.float32]:
-    """Share ``[H, W]`` of each pixel's KLT window that is textureless (rms gradient below
+def flat_fraction(gray: NDArray, cfg: FrontendConfig, px: FrontendPixels) -> NDArray[np.float32]:
+    """Share ``[H, W]`` of each pixel's KLT window (``px.klt_window_px``) that is textureless (rms gradient below
     ``flat_gradient_grey_px``, i.e. sensor noise only: sky, a blank wall).
 
     A window that is part textureless sits on the silhouette of a surface against it (the horizon,
@@ -61,18 +61,19 @@ def flat_fraction(gray: NDArray, cfg: FrontendConfig) -> NDArray[np.float32]:
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
     energy = cv2.boxFilter(gx * gx + gy * gy, -1, (3, 3))
     flat = (energy < cfg.flat_gradient_grey_px**2).astype(np.float32)
-    return cv2.boxFilter(flat, -1, (cfg.klt_window_px, cfg.klt_window_px), borderType=cv2.BORDER_REPLICATE)
+    return cv2.boxFilter(flat, -1, (px.klt_window_px, px.klt_window_px), borderType=cv2.BORDER_REPLICATE)
 
 
-def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: FrontendConfig,
+def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: FrontendConfig, px: FrontendPixels,
                  flat: NDArray | None = None) -> NDArray[np.float64]:
-    """Shi-Tomasi corners ``[M, 2]`` spread over a ``grid_rows x grid_cols`` grid, away from existing tracks
-    and from windows more than ``max_flat_fraction`` textureless (``flat``: :func:`flat_fraction`)."""
+    """Shi-Tomasi corners ``[M, 2]`` spread over a ``grid_rows x grid_cols`` grid, ``px.min_distance_px`` apart
+    and away from existing tracks and from windows more than ``max_flat_fraction`` textureless
+    (``flat``: :func:`flat_fraction`)."""
     H, W = gray.shape
     if flat is None:
-        flat = flat_fraction(gray, cfg)
+        flat = flat_fraction(gray, cfg, px)
     mask = np.where(flat > cfg.max_flat_fraction, 0, 255).astype(np.uint8)
-    r = int(cfg.min_distance_px)
+    r = int(px.min_distance_px)
     for u, v in np.asarray(existing_uv).reshape(-1, 2):
         cv2.circle(mask, (int(round(u)), int(round(v))), r, 0, -1)
     per_cell = max(1, int(np.ceil(n_wanted / (cfg.grid_rows * cfg.grid_cols))))
@@ -86,7 +87,7 @@ def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: Fronte
         for j in range(cfg.grid_cols):
             y0, y1, x0, x1 = int(i * hs), int((i + 1) * hs), int(j * ws), int((j + 1) * ws)
             sub = gray[y0:y1, x0:x1]
-            c = cv2.goodFeaturesToTrack(sub, per_cell, cfg.quality_level, cfg.min_distance_px, mask=mask[y0:y1, x0:x1])
+            c = cv2.goodFeaturesToTrack(sub, per_cell, cfg.quality_level, px.min_distance_px, mask=mask[y0:y1, x0:x1])
             if c is not None:
                 c = c.reshape(-1, 2)
                 ok = eig[y0 + np.round(c[:, 1]).astype(int).clip(0, y1 - y0 - 1),
@@ -99,18 +100,22 @@ def grid_corners(gray: NDArray, existing_uv: NDArray, n_wanted: int, cfg: Fronte
 
 
 class FeatureTracker:
-    """Track corners frame to frame. ``track(gray, R_cur_prev)`` returns :class:`Tracks`."""
+    """Track corners frame to frame. ``track(gray, R_cur_prev)`` returns :class:`Tracks`.
+
+    The pixel parameters are ``cfg``'s scaled to the camera's focal length (``self.px``, :func:`frontend_pixels`).
+    """
 
     def __init__(self, intrinsics: CameraIntrinsics, cfg: FrontendConfig | None = None):
         self.cfg = cfg or FrontendConfig()
         self.K = intrinsics
+        self.px = frontend_pixels(self.cfg, intrinsics)
         set_opencv_threads(self.cfg.opencv_threads)
         self._prev: NDArray | None = None
         self._uv = np.zeros((0, 2))
         self._ids = np.zeros(0, dtype=np.int64)
         self._age = np.zeros(0, dtype=np.int64)
         self._flow = np.zeros((0, 2))  # translational (rotation-compensated) flow of the last frame [px], NaN: new
-        self._half_px = self.cfg.affine_window_px // 2
+        self._half_px = self.px.affine_window_px // 2
         P = 2 * self._half_px + 1
         self._tpl = np.zeros((0, P, P), dtype=np.float32)  # each track's template (affine refinement)
         self._A = np.zeros((0, 2, 2))  # each track's affine warp, template -> current image
@@ -119,7 +124,7 @@ class FeatureTracker:
         self._kf_uv: dict[int, NDArray] = {}
         self._R_cur_kf = np.eye(3)
         self.last_losses: dict[str, int] = {}  # tracks lost in the last frame, by the check that dropped them
-        self._lk = dict(winSize=(self.cfg.klt_window_px, self.cfg.klt_window_px), maxLevel=self.cfg.klt_levels,
+        self._lk = dict(winSize=(self.px.klt_window_px, self.px.klt_window_px), maxLevel=self.px.klt_levels,
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
     def _normalised(self, uv: NDArray) -> NDArray:
@@ -133,7 +138,7 @@ class FeatureTracker:
             )
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         gray_f = gray.astype(np.float32)
-        flat = flat_fraction(gray, self.cfg)
+        flat = flat_fraction(gray, self.cfg, self.px)
         n_tracked = 0
         if self._prev is not None and len(self._uv):
             p0 = self._uv.astype(np.float32).reshape(-1, 1, 2)
@@ -144,15 +149,15 @@ class FeatureTracker:
             guesses = [rot + self._predicted_flow(rot), rot] if self.cfg.predict_flow else [rot]
             # a flow guess is near the answer: few pyramid levels, so coarse levels (whose window spans
             # ground, horizon and sky alike) cannot pull it away; the rotation-only retry uses all levels
-            uv1, klt_ok, fb = self._klt(gray, p0, guesses[0], self.cfg.klt_levels_predicted if len(guesses) > 1 else None)
+            uv1, klt_ok, fb = self._klt(gray, p0, guesses[0], self.px.klt_levels_predicted if len(guesses) > 1 else None)
             for alt in guesses[1:]:  # tracks lost with the flow guess get a second try from the rotation alone
-                retry = np.flatnonzero(~klt_ok | (fb >= self.cfg.fb_max_px))
+                retry = np.flatnonzero(~klt_ok | (fb >= self.px.fb_max_px))
                 if retry.size:
                     u2, k2, f2 = self._klt(gray, p0[retry], alt[retry])
                     better = k2 & (~klt_ok[retry] | (f2 < fb[retry]))
                     sel = retry[better]
                     uv1[sel], klt_ok[sel], fb[sel] = u2[better], True, f2[better]
-            good = klt_ok & (fb < self.cfg.fb_max_px)
+            good = klt_ok & (fb < self.px.fb_max_px)
             n_fb = int(good.sum())
             if self.cfg.affine_refine:
                 good &= self._refine(gray_f, uv1, good)
@@ -175,12 +180,12 @@ class FeatureTracker:
         # keyframe decision against the last keyframe's pixels
         parallax = self._parallax()
         keyframe = (
-            self._prev is None or parallax >= self.cfg.keyframe_parallax_px or n_tracked < self.cfg.keyframe_min_tracks
+            self._prev is None or parallax >= self.px.keyframe_parallax_px or n_tracked < self.cfg.keyframe_min_tracks
         )
         n_new = 0
         want = self.cfg.max_features - len(self._uv)
         if want > 0 and (keyframe or len(self._uv) < 0.7 * self.cfg.max_features):
-            new = grid_corners(gray, self._uv, want, self.cfg, flat)
+            new = grid_corners(gray, self._uv, want, self.cfg, self.px, flat)
             n_new = len(new)
             ids = np.arange(self._next_id, self._next_id + n_new, dtype=np.int64)
             self._next_id += n_new
@@ -208,11 +213,11 @@ class FeatureTracker:
         # the warp is predicted with the track's last frame-to-frame deformation (ground ahead keeps expanding)
         A0 = self._dA[idx] @ self._A[idx]
         A, uv, rms, last_step = refine_affine(gray_f, self._tpl[idx], A0, uv1[idx], self.cfg.affine_iterations,
-                                              self.cfg.affine_eps_px)
+                                              self.px.affine_eps_px)
         sv = np.linalg.svd(A, compute_uv=False)
         c = self.cfg
-        ok = (last_step < c.affine_max_last_step_px) & (rms < c.affine_max_rms)
-        ok &= np.linalg.norm(uv - uv1[idx], axis=1) < c.affine_max_shift_px
+        ok = (last_step < self.px.affine_max_last_step_px) & (rms < c.affine_max_rms)
+        ok &= np.linalg.norm(uv - uv1[idx], axis=1) < self.px.affine_max_shift_px
         ok &= (sv[:, 1] > 1.0 / c.affine_max_stretch) & (sv[:, 0] < c.affine_max_stretch)
         uv1[idx[ok]] = uv[ok]
         self._dA[idx[ok]] = A[ok] @ np.linalg.inv(self._A[idx[ok]])
@@ -293,7 +298,7 @@ class FeatureTracker:
             pred = f[:, :2] / f[:, 2:3]
             resid = np.linalg.norm(pred - x1, axis=1) * f_px
             # the rotation-compensated flow is translation only: gross outliers stand far above its bulk
-            thr = max(self.cfg.rotation_check_px, 4.0 * float(np.median(resid)))
+            thr = max(self.px.rotation_check_px, 4.0 * float(np.median(resid)))
             keep[idx[resid > thr]] = False
             if np.median(resid) < 0.5:
                 return keep  # (almost) pure rotation: the essential matrix is degenerate, keep the rotation check only
@@ -301,7 +306,7 @@ class FeatureTracker:
         if sel.size < 8:
             return keep
         E, mask = cv2.findEssentialMat(x0[sel], x1[sel], np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                       threshold=self.cfg.ransac_px / f_px)
+                                       threshold=self.px.ransac_px / f_px)
         if E is None or mask is None:
             return keep
         keep[idx[sel[mask.ravel() == 0]]] = False

@@ -377,10 +377,13 @@ def gyro_bias_from_rotations(R_c0_b: NDArray, pres: list[Preintegration]) -> NDA
 
 def initialise(
     obs: list[dict[int, NDArray]], pres: list[Preintegration], T_body_cam: NDArray, focal_px: float,
-    cfg: EstimatorConfig, ransac_px: float, initial_yaw_rad: float = 0.0,
+    cfg: EstimatorConfig, ransac_px: float, min_parallax_px: float, initial_yaw_rad: float = 0.0,
     origin_ned_m: NDArray | None = None,
 ) -> InitResult:
     """Try to initialise from ``obs`` (per frame: id -> normalised xy) and ``pres[k]`` (frame k -> k+1).
+
+    ``ransac_px`` and ``min_parallax_px`` are image pixels (the caller scales the configured
+    reference-pixel values to the camera: :func:`companion.vio.config.frontend_pixels`).
 
     On success the world is local NED with gravity along +z, the first body at ``origin_ned_m``
     with yaw ``initial_yaw_rad`` (yaw and position are unobservable to VIO; the daemon passes the
@@ -396,7 +399,7 @@ def initialise(
     for p in pres:
         R_b.append(R_b[-1] @ p.dR)
     R_cam_pred = [R_bc.T @ Rb @ R_bc for Rb in R_b]
-    R_c, c_c, pts, reasons = sfm_window(obs, focal_px, ransac_px, cfg.init_min_parallax_px, R_cam_pred)
+    R_c, c_c, pts, reasons = sfm_window(obs, focal_px, ransac_px, min_parallax_px, R_cam_pred)
     if reasons:
         return InitResult(False, reasons, excitation_m_s2=ex)
     R_c0_b = np.einsum("nij,kj->nik", R_c, R_bc)  # R_c0_ck R_bc^T

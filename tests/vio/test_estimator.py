@@ -188,12 +188,13 @@ def test_gross_outlier_tracks_are_rejected():
 def test_scale_reported_unobservable_once_motion_becomes_constant_velocity():
     from sitl.harness.vio_sequences import excite_then_cruise_trajectory
 
-    seq = make_sequence(excite_then_cruise_trajectory(4.0), 12.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=4)
+    seq = make_sequence(excite_then_cruise_trajectory(4.0), 20.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=4)
     est, outs = feed(seq)
     by_t = dict(zip(seq.cam_t[: len(outs)], outs))
     excited = [o for t, o in by_t.items() if 3.0 < t < 3.8 and o.health.initialised]
-    # the window (keyframes every ~0.5 s when cruising) keeps the manoeuvre for ~5-6 s, then only cruise
-    cruise = [o for t, o in by_t.items() if t > 10.5]
+    # the window (keyframes every ~1.3 s when cruising: 24 px of parallax, the 12 reference px at this
+    # 640x480 camera) keeps the manoeuvre for ~13 s, then only cruise
+    cruise = [o for t, o in by_t.items() if t > 17.5]
     assert excited and all(o.health.scale_observable for o in excited)
     assert cruise and all(o.health.initialised and not o.health.scale_observable for o in cruise)
     assert all(any("scale not observable" in r for r in o.health.reasons) for o in cruise)
@@ -202,11 +203,11 @@ def test_scale_reported_unobservable_once_motion_becomes_constant_velocity():
     sig = {t: o.scale_rel_sigma for t, o in by_t.items() if o.health.initialised}
     t_init = min(sig)
     during = [s for t, s in sig.items() if 5.0 < t < 8.0]
-    late = [s for t, s in sig.items() if t > 10.5]
+    late = [s for t, s in sig.items() if t > 17.5]
     assert during and max(during) < 0.5 * sig[t_init], (sig[t_init], max(during))
     assert max(during) < 0.03, during
     assert late and min(late) > 0.2 > 3 * max(during), late
-    assert all(any("window scale 1-sigma" in r for r in by_t[t].health.reasons) for t in sig if t > 10.5)
+    assert all(any("window scale 1-sigma" in r for r in by_t[t].health.reasons) for t in sig if t > 17.5)
 
 
 def test_frames_wait_for_late_imu_and_are_processed_in_order():

@@ -7,10 +7,11 @@ import numpy as np
 
 from companion.geometry import so3_exp
 from companion.types import CameraIntrinsics
-from companion.vio.config import FrontendConfig
+from companion.vio.config import FrontendConfig, frontend_pixels
 from companion.vio.frontend import FeatureTracker
 
 K = CameraIntrinsics.from_fov(320, 240, 80.0)
+PX = frontend_pixels(FrontendConfig(), K)
 
 
 def _texture(rng: np.random.Generator, size: int = 1400) -> np.ndarray:
@@ -20,30 +21,30 @@ def _texture(rng: np.random.Generator, size: int = 1400) -> np.ndarray:
     return img.astype(np.uint8)
 
 
-def _homography(R_cur_ref: np.ndarray, t_cur_ref: np.ndarray, depth_m: float) -> np.ndarray:
+def _homography(R_cur_ref: np.ndarray, t_cur_ref: np.ndarray, depth_m: float, cam: CameraIntrinsics = K) -> np.ndarray:
     """Pixels of the reference camera -> current camera, for the plane z = depth_m in the reference camera."""
     n = np.array([0.0, 0.0, 1.0])
-    H = K.K @ (R_cur_ref + np.outer(t_cur_ref, n) / depth_m) @ np.linalg.inv(K.K)
+    H = cam.K @ (R_cur_ref + np.outer(t_cur_ref, n) / depth_m) @ np.linalg.inv(cam.K)
     return H / H[2, 2]
 
 
-def _render(tex: np.ndarray, H_ref_to_cur: np.ndarray) -> np.ndarray:
+def _render(tex: np.ndarray, H_ref_to_cur: np.ndarray, cam: CameraIntrinsics = K) -> np.ndarray:
     # the reference image is the texture's centre crop, so the plane fills the view
-    c = (tex.shape[1] - K.width) / 2, (tex.shape[0] - K.height) / 2
+    c = (tex.shape[1] - cam.width) / 2, (tex.shape[0] - cam.height) / 2
     T = np.array([[1.0, 0.0, -c[0]], [0.0, 1.0, -c[1]], [0.0, 0.0, 1.0]])
-    return cv2.warpPerspective(tex, H_ref_to_cur @ T, (K.width, K.height), flags=cv2.INTER_LINEAR)
+    return cv2.warpPerspective(tex, H_ref_to_cur @ T, (cam.width, cam.height), flags=cv2.INTER_LINEAR)
 
 
-def _run(motions, predict: bool, rng_seed: int = 0, cfg: FrontendConfig | None = None):
+def _run(motions, predict: bool, rng_seed: int = 0, cfg: FrontendConfig | None = None, cam: CameraIntrinsics = K):
     rng = np.random.default_rng(rng_seed)
     tex = _texture(rng)
-    tr = FeatureTracker(K, cfg or FrontendConfig(max_features=150))
+    tr = FeatureTracker(cam, cfg or FrontendConfig(max_features=150))
     first: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     errs, frames = [], []
     R_prev = np.eye(3)
     for R, t in motions:
-        H = _homography(R, t, 6.0)
-        out = tr.track(_render(tex, H), (R @ R_prev.T) if predict and frames else None)
+        H = _homography(R, t, 6.0, cam)
+        out = tr.track(_render(tex, H, cam), (R @ R_prev.T) if predict and frames else None)
         for i, uv in zip(out.ids, out.uv_px):
             if int(i) not in first:
                 first[int(i)] = (uv, np.linalg.inv(H))
@@ -109,7 +110,7 @@ def test_no_corners_in_textureless_noise_beside_texture():
     rng = np.random.default_rng(3)
     img = np.clip(150 + rng.normal(0, 2.0, (K.height, K.width)), 0, 255).astype(np.uint8)
     img[K.height // 2 :] = _texture(rng)[: K.height - K.height // 2, : K.width]
-    pts = grid_corners(img, np.zeros((0, 2)), 150, FrontendConfig())
+    pts = grid_corners(img, np.zeros((0, 2)), 150, FrontendConfig(), PX)
     assert len(pts) > 30
     in_sky = np.mean(pts[:, 1] < K.height // 2 - 8)
     assert in_sky < 0.03, in_sky  # judged per cell, half of them would be there
@@ -124,6 +125,48 @@ def test_flow_prediction_recovers_tracks_under_large_translation():
     assert np.median(errs) < 0.5, np.median(errs)
     without = [f.n_tracked for f in _run(motions, predict=True, cfg=FrontendConfig(max_features=150, predict_flow=False))[0]]
     assert with_pred[-1].n_tracked > 1.5 * without[-1], (without, [f.n_tracked for f in with_pred])
+
+
+def test_pixel_parameters_follow_the_focal_length_where_they_stand_for_angles():
+    """320x240 at 90 deg is the reference (every value as configured); at 640x480 the corner spacing, keyframe
+    parallax and rotation-check flow double, while windows, pyramids and precision thresholds stay in pixels."""
+    cfg = FrontendConfig()
+    ref = frontend_pixels(cfg, CameraIntrinsics.from_fov(320, 240, 90.0))
+    assert np.isclose(ref.scale, 1.0)
+    assert np.allclose((ref.min_distance_px, ref.keyframe_parallax_px, ref.rotation_check_px),
+                       (cfg.min_distance_px, cfg.keyframe_parallax_px, cfg.rotation_check_px))
+    for w, h in [(320, 240), (640, 480), (1280, 960)]:
+        px = frontend_pixels(cfg, CameraIntrinsics.from_fov(w, h, 90.0))
+        s = w / 320
+        assert np.isclose(px.scale, s)
+        assert np.isclose(px.min_distance_px, cfg.min_distance_px * s)
+        assert np.isclose(px.keyframe_parallax_px, cfg.keyframe_parallax_px * s)
+        assert np.isclose(px.rotation_check_px, cfg.rotation_check_px * s)
+        assert (px.klt_window_px, px.klt_levels, px.klt_levels_predicted, px.affine_window_px) == (
+            cfg.klt_window_px, cfg.klt_levels, cfg.klt_levels_predicted, cfg.affine_window_px)
+        assert (px.fb_max_px, px.ransac_px, px.affine_max_shift_px) == (cfg.fb_max_px, cfg.ransac_px, cfg.affine_max_shift_px)
+    # a narrower field of view at the same width is a longer focal length: more pixels per degree
+    assert np.isclose(frontend_pixels(cfg, CameraIntrinsics.from_fov(320, 240, 60.0)).scale, np.tan(np.radians(45)) / np.tan(np.radians(30)))
+
+
+def test_same_motion_tracks_and_keyframes_alike_at_320x240_and_640x480():
+    """One camera motion seen at two resolutions (90 deg): sub-pixel tracks at both, and keyframes on the
+    same frames, since the keyframe parallax is an angle (unscaled, 640x480 would take twice as many)."""
+    motions = [(np.eye(3), np.array([0.1 * k, 0.0, -0.03 * k])) for k in range(12)]  # 2.7 reference px a frame
+    kfs, tracked = {}, {}
+    for w, h in [(320, 240), (640, 480)]:
+        cam = CameraIntrinsics.from_fov(w, h, 90.0)
+        frames, errs = _run(motions, predict=True, cam=cam)
+        assert errs.size > 800, (w, errs.size)
+        assert np.median(errs) < 0.2 and np.percentile(errs, 95) < 1.0, (w, np.median(errs), np.percentile(errs, 95))
+        kfs[w] = [f.keyframe for f in frames]
+        tracked[w] = min(f.n_tracked for f in frames[1:])
+        # parallax in pixels is twice as large at twice the focal length
+        kfs[f"par{w}"] = np.array([f.parallax_px for f in frames[1:]]) / (w / 320)
+    assert 2 <= sum(kfs[320][1:]) <= 4, kfs[320]
+    assert kfs[320] == kfs[640], (kfs[320], kfs[640])
+    assert np.allclose(kfs["par320"], kfs["par640"], atol=1.0, rtol=0.1), (kfs["par320"], kfs["par640"])
+    assert min(tracked.values()) > 100, tracked
 
 
 def _ground_homography(R_cur_ref: np.ndarray, t_cur_ref: np.ndarray, height_m: float, texels_per_m: float,
@@ -187,18 +230,20 @@ def test_no_corner_or_track_on_the_outline_of_texture_against_a_flat_background(
         img[edge:] = tex[shift_px : shift_px + K.height - edge, : K.width]
         return img
 
-    pts = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig())
+    pts = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig(), PX)
     assert len(pts) > 30
     # the gradient operators (Sobel, 3x3 box) spread the outline by 2 px
     assert np.all(pts[:, 1] > edge + half - 3), np.sort(pts[:, 1])[:5]
-    unmasked = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig(max_flat_fraction=1.0))
+    unmasked = grid_corners(frame(0), np.zeros((0, 2)), 150, FrontendConfig(max_flat_fraction=1.0), PX)
     assert np.any(np.abs(unmasked[:, 1] - edge) < half)  # the outline has corners a plain detector takes
     tr = FeatureTracker(K, FrontendConfig(max_features=150))
     dropped = 0
     for k in range(8):  # the texture scrolls up into the outline, 3 px a frame
         out = tr.track(frame(3 * k), np.eye(3) if k else None)
         dropped += tr.last_losses.get("silhouette", 0)
-        assert np.all(out.uv_px[:, 1] > edge + half - 3)
+        # (>=: sky noise now and then lifts a pixel of the window's sky row above the flat threshold, and a
+        # corner on the row below the 2 px spread passes; seen with the 17.9 px corner spacing of this 80 deg camera)
+        assert np.all(out.uv_px[:, 1] >= edge + half - 3)
     assert dropped > 0
 
 
