@@ -100,8 +100,13 @@ class EstimatorConfig:
 
 
 def pixel_scale(intrinsics: CameraIntrinsics) -> float:
-    """Image pixels per reference pixel: the camera's mean focal length over ``REFERENCE_FOCAL_PX``."""
-    return 0.5 * (float(intrinsics.fx) + float(intrinsics.fy)) / REFERENCE_FOCAL_PX
+    """Image pixels per reference pixel: the camera's mean focal length over ``REFERENCE_FOCAL_PX``.
+
+    Rounded to 1e-9: ``from_fov(320, 240, 90)`` gives 160.00000000000003 px, and the reference camera
+    must get the configured values exactly (a corner spacing of 15.000000000000004 px already picks
+    other corners: OpenCV compares integer corner distances against it).
+    """
+    return round(0.5 * (float(intrinsics.fx) + float(intrinsics.fy)) / REFERENCE_FOCAL_PX, 9)
 
 
 @dataclass(frozen=True)

@@ -132,9 +132,9 @@ def test_pixel_parameters_follow_the_focal_length_where_they_stand_for_angles():
     parallax and rotation-check flow double, while windows, pyramids and precision thresholds stay in pixels."""
     cfg = FrontendConfig()
     ref = frontend_pixels(cfg, CameraIntrinsics.from_fov(320, 240, 90.0))
-    assert np.isclose(ref.scale, 1.0)
-    assert np.allclose((ref.min_distance_px, ref.keyframe_parallax_px, ref.rotation_check_px),
-                       (cfg.min_distance_px, cfg.keyframe_parallax_px, cfg.rotation_check_px))
+    assert ref.scale == 1.0  # exactly: the reference camera runs the configured values
+    assert (ref.min_distance_px, ref.keyframe_parallax_px, ref.rotation_check_px) == (
+        cfg.min_distance_px, cfg.keyframe_parallax_px, cfg.rotation_check_px)
     for w, h in [(320, 240), (640, 480), (1280, 960)]:
         px = frontend_pixels(cfg, CameraIntrinsics.from_fov(w, h, 90.0))
         s = w / 320
