@@ -40,7 +40,7 @@ from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
-from companion.perception.ground_prior import flat_ground_points
+from companion.perception.ground_prior import flat_ground_points, level_ground_mask
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
@@ -387,8 +387,13 @@ class Daemon:
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
         mount_h = self._camera_height_on_ground_m(st)
+        level = None  # the pixels whose flat-ground hit the map does not contradict
         if mount_h is not None:
-            prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s)
+            cm = self.out.costmap.get()
+            if cm is not None:
+                level = level_ground_mask(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, cm.value.level_at)
+            prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
+                                       pixel_mask=level)
             points = points.concat(prior)
         elif bootstrap:
             # airborne without parallax (hovering): the ground near home as a flat plane under
@@ -408,7 +413,7 @@ class Daemon:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
             consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
-                                                   **self._rangefinder_args(st, frame))
+                                                   ground_mask=level, **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
                 # not an independent vouch, so slow motion only until parallax gives points

@@ -47,6 +47,23 @@ class Costmap:
     def cell_of(self, north_m: float, east_m: float) -> tuple[int, int]:
         return self.grid.cell_of(north_m, east_m)
 
+    def level_at(self, points_ned_m: NDArray, tol_m: float = 0.2) -> NDArray[np.bool_]:
+        """``[N]`` bool for world points ``[N, 3]`` NED on a supposed level ground: False where the map
+        knows otherwise: a lethal cell (an obstacle or unseen ground; clearance under half a cell), or
+        mapped ground more than ``tol_m`` from the point's height. Outside the map or unmapped: True."""
+        p = np.asarray(points_ned_m, dtype=np.float64).reshape(-1, 3)
+        g = self.grid
+        i = np.floor(p[:, 0] / g.resolution_m).astype(np.int64) - g.origin_i
+        j = np.floor(p[:, 1] / g.resolution_m).astype(np.int64) - g.origin_j
+        out = np.ones(len(p), dtype=bool)
+        inside = (i >= 0) & (i < g.size) & (j >= 0) & (j < g.size)
+        ii, jj = i[inside], j[inside]
+        lethal = self.clearance_m[ii, jj] < 0.5 * g.resolution_m
+        gnd = self.ground[ii, jj].astype(np.float64)
+        off = np.isfinite(gnd) & (np.abs(gnd - (-p[inside, 2])) > tol_m)
+        out[inside] = ~(lethal | off)
+        return out
+
     def cost_at(self, north_m: float, east_m: float) -> float:
         """Cost of the cell holding the point; ``inf`` outside the map."""
         i, j = self.grid.cell_of(north_m, east_m)

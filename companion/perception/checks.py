@@ -56,13 +56,15 @@ def down_in_camera(T_world_cam: NDArray) -> NDArray[np.float64]:
 
 def fit_ground_plane(
     depth: DepthMap, cfg: ChecksConfig, down_cam: NDArray | None = None, scale_hint_m: float = 1.0,
-    seed: int = 0,
+    seed: int = 0, pixel_mask: NDArray | None = None,
 ) -> GroundPlane | None:
     """Robust plane through the valid pixels of the lower image region (None if not found).
 
     Hypotheses (3-point RANSAC, 128 draws) whose normal is farther than ``ground_max_tilt_deg`` from
     ``down_cam`` (default: from ``depth.T_world_cam``) are discarded; the inlier distance is
     ``ground_inlier_m * scale_hint_m``; the winner is refined by least squares (SVD) on its inliers.
+    ``pixel_mask`` (``[H, W]`` bool): only these pixels (e.g. where the map does not contradict level
+    ground, :func:`~companion.perception.ground_prior.level_ground_mask`).
     """
     K = depth.intrinsics
     g = down_in_camera(depth.T_world_cam) if down_cam is None else np.asarray(down_cam, dtype=np.float64)
@@ -70,6 +72,8 @@ def fit_ground_plane(
     row0 = int(K.height * (1.0 - cfg.ground_region_rows))
     mask = np.zeros((K.height, K.width), bool)
     mask[row0:, :] = depth.valid[row0:, :]
+    if pixel_mask is not None:
+        mask &= np.asarray(pixel_mask, dtype=bool)
     pts, _ = backproject_depth_image(K, depth.depth_m, mask, stride=max(1, cfg.ground_stride_px))
     P = pts.astype(np.float64)
     n_pts = len(P)

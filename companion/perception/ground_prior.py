@@ -11,9 +11,17 @@ VIO need parallax, i.e. motion). Obstacle pixels in the sample are outliers for 
 The prior is not an independent reference: while the daemon scales depth with it, the ground-plane
 scale check compares the prior with itself, so the daemon reports the scale as *degraded* (slow
 motion only) until sparse points from motion take over.
+
+Where the map already knows better, the plane is not assumed: :func:`level_ground_mask` marks the
+pixels whose flat-ground hit lands where the map holds an obstacle, a ditch or ground at another
+height (a rover stopped in front of a ditch sees mostly ditch in its lower image). The prior and
+the ground-plane check use only the other pixels; the mask comes from geometry and the map (built
+from depth the checks passed), never from the depth being checked, so a scale failure still shows.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +41,7 @@ def flat_ground_points(
     min_ray_dot: float = 0.08,
     max_depth_m: float = 6.0,
     slope_sigma_rad: float = 0.05,
+    pixel_mask: NDArray | None = None,
 ) -> SparsePoints:
     """Flat-ground depths on a ``stride_px`` grid over the lower ``lower_fraction`` of the image.
 
@@ -42,6 +51,7 @@ def flat_ground_points(
     Rays closer to the horizon than ``min_ray_dot`` (n . r, about 4.6 deg) or giving a depth beyond
     ``max_depth_m`` are skipped. 1-sigma: a ground tilt of ``slope_sigma_rad`` changes n . r by about
     ``slope_sigma_rad * |r_perp|``, so sigma_z = z * slope_sigma_rad * |r_perp| / (n . r) [m].
+    ``pixel_mask`` (``[H, W]`` bool, optional): only pixels where it is True (see :func:`level_ground_mask`).
     """
     if not (np.isfinite(height_m) and height_m > 0):
         raise ContractError(f"camera height above ground must be > 0 m, got {height_m}")
@@ -59,8 +69,53 @@ def flat_ground_points(
     z = np.full_like(dot, np.inf)
     z[ok] = height_m / dot[ok]
     ok &= z <= max_depth_m
+    if pixel_mask is not None:
+        ok &= np.asarray(pixel_mask, dtype=bool)[v.astype(int), u.astype(int)]
     r_perp = np.linalg.norm(r - dot[:, None] * n_cam[None, :], axis=1)
     sigma = z * slope_sigma_rad * r_perp / np.maximum(dot, 1e-9)
     sel = np.flatnonzero(ok)
     return SparsePoints(stamp_s, np.stack([u[sel], v[sel]], axis=1), z[sel], np.maximum(sigma[sel], 0.01 * z[sel]),
                         source="ground_prior")
+
+
+def level_ground_mask(
+    K: CameraIntrinsics,
+    R_ground_cam: NDArray[np.float64],
+    height_m: float,
+    T_world_cam: NDArray[np.float64],
+    level_at: Callable[[NDArray[np.float64]], NDArray[np.bool_]],
+    *,
+    lower_fraction: float = 0.4,
+    stride_px: int = 4,
+    min_ray_dot: float = 0.08,
+) -> NDArray[np.bool_]:
+    """``[H, W]`` bool: False where the flat-ground hit of a lower-image pixel (the ground plane
+    ``height_m`` below the camera along ``R_ground_cam``'s z, as in :func:`flat_ground_points`) lands
+    where ``level_at`` says the ground is not level with the vehicle; ``level_at`` takes world NED
+    points ``[N, 3]`` and returns ``[N]`` bool (True: level, or not known). Pixels above the lower
+    region, and rays that miss the plane, stay True (nothing is assumed there). Evaluated every
+    ``stride_px`` pixels, each answer covering its block.
+    """
+    if not (np.isfinite(height_m) and height_m > 0):
+        raise ContractError(f"camera height above ground must be > 0 m, got {height_m}")
+    H, W = K.height, K.width
+    out = np.ones((H, W), dtype=bool)
+    v0 = int(K.height * (1.0 - lower_fraction))
+    vs = np.arange(v0, H, stride_px, dtype=np.float64)
+    us = np.arange(0, W, stride_px, dtype=np.float64)
+    uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
+    r = np.stack([(uu.ravel() - K.cx) / K.fx, (vv.ravel() - K.cy) / K.fy, np.ones(uu.size)], axis=1)
+    n_cam = np.asarray(R_ground_cam, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
+    dot = r @ n_cam
+    hit = dot > min_ray_dot
+    if not hit.any():
+        return out
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    p_cam = r[hit] * (height_m / dot[hit])[:, None]
+    p_world = p_cam @ T[:3, :3].T + T[:3, 3]
+    level = np.ones(dot.shape, dtype=bool)
+    level[hit] = np.asarray(level_at(p_world), dtype=bool)
+    block = level.reshape(len(vs), len(us))
+    full = np.repeat(np.repeat(block, stride_px, axis=0), stride_px, axis=1)
+    out[v0:, :] = full[: H - v0, :W]
+    return out

@@ -168,12 +168,13 @@ class MetricDepthEstimator:
         rangefinder_ray_cam: NDArray | None = None, rangefinder_limits_m: tuple[float, float] = (0.0, math.inf),
         rangefinder_origin_cam_m: NDArray | None = None,
         vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
-        ekf_healthy: bool = False, include_vio: bool = False,
+        ekf_healthy: bool = False, include_vio: bool = False, ground_mask: NDArray | None = None,
     ) -> ScaleConsensus:
         """Run the configured scale checks on ``depth`` (the map this estimator just produced).
 
         The ground plane runs when a mounting height is known (argument or config); the rangefinder
         when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``.
+        ``ground_mask``: the pixels the ground plane may be fitted on (default: all).
         """
         cc = self.cfg.checks
         out: list[ScaleCheck] = []
@@ -182,7 +183,8 @@ class MetricDepthEstimator:
         h = cc.mounting_height_m if mounting_height_m is None else mounting_height_m
         plane = None
         if h and h > 0:
-            plane = _checks.fit_ground_plane(depth, cc, scale_hint_m=h) if depth.valid.any() else None
+            plane = (_checks.fit_ground_plane(depth, cc, scale_hint_m=h, pixel_mask=ground_mask)
+                     if depth.valid.any() else None)
             out.append(_checks.ground_plane_check(depth, cc, h, plane=plane))
         if rangefinder_ray_cam is not None:
             out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,

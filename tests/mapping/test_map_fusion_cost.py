@@ -348,3 +348,20 @@ def test_noisy_flat_ground_reads_flat_in_a_copters_map_and_ratchets_up_in_a_rove
     frame_sigma = sigma / math.sqrt(3)  # each frame's cell height is the mean of its three points
     assert abs(heights["copter"]) < 3 * frame_sigma / math.sqrt(60)
     assert heights["rover"] > 0.5 * frame_sigma
+
+
+def test_costmap_says_where_it_knows_the_ground_is_not_level() -> None:
+    from companion.mapping.costmap import Costmap
+
+    g = GridSpec.centred(0.0, 0.0, 20, 0.1)
+    clearance = np.full((20, 20), 1.0, np.float32)
+    ground = np.full((20, 20), np.nan, np.float32)
+    ground[10, 10] = 0.0  # level with the query
+    ground[10, 12] = -0.5  # a ditch floor
+    clearance[12, 10] = -0.05  # a lethal cell
+    cm = Costmap(0.0, g, np.ones((20, 20), np.float32), clearance, ground, np.zeros((20, 20), np.float32),
+                 np.zeros((20, 20), bool), 0.65)
+    pts = np.array([[*g.centre_ne(10, 10), 0.0], [*g.centre_ne(10, 12), 0.0], [*g.centre_ne(12, 10), 0.0],
+                    [*g.centre_ne(5, 5), 0.0], [50.0, 50.0, 0.0], [*g.centre_ne(10, 12), 0.45]])
+    # level; ditch floor 0.5 m down; lethal; unmapped; outside the map; the floor's own height
+    assert cm.level_at(pts, tol_m=0.2).tolist() == [True, False, False, True, True, True]

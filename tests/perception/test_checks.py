@@ -10,6 +10,7 @@ from perception_synth import CAM_HEIGHT_M, K, relative_from_depth, scene_depth, 
 
 from companion.perception.checks import (
     consensus,
+    fit_ground_plane,
     fit_health_check,
     ground_plane_check,
     rangefinder_check,
@@ -162,3 +163,50 @@ def test_estimator_without_scale_returns_an_all_invalid_map(rng):
     assert not dm.valid.any() and np.isnan(dm.depth_m).all()
     assert any("no usable metric scale" in r for r in est.status.reasons)
     assert est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M).verdict is Verdict.FAILED
+
+
+def _ditch_scene(scale_error: float = 1.0) -> tuple[DepthMap, float]:
+    """The level camera 1 m up, its lower image mostly over a flat-bottomed ditch 0.7 m deep that
+    starts 1.3 m ahead on the right two thirds of the image (a rover stopped in front of it)."""
+    z = scene_depth().copy()
+    v = np.arange(K.height, dtype=np.float64)[:, None] * np.ones((1, K.width))
+    u = np.ones((K.height, 1)) * np.arange(K.width, dtype=np.float64)[None, :]
+    dv = v - K.cy
+    with np.errstate(divide="ignore"):
+        floor = np.where(dv > 0, K.fy * (CAM_HEIGHT_M + 0.7) / dv, np.inf)
+    ditch = (z < 12.0) & (z > 1.3) & (u > K.width / 3) & (floor < 12.0)
+    z[ditch] = floor[ditch]
+    z = z * scale_error
+    valid = z < 20.0
+    z = np.where(valid, z, np.nan).astype(np.float32)
+    return DepthMap(0.0, z, np.full(z.shape, 0.05, np.float32), valid, K, T_WORLD_CAM, "test"), 1.3
+
+
+def test_a_ditch_the_map_knows_is_kept_out_of_the_ground_plane_check_and_a_scale_error_still_shows() -> None:
+    from companion.perception.ground_prior import level_ground_mask
+
+    cfg = ChecksConfig(ground_tolerance_rel=0.2)
+    dm, start = _ditch_scene()
+    # unmasked, the ditch floor outnumbers the strip of level ground: a false disagreement
+    assert ground_plane_check(dm, cfg, CAM_HEIGHT_M).result is CheckResult.DISAGREE
+
+    def level_at(p: np.ndarray) -> np.ndarray:
+        # the map knows the ditch (world north = camera z, east = camera x): north beyond 1.3 m,
+        # right of the image's first third
+        right = p[:, 1] > (K.width / 3 - K.cx) * p[:, 0] / K.fx
+        return ~((p[:, 0] > start) & right)
+
+    R_ground_cam = T_WORLD_CAM[:3, :3]  # level camera: gravity is the ground's normal
+    mask = level_ground_mask(K, R_ground_cam, CAM_HEIGHT_M, T_WORLD_CAM, level_at)
+    assert mask[: int(0.6 * K.height)].all()  # above the lower region nothing is assumed
+    assert not mask[-1, -1] and mask[-1, 0]  # ditch right, level ground left
+    check = ground_plane_check(dm, cfg, CAM_HEIGHT_M,
+                               plane=fit_ground_plane(dm, cfg, scale_hint_m=CAM_HEIGHT_M, pixel_mask=mask))
+    assert check.result is CheckResult.AGREE
+    assert check.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
+    # the mask does not depend on the depth: a scale error is still refuted on the level pixels
+    bad, _ = _ditch_scene(scale_error=1.4)
+    est = MetricDepthEstimator(DepthConfig())
+    cons = est.check_scale(bad, mounting_height_m=CAM_HEIGHT_M, ground_mask=mask)
+    gp = next(c for c in cons.checks if c.name == "ground_plane")
+    assert gp.result is CheckResult.DISAGREE and gp.values["ratio"] == pytest.approx(1.4, rel=0.03)

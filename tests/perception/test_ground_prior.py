@@ -35,3 +35,24 @@ def test_camera_looking_up_gives_no_ground_and_bad_height_is_rejected():
     assert len(flat_ground_points(K, R_bc, 1.0, 0.0)) == 0
     with pytest.raises(ContractError, match="height above ground"):
         flat_ground_points(K, R_bc, 0.0, 0.0)
+
+
+def test_the_prior_skips_pixels_the_map_says_are_not_level_ground() -> None:
+    from companion.perception.ground_prior import level_ground_mask
+
+    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    R = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])  # level camera: world north = z, east = x, down = y
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[2, 3] = -0.5
+
+    def level_at(p: np.ndarray) -> np.ndarray:
+        assert np.allclose(p[:, 2], 0.0)  # the hits lie on the ground plane 0.5 m below the camera
+        return p[:, 1] < 0.0  # the map: the ground east of the camera's axis is not level
+
+    mask = level_ground_mask(K, R, 0.5, T, level_at)
+    full = flat_ground_points(K, R, 0.5, 0.0)
+    kept = flat_ground_points(K, R, 0.5, 0.0, pixel_mask=mask)
+    assert 0 < len(kept) < len(full)
+    assert np.all(kept.uv_px[:, 0] < K.cx + 4)  # only the west (left) half of the image is left
+    assert np.all(mask[:100])  # nothing is assumed above the lower region
