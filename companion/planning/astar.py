@@ -224,7 +224,8 @@ def astar_to_beyond(cost: NDArray, start: tuple[int, int], goal_ij: tuple[float,
     """
     c = np.ascontiguousarray(cost, dtype=np.float64)
     gi, gj = float(goal_ij[0]), float(goal_ij[1])
-    if 0 <= gi < c.shape[0] and 0 <= gj < c.shape[1]:
+    # cell k spans fractional coordinates [k - 0.5, k + 0.5) (GridSpec.frac_cell_of: centres at integers)
+    if -0.5 <= gi < c.shape[0] - 0.5 and -0.5 <= gj < c.shape[1] - 0.5:
         raise PlanningError(f"goal cell ({gi:.1f}, {gj:.1f}) lies inside the map: use astar")
     i, j = int(start[0]), int(start[1])
     _check_query(c, (i, j), (i, j))

@@ -225,6 +225,17 @@ def test_a_goal_beyond_the_map_is_approached_round_the_side_that_leads_there() -
         assert e[0] == n - 1 or e[1] == (n - 1 if right else 0)  # by the top or the goal's side
 
 
+def test_a_goal_just_beyond_the_edge_is_beyond_for_the_planner_too() -> None:
+    # the goal 0.05 m past the map's last cell boundary: GridSpec.cell_of puts it outside, and its
+    # fractional cell coordinate (centres at integers) is 0.25 cells inside the last centre + 0.5
+    cm = _costmap_from(np.ones((60, 60)))
+    g = cm.grid
+    edge_n = (g.origin_i + g.size) * g.resolution_m
+    res = Planner(PlanningConfig(), VehicleConfig()).plan(cm, (0.0, 0.0, 0.0), (edge_n + 0.05, 0.0), 0.0)
+    assert not res.goal_reached_in_map
+    assert res.cells[-1][0] == g.size - 1
+
+
 def test_goal_outside_the_map_gives_an_intermediate_goal_at_the_edge() -> None:
     cm = _costmap_from(np.ones((60, 60)))
     res = Planner(PlanningConfig(), VehicleConfig()).plan(cm, (0.0, 0.0, 0.0), (100.0, 0.0), 0.0)
