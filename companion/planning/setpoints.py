@@ -28,8 +28,9 @@ is a lethal cell, and the vehicle's centre has to stop where its inflation begin
 
 and further limited by the cruise speed, by braking to the path's end (``v <= sqrt(2 a d)``), by
 the corners ahead (``v <= sqrt(a_lat R_corner)``, R from :func:`~companion.planning.astar.corner_radii`),
-and by what the newest costmap has straight ahead: the same stopping rule with ``R`` = the distance the
-body can move along the commanded direction before it touches a lethal cell, and ``stop_margin_m`` as
+and by what the newest costmap has ahead: the same stopping rule with ``R`` = the distance the body
+can move along the commanded direction (a car: along the turning-radius arc it sweeps from its
+heading to that direction, then straight) before it touches a lethal cell, and ``stop_margin_m`` as
 the margin (the path was planned on an older map; a ditch flagged late, or a route that now doubles
 back, must not be driven into while the planner turns the vehicle away).
 
@@ -197,27 +198,40 @@ def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray
 
 
 def free_run_m(clearance: NDArray, grid: "GridSpec", p_ne: NDArray, direction_ne: NDArray, body_radius_m: float,
-               max_m: float) -> float:
-    """Distance [m] the body (radius ``body_radius_m``) can move from ``p_ne`` along the unit
-    ``direction_ne`` before it touches a lethal cell (``clearance``: the costmap's distance to the
-    nearest one), up to ``max_m``. A body already nearer than its radius may move while it does not
-    close in (leaving is allowed, as in :func:`turn_arc_clear`). Sampled every half cell; outside the
-    grid counts as free.
+               max_m: float, yaw_rad: float | None = None, turn_radius_m: float = 0.0) -> float:
+    """Distance [m] the body (radius ``body_radius_m``) can move from ``p_ne`` before it touches a
+    lethal cell (``clearance``: the costmap's distance to the nearest one), up to ``max_m``: along
+    the unit ``direction_ne``, or, for a car (``yaw_rad`` and ``turn_radius_m`` > 0), along what it
+    sweeps steering there: an arc of the turning radius from its heading until it points along
+    ``direction_ne``, then straight on. A body already nearer than its radius may move while it does
+    not close in (leaving is allowed, as in :func:`turn_arc_clear`). Sampled every half cell;
+    outside the grid counts as free.
     """
     p = np.asarray(p_ne, dtype=np.float64)
     d = np.asarray(direction_ne, dtype=np.float64)
     step = 0.5 * grid.resolution_m
+    n = int(math.ceil(max_m / step))
+    s = np.minimum(np.arange(n + 1) * step, max_m)
+    if yaw_rad is not None and turn_radius_m > 0:
+        err = _wrap(math.atan2(d[1], d[0]) - yaw_rad)
+        side = 1.0 if err >= 0 else -1.0
+        c = p + side * turn_radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
+        arc = np.minimum(s, abs(err) * turn_radius_m)  # arc length done, then straight along d
+        psi = yaw_rad + side * arc / turn_radius_m
+        q = c[None, :] - side * turn_radius_m * np.stack([-np.sin(psi), np.cos(psi)], axis=1)
+        q += (s - arc)[:, None] * d[None, :]
+    else:
+        q = p[None, :] + s[:, None] * d[None, :]
     limit = None
-    for k in range(int(math.ceil(max_m / step)) + 1):
-        s = min(k * step, max_m)
-        i, j = grid.cell_of(float(p[0] + s * d[0]), float(p[1] + s * d[1]))
+    for k in range(n + 1):
+        i, j = grid.cell_of(float(q[k, 0]), float(q[k, 1]))
         if not grid.contains(i, j):
             continue
-        c = float(clearance[i, j])
+        c_k = float(clearance[i, j])
         if limit is None:
-            limit = min(body_radius_m, c - step)
-        if c < limit:
-            return s
+            limit = min(body_radius_m, c_k - step)
+        if c_k < limit:
+            return float(s[k])
     return max_m
 
 
@@ -306,16 +320,20 @@ class SetpointGenerator:
                     v = min(v, math.sqrt(v_corner**2 + 2.0 * a * d_ahead))
         return max(v, 0.0)
 
-    def _mapped_stop_speed(self, costmap: "Costmap", p_ne: NDArray, direction: NDArray) -> float:
+    def _mapped_stop_speed(self, costmap: "Costmap", p_ne: NDArray, direction: NDArray,
+                           yaw_rad: float | None = None) -> float:
         """The speed [m/s] from which the vehicle stops, after the latency and with ``stop_margin_m``
-        to spare, before its body touches a lethal cell of ``costmap`` straight along ``direction``.
+        to spare, before its body touches a lethal cell of ``costmap`` along ``direction`` (a rover
+        with its ``yaw_rad``: along the turning-radius arc it sweeps to get there, then straight).
         The path keeps clear of what the map knew when it was planned; this holds for what the newest
         map knows now, before the planner has turned the vehicle away (a ditch seen late, a route that
         now doubles back)."""
         a = self.vehicle.max_accel_m_s2
         reach = self.planning.latency_s * self.vehicle.max_speed_m_s + self.vehicle.max_speed_m_s ** 2 / (2.0 * a)
+        car = self.vehicle.kind == "rover" and yaw_rad is not None
         run = free_run_m(costmap.clearance_m, costmap.grid, p_ne, direction, self.vehicle.footprint_radius_m,
-                         reach + self.planning.stop_margin_m)
+                         reach + self.planning.stop_margin_m, yaw_rad if car else None,
+                         self.vehicle.turning_radius_m if car else 0.0)
         v = max_safe_speed(run, self.planning.latency_s, a, self.planning.stop_margin_m)
         if v <= 1e-3:
             self.stop_reason = f"mapped obstacle {run:.1f} m ahead"
@@ -515,7 +533,8 @@ class SetpointGenerator:
                 return _reverse_setpoint(stamp_s, p, v, math.atan2(direction[1], direction[0]))
         v_h = min(v, dist / max(self.planning.latency_s, 0.1)) if dist < lookahead else v
         if costmap is not None and v_h > 0:
-            v_h = min(v_h, self._mapped_stop_speed(costmap, p[:2], direction))
+            v_h = min(v_h, self._mapped_stop_speed(costmap, p[:2], direction,
+                                                   None if yaw_rad is None else float(yaw_rad)))
         if v_h > 1e-3:
             self.stop_reason = None
         vel_ne = direction * v_h

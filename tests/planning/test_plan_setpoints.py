@@ -453,3 +453,29 @@ def test_backing_up_for_blocked_turns_is_budgeted_until_the_vehicle_drives_on() 
     far = Path(0.0, np.array([[0.5, 5.0], [0.0, 5.0]]), np.zeros(2), 0.5)
     gen.step(far, (0.5, 5.0, 0.0), 6.0, 30.0, math.pi, cm, track)
     assert gen.step(back_path(4.0), (4.0, 5.0, 0.0), 9.0, 30.0, 0.0, cm, track).velocity_ned_m_s[0] < 0
+
+
+def test_a_car_steering_away_from_a_ditch_is_slowed_by_the_arc_it_sweeps_not_the_ray_it_aims_along() -> None:
+    from companion.planning.setpoints import free_run_m
+
+    # a ditch lethal from 1.6 m ahead (north), the carrot 40 deg to the right, along
+    # its edge: the ray towards the carrot is clear, but a car with a 0.9 m turning radius sweeps
+    # forward into the rim before it points there
+    cm = _lethal_costmap([(6.6, 7.2, 0.0, 10.0)])
+    p, yaw = np.array([5.0, 3.0]), 0.0
+    d = np.array([math.cos(math.radians(40)), math.sin(math.radians(40))])
+    ray = free_run_m(cm.clearance_m, cm.grid, p, d, 0.35, 3.0)
+    arc = free_run_m(cm.clearance_m, cm.grid, p, d, 0.35, 3.0, yaw, 0.9)
+    assert arc < ray - 0.1  # the swept arc meets the ditch sooner than the straight ray
+    # straight ahead (no steering) the arc and the ray agree
+    assert free_run_m(cm.clearance_m, cm.grid, p, np.array([1.0, 0.0]), 0.35, 3.0, yaw, 0.9) == pytest.approx(
+        free_run_m(cm.clearance_m, cm.grid, p, np.array([1.0, 0.0]), 0.35, 3.0), abs=1e-9)
+    planning = PlanningConfig(latency_s=0.25, stop_margin_m=0.5)
+    vehicle = VehicleConfig(kind="rover", max_speed_m_s=2.0, max_accel_m_s2=1.0, footprint_radius_m=0.35,
+                            turning_radius_m=0.9)
+    gen = SetpointGenerator(planning, vehicle)
+    along = Path(0.0, np.array([p, p + 6.0 * d]), np.zeros(2), 6.0)
+    v_car = float(np.hypot(*gen.step(along, (5.0, 3.0, 0.0), 0.0, 30.0, yaw, costmap=cm).velocity_ned_m_s[:2]))
+    v_aligned = float(np.hypot(*gen.step(along, (5.0, 3.0, 0.0), 0.1, 30.0, math.radians(40),
+                                         costmap=cm).velocity_ned_m_s[:2]))
+    assert v_car < v_aligned
