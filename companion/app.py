@@ -692,7 +692,8 @@ class Daemon:
         and why as far as the setpoint generator knows (boxed in, no route, no trusted range)."""
         stalled = self._progress.update(now, st.position_ned_m[:2], decision.action is not Action.HOLD)
         if stalled is not None:
-            why = self.setpoints.stop_reason or ("no route" if self._planner_failing else "reason unknown")
+            why = self.setpoints.stop_reason or ("no route" if self._planner_failing else
+                                                 "moving but not getting anywhere (turning, or to and fro)")
             text = f"STUCK {stalled:.0f}s: {why}"
             log.warning("%s", text)
             self.link.statustext(text, severity=4)
