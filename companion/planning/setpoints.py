@@ -2,8 +2,8 @@
 
 The generator returns :class:`~companion.types.Setpoint` objects for SET_POSITION_TARGET_LOCAL_NED
 (frame LOCAL_NED), never sends them; the safety gate filters them and the MAVLink layer transports
-them. Its only state is how long the current sharp turn has found every way blocked and where
-backing out (no route) began.
+them. Its state: how long the current sharp turn has found every way blocked, where backing up
+(for a blocked turn, or with no route) began, and why the latest setpoint stands still.
 
 type_mask (ArduPilot; set bit = ignore):
 
@@ -197,6 +197,16 @@ def chord_is_clear(cost: NDArray, grid: "GridSpec", a_ne: NDArray, b_ne: NDArray
     return True
 
 
+def arc_points(p_ne: NDArray, yaw_rad: float, turn_rad: float, radius_m: float, arc_m: NDArray) -> NDArray[np.float64]:
+    """Points ``[N, 2]`` a car at ``p_ne`` heading ``yaw_rad`` reaches after ``arc_m`` ``[N]`` metres on
+    its turning circle of ``radius_m``, turning the way ``turn_rad`` says (> 0: right, yaw increasing)."""
+    side = 1.0 if turn_rad >= 0 else -1.0
+    # centre of the turning circle: a radius to the right (side +1) or left of the heading
+    c = np.asarray(p_ne, dtype=np.float64) + side * radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
+    psi = yaw_rad + side * np.asarray(arc_m, dtype=np.float64) / radius_m
+    return c[None, :] - side * radius_m * np.stack([-np.sin(psi), np.cos(psi)], axis=1)
+
+
 def free_run_m(clearance: NDArray, grid: "GridSpec", p_ne: NDArray, direction_ne: NDArray, body_radius_m: float,
                max_m: float, yaw_rad: float | None = None, turn_radius_m: float = 0.0) -> float:
     """Distance [m] the body (radius ``body_radius_m``) can move from ``p_ne`` before it touches a
@@ -214,12 +224,8 @@ def free_run_m(clearance: NDArray, grid: "GridSpec", p_ne: NDArray, direction_ne
     s = np.minimum(np.arange(n + 1) * step, max_m)
     if yaw_rad is not None and turn_radius_m > 0:
         err = _wrap(math.atan2(d[1], d[0]) - yaw_rad)
-        side = 1.0 if err >= 0 else -1.0
-        c = p + side * turn_radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
         arc = np.minimum(s, abs(err) * turn_radius_m)  # arc length done, then straight along d
-        psi = yaw_rad + side * arc / turn_radius_m
-        q = c[None, :] - side * turn_radius_m * np.stack([-np.sin(psi), np.cos(psi)], axis=1)
-        q += (s - arc)[:, None] * d[None, :]
+        q = arc_points(p, yaw_rad, err, turn_radius_m, arc) + (s - arc)[:, None] * d[None, :]
     else:
         q = p[None, :] + s[:, None] * d[None, :]
     limit = None
@@ -245,15 +251,11 @@ def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: floa
     not bring it closer to the obstacle than where it starts (inside an inflation, turning *into* the
     obstacle must not count as clear).
     """
-    side = 1.0 if turn_rad >= 0 else -1.0
-    # centre of the turning circle: a radius to the right (side +1) or left of the heading
-    c = np.asarray(p_ne, dtype=np.float64) + side * radius_m * np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
     n = max(int(math.ceil(abs(turn_rad) * radius_m / (0.5 * grid.resolution_m))), 1)
+    qs = arc_points(p_ne, yaw_rad, turn_rad, radius_m, abs(turn_rad) * radius_m * np.arange(n + 1) / n)
     left_start = False
     c0 = None
-    for k in range(n + 1):
-        psi = yaw_rad + turn_rad * (k / n)
-        q = c - side * radius_m * np.array([-math.sin(psi), math.cos(psi)])
+    for q in qs:
         i, j = grid.cell_of(float(q[0]), float(q[1]))
         if not grid.contains(i, j):
             continue
@@ -269,8 +271,8 @@ def turn_arc_clear(cost: NDArray, grid: "GridSpec", p_ne: NDArray, yaw_rad: floa
 
 
 def _reverse_setpoint(stamp_s: float, p_ned: NDArray, v: float, yaw_rad: float) -> Setpoint:
-    """A rover's "move at ``v`` along the heading, holding it" (v < 0: back up; 0: stop) in ArduPilot's
-    encoding: velocity ``(v, 0, 0)`` with the current yaw (see the module doc)."""
+    """A rover's "move at ``v`` along the heading" (v < 0: back up; 0: stop) in ArduPilot's encoding:
+    velocity ``(v, 0, 0)`` with ``yaw_rad``, the heading to hold or steer to (see the module doc)."""
     return Setpoint(stamp_s, (float(p_ned[0]), float(p_ned[1]), float(p_ned[2])), (v, 0.0, 0.0), float(yaw_rad),
                     ROVER_MASK_VEL_YAW)
 
@@ -431,13 +433,14 @@ class SetpointGenerator:
         p = np.asarray(position_ned_m, dtype=np.float64)
         if self._back_out_from_ne is None:
             self._back_out_from_ne = p[:2].copy()
-        v, yaw = 0.0, yaw_rad
-        self.stop_reason = f"no route: backed out {self.planning.no_route_back_up_m:.1f} m"
+        v, yaw, why = 0.0, yaw_rad, f"no route: backed out {self.planning.no_route_back_up_m:.1f} m"
         if float(np.hypot(*(p[:2] - self._back_out_from_ne))) < self.planning.no_route_back_up_m:
             back_yaw = self._reverse_heading(costmap, self._bare_footprint_cost(costmap), p[:2], yaw_rad, track_ne_m)
-            self.stop_reason = "no route, and no way back" if back_yaw is None else None
-            if back_yaw is not None:
-                v, yaw = -self.planning.sharp_turn_speed_m_s, back_yaw
+            if back_yaw is None:
+                why = "no route, and no way back"
+            else:
+                v, yaw, why = -self.planning.sharp_turn_speed_m_s, back_yaw, None
+        self.stop_reason = why
         return _reverse_setpoint(stamp_s, p, v, yaw)
 
     def _bare_footprint_cost(self, costmap: "Costmap") -> NDArray[np.float32]:
