@@ -7,7 +7,11 @@ them. Its state: how long the current sharp turn has found every way blocked, wh
 
 type_mask (ArduPilot; set bit = ignore):
 
-- copter: position + velocity + yaw (2496); the velocity is ArduPilot's feed-forward;
+- copter: position + velocity + yaw (2496); the velocity is ArduPilot's feed-forward. While it
+  moves the position is the vehicle's own (ArduPilot then advances it with the velocity): its
+  position controller adds the position error x PSC_POSXY_P (1/s) to the feed-forward, so a target
+  at the carrot, a lookahead ahead, flew the copter at cruise + about 1.3 m/s, past every speed limit
+  below. At the end of the path the position is the path's end, so the copter settles on it;
 - rover: velocity only (3559) while moving, velocity + yaw (2535) with zero velocity when stopped.
   With a position ArduPilot Rover ignores velocity and yaw, and a velocity target stops the rover by
   itself 3 s after the stream ends, which is the safer failure. Velocity *with* a yaw (or yaw rate)
@@ -525,7 +529,8 @@ class SetpointGenerator:
         carrot_ne, carrot_down, tangent = point_at(w, path.down_m, prog.s_m + lookahead)
         to_carrot = carrot_ne - p[:2]
         dist = float(np.hypot(*to_carrot))
-        if prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m:
+        at_end = prog.remaining_m <= self.planning.goal_tolerance_m and dist <= self.planning.goal_tolerance_m
+        if at_end:
             v = 0.0
             self.stop_reason = "at the end of the path"
         direction = to_carrot / dist if dist > 1e-6 else tangent
@@ -545,7 +550,10 @@ class SetpointGenerator:
             dz = carrot_down - p[2]
             horizon_s = max(dist / max(v_h, 0.1), 0.5)
             vd = float(np.clip(dz / horizon_s, -self.planning.max_climb_m_s, self.planning.max_climb_m_s))
-            target = (float(carrot_ne[0]), float(carrot_ne[1]), float(carrot_down))
+            if at_end:  # settle on it
+                target = (float(carrot_ne[0]), float(carrot_ne[1]), float(carrot_down))
+            else:  # the feed-forward flies (or stops it here); a position ahead would add to it
+                target = (float(p[0]), float(p[1]), float(p[2]))
         else:
             vd = 0.0
             target = (float(carrot_ne[0]), float(carrot_ne[1]), float(p[2]))

@@ -28,7 +28,7 @@ class SafetyConfig:
     geofence_max_height_m: float = 0.0  # height above the EKF origin allowed; 0 = no ceiling [m]
     guided_mode_names: tuple[str, ...] = ("GUIDED",)  # modes in which the companion may command motion
     hold_with_mode_change: bool = False  # HOLD by switching to BRAKE/HOLD mode too (else a hold target in GUIDED)
-    position_horizon_s: float = 1.0  # a position target may lead the vehicle by at most speed limit x this [s]
+    position_horizon_s: float = 1.0  # a position target may lead by (speed limit - feed-forward) x this (1 / PSC_POSXY_P) [s]
     descent_max_obstacle_m: float = 0.15  # anything taller than this under the vehicle refuses descent [m]
     descent_min_known_fraction: float = 0.8  # share of the landing disc that must be mapped [-]
     descent_max_ground_sigma_m: float = 0.15  # ground below less certain than this refuses descent [m]

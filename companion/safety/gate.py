@@ -17,6 +17,12 @@ holds *without* a mode change and sends nothing.
 Hold actions: a position target at the current position with zero velocity (it never times out in
 ArduPilot, so a dead daemon leaves the vehicle holding) and, when ``hold_with_mode_change`` is set or
 at shutdown, the mode BRAKE (copter, 17) or HOLD (rover, 4).
+
+Speed of a position target: ArduPilot's position controller flies feed-forward velocity + the
+position error x PSC_POSXY_P (1/s by default). A position target ``d`` metres ahead with a
+feed-forward ``v`` makes the vehicle fly at about ``v + d / position_horizon_s``, so the lead allowed
+is what the speed limit leaves after the feed-forward: ``(v_max - |v|) x position_horizon_s`` (all of
+``v_max x position_horizon_s`` for a position-only target).
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ from companion.types import Action, GateDecision, ScaleConsensus, Setpoint, Verd
 from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
+
+VELOCITY_IGNORE = 0b111000  # type_mask bits 3-5: the target's velocity is ignored
 
 # MAV_SEVERITY
 SEVERITY_CRITICAL = 2
@@ -250,7 +258,8 @@ def filter_setpoint(setpoint: Setpoint, decision: GateDecision, position_ned_m: 
     pn, pe, pd = setpoint.position_ned_m
     if position_ned_m is not None:
         cn, ce, cd = position_ned_m
-        lead = max(vmax * horizon_s, 0.0)
+        feed_forward = 0.0 if setpoint.type_mask & VELOCITY_IGNORE == VELOCITY_IGNORE else min(speed, vmax)
+        lead = max((vmax - feed_forward) * horizon_s, 0.0)  # see the module doc
         dn, de, dd = pn - cn, pe - ce, pd - cd
         if not decision.allow_descent:
             dd = min(dd, 0.0)

@@ -17,7 +17,8 @@ from companion.planning.setpoints import (
     project_on_path,
     trusted_range_m,
 )
-from companion.types import CameraIntrinsics, DepthMap, Path
+from companion.safety.gate import filter_setpoint
+from companion.types import Action, CameraIntrinsics, DepthMap, GateDecision, Path
 from companion.vehicle import VehicleConfig
 
 
@@ -84,8 +85,45 @@ def test_copter_setpoint_carries_height_and_its_mask() -> None:
     gen = SetpointGenerator(PlanningConfig(), VehicleConfig(kind="copter"))
     sp = gen.step(_straight(), (1.0, 0.0, -2.0), 0.0, 20.0)
     assert sp.type_mask == COPTER_MASK_POS_VEL_YAW
-    assert sp.position_ned_m[2] == pytest.approx(-3.0)
+    # moving, the position is the copter's own: the feed-forward flies it (see the next test)
+    assert sp.position_ned_m == pytest.approx((1.0, 0.0, -2.0))
     assert sp.velocity_ned_m_s[2] < 0.0  # climbing towards the path height
+    assert sp.velocity_ned_m_s[0] > 0.5
+    # at the end of the path it settles on the end
+    sp = gen.step(_straight(10.0), (9.8, 0.1, -3.0), 0.0, 20.0)
+    assert sp.velocity_ned_m_s == (0.0, 0.0, 0.0)
+    assert sp.position_ned_m[:2] == pytest.approx((10.0, 0.0))
+
+
+def test_a_copter_flies_no_faster_than_the_speed_limit_through_arduPilots_position_controller() -> None:
+    """Generator -> gate -> the simulator's model of ArduPilot's GUIDED position+velocity control
+    (the target advances with its velocity, velocity = feed-forward + sqrt controller on the position
+    error): the speed flown stays at the limit the generator and the gate computed."""
+    from sitl.vehicle.guidance import copter_accel_command
+
+    vehicle = VehicleConfig(kind="copter", max_speed_m_s=2.0)
+    gen = SetpointGenerator(PlanningConfig(), vehicle)
+    gate_dec = GateDecision(0.0, Action.PROCEED, True, vehicle.max_speed_m_s, ())
+    wp = np.array([[0.0, 0.0], [12.0, 0.0], [12.0, 8.0], [25.0, 8.0]])
+    path = Path(0.0, wp, np.full(len(wp), -3.0), 0.0)
+    p, v = np.array([0.0, 0.0, -3.0]), np.zeros(3)
+    target = None
+    dt, fastest = 0.01, 0.0
+    for k in range(6000):
+        if k % 10 == 0:  # 10 Hz setpoints
+            sp = gen.step(path, tuple(p), k * dt, 100.0)
+            out = filter_setpoint(sp, gate_dec, tuple(p), "copter")
+            target = [np.array(out.position_ned_m), np.array(out.velocity_ned_m_s)]
+        target[0] = target[0] + target[1] * dt
+        a = copter_accel_command(tuple(p), tuple(v), tuple(target[0]), tuple(target[1]), None,
+                                 10.0, 2.5, 1.5, 5.0, 2.5)
+        v = v + np.array(a) * dt
+        p = p + v * dt
+        fastest = max(fastest, float(np.hypot(v[0], v[1])))
+        if np.hypot(*(p[:2] - wp[-1])) < 0.3 and np.hypot(v[0], v[1]) < 0.05:
+            break
+    assert np.hypot(*(p[:2] - wp[-1])) < PlanningConfig().goal_tolerance_m, f"stopped at {p}"
+    assert fastest <= vehicle.max_speed_m_s * 1.05, f"flew {fastest:.2f} m/s under a {vehicle.max_speed_m_s} m/s limit"
 
 
 def test_corner_ahead_limits_speed() -> None:

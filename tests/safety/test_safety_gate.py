@@ -180,6 +180,26 @@ def test_filter_setpoint_never_descends_when_descent_is_refused() -> None:
     assert isinstance(filter_setpoint(_sp(), dec, None, "copter"), HoldCommand)
 
 
+def test_a_position_target_leads_only_by_what_the_speed_limit_leaves_after_the_feed_forward() -> None:
+    # ArduPilot flies feed-forward + position error x PSC_POSXY_P (1/s): a copter sent a carrot 1.3 m
+    # ahead with 2 m/s of feed-forward flew 3.3 m/s under a 2 m/s limit
+    rng = np.random.default_rng(3)
+    here = (1.0, 2.0, -3.0)
+    dec = GateDecision(0.0, Action.PROCEED, True, 2.0, ())
+    for _ in range(500):
+        sp = _sp(tuple(rng.normal(0, 2, 3)), tuple(np.array(here) + rng.normal(0, 3, 3)))
+        out = filter_setpoint(sp, dec, here, "copter", horizon_s=1.0)
+        speed = math.sqrt(sum(v * v for v in out.velocity_ned_m_s))
+        assert speed + math.dist(out.position_ned_m, here) / 1.0 <= 2.0 + 1e-9
+    # at full feed-forward the target is the vehicle's own position
+    out = filter_setpoint(_sp((2.0, 0.0, 0.0), (3.0, 2.0, -3.0)), dec, here, "copter")
+    assert out.position_ned_m == pytest.approx(here)
+    # a position-only target keeps the whole lead: the autopilot's own position loop sets its speed
+    pos_only = Setpoint(0.0, (9.0, 2.0, -3.0), (0.0, 0.0, 0.0), 0.0, COPTER_MASK_POS_VEL_YAW | 0b111000)
+    out = filter_setpoint(pos_only, dec, here, "copter", horizon_s=1.5)
+    assert math.dist(out.position_ned_m, here) == pytest.approx(3.0)
+
+
 def test_filter_setpoint_clamps_speed_and_keeps_allowed_descent() -> None:
     dec = GateDecision(0.0, Action.SLOW, True, 0.5, ("scale degraded",))
     out = filter_setpoint(_sp((3.0, 0.0, 4.0)), dec, (0.0, 0.0, 0.0), "copter")
