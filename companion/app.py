@@ -706,8 +706,9 @@ class Daemon:
         tr = self.out.trusted_range_m.get()
         es = self.estimator.status if hasattr(self, "estimator") else None
         if es is not None and es.fit is not None:
-            log.info("scale: used s=%.4f t=%.4f (fit s=%.4f t=%.4f, %d/%d inliers), verdict %s",
-                     es.scale_used, es.shift_used, es.fit.scale, es.fit.shift, es.fit.n_inliers, es.fit.n_points,
+            log.info("scale: used s=%.4f t=%.4f (fit s=%.4f t=%.4f%s, %d/%d inliers), verdict %s",
+                     es.scale_used, es.shift_used, es.fit.scale, es.fit.shift, " held" if es.fit.shift_held else "",
+                     es.fit.n_inliers, es.fit.n_points,
                      self.out.scale.get().value.verdict.value if self.out.scale.get() else "none")
         log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",

@@ -172,6 +172,7 @@ class ScaleEstimate:
     residual: float
     healthy: bool
     reasons: tuple[str, ...] = ()
+    shift_held: bool = False  # the points did not separate scale from shift: the shift was held at a prior
 
 
 @dataclass(frozen=True, eq=False)

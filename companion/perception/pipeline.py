@@ -5,7 +5,8 @@
 1. edge mask on the inverse depth (:mod:`edges`), made scale-invariant by using the last filtered
    (s, t) when there is one; edge pixels never enter the fit (whatever ``edge_mask`` says) and are
    removed from the output when ``edge_mask`` is on;
-2. robust fit of (s, t) on the sparse points (:func:`fit_scale_shift`);
+2. robust fit of (s, t) on the sparse points (:func:`fit_scale_shift`), holding the filtered shift
+   when the points lie at one depth;
 3. temporal filter (Kalman on (log s, t), or none when ``smoothing`` is off);
 4. metric depth, per-pixel sigma and validity (:mod:`depth_map`).
 
@@ -122,8 +123,9 @@ class MetricDepthEstimator:
         t1 = time.perf_counter()
         ms["mask"] = (t1 - t0) * 1e3
 
-        # 2. fit (edge and invalid pixels excluded)
-        est = fit_scale_shift(inv, points, fit_ok, cfg.fit)
+        # 2. fit (edge and invalid pixels excluded); the filtered shift is held when the points do
+        # not separate scale from shift (all at one depth)
+        est = fit_scale_shift(inv, points, fit_ok, cfg.fit, shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
         t2 = time.perf_counter()
         ms["fit"] = (t2 - t1) * 1e3
 

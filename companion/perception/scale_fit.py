@@ -14,6 +14,15 @@ reweighted least squares (Huber or Tukey) started from the RANSAC inliers; (4) t
 (s, t) from the inliers' residuals: ``cov = sigma_hat^2 (A^T W A)^-1`` with ``sigma_hat^2`` the
 weighted residual variance (so it follows the real spread even when the points' sigmas are off).
 
+A scale-and-shift fit needs points at different depths. When they all lie at about one depth (a
+hovering copter facing a trunk) the two are not separable: the fit's scale is uncertain beyond
+``max_scale_sigma_rel`` or the spread is degenerate, though ``s r + t`` at that depth is well pinned.
+Given ``shift_prior`` (the temporal filter's shift), the fit then holds the shift there and fits the
+scale alone (``shift_held=True``; the shift's variance is returned as ``HELD_SHIFT_VAR``, so a
+filter learns nothing about it from this fit) instead of reporting no scale: without it a vehicle
+that stopped in front of one surface could never get a scale back, since only moving gives
+points at other depths.
+
 Failure is reported, never raised, for data problems: the returned :class:`ScaleEstimate` is
 ``healthy=False`` with reasons (too few points, too few inliers, degenerate spread, large residual,
 uncertain scale). Contract violations (shapes) raise :class:`ContractError`.
@@ -23,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 
 import numba
 import numpy as np
@@ -35,6 +45,7 @@ from companion.types import RelativeDepth, ScaleEstimate, SparsePoints
 log = logging.getLogger(__name__)
 
 NAN_COV = ((math.nan, math.nan), (math.nan, math.nan))
+HELD_SHIFT_VAR = 1.0  # variance of a held shift [1/m^2]: orders above any fitted one (1e-4 to 1e-2)
 
 
 def sample_bilinear(
@@ -289,6 +300,7 @@ def fit_scale_shift(
     valid_mask: NDArray | None = None,
     cfg: ScaleFitConfig | None = None,
     use_numba: bool = True,
+    shift_prior: float | None = None,
 ) -> ScaleEstimate:
     """Fit metric inverse depth = ``s * rel + t`` to sparse metric points, robustly.
 
@@ -298,6 +310,7 @@ def fit_scale_shift(
     Returns a :class:`ScaleEstimate`; ``residual`` is the RMS relative inverse-depth residual of the
     inliers (``(s r + t) z - 1``, about the relative depth error). ``n_points`` counts the usable points.
     ``use_numba=False`` runs the plain numpy statement of the same core (agreement tests).
+    ``shift_prior`` [1/m]: the shift to hold when the points do not separate scale from shift (module doc).
     """
     cfg = cfg or ScaleFitConfig()
     inv = rel.inv_depth if isinstance(rel, RelativeDepth) else np.asarray(rel)
@@ -324,9 +337,46 @@ def fit_scale_shift(
         reasons.append(f"too few usable points: {n} < {cfg.min_points} (of {n_total}; the rest off-image, "
                        f"on edges/invalid pixels or outside {cfg.min_depth_m}-{cfg.max_depth_m} m)")
         return _unhealthy(n, reasons)
+    can_hold = not scale_only and shift_prior is not None and math.isfinite(shift_prior)
     if float(np.std(x)) < cfg.min_rel_spread and not scale_only:
+        if can_hold:
+            return _fit_held_shift(x, y, sig, n, float(shift_prior), cfg, use_numba)  # type: ignore[arg-type]
         reasons.append(f"degenerate: relative depth spread {np.std(x):.3g} < {cfg.min_rel_spread:g} at the points")
         return _unhealthy(n, reasons)
+    est = _fit(x, y, sig, n, scale_only, cfg, use_numba)
+    if can_hold and est.reasons and all(r.startswith(SIGMA_REASON) for r in est.reasons):
+        held = _fit_held_shift(x, y, sig, n, float(shift_prior), cfg, use_numba)  # type: ignore[arg-type]
+        if held.healthy:
+            return held
+    return est
+
+
+SIGMA_REASON = "scale 1-sigma"
+
+
+def _fit_held_shift(x: NDArray, y: NDArray, sig: NDArray, n: int, shift: float, cfg: ScaleFitConfig,
+                    use_numba: bool) -> ScaleEstimate:
+    """Scale alone, with the shift held at ``shift`` (see the module doc)."""
+    est = _fit(x, y - shift, sig, n, True, cfg, use_numba)
+    if not math.isfinite(est.scale):
+        return est
+    s = est.scale
+    u = (s * x + shift - y) / sig
+    close = np.abs(u) < cfg.ransac_threshold
+    rel = (s * x[close] + shift - y[close]) / y[close]
+    residual = float(np.sqrt(np.mean(rel * rel))) if rel.size else math.nan
+    reasons = [r for r in est.reasons if not r.startswith("RMS relative residual")]
+    if not residual <= cfg.max_residual_rel:
+        reasons.append(f"RMS relative residual {residual:.3f} > {cfg.max_residual_rel:.3f}")
+    cov = ((est.cov_2x2[0][0], 0.0), (0.0, HELD_SHIFT_VAR))
+    return replace(est, shift=shift, cov_2x2=cov, residual=residual, healthy=not reasons, reasons=tuple(reasons),
+                   shift_held=True)
+
+
+def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: ScaleFitConfig,
+         use_numba: bool) -> ScaleEstimate:
+    """RANSAC + IRLS on the usable points and the health verdict."""
+    reasons: list[str] = []
 
     # hypotheses: index pairs drawn here (numpy's seeded generator), evaluated in the core
     rng = np.random.default_rng(cfg.ransac_seed)
@@ -360,7 +410,7 @@ def fit_scale_shift(
         reasons.append(f"RMS relative residual {residual:.3f} > {cfg.max_residual_rel:.3f}")
     s_sigma_rel = math.sqrt(max(cov[0, 0], 0.0)) / abs(s) if s else math.inf
     if not np.all(np.isfinite(cov)) or s_sigma_rel > cfg.max_scale_sigma_rel:
-        reasons.append(f"scale 1-sigma {s_sigma_rel:.1%} of the scale > {cfg.max_scale_sigma_rel:.0%}")
+        reasons.append(f"{SIGMA_REASON} {s_sigma_rel:.1%} of the scale > {cfg.max_scale_sigma_rel:.0%}")
     healthy = not reasons
     if not healthy:
         log.debug("scale fit unhealthy: %s", "; ".join(reasons))

@@ -18,7 +18,7 @@ from companion.perception.checks import (
 )
 from companion.perception.config import ChecksConfig, DepthConfig
 from companion.perception.pipeline import MetricDepthEstimator
-from companion.types import CheckResult, DepthMap, RelativeDepth, ScaleCheck, ScaleEstimate, Verdict
+from companion.types import CheckResult, DepthMap, RelativeDepth, ScaleCheck, ScaleEstimate, SparsePoints, Verdict
 
 # camera optical frame (x right, y down, z forward) with a level camera: NED down = camera +y
 T_WORLD_CAM = np.array([[0.0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, -CAM_HEIGHT_M], [0, 0, 0, 1]])
@@ -210,3 +210,24 @@ def test_a_ditch_the_map_knows_is_kept_out_of_the_ground_plane_check_and_a_scale
     cons = est.check_scale(bad, mounting_height_m=CAM_HEIGHT_M, ground_mask=mask)
     gp = next(c for c in cons.checks if c.name == "ground_plane")
     assert gp.result is CheckResult.DISAGREE and gp.values["ratio"] == pytest.approx(1.4, rel=0.03)
+
+
+def test_a_vehicle_stopped_facing_one_surface_keeps_its_scale(rng):
+    """Points all on the box at 3 m (a copter holding in front of a trunk): scale and shift are not
+    separable, and without the held shift the scale went stale after a second and never came back,
+    since only moving gives points at other depths."""
+    est = MetricDepthEstimator(DepthConfig())
+    _frames(est, 5, rng)
+    z = scene_depth()
+    rel = relative_from_depth(z, 0.04, 0.015)
+    h, w = z.shape
+    for k in range(30):  # three seconds
+        n = 120
+        u, v = rng.uniform(0.42 * w, 0.58 * w, n), rng.uniform(0.32 * h, 0.68 * h, n)
+        zt = z[v.astype(int), u.astype(int)]
+        pts = SparsePoints(0.0, np.stack([u, v], 1), zt * (1.0 + 0.02 * rng.standard_normal(n)), 0.02 * zt)
+        dm = est.update(RelativeDepth(1.0 + 0.1 * k, rel, "synthetic"), pts, T_WORLD_CAM, K)
+        assert est.status.usable, est.status.reasons
+        assert est.status.fit.shift_held
+    assert np.nanmedian(dm.depth_m[int(0.35 * h):int(0.65 * h), int(0.45 * w):int(0.55 * w)]) == pytest.approx(3.0, rel=0.02)
+    assert np.median(np.abs(dm.depth_m[dm.valid] / z[dm.valid] - 1.0)) < 0.02

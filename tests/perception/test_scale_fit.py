@@ -135,3 +135,37 @@ def test_numba_core_agrees_with_the_numpy_statement(mode, loss):
         assert a.shift == pytest.approx(b.shift, rel=1e-7, abs=1e-12)
         np.testing.assert_allclose(np.array(a.cov_2x2), np.array(b.cov_2x2), rtol=1e-6, atol=1e-18)
         assert a.residual == pytest.approx(b.residual, rel=1e-9)
+
+
+def _points_on_the_box(z, rng, n=120, noise_rel=0.02):
+    """Points on the box at 3 m only: one depth, so scale and shift are not separable."""
+    h, w = z.shape
+    u = rng.uniform(0.42 * w, 0.58 * w, n)
+    v = rng.uniform(0.32 * h, 0.68 * h, n)
+    zt = z[v.astype(int), u.astype(int)]
+    return SparsePoints(0.0, np.stack([u, v], 1), zt * (1.0 + noise_rel * rng.standard_normal(n)), noise_rel * zt)
+
+
+def test_points_at_one_depth_hold_the_shift_given_a_prior_and_pin_the_depth_there(rng):
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, T0)
+    pts = _points_on_the_box(z, rng)
+    alone = fit_scale_shift(relmap, pts, None, ScaleFitConfig())
+    assert not alone.healthy  # degenerate: no spread in the relative depth at the points
+    held = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0)
+    assert held.healthy and held.shift_held, held.reasons
+    assert held.shift == T0 and held.scale == pytest.approx(S0, rel=0.01)
+    assert held.cov_2x2[1][1] >= 1.0  # the held shift carries no information
+    # a wrong prior still puts the surface the points are on at its depth (and no other claim is made)
+    off = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0 + 0.05)
+    assert off.healthy and off.shift_held
+    r_box = float(relmap[120, 160])
+    assert 1.0 / (off.scale * r_box + off.shift) == pytest.approx(3.0, rel=0.01)
+
+
+def test_points_at_many_depths_fit_the_shift_whatever_the_prior(rng):
+    z = scene_depth()
+    pts, _ = sparse_points(z, rng, n=300, outlier_share=0.3)
+    est = fit_scale_shift(relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig(), shift_prior=T0 + 0.05)
+    assert est.healthy and not est.shift_held
+    assert est.shift == pytest.approx(T0, abs=0.002)
