@@ -240,7 +240,6 @@ mapping:
   max_roughness_m: 0.08
   max_obstacle_height_m: 0.1
   hidden_cost: 3.0
-  hidden_lethal_range_m: 4.0
   unknown_cost: 0.6
   unknown_allowance_m: 0.8
   copter_vertical_clearance_m: 0.8

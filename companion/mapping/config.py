@@ -41,8 +41,7 @@ class MappingConfig:
     # background and the slope-limited ground rises under them (a 0.20 m rock maps at 0.12-0.15 m
     # from 1-3 m with the depth emulator, which the 0.15 m step limit let the rover drive into) [m]
     max_obstacle_height_m: float = 0.10
-    hidden_cost: float = 3.0  # extra cost of hidden ground (negative-obstacle cue) far from the vehicle [-]
-    hidden_lethal_range_m: float = 4.0  # hidden ground nearer the vehicle than this is lethal (rover) [m]
+    hidden_cost: float = 3.0  # extra cost of hidden ground that may be drivable (under a shallow ray, mapping.ground) [-]
     unknown_cost: float = 0.6  # extra cost of an unknown cell, relative to a free known cell [-]
     unknown_allowance_m: float = 0.8  # unknown cells this close to the vehicle cost nothing extra [m]
     copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block [m]

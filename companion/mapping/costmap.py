@@ -11,6 +11,11 @@ started from ``-k sigma(o) - res/2`` at each lethal cell), exact for that metric
 sigma, with the metric scaled to never exceed the Euclidean distance: conservative. Free cells cost
 ``1 + traversal + unknown + w exp(-(clearance - r) / decay)`` per metre (>= 1, which keeps A*'s
 octile heuristic admissible).
+
+``stop_clearance_m`` is the same distance to the nearest lethal cell *or* hidden ground that may be
+drivable (the traversability's non-lethal negative cells): the planner may route over such ground,
+but the vehicle keeps able to stop before it until it is seen (it turns lethal when the ray over it
+steepens past the slope limit, :mod:`companion.mapping.ground`).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ class Costmap:
     obstacle_height_m: NDArray[np.float32]
     unknown: NDArray[np.bool_]
     robot_radius_m: float
+    stop_clearance_m: NDArray[np.float32]
 
     def cell_of(self, north_m: float, east_m: float) -> tuple[int, int]:
         return self.grid.cell_of(north_m, east_m)
@@ -139,4 +145,6 @@ def build_costmap(
     soft = inflation_weight * np.exp(-np.maximum(clear - r, 0.0) / inflation_decay_m)
     cost = (1.0 + trav.cost + soft).astype(np.float32)
     cost[clear < r] = np.inf
-    return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r)
+    soft_negative = trav.negative & ~trav.lethal
+    stop_clear = clearance_map(trav.lethal | soft_negative, trav.sigma_m, res, k_sigma) if soft_negative.any() else clear
+    return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r, stop_clear)

@@ -6,8 +6,9 @@ Layers, all ``[size, size]`` on a :class:`~companion.mapping.grid.GridSpec` (ele
 - ``ground`` / ``ground_var``: the ground under it (from :mod:`companion.mapping.ground`),
 - ``count``: observations fused since the cell was last (re)set; 0 = unknown,
 - ``last_update_s``: capture time of the last depth that observed the cell,
-- ``hidden``: ground that should have been visible but was not (negative-obstacle cue), cleared
-  when the cell is observed.
+- ``hidden``: ground that should have been visible but was not (negative-obstacle cue; uint8, 0,
+  ``HIDDEN_SHALLOW`` or ``HIDDEN_STEEP`` of :mod:`companion.mapping.ground`, the worst seen so far),
+  cleared when the cell is observed.
 
 Fusion is a scalar Kalman update per cell, ``h += k (z - h)``, ``v = (1 - k) v`` with
 ``k = v / (v + r)``; a measurement more than ``fusion_gate_sigma`` combined sigma away replaces the
@@ -33,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ContractError
-from companion.mapping.cloud import depth_to_cloud
+from companion.mapping.cloud import PointCloud, depth_to_cloud
 from companion.mapping.config import MappingConfig
 from companion.mapping.grid import GridSpec
 from companion.mapping.ground import GroundSegmentation, segment_ground
@@ -72,14 +73,14 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
     for i in range(n0):
         for j in range(n1):
             if f_count[i, j] == 0:
-                if s_hidden[i, j]:
-                    hidden[i, j] = True
+                if s_hidden[i, j] > hidden[i, j]:
+                    hidden[i, j] = s_hidden[i, j]
                 continue
             s = f_sigma[i, j]
             r = max(s * s, min_var)
             z = f_high[i, j]
             zg = s_ground[i, j]
-            hidden[i, j] = False
+            hidden[i, j] = 0
             last[i, j] = stamp
             if count[i, j] == 0:
                 elev[i, j] = z
@@ -170,6 +171,7 @@ class ElevationMap:
             self.overhead_m = vehicle.height_m + config.overhead_margin_m
         else:
             self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.overhead_margin_m
+        self.hidden_steep_deg = (vehicle or VehicleConfig()).max_slope_deg  # see mapping.ground
         # the sparse-lower-sample rule (module doc) protects a ground vehicle from low rocks
         self.top_lower_min_points = 0 if vehicle is not None and vehicle.kind == "copter" else config.top_lower_min_points
         n = config.size_cells
@@ -180,7 +182,7 @@ class ElevationMap:
         self.ground_var = np.full((n, n), np.inf, dtype=np.float32)
         self.count = np.zeros((n, n), dtype=np.int32)
         self.last_update_s = np.full((n, n), -np.inf, dtype=np.float64)
-        self.hidden = np.zeros((n, n), dtype=np.bool_)
+        self.hidden = np.zeros((n, n), dtype=np.uint8)
         self.stamp_s = -math.inf  # capture time of the newest depth fused
         self._decay_stamp_s: float | None = None
 
@@ -200,7 +202,7 @@ class ElevationMap:
         self.ground_var = shift_layer(self.ground_var, di, dj, np.inf)
         self.count = shift_layer(self.count, di, dj, 0)
         self.last_update_s = shift_layer(self.last_update_s, di, dj, -np.inf)
-        self.hidden = shift_layer(self.hidden, di, dj, False)
+        self.hidden = shift_layer(self.hidden, di, dj, 0)
         self.grid = new
         log.debug("map re-centred by (%d, %d) cells to origin (%d, %d)", di, dj, new.origin_i, new.origin_j)
         return True
@@ -235,14 +237,22 @@ class ElevationMap:
                      np.float32(self.config.top_lower_sparse_weight_inv))
         self.stamp_s = max(self.stamp_s, stamp_s)
 
-    def segment(self, depth: DepthMap) -> GroundSegmentation:
-        """Cloud + ground split of ``depth`` on the current grid (no state change)."""
+    def cloud(self, depth: DepthMap) -> PointCloud:
+        """``depth`` lifted into the world with this map's settings."""
         cfg = self.config
-        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m,
+        return depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m,
                               cfg.attitude_sigma_rad)
+
+    def segment_cloud(self, cloud: PointCloud) -> GroundSegmentation:
+        """Ground split of ``cloud`` on the current grid with this map's settings (no state change)."""
+        cfg = self.config
         return segment_ground(cloud, self.grid, cfg.ground_slope_limit_deg, cfg.obstacle_threshold_m,
                               cfg.ground_smoothing, cfg.hidden_range_m, cfg.hidden_min_gap_m,
-                              cfg.hidden_spacing_factor, self.overhead_m)
+                              cfg.hidden_spacing_factor, self.overhead_m, self.hidden_steep_deg)
+
+    def segment(self, depth: DepthMap) -> GroundSegmentation:
+        """Cloud + ground split of ``depth`` on the current grid (no state change)."""
+        return self.segment_cloud(self.cloud(depth))
 
     def integrate(self, depth: DepthMap, vehicle_ne_m: tuple[float, float] | None = None) -> GroundSegmentation:
         """Re-centre on the vehicle (default: below the camera), then segment and fuse ``depth``."""

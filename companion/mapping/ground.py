@@ -14,6 +14,12 @@ from the camera over the frame's observed cells, a run of unobserved cells that 
 *ground* (not after an obstacle, which would explain it as a shadow) and ends at an observed cell is
 ground that should have been visible but was not (a ditch, a drop-off, a hole) when it is longer than
 both a minimum and a multiple of the spacing at which the camera samples the ground at that range.
+How it was hidden says what it can be: the ray that grazed the last observed ground before the gap
+descends at some angle, and ground that falls away no faster than that stays in view. Under a ray
+steeper than the vehicle's slope limit (``hidden_steep_deg``) the hidden ground drops faster than the
+vehicle can drive: ``HIDDEN_STEEP``, a negative obstacle. Under a shallower ray (a low camera looking
+over a crest: at 4 m a 0.5 m high camera's ray falls 7 deg) it may as well be a valley it can drive
+through: ``HIDDEN_SHALLOW``, a warning until the ground is seen or the ray over it turns steep.
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ log = logging.getLogger(__name__)
 LABEL_NONE = 0
 LABEL_GROUND = 1
 LABEL_OBSTACLE = 2
+HIDDEN_SHALLOW = 1  # hidden ground under a grazing ray no steeper than the slope limit (see the module doc)
+HIDDEN_STEEP = 2  # hidden under a steeper ray: a drop the vehicle cannot drive
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,8 +63,9 @@ class FrameCells:
 class GroundSegmentation:
     """Ground elevation [m] per observed cell (NaN elsewhere), obstacle-height above it, and labels.
 
-    ``label``: 0 unobserved, 1 ground, 2 obstacle (int8 ``[size, size]``); ``hidden``: bool, ground
-    that should have been visible in this frame but was not (see module doc).
+    ``label``: 0 unobserved, 1 ground, 2 obstacle (int8 ``[size, size]``); ``hidden``: uint8, ground
+    that should have been visible in this frame but was not: 0, ``HIDDEN_SHALLOW`` or ``HIDDEN_STEEP``
+    (see the module doc).
     """
 
     cells: FrameCells
@@ -194,9 +203,10 @@ def _envelope_kernel(low, count, d1, d2, smooth, obst_thr, high):  # pragma: no 
 
 
 @numba.njit(cache=True, nogil=True)
-def _hidden_kernel(label, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta):  # pragma: no cover - numba
+def _hidden_kernel(label, ground, cam_e, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta,
+                   tan_steep):  # pragma: no cover - numba
     n0, n1 = label.shape
-    hidden = np.zeros((n0, n1), dtype=np.bool_)
+    hidden = np.zeros((n0, n1), dtype=np.uint8)
     max_cells = int(max_range / res) + 2
     n_rays = int(2.0 * math.pi * max_range / res * 1.5) + 8
     step = 0.5
@@ -212,6 +222,8 @@ def _hidden_kernel(label, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta
         prev = 0
         ng = 0
         gap_start_m = 0.0
+        crest_e = 0.0  # the last observed ground before the gap: elevation, distance
+        crest_d = 0.0
         t = 0.0
         while t * res < max_range:
             fi = ci + di * t
@@ -240,10 +252,15 @@ def _hidden_kernel(label, ci, cj, cam_h, res, max_range, min_gap, factor, dtheta
                 d = gap_start_m
                 spacing = (d * d + h * h) / h * dtheta
                 if gap_len > min_gap and gap_len > factor * spacing:
+                    code = HIDDEN_STEEP if cam_e - crest_e > tan_steep * max(crest_d, 0.5 * res) else HIDDEN_SHALLOW
                     for k in range(ng):
-                        hidden[gap_i[k], gap_j[k]] = True
+                        if hidden[gap_i[k], gap_j[k]] < code:
+                            hidden[gap_i[k], gap_j[k]] = code
             ng = 0
             prev = lab
+            if lab == 1:
+                crest_e = ground[i, j]
+                crest_d = t * res
     return hidden
 
 
@@ -321,11 +338,13 @@ def segment_ground(
     hidden_min_gap_m: float = 0.5,
     hidden_spacing_factor: float = 3.0,
     overhead_m: float = math.inf,
+    hidden_steep_deg: float = 20.0,
 ) -> GroundSegmentation:
     """Split one frame's cloud into ground and obstacle cells on ``grid`` (see the module doc).
 
     Points more than ``overhead_m`` above their cell's ground (canopies over a rover) are dropped:
-    a cell seen only overhead counts as unobserved in this frame.
+    a cell seen only overhead counts as unobserved in this frame. ``hidden_steep_deg``: the vehicle's
+    slope limit, which tells a hidden drop it cannot drive from hidden ground it may.
     """
     cells = bin_cloud(cloud, grid)
     res = float(grid.resolution_m)
@@ -344,13 +363,14 @@ def segment_ground(
         cam_h = camera_height_above_ground(cloud, ground, label, grid)
         ci, cj = grid.frac_cell_of(float(cloud.camera_ned_m[0]), float(cloud.camera_ned_m[1]))
         if np.isfinite(cam_h) and cam_h > 0:
-            hidden = _hidden_kernel(label, float(ci), float(cj), float(cam_h), res, float(hidden_range_m),
-                                    float(hidden_min_gap_m), float(hidden_spacing_factor),
-                                    float(cloud.stride_px / cloud.fy_px))
+            hidden = _hidden_kernel(label, ground, -float(cloud.camera_ned_m[2]), float(ci), float(cj),
+                                    float(cam_h), res, float(hidden_range_m), float(hidden_min_gap_m),
+                                    float(hidden_spacing_factor), float(cloud.stride_px / cloud.fy_px),
+                                    math.tan(math.radians(hidden_steep_deg)))
         else:
-            hidden = np.zeros(label.shape, dtype=np.bool_)
+            hidden = np.zeros(label.shape, dtype=np.uint8)
     else:
-        hidden = np.zeros(label.shape, dtype=np.bool_)
+        hidden = np.zeros(label.shape, dtype=np.uint8)
     return GroundSegmentation(cells, ground, oh, label, hidden)
 
 

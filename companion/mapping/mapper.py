@@ -10,11 +10,9 @@ from __future__ import annotations
 import logging
 import time
 
-from companion.mapping.cloud import depth_to_cloud
 from companion.mapping.config import MappingConfig
 from companion.mapping.costmap import Costmap, build_costmap
 from companion.mapping.elevation_map import ElevationMap, GroundBelow
-from companion.mapping.ground import segment_ground
 from companion.mapping.traversability import Traversability, assess
 from companion.types import DepthMap
 from companion.vehicle import VehicleConfig
@@ -45,12 +43,9 @@ class Mapper:
         cfg = self.config
         t0 = time.thread_time()
         self.map.recenter(float(vehicle_ned_m[0]), float(vehicle_ned_m[1]))
-        cloud = depth_to_cloud(depth, cfg.cloud_stride_px, cfg.min_range_m, cfg.max_range_m, cfg.max_point_sigma_m,
-                              cfg.attitude_sigma_rad)
+        cloud = self.map.cloud(depth)
         t1 = time.thread_time()
-        seg = segment_ground(cloud, self.map.grid, cfg.ground_slope_limit_deg, cfg.obstacle_threshold_m,
-                             cfg.ground_smoothing, cfg.hidden_range_m, cfg.hidden_min_gap_m,
-                             cfg.hidden_spacing_factor, self.map.overhead_m)
+        seg = self.map.segment_cloud(cloud)
         t2 = time.thread_time()
         self.map.fuse(seg, depth.stamp_s)
         t3 = time.thread_time()

@@ -12,10 +12,13 @@ Per cell (``[size, size]`` arrays on the map grid):
   minus ``copter_vertical_clearance_m`` are lethal; lower ones cost in proportion to their height;
 - negative obstacles are never free: drops beyond the step limit are lethal for the rover; *hidden*
   cells (ground that should have been visible but was not, see :mod:`companion.mapping.ground`) are
-  lethal for the rover within ``hidden_lethal_range_m`` of it, where the camera samples the ground
-  densely, and cost ``hidden_cost`` extra farther out, where a gap is as likely a valley behind a
-  crest or a shadow as a ditch (the flag clears as soon as the cell is seen); the copter pays a
-  small cost for them;
+  lethal for the rover when hidden under a ray steeper than its slope limit (a drop it cannot
+  drive), and cost ``hidden_cost`` extra when hidden under a shallower one, where a gap is as likely
+  a valley behind a crest as a ditch (the flag clears as soon as the cell is seen; the setpoints
+  keep the rover able to stop before such cells, :class:`~companion.mapping.costmap.Costmap`'s
+  ``stop_clearance_m``); the copter pays a small cost for them. (A lethal range of 4 m for every
+  hidden cell blocked bands across the way behind each crest of an undulating forest floor, with
+  true depth as much as with the network's.)
 - unknown cells are not lethal (the goal is usually beyond what has been seen) but cost
   ``unknown_cost`` extra, except within ``unknown_allowance_m`` of the vehicle, the camera's blind
   zone under and beside it.
@@ -35,6 +38,7 @@ from numpy.typing import NDArray
 from companion.mapping.config import MappingConfig
 from companion.mapping.elevation_map import ElevationMap
 from companion.mapping.grid import GridSpec
+from companion.mapping.ground import HIDDEN_STEEP
 from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -60,7 +64,7 @@ class Traversability:
 
 @numba.njit(cache=True, nogil=True)
 def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_deg, max_rough, h_lethal,
-                   res, unknown_cost, vi, vj, allow_r2, hidden_cost, hidden_r2, max_obst):  # pragma: no cover - numba
+                   res, unknown_cost, vi, vj, allow_r2, hidden_cost, max_obst):  # pragma: no cover - numba
     n0, n1 = elev.shape
     cost = np.zeros((n0, n1), dtype=np.float32)
     lethal = np.zeros((n0, n1), dtype=np.bool_)
@@ -81,7 +85,7 @@ def _assess_kernel(elev, evar, gnd, count, hidden, rover, max_step, max_slope_de
                 r2 = di * di + dj * dj
                 if hidden[i, j]:
                     negative[i, j] = True
-                    if rover and r2 <= hidden_r2:
+                    if rover and hidden[i, j] == HIDDEN_STEEP:
                         lethal[i, j] = True
                     else:
                         cost[i, j] = hidden_cost
@@ -161,18 +165,16 @@ def assess_layers(
     if vehicle_ne_m is not None:
         vi, vj = grid.frac_cell_of(*vehicle_ne_m)
         allow_r2 = (cfg.unknown_allowance_m / res) ** 2 if cfg.unknown_allowance_m > 0 else -1.0
-        hidden_r2 = (cfg.hidden_lethal_range_m / res) ** 2
     else:
-        # without a vehicle position every hidden cell counts as near: lethal (rover)
-        vi, vj, allow_r2, hidden_r2 = 0.0, 0.0, -1.0, np.inf
+        vi, vj, allow_r2 = 0.0, 0.0, -1.0
     h_lethal = max(vehicle.cruise_height_m - cfg.copter_vertical_clearance_m, 0.05)
     out = _assess_kernel(
         np.ascontiguousarray(elevation, dtype=np.float32), np.ascontiguousarray(elevation_var, dtype=np.float32),
         np.ascontiguousarray(ground, dtype=np.float32), np.ascontiguousarray(count, dtype=np.int32),
-        np.ascontiguousarray(hidden, dtype=np.bool_), vehicle.kind == "rover", float(vehicle.max_step_m),
+        np.ascontiguousarray(hidden, dtype=np.uint8), vehicle.kind == "rover", float(vehicle.max_step_m),
         float(vehicle.max_slope_deg), float(cfg.max_roughness_m), float(h_lethal), res, float(cfg.unknown_cost),
         float(vi), float(vj), float(allow_r2), float(cfg.hidden_cost if vehicle.kind == "rover" else 0.5),
-        float(hidden_r2), float(min(cfg.max_obstacle_height_m, vehicle.max_step_m)))
+        float(min(cfg.max_obstacle_height_m, vehicle.max_step_m)))
     cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g = out
     return Traversability(grid, cost, lethal, unknown, negative, sigma, step, slope, rough, oh, g)
 

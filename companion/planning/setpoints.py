@@ -329,15 +329,18 @@ class SetpointGenerator:
     def _mapped_stop_speed(self, costmap: "Costmap", p_ne: NDArray, direction: NDArray,
                            yaw_rad: float | None = None) -> float:
         """The speed [m/s] from which the vehicle stops, after the latency and with ``stop_margin_m``
-        to spare, before its body touches a lethal cell of ``costmap`` along ``direction`` (a rover
-        with its ``yaw_rad``: along the turning-radius arc it sweeps to get there, then straight).
+        to spare, before its body touches a lethal cell of ``costmap`` along ``direction`` (a rover: or
+        hidden ground, ``stop_clearance_m``; with its ``yaw_rad``: along the turning-radius arc it
+        sweeps to get there, then straight).
         The path keeps clear of what the map knew when it was planned; this holds for what the newest
         map knows now, before the planner has turned the vehicle away (a ditch seen late, a route that
         now doubles back)."""
         a = self.vehicle.max_accel_m_s2
         reach = self.planning.latency_s * self.vehicle.max_speed_m_s + self.vehicle.max_speed_m_s ** 2 / (2.0 * a)
         car = self.vehicle.kind == "rover" and yaw_rad is not None
-        run = free_run_m(costmap.clearance_m, costmap.grid, p_ne, direction, self.vehicle.footprint_radius_m,
+        # a rover also stops before hidden ground it may drive (unseen yet, maybe a ditch); a copter flies over it
+        clearance = costmap.stop_clearance_m if self.vehicle.kind == "rover" else costmap.clearance_m
+        run = free_run_m(clearance, costmap.grid, p_ne, direction, self.vehicle.footprint_radius_m,
                          reach + self.planning.stop_margin_m, yaw_rad if car else None,
                          self.vehicle.turning_radius_m if car else 0.0)
         v = max_safe_speed(run, self.planning.latency_s, a, self.planning.stop_margin_m)

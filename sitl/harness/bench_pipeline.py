@@ -226,11 +226,9 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
     import numba
 
     from companion.errors import PlanningError
-    from companion.mapping.cloud import depth_to_cloud
     from companion.mapping.config import MappingConfig
     from companion.mapping.costmap import build_costmap
     from companion.mapping.elevation_map import ElevationMap
-    from companion.mapping.ground import segment_ground
     from companion.mapping.traversability import assess
     from companion.planning.config import PlanningConfig
     from companion.planning.planner import Planner
@@ -269,14 +267,11 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
         t = [time.perf_counter()]
         c = [time.thread_time()]
-        cloud = depth_to_cloud(dm, mcfg.cloud_stride_px, mcfg.min_range_m, mcfg.max_range_m, mcfg.max_point_sigma_m,
-                               mcfg.attitude_sigma_rad)
+        cloud = emap.cloud(dm)
         t.append(time.perf_counter())
         c.append(time.thread_time())
         emap.recenter(pos[0], pos[1])
-        seg = segment_ground(cloud, emap.grid, mcfg.ground_slope_limit_deg, mcfg.obstacle_threshold_m,
-                             mcfg.ground_smoothing, mcfg.hidden_range_m, mcfg.hidden_min_gap_m,
-                             mcfg.hidden_spacing_factor, emap.overhead_m)
+        seg = emap.segment_cloud(cloud)
         t.append(time.perf_counter())
         c.append(time.thread_time())
         emap.fuse(seg, dm.stamp_s)

@@ -162,24 +162,34 @@ def _scene_map(scene: AnalyticScene, vehicle: VehicleConfig, height_m: float = 1
     return m, seg, trav
 
 
-def test_ditch_is_not_free_for_the_rover() -> None:
-    ditch = (3.0, 4.4, -1.0, 1.0, 0.8)
+@pytest.mark.parametrize("near_m", [2.0, 3.0])
+def test_ditch_is_not_free_for_the_rover(near_m: float) -> None:
+    """A 1.4 m wide, 0.8 m deep ditch seen from a 1 m high camera. From 2 m the ray over its rim
+    falls 27 deg, steeper than the rover's 20 deg slope limit: no drivable ground hides under it, the
+    ditch is lethal. From 3 m it falls 18 deg: a valley could hide there too, so the hidden ground
+    costs and the rover keeps able to stop before it (``stop_clearance_m``) until it is seen or the
+    ray steepens."""
+    ditch = (near_m, near_m + 1.4, -1.0, 1.0, 0.8)
     m, seg, trav = _scene_map(AnalyticScene(ditches=[ditch], sigma_k=0.002), VehicleConfig(kind="rover"))
     g = m.grid
-    i0, j0 = g.cell_of(3.2, -0.1)
-    i1, j1 = g.cell_of(4.2, 0.1)
-    block = trav.lethal[i0:i1 + 1, j0:j1 + 1]
-    assert block.mean() > 0.8, "the ditch's cells must be lethal"
+    i0, j0 = g.cell_of(near_m + 0.2, -0.1)
+    i1, j1 = g.cell_of(near_m + 1.2, 0.1)
     assert trav.negative[i0:i1 + 1, j0:j1 + 1].mean() > 0.5
     cm = build_costmap(trav, 0.0, 0.35, 0.3)
-    # no straight drive across: every cell on the line north = 3..4.4, east = 0 is blocked somewhere
-    col = cm.cost[g.cell_of(3.0, 0.0)[0]:g.cell_of(4.4, 0.0)[0] + 1, g.cell_of(0.0, 0.0)[1]]
-    assert np.isinf(col).any()
+    line = slice(g.cell_of(near_m, 0.0)[0], g.cell_of(near_m + 1.4, 0.0)[0] + 1), g.cell_of(0.0, 0.0)[1]
+    if near_m == 2.0:
+        assert trav.lethal[i0:i1 + 1, j0:j1 + 1].mean() > 0.8, "the ditch's cells must be lethal"
+        assert np.isinf(cm.cost[line]).any()  # no straight drive across
+    else:
+        k1 = g.cell_of(near_m + 0.8, 0.0)[0]  # the hidden part (its far wall, seen, is a step)
+        assert not trav.lethal[i0:k1 + 1, j0:j1 + 1].any()
+        assert (cm.cost[i0:k1 + 1, j0:j1 + 1] >= 1.0 + MappingConfig().hidden_cost).all()
+        assert (cm.stop_clearance_m[line] < 0.35).any()  # a rover stops before it
     # flat ground beside and before it is free
-    assert np.isfinite(cm.cost[g.cell_of(1.5, 0.0)])
-    # the same ground without the ditch has nothing lethal there
+    assert np.isfinite(cm.cost[g.cell_of(1.0, 0.0)])
+    # the same ground without the ditch has nothing lethal or hidden there
     _, _, trav0 = _scene_map(AnalyticScene(sigma_k=0.002), VehicleConfig(kind="rover"))
-    assert not trav0.lethal[i0:i1 + 1, j0:j1 + 1].any()
+    assert not trav0.lethal[i0:i1 + 1, j0:j1 + 1].any() and not trav0.negative[i0:i1 + 1, j0:j1 + 1].any()
 
 
 def test_small_object_is_lethal_below_the_step_limit_but_a_ground_step_is_not() -> None:
@@ -360,7 +370,7 @@ def test_costmap_says_where_it_knows_the_ground_is_not_level() -> None:
     ground[10, 12] = -0.5  # a ditch floor
     clearance[12, 10] = -0.05  # a lethal cell
     cm = Costmap(0.0, g, np.ones((20, 20), np.float32), clearance, ground, np.zeros((20, 20), np.float32),
-                 np.zeros((20, 20), bool), 0.65)
+                 np.zeros((20, 20), bool), 0.65, clearance)
     pts = np.array([[*g.centre_ne(10, 10), 0.0], [*g.centre_ne(10, 12), 0.0], [*g.centre_ne(12, 10), 0.0],
                     [*g.centre_ne(5, 5), 0.0], [50.0, 50.0, 0.0], [*g.centre_ne(10, 12), 0.45]])
     # level; ditch floor 0.5 m down; lethal; unmapped; outside the map; the floor's own height

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -101,7 +102,7 @@ def _costmap_from(cost: np.ndarray, res: float = 0.2) -> Costmap:
     grid = GridSpec.centred(0.0, 0.0, n, res)
     cost = cost.astype(np.float32)
     return Costmap(1.0, grid, cost, np.full_like(cost, 10.0), np.zeros_like(cost), np.zeros_like(cost),
-                   np.zeros(cost.shape, bool), 0.65)
+                   np.zeros(cost.shape, bool), 0.65, np.full_like(cost, 10.0))
 
 
 def _forest(seed: int, n: int = 80) -> np.ndarray:
@@ -249,7 +250,7 @@ def test_copter_path_height_follows_ground_plus_cruise_height() -> None:
     cm = _costmap_from(cost)
     ground = np.zeros((60, 60), np.float32)
     ground[35:, :] = 1.0  # a 1 m terrace north of 1 m
-    cm = Costmap(cm.stamp_s, cm.grid, cm.cost, cm.clearance_m, ground, cm.obstacle_height_m, cm.unknown, 0.65)
+    cm = replace(cm, ground=ground)
     res = Planner(PlanningConfig(), VehicleConfig(kind="copter", cruise_height_m=3.0)).plan(
         cm, (-4.0, 0.0, -3.0), (4.0, 0.0), 0.0)
     wp, down = res.path.waypoints_ne_m, res.path.down_m
