@@ -44,6 +44,9 @@ class ScaleFitConfig:
     max_residual_rel: float = 0.25  # RMS relative inverse-depth residual of the inliers above this: unhealthy [-]
     max_scale_sigma_rel: float = 0.1  # 1-sigma of the scale above this share of it: unhealthy [-]
     min_rel_spread: float = 1e-6  # spread (std) of the relative values at the points below this: degenerate
+    # a fitted shift less certain than this (1-sigma) is not used: the filter's shift is held, or 0
+    # before there is one (points near the camera only pin s r + t there; mapping.fit doc) [1/m]
+    max_shift_sigma: float = 0.01
 
     def validate(self) -> None:
         if self.min_points < 3 or self.min_inliers < 2:

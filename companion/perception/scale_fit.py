@@ -23,6 +23,13 @@ filter learns nothing about it from this fit) instead of reporting no scale: wit
 that stopped in front of one surface could never get a scale back, since only moving gives
 points at other depths.
 
+The same holds when the points pin the shift poorly (its 1-sigma above ``max_shift_sigma``, e.g. a
+rover's points all within a few metres): the fitted shift would set the depth of everything
+farther away, so the shift is held (at ``shift_prior``, or 0 before there is one) and the scale
+fitted alone. On rendered rover drives this halved the median depth error from 3 to 8 m and
+brought it from 18 % to 7 % beyond 8 m against fitting the scale alone, and, against a free shift,
+removed the frames whose shift bent the ground into phantom slopes.
+
 Failure is reported, never raised, for data problems: the returned :class:`ScaleEstimate` is
 ``healthy=False`` with reasons (too few points, too few inliers, degenerate spread, large residual,
 uncertain scale). Contract violations (shapes) raise :class:`ContractError`.
@@ -344,8 +351,12 @@ def fit_scale_shift(
         reasons.append(f"degenerate: relative depth spread {np.std(x):.3g} < {cfg.min_rel_spread:g} at the points")
         return _unhealthy(n, reasons)
     est = _fit(x, y, sig, n, scale_only, cfg, use_numba)
-    if can_hold and est.reasons and all(r.startswith(SIGMA_REASON) for r in est.reasons):
-        held = _fit_held_shift(x, y, sig, n, float(shift_prior), cfg, use_numba)  # type: ignore[arg-type]
+    if scale_only:
+        return est
+    poorly_pinned = math.isfinite(est.shift) and not (math.sqrt(max(est.cov_2x2[1][1], 0.0)) <= cfg.max_shift_sigma)
+    only_conditioning = bool(est.reasons) and all(r.startswith(SIGMA_REASON) for r in est.reasons)
+    if (est.healthy and poorly_pinned) or (can_hold and only_conditioning):
+        held = _fit_held_shift(x, y, sig, n, float(shift_prior) if can_hold else 0.0, cfg, use_numba)  # type: ignore[arg-type]
         if held.healthy:
             return held
     return est

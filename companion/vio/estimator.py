@@ -641,7 +641,6 @@ class VioEstimator:
         J[0:15, 0:15] = pr.sqrt_info @ Jp
         # IMU factor Jacobian at the current estimate (same expressions as in the solve)
         dbg = f0.bg - pre.bg_lin
-        dba = f0.ba - pre.ba_lin
         corr = pre.J_R_bg @ dbg
         dRc = pre.dR @ exp_batch(corr[None])[0]
         E = dRc.T @ f0.R.T @ f1.R

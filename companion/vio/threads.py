@@ -12,7 +12,6 @@ import glob
 import logging
 import os
 
-import numpy as np
 
 log = logging.getLogger(__name__)
 

@@ -339,7 +339,6 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     """
     import cv2
     import numba
-    from dataclasses import replace
 
     from sitl.camera.render import CameraModel, Renderer
     from sitl.emulator import DepthNetworkEmulator
@@ -384,8 +383,8 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     T_body_cam = cam.T_body_cam()
     vehicle = VehicleConfig(kind="rover")
     mcfg, pcfg, dcfg = MappingConfig(), PlanningConfig(), DepthConfig()
-    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode="scale_only")))
-    odometry = MetricOdometry(VioConfig(), K, T_body_cam)
+    estimator = MetricDepthEstimator(dcfg)
+    odometry = MetricOdometry(VioConfig(source="ekf"), K, T_body_cam)  # the missions' metric points
     emulator = DepthNetworkEmulator(seed=seed)
     mount_h = -float(T_body_cam[2, 3])
     mapper = Mapper(mcfg, vehicle, pcfg.clearance_m, float(wp[0][0]), float(wp[0][1]))
@@ -484,7 +483,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     mapper = Mapper(replace(MappingConfig(), **(mapping_overrides or {})), v, pc.clearance_m,
                     float(w.start_ne_m[0]), float(w.start_ne_m[1]))
     dcfg = replace(DepthConfig(), **(depth_overrides or {}))  # e.g. {"edge_mask": False} for an ablation
-    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode="scale_only")))
+    estimator = MetricDepthEstimator(dcfg)
     emulator = DepthNetworkEmulator(seed=seed)
     rng = np.random.default_rng(seed)
     T_body_cam = cam.T_body_cam()

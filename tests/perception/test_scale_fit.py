@@ -169,3 +169,30 @@ def test_points_at_many_depths_fit_the_shift_whatever_the_prior(rng):
     est = fit_scale_shift(relative_from_depth(z, S0, T0), pts, None, ScaleFitConfig(), shift_prior=T0 + 0.05)
     assert est.healthy and not est.shift_held
     assert est.shift == pytest.approx(T0, abs=0.002)
+
+
+def test_a_shift_the_points_cannot_pin_is_held_at_the_prior_or_zero(rng):
+    """Points on the ground 1.4-1.7 m ahead only (a rover's flat-ground prior and near tracks): they
+    pin s r + t there, not the shift (1-sigma 0.05 1/m against a true 0.015). Its fitted value would
+    set the depth of everything farther away; the fit holds the filter's shift instead, or 0 before
+    there is one, and says so."""
+    import math
+
+    z = scene_depth()
+    relmap = relative_from_depth(z, S0, T0)
+    n = 80
+    u, v = rng.uniform(5, 315, n), rng.uniform(215, 238, n)
+    zt = z[v.astype(int), u.astype(int)]
+    pts = SparsePoints(0.0, np.stack([u, v], 1), zt * (1.0 + 0.04 * rng.standard_normal(n)), 0.04 * zt)
+    free = fit_scale_shift(relmap, pts, None, ScaleFitConfig(max_shift_sigma=math.inf))
+    assert free.healthy and not free.shift_held and math.sqrt(free.cov_2x2[1][1]) > 0.02
+    zero = fit_scale_shift(relmap, pts, None, ScaleFitConfig())
+    assert zero.healthy and zero.shift_held and zero.shift == 0.0
+    prior = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0)
+    assert prior.healthy and prior.shift_held and prior.shift == T0
+    r_wall = float(relmap[10, 10])  # the wall at 12 m
+    assert 1.0 / (prior.scale * r_wall + prior.shift) == pytest.approx(12.0, rel=0.03)
+    # near the points every variant is right
+    r_near = float(relmap[226, 160])
+    for e in (free, zero, prior):
+        assert 1.0 / (e.scale * r_near + e.shift) == pytest.approx(z[226, 160], rel=0.03)

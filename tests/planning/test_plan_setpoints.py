@@ -463,6 +463,26 @@ def test_speed_is_limited_by_the_newest_maps_obstacle_straight_ahead() -> None:
     assert run_away == pytest.approx(3.0)
 
 
+def test_a_rover_keeps_able_to_stop_before_hidden_ground_it_may_drive_and_a_copter_flies_on() -> None:
+    from dataclasses import replace as _replace
+
+    from companion.planning.setpoints import max_safe_speed
+
+    planning = PlanningConfig(latency_s=0.25, stop_margin_m=0.5)
+    # a path straight north over a band of hidden ground from 7.0 m (behind a crest, maybe a ditch):
+    # not lethal, so the plan crosses it, but the stopping clearance ends there
+    ahead = Path(0.0, np.array([[2.0, 5.0], [9.5, 5.0]]), np.zeros(2), 7.5)
+    free = _lethal_costmap([])
+    cm = _replace(free, stop_clearance_m=_lethal_costmap([(7.0, 7.6, 3.0, 7.0)]).clearance_m)
+    v = {}
+    for kind in ("rover", "copter"):
+        vehicle = VehicleConfig(kind=kind, max_speed_m_s=2.0, max_accel_m_s2=1.0, footprint_radius_m=0.35)
+        sp = SetpointGenerator(planning, vehicle).step(ahead, (4.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=cm)
+        v[kind] = float(np.hypot(*sp.velocity_ned_m_s[:2]))
+    assert v["rover"] == pytest.approx(max_safe_speed(7.0 - 0.35 - 4.0, 0.25, 1.0, 0.5), rel=0.05)
+    assert v["copter"] == pytest.approx(2.0, rel=0.01)
+
+
 def test_backing_up_for_blocked_turns_is_budgeted_until_the_vehicle_drives_on() -> None:
     # boxed in heading north with the path doubling back and its own straight track behind it: it
     # backs up, but not farther than no_route_back_up_m from where it began (the route may flip and
