@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sitl.harness.mission import MissionSpec, run_mission
+from sitl.harness.mission import FIT_MODES, MissionSpec, run_mission
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -59,8 +59,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf")
     ap.add_argument("--no-edge-mask", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true")
-    ap.add_argument("--fit-mode", choices=("scale_shift", "scale_only"), default="scale_shift",
-                    help="depth.fit.mode of the daemon")
+    ap.add_argument("--fit-mode", choices=("scale_shift", "scale_only"), default=None,
+                    help="depth.fit.mode of the daemon (default: scale_only for a rover, scale_shift for a copter)")
     ap.add_argument("--timeout-s", type=float, default=240.0)
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
@@ -81,7 +81,7 @@ def main(argv: list[str]) -> int:
                   f"time {r['time_s']} s (wall {r['wall_s']} s)", flush=True)
     out = {"vehicle": args.vehicle, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
            "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing,
-           "fit_mode": args.fit_mode, **aggregate(results),
+           "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], **aggregate(results),
            "per_seed": results}
     if args.json:
         print(json.dumps(out, indent=1))

@@ -339,8 +339,10 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     """
     import cv2
     import numba
+    from dataclasses import replace
 
     from sitl.camera.render import CameraModel, Renderer
+    from sitl.harness.mission import FIT_MODES
     from sitl.emulator import DepthNetworkEmulator
     from sitl.world import generate_world
 
@@ -383,7 +385,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     T_body_cam = cam.T_body_cam()
     vehicle = VehicleConfig(kind="rover")
     mcfg, pcfg, dcfg = MappingConfig(), PlanningConfig(), DepthConfig()
-    estimator = MetricDepthEstimator(dcfg)
+    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode=FIT_MODES["rover"])))
     odometry = MetricOdometry(VioConfig(source="ekf"), K, T_body_cam)  # the missions' metric points
     emulator = DepthNetworkEmulator(seed=seed)
     mount_h = -float(T_body_cam[2, 3])
@@ -466,6 +468,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     from dataclasses import replace
 
     from companion.perception.config import DepthConfig
+    from sitl.harness.mission import FIT_MODES
     from companion.perception.ground_prior import flat_ground_points
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.types import RelativeDepth, SparsePoints
@@ -483,7 +486,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     mapper = Mapper(replace(MappingConfig(), **(mapping_overrides or {})), v, pc.clearance_m,
                     float(w.start_ne_m[0]), float(w.start_ne_m[1]))
     dcfg = replace(DepthConfig(), **(depth_overrides or {}))  # e.g. {"edge_mask": False} for an ablation
-    estimator = MetricDepthEstimator(dcfg)
+    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode=FIT_MODES[vehicle_kind])))
     emulator = DepthNetworkEmulator(seed=seed)
     rng = np.random.default_rng(seed)
     T_body_cam = cam.T_body_cam()

@@ -40,6 +40,9 @@ from sitl.truth import VehicleTruth
 log = logging.getLogger("sitl.mission")
 
 
+FIT_MODES = {"rover": "scale_only", "copter": "scale_shift"}  # see MissionSpec.fit_mode
+
+
 @dataclass
 class MissionSpec:
     vehicle: str = "rover"
@@ -48,9 +51,12 @@ class MissionSpec:
     seed: int = 1
     depth: str = "emulator"  # emulator | oracle
     metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
-    # the daemon's depth.fit.mode; scale_shift for both vehicles (a rover's near-field points pin the
-    # shift only sometimes: a shift the fit cannot pin is held, see companion.perception.scale_fit)
-    fit_mode: str = "scale_shift"
+    # None: per vehicle. Rover scale_only: its sparse points lie within a few metres; scale_shift
+    # (with the fit holding a shift it cannot pin) measured better depth beyond 8 m on rendered drives
+    # but fewer goals in missions (0.7 against 0.9 of ten, README). Copter scale_shift: from 3 m up
+    # its points span 3-15 m, which pins the shift, and a scale-only fit of a shifted network is off
+    # by 10-15 % away from its points
+    fit_mode: str | None = None
     mapping_overrides: dict[str, Any] = field(default_factory=dict)  # MappingConfig fields to change
     edge_mask: bool = True
     smoothing: bool = True
@@ -175,7 +181,7 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     if spec.speed_m_s is not None:
         vehicle = replace(vehicle, max_speed_m_s=spec.speed_m_s)
     depth = replace(base.depth, backend=spec.depth, edge_mask=spec.edge_mask, smoothing=spec.smoothing,
-                    fit=replace(base.depth.fit, mode=spec.fit_mode))
+                    fit=replace(base.depth.fit, mode=spec.fit_mode or FIT_MODES[spec.vehicle]))
     cam = replace(base.camera, source="sim", uri=f"tcp:127.0.0.1:{camera_port}")
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
