@@ -482,7 +482,8 @@ class SetpointGenerator:
         an inflation or unseen cells; a car that came in on a curve reverses on it, steering.
 
         The target is the newest track point ``REVERSE_STEP_M`` or more behind the vehicle (within 60
-        degrees of straight back); the straight chord to it must stay within ``tol_m`` of the track
+        degrees of straight back; half that on a shorter track: a rover boxed in 0.8 m after its
+        start had no way back and waited three minutes for the map to change); the straight chord to it must stay within ``tol_m`` of the track
         (the vehicle is on it and the track does not bend away), and the heading that points the rear
         at it, ``atan2(p - q)``, may differ from the current one by at most ``max_turn_rad`` (the nose
         swings out by no more than a sharp turn's worth).
@@ -494,6 +495,8 @@ class SetpointGenerator:
         dist = np.hypot(rel[:, 0], rel[:, 1])
         back = -(rel @ np.array([math.cos(yaw), math.sin(yaw)]))  # distance behind the vehicle
         cand = np.flatnonzero((dist >= REVERSE_STEP_M) & (back >= 0.5 * dist))
+        if not len(cand):  # a short track (just started): half a step of it will do
+            cand = np.flatnonzero((dist >= 0.5 * REVERSE_STEP_M) & (back >= 0.5 * dist))
         if not len(cand):
             return None
         q = tr[cand[-1]]

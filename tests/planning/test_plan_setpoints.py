@@ -407,6 +407,31 @@ def test_a_boxed_in_rover_that_came_in_on_a_curve_backs_out_along_it_steering() 
     assert gen._reverse_along_track(hairpin, hairpin[-1], yaw_end, math.radians(45)) is None
 
 
+def test_a_rover_boxed_in_just_after_its_start_backs_along_the_short_track_it_has() -> None:
+    # seed 1 of the medium forest: 0.8 m after the start a 96-134 deg turn was blocked both ways, the
+    # ground behind never seen, and less than REVERSE_STEP_M of track: it waited 3 minutes
+    from dataclasses import replace as _replace
+
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    track = np.column_stack([np.linspace(4.2, 5.0, 9), np.full(9, 5.0)])  # 0.8 m north from its start
+    p = track[-1]
+    walls = [(6.0, 6.2, 3.0, 7.0), (3.8, 6.2, 3.8, 4.0), (3.8, 6.2, 6.0, 6.2)]  # ahead, left, right
+    cm = _lethal_costmap(walls)
+    unseen = cm.unknown.copy()
+    unseen[: cm.grid.cell_of(*p)[0] - 2, :] = True  # nothing behind the vehicle was ever seen
+    blind = _replace(cm, unknown=unseen)
+    back = Path(0.0, np.array([p, [p[0] - 3.0, p[1] + 0.2]]), np.zeros(2), 3.0)
+    sp = SetpointGenerator(planning, vehicle).step(back, (p[0], p[1], 0.0), 0.0, 30.0, 0.0, costmap=blind,
+                                                   track_ne_m=track)
+    assert sp.type_mask == ROVER_MASK_VEL_YAW and sp.velocity_ned_m_s[0] == pytest.approx(-0.5)
+    assert abs(sp.yaw_rad) < 0.05  # straight back along it
+    # less than half a step of track is still no way back
+    sp = SetpointGenerator(planning, vehicle).step(back, (p[0], p[1], 0.0), 0.0, 30.0, 0.0, costmap=blind,
+                                                   track_ne_m=track[-4:])
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0)
+
+
 def test_progress_watch_reports_a_stall_once_per_episode() -> None:
     from companion.planning.progress import ProgressWatch
 
