@@ -154,13 +154,25 @@ def test_points_at_one_depth_hold_the_shift_given_a_prior_and_pin_the_depth_ther
     assert not alone.healthy  # degenerate: no spread in the relative depth at the points
     held = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0)
     assert held.healthy and held.shift_held, held.reasons
-    assert held.shift == T0 and held.scale == pytest.approx(S0, rel=0.01)
-    assert held.cov_2x2[1][1] >= 1.0  # the held shift carries no information
+    # with the right shift held the scale is the true one: the wall at 12 m, which no point is on, is right
+    assert held.scale == pytest.approx(S0, rel=0.01)
+    assert 1.0 / (held.scale * float(relmap[10, 10]) + held.shift) == pytest.approx(12.0, rel=0.02)
     # a wrong prior still puts the surface the points are on at its depth (and no other claim is made)
     off = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0 + 0.05)
     assert off.healthy and off.shift_held
     r_box = float(relmap[120, 160])
     assert 1.0 / (off.scale * r_box + off.shift) == pytest.approx(3.0, rel=0.01)
+    # and a filter that knows the shift learns the scale from such a fit but keeps its shift
+    from companion.perception.config import ScaleFilterConfig
+    from companion.perception.scale_filter import ScaleKalmanFilter
+
+    good, _ = sparse_points(z, rng, n=300, outlier_share=0.1)
+    kf = ScaleKalmanFilter(ScaleFilterConfig())
+    kf.update(fit_scale_shift(relmap, good, None, ScaleFitConfig()), 0.0)
+    shift0 = kf.update(None, 0.1).shift
+    after = kf.update(off, 0.2)
+    assert after.accepted
+    assert abs(after.shift - shift0) < 0.05 * 0.05  # moved by under 5 % of the held shift's offset
 
 
 def test_points_at_many_depths_fit_the_shift_whatever_the_prior(rng):
@@ -171,28 +183,36 @@ def test_points_at_many_depths_fit_the_shift_whatever_the_prior(rng):
     assert est.shift == pytest.approx(T0, abs=0.002)
 
 
-def test_a_shift_the_points_cannot_pin_is_held_at_the_prior_or_zero(rng):
+def test_a_shift_the_points_cannot_pin_is_held_at_the_prior_or_zero():
     """Points on the ground 1.4-1.7 m ahead only (a rover's flat-ground prior and near tracks): they
     pin s r + t there, not the shift (1-sigma 0.05 1/m against a true 0.015). Its fitted value would
-    set the depth of everything farther away; the fit holds the filter's shift instead, or 0 before
-    there is one, and says so."""
+    set the depth of everything farther away (the 12 m wall anywhere from 5 m to 47 m over five
+    draws); the fit holds the filter's shift instead, or 0 before there is one, and says so."""
     import math
 
     z = scene_depth()
     relmap = relative_from_depth(z, S0, T0)
-    n = 80
-    u, v = rng.uniform(5, 315, n), rng.uniform(215, 238, n)
-    zt = z[v.astype(int), u.astype(int)]
-    pts = SparsePoints(0.0, np.stack([u, v], 1), zt * (1.0 + 0.04 * rng.standard_normal(n)), 0.04 * zt)
-    free = fit_scale_shift(relmap, pts, None, ScaleFitConfig(max_shift_sigma=math.inf))
-    assert free.healthy and not free.shift_held and math.sqrt(free.cov_2x2[1][1]) > 0.02
-    zero = fit_scale_shift(relmap, pts, None, ScaleFitConfig())
-    assert zero.healthy and zero.shift_held and zero.shift == 0.0
-    prior = fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0)
-    assert prior.healthy and prior.shift_held and prior.shift == T0
-    r_wall = float(relmap[10, 10])  # the wall at 12 m
-    assert 1.0 / (prior.scale * r_wall + prior.shift) == pytest.approx(12.0, rel=0.03)
-    # near the points every variant is right
-    r_near = float(relmap[226, 160])
-    for e in (free, zero, prior):
-        assert 1.0 / (e.scale * r_near + e.shift) == pytest.approx(z[226, 160], rel=0.03)
+    r_wall, r_near = float(relmap[10, 10]), float(relmap[226, 160])
+    walls: dict[str, list[float]] = {"free": [], "zero": [], "prior": []}
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        n = 80
+        u, v = rng.uniform(5, 315, n), rng.uniform(215, 238, n)
+        zt = z[v.astype(int), u.astype(int)]
+        pts = SparsePoints(0.0, np.stack([u, v], 1), zt * (1.0 + 0.04 * rng.standard_normal(n)), 0.04 * zt)
+        fits = {"free": fit_scale_shift(relmap, pts, None, ScaleFitConfig(max_shift_sigma=math.inf)),
+                "zero": fit_scale_shift(relmap, pts, None, ScaleFitConfig()),
+                "prior": fit_scale_shift(relmap, pts, None, ScaleFitConfig(), shift_prior=T0)}
+        free = fits["free"]
+        assert free.healthy and not free.shift_held and math.sqrt(free.cov_2x2[1][1]) > 0.02
+        assert fits["zero"].healthy and fits["zero"].shift_held
+        assert fits["prior"].healthy and fits["prior"].shift_held
+        for name, e in fits.items():
+            # near the points every variant is right
+            assert 1.0 / (e.scale * r_near + e.shift) == pytest.approx(z[226, 160], rel=0.03), name
+            inv_wall = e.scale * r_wall + e.shift
+            walls[name].append(1.0 / inv_wall if inv_wall > 0 else math.inf)
+    # the true shift held: the wall is right; 0 held: a bounded, repeatable error; free: anything
+    assert np.allclose(walls["prior"], 12.0, rtol=0.03)
+    assert max(walls["zero"]) / min(walls["zero"]) < 1.05 and all(11.0 < w < 15.0 for w in walls["zero"])
+    assert max(walls["free"]) / min(walls["free"]) > 2.0
