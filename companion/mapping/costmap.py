@@ -137,8 +137,10 @@ def build_costmap(
     k_sigma: float = 2.0,
     inflation_decay_m: float = 0.6,
     inflation_weight: float = 1.0,
+    stop_before_hidden: bool = True,
 ) -> Costmap:
-    """Inflate ``trav`` into a :class:`Costmap` (see the module doc)."""
+    """Inflate ``trav`` into a :class:`Costmap` (see the module doc). ``stop_before_hidden=False``
+    (a copter, which flies over hidden ground) makes ``stop_clearance_m`` the plain clearance."""
     res = float(trav.grid.resolution_m)
     r = float(footprint_radius_m + clearance_margin_m)
     clear = clearance_map(trav.lethal, trav.sigma_m, res, k_sigma)
@@ -146,5 +148,6 @@ def build_costmap(
     cost = (1.0 + trav.cost + soft).astype(np.float32)
     cost[clear < r] = np.inf
     soft_negative = trav.negative & ~trav.lethal
-    stop_clear = clearance_map(trav.lethal | soft_negative, trav.sigma_m, res, k_sigma) if soft_negative.any() else clear
+    stop_clear = (clearance_map(trav.lethal | soft_negative, trav.sigma_m, res, k_sigma)
+                  if stop_before_hidden and soft_negative.any() else clear)
     return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r, stop_clear)

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import replace
 
 import numba
 import numpy as np
@@ -347,7 +346,7 @@ def fit_scale_shift(
     can_hold = not scale_only and shift_prior is not None and math.isfinite(shift_prior)
     if float(np.std(x)) < cfg.min_rel_spread and not scale_only:
         if can_hold:
-            return _fit_held_shift(x, y, sig, n, float(shift_prior), cfg, use_numba)  # type: ignore[arg-type]
+            return _fit(x, y, sig, n, True, cfg, use_numba, held_shift=float(shift_prior))  # type: ignore[arg-type]
         reasons.append(f"degenerate: relative depth spread {np.std(x):.3g} < {cfg.min_rel_spread:g} at the points")
         return _unhealthy(n, reasons)
     est = _fit(x, y, sig, n, scale_only, cfg, use_numba)
@@ -356,7 +355,7 @@ def fit_scale_shift(
     poorly_pinned = math.isfinite(est.shift) and not (math.sqrt(max(est.cov_2x2[1][1], 0.0)) <= cfg.max_shift_sigma)
     only_conditioning = bool(est.reasons) and all(r.startswith(SIGMA_REASON) for r in est.reasons)
     if (est.healthy and poorly_pinned) or (can_hold and only_conditioning):
-        held = _fit_held_shift(x, y, sig, n, float(shift_prior) if can_hold else 0.0, cfg, use_numba)  # type: ignore[arg-type]
+        held = _fit(x, y, sig, n, True, cfg, use_numba, held_shift=float(shift_prior) if can_hold else 0.0)  # type: ignore[arg-type]
         if held.healthy:
             return held
     return est
@@ -365,29 +364,13 @@ def fit_scale_shift(
 SIGMA_REASON = "scale 1-sigma"
 
 
-def _fit_held_shift(x: NDArray, y: NDArray, sig: NDArray, n: int, shift: float, cfg: ScaleFitConfig,
-                    use_numba: bool) -> ScaleEstimate:
-    """Scale alone, with the shift held at ``shift`` (see the module doc)."""
-    est = _fit(x, y - shift, sig, n, True, cfg, use_numba)
-    if not math.isfinite(est.scale):
-        return est
-    s = est.scale
-    u = (s * x + shift - y) / sig
-    close = np.abs(u) < cfg.ransac_threshold
-    rel = (s * x[close] + shift - y[close]) / y[close]
-    residual = float(np.sqrt(np.mean(rel * rel))) if rel.size else math.nan
-    reasons = [r for r in est.reasons if not r.startswith("RMS relative residual")]
-    if not residual <= cfg.max_residual_rel:
-        reasons.append(f"RMS relative residual {residual:.3f} > {cfg.max_residual_rel:.3f}")
-    cov = ((est.cov_2x2[0][0], 0.0), (0.0, HELD_SHIFT_VAR))
-    return replace(est, shift=shift, cov_2x2=cov, residual=residual, healthy=not reasons, reasons=tuple(reasons),
-                   shift_held=True)
-
-
 def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: ScaleFitConfig,
-         use_numba: bool) -> ScaleEstimate:
-    """RANSAC + IRLS on the usable points and the health verdict."""
+         use_numba: bool, held_shift: float | None = None) -> ScaleEstimate:
+    """RANSAC + IRLS on the usable points and the health verdict; with ``held_shift`` the scale
+    alone, the shift held there (see the module doc)."""
     reasons: list[str] = []
+    y_fit = y if held_shift is None else y - held_shift
+    scale_only = scale_only or held_shift is not None
 
     # hypotheses: index pairs drawn here (numpy's seeded generator), evaluated in the core
     rng = np.random.default_rng(cfg.ransac_seed)
@@ -396,7 +379,7 @@ def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: Sc
     jj = (ii + rng.integers(1, n, size=m)) % n  # j != i
     core = _fit_core_nb if use_numba else _fit_core_np
     code, s, t, c00, c01, c11, n_in, residual = core(
-        x, y, sig, ii, jj, scale_only, float(cfg.ransac_threshold), cfg.irls_loss == "tukey",
+        x, y_fit, sig, ii, jj, scale_only, float(cfg.ransac_threshold), cfg.irls_loss == "tukey",
         float(cfg.huber_k), float(cfg.tukey_c), int(cfg.irls_iterations))
     if code == 1:
         reasons.append("no RANSAC hypothesis with a positive scale (relative depth not increasing with 1/z?)")
@@ -407,6 +390,13 @@ def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: Sc
     if code == 3:
         reasons.append(f"too few inliers: {n_in} of {n}")
         return _unhealthy(n, reasons, s, t, n_in=n_in)
+    if held_shift is not None:
+        # the core's residual is relative to 1/z - t: restate it relative to 1/z, over the points
+        # within the RANSAC threshold
+        t, c11 = held_shift, HELD_SHIFT_VAR
+        close = np.abs((s * x + t - y) / sig) < cfg.ransac_threshold
+        rel = (s * x[close] + t - y[close]) / y[close]
+        residual = float(np.sqrt(np.mean(rel * rel))) if rel.size else math.nan
     cov = np.array([[c00, c01], [c01, c11]])
     cov_t = ((c00, c01), (c01, c11))
 
@@ -417,7 +407,7 @@ def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: Sc
         reasons.append(f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio:.2f}")
     if not (s > 0 and math.isfinite(s) and math.isfinite(t)):
         reasons.append(f"non-positive or non-finite scale {s:.4g}")
-    if residual > cfg.max_residual_rel:
+    if not residual <= cfg.max_residual_rel:
         reasons.append(f"RMS relative residual {residual:.3f} > {cfg.max_residual_rel:.3f}")
     s_sigma_rel = math.sqrt(max(cov[0, 0], 0.0)) / abs(s) if s else math.inf
     if not np.all(np.isfinite(cov)) or s_sigma_rel > cfg.max_scale_sigma_rel:
@@ -426,4 +416,5 @@ def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: Sc
     if not healthy:
         log.debug("scale fit unhealthy: %s", "; ".join(reasons))
     return ScaleEstimate(scale=float(s), shift=float(t), cov_2x2=cov_t, n_inliers=n_in, n_points=n,
-                         residual=residual, healthy=healthy, reasons=tuple(reasons))
+                         residual=residual, healthy=healthy, reasons=tuple(reasons),
+                         shift_held=held_shift is not None)

@@ -279,7 +279,7 @@ def run_benchmark(frames: int = 40, warmup: int = 5, scene: str = "auto", seed: 
         c.append(time.thread_time())
         trav = assess(emap, vehicle, (pos[0], pos[1]))
         cm = build_costmap(trav, dm.stamp_s, vehicle.footprint_radius_m, pcfg.clearance_m, mcfg.sigma_inflation_k,
-                           mcfg.inflation_decay_m, mcfg.inflation_weight)
+                           mcfg.inflation_decay_m, mcfg.inflation_weight, stop_before_hidden=vehicle.kind == "rover")
         t.append(time.perf_counter())
         c.append(time.thread_time())
         try:
