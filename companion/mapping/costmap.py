@@ -38,7 +38,8 @@ log = logging.getLogger(__name__)
 class Costmap:
     """``cost`` float32 ``[size, size]`` per metre (>= 1; ``inf`` = blocked); ``clearance_m`` as in the
     module doc; ``ground`` elevation [m] (NaN unknown) for copter heights; ``stamp_s`` capture time of
-    the newest depth behind it; ``robot_radius_m`` = footprint + margin used for blocking."""
+    the newest depth behind it; ``robot_radius_m`` = footprint + margin used for blocking; ``negative``
+    the traversability's negative cells (ground hidden where it should be seen, or a drop)."""
 
     stamp_s: float
     grid: GridSpec
@@ -49,14 +50,16 @@ class Costmap:
     unknown: NDArray[np.bool_]
     robot_radius_m: float
     stop_clearance_m: NDArray[np.float32]
+    negative: NDArray[np.bool_]
 
     def cell_of(self, north_m: float, east_m: float) -> tuple[int, int]:
         return self.grid.cell_of(north_m, east_m)
 
     def level_at(self, points_ned_m: NDArray, tol_m: float = 0.2) -> NDArray[np.bool_]:
         """``[N]`` bool for world points ``[N, 3]`` NED on a supposed level ground: False where the map
-        knows otherwise: a lethal cell (an obstacle or unseen ground; clearance under half a cell), or
-        mapped ground more than ``tol_m`` from the point's height. Outside the map or unmapped: True."""
+        knows otherwise: a lethal cell (an obstacle; clearance under half a cell), a negative cell
+        (ground hidden behind a crest or an edge, lethal or not: it is not known to be level), or mapped
+        ground more than ``tol_m`` from the point's height. Outside the map or never seen: True."""
         p = np.asarray(points_ned_m, dtype=np.float64).reshape(-1, 3)
         g = self.grid
         i = np.floor(p[:, 0] / g.resolution_m).astype(np.int64) - g.origin_i
@@ -64,7 +67,7 @@ class Costmap:
         out = np.ones(len(p), dtype=bool)
         inside = (i >= 0) & (i < g.size) & (j >= 0) & (j < g.size)
         ii, jj = i[inside], j[inside]
-        lethal = self.clearance_m[ii, jj] < 0.5 * g.resolution_m
+        lethal = (self.clearance_m[ii, jj] < 0.5 * g.resolution_m) | self.negative[ii, jj]
         gnd = self.ground[ii, jj].astype(np.float64)
         off = np.isfinite(gnd) & (np.abs(gnd - (-p[inside, 2])) > tol_m)
         out[inside] = ~(lethal | off)
@@ -150,4 +153,5 @@ def build_costmap(
     soft_negative = trav.negative & ~trav.lethal
     stop_clear = (clearance_map(trav.lethal | soft_negative, trav.sigma_m, res, k_sigma)
                   if stop_before_hidden and soft_negative.any() else clear)
-    return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r, stop_clear)
+    return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r, stop_clear,
+                   trav.negative)

@@ -369,9 +369,12 @@ def test_costmap_says_where_it_knows_the_ground_is_not_level() -> None:
     ground[10, 10] = 0.0  # level with the query
     ground[10, 12] = -0.5  # a ditch floor
     clearance[12, 10] = -0.05  # a lethal cell
+    negative = np.zeros((20, 20), bool)
+    negative[14, 14] = True  # ground hidden behind an edge, not lethal (a shallow ray over it)
     cm = Costmap(0.0, g, np.ones((20, 20), np.float32), clearance, ground, np.zeros((20, 20), np.float32),
-                 np.zeros((20, 20), bool), 0.65, clearance)
+                 np.zeros((20, 20), bool), 0.65, clearance, negative)
     pts = np.array([[*g.centre_ne(10, 10), 0.0], [*g.centre_ne(10, 12), 0.0], [*g.centre_ne(12, 10), 0.0],
-                    [*g.centre_ne(5, 5), 0.0], [50.0, 50.0, 0.0], [*g.centre_ne(10, 12), 0.45]])
-    # level; ditch floor 0.5 m down; lethal; unmapped; outside the map; the floor's own height
-    assert cm.level_at(pts, tol_m=0.2).tolist() == [True, False, False, True, True, True]
+                    [*g.centre_ne(5, 5), 0.0], [50.0, 50.0, 0.0], [*g.centre_ne(10, 12), 0.45],
+                    [*g.centre_ne(14, 14), 0.0]])
+    # level; ditch floor 0.5 m down; lethal; unmapped; outside the map; the floor's own height; hidden
+    assert cm.level_at(pts, tol_m=0.2).tolist() == [True, False, False, True, True, True, False]

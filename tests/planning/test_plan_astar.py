@@ -102,7 +102,7 @@ def _costmap_from(cost: np.ndarray, res: float = 0.2) -> Costmap:
     grid = GridSpec.centred(0.0, 0.0, n, res)
     cost = cost.astype(np.float32)
     return Costmap(1.0, grid, cost, np.full_like(cost, 10.0), np.zeros_like(cost), np.zeros_like(cost),
-                   np.zeros(cost.shape, bool), 0.65, np.full_like(cost, 10.0))
+                   np.zeros(cost.shape, bool), 0.65, np.full_like(cost, 10.0), np.zeros(cost.shape, bool))
 
 
 def _forest(seed: int, n: int = 80) -> np.ndarray:

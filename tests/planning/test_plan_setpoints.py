@@ -151,7 +151,7 @@ def _block_costmap(blocked_ne_boxes: list[tuple[float, float, float, float]]):
     for n0, n1, e0, e1 in blocked_ne_boxes:
         cost[(n >= n0) & (n <= n1) & (e >= e0) & (e <= e1)] = np.inf
     z = np.zeros((100, 100), np.float32)
-    return Costmap(0.0, g, cost, z, z, z, np.zeros((100, 100), bool), 0.65, z)
+    return Costmap(0.0, g, cost, z, z, z, np.zeros((100, 100), bool), 0.65, z, np.zeros((100, 100), bool))
 
 
 def test_carrot_comes_closer_where_the_chord_would_cut_an_inflated_obstacle() -> None:
@@ -304,7 +304,8 @@ def _lethal_costmap(lethal_ne_boxes: list[tuple[float, float, float, float]], ro
     clearance = (distance_transform_edt(~lethal) * 0.1 - 0.05).astype(np.float32)
     cost = np.where(clearance < robot_radius_m, np.float32(np.inf), np.float32(1.0)).astype(np.float32)
     z = np.zeros((100, 100), np.float32)
-    return Costmap(0.0, g, cost, clearance, z, z, np.zeros((100, 100), bool), robot_radius_m, clearance)
+    return Costmap(0.0, g, cost, clearance, z, z, np.zeros((100, 100), bool), robot_radius_m, clearance,
+                   np.zeros((100, 100), bool))
 
 
 def test_a_rover_boxed_in_by_the_inflation_turns_with_its_bare_footprint_after_a_pause() -> None:
