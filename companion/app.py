@@ -40,7 +40,7 @@ from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
-from companion.perception.ground_prior import flat_ground_points, level_ground_mask
+from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
@@ -388,10 +388,18 @@ class Daemon:
         bootstrap = len(points) < cfg.depth.fit.min_points
         mount_h = self._camera_height_on_ground_m(st)
         level = None  # the pixels whose flat-ground hit the map does not contradict
+        mapped_ground = None  # where the lower image's rays meet the mapped ground (None: assume level)
         if mount_h is not None:
             cm = self.out.costmap.get()
             if cm is not None:
-                level = level_ground_mask(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, cm.value.level_at)
+                R_bc = frame.T_body_cam[:3, :3]
+                level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at)
+                cc = cfg.depth.checks
+                # the body origin sits on the ground (see _camera_height_on_ground_m): the wheels' contact
+                mapped_ground = mapped_ground_points(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at,
+                                                     T_wb[:3, 3], pixel_mask=level,
+                                                     lower_fraction=cc.ground_region_rows,
+                                                     stride_px=cc.ground_stride_px)
             prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                        pixel_mask=level)
             points = points.concat(prior)
@@ -413,7 +421,8 @@ class Daemon:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
             consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
-                                                   ground_mask=level, **self._rangefinder_args(st, frame))
+                                                   ground_mask=level, mapped_ground_cam=mapped_ground,
+                                                   **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
                 # not an independent vouch, so slow motion only until parallax gives points

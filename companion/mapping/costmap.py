@@ -61,16 +61,30 @@ class Costmap:
         (ground hidden behind a crest or an edge, lethal or not: it is not known to be level), or mapped
         ground more than ``tol_m`` from the point's height. Outside the map or never seen: True."""
         p = np.asarray(points_ned_m, dtype=np.float64).reshape(-1, 3)
-        g = self.grid
-        i = np.floor(p[:, 0] / g.resolution_m).astype(np.int64) - g.origin_i
-        j = np.floor(p[:, 1] / g.resolution_m).astype(np.int64) - g.origin_j
+        ii, jj, inside = self._cells(p)
         out = np.ones(len(p), dtype=bool)
-        inside = (i >= 0) & (i < g.size) & (j >= 0) & (j < g.size)
-        ii, jj = i[inside], j[inside]
-        lethal = (self.clearance_m[ii, jj] < 0.5 * g.resolution_m) | self.negative[ii, jj]
+        lethal = (self.clearance_m[ii, jj] < 0.5 * self.grid.resolution_m) | self.negative[ii, jj]
         gnd = self.ground[ii, jj].astype(np.float64)
         off = np.isfinite(gnd) & (np.abs(gnd - (-p[inside, 2])) > tol_m)
         out[inside] = ~(lethal | off)
+        return out
+
+    def _cells(self, p: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+        """Cell indices of the points ``p[:, :2]`` (north, east) that lie in the map, and which do."""
+        g = self.grid
+        i = np.floor(p[:, 0] / g.resolution_m).astype(np.int64) - g.origin_i
+        j = np.floor(p[:, 1] / g.resolution_m).astype(np.int64) - g.origin_j
+        inside = (i >= 0) & (i < g.size) & (j >= 0) & (j < g.size)
+        return i[inside], j[inside], inside
+
+    def ground_up_at(self, points_ned_m: NDArray) -> NDArray[np.float64]:
+        """``[N]`` mapped ground height up [m] under world points ``[N, 3]`` (or ``[N, 2]``) NED; NaN
+        where unmapped or outside the map."""
+        p = np.asarray(points_ned_m, dtype=np.float64)
+        p = p.reshape(-1, p.shape[-1])
+        ii, jj, inside = self._cells(p)
+        out = np.full(len(p), np.nan)
+        out[inside] = self.ground[ii, jj]
         return out
 
     def cost_at(self, north_m: float, east_m: float) -> float:

@@ -4,7 +4,8 @@ Each check returns a :class:`ScaleCheck` (agree / disagree / unavailable, with t
 
 - :func:`ground_plane_check`: a plane fitted robustly to the lower image region of the metric depth
   (camera frame, normal within ``ground_max_tilt_deg`` of gravity) must lie at the camera's known
-  mounting height (rovers; copters standing on the ground).
+  mounting height (rovers; copters standing on the ground), or at the distance of the ground the map
+  already knows in that view where it knows it.
 - :func:`rangefinder_check`: a DISTANCE_SENSOR range against the metric depth along the sensor's axis
   (sampled in the image where the axis is in view, else intersected with the ground plane).
 - :func:`vio_ekf_check`: the VIO's metric displacement over a window against the autopilot EKF's,
@@ -75,7 +76,17 @@ def fit_ground_plane(
     if pixel_mask is not None:
         mask &= np.asarray(pixel_mask, dtype=bool)
     pts, _ = backproject_depth_image(K, depth.depth_m, mask, stride=max(1, cfg.ground_stride_px))
-    P = pts.astype(np.float64)
+    return fit_plane_to_points(pts, g, cfg, scale_hint_m, seed)
+
+
+def fit_plane_to_points(
+    points_cam: NDArray, down_cam: NDArray, cfg: ChecksConfig, scale_hint_m: float = 1.0, seed: int = 0,
+) -> GroundPlane | None:
+    """The robust plane of :func:`fit_ground_plane` through camera-frame points ``[N, 3]`` (the same
+    estimator for the measured depth and for what the map predicts, so both read a curved ground alike)."""
+    g = np.asarray(down_cam, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    P = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
     n_pts = len(P)
     if n_pts < cfg.ground_min_points:
         return None
@@ -121,9 +132,11 @@ def fit_ground_plane(
 
 def ground_plane_check(
     depth: DepthMap, cfg: ChecksConfig, mounting_height_m: float | None = None, down_cam: NDArray | None = None,
-    plane: GroundPlane | None = None,
+    plane: GroundPlane | None = None, mapped_distance_m: float | None = None,
 ) -> ScaleCheck:
-    """Ground-plane distance in the metric depth vs the known camera mounting height."""
+    """Ground-plane distance in the metric depth vs the known camera mounting height, or, where given,
+    ``mapped_distance_m``: the distance to the ground the map knows in that view (a dip, a rise;
+    :func:`~companion.perception.ground_prior.mapped_ground_distance`)."""
     h = cfg.mounting_height_m if mounting_height_m is None else mounting_height_m
     name = "ground_plane"
     if not h or h <= 0:
@@ -132,15 +145,18 @@ def ground_plane_check(
     if gp is None:
         return ScaleCheck(name, CheckResult.UNAVAILABLE, "no ground plane in the lower image region",
                           {"height_ref_m": h})
-    ratio = gp.distance_m / h
-    vals = {"height_est_m": gp.distance_m, "height_ref_m": h, "ratio": ratio, "n_inliers": float(gp.n_inliers),
-            "tilt_deg": gp.tilt_deg}
+    mapped = mapped_distance_m is not None and math.isfinite(mapped_distance_m) and mapped_distance_m > 0
+    ref = float(mapped_distance_m) if mapped else h
+    what = f"mapped ground {ref:.3f} m (mounting height {h:.3f} m)" if mapped else f"mounting height {h:.3f} m"
+    ratio = gp.distance_m / ref
+    vals = {"height_est_m": gp.distance_m, "height_ref_m": ref, "mounting_height_m": h, "ratio": ratio,
+            "n_inliers": float(gp.n_inliers), "tilt_deg": gp.tilt_deg}
     err = abs(ratio - 1.0)
     if err > cfg.ground_tolerance_rel:
         return ScaleCheck(name, CheckResult.DISAGREE,
-                          f"ground plane {gp.distance_m:.3f} m below the camera, mounting height {h:.3f} m "
+                          f"ground plane {gp.distance_m:.3f} m below the camera, {what} "
                           f"(ratio {ratio:.3f}, tolerance {cfg.ground_tolerance_rel:.0%})", vals)
-    return ScaleCheck(name, CheckResult.AGREE, f"ground plane at {gp.distance_m:.3f} m vs {h:.3f} m", vals)
+    return ScaleCheck(name, CheckResult.AGREE, f"ground plane at {gp.distance_m:.3f} m vs {what}", vals)
 
 
 def rangefinder_check(

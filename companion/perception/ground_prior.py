@@ -78,6 +78,28 @@ def flat_ground_points(
                         source="ground_prior")
 
 
+def _flat_hits(
+    K: CameraIntrinsics, R_ground_cam: NDArray[np.float64], height_m: float, T_world_cam: NDArray[np.float64],
+    lower_fraction: float, stride_px: int, min_ray_dot: float,
+) -> tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]:
+    """Block-centre rays of the lower image (every ``stride_px`` pixels from row ``v0``) and their hits
+    on the plane ``height_m`` below the camera along ``R_ground_cam``'s z: ``(v0, us, vs, hit,
+    p_world [hit.sum(), 3])``, ``hit`` flat over the ``len(vs) x len(us)`` blocks."""
+    if not (np.isfinite(height_m) and height_m > 0):
+        raise ContractError(f"camera height above ground must be > 0 m, got {height_m}")
+    v0 = int(K.height * (1.0 - lower_fraction))
+    vs = np.arange(v0, K.height, stride_px, dtype=np.float64)
+    us = np.arange(0, K.width, stride_px, dtype=np.float64)
+    uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
+    r = np.stack([(uu.ravel() - K.cx) / K.fx, (vv.ravel() - K.cy) / K.fy, np.ones(uu.size)], axis=1)
+    n_cam = np.asarray(R_ground_cam, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
+    dot = r @ n_cam
+    hit = dot > min_ray_dot
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    p_cam = r[hit] * (height_m / dot[hit])[:, None]
+    return v0, us, vs, hit, p_cam @ T[:3, :3].T + T[:3, 3]
+
+
 def level_ground_mask(
     K: CameraIntrinsics,
     R_ground_cam: NDArray[np.float64],
@@ -96,26 +118,97 @@ def level_ground_mask(
     region, and rays that miss the plane, stay True (nothing is assumed there). Evaluated every
     ``stride_px`` pixels, each answer covering its block.
     """
-    if not (np.isfinite(height_m) and height_m > 0):
-        raise ContractError(f"camera height above ground must be > 0 m, got {height_m}")
     H, W = K.height, K.width
     out = np.ones((H, W), dtype=bool)
-    v0 = int(K.height * (1.0 - lower_fraction))
-    vs = np.arange(v0, H, stride_px, dtype=np.float64)
-    us = np.arange(0, W, stride_px, dtype=np.float64)
-    uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
-    r = np.stack([(uu.ravel() - K.cx) / K.fx, (vv.ravel() - K.cy) / K.fy, np.ones(uu.size)], axis=1)
-    n_cam = np.asarray(R_ground_cam, dtype=np.float64).T @ np.array([0.0, 0.0, 1.0])
-    dot = r @ n_cam
-    hit = dot > min_ray_dot
+    v0, us, vs, hit, p_world = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px,
+                                          min_ray_dot)
     if not hit.any():
         return out
-    T = np.asarray(T_world_cam, dtype=np.float64)
-    p_cam = r[hit] * (height_m / dot[hit])[:, None]
-    p_world = p_cam @ T[:3, :3].T + T[:3, 3]
-    level = np.ones(dot.shape, dtype=bool)
+    level = np.ones(hit.shape, dtype=bool)
     level[hit] = np.asarray(level_at(p_world), dtype=bool)
     block = level.reshape(len(vs), len(us))
     full = np.repeat(np.repeat(block, stride_px, axis=0), stride_px, axis=1)
     out[v0:, :] = full[: H - v0, :W]
     return out
+
+
+def mapped_ground_points(
+    K: CameraIntrinsics,
+    R_ground_cam: NDArray[np.float64],
+    height_m: float,
+    T_world_cam: NDArray[np.float64],
+    ground_up_at: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    contact_ned_m: NDArray[np.float64],
+    *,
+    pixel_mask: NDArray | None = None,
+    lower_fraction: float = 0.4,
+    stride_px: int = 8,
+    min_ray_dot: float = 0.08,
+    min_known_fraction: float = 0.5,
+    anchor_radius_m: float = 0.5,
+    t_max: float = 3.0,
+    steps: int = 40,
+) -> NDArray[np.float64] | None:
+    """Where the lower image's rays meet the *mapped* ground, in the camera frame ``[N, 3]``: what the
+    ground-plane check would see if the depth were right, where the ground is not level with the
+    vehicle (in a dip, before a rise). None when the map knows the ground for fewer than
+    ``min_known_fraction`` of the rays, or nothing within ``anchor_radius_m`` of the vehicle's wheels
+    (then level ground is assumed).
+
+    The map gives its *relief*, not its level: ``ground_up_at`` (world NED points ``[N, 3]`` ->
+    ground height up [m], NaN unknown) is taken relative to the median mapped ground around
+    ``contact_ned_m`` (where the wheels touch the ground, world NED) and hung from that point. A map
+    built while the scale was off (on flat ground: a uniformly lowered or raised surface) so predicts
+    the level plane, and the error still shows; the current depth is never used.
+
+    Each ray (where ``pixel_mask`` is True) is marched from a quarter to ``t_max`` times the distance
+    of its flat-ground hit in ``steps`` steps, and the first crossing of the ground is interpolated
+    between the two steps that bracket it (both known).
+    """
+    contact = np.asarray(contact_ned_m, dtype=np.float64)
+    ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+    unit = np.vstack([np.zeros((1, 2)), 0.5 * np.stack([np.cos(ang), np.sin(ang)], 1),
+                      np.stack([np.cos(ang), np.sin(ang)], 1)])  # the centre and two rings
+    around = np.column_stack([contact[:2] + anchor_radius_m * unit, np.full(len(unit), contact[2])])
+    g_here = np.asarray(ground_up_at(around), dtype=np.float64)
+    if not np.isfinite(g_here).any():
+        return None
+    offset = -contact[2] - float(np.nanmedian(g_here))  # hang the map's relief from the wheels
+    _, us, vs, hit, p = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px, min_ray_dot)
+    if pixel_mask is not None:
+        uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
+        m = np.asarray(pixel_mask, dtype=bool)
+        keep = m[np.minimum(vv.ravel(), K.height - 1).astype(int), np.minimum(uu.ravel(), K.width - 1).astype(int)]
+        p = p[keep[hit]]
+    n = len(p)
+    if n < 3:
+        return None
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    c = T[:3, 3]
+    d = p - c  # t = 1 is the flat-ground hit
+    t = np.linspace(0.25, t_max, steps)
+    q = c[None, None, :] + t[None, :, None] * d[:, None, :]  # [n, steps, 3]
+
+    def height_above(pts: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        g = np.asarray(ground_up_at(pts.reshape(-1, 3)), dtype=np.float64).reshape(pts.shape[:-1]) + offset
+        return -pts[..., 2] - g, g
+
+    above, _ = height_above(q)
+    below = above <= 0.0  # NaN (unknown) compares False
+    first = np.argmax(below, axis=1)
+    ok = below[np.arange(n), first] & (first > 0)
+    ok[ok] = np.isfinite(above[ok, first[ok] - 1])  # known just before the crossing too
+    if ok.sum() < max(3, min_known_fraction * n):
+        return None
+    rows = np.flatnonzero(ok)
+    lo, hi = t[first[ok] - 1], t[first[ok]]
+    for _ in range(5):  # bisect the crossing: a mapped step is a step, not a slope between samples
+        mid = 0.5 * (lo + hi)
+        a, _ = height_above(c + mid[:, None] * d[rows])
+        down = ~(a > 0.0)
+        hi = np.where(down, mid, hi)
+        lo = np.where(down, lo, mid)
+    pw = c + hi[:, None] * d[rows]
+    _, g = height_above(pw)
+    pw[:, 2] = np.where(np.isfinite(g), -g, pw[:, 2])  # on the mapped surface where the ray meets it
+    return (pw - c) @ T[:3, :3]  # world -> camera: R^T (p - c), row-wise

@@ -171,12 +171,16 @@ class MetricDepthEstimator:
         rangefinder_origin_cam_m: NDArray | None = None,
         vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
         ekf_healthy: bool = False, include_vio: bool = False, ground_mask: NDArray | None = None,
+        mapped_ground_cam: NDArray | None = None,
     ) -> ScaleConsensus:
         """Run the configured scale checks on ``depth`` (the map this estimator just produced).
 
         The ground plane runs when a mounting height is known (argument or config); the rangefinder
         when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``.
-        ``ground_mask``: the pixels the ground plane may be fitted on (default: all).
+        ``ground_mask``: the pixels the ground plane may be fitted on (default: all);
+        ``mapped_ground_cam``: where those pixels' rays meet the mapped ground (camera frame ``[N, 3]``,
+        :func:`~companion.perception.ground_prior.mapped_ground_points`); the plane through them, fitted
+        alike, is the reference in place of the mounting height.
         """
         cc = self.cfg.checks
         out: list[ScaleCheck] = []
@@ -187,7 +191,12 @@ class MetricDepthEstimator:
         if h and h > 0:
             plane = (_checks.fit_ground_plane(depth, cc, scale_hint_m=h, pixel_mask=ground_mask)
                      if depth.valid.any() else None)
-            out.append(_checks.ground_plane_check(depth, cc, h, plane=plane))
+            ref = None
+            if mapped_ground_cam is not None:
+                ref = _checks.fit_plane_to_points(mapped_ground_cam, _checks.down_in_camera(depth.T_world_cam), cc,
+                                                  scale_hint_m=h)
+            out.append(_checks.ground_plane_check(depth, cc, h, plane=plane,
+                                                  mapped_distance_m=None if ref is None else ref.distance_m))
         if rangefinder_ray_cam is not None:
             out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,
                                                  min_distance_m=rangefinder_limits_m[0],

@@ -231,3 +231,85 @@ def test_a_vehicle_stopped_facing_one_surface_keeps_its_scale(rng):
         assert est.status.fit.shift_held
     assert np.nanmedian(dm.depth_m[int(0.35 * h):int(0.65 * h), int(0.45 * w):int(0.55 * w)]) == pytest.approx(3.0, rel=0.02)
     assert np.median(np.abs(dm.depth_m[dm.valid] / z[dm.valid] - 1.0)) < 0.02
+
+
+RISE_AT_M = 1.5  # a level terrace rises ahead of the wheels from here (world north) ...
+RISE_M = 0.3  # ... by this much
+
+
+def _terrace_depth(rise_m: float = RISE_M, scale_error: float = 1.0) -> DepthMap:
+    """A level camera ``CAM_HEIGHT_M`` above its wheels on flat ground that steps up by ``rise_m`` at
+    ``RISE_AT_M`` ahead (a rover at the foot of a rise); sky above the horizon."""
+    v = np.arange(K.height, dtype=np.float64)[:, None] * np.ones((1, K.width))
+    dv = v - K.cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        low = np.where(dv > 0, K.fy * CAM_HEIGHT_M / dv, np.inf)
+        high = np.where(dv > 0, K.fy * (CAM_HEIGHT_M - rise_m) / dv, np.inf)
+    z = np.where(high >= RISE_AT_M, high, np.where(low < RISE_AT_M, low, RISE_AT_M)) * scale_error
+    valid = z < 20.0
+    z = np.where(valid, z, np.nan).astype(np.float32)
+    return DepthMap(0.0, z, np.full(z.shape, 0.05, np.float32), valid, K, T_WORLD_CAM, "test")
+
+
+def _mapped(ground_up_at) -> np.ndarray | None:
+    from companion.perception.ground_prior import mapped_ground_points
+
+    cfg = ChecksConfig()
+    wheels = np.array([0.0, 0.0, 0.0])  # NED: the camera is CAM_HEIGHT_M above them
+    return mapped_ground_points(K, T_WORLD_CAM[:3, :3], CAM_HEIGHT_M, T_WORLD_CAM, ground_up_at, wheels,
+                                lower_fraction=cfg.ground_region_rows, stride_px=cfg.ground_stride_px)
+
+
+def _ground_check(dm: DepthMap, mapped: np.ndarray | None) -> ScaleCheck:
+    cons = MetricDepthEstimator(DepthConfig()).check_scale(dm, mounting_height_m=CAM_HEIGHT_M, mapped_ground_cam=mapped)
+    return next(c for c in cons.checks if c.name == "ground_plane")
+
+
+def test_a_rise_the_map_knows_is_the_ground_plane_checks_reference_and_a_scale_error_still_shows() -> None:
+    """At the foot of a rise (seed 6 of the medium forest: a rover in a dip read 0.78 of its height
+    and held for good) the level-ground reference refutes the right depth; the mapped ground's relief
+    predicts what the plane reads, and a scale error still shows against it."""
+
+    def terrace(p: np.ndarray) -> np.ndarray:
+        return np.where(p[:, 0] >= RISE_AT_M, RISE_M, 0.0)
+
+    right = _terrace_depth()
+    level = _ground_check(right, None)
+    assert level.result is CheckResult.DISAGREE
+    assert level.values["ratio"] == pytest.approx((CAM_HEIGHT_M - RISE_M) / CAM_HEIGHT_M, abs=0.05)
+    mapped = _mapped(terrace)
+    assert mapped is not None
+    ok = _ground_check(right, mapped)
+    assert ok.result is CheckResult.AGREE, ok.detail
+    assert ok.values["ratio"] == pytest.approx(1.0, abs=0.03)
+    assert ok.values["height_ref_m"] == pytest.approx(CAM_HEIGHT_M - RISE_M, rel=0.05)
+    for err in (1.35, 0.65):
+        bad = _ground_check(_terrace_depth(scale_error=err), mapped)
+        assert bad.result is CheckResult.DISAGREE
+        assert (bad.values["ratio"] - 1.0) * (err - 1.0) > 0.2 * abs(err - 1.0)  # refuted on the right side
+
+
+def test_a_map_that_took_in_a_scale_error_does_not_vouch_for_it() -> None:
+    """Flat ground mapped while the depth was 1.4x too far lies uniformly 0.4 m too low: taken at its
+    level it would predict exactly the wrong plane; its relief (none) predicts the level one."""
+
+    def lowered(p: np.ndarray) -> np.ndarray:
+        return np.full(len(p), -0.4 * CAM_HEIGHT_M)
+
+    mapped = _mapped(lowered)
+    assert mapped is not None
+    bad = _ground_check(_terrace_depth(rise_m=0.0, scale_error=1.4), mapped)
+    assert bad.result is CheckResult.DISAGREE
+    assert bad.values["ratio"] == pytest.approx(1.4, rel=0.03)
+
+
+def test_without_mapped_ground_near_the_wheels_or_ahead_level_ground_is_assumed() -> None:
+    def only_far(p: np.ndarray) -> np.ndarray:
+        return np.where(p[:, 0] > 2.0, 0.0, np.nan)
+
+    def only_near(p: np.ndarray) -> np.ndarray:
+        return np.where(np.hypot(p[:, 0], p[:, 1]) < 0.6, 0.0, np.nan)
+
+    assert _mapped(only_far) is None  # nothing known where the wheels are
+    assert _mapped(only_near) is None  # too few rays meet known ground
+    assert _mapped(lambda p: np.zeros(len(p))) is not None
