@@ -40,7 +40,7 @@ from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
-from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
+from companion.perception.ground_prior import flat_ground_points, ground_pixels, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
@@ -387,14 +387,15 @@ class Daemon:
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
         mount_h = self._camera_height_on_ground_m(st)
-        level = None  # the pixels whose flat-ground hit the map does not contradict
+        level = None  # the pixels the ground-plane check and the flat-ground prior may use (ground_pixels)
         mapped_ground = None  # where the lower image's rays meet the mapped ground (None: assume level)
         if mount_h is not None:
             cm = self.out.costmap.get()
             if cm is not None:
                 R_bc = frame.T_body_cam[:3, :3]
-                level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at)
                 cc = cfg.depth.checks
+                level = ground_pixels(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at,
+                                      region_rows=cc.ground_region_rows, min_known_fraction=cc.ground_known_min_fraction)
                 # the body origin sits on the ground (see _camera_height_on_ground_m): the wheels' contact
                 mapped_ground = mapped_ground_points(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at,
                                                      T_wb[:3, 3], pixel_mask=level,

@@ -55,18 +55,19 @@ class Costmap:
     def cell_of(self, north_m: float, east_m: float) -> tuple[int, int]:
         return self.grid.cell_of(north_m, east_m)
 
-    def level_at(self, points_ned_m: NDArray, tol_m: float = 0.2) -> NDArray[np.bool_]:
+    def level_at(self, points_ned_m: NDArray, tol_m: float = 0.2, unknown: bool = True) -> NDArray[np.bool_]:
         """``[N]`` bool for world points ``[N, 3]`` NED on a supposed level ground: False where the map
         knows otherwise: a lethal cell (an obstacle; clearance under half a cell), a negative cell
         (ground hidden behind a crest or an edge, lethal or not: it is not known to be level), or mapped
-        ground more than ``tol_m`` from the point's height. Outside the map or never seen: True."""
+        ground more than ``tol_m`` from the point's height. Outside the map or never seen: ``unknown``."""
         p = np.asarray(points_ned_m, dtype=np.float64).reshape(-1, 3)
         ii, jj, inside = self._cells(p)
-        out = np.ones(len(p), dtype=bool)
+        out = np.full(len(p), bool(unknown))
         lethal = (self.clearance_m[ii, jj] < 0.5 * self.grid.resolution_m) | self.negative[ii, jj]
         gnd = self.ground[ii, jj].astype(np.float64)
-        off = np.isfinite(gnd) & (np.abs(gnd - (-p[inside, 2])) > tol_m)
-        out[inside] = ~(lethal | off)
+        known = np.isfinite(gnd)
+        off = known & (np.abs(gnd - (-p[inside, 2])) > tol_m)
+        out[inside] = ~(lethal | off) & (known | bool(unknown))
         return out
 
     def _cells(self, p: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:

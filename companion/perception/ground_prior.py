@@ -132,6 +132,33 @@ def level_ground_mask(
     return out
 
 
+def ground_pixels(
+    K: CameraIntrinsics,
+    R_ground_cam: NDArray[np.float64],
+    height_m: float,
+    T_world_cam: NDArray[np.float64],
+    level_at: Callable[..., NDArray[np.bool_]],
+    *,
+    region_rows: float,
+    min_known_fraction: float,
+) -> NDArray[np.bool_]:
+    """``[H, W]`` bool: the pixels the ground-plane check and the flat-ground prior may use.
+
+    ``level_at(points, unknown=...)`` is :meth:`~companion.mapping.costmap.Costmap.level_at`: world
+    points -> level with the vehicle, ``unknown`` answering for ground never seen. Where at least
+    ``min_known_fraction`` of the check's region (the lower ``region_rows`` of the image) looks at
+    ground the map *knows* is level, only that ground (a hole or a ditch not mapped yet filled the
+    lower image of a rover at its edge, the check read its floor, and since refuted depth is not
+    mapped the rover held for good); else all ground the map does not contradict
+    (:func:`level_ground_mask`).
+    """
+    known = level_ground_mask(K, R_ground_cam, height_m, T_world_cam, lambda p: level_at(p, unknown=False))
+    v0 = int(K.height * (1.0 - region_rows))
+    if known[v0:].mean() >= min_known_fraction:
+        return known
+    return level_ground_mask(K, R_ground_cam, height_m, T_world_cam, lambda p: level_at(p, unknown=True))
+
+
 def mapped_ground_points(
     K: CameraIntrinsics,
     R_ground_cam: NDArray[np.float64],

@@ -378,3 +378,5 @@ def test_costmap_says_where_it_knows_the_ground_is_not_level() -> None:
                     [*g.centre_ne(14, 14), 0.0]])
     # level; ditch floor 0.5 m down; lethal; unmapped; outside the map; the floor's own height; hidden
     assert cm.level_at(pts, tol_m=0.2).tolist() == [True, False, False, True, True, True, False]
+    # asked what it *knows* is level: never seen and outside the map are not
+    assert cm.level_at(pts, tol_m=0.2, unknown=False).tolist() == [True, False, False, False, False, True, False]

@@ -313,3 +313,39 @@ def test_without_mapped_ground_near_the_wheels_or_ahead_level_ground_is_assumed(
     assert _mapped(only_far) is None  # nothing known where the wheels are
     assert _mapped(only_near) is None  # too few rays meet known ground
     assert _mapped(lambda p: np.zeros(len(p))) is not None
+
+
+def test_a_hole_the_map_has_not_seen_is_left_out_where_the_map_knows_the_ground_around_it() -> None:
+    """Seed 4 of the medium forest: a rover at the edge of a hole it had not mapped yet (hidden until
+    then) read the hole's floor, 1.8 x its height, and held for good. Where the map knows enough of
+    the ground in view, the check uses only the ground it knows is level; a scale error still shows."""
+    from companion.perception.ground_prior import ground_pixels
+
+    cfg = ChecksConfig(ground_tolerance_rel=0.2)
+    dm, start = _ditch_scene()
+
+    def seen_up_to(reach_m: float):
+        def level_at(p: np.ndarray, unknown: bool = True) -> np.ndarray:
+            # the map: level ground seen before the ditch and left of it, nothing seen beyond
+            right = p[:, 1] > (K.width / 3 - K.cx) * p[:, 0] / K.fx
+            seen = (p[:, 0] < reach_m) | ~right
+            return np.where(seen, True, unknown)
+        return level_at
+
+    def check(depth: DepthMap, mask: np.ndarray) -> ScaleCheck:
+        return ground_plane_check(depth, cfg, CAM_HEIGHT_M,
+                                  plane=fit_ground_plane(depth, cfg, scale_hint_m=CAM_HEIGHT_M, pixel_mask=mask))
+
+    R_ground_cam = T_WORLD_CAM[:3, :3]
+    mask = ground_pixels(K, R_ground_cam, CAM_HEIGHT_M, T_WORLD_CAM, seen_up_to(start), region_rows=cfg.ground_region_rows,
+                         min_known_fraction=cfg.ground_known_min_fraction)
+    ok = check(dm, mask)
+    assert ok.result is CheckResult.AGREE, ok.detail
+    assert ok.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
+    bad, _ = _ditch_scene(scale_error=1.4)
+    assert check(bad, mask).values["ratio"] == pytest.approx(1.4, rel=0.03)
+    # a map that knows too little of the view: all ground it does not contradict, the ditch included
+    little = ground_pixels(K, R_ground_cam, CAM_HEIGHT_M, T_WORLD_CAM, seen_up_to(0.0), region_rows=cfg.ground_region_rows,
+                           min_known_fraction=0.9)
+    assert little.all()
+    assert check(dm, little).result is CheckResult.DISAGREE
