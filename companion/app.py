@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -40,7 +41,7 @@ from companion.errors import CameraError, CompanionError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
-from companion.perception.ground_prior import flat_ground_points, ground_pixels, mapped_ground_points
+from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
@@ -387,20 +388,20 @@ class Daemon:
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
         mount_h = self._camera_height_on_ground_m(st)
-        level = None  # the pixels the ground-plane check and the flat-ground prior may use (ground_pixels)
-        mapped_ground = None  # where the lower image's rays meet the mapped ground (None: assume level)
+        level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
+        mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
         if mount_h is not None:
             cm = self.out.costmap.get()
             if cm is not None:
                 R_bc = frame.T_body_cam[:3, :3]
                 cc = cfg.depth.checks
-                level = ground_pixels(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at,
-                                      region_rows=cc.ground_region_rows, min_known_fraction=cc.ground_known_min_fraction)
+                level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at)
                 # the body origin sits on the ground (see _camera_height_on_ground_m): the wheels' contact
-                mapped_ground = mapped_ground_points(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at,
-                                                     T_wb[:3, 3], pixel_mask=level,
-                                                     lower_fraction=cc.ground_region_rows,
-                                                     stride_px=cc.ground_stride_px)
+                mapped = mapped_ground_points(
+                    frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at, T_wb[:3, 3],
+                    usable_at=partial(cm.value.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
+                    lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px,
+                    min_known_fraction=cc.ground_known_min_fraction)
             prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                        pixel_mask=level)
             points = points.concat(prior)
@@ -421,9 +422,13 @@ class Daemon:
         if self.backend is None:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
-            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
-                                                   ground_mask=level, mapped_ground_cam=mapped_ground,
-                                                   **self._rangefinder_args(st, frame))
+            # the check fits the ground the map predicts where it can (the rays that meet usable
+            # mapped ground, against that prediction), else the ground it does not contradict
+            # against the level plane
+            consensus = self.estimator.check_scale(
+                dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
+                ground_mask=level if mapped is None else mapped.pixel_mask(frame.intrinsics.height, frame.intrinsics.width),
+                mapped_ground_cam=None if mapped is None else mapped.points_cam, **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
                 # not an independent vouch, so slow motion only until parallax gives points

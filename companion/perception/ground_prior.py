@@ -21,6 +21,7 @@ from depth the checks passed), never from the depth being checked, so a scale fa
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -132,31 +133,23 @@ def level_ground_mask(
     return out
 
 
-def ground_pixels(
-    K: CameraIntrinsics,
-    R_ground_cam: NDArray[np.float64],
-    height_m: float,
-    T_world_cam: NDArray[np.float64],
-    level_at: Callable[..., NDArray[np.bool_]],
-    *,
-    region_rows: float,
-    min_known_fraction: float,
-) -> NDArray[np.bool_]:
-    """``[H, W]`` bool: the pixels the ground-plane check and the flat-ground prior may use.
+@dataclass(frozen=True)
+class MappedGround:
+    """What the ground-plane check would see if the depth were right (:func:`mapped_ground_points`):
+    the lower image's ray samples ``uv_px [N, 2]`` (block centres, every ``stride_px``) whose rays meet
+    usable mapped ground, and where, ``points_cam [N, 3]`` (camera frame)."""
 
-    ``level_at(points, unknown=...)`` is :meth:`~companion.mapping.costmap.Costmap.level_at`: world
-    points -> level with the vehicle, ``unknown`` answering for ground never seen. Where at least
-    ``min_known_fraction`` of the check's region (the lower ``region_rows`` of the image) looks at
-    ground the map *knows* is level, only that ground (a hole or a ditch not mapped yet filled the
-    lower image of a rover at its edge, the check read its floor, and since refuted depth is not
-    mapped the rover held for good); else all ground the map does not contradict
-    (:func:`level_ground_mask`).
-    """
-    known = level_ground_mask(K, R_ground_cam, height_m, T_world_cam, lambda p: level_at(p, unknown=False))
-    v0 = int(K.height * (1.0 - region_rows))
-    if known[v0:].mean() >= min_known_fraction:
-        return known
-    return level_ground_mask(K, R_ground_cam, height_m, T_world_cam, lambda p: level_at(p, unknown=True))
+    uv_px: NDArray[np.float64]
+    points_cam: NDArray[np.float64]
+    stride_px: int
+
+    def pixel_mask(self, height: int, width: int) -> NDArray[np.bool_]:
+        """``[height, width]`` bool: the blocks of those samples (the pixels the check may fit)."""
+        m = np.zeros((height, width), dtype=bool)
+        s = self.stride_px
+        for u, v in np.rint(self.uv_px - 0.5 * (s - 1)).astype(int):
+            m[max(v, 0):v + s, max(u, 0):u + s] = True
+        return m
 
 
 def mapped_ground_points(
@@ -167,7 +160,7 @@ def mapped_ground_points(
     ground_up_at: Callable[[NDArray[np.float64]], NDArray[np.float64]],
     contact_ned_m: NDArray[np.float64],
     *,
-    pixel_mask: NDArray | None = None,
+    usable_at: Callable[[NDArray[np.float64]], NDArray[np.bool_]] | None = None,
     lower_fraction: float = 0.4,
     stride_px: int = 8,
     min_ray_dot: float = 0.08,
@@ -175,12 +168,12 @@ def mapped_ground_points(
     anchor_radius_m: float = 0.5,
     t_max: float = 3.0,
     steps: int = 40,
-) -> NDArray[np.float64] | None:
-    """Where the lower image's rays meet the *mapped* ground, in the camera frame ``[N, 3]``: what the
-    ground-plane check would see if the depth were right, where the ground is not level with the
-    vehicle (in a dip, before a rise). None when the map knows the ground for fewer than
-    ``min_known_fraction`` of the rays, or nothing within ``anchor_radius_m`` of the vehicle's wheels
-    (then level ground is assumed).
+) -> MappedGround | None:
+    """Where the lower image's rays meet the *mapped* ground: what the ground-plane check would see
+    if the depth were right, wherever the ground is not level with the vehicle (in a dip, before a
+    rise, at the edge of a hole). None when fewer than ``min_known_fraction`` of the rays meet mapped
+    ground that ``usable_at`` (world NED points -> bool; e.g. not an obstacle, not hidden) accepts, or
+    nothing is mapped within ``anchor_radius_m`` of the vehicle's wheels (then level ground is assumed).
 
     The map gives its *relief*, not its level: ``ground_up_at`` (world NED points ``[N, 3]`` ->
     ground height up [m], NaN unknown) is taken relative to the median mapped ground around
@@ -188,9 +181,9 @@ def mapped_ground_points(
     built while the scale was off (on flat ground: a uniformly lowered or raised surface) so predicts
     the level plane, and the error still shows; the current depth is never used.
 
-    Each ray (where ``pixel_mask`` is True) is marched from a quarter to ``t_max`` times the distance
-    of its flat-ground hit in ``steps`` steps, and the first crossing of the ground is interpolated
-    between the two steps that bracket it (both known).
+    Each ray is marched from a quarter to ``t_max`` times the distance of its flat-ground hit in
+    ``steps`` steps; the first crossing of the ground is bisected between the two steps that bracket
+    it (the first known) and put on the mapped surface there (a mapped step is a step, not a slope).
     """
     contact = np.asarray(contact_ned_m, dtype=np.float64)
     ang = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
@@ -202,11 +195,8 @@ def mapped_ground_points(
         return None
     offset = -contact[2] - float(np.nanmedian(g_here))  # hang the map's relief from the wheels
     _, us, vs, hit, p = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px, min_ray_dot)
-    if pixel_mask is not None:
-        uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
-        m = np.asarray(pixel_mask, dtype=bool)
-        keep = m[np.minimum(vv.ravel(), K.height - 1).astype(int), np.minimum(uu.ravel(), K.width - 1).astype(int)]
-        p = p[keep[hit]]
+    uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1)[hit]
     n = len(p)
     if n < 3:
         return None
@@ -225,11 +215,9 @@ def mapped_ground_points(
     first = np.argmax(below, axis=1)
     ok = below[np.arange(n), first] & (first > 0)
     ok[ok] = np.isfinite(above[ok, first[ok] - 1])  # known just before the crossing too
-    if ok.sum() < max(3, min_known_fraction * n):
-        return None
     rows = np.flatnonzero(ok)
     lo, hi = t[first[ok] - 1], t[first[ok]]
-    for _ in range(5):  # bisect the crossing: a mapped step is a step, not a slope between samples
+    for _ in range(5):  # bisect the crossing
         mid = 0.5 * (lo + hi)
         a, _ = height_above(c + mid[:, None] * d[rows])
         down = ~(a > 0.0)
@@ -237,5 +225,11 @@ def mapped_ground_points(
         lo = np.where(down, lo, mid)
     pw = c + hi[:, None] * d[rows]
     _, g = height_above(pw)
-    pw[:, 2] = np.where(np.isfinite(g), -g, pw[:, 2])  # on the mapped surface where the ray meets it
-    return (pw - c) @ T[:3, :3]  # world -> camera: R^T (p - c), row-wise
+    good = np.isfinite(g)
+    if usable_at is not None:
+        good &= np.asarray(usable_at(pw), dtype=bool)
+    if good.sum() < max(3, min_known_fraction * n):
+        return None
+    pw, rows = pw[good], rows[good]
+    pw[:, 2] = -g[good]  # on the mapped surface where the ray meets it
+    return MappedGround(uv[rows], (pw - c) @ T[:3, :3], stride_px)  # world -> camera: R^T (p - c), row-wise

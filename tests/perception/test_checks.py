@@ -251,17 +251,26 @@ def _terrace_depth(rise_m: float = RISE_M, scale_error: float = 1.0) -> DepthMap
     return DepthMap(0.0, z, np.full(z.shape, 0.05, np.float32), valid, K, T_WORLD_CAM, "test")
 
 
-def _mapped(ground_up_at) -> np.ndarray | None:
+def _mapped(ground_up_at, usable_at=None, min_known_fraction: float | None = None):
     from companion.perception.ground_prior import mapped_ground_points
 
     cfg = ChecksConfig()
     wheels = np.array([0.0, 0.0, 0.0])  # NED: the camera is CAM_HEIGHT_M above them
     return mapped_ground_points(K, T_WORLD_CAM[:3, :3], CAM_HEIGHT_M, T_WORLD_CAM, ground_up_at, wheels,
-                                lower_fraction=cfg.ground_region_rows, stride_px=cfg.ground_stride_px)
+                                usable_at=usable_at, lower_fraction=cfg.ground_region_rows,
+                                stride_px=cfg.ground_stride_px,
+                                min_known_fraction=min_known_fraction or cfg.ground_known_min_fraction)
 
 
-def _ground_check(dm: DepthMap, mapped: np.ndarray | None) -> ScaleCheck:
-    cons = MetricDepthEstimator(DepthConfig()).check_scale(dm, mounting_height_m=CAM_HEIGHT_M, mapped_ground_cam=mapped)
+def _ground_check(dm: DepthMap, mapped) -> ScaleCheck:
+    """The estimator's ground-plane check as the daemon runs it: on the rays that meet usable mapped
+    ground against the map's prediction, else on every pixel against the mounting height."""
+    est = MetricDepthEstimator(DepthConfig())
+    if mapped is None:
+        cons = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M)
+    else:
+        cons = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M, ground_mask=mapped.pixel_mask(K.height, K.width),
+                               mapped_ground_cam=mapped.points_cam)
     return next(c for c in cons.checks if c.name == "ground_plane")
 
 
@@ -278,7 +287,7 @@ def test_a_rise_the_map_knows_is_the_ground_plane_checks_reference_and_a_scale_e
     assert level.result is CheckResult.DISAGREE
     assert level.values["ratio"] == pytest.approx((CAM_HEIGHT_M - RISE_M) / CAM_HEIGHT_M, abs=0.05)
     mapped = _mapped(terrace)
-    assert mapped is not None
+    assert mapped is not None and mapped.pixel_mask(K.height, K.width)[-1].all()
     ok = _ground_check(right, mapped)
     assert ok.result is CheckResult.AGREE, ok.detail
     assert ok.values["ratio"] == pytest.approx(1.0, abs=0.03)
@@ -315,37 +324,36 @@ def test_without_mapped_ground_near_the_wheels_or_ahead_level_ground_is_assumed(
     assert _mapped(lambda p: np.zeros(len(p))) is not None
 
 
-def test_a_hole_the_map_has_not_seen_is_left_out_where_the_map_knows_the_ground_around_it() -> None:
-    """Seed 4 of the medium forest: a rover at the edge of a hole it had not mapped yet (hidden until
-    then) read the hole's floor, 1.8 x its height, and held for good. Where the map knows enough of
-    the ground in view, the check uses only the ground it knows is level; a scale error still shows."""
-    from companion.perception.ground_prior import ground_pixels
+def _in_ditch(p: np.ndarray) -> np.ndarray:
+    """The ditch of :func:`_ditch_scene` in world NED (north = camera z, east = camera x)."""
+    right = p[:, 1] > (K.width / 3 - K.cx) * p[:, 0] / K.fx
+    return (p[:, 0] > 1.3) & right
 
-    cfg = ChecksConfig(ground_tolerance_rel=0.2)
-    dm, start = _ditch_scene()
 
-    def seen_up_to(reach_m: float):
-        def level_at(p: np.ndarray, unknown: bool = True) -> np.ndarray:
-            # the map: level ground seen before the ditch and left of it, nothing seen beyond
-            right = p[:, 1] > (K.width / 3 - K.cx) * p[:, 0] / K.fx
-            seen = (p[:, 0] < reach_m) | ~right
-            return np.where(seen, True, unknown)
-        return level_at
+def test_a_ditch_the_map_knows_is_predicted_and_one_it_hides_is_left_out() -> None:
+    """Seed 4 of the medium forest: a rover at the edge of a ditch read its floor, 1.8 x its height,
+    and held for good against the level-ground reference. With the ditch mapped the map predicts the
+    floor the check reads; with it hidden (not usable) its rays are left out; either way a scale
+    error still shows."""
+    dm, _ = _ditch_scene()
+    assert _ground_check(dm, None).result is CheckResult.DISAGREE  # the level reference
 
-    def check(depth: DepthMap, mask: np.ndarray) -> ScaleCheck:
-        return ground_plane_check(depth, cfg, CAM_HEIGHT_M,
-                                  plane=fit_ground_plane(depth, cfg, scale_hint_m=CAM_HEIGHT_M, pixel_mask=mask))
+    def mapped_floor(p: np.ndarray) -> np.ndarray:
+        return np.where(_in_ditch(p), -0.7, 0.0)
 
-    R_ground_cam = T_WORLD_CAM[:3, :3]
-    mask = ground_pixels(K, R_ground_cam, CAM_HEIGHT_M, T_WORLD_CAM, seen_up_to(start), region_rows=cfg.ground_region_rows,
-                         min_known_fraction=cfg.ground_known_min_fraction)
-    ok = check(dm, mask)
+    known = _mapped(mapped_floor)
+    assert known is not None
+    ok = _ground_check(dm, known)
+    assert ok.result is CheckResult.AGREE, ok.detail
+    assert ok.values["height_ref_m"] > 1.2 * CAM_HEIGHT_M  # the floor, as the map predicts
+    bad, _ = _ditch_scene(scale_error=1.4)
+    assert _ground_check(bad, known).result is CheckResult.DISAGREE
+
+    hidden = _mapped(lambda p: np.zeros(len(p)), usable_at=lambda p: ~_in_ditch(p), min_known_fraction=0.3)
+    assert hidden is not None
+    assert not hidden.pixel_mask(K.height, K.width)[-1, -1]  # the ditch's rays are out
+    ok = _ground_check(dm, hidden)
     assert ok.result is CheckResult.AGREE, ok.detail
     assert ok.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
-    bad, _ = _ditch_scene(scale_error=1.4)
-    assert check(bad, mask).values["ratio"] == pytest.approx(1.4, rel=0.03)
-    # a map that knows too little of the view: all ground it does not contradict, the ditch included
-    little = ground_pixels(K, R_ground_cam, CAM_HEIGHT_M, T_WORLD_CAM, seen_up_to(0.0), region_rows=cfg.ground_region_rows,
-                           min_known_fraction=0.9)
-    assert little.all()
-    assert check(dm, little).result is CheckResult.DISAGREE
+    assert _ground_check(bad, hidden).values["ratio"] == pytest.approx(1.4, rel=0.03)
+    assert _mapped(lambda p: np.zeros(len(p)), usable_at=lambda p: ~_in_ditch(p), min_known_fraction=0.9) is None
