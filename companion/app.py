@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config, dump_config, load_config
-from companion.errors import CameraError, CompanionError, PlanningError
+from companion.errors import CameraError, CompanionError, LinkError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
@@ -45,6 +45,7 @@ from companion.perception.ground_prior import flat_ground_points, level_ground_m
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.runtime import Latest, Stage, sd_notify
+from companion.vio.odometry import OdometryReporter
 from companion.types import (
     Action,
     CameraIntrinsics,
@@ -310,6 +311,8 @@ class Daemon:
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
         self.odometry: Any = None
+        self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_position_sigma_m, cfg.vio.odometry.jump_m)
+                             if cfg.vio.odometry.send else None)
         self._imu_queue: deque[Any] = deque(maxlen=10000)
         log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
 
@@ -346,6 +349,21 @@ class Daemon:
         on_ground = self.kind == "rover" or st.landed_state == "on_ground"
         h = -float(self.cfg.camera.position_body_m[2])
         return h if on_ground and h > 0.05 else None
+
+    def _send_odometry(self, vo: Any, consensus: ScaleConsensus) -> None:
+        """The VIO estimate to the autopilot as ODOMETRY (``vio.odometry.send``), stamped on the
+        autopilot's boot clock through TIMESYNC (the daemon's clock until it is synchronised)."""
+        stamp = vo.pose.stamp_s if vo.pose is not None else 0.0
+        boot_s = self.link.timesync.local_to_boot_s(stamp)
+        m = self.odometry_out.message(vo.pose, vo.health, self.odometry.vio.reset_counter,
+                                      consensus.verdict is not Verdict.FAILED,
+                                      round(1e6 * (stamp if boot_s is None else boot_s)))
+        if m is None:
+            return
+        try:
+            self.link.send_odometry(m)
+        except LinkError as e:
+            log.warning("ODOMETRY not sent: %s", e)
 
     @staticmethod
     def _camera_height_above_home_m(st: Any, T_world_cam: NDArray) -> float | None:
@@ -435,6 +453,8 @@ class Daemon:
                 consensus = replace(consensus, verdict=Verdict.DEGRADED,
                                     reasons=consensus.reasons + ("scale from the flat-ground prior only",))
         t4 = time.monotonic()
+        if self.odometry_out is not None:
+            self._send_odometry(vo, consensus)
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
         self.stats.depth_maps += 1

@@ -240,6 +240,23 @@ class VioHealth:
     reasons: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class OdometryMessage:
+    """MAVLink ODOMETRY's fields, in its units and frames (:mod:`companion.vio.odometry`)."""
+
+    time_usec: int
+    position_frd_m: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float]
+    velocity_body_frd_m_s: tuple[float, float, float]
+    pose_covariance: tuple[float, ...]  # 21: upper triangle, row-major, of (x, y, z, roll, pitch, yaw)
+    velocity_covariance: tuple[float, ...]  # 21, NaN first: unknown
+    reset_counter: int
+    quality: int
+    frame_id: int = 20  # MAV_FRAME_LOCAL_FRD
+    child_frame_id: int = 12  # MAV_FRAME_BODY_FRD
+    estimator_type: int = 3  # MAV_ESTIMATOR_TYPE_VIO
+
+
 @dataclass(frozen=True, eq=False)
 class Path:
     """Planned path: waypoints ``[N, 2]`` north/east [m] in the world frame, plus a target down [m] each."""

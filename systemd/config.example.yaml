@@ -217,6 +217,10 @@ vio:
     pixel_sigma_px: 1.0
     pose_sigma_m: 0.02
     max_reproj_px: 3.0
+  odometry:
+    send: false
+    max_position_sigma_m: 1.0
+    jump_m: 0.5
 mapping:
   resolution_m: 0.2
   size_m: 40.0

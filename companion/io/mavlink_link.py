@@ -89,7 +89,7 @@ from companion.io.vehicle_state import (
     VehicleStateTracker,
     encode_mode,
 )
-from companion.types import ImuSample, Setpoint
+from companion.types import ImuSample, OdometryMessage, Setpoint
 
 log = logging.getLogger(__name__)
 
@@ -796,6 +796,23 @@ class MavlinkLink:
         return self.send_position_target_local_ned(
             sp.position_ned_m if use_pos else None, sp.velocity_ned_m_s if use_velocity else None,
             sp.yaw_rad if use_yaw else None)
+
+    def send_odometry(self, m: OdometryMessage) -> None:
+        """ODOMETRY (331) from :class:`companion.types.OdometryMessage` (:mod:`companion.vio.odometry`
+        says what each field holds and what ArduPilot accepts). Non-finite position, attitude or
+        velocity raise :class:`ContractError` (NaN is only for the fields MAVLink lets say unknown)."""
+        vals = (*m.position_frd_m, *m.q_wxyz, *m.velocity_body_frd_m_s)
+        if len(vals) != 10 or not all(math.isfinite(v) for v in vals):
+            raise ContractError(f"odometry needs a finite position, quaternion and velocity, got {vals}")
+        if len(m.pose_covariance) != 21 or len(m.velocity_covariance) != 21:
+            raise ContractError("odometry covariances must have 21 entries (upper triangles of 6x6)")
+        if not -1 <= m.quality <= 100:
+            raise ContractError(f"odometry quality must be in [-1, 100], got {m.quality}")
+        nan = float("nan")
+        self._send(self._mavlink.MAVLink_odometry_message(
+            int(m.time_usec), int(m.frame_id), int(m.child_frame_id), *m.position_frd_m, list(m.q_wxyz),
+            *m.velocity_body_frd_m_s, nan, nan, nan, list(m.pose_covariance), list(m.velocity_covariance),
+            int(m.reset_counter) % 256, int(m.estimator_type), int(m.quality)))
 
     def setpoint_streamer(self, rate_hz: float | None = None, max_age_s: float | None = None) -> "SetpointStreamer":
         s = SetpointStreamer(self, self.cfg.setpoint_rate_hz if rate_hz is None else rate_hz,

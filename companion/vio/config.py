@@ -178,6 +178,18 @@ class EkfTriangulationConfig:
 
 
 @dataclass
+class OdometryOutputConfig:
+    send: bool = False  # send the VIO to the autopilot as ODOMETRY (needs source: vio; ArduPilot VISO_TYPE 3)
+    max_position_sigma_m: float = 1.0  # quality falls from 100 to 1 as the position 1-sigma reaches this [m]
+    jump_m: float = 0.5  # a position jump beyond this from the previous estimate counts as a reset [m]
+
+    def validate(self) -> None:
+        if not (self.max_position_sigma_m > 0 and self.jump_m > 0):
+            raise ValueError(f"odometry.max_position_sigma_m and odometry.jump_m must be > 0, got "
+                             f"{self.max_position_sigma_m}, {self.jump_m}")
+
+
+@dataclass
 class VioConfig:
     source: Literal["vio", "ekf"] = "vio"  # vio: visual-inertial estimator; ekf: triangulate from EKF poses
     max_features: int = 200  # tracked corners per frame (copied into the front end)
@@ -185,9 +197,14 @@ class VioConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     ekf: EkfTriangulationConfig = field(default_factory=EkfTriangulationConfig)
+    odometry: OdometryOutputConfig = field(default_factory=OdometryOutputConfig)
 
     def validate(self) -> None:
         self.imu.validate()
+        self.odometry.validate()
+        if self.odometry.send and self.source != "vio":
+            raise ValueError(f"odometry.send needs source: vio (the {self.source!r} source's pose is the "
+                             "autopilot's own EKF; sending it back would feed the EKF itself)")
         if self.estimator.init_window_frames < self.estimator.init_min_frames:
             raise ValueError("estimator.init_window_frames must be >= init_min_frames")
         if self.estimator.window_size < 4:

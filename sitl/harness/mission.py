@@ -71,6 +71,7 @@ class MissionSpec:
     # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead
     faults: list[dict[str, Any]] = field(default_factory=list)
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
+    send_odometry: bool = False  # the daemon sends its VIO as ODOMETRY (needs metric "vio"); kept in odometry.npy
     daemon_log_level: str = "INFO"
 
 
@@ -186,7 +187,7 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
     mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}")
-    vio = replace(base.vio, source=spec.metric)
+    vio = replace(base.vio, source=spec.metric, odometry=replace(base.vio.odometry, send=spec.send_odometry))
     mapping = replace(base.mapping, **spec.mapping_overrides)
     return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping)
 
@@ -327,9 +328,12 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "statustexts": [{"boot_s": round(t, 2), "severity": sev, "text": text}
                         for t, sev, text in sim.server.received_statustexts],
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
+        "odometry_received": len(sim.server.received_odometry),
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
+    if sim.server.received_odometry:  # (boot_s, x, y, z, quality, reset_counter) as the autopilot took them
+        np.save(report_dir / "odometry.npy", np.array(sim.server.received_odometry, dtype=np.float64))
     try:
         from sitl.harness.report import draw_report
 
@@ -371,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
                     help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound)")
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf", help="source of the sparse metric points")
+    ap.add_argument("--send-odometry", action="store_true",
+                    help="the daemon sends its VIO to the vehicle as ODOMETRY (with --metric vio); kept in odometry.npy")
     ap.add_argument("--no-edge-mask", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true")
     ap.add_argument("--timeout-s", type=float, default=240.0)
@@ -384,11 +390,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    if args.send_odometry and args.metric != "vio":
+        build_parser().error("--send-odometry needs --metric vio (the ekf source's pose is the autopilot's own)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
-                       max_goal_distance_m=args.max_goal_distance_m,
+                       max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,
                        mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)
     if args.json:

@@ -92,6 +92,11 @@ class MavlinkServer:
         # STATUSTEXTs other systems/components sent us (a companion's reasons), as a ground station
         # routed through the autopilot would see them: (boot_s, severity, text), bounded
         self.received_statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=500)
+        # ODOMETRY a companion sent, as ArduPilot's visual-odometry front end takes it (frame_id
+        # LOCAL_FRD and child_frame_id BODY_FRD, anything else dropped): (boot_s, x, y, z, quality,
+        # reset_counter), bounded; the simulated EKF does not fuse it (its estimate is the truth's)
+        self.received_odometry: collections.deque[tuple[float, float, float, float, int, int]] = \
+            collections.deque(maxlen=5000)
         self._statustext_id = 0
         self._unix_start_us = int(sim.config.unix_start_s * 1e6)
 
@@ -418,6 +423,14 @@ class MavlinkServer:
             self._request_data_stream(link, msg)
         elif t == "HEARTBEAT":
             pass
+        elif t == "ODOMETRY":
+            if msg.frame_id == mavlink.MAV_FRAME_LOCAL_FRD and msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
+                self.received_odometry.append((self.sim.boot_s, float(msg.x), float(msg.y), float(msg.z),
+                                               int(msg.quality), int(msg.reset_counter)))
+            else:
+                self.ignored += 1
+                log.warning("ODOMETRY in frames %d/%d dropped (ArduPilot takes LOCAL_FRD/BODY_FRD only)",
+                            msg.frame_id, msg.child_frame_id)
         elif t == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             text = text.rstrip("\x00")

@@ -301,3 +301,28 @@ def test_px4_modes_by_name():
             assert p.custom_mode == (4 << 16) | (3 << 24) and lk.state.mode == "AUTO.LOITER"
     finally:
         p.close()
+
+
+def test_odometry_reaches_the_autopilot_as_ardupilot_reads_it(peer, link):
+    """Real ODOMETRY bytes: the frames ArduPilot accepts (LOCAL_FRD pose, BODY_FRD twist), MAVLink 2
+    extension fields (estimator type, quality) intact, NaN for the unknowns; bad values refused."""
+    from companion.types import OdometryMessage
+
+    cov = tuple(0.01 * (k + 1) for k in range(21))
+    m = OdometryMessage(123_456_789, (1.5, -2.0, -0.5), (0.7071068, 0.0, 0.0, 0.7071068), (2.0, 0.1, 0.0), cov,
+                        (float("nan"),) + (0.0,) * 20, reset_counter=3, quality=42)
+    link.send_odometry(m)
+    od = peer.wait_received(lambda x: x.get_type() == "ODOMETRY")
+    assert (od.frame_id, od.child_frame_id) == (m2.MAV_FRAME_LOCAL_FRD, m2.MAV_FRAME_BODY_FRD)
+    assert od.time_usec == 123_456_789 and (od.reset_counter, od.quality) == (3, 42)
+    assert od.estimator_type == m2.MAV_ESTIMATOR_TYPE_VIO
+    assert (od.x, od.y, od.z) == pytest.approx((1.5, -2.0, -0.5))
+    assert list(od.q) == pytest.approx([0.7071068, 0.0, 0.0, 0.7071068], abs=1e-6)
+    assert (od.vx, od.vy, od.vz) == pytest.approx((2.0, 0.1, 0.0))
+    assert list(od.pose_covariance) == pytest.approx(cov)
+    assert od.velocity_covariance[0] != od.velocity_covariance[0]  # NaN: unknown
+    assert od.rollspeed != od.rollspeed  # the autopilot has its own gyros
+    with pytest.raises(ContractError, match="finite"):
+        link.send_odometry(OdometryMessage(0, (float("nan"), 0.0, 0.0), (1.0, 0, 0, 0), (0.0, 0, 0), cov, cov, 0, 0))
+    with pytest.raises(ContractError, match="quality"):
+        link.send_odometry(OdometryMessage(0, (0.0, 0.0, 0.0), (1.0, 0, 0, 0), (0.0, 0, 0), cov, cov, 0, 101))
