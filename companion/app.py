@@ -311,7 +311,7 @@ class Daemon:
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
         self.gate = SafetyGate(cfg.safety, cfg.vehicle)
         self.odometry: Any = None
-        self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_position_sigma_m, cfg.vio.odometry.jump_m)
+        self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
                              if cfg.vio.odometry.send else None)
         self._imu_queue: deque[Any] = deque(maxlen=10000)
         log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
@@ -355,7 +355,7 @@ class Daemon:
         autopilot's boot clock through TIMESYNC (the daemon's clock until it is synchronised)."""
         stamp = vo.pose.stamp_s if vo.pose is not None else 0.0
         boot_s = self.link.timesync.local_to_boot_s(stamp)
-        m = self.odometry_out.message(vo.pose, vo.health, self.odometry.vio.reset_counter,
+        m = self.odometry_out.message(vo.pose, vo.health, vo.scale_rel_sigma, self.odometry.vio.reset_counter,
                                       consensus.verdict is not Verdict.FAILED,
                                       round(1e6 * (stamp if boot_s is None else boot_s)))
         if m is None:

@@ -219,7 +219,7 @@ vio:
     max_reproj_px: 3.0
   odometry:
     send: false
-    max_position_sigma_m: 1.0
+    max_scale_rel_sigma: 0.2
     jump_m: 0.5
 mapping:
   resolution_m: 0.2

@@ -162,7 +162,10 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
     elif now - x.vio.stamp_s > cfg.vio_max_age_s:
         hold.append(f"VIO stale {now - x.vio.stamp_s:.1f}s")
     elif not x.vio.initialised:
-        hold.append("VIO not initialised")
+        # a visual-inertial estimator initialises from motion: on the ground (a rover, a copter
+        # before takeoff) slow motion is how it gets there, while the depth's scale rests on the
+        # flat-ground prior and the checks (which still hold on their own); in the air, hold
+        (slow if vehicle.kind == "rover" or x.landed else hold).append("VIO not initialised")
     elif x.vio.tracked_features < cfg.vio_min_features:
         slow.append(f"VIO {x.vio.tracked_features} feats")
     if x.scale is None:

@@ -180,13 +180,13 @@ class EkfTriangulationConfig:
 @dataclass
 class OdometryOutputConfig:
     send: bool = False  # send the VIO to the autopilot as ODOMETRY (needs source: vio; ArduPilot VISO_TYPE 3)
-    max_position_sigma_m: float = 1.0  # quality falls from 100 to 1 as the position 1-sigma reaches this [m]
+    max_scale_rel_sigma: float = 0.2  # quality falls from 100 to 1 as the window's scale 1-sigma reaches this [-]
     jump_m: float = 0.5  # a position jump beyond this from the previous estimate counts as a reset [m]
 
     def validate(self) -> None:
-        if not (self.max_position_sigma_m > 0 and self.jump_m > 0):
-            raise ValueError(f"odometry.max_position_sigma_m and odometry.jump_m must be > 0, got "
-                             f"{self.max_position_sigma_m}, {self.jump_m}")
+        if not (self.max_scale_rel_sigma > 0 and self.jump_m > 0):
+            raise ValueError(f"odometry.max_scale_rel_sigma and odometry.jump_m must be > 0, got "
+                             f"{self.max_scale_rel_sigma}, {self.jump_m}")
 
 
 @dataclass

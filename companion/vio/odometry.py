@@ -10,11 +10,13 @@ covariance, ``NaN`` first where unknown (ours: the window does not export its ve
 angular speeds NaN (the autopilot has its own gyros).
 
 ``quality`` (-1 failed, 0 unknown, 1 worst .. 100 best): -1 whenever the daemon cannot vouch for the
-metric scale (the scale consensus failed: the same condition that holds the vehicle) or the VIO's
-health lists a reason; else it falls linearly from 100 at zero position 1-sigma to 1 at
-``max_position_sigma_m``, and is capped at 50 while the health says the scale is not observable
-(driving straight at constant speed: the scale is kept, not refreshed). ArduPilot drops estimates
-below ``VISO_QUAL_MIN``. Nothing is sent before the VIO has initialised: there is no pose to send.
+metric scale (the scale consensus failed: the same condition that holds the vehicle) or the VIO has
+not initialised; else it falls linearly from 100 at a scale 1-sigma of zero (the sliding window's,
+``VioOutput.scale_rel_sigma``) to 1 at ``max_scale_rel_sigma``, 0 when that sigma is unknown, and is
+capped at 50 while the health says the scale is not observable (driving straight at constant speed:
+the scale is kept, not refreshed). A monocular VIO's absolute position drifts without bound, so its
+position covariance says nothing about how far to trust the estimate now; the scale does. ArduPilot
+drops estimates below ``VISO_QUAL_MIN``. Nothing is sent before the VIO has a pose.
 
 ``reset_counter`` counts the estimator's re-initialisations plus every jump of the position by more
 than ``jump_m`` from where the previous estimate and its velocity put it, modulo 256, as MAVLink
@@ -34,6 +36,7 @@ from companion.geometry import quat_from_R
 from companion.types import OdometryMessage, Pose, VioHealth
 
 QUALITY_FAILED = -1
+QUALITY_UNKNOWN = 0
 QUALITY_UNOBSERVABLE_CAP = 50
 
 
@@ -57,35 +60,33 @@ def pose_covariance_xyz_rpy(pose: Pose) -> NDArray[np.float64]:
     return 0.5 * (C + C.T)
 
 
-def odometry_quality(pose: Pose, health: VioHealth, scale_trusted: bool, max_position_sigma_m: float) -> int:
+def odometry_quality(health: VioHealth, scale_rel_sigma: float, scale_trusted: bool, max_scale_rel_sigma: float) -> int:
     """``quality`` as the module doc says."""
-    if not scale_trusted or not health.initialised or health.reasons:
+    if not scale_trusted or not health.initialised:
         return QUALITY_FAILED
-    P = np.asarray(pose.cov_6x6, dtype=np.float64)[3:, 3:]
-    sigma = math.sqrt(max(float(np.trace(P)) / 3.0, 0.0))
-    if not math.isfinite(sigma):
-        return QUALITY_FAILED
-    q = int(round(100.0 * (1.0 - sigma / max_position_sigma_m)))
-    q = min(max(q, 1), 100)
+    if not math.isfinite(scale_rel_sigma):
+        return QUALITY_UNKNOWN
+    q = min(max(int(round(100.0 * (1.0 - scale_rel_sigma / max_scale_rel_sigma))), 1), 100)
     return q if health.scale_observable else min(q, QUALITY_UNOBSERVABLE_CAP)
 
 
 class OdometryReporter:
     """Turns each VIO estimate into an :class:`OdometryMessage`, counting resets and jumps."""
 
-    def __init__(self, max_position_sigma_m: float = 1.0, jump_m: float = 0.5):
-        if not (max_position_sigma_m > 0 and jump_m > 0):
-            raise ContractError(f"max_position_sigma_m and jump_m must be > 0, got {max_position_sigma_m}, {jump_m}")
-        self.max_position_sigma_m = float(max_position_sigma_m)
+    def __init__(self, max_scale_rel_sigma: float = 0.2, jump_m: float = 0.5):
+        if not (max_scale_rel_sigma > 0 and jump_m > 0):
+            raise ContractError(f"max_scale_rel_sigma and jump_m must be > 0, got {max_scale_rel_sigma}, {jump_m}")
+        self.max_scale_rel_sigma = float(max_scale_rel_sigma)
         self.jump_m = float(jump_m)
         self.jumps = 0
         self._last: Pose | None = None
         self._last_estimator_resets = 0
 
-    def message(self, pose: Pose | None, health: VioHealth, estimator_resets: int, scale_trusted: bool,
-                time_usec: int) -> OdometryMessage | None:
-        """The message for this estimate (None before the VIO has a pose). ``estimator_resets``: the
-        estimator's own re-initialisation count (``VioEstimator.reset_counter``)."""
+    def message(self, pose: Pose | None, health: VioHealth, scale_rel_sigma: float, estimator_resets: int,
+                scale_trusted: bool, time_usec: int) -> OdometryMessage | None:
+        """The message for this estimate (None before the VIO has a pose). ``scale_rel_sigma``: the
+        window's scale 1-sigma (``VioOutput.scale_rel_sigma``); ``estimator_resets``: the estimator's
+        own re-initialisation count (``VioEstimator.reset_counter``)."""
         if pose is None:
             self._last = None
             return None
@@ -108,4 +109,4 @@ class OdometryReporter:
             pose_covariance=upper_triangle(pose_covariance_xyz_rpy(pose)),
             velocity_covariance=vel_cov,
             reset_counter=(int(estimator_resets) + self.jumps) % 256,
-            quality=odometry_quality(pose, health, scale_trusted, self.max_position_sigma_m))
+            quality=odometry_quality(health, scale_rel_sigma, scale_trusted, self.max_scale_rel_sigma))

@@ -93,6 +93,18 @@ def test_each_failing_input_holds_with_its_reason(change, reason) -> None:
     assert reason.split()[0] in ev.text
 
 
+def test_an_uninitialised_vio_slows_a_vehicle_on_the_ground_and_holds_one_in_the_air() -> None:
+    """VINS-style initialisation needs motion: holding a rover until its VIO has initialised held it
+    for good (``--metric vio`` missions never moved)."""
+    waiting = VioHealth(9.9, False, 40, 0.0, False, 200.0, ("not initialised: parallax 2 px",))
+    rover = evaluate(good(vio=waiting), CFG, VehicleConfig(kind="rover"))
+    assert rover.action is Action.SLOW and "VIO not initialised" in rover.slow
+    assert evaluate(good(vio=waiting, landed=True), CFG, COPTER).action is Action.SLOW
+    assert evaluate(good(vio=waiting), CFG, COPTER).action is Action.HOLD  # flying
+    stale = evaluate(good(vio=dataclasses.replace(waiting, stamp_s=8.0)), CFG, VehicleConfig(kind="rover"))
+    assert stale.action is Action.HOLD  # a silent estimator still holds
+
+
 def test_geofence_and_ceiling_hold() -> None:
     cfg = SafetyConfig(geofence_radius_m=50.0, geofence_max_height_m=20.0)
     assert "geofence 60m" in evaluate(good(position_ned_m=(60.0, 0.0, -3.0)), cfg, COPTER).hold

@@ -31,7 +31,8 @@ def _health(**kw) -> VioHealth:
 
 def test_a_vehicle_heading_east_reports_forward_speed_in_its_body_frame_and_its_attitude():
     rep = OdometryReporter()
-    m = rep.message(_yawed_pose(1.0, math.pi / 2, (3.0, 4.0, -1.0), (0.0, 2.0, -0.5)), _health(), 0, True, 1_000_000)
+    m = rep.message(_yawed_pose(1.0, math.pi / 2, (3.0, 4.0, -1.0), (0.0, 2.0, -0.5)), _health(), 0.02, 0, True,
+                    1_000_000)
     assert m is not None and (m.frame_id, m.child_frame_id) == (20, 12)
     assert m.position_frd_m == pytest.approx((3.0, 4.0, -1.0))
     assert m.velocity_body_frd_m_s == pytest.approx((2.0, 0.0, -0.5))  # east is forward; down stays down
@@ -41,34 +42,33 @@ def test_a_vehicle_heading_east_reports_forward_speed_in_its_body_frame_and_its_
     # the body's roll/pitch variances swap in the world frame when heading east; yaw stays
     assert (c[15], c[18], c[20]) == pytest.approx((2e-4, 1e-4, 3e-4))
     assert c[1] == 0.0 and math.isnan(m.velocity_covariance[0])
+    assert m.quality == 90  # a 2 % scale 1-sigma
 
 
-def test_quality_fails_without_a_vouched_scale_or_with_an_unhealthy_vio_and_falls_with_sigma():
-    pose = _yawed_pose(0.0, 0.0, (0, 0, 0), (0, 0, 0), pos_var=0.0)
-    assert odometry_quality(pose, _health(), True, 1.0) == 100
-    assert odometry_quality(pose, _health(), False, 1.0) == QUALITY_FAILED  # the scale consensus failed
-    assert odometry_quality(pose, _health(reasons=("imu gap 0.4 s",)), True, 1.0) == QUALITY_FAILED
-    assert odometry_quality(pose, _health(initialised=False), True, 1.0) == QUALITY_FAILED
-    qs = [odometry_quality(_yawed_pose(0, 0, (0, 0, 0), (0, 0, 0), pos_var=s * s), _health(), True, 1.0)
-          for s in (0.1, 0.3, 0.6, 0.99, 5.0)]
+def test_quality_fails_without_a_vouched_scale_or_an_initialised_vio_and_falls_with_the_scale_sigma():
+    assert odometry_quality(_health(), 0.0, True, 0.2) == 100
+    assert odometry_quality(_health(), 0.0, False, 0.2) == QUALITY_FAILED  # the scale consensus failed
+    assert odometry_quality(_health(initialised=False), 0.0, True, 0.2) == QUALITY_FAILED
+    assert odometry_quality(_health(), float("nan"), True, 0.2) == 0  # unknown
+    qs = [odometry_quality(_health(), s, True, 0.2) for s in (0.02, 0.06, 0.12, 0.199, 1.0)]
     assert qs == sorted(qs, reverse=True) and qs[0] == 90 and qs[-1] == 1
-    assert odometry_quality(pose, _health(scale_observable=False), True, 1.0) == 50  # kept, not refreshed
+    assert odometry_quality(_health(scale_observable=False), 0.0, True, 0.2) == 50  # kept, not refreshed
 
 
 def test_reset_counter_counts_reinitialisations_and_jumps_not_motion():
     rep = OdometryReporter(jump_m=0.5)
     counters = []
     for k in range(10):  # 1 m/s north at 10 Hz: each estimate where the last one's velocity puts it
-        m = rep.message(_yawed_pose(0.1 * k, 0.0, (0.1 * k, 0.0, 0.0), (1.0, 0.0, 0.0)), _health(), 0, True, k)
+        m = rep.message(_yawed_pose(0.1 * k, 0.0, (0.1 * k, 0.0, 0.0), (1.0, 0.0, 0.0)), _health(), 0.02, 0, True, k)
         counters.append(m.reset_counter)
-    m = rep.message(_yawed_pose(1.0, 0.0, (1.9, 0.0, 0.0), (1.0, 0.0, 0.0)), _health(), 0, True, 10)  # 0.9 m jump
+    m = rep.message(_yawed_pose(1.0, 0.0, (1.9, 0.0, 0.0), (1.0, 0.0, 0.0)), _health(), 0.02, 0, True, 10)  # 0.9 m jump
     counters.append(m.reset_counter)
-    m = rep.message(_yawed_pose(1.1, 0.0, (7.0, 0.0, 0.0), (0.0, 0.0, 0.0)), _health(), 1, True, 11)  # re-initialised
+    m = rep.message(_yawed_pose(1.1, 0.0, (7.0, 0.0, 0.0), (0.0, 0.0, 0.0)), _health(), 0.02, 1, True, 11)  # re-initialised
     counters.append(m.reset_counter)
     assert counters == [0] * 10 + [1, 2]
-    assert rep.message(None, _health(initialised=False), 1, True, 12) is None  # nothing to send
+    assert rep.message(None, _health(initialised=False), 0.02, 1, True, 12) is None  # nothing to send
     rep.jumps = 300
-    assert rep.message(_yawed_pose(2.0, 0.0, (0, 0, 0), (0, 0, 0)), _health(), 1, True, 13).reset_counter == 301 % 256
+    assert rep.message(_yawed_pose(2.0, 0.0, (0, 0, 0), (0, 0, 0)), _health(), 0.02, 1, True, 13).reset_counter == 301 % 256
 
 
 def test_sending_the_ekf_sources_pose_back_to_the_ekf_is_refused():
