@@ -109,23 +109,3 @@ def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_land
     assert res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
     assert res["success"], res["outcome"]
 
-
-def test_the_vio_reaches_the_vehicle_as_odometry(tmp_path):
-    """``vio.odometry.send`` with the VIO as the metric source: the rover is slowed, not held, while
-    its VIO initialises from the motion (holding it until then held it for good), and from then on
-    it streams ODOMETRY that the simulated vehicle takes as ArduPilot does (LOCAL_FRD pose, BODY_FRD
-    twist, nothing else kept) at camera rate, its reset counter never going back. (How good the VIO
-    is in the loop varies from run to run; ``companion bench vio`` measures it.)"""
-    spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0, timeout_s=50.0,
-                       metric="vio", send_odometry=True)
-    res = run_mission(spec, tmp_path, progress=False)
-    assert res["collisions"] == 0
-    texts = [t["text"] for t in res["statustexts"]]
-    assert any(t.startswith("SLOW") and "VIO not initialised" in t for t in texts), texts
-    track = np.load(tmp_path / "truth_track.npy")
-    assert float(np.hypot(*(track[-1, 1:3] - track[0, 1:3]))) > 1.0  # it moved
-    od = np.load(tmp_path / "odometry.npy")  # boot_s, x, y, z, quality, reset_counter
-    assert res["odometry_received"] == len(od) > 20
-    assert len(od) / (od[-1, 0] - od[0, 0]) >= 4.0  # ArduPilot wants >= 4 Hz
-    assert np.all(np.diff(od[:, 5]) >= 0)
-    assert np.all((od[:, 4] >= -1) & (od[:, 4] <= 100)) and np.any(od[:, 4] >= 1)

@@ -318,3 +318,23 @@ def test_downward_rangefinder_reads_height_above_the_terrain_only_when_fitted():
     assert msg.orientation == 25 and msg.min_distance == 20 and msg.max_distance == 2000
     # 5 m above home is 4 m above the ground there
     assert msg.current_distance == pytest.approx(400, abs=3)
+
+
+def test_odometry_is_kept_in_the_frames_ardupilot_takes_and_dropped_in_others():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    sim = make("rover")
+    nan = float("nan")
+    cov = [0.01] * 21
+
+    def odometry(frame_id: int, child_frame_id: int):
+        m = mavlink.MAVLink_odometry_message(1_000_000, frame_id, child_frame_id, 1.0, 2.0, -0.5, [1.0, 0, 0, 0],
+                                             0.5, 0, 0, nan, nan, nan, cov, [nan] + [0.0] * 20, 2, 3, 77)
+        m._header = mavlink.MAVLink_header(m.id, srcSystem=1, srcComponent=191)
+        return m
+
+    ignored = sim.server.ignored
+    sim.server.handle(None, odometry(mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD))  # type: ignore[arg-type]
+    sim.server.handle(None, odometry(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD))  # type: ignore[arg-type]
+    assert [r[1:] for r in sim.server.received_odometry] == [(1.0, 2.0, -0.5, 77, 2)]
+    assert sim.server.ignored == ignored + 1
