@@ -418,8 +418,7 @@ class Daemon:
                 mapped = mapped_ground_points(
                     frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at, T_wb[:3, 3],
                     usable_at=partial(cm.value.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
-                    lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px,
-                    min_known_fraction=cc.ground_known_min_fraction)
+                    lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
             prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                        pixel_mask=level)
             points = points.concat(prior)
@@ -440,13 +439,9 @@ class Daemon:
         if self.backend is None:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
-            # the check fits the ground the map predicts where it can (the rays that meet usable
-            # mapped ground, against that prediction), else the ground it does not contradict
-            # against the level plane
-            consensus = self.estimator.check_scale(
-                dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
-                ground_mask=level if mapped is None else mapped.pixel_mask(frame.intrinsics.height, frame.intrinsics.width),
-                mapped_ground_cam=None if mapped is None else mapped.points_cam, **self._rangefinder_args(st, frame))
+            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
+                                                   ground_mask=level, mapped_ground=mapped,
+                                                   **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
                 # not an independent vouch, so slow motion only until parallax gives points

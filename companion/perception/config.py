@@ -109,7 +109,8 @@ class ChecksConfig:
     ground_inlier_m: float = 0.05  # plane RANSAC inlier distance, relative to the mounting height [-]
     ground_max_tilt_deg: float = 15.0  # plane normal farther than this from gravity: not the ground [deg]
     # with at least this share of the check's rays meeting mapped ground (no obstacle, not hidden), the
-    # plane is fitted there and judged against the map's prediction, else against the mounting height [-]
+    # plane is fitted there and judged against the map's prediction; with fewer (and the ground under
+    # the vehicle mapped) the check is unavailable: level ground is not assumed [-]
     ground_known_min_fraction: float = 0.5
     ground_tolerance_rel: float = 0.2  # |height ratio - 1| above this disagrees (rough ground: +-10 % is normal) [-]
     rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees, axis in view [-]

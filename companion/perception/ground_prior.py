@@ -137,11 +137,13 @@ def level_ground_mask(
 class MappedGround:
     """What the ground-plane check would see if the depth were right (:func:`mapped_ground_points`):
     the lower image's ray samples ``uv_px [N, 2]`` (block centres, every ``stride_px``) whose rays meet
-    usable mapped ground, and where, ``points_cam [N, 3]`` (camera frame)."""
+    usable mapped ground, and where, ``points_cam [N, 3]`` (camera frame); ``known_fraction`` the
+    share of all the region's rays that do."""
 
     uv_px: NDArray[np.float64]
     points_cam: NDArray[np.float64]
     stride_px: int
+    known_fraction: float
 
     def pixel_mask(self, height: int, width: int) -> NDArray[np.bool_]:
         """``[height, width]`` bool: the blocks of those samples (the pixels the check may fit)."""
@@ -164,16 +166,15 @@ def mapped_ground_points(
     lower_fraction: float = 0.4,
     stride_px: int = 8,
     min_ray_dot: float = 0.08,
-    min_known_fraction: float = 0.5,
     anchor_radius_m: float = 0.5,
     t_max: float = 3.0,
     steps: int = 40,
 ) -> MappedGround | None:
     """Where the lower image's rays meet the *mapped* ground: what the ground-plane check would see
     if the depth were right, wherever the ground is not level with the vehicle (in a dip, before a
-    rise, at the edge of a hole). None when fewer than ``min_known_fraction`` of the rays meet mapped
-    ground that ``usable_at`` (world NED points -> bool; e.g. not an obstacle, not hidden) accepts, or
-    nothing is mapped within ``anchor_radius_m`` of the vehicle's wheels (then level ground is assumed).
+    rise, at the edge of a hole), for the rays that meet mapped ground ``usable_at`` (world NED points
+    -> bool; e.g. not an obstacle, not hidden) accepts. None when nothing is mapped within
+    ``anchor_radius_m`` of the vehicle's wheels (then level ground is assumed: the start).
 
     The map gives its *relief*, not its level: ``ground_up_at`` (world NED points ``[N, 3]`` ->
     ground height up [m], NaN unknown) is taken relative to the median mapped ground around
@@ -198,8 +199,8 @@ def mapped_ground_points(
     uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
     uv = np.stack([uu.ravel(), vv.ravel()], axis=1)[hit]
     n = len(p)
-    if n < 3:
-        return None
+    if n == 0:
+        return MappedGround(np.zeros((0, 2)), np.zeros((0, 3)), stride_px, 0.0)
     T = np.asarray(T_world_cam, dtype=np.float64)
     c = T[:3, 3]
     d = p - c  # t = 1 is the flat-ground hit
@@ -228,8 +229,7 @@ def mapped_ground_points(
     good = np.isfinite(g)
     if usable_at is not None:
         good &= np.asarray(usable_at(pw), dtype=bool)
-    if good.sum() < max(3, min_known_fraction * n):
-        return None
     pw, rows = pw[good], rows[good]
     pw[:, 2] = -g[good]  # on the mapped surface where the ray meets it
-    return MappedGround(uv[rows], (pw - c) @ T[:3, :3], stride_px)  # world -> camera: R^T (p - c), row-wise
+    return MappedGround(uv[rows], (pw - c) @ T[:3, :3], stride_px,  # world -> camera: R^T (p - c), row-wise
+                        float(len(rows)) / n)

@@ -29,6 +29,7 @@ from companion.perception import checks as _checks
 from companion.perception.config import DepthConfig
 from companion.perception.depth_map import metric_depth_arrays
 from companion.perception.edges import edge_mask, edge_proximity
+from companion.perception.ground_prior import MappedGround
 from companion.perception.scale_filter import (
     EmaScaleFilter,
     FilteredScale,
@@ -171,16 +172,19 @@ class MetricDepthEstimator:
         rangefinder_origin_cam_m: NDArray | None = None,
         vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
         ekf_healthy: bool = False, include_vio: bool = False, ground_mask: NDArray | None = None,
-        mapped_ground_cam: NDArray | None = None,
+        mapped_ground: MappedGround | None = None,
     ) -> ScaleConsensus:
         """Run the configured scale checks on ``depth`` (the map this estimator just produced).
 
         The ground plane runs when a mounting height is known (argument or config); the rangefinder
         when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``.
-        ``ground_mask``: the pixels the ground plane may be fitted on (default: all);
-        ``mapped_ground_cam``: where those pixels' rays meet the mapped ground (camera frame ``[N, 3]``,
-        :func:`~companion.perception.ground_prior.mapped_ground_points`); the plane through them, fitted
-        alike, is the reference in place of the mounting height.
+        ``ground_mask``: the pixels the ground plane may be fitted on against the mounting height
+        (default: all); ``mapped_ground``: where the lower image's rays meet the mapped ground
+        (:func:`~companion.perception.ground_prior.mapped_ground_points`; None: nothing mapped at the
+        wheels, level ground assumed). With ``ground_known_min_fraction`` of the rays on it, the plane
+        is fitted on those rays' pixels and judged against the plane fitted alike through the map's
+        prediction; with fewer, the check is unavailable: the ground in view is not mapped though the
+        vehicle's is, and level ground is not assumed there (a ditch's edge, a crest).
         """
         cc = self.cfg.checks
         out: list[ScaleCheck] = []
@@ -189,14 +193,19 @@ class MetricDepthEstimator:
         h = cc.mounting_height_m if mounting_height_m is None else mounting_height_m
         plane = None
         if h and h > 0:
-            plane = (_checks.fit_ground_plane(depth, cc, scale_hint_m=h, pixel_mask=ground_mask)
-                     if depth.valid.any() else None)
-            ref = None
-            if mapped_ground_cam is not None:
-                ref = _checks.fit_plane_to_points(mapped_ground_cam, _checks.down_in_camera(depth.T_world_cam), cc,
-                                                  scale_hint_m=h)
-            out.append(_checks.ground_plane_check(depth, cc, h, plane=plane,
-                                                  mapped_distance_m=None if ref is None else ref.distance_m))
+            if mapped_ground is not None and mapped_ground.known_fraction < cc.ground_known_min_fraction:
+                out.append(ScaleCheck("ground_plane", _checks.CheckResult.UNAVAILABLE,
+                                      f"the ground in view is not mapped ({mapped_ground.known_fraction:.0%} of the "
+                                      "rays), the vehicle's is: level ground not assumed",
+                                      {"height_ref_m": h, "known_fraction": mapped_ground.known_fraction}))
+            else:
+                mask = ground_mask if mapped_ground is None else mapped_ground.pixel_mask(*depth.depth_m.shape)
+                plane = (_checks.fit_ground_plane(depth, cc, scale_hint_m=h, pixel_mask=mask)
+                         if depth.valid.any() else None)
+                predicted = None if mapped_ground is None else _checks.fit_plane_to_points(
+                    mapped_ground.points_cam, _checks.down_in_camera(depth.T_world_cam), cc, scale_hint_m=h)
+                out.append(_checks.ground_plane_check(
+                    depth, cc, h, plane=plane, mapped_distance_m=None if predicted is None else predicted.distance_m))
         if rangefinder_ray_cam is not None:
             out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,
                                                  min_distance_m=rangefinder_limits_m[0],

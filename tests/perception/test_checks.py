@@ -251,26 +251,20 @@ def _terrace_depth(rise_m: float = RISE_M, scale_error: float = 1.0) -> DepthMap
     return DepthMap(0.0, z, np.full(z.shape, 0.05, np.float32), valid, K, T_WORLD_CAM, "test")
 
 
-def _mapped(ground_up_at, usable_at=None, min_known_fraction: float | None = None):
+def _mapped(ground_up_at, usable_at=None):
     from companion.perception.ground_prior import mapped_ground_points
 
     cfg = ChecksConfig()
     wheels = np.array([0.0, 0.0, 0.0])  # NED: the camera is CAM_HEIGHT_M above them
     return mapped_ground_points(K, T_WORLD_CAM[:3, :3], CAM_HEIGHT_M, T_WORLD_CAM, ground_up_at, wheels,
                                 usable_at=usable_at, lower_fraction=cfg.ground_region_rows,
-                                stride_px=cfg.ground_stride_px,
-                                min_known_fraction=min_known_fraction or cfg.ground_known_min_fraction)
+                                stride_px=cfg.ground_stride_px)
 
 
-def _ground_check(dm: DepthMap, mapped) -> ScaleCheck:
-    """The estimator's ground-plane check as the daemon runs it: on the rays that meet usable mapped
-    ground against the map's prediction, else on every pixel against the mounting height."""
-    est = MetricDepthEstimator(DepthConfig())
-    if mapped is None:
-        cons = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M)
-    else:
-        cons = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M, ground_mask=mapped.pixel_mask(K.height, K.width),
-                               mapped_ground_cam=mapped.points_cam)
+def _ground_check(dm: DepthMap, mapped, known_min_fraction: float = 0.5) -> ScaleCheck:
+    """The estimator's ground-plane check as the daemon runs it (``mapped`` None: level ground)."""
+    cfg = DepthConfig(checks=ChecksConfig(ground_known_min_fraction=known_min_fraction))
+    cons = MetricDepthEstimator(cfg).check_scale(dm, mounting_height_m=CAM_HEIGHT_M, mapped_ground=mapped)
     return next(c for c in cons.checks if c.name == "ground_plane")
 
 
@@ -312,16 +306,21 @@ def test_a_map_that_took_in_a_scale_error_does_not_vouch_for_it() -> None:
     assert bad.values["ratio"] == pytest.approx(1.4, rel=0.03)
 
 
-def test_without_mapped_ground_near_the_wheels_or_ahead_level_ground_is_assumed() -> None:
+def test_without_mapped_ground_at_the_wheels_level_ground_is_assumed_and_without_it_ahead_nothing_is() -> None:
     def only_far(p: np.ndarray) -> np.ndarray:
         return np.where(p[:, 0] > 2.0, 0.0, np.nan)
 
     def only_near(p: np.ndarray) -> np.ndarray:
         return np.where(np.hypot(p[:, 0], p[:, 1]) < 0.6, 0.0, np.nan)
 
-    assert _mapped(only_far) is None  # nothing known where the wheels are
-    assert _mapped(only_near) is None  # too few rays meet known ground
-    assert _mapped(lambda p: np.zeros(len(p))) is not None
+    assert _mapped(only_far) is None  # nothing known where the wheels are (the start): level ground
+    near = _mapped(only_near)
+    assert near is not None and near.known_fraction < 0.1 and len(near.points_cam) == 0
+    # the vehicle's ground mapped, the ground in view not (a rover at an edge it has not seen past):
+    # neither refuted nor vouched for against a level plane that may not be there
+    unknown = _ground_check(_terrace_depth(), near)
+    assert unknown.result is CheckResult.UNAVAILABLE and "not mapped" in unknown.detail
+    assert _mapped(lambda p: np.zeros(len(p))).known_fraction == 1.0
 
 
 def _in_ditch(p: np.ndarray) -> np.ndarray:
@@ -349,11 +348,11 @@ def test_a_ditch_the_map_knows_is_predicted_and_one_it_hides_is_left_out() -> No
     bad, _ = _ditch_scene(scale_error=1.4)
     assert _ground_check(bad, known).result is CheckResult.DISAGREE
 
-    hidden = _mapped(lambda p: np.zeros(len(p)), usable_at=lambda p: ~_in_ditch(p), min_known_fraction=0.3)
-    assert hidden is not None
+    hidden = _mapped(lambda p: np.zeros(len(p)), usable_at=lambda p: ~_in_ditch(p))
+    assert 0.3 < hidden.known_fraction < 0.9
     assert not hidden.pixel_mask(K.height, K.width)[-1, -1]  # the ditch's rays are out
-    ok = _ground_check(dm, hidden)
+    ok = _ground_check(dm, hidden, known_min_fraction=0.3)
     assert ok.result is CheckResult.AGREE, ok.detail
     assert ok.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
-    assert _ground_check(bad, hidden).values["ratio"] == pytest.approx(1.4, rel=0.03)
-    assert _mapped(lambda p: np.zeros(len(p)), usable_at=lambda p: ~_in_ditch(p), min_known_fraction=0.9) is None
+    assert _ground_check(bad, hidden, known_min_fraction=0.3).values["ratio"] == pytest.approx(1.4, rel=0.03)
+    assert _ground_check(dm, hidden, known_min_fraction=0.9).result is CheckResult.UNAVAILABLE
