@@ -19,6 +19,7 @@ import os
 import statistics
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -351,7 +352,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     from companion.mapping.config import MappingConfig
     from companion.mapping.mapper import Mapper
     from companion.perception.config import DepthConfig
-    from companion.perception.ground_prior import flat_ground_points
+    from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.planning.config import PlanningConfig
     from companion.planning.planner import Planner
@@ -396,6 +397,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     times: dict[str, list[float]] = {st: [] for st in LATENCY_STAGES}
     totals: list[float] = []
     setpoints = 0
+    cm = None
     for k in range(warmup + frames):
         p, yaw = _along_path(wp, 2.0 + 0.1 * k)
         T_wb = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], float(world.terrain_down_m(p[0], p[1]))])
@@ -411,10 +413,16 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
         t.append(time.perf_counter())
         rel = backend.infer(frame)
         t.append(time.perf_counter())
-        points = vo.points.concat(flat_ground_points(K, T_body_cam[:3, :3], mount_h, stamp))
+        # as the daemon: the prior and the ground-plane check against the latest costmap
+        level = None if cm is None else level_ground_mask(K, T_body_cam[:3, :3], mount_h, T_wc, cm.level_at)
+        points = vo.points.concat(flat_ground_points(K, T_body_cam[:3, :3], mount_h, stamp, pixel_mask=level))
         dm = estimator.update(rel, points, T_wc, K)
         t.append(time.perf_counter())
-        estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=True)
+        mapped = None if cm is None else mapped_ground_points(
+            K, T_body_cam[:3, :3], mount_h, T_wc, cm.ground_up_at, T_wb[:3, 3],
+            usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),
+            lower_fraction=dcfg.checks.ground_region_rows, stride_px=dcfg.checks.ground_stride_px)
+        estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=True, ground_mask=level, mapped_ground=mapped)
         t.append(time.perf_counter())
         cm = mapper.update(dm, pos)
         t.append(time.perf_counter())
