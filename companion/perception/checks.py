@@ -136,7 +136,7 @@ def ground_plane_check(
 ) -> ScaleCheck:
     """Ground-plane distance in the metric depth vs the known camera mounting height, or, where given,
     ``mapped_distance_m``: the distance to the ground the map knows in that view (a dip, a rise;
-    :func:`~companion.perception.ground_prior.mapped_ground_distance`)."""
+    :func:`~companion.perception.ground_prior.mapped_ground_points`)."""
     h = cfg.mounting_height_m if mounting_height_m is None else mounting_height_m
     name = "ground_plane"
     if not h or h <= 0:

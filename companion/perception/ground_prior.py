@@ -119,38 +119,42 @@ def level_ground_mask(
     region, and rays that miss the plane, stay True (nothing is assumed there). Evaluated every
     ``stride_px`` pixels, each answer covering its block.
     """
-    H, W = K.height, K.width
-    out = np.ones((H, W), dtype=bool)
+    out = np.ones((K.height, K.width), dtype=bool)
     v0, us, vs, hit, p_world = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px,
                                           min_ray_dot)
     if not hit.any():
         return out
     level = np.ones(hit.shape, dtype=bool)
     level[hit] = np.asarray(level_at(p_world), dtype=bool)
-    block = level.reshape(len(vs), len(us))
-    full = np.repeat(np.repeat(block, stride_px, axis=0), stride_px, axis=1)
-    out[v0:, :] = full[: H - v0, :W]
+    _blocks_to_pixels(out, level.reshape(len(vs), len(us)), v0, stride_px)
     return out
+
+
+def _blocks_to_pixels(out: NDArray[np.bool_], blocks: NDArray[np.bool_], v0: int, stride_px: int) -> None:
+    """Write ``blocks`` (one answer per ``stride_px`` block of the rows from ``v0``, as
+    :func:`_flat_hits` samples them) into the pixel mask ``out [H, W]`` in place."""
+    H, W = out.shape
+    full = np.repeat(np.repeat(blocks, stride_px, axis=0), stride_px, axis=1)
+    out[v0:, :] = full[: H - v0, :W]
 
 
 @dataclass(frozen=True)
 class MappedGround:
     """What the ground-plane check would see if the depth were right (:func:`mapped_ground_points`):
-    the lower image's ray samples ``uv_px [N, 2]`` (block centres, every ``stride_px``) whose rays meet
-    usable mapped ground, and where, ``points_cam [N, 3]`` (camera frame); ``known_fraction`` the
-    share of all the region's rays that do."""
+    ``blocks`` (one per ``stride_px`` block of the lower image from row ``v0``) True where the block's
+    ray meets usable mapped ground, and where, ``points_cam [N, 3]`` (camera frame, one per True
+    block); ``known_fraction`` the share of the region's rays that do."""
 
-    uv_px: NDArray[np.float64]
-    points_cam: NDArray[np.float64]
+    blocks: NDArray[np.bool_]
+    v0: int
     stride_px: int
+    points_cam: NDArray[np.float64]
     known_fraction: float
 
     def pixel_mask(self, height: int, width: int) -> NDArray[np.bool_]:
-        """``[height, width]`` bool: the blocks of those samples (the pixels the check may fit)."""
+        """``[height, width]`` bool: the pixels of those blocks (the ones the check may fit)."""
         m = np.zeros((height, width), dtype=bool)
-        s = self.stride_px
-        for u, v in np.rint(self.uv_px - 0.5 * (s - 1)).astype(int):
-            m[max(v, 0):v + s, max(u, 0):u + s] = True
+        _blocks_to_pixels(m, self.blocks, self.v0, self.stride_px)
         return m
 
 
@@ -195,12 +199,11 @@ def mapped_ground_points(
     if not np.isfinite(g_here).any():
         return None
     offset = -contact[2] - float(np.nanmedian(g_here))  # hang the map's relief from the wheels
-    _, us, vs, hit, p = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px, min_ray_dot)
-    uu, vv = np.meshgrid(us + 0.5 * (stride_px - 1), vs + 0.5 * (stride_px - 1))
-    uv = np.stack([uu.ravel(), vv.ravel()], axis=1)[hit]
+    v0, us, vs, hit, p = _flat_hits(K, R_ground_cam, height_m, T_world_cam, lower_fraction, stride_px, min_ray_dot)
+    blocks = np.zeros(hit.shape, dtype=bool)
     n = len(p)
     if n == 0:
-        return MappedGround(np.zeros((0, 2)), np.zeros((0, 3)), stride_px, 0.0)
+        return MappedGround(blocks.reshape(len(vs), len(us)), v0, stride_px, np.zeros((0, 3)), 0.0)
     T = np.asarray(T_world_cam, dtype=np.float64)
     c = T[:3, 3]
     d = p - c  # t = 1 is the flat-ground hit
@@ -231,5 +234,7 @@ def mapped_ground_points(
         good &= np.asarray(usable_at(pw), dtype=bool)
     pw, rows = pw[good], rows[good]
     pw[:, 2] = -g[good]  # on the mapped surface where the ray meets it
-    return MappedGround(uv[rows], (pw - c) @ T[:3, :3], stride_px,  # world -> camera: R^T (p - c), row-wise
+    blocks[np.flatnonzero(hit)[rows]] = True
+    return MappedGround(blocks.reshape(len(vs), len(us)), v0, stride_px,
+                        (pw - c) @ T[:3, :3],  # world -> camera: R^T (p - c), row-wise
                         float(len(rows)) / n)
