@@ -67,11 +67,17 @@ def test_reset_counter_counts_reinitialisations_and_jumps_not_motion():
     counters.append(m.reset_counter)
     assert counters == [0] * 10 + [1, 2]
     assert rep.message(None, _health(initialised=False), 0.02, 1, True, 12) is None  # nothing to send
-    rep.jumps = 300
-    assert rep.message(_yawed_pose(2.0, 0.0, (0, 0, 0), (0, 0, 0)), _health(), 0.02, 1, True, 13).reset_counter == 301 % 256
+    # 300 more estimates standing still but alternating 1 m apart: 299 jumps (the first after the gap
+    # has nothing to jump from); the counter wraps at 256 as MAVLink's uint8 does
+    counters = [rep.message(_yawed_pose(1.2 + 0.1 * k, 0.0, (float(k % 2), 0.0, 0.0), (0, 0, 0)), _health(), 0.02, 1,
+                            True, 13 + k).reset_counter for k in range(300)]
+    assert counters[0] == 2 and counters[-1] == (1 + 1 + 299) % 256
+    assert max(counters) == 255 and counters[counters.index(255) + 1] == 0
 
 
 def test_sending_the_ekf_sources_pose_back_to_the_ekf_is_refused():
     with pytest.raises(ConfigError, match="config.vio: odometry.send needs source: vio"):
         from_dict(Config, {"vio": {"source": "ekf", "odometry": {"send": True}}})
-    assert from_dict(Config, {"vio": {"source": "vio", "odometry": {"send": True}}}).vio.odometry.send
+    from_dict(Config, {"vio": {"source": "vio", "odometry": {"send": True}}})  # accepted: raises nothing
+    with pytest.raises(ConfigError, match="jump_m must be > 0"):
+        from_dict(Config, {"vio": {"odometry": {"jump_m": 0.0}}})
