@@ -3,9 +3,17 @@
 Stages run concurrently and exchange only their newest outputs (:class:`companion.runtime.Latest`),
 each stamped with the *capture* time of the camera frame behind it:
 
-- ``perception`` (per camera frame): feature tracks -> sparse metric points (EKF triangulation or
-  VIO) ; relative depth (network, or the simulator's emulator) -> scale fit + filter + edge mask
-  -> :class:`DepthMap` ; scale checks -> :class:`ScaleConsensus`;
+- ``camera`` (every camera frame): the frame posed by the EKF's trajectory at its capture time,
+  handed to perception (newest only) and queued for the odometry (every frame, in order);
+- ``odometry`` (every queued frame): feature tracks -> sparse metric points (EKF triangulation or
+  VIO) and the VIO health, kept by frame stamp (:class:`companion.runtime.Recent`); ODOMETRY to
+  the autopilot;
+- ``perception`` (the newest posed frame): relative depth (network, or the simulator's emulator)
+  while the odometry stage tracks the same frame, then that frame's metric points (a bounded
+  wait: without them in time it goes on with the flat-ground prior alone) -> scale fit + filter +
+  edge mask -> :class:`DepthMap` ; scale checks -> :class:`ScaleConsensus`. So the network's
+  latency never slows the tracking (KLT needs every frame), and a long VIO step (an
+  initialisation attempt) delays only the VIO, never the depth;
 - ``mapping`` (per depth map): elevation map -> traversability -> costmap -> plan (A*);
 - ``mission`` (5 Hz): the executor state machine; mode changes, arming, takeoff, landing (the
   only blocking MAVLink commands, kept off the control loop);
@@ -44,7 +52,7 @@ from companion.mapping.grid import CellHistory
 from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
-from companion.runtime import Latest, Stage, sd_notify
+from companion.runtime import Latest, Recent, Stage, sd_notify
 from companion.vio.odometry import OdometryReporter
 from companion.types import (
     Action,
@@ -68,6 +76,12 @@ EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
 POSE_WAIT_S = 0.1
+# how long perception waits, after the network, for its frame's metric points from the odometry
+# stage [s]: the front end and back end take a few tens of ms, the IMU reaching the frame about as
+# long; an initialisation takes longer, and the frame is then fitted without them
+ODOMETRY_WAIT_S = 0.15
+# frames the odometry may fall behind the camera before the oldest are dropped (2 s at 15 Hz)
+ODOMETRY_QUEUE_FRAMES = 30
 # the recent track handed to the setpoint generator: a point every 0.1 m, the last 30 m
 TRACK_SPACING_M = 0.1
 TRACK_POINTS = 300
@@ -158,10 +172,20 @@ def oracle_depth_map(frame: Frame, T_world_cam: NDArray[np.float64], max_range_m
 
 
 # --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PosedFrame:
+    """A camera frame and the EKF's body pose interpolated at its capture time."""
+
+    frame: Frame
+    T_world_body: NDArray[np.float64]
+
+
 @dataclass
 class Outputs:
-    """What the stages publish (newest only)."""
+    """What the stages publish (newest only, but the metric odometry of the last few frames)."""
 
+    frame: Latest[PosedFrame] = field(default_factory=Latest)
+    odometry: Recent[Any] = field(default_factory=Recent)  # VioOutput by the stamp of the frame it came from
     depth: Latest[DepthMap] = field(default_factory=Latest)
     scale: Latest[ScaleConsensus] = field(default_factory=Latest)
     vio: Latest[VioHealth] = field(default_factory=Latest)
@@ -175,6 +199,8 @@ class Stats:
     frames: int = 0
     depth_maps: int = 0
     depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
+    depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
+    frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
     plans: int = 0
     plan_failures: int = 0
     setpoints: int = 0
@@ -245,6 +271,8 @@ class Daemon:
             self.camera = open_camera(cfg.camera, boot_to_local=self.link.timesync.boot_to_local_s)
             self._build_pipeline()
             self.stages = [
+                Stage("camera", self._camera_step, hang_timeout_s=2.0).start(),
+                Stage("odometry", self._odometry_step, hang_timeout_s=2.0).start(),
                 Stage("perception", self._perception_step, hang_timeout_s=2.0).start(),
                 Stage("mapping", self._mapping_step, hang_timeout_s=2.0).start(),
                 Stage("mission", self._mission_step, period_s=0.2, hang_timeout_s=30.0).start(),
@@ -314,6 +342,9 @@ class Daemon:
         self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
                              if cfg.vio.odometry.send else None)
         self._imu_queue: deque[Any] = deque(maxlen=10000)
+        # posed frames waiting for the odometry (every frame, in order; about 2 s of them at most)
+        self._odometry_queue: deque[PosedFrame] = deque(maxlen=ODOMETRY_QUEUE_FRAMES)
+        self._odometry_ready = threading.Event()
         log.info("depth backend: %s; metric points: %s", cfg.depth.backend, cfg.vio.source)
 
     def _odometry_for(self, frame: Frame) -> Any:
@@ -350,13 +381,15 @@ class Daemon:
         h = -float(self.cfg.camera.position_body_m[2])
         return h if on_ground and h > 0.05 else None
 
-    def _send_odometry(self, vo: Any, consensus: ScaleConsensus) -> None:
+    def _send_odometry(self, vo: Any) -> None:
         """The VIO estimate to the autopilot as ODOMETRY (``vio.odometry.send``), stamped on the
-        autopilot's boot clock through TIMESYNC (the daemon's clock until it is synchronised)."""
+        autopilot's boot clock through TIMESYNC (the daemon's clock until it is synchronised); its
+        quality says "invalid" while the newest scale consensus fails (or before there is one)."""
         stamp = vo.pose.stamp_s if vo.pose is not None else 0.0
         boot_s = self.link.timesync.local_to_boot_s(stamp)
+        scale = self.out.scale.get()
         m = self.odometry_out.message(vo.pose, vo.health, vo.scale_rel_sigma, self.odometry.vio.reset_counter,
-                                      consensus.verdict is not Verdict.FAILED,
+                                      scale is not None and scale.value.verdict is not Verdict.FAILED,
                                       round(1e6 * (stamp if boot_s is None else boot_s)))
         if m is None:
             return
@@ -374,8 +407,7 @@ class Daemon:
         return h if 0.5 <= h <= 15.0 else None
 
     # -- stages -----------------------------------------------------------------------------------
-    def _perception_step(self) -> None:
-        cfg = self.cfg
+    def _camera_step(self) -> None:
         try:
             frame = self.camera.read(timeout_s=0.5)
         except CameraError as e:
@@ -386,7 +418,6 @@ class Daemon:
         t0 = time.monotonic()
         self.stats.add_ms("frame_age_at_arrival", (t0 - frame.stamp_s) * 1e3)
         self.stats.frames += 1
-        self._last_frame = frame
         # interpolate the pose at the capture time: wait for the telemetry sample after it (it is
         # usually in flight while the frame arrives) rather than hold the one before
         self.poses.wait_covering(frame.stamp_s, timeout_s=POSE_WAIT_S)
@@ -394,14 +425,56 @@ class Daemon:
         if T_wb is None:
             log.debug("no EKF pose at frame %d (%.3f s): skipped", frame.frame_no, frame.stamp_s)
             return
+        self._last_frame = frame
+        posed = PosedFrame(frame, T_wb)
+        self.out.frame.put(posed, frame.stamp_s)  # perception starts on it now
+        if len(self._odometry_queue) == self._odometry_queue.maxlen:
+            self.stats.frames_not_tracked += 1  # the oldest falls out: the odometry is that far behind
+        self._odometry_queue.append(posed)
+        self._odometry_ready.set()
+
+    def _odometry_step(self) -> None:
+        if not self._odometry_queue:
+            self._odometry_ready.wait(0.5)
+            self._odometry_ready.clear()
+            return
+        posed = self._odometry_queue.popleft()
+        frame, T_wb = posed.frame, posed.T_world_body
+        t1 = time.monotonic()
+        odometry = self._odometry_for(frame)
+        vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
+                                ekf_healthy=self.link.state.ekf_ok)
+        # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
+        self.out.odometry.put(vo, vo.health.stamp_s)
+        self.out.vio.put(vo.health, vo.health.stamp_s)
+        self.stats.add_ms("odometry", (time.monotonic() - t1) * 1e3)
+        if self.odometry_out is not None:
+            self._send_odometry(vo)
+
+    def _perception_step(self) -> None:
+        cfg = self.cfg
+        item = self.out.frame.wait_newer(getattr(self, "_frame_seq", 0), timeout_s=0.5)
+        if item is None:
+            return
+        self._frame_seq = item.seq
+        frame, T_wb = item.value.frame, item.value.T_world_body
         T_wc = T_wb @ frame.T_body_cam
         st = self.link.state
         ekf_ok = st.ekf_ok
-        odometry = self._odometry_for(frame)
-        vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"), ekf_healthy=ekf_ok)
-        points: SparsePoints = vo.points
+        t0 = time.monotonic()
+        # the network runs while the odometry stage tracks the same frame
+        rel = self.backend.infer(frame) if self.backend is not None else None
         t1 = time.monotonic()
-        self.out.vio.put(vo.health, frame.stamp_s)
+        # frames queued for the odometry are still ahead of this one's: it will not come in time
+        behind = len(self._odometry_queue) > 1
+        vo = self.out.odometry.wait_for(frame.stamp_s, timeout_s=0.0 if behind else ODOMETRY_WAIT_S)
+        if vo is None:
+            self.stats.depth_maps_without_odometry += 1
+            log.debug("no metric points for frame %d in time: fitted without them", frame.frame_no)
+            points = SparsePoints(frame.stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), "none")
+        else:
+            points = vo.points
+        t2 = time.monotonic()
         # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
@@ -429,14 +502,11 @@ class Daemon:
             if h_home is not None:
                 points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                             max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-        t2 = time.monotonic()
-        if self.backend is None:
-            dm = oracle_depth_map(frame, T_wc, cfg.depth.max_range_m)
-        else:
-            rel = self.backend.infer(frame)
-            dm = self.estimator.update(rel, points, T_wc, frame.intrinsics)
         t3 = time.monotonic()
-        if self.backend is None:
+        dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
+              else self.estimator.update(rel, points, T_wc, frame.intrinsics))
+        t4 = time.monotonic()
+        if rel is None:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
             consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
@@ -447,16 +517,15 @@ class Daemon:
                 # not an independent vouch, so slow motion only until parallax gives points
                 consensus = replace(consensus, verdict=Verdict.DEGRADED,
                                     reasons=consensus.reasons + ("scale from the flat-ground prior only",))
-        t4 = time.monotonic()
-        if self.odometry_out is not None:
-            self._send_odometry(vo, consensus)
+        t5 = time.monotonic()
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
         self.stats.depth_maps += 1
-        self.stats.add_ms("odometry", (t1 - t0) * 1e3)
-        self.stats.add_ms("ground_prior", (t2 - t1) * 1e3)
-        self.stats.add_ms("depth", (t3 - t2) * 1e3)
-        self.stats.add_ms("scale_checks", (t4 - t3) * 1e3)
+        self.stats.add_ms("network", (t1 - t0) * 1e3)
+        self.stats.add_ms("odometry_wait", (t2 - t1) * 1e3)
+        self.stats.add_ms("ground_prior", (t3 - t2) * 1e3)
+        self.stats.add_ms("depth", (t4 - t3) * 1e3)
+        self.stats.add_ms("scale_checks", (t5 - t4) * 1e3)
 
     def _mapping_step(self) -> None:
         item = self.out.depth.wait_newer(getattr(self, "_depth_seq", 0), timeout_s=0.5)
@@ -694,7 +763,7 @@ class Daemon:
                     else:
                         sp = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
                                                  costmap=cm_now, track_ne_m=track if len(track) else None)
-                    out = self.gate.filter_setpoint(sp)
+                    out = self.gate.filter_setpoint(sp, self._with_excitation(decision, now))
                     self._send(out)
                     self._watch_progress(now, st, decision)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
@@ -716,6 +785,18 @@ class Daemon:
         phase = self.executor.phase.value
         log.info("mission ended in phase %s (%s)", phase, self.executor.reason)
         return 0 if phase == "done" else 1
+
+    def _with_excitation(self, decision: Any, now: float) -> Any:
+        """The gate's decision, its speed limit swung stop-and-go (``vio.excitation``) while a rover's
+        VIO waits for the motion it initialises from: at one speed its scale stays unobservable."""
+        from companion.vio.initialization import excitation_speed_factor
+
+        ex = self.cfg.vio.excitation
+        vio = self.out.vio.get()
+        if (not ex.enabled or self.cfg.vio.source != "vio" or self.kind != "rover" or vio is None
+                or vio.value.initialised or decision.action is Action.HOLD):
+            return decision
+        return replace(decision, speed_limit_m_s=decision.speed_limit_m_s * excitation_speed_factor(now, ex.period_s, ex.depth))
 
     def _watch_progress(self, now: float, st: Any, decision: Any) -> None:
         """Tell the ground station, once per episode, that the vehicle is free to move yet stays put,
@@ -740,6 +821,13 @@ class Daemon:
                      es.scale_used, es.shift_used, es.fit.scale, es.fit.shift, " held" if es.fit.shift_held else "",
                      es.fit.n_inliers, es.fit.n_points,
                      self.out.scale.get().value.verdict.value if self.out.scale.get() else "none")
+        vio = self.out.vio.get()
+        if vio is not None and self.cfg.vio.source == "vio":
+            h = vio.value
+            log.info("VIO: %s, %d tracks, report %.1f s old, %d frames queued%s",
+                     "initialised" if h.initialised else "not initialised", h.tracked_features,
+                     time.monotonic() - h.stamp_s, len(self._odometry_queue),
+                     f" ({'; '.join(h.reasons)})" if h.reasons else "")
         log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",
                  self.executor.phase.value, st.mode, st.armed, decision.action.value,
@@ -785,6 +873,8 @@ class Daemon:
             "frames": self.stats.frames,
             "depth_maps": self.stats.depth_maps,
             "depth_maps_unmapped": self.stats.depth_maps_unmapped,
+            "depth_maps_without_odometry": self.stats.depth_maps_without_odometry,
+            "frames_not_tracked": self.stats.frames_not_tracked,
             "plans": self.stats.plans,
             "plan_failures": self.stats.plan_failures,
             "setpoints": self.stats.setpoints,

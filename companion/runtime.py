@@ -3,12 +3,15 @@
 Stages never wait on each other's work: each publishes its newest output into a :class:`Latest`
 slot stamped with the *capture* time of the data it came from, and consumers read whatever is
 newest. A slow or hung stage therefore shows up as stale stamps (judged by the safety gate) and as
-a missed heartbeat (judged by :class:`Stage`), never as a blocked setpoint stream.
+a missed heartbeat (judged by :class:`Stage`), never as a blocked setpoint stream. The one wait
+between stages is bounded: a consumer that needs the output computed from one particular capture
+looks it up by stamp in a :class:`Recent` mailbox and goes on without it after a deadline.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import threading
@@ -56,6 +59,42 @@ class Latest(Generic[T]):
                     return None
                 self._cond.wait(remaining)
             return self._item
+
+
+class Recent(Generic[T]):
+    """A thread-safe mailbox of the last ``maxlen`` values, looked up by their stamp.
+
+    For a consumer that needs the output computed *from a given capture* (the metric points of the
+    frame whose depth it is fitting) while the producer may already have moved on to later ones.
+    """
+
+    def __init__(self, maxlen: int = 32) -> None:
+        if maxlen < 1:
+            raise ValueError(f"maxlen must be >= 1, got {maxlen}")
+        self._cond = threading.Condition()
+        self._items: dict[float, T] = {}
+        self._maxlen = maxlen
+        self._newest = -math.inf
+
+    def put(self, value: T, stamp_s: float) -> None:
+        with self._cond:
+            self._items[stamp_s] = value
+            self._newest = max(self._newest, stamp_s)
+            while len(self._items) > self._maxlen:
+                del self._items[min(self._items)]
+            self._cond.notify_all()
+
+    def wait_for(self, stamp_s: float, timeout_s: float) -> T | None:
+        """The value stamped ``stamp_s``; None once a later stamp has come without it (the producer
+        skipped it) or after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while stamp_s not in self._items and self._newest < stamp_s:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return self._items.get(stamp_s)
 
 
 class Stage:

@@ -198,6 +198,7 @@ vio:
     solver: lm_schur
     init_min_frames: 20
     init_attempt_every: 2
+    init_retry_frames: 5
     init_window_frames: 24
     init_min_accel_std_m_s2: 0.15
     init_max_scale_rel_sigma: 0.25
@@ -221,6 +222,10 @@ vio:
     send: false
     max_scale_rel_sigma: 0.2
     jump_m: 0.5
+  excitation:
+    enabled: true
+    period_s: 4.0
+    depth: 0.8
 mapping:
   resolution_m: 0.2
   size_m: 40.0
@@ -281,6 +286,7 @@ safety:
   pose_max_age_s: 0.3
   scale_max_age_s: 0.7
   vio_max_age_s: 0.5
+  vio_attempt_max_age_s: 2.0
   imu_min_rate_hz: 30.0
   link_max_silence_s: 1.5
   vio_min_features: 20

@@ -12,7 +12,8 @@ class SafetyConfig:
     map_max_age_s: float = 0.7  # costmap built from depth older than this is stale: hold [s]
     pose_max_age_s: float = 0.3  # pose older than this is stale: hold [s]
     scale_max_age_s: float = 0.7  # a scale-check consensus older than this is stale: hold [s]
-    vio_max_age_s: float = 0.5  # a VIO health report older than this is stale: hold [s]
+    vio_max_age_s: float = 0.5  # an initialised VIO's health report older than this is stale: hold [s]
+    vio_attempt_max_age_s: float = 2.0  # an uninitialised VIO's report may be this old (an initialisation attempt runs) [s]
     imu_min_rate_hz: float = 30.0  # IMU slower than this: hold [Hz]
     link_max_silence_s: float = 1.5  # no autopilot heartbeat for this long: hold [s]
     vio_min_features: int = 20  # fewer tracked features than this: slow [-]
@@ -36,7 +37,7 @@ class SafetyConfig:
 
     def validate(self) -> None:
         for name in ("depth_max_age_s", "map_max_age_s", "pose_max_age_s", "link_max_silence_s", "scale_max_age_s",
-                     "vio_max_age_s"):
+                     "vio_max_age_s", "vio_attempt_max_age_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.depth_slow_age_s > self.depth_max_age_s:

@@ -157,14 +157,18 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
         hold.append("no pose" if x.pose_stamp_s is None else f"pose stale {age:.1f}s")
     if x.imu_rate_hz is None or x.imu_rate_hz < cfg.imu_min_rate_hz:
         hold.append("no IMU" if x.imu_rate_hz is None else f"IMU {x.imu_rate_hz:.0f}Hz")
+    vio_age = None if x.vio is None else now - x.vio.stamp_s
     if x.vio is None:
         hold.append("no VIO")
-    elif now - x.vio.stamp_s > cfg.vio_max_age_s:
-        hold.append(f"VIO stale {now - x.vio.stamp_s:.1f}s")
+    elif vio_age > (cfg.vio_max_age_s if x.vio.initialised else cfg.vio_attempt_max_age_s):
+        hold.append(f"VIO stale {vio_age:.1f}s")
     elif not x.vio.initialised:
         # a visual-inertial estimator initialises from motion: on the ground (a rover, a copter
         # before takeoff) slow motion is how it gets there, while the depth's scale rests on the
-        # flat-ground prior and the checks (which still hold on their own); in the air, hold
+        # flat-ground prior and the checks (which still hold on their own); in the air, hold. Its
+        # report may be older than an initialised one's: an attempt takes a few tenths of a second,
+        # and an uninitialised VIO gives the depth nothing meanwhile (metric points are matched to
+        # their frame; a frame whose points come late is fitted without them)
         (slow if vehicle.kind == "rover" or x.landed else hold).append("VIO not initialised")
     elif x.vio.tracked_features < cfg.vio_min_features:
         slow.append(f"VIO {x.vio.tracked_features} feats")

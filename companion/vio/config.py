@@ -84,7 +84,8 @@ class EstimatorConfig:
     max_iterations: int = 4  # least-squares iterations per frame
     solver: Literal["lm_schur", "scipy"] = "lm_schur"  # lm_schur: LM with landmark Schur complement; scipy: least_squares trf/lsmr
     init_min_frames: int = 20  # frames needed before the initialisation is tried
-    init_attempt_every: int = 2  # frames between initialisation attempts (each costs a structure-from-motion)
+    init_attempt_every: int = 2  # frames between initialisation attempts (each tries a structure from motion)
+    init_retry_frames: int = 5  # frames after an attempt whose structure from motion succeeded (it cost the most) [-]
     init_window_frames: int = 24  # frames (keyframes + newest) the initialisation window holds at most
     init_min_accel_std_m_s2: float = 0.15  # specific-force excitation below this: not exciting enough [m/s^2]
     init_max_scale_rel_sigma: float = 0.25  # linear-alignment scale 1-sigma above this (relative): refuse [-]
@@ -190,6 +191,22 @@ class OdometryOutputConfig:
 
 
 @dataclass
+class ExcitationConfig:
+    """Stop-and-go while the VIO initialises on the ground: driving at one speed leaves the metric
+    scale unobservable (the accelerometer sees only gravity), so the speed limit swings between
+    its full value and ``1 - depth`` of it every ``period_s``."""
+
+    enabled: bool = True  # only with source: vio, on the ground, while the VIO is not initialised
+    period_s: float = 4.0  # one slow-fast-slow swing [s]
+    depth: float = 0.8  # the speed limit falls to (1 - depth) of itself at the slow end [-]
+
+    def validate(self) -> None:
+        if not (self.period_s > 0 and 0.0 <= self.depth <= 1.0):
+            raise ValueError(f"excitation.period_s must be > 0 and excitation.depth in [0, 1], got "
+                             f"{self.period_s}, {self.depth}")
+
+
+@dataclass
 class VioConfig:
     source: Literal["vio", "ekf"] = "vio"  # vio: visual-inertial estimator; ekf: triangulate from EKF poses
     max_features: int = 200  # tracked corners per frame (copied into the front end)
@@ -198,15 +215,20 @@ class VioConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     ekf: EkfTriangulationConfig = field(default_factory=EkfTriangulationConfig)
     odometry: OdometryOutputConfig = field(default_factory=OdometryOutputConfig)
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
 
     def validate(self) -> None:
         self.imu.validate()
         self.odometry.validate()
+        self.excitation.validate()
         if self.odometry.send and self.source != "vio":
             raise ValueError(f"odometry.send needs source: vio (the {self.source!r} source's pose is the "
                              "autopilot's own EKF; sending it back would feed the EKF itself)")
         if self.estimator.init_window_frames < self.estimator.init_min_frames:
             raise ValueError("estimator.init_window_frames must be >= init_min_frames")
+        for name in ("init_attempt_every", "init_retry_frames"):
+            if getattr(self.estimator, name) < 1:
+                raise ValueError(f"estimator.{name} must be >= 1, got {getattr(self.estimator, name)}")
         if self.estimator.window_size < 4:
             raise ValueError(f"estimator.window_size must be >= 4, got {self.estimator.window_size}")
         if self.max_features < 20:

@@ -152,6 +152,9 @@ class VioEstimator:
         self._reasons: list[str] = []
         self._last_init_reasons: tuple[str, ...] = ()
         self._init_cooldown = 0
+        # the window the last initialisation attempt saw: keyframe serials, the newest frame's parallax [px]
+        self._init_view_tried: tuple[tuple[int, ...], float] = ((), 0.0)
+        self._last_parallax_px = 0.0  # the newest frame's against the last keyframe [px]
         self._cov_p_span: NDArray | None = None
         self._cpu0 = 0.0
         self._pending: list[tuple[float, NDArray, NDArray]] = []
@@ -246,11 +249,20 @@ class VioEstimator:
             if i not in self.landmarks and i not in self._bad_ids:
                 self.landmarks[i] = Landmark(fr.serial, np.array([*fr.obs[i], 1.0]))
         if not self.initialised:
-            if self._init_cooldown > 0:
-                self._init_cooldown -= 1
-                self._reasons.extend(self._last_reasons_init_text())
+            # an attempt that gets as far as a structure from motion costs a few tenths of a second
+            # (bundle adjustment, alignment, window solves) while frames queue up behind it: one
+            # every ``init_attempt_every`` frames at most, every ``init_retry_frames`` after one that
+            # got that far, and only on a view not tried yet (a new keyframe, or the newest frame a
+            # third of a keyframe's parallax further on): a vehicle standing still adds none, and
+            # the same attempt would fail the same way
+            view = (tuple(f.serial for f in self.window if f.keyframe), self._last_parallax_px)
+            seen = (view[0] == self._init_view_tried[0]
+                    and abs(view[1] - self._init_view_tried[1]) < self.px.keyframe_parallax_px / 3.0)
+            if self._init_cooldown > 0 or seen:
+                self._init_cooldown = max(self._init_cooldown - 1, 0)
+                self._reasons.extend(self._waiting_reasons(seen))
             else:
-                self._try_initialise(assess.rate_hz)
+                self._try_initialise(assess.rate_hz, view)
         else:
             try:
                 self._triangulate_new()
@@ -316,14 +328,19 @@ class VioEstimator:
                 lm.bearing = np.array([*new.obs[i], 1.0])
 
     # -- initialisation ---------------------------------------------------------------------------
-    def _last_reasons_init_text(self) -> list[str]:
-        return [r for r in self._reasons if r.startswith("not initialised")] or ["initialising: waiting before the next attempt"]
+    def _waiting_reasons(self, seen: bool) -> list[str]:
+        """Why the VIO is not initialised between attempts: the last attempt's reasons, and what it waits for."""
+        waiting = "waiting for motion (this view was tried)" if seen else "waiting before the next attempt"
+        if not self._last_init_reasons:
+            return [f"initialising: {waiting}"]
+        return [f"not initialised: {r}" for r in self._last_init_reasons] + [f"initialising: {waiting}"]
 
-    def _try_initialise(self, rate_hz: float) -> None:
+    def _try_initialise(self, rate_hz: float, view: tuple[tuple[int, ...], float]) -> None:
         if len(self.window) < self.ec.init_min_frames:
             self._reasons.append(f"initialising: {len(self.window)}/{self.ec.init_min_frames} frames")
             return
         self._init_cooldown = self.ec.init_attempt_every - 1
+        self._init_view_tried = view
         w = self.window
         pres = [f.pre for f in w[1:]]
         res = initialise([f.obs for f in w], pres, self.T_bc, self.focal, self.ec, self.px.ransac_px,
@@ -331,6 +348,8 @@ class VioEstimator:
                          self.initial_yaw_rad, self.origin)
         self._last_init_reasons = res.reasons
         self.scale_rel_sigma = res.scale_rel_sigma
+        if res.structure:
+            self._init_cooldown = self.ec.init_retry_frames - 1
         if not res.ok:
             self._reasons.extend(f"not initialised: {r}" for r in res.reasons)
             return
@@ -363,6 +382,8 @@ class VioEstimator:
             )
             return
         self.init_time_s = w[-1].stamp_s
+        log.info("VIO initialised at %.2f s: window scale 1-sigma %.2f %%, gyro bias %s rad/s, excitation %.2f m/s^2",
+                 self.init_time_s, 100 * rel, np.round(res.gyro_bias, 4), res.excitation_m_s2)
         self._reasons = []
         while len(self.window) > self.ec.window_size:
             self._marginalise_oldest()
@@ -376,7 +397,7 @@ class VioEstimator:
         for lm in self.landmarks.values():
             lm.rho, lm.rho_var = float("nan"), float("inf")
         self._reasons.append(f"not initialised: {reason}")
-        self._init_cooldown = 5
+        self._last_init_reasons = (reason,)
 
     def _window_scale_rel_sigma(self) -> float:
         """1-sigma of the window's oldest-to-newest displacement length over that length (scale uncertainty)."""
@@ -692,7 +713,7 @@ class VioEstimator:
         tracked = 0
         excitation = self._excitation() if len(self.window) > 3 else 0.0
         scale_obs = False
-        par = float(getattr(self, "_last_parallax_px", 0.0))
+        par = self._last_parallax_px
         if self.initialised and self.window and self.window[-1].stamp_s == stamp_s:
             f = self.window[-1]
             T = np.eye(4)

@@ -16,20 +16,20 @@ All functions are pure; :func:`initialise` returns an :class:`InitResult` either
 from __future__ import annotations
 
 import logging
-import os
+import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 
 from companion.geometry import so3_exp, so3_log
 from companion.vio.config import EstimatorConfig
 from companion.vio.ekf_triangulation import triangulate_batch
 from companion.vio.preintegration import GRAVITY_M_S2, Preintegration
-from companion.vio.so3_batch import exp_batch
+from companion.vio.so3_batch import exp_batch, jr_batch, skew_batch
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ class InitResult:
 
     ok: bool
     reasons: tuple[str, ...] = ()
+    structure: bool = False  # the structure from motion succeeded (the attempt got as far as the alignment)
     scale: float = float("nan")
     scale_rel_sigma: float = float("inf")
     excitation_m_s2: float = 0.0
@@ -178,12 +179,12 @@ def sfm_window(
 
 def bundle_adjust(
     R_c0_ck: NDArray, c_c0: NDArray, points: dict[int, NDArray], obs: list[dict[int, NDArray]],
-    focal_px: float, huber_px: float = 2.0,
+    focal_px: float, huber_px: float = 2.0, max_evaluations: int = 30,
 ) -> tuple[NDArray, NDArray]:
     """Visual-only bundle adjustment of the SfM window (camera 0 fixed, ``|c_last| = 1`` softly).
 
     Rotations ``R = R_init Exp(d)``, centres and points are refined in place (``points`` is updated);
-    Huber loss at ``huber_px``. Sparse finite-difference Jacobian through ``jac_sparsity``.
+    Huber loss at ``huber_px``. The Jacobian is analytic and sparse (:func:`_ba_jacobian`).
     """
     F = len(R_c0_ck)
     pid = sorted(points)
@@ -202,7 +203,6 @@ def bundle_adjust(
     X0 = np.array([points[i] for i in pid])
     nf = 6 * (F - 1)
     n = nf + 3 * P
-    m = 2 * len(fk) + 1
     last_norm = float(np.linalg.norm(c_c0[-1]))
 
     def unpack(x):
@@ -211,33 +211,62 @@ def bundle_adjust(
         c = c_c0.copy()
         R[1:] = R_c0_ck[1:] @ exp_batch(d[:, :3])
         c[1:] = c_c0[1:] + d[:, 3:]
-        return R, c, X0 + x[nf:].reshape(P, 3)
+        return d, R, c, X0 + x[nf:].reshape(P, 3)
 
-    def fun(x):
-        R, c, X = unpack(x)
+    def camera_points(R, c, X):
         pc = np.einsum("nji,nj->ni", R[fk_a], X[pk_a] - c[fk_a])
         z = np.where(np.abs(pc[:, 2]) > 1e-6, pc[:, 2], 1e-6)
+        return pc, z
+
+    def fun(x):
+        _, R, c, X = unpack(x)
+        pc, z = camera_points(R, c, X)
         r = (pc[:, :2] / z[:, None] - xo_a) * focal_px
         return np.concatenate([r.ravel(), [100.0 * (np.linalg.norm(c[-1]) - last_norm)]])
 
-    sp_rows, sp_cols = [], []
-    for o, (k, q) in enumerate(zip(fk, pk)):
-        cols = list(range(nf + 3 * q, nf + 3 * q + 3))
-        if k > 0:
-            cols += list(range(6 * (k - 1), 6 * k))
-        for r in (2 * o, 2 * o + 1):
-            sp_rows += [r] * len(cols)
-            sp_cols += cols
-    sp_rows += [m - 1] * 3
-    sp_cols += list(range(6 * (F - 2) + 3, 6 * (F - 1)))
-    pattern = coo_matrix((np.ones(len(sp_rows)), (sp_rows, sp_cols)), shape=(m, n)).tocsr()
-    sol = least_squares(fun, np.zeros(n), jac_sparsity=pattern, loss="huber", f_scale=huber_px, method="trf",
-                        max_nfev=int(os.environ.get("BA_NFEV", "30")), x_scale="jac")
+    def jac(x):
+        d, R, c, X = unpack(x)
+        pc, z = camera_points(R, c, X)
+        return _ba_jacobian(pc, z, R[fk_a], jr_batch(d[:, :3]), fk_a, pk_a, c[-1], F, P, focal_px)
+
+    sol = least_squares(fun, np.zeros(n), jac=jac, loss="huber", f_scale=huber_px, method="trf",
+                        tr_solver="lsmr", max_nfev=max_evaluations, x_scale="jac")
     log.debug("init BA: cost %.1f -> %.1f in %d evaluations", 0.5 * np.sum(fun(np.zeros(n)) ** 2), sol.cost, sol.nfev)
-    R, c, X = unpack(sol.x)
+    _, R, c, X = unpack(sol.x)
     for i, q in pix.items():
         points[i] = X[q]
     return R, c
+
+
+def _ba_jacobian(pc: NDArray, z: NDArray, R_obs: NDArray, Jr: NDArray, fk: NDArray, pk: NDArray,
+                 c_last: NDArray, F: int, P: int, focal_px: float) -> csr_matrix:
+    """Jacobian of :func:`bundle_adjust`'s residuals: observation ``o`` of point ``pk[o]`` in frame
+    ``fk[o]`` at camera point ``pc[o] = R^T (X - c)``; with ``R = R_init Exp(d)``,
+    ``d pc / d d = [pc]x Jr(d)``, ``d pc / d c = -R^T``, ``d pc / d X = R^T``; then the pinhole
+    ``f (pc_xy / pc_z)``. The last row is the soft ``|c_last|`` constraint (weight 100)."""
+    N = len(fk)
+    nf = 6 * (F - 1)
+    D = np.zeros((N, 2, 3))  # d r / d pc
+    D[:, 0, 0] = D[:, 1, 1] = focal_px / z
+    D[:, 0, 2] = -focal_px * pc[:, 0] / z**2
+    D[:, 1, 2] = -focal_px * pc[:, 1] / z**2
+    A_pt = D @ np.transpose(R_obs, (0, 2, 1))  # d r / d X  [N, 2, 3]
+    rows = (2 * np.arange(N)[:, None] + np.arange(2)[None, :])[:, :, None]  # [N, 2, 1]
+    r_pt = np.broadcast_to(rows, (N, 2, 3))
+    c_pt = np.broadcast_to((nf + 3 * pk)[:, None, None] + np.arange(3), (N, 2, 3))
+    moving = fk > 0
+    m = np.flatnonzero(moving)
+    A_rot = D[m] @ skew_batch(pc[m]) @ Jr[fk[m] - 1]
+    base = (6 * (fk[m] - 1))[:, None, None]
+    r_mv = np.broadcast_to(rows[m], (m.size, 2, 3))
+    c_rot = np.broadcast_to(base + np.arange(3), (m.size, 2, 3))
+    c_ctr = np.broadcast_to(base + 3 + np.arange(3), (m.size, 2, 3))
+    last_row = 2 * N
+    c_norm = np.linalg.norm(c_last)
+    data = np.concatenate([A_pt.ravel(), A_rot.ravel(), -A_pt[m].ravel(), 100.0 * c_last / max(c_norm, 1e-12)])
+    ri = np.concatenate([r_pt.ravel(), r_mv.ravel(), r_mv.ravel(), np.full(3, last_row)])
+    ci = np.concatenate([c_pt.ravel(), c_rot.ravel(), c_ctr.ravel(), nf - 3 + np.arange(3)])
+    return coo_matrix((data, (ri, ci)), shape=(2 * N + 1, nf + 3 * P)).tocsr()
 
 
 def _tangent_basis(g: NDArray) -> NDArray:
@@ -405,11 +434,11 @@ def initialise(
     R_c0_b = np.einsum("nij,kj->nik", R_c, R_bc)  # R_c0_ck R_bc^T
     bg = gyro_bias_from_rotations(R_c0_b, pres)
     if np.linalg.norm(bg) > 0.2:
-        return InitResult(False, (f"gyro bias estimate {np.linalg.norm(bg):.3f} rad/s implausible",), excitation_m_s2=ex)
+        return InitResult(False, (f"gyro bias estimate {np.linalg.norm(bg):.3f} rad/s implausible",), structure=True, excitation_m_s2=ex)
     for p in pres:
         p.repropagate(bg, p.ba_lin)
     u, g_c0, s, rel, g_free = linear_alignment(R_c0_b, c_c, pres, t_bc)
-    out = InitResult(False, (), s, rel, ex, bg)
+    out = InitResult(False, (), True, s, rel, ex, bg)
     if not (s > 0):
         out.reasons = (f"alignment gave a non-positive scale {s:.3f}",)
         return out
@@ -440,6 +469,14 @@ def initialise(
     p_w = p_w + shift
     v_w = np.einsum("nij,nj->ni", R_wb, u)
     pts_w = {i: R_w_c0 @ (s * X) + shift for i, X in pts.items()}
-    log.info("VIO initialised: scale %.4f (1-sigma %.2f %%), gyro bias %s rad/s, excitation %.2f m/s^2",
-             s, 100 * rel, np.round(bg, 4), ex)
-    return InitResult(True, (), s, rel, ex, bg, R_wb, p_w, v_w, pts_w)
+    log.debug("alignment: scale %.4f (1-sigma %.2f %%), gyro bias %s rad/s, excitation %.2f m/s^2",
+              s, 100 * rel, np.round(bg, 4), ex)
+    return InitResult(True, (), True, s, rel, ex, bg, R_wb, p_w, v_w, pts_w)
+
+
+def excitation_speed_factor(t_s: float, period_s: float, depth: float) -> float:
+    """The share of the speed limit to drive at, at time ``t_s``, while the VIO needs motion to
+    initialise: ``1`` at the fast end, ``1 - depth`` at the slow end, a cosine between. At a speed
+    limit ``v`` the acceleration swings by ``+-(depth v / 2)(2 pi / period_s)`` (0.31 m/s^2 at the
+    defaults and a rover's 0.5 m/s slow limit), above the initialisation's excitation threshold."""
+    return 1.0 - depth * 0.5 * (1.0 - math.cos(2.0 * math.pi * t_s / period_s))

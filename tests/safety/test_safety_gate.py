@@ -101,8 +101,16 @@ def test_an_uninitialised_vio_slows_a_vehicle_on_the_ground_and_holds_one_in_the
     assert rover.action is Action.SLOW and "VIO not initialised" in rover.slow
     assert evaluate(good(vio=waiting, landed=True), CFG, COPTER).action is Action.SLOW
     assert evaluate(good(vio=waiting), CFG, COPTER).action is Action.HOLD  # flying
-    stale = evaluate(good(vio=dataclasses.replace(waiting, stamp_s=8.0)), CFG, VehicleConfig(kind="rover"))
-    assert stale.action is Action.HOLD  # a silent estimator still holds
+    # an initialisation attempt keeps the estimator from reporting for a few tenths of a second:
+    # an uninitialised report 1 s old still slows (an initialised one that old holds), a silent
+    # estimator still holds
+    rover_cfg = VehicleConfig(kind="rover")
+    attempting = evaluate(good(vio=dataclasses.replace(waiting, stamp_s=9.0)), CFG, rover_cfg)
+    assert attempting.action is Action.SLOW and "VIO not initialised" in attempting.slow
+    lagging = evaluate(good(vio=VioHealth(9.0, True, 120, 5.0, True, 200.0)), CFG, rover_cfg)
+    assert lagging.action is Action.HOLD and "VIO stale 1.0s" in lagging.hold
+    stale = evaluate(good(vio=dataclasses.replace(waiting, stamp_s=7.5)), CFG, rover_cfg)
+    assert stale.action is Action.HOLD and "VIO stale 2.5s" in stale.hold
 
 
 def test_geofence_and_ceiling_hold() -> None:

@@ -1,7 +1,9 @@
 import socket
 import threading
 
-from companion.runtime import Latest, Stage, sd_notify
+import time
+
+from companion.runtime import Latest, Recent, Stage, sd_notify
 
 
 def test_latest_wait_newer_returns_only_newer_items():
@@ -15,6 +17,24 @@ def test_latest_wait_newer_returns_only_newer_items():
     threading.Timer(0.05, slot.put, args=(8, 2.0)).start()
     newer = slot.wait_newer(item.seq, timeout_s=5.0)
     assert newer.value == 8 and newer.seq == item.seq + 1
+
+
+def test_recent_finds_a_value_by_stamp_after_the_producer_moved_on_and_gives_up_on_one_skipped():
+    box: Recent[str] = Recent(maxlen=3)
+    for k in range(5):
+        box.put(f"v{k}", stamp_s=float(k))
+    # the consumer asks for frame 3 after 4 was put: still there; 0 and 1 fell out of the window
+    assert box.wait_for(3.0, timeout_s=0.0) == "v3"
+    assert box.wait_for(1.0, timeout_s=5.0) is None
+    # 4.5 was skipped (5.0 came without it): no wait for a value that cannot come
+    box.put("v5", stamp_s=5.0)
+    t0 = time.monotonic()
+    assert box.wait_for(4.5, timeout_s=5.0) is None
+    assert time.monotonic() - t0 < 1.0
+    # a value still to come is waited for; one that does not come in time is not
+    threading.Timer(0.05, box.put, args=("v6", 6.0)).start()
+    assert box.wait_for(6.0, timeout_s=5.0) == "v6"
+    assert box.wait_for(7.0, timeout_s=0.05) is None
 
 
 def test_stage_reports_errors_and_recovers():

@@ -249,3 +249,100 @@ def test_normal_equations_from_factor_blocks_agree_with_the_assembled_jacobian()
     np.testing.assert_allclose(np.diag(H[n:, n:]), np.linalg.norm(H[n:, n:], axis=1), rtol=1e-12)  # landmark block diagonal
     gs = J.T @ r
     np.testing.assert_allclose(g, gs, rtol=0, atol=1e-10 * np.abs(gs).max())
+
+
+def _sfm_window_scene(seed: int = 0, F: int = 6, P: int = 80):
+    """Cameras 0.3 m apart along x looking down +z at points 4-12 m away (camera-0 frame), exact
+    normalised observations, and poses and points perturbed from the truth as an SfM would leave them."""
+    from companion.geometry import so3_exp
+
+    rng = np.random.default_rng(seed)
+    R_true = np.array([so3_exp(rng.normal(0, 0.02, 3)) if k else np.eye(3) for k in range(F)])
+    c_true = np.array([[0.3 * k, 0.02 * k * k, 0.05 * k] for k in range(F)])
+    c_true[1:] /= np.linalg.norm(c_true[-1])  # |c_last| = 1: the window's scale convention
+    X_true = np.c_[rng.uniform(-4, 4, P), rng.uniform(-2, 2, P), rng.uniform(4, 12, P)]
+    obs = []
+    for k in range(F):
+        pc = (X_true - c_true[k]) @ R_true[k]  # R^T (X - c) per row
+        obs.append({i: pc[i, :2] / pc[i, 2] for i in range(P)})
+    R0 = np.array([R_true[0], *[R_true[k] @ so3_exp(rng.normal(0, 0.01, 3)) for k in range(1, F)]])
+    c0 = c_true + np.r_[np.zeros((1, 3)), rng.normal(0, 0.02, (F - 1, 3))]
+    points = {i: X_true[i] + rng.normal(0, 0.05, 3) for i in range(P)}
+    return R_true, c_true, X_true, obs, R0, c0, points
+
+
+def test_sfm_bundle_adjustment_jacobian_agrees_with_finite_differences_and_recovers_the_window(monkeypatch):
+    import companion.vio.initialization as init_mod
+
+    R_true, c_true, X_true, obs, R0, c0, points = _sfm_window_scene()
+    captured = {}
+    real = init_mod.least_squares
+
+    def spy(fun, x0, jac, **kw):
+        captured.update(fun=fun, jac=jac, n=x0.size)
+        return real(fun, x0, jac=jac, **kw)
+
+    monkeypatch.setattr(init_mod, "least_squares", spy)
+    R, c = init_mod.bundle_adjust(R0, c0, points, obs, focal_px=320.0, max_evaluations=100)
+    fun, jac = captured["fun"], captured["jac"]
+    x = np.random.default_rng(1).normal(0, 1e-3, captured["n"])
+    J = jac(x).toarray()
+    h = 1e-6
+    for col in range(J.shape[1]):
+        xp, xm = x.copy(), x.copy()
+        xp[col] += h
+        xm[col] -= h
+        num = (fun(xp) - fun(xm)) / (2 * h)
+        assert np.max(np.abs(J[:, col] - num) / np.maximum(np.abs(num), 1.0)) < 1e-4, col
+    # noise-free observations: the adjusted window is the truth up to its scale (|c_last| is held at
+    # the initial guess's), from perturbations of 0.6 deg, 2 cm and 5 cm
+    rot_err = max(np.linalg.norm(so3_log(R[k].T @ R_true[k])) for k in range(len(R)))
+    assert rot_err < 1e-5
+    s = 1.0 / np.linalg.norm(c[-1])
+    assert np.max(np.abs(s * c - c_true)) < 1e-5
+    assert max(np.linalg.norm(s * points[i] - X_true[i]) for i in points) < 1e-4
+
+
+def test_initialisation_is_retried_only_on_a_new_view(monkeypatch):
+    """An attempt costs a structure from motion and window solves: a vehicle standing still adds no
+    keyframe and no parallax, so the one failed attempt is not repeated every other frame (in a
+    mission that starved the odometry stage); a moving one brings new views and new attempts."""
+    import companion.vio.estimator as est_mod
+
+    calls = []
+    real = est_mod.initialise
+
+    def counting(*a, **kw):
+        calls.append(len(a[0]))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(est_mod, "initialise", counting)
+    still = make_sequence(constant_velocity_trajectory(0.0), 4.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=3)
+    est, outs = feed(still)
+    assert len(outs) > 30 and len(calls) == 1
+    last = outs[-1].health
+    assert not last.initialised
+    assert any(r.startswith("not initialised: motion not exciting enough") for r in last.reasons), last.reasons
+    assert "initialising: waiting for motion (this view was tried)" in last.reasons
+    calls.clear()
+    moving = make_sequence(constant_velocity_trajectory(2.0), 4.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=3)
+    feed(moving)
+    assert len(calls) >= 3
+
+
+def test_stop_and_go_excites_the_initialisation_above_its_threshold():
+    """The speed limit the daemon drives at while a rover's VIO waits to initialise: full, then
+    (1 - depth) of it half a period later; the acceleration it asks for at the gate's 0.5 m/s slow
+    limit clears the initialisation's excitation threshold, which constant speed never does."""
+    from companion.vio.config import EstimatorConfig, ExcitationConfig
+    from companion.vio.initialization import excitation_speed_factor
+
+    ex = ExcitationConfig()
+    assert excitation_speed_factor(0.0, ex.period_s, ex.depth) == pytest.approx(1.0)
+    assert excitation_speed_factor(ex.period_s / 2, ex.period_s, ex.depth) == pytest.approx(1.0 - ex.depth)
+    t = np.linspace(0.0, 3 * ex.period_s, 3001)
+    v = 0.5 * np.array([excitation_speed_factor(x, ex.period_s, ex.depth) for x in t])
+    accel = np.gradient(v, t)
+    assert np.std(accel) > EstimatorConfig().init_min_accel_std_m_s2
+    with pytest.raises(ValueError, match="excitation"):
+        ExcitationConfig(depth=1.5).validate()
