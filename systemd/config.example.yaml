@@ -276,6 +276,7 @@ planning:
   sharp_turn_deg: 45.0
   sharp_turn_speed_m_s: 0.5
   stuck_relax_after_s: 3.0
+  recovery_clearance_m: 0.1
   no_route_back_up_after_s: 3.0
   no_route_back_up_m: 2.0
   no_progress_report_s: 10.0

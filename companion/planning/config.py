@@ -25,7 +25,8 @@ class PlanningConfig:
     # rover: a heading error beyond this is a turn the car sweeps at its turning radius, checked against the costmap [deg]
     sharp_turn_deg: float = 45.0
     sharp_turn_speed_m_s: float = 0.5  # speed limit through such a turn [m/s]
-    stuck_relax_after_s: float = 3.0  # boxed in on a sharp turn this long, a car tries its bare footprint's clearance (no margin) [s]
+    stuck_relax_after_s: float = 3.0  # boxed in on a sharp turn this long, a car tries its footprint + recovery_clearance_m [s]
+    recovery_clearance_m: float = 0.1  # the margin a boxed-in car's recoveries keep beyond its bare footprint (the map is a few cm off) [m]
     no_route_back_up_after_s: float = 3.0  # rover: the planner finding no route this long, back up along the track [s]
     no_route_back_up_m: float = 2.0  # ... at most this far since the last route (and per blocked sharp turn) [m]
     no_progress_report_s: float = 10.0  # free to move but not 0.5 m further this long: the ground station is told why [s]
@@ -37,6 +38,9 @@ class PlanningConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("clearance_m", "stop_margin_m", "latency_s", "escape_radius_m", "path_hysteresis",
                      "sharp_turn_deg", "sharp_turn_speed_m_s", "stuck_relax_after_s", "no_route_back_up_after_s",
-                     "no_route_back_up_m"):
+                     "no_route_back_up_m", "recovery_clearance_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.recovery_clearance_m > self.clearance_m:
+            raise ValueError(f"recovery_clearance_m ({self.recovery_clearance_m}) must not exceed clearance_m "
+                             f"({self.clearance_m}): the recoveries relax the margin, never tighten it")

@@ -1,6 +1,6 @@
 """Progress watch: a vehicle free to move that stays where it is should say so.
 
-The setpoint generator's recoveries (bare-footprint turns, backing out) end in a stop when nothing
+The setpoint generator's recoveries (turns with the recovery clearance, backing out) end in a stop when nothing
 works, and a stop is the safe failure; but an operator watching a ground station sees a vehicle
 standing still with every check passing. :class:`ProgressWatch` notices that once per episode.
 """

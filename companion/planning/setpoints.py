@@ -49,10 +49,11 @@ or back along the track the vehicle itself came in on (``track_ne_m``), steering
 curved; at most ``no_route_back_up_m`` from where the backing began, until the vehicle has driven on
 a metre beyond that (a route that flips between ahead and behind must not shuttle it to and fro
 along its track); else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
-A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the bare
-footprint's clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
-than the footprint radius, without the clearance margin and the uncertainty inflation (a rover
-boxed in by inflated phantoms otherwise waited out its mission there).
+A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the
+recovery clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
+than the footprint radius plus ``recovery_clearance_m``, without the rest of the clearance margin and
+the uncertainty inflation (a rover boxed in by inflated phantoms otherwise waited out its mission
+there; with no margin at all, a map a few centimetres off let one graze a trunk).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
 heading: a reverse is sent as velocity ``(-v, 0, 0)`` with a yaw (2535), which reads "back up at v,
 steering to (or holding) this heading".
@@ -373,9 +374,9 @@ class SetpointGenerator:
 
         Boxed in on the inflated costmap (no arc either way, no way back), the vehicle waits
         ``stuck_relax_after_s`` for the map to change its mind, then tries the same manoeuvres with
-        its bare footprint's clearance (the margin and the uncertainty inflation dropped): slowly,
-        and still never through a cell nearer a lethal one than the footprint radius. The wait
-        restarts with the next sharp turn.
+        the recovery clearance (:meth:`_recovery_cost`): slowly, and never through a cell nearer a
+        lethal one than the footprint radius plus ``recovery_clearance_m``. The wait restarts with
+        the next sharp turn.
         """
         err = _wrap(math.atan2(direction[1], direction[0]) - yaw)
         if abs(err) <= math.radians(self.planning.sharp_turn_deg):
@@ -390,11 +391,10 @@ class SetpointGenerator:
             self._boxed_in_since_s = stamp_s
         if stamp_s - self._boxed_in_since_s < self.planning.stuck_relax_after_s:
             return direction, 0.0
-        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, self._bare_footprint_cost(costmap),
-                                  track_ne_m)
+        d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, self._recovery_cost(costmap), track_ne_m)
         if s != 0.0 and not self._relaxed_logged:
             self._relaxed_logged = True
-            log.info("boxed in for %.1f s: turning with the bare footprint's clearance", stamp_s - self._boxed_in_since_s)
+            log.info("boxed in for %.1f s: turning with the recovery clearance", stamp_s - self._boxed_in_since_s)
         return d, s
 
     def _turn_options(self, direction: NDArray, v: float, p_ne: NDArray, yaw: float, err: float,
@@ -432,7 +432,7 @@ class SetpointGenerator:
     def back_out(self, position_ned_m: tuple[float, float, float], stamp_s: float, yaw_rad: float,
                  costmap: "Costmap", track_ne_m: NDArray | None = None) -> Setpoint:
         """A rover with no route from where it stands (the planner has failed for a while): back up
-        along its own track or straight back over seen ground clear of its bare footprint, at
+        along its own track or straight back over seen ground clear by the recovery clearance, at
         most ``no_route_back_up_m`` since the planner last found a route, then stop. Near obstacles
         and unseen (hidden) ground are judged relative to the vehicle, so a metre or two back often
         reopens a route that the map closed around it.
@@ -442,7 +442,7 @@ class SetpointGenerator:
             self._back_out_from_ne = p[:2].copy()
         v, yaw, why = 0.0, yaw_rad, f"no route: backed out {self.planning.no_route_back_up_m:.1f} m"
         if float(np.hypot(*(p[:2] - self._back_out_from_ne))) < self.planning.no_route_back_up_m:
-            back_yaw = self._reverse_heading(costmap, self._bare_footprint_cost(costmap), p[:2], yaw_rad, track_ne_m)
+            back_yaw = self._reverse_heading(costmap, self._recovery_cost(costmap), p[:2], yaw_rad, track_ne_m)
             if back_yaw is None:
                 why = "no route, and no way back"
             else:
@@ -450,11 +450,12 @@ class SetpointGenerator:
         self.stop_reason = why
         return _reverse_setpoint(stamp_s, p, v, yaw)
 
-    def _bare_footprint_cost(self, costmap: "Costmap") -> NDArray[np.float32]:
-        """``costmap`` blocked only nearer a lethal cell than the footprint radius (no margin, no sigma
-        inflation): what a boxed-in vehicle's recoveries are judged on."""
-        return np.where(costmap.clearance_m >= self.vehicle.footprint_radius_m, np.float32(1.0),
-                        np.float32(np.inf)).astype(np.float32)
+    def _recovery_cost(self, costmap: "Costmap") -> NDArray[np.float32]:
+        """``costmap`` blocked only nearer a lethal cell than the footprint radius plus
+        ``recovery_clearance_m`` (no sigma inflation, the rest of the margin dropped): what a
+        boxed-in vehicle's recoveries are judged on."""
+        r = self.vehicle.footprint_radius_m + self.planning.recovery_clearance_m
+        return np.where(costmap.clearance_m >= r, np.float32(1.0), np.float32(np.inf)).astype(np.float32)
 
     @staticmethod
     def _behind_known_and_clear(costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:

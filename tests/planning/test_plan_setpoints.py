@@ -308,7 +308,7 @@ def _lethal_costmap(lethal_ne_boxes: list[tuple[float, float, float, float]], ro
                    np.zeros((100, 100), bool))
 
 
-def test_a_rover_boxed_in_by_the_inflation_turns_with_its_bare_footprint_after_a_pause() -> None:
+def test_a_rover_boxed_in_by_the_inflation_turns_with_its_recovery_clearance_after_a_pause() -> None:
     # heading north at (5, 5), the path goes back south-east (a 162 deg right turn). The right-hand
     # circle passes 0.45-0.55 m from a rock to the north (inside the 0.65 m inflation, clear of the 0.35 m
     # footprint); a wall 0.1 m from the left-hand circle and a rock behind close the other ways
@@ -332,6 +332,24 @@ def test_a_rover_boxed_in_by_the_inflation_turns_with_its_bare_footprint_after_a
     gen = SetpointGenerator(planning, vehicle)
     for t in (0.0, 3.0, 10.0):
         assert gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=blocked).velocity_ned_m_s[:2] == (0.0, 0.0)
+
+
+def test_the_boxed_in_turn_keeps_a_recovery_margin_beyond_the_bare_footprint() -> None:
+    """The right-hand circle (centre (5, 5.9), 0.9 m) passes 0.35 m from a rock to its north (on this
+    0.1 m grid): just clear of the 0.35 m footprint, inside footprint + the 0.1 m recovery margin. Without the margin
+    the rover turned there (a map a few cm off let one graze a trunk); with it, it stays put."""
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
+    cm = _lethal_costmap([(6.25, 6.35, 5.8, 6.0), (3.0, 7.0, 3.0, 3.1), (3.4, 3.5, 4.9, 5.1)])
+    for margin, turns in ((0.0, True), (0.1, False)):
+        planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0,
+                                  recovery_clearance_m=margin)
+        gen = SetpointGenerator(planning, vehicle)
+        for t in (0.0, 3.0, 3.5):
+            sp = gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=cm)
+        assert bool(np.linalg.norm(sp.velocity_ned_m_s[:2]) > 0.4) == turns, margin
+    with pytest.raises(ValueError, match="recovery_clearance_m"):
+        PlanningConfig(clearance_m=0.3, recovery_clearance_m=0.4).validate()
 
 
 def test_a_rover_with_no_route_backs_out_along_its_track_for_a_while_then_stops() -> None:
