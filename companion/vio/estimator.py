@@ -49,7 +49,7 @@ from companion.types import CameraIntrinsics, ImuSample, Pose, SparsePoints, Vio
 from companion.vio.config import VioConfig, frontend_pixels
 from companion.vio.ekf_triangulation import triangulate_batch
 from companion.vio.imu_buffer import ImuBuffer, ImuVerdict, PushResult
-from companion.vio.initialization import imu_excitation, initialise, rotation_compensated_parallax_px
+from companion.vio.initialization import SFM_MIN_COMMON, imu_excitation, initialise, rotation_compensated_parallax_px
 from companion.vio.preintegration import G_WORLD, ImuNoise, Preintegration, predict_state, propagate
 from companion.vio.so3_batch import exp_batch, jr_batch, jr_inv_batch, log_batch, skew_batch
 
@@ -336,6 +336,12 @@ class VioEstimator:
         return [f"not initialised: {r}" for r in self._last_init_reasons] + [f"initialising: {waiting}"]
 
     def _try_initialise(self, rate_hz: float, view: tuple[tuple[int, ...], float]) -> None:
+        # the window starts where its tracks do: a first frame sharing too few features with every
+        # later one (the view has changed since: a takeoff, a turn) can never be the structure from
+        # motion's reference, and a vehicle that then hovers adds no keyframe to slide it out
+        while len(self.window) > 2 and max(len(self.window[0].obs.keys() & f.obs.keys())
+                                           for f in self.window[1:]) < SFM_MIN_COMMON:
+            self._remove_frame(0)
         if len(self.window) < self.ec.init_min_frames:
             self._reasons.append(f"initialising: {len(self.window)}/{self.ec.init_min_frames} frames")
             return

@@ -33,6 +33,8 @@ from companion.vio.so3_batch import exp_batch, jr_batch, skew_batch
 
 log = logging.getLogger(__name__)
 
+SFM_MIN_COMMON = 25  # features the structure from motion's reference pair must share [-]
+
 
 @dataclass
 class InitResult:
@@ -90,7 +92,7 @@ def sfm_window(
     ``obs[k]``: landmark id -> normalised (x, y) in frame k; ``R_cam_pred[k]``: IMU-predicted
     ``R_c0_ck`` used only for the parallax check. Returns (R_c0_ck ``[F,3,3]``, centres
     ``[F,3]`` with ``|c_ref| = 1`` for the reference frame, points id -> ``[3]`` in c0, reasons) —
-    reasons empty on success. The reference pair is frame 0 and the latest frame sharing >= 25
+    reasons empty on success. The reference pair is frame 0 and the latest frame sharing >= ``SFM_MIN_COMMON``
     features and enough parallax with it; frames beyond it are registered by PnP on the growing
     structure, so tracks may be shorter than the window.
     """
@@ -101,7 +103,7 @@ def sfm_window(
     k_ref = -1
     for k in range(F - 1, 0, -1):
         ids, x0, x1 = _common(obs[0], obs[k])
-        if len(ids) < 25:
+        if len(ids) < SFM_MIN_COMMON:
             best_n = max(best_n, len(ids))
             continue
         par = rotation_compensated_parallax_px(x0, x1, R_cam_pred[k].T @ R_cam_pred[0], focal_px)
@@ -111,7 +113,7 @@ def sfm_window(
             break
     if k_ref < 0:
         if best_par == 0.0:
-            return np.zeros(0), np.zeros(0), {}, (f"{best_n} features common to the first and any later frame < 25",)
+            return np.zeros(0), np.zeros(0), {}, (f"{best_n} features common to the first and any later frame < {SFM_MIN_COMMON}",)
         return np.zeros(0), np.zeros(0), {}, (f"parallax {best_par:.1f} px < {min_parallax_px:.1f} px: not enough translation",)
     last = k_ref
     ids, x0, x1 = _common(obs[0], obs[last])

@@ -346,3 +346,17 @@ def test_stop_and_go_excites_the_initialisation_above_its_threshold():
     assert np.std(accel) > EstimatorConfig().init_min_accel_std_m_s2
     with pytest.raises(ValueError, match="excitation"):
         ExcitationConfig(depth=1.5).validate()
+
+
+def test_a_first_frame_that_shares_no_features_is_dropped_from_the_initialisation_window():
+    """A view that changes completely (a takeoff, a sharp turn) leaves the window's first frame with
+    no feature in common with any later one: it can never be the structure from motion's reference,
+    so it goes instead of blocking every attempt until the window slides (which a hover never does)."""
+    from dataclasses import replace as _replace
+
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    ids0, uv0 = seq.tracks[0]
+    tracks = [(ids0 + 10**6, uv0), *seq.tracks[1:]]  # frame 0's features are never seen again
+    est, outs = feed(_replace(seq, tracks=tracks))
+    assert est.initialised
+    assert not any("features common to the first" in r for o in outs for r in o.health.reasons)
