@@ -224,6 +224,12 @@ class VioEstimator:
                 self.reset(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
             self._reasons.append(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
             return self._output(stamp_s, assess.rate_hz, t0, ids.size)
+        t_imu = self.imu.arrays()[0]
+        if self.window and t_imu.size and t_imu[0] > self.window[-1].stamp_s:
+            # the samples since the last frame are gone (the buffer keeps imu.buffer_s): no IMU will
+            # ever bridge this gap, so waiting for it would stall the estimator for good
+            self.reset(f"IMU no longer reaches back to the last frame at {self.window[-1].stamp_s:.3f} s "
+                       f"(oldest sample {t_imu[0]:.3f} s): the odometry fell behind")
         if self.window:
             prev = self.window[-1]
             if not self.imu.covers(prev.stamp_s, stamp_s):

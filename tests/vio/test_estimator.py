@@ -360,3 +360,31 @@ def test_a_first_frame_that_shares_no_features_is_dropped_from_the_initialisatio
     est, outs = feed(_replace(seq, tracks=tracks))
     assert est.initialised
     assert not any("features common to the first" in r for o in outs for r in o.health.reasons)
+
+
+def test_an_estimator_that_fell_behind_its_imu_buffer_resets_instead_of_waiting_for_good():
+    """Frames skipped for longer than the IMU buffer holds (an odometry stage that fell behind and
+    dropped frames): the samples bridging the last window frame and the next are gone, and no
+    IMU will ever arrive for them. The estimator resets and initialises again (it waited for good)."""
+    from dataclasses import replace as _replace
+
+    from companion.vio.config import VioConfig
+    from companion.vio.estimator import VioEstimator
+
+    cfg = VioConfig()
+    cfg = _replace(cfg, imu=_replace(cfg.imu, buffer_s=2.0, window_s=1.0))
+    seq = make_sequence(copter_trajectory(40.0), 9.0, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    est = VioEstimator(cfg, seq.intrinsics, seq.T_body_cam)
+    j, outs = 0, []
+    for f, t in enumerate(seq.cam_t):
+        while j < seq.imu_t.size and seq.imu_t[j] <= t + 0.02:
+            est.add_imu(ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j])))
+            j += 1
+        if 3.5 <= t < 6.0:
+            continue  # the frames the odometry dropped; the IMU kept coming
+        outs.append((t, est.add_tracks(float(t), *seq.tracks[f])))
+    before = [o for t, o in outs if t < 3.5]
+    after = [o for t, o in outs if t >= 6.0]
+    assert before[-1].health.initialised
+    assert any(r.startswith("reset: IMU no longer reaches back") for r in after[0].health.reasons), after[0].health.reasons
+    assert after[-1].health.initialised and after[-1].pose is not None
