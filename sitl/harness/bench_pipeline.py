@@ -334,7 +334,9 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     simulator's camera does, costing the daemon nothing; ``dav2-small``: a Depth Anything V2
     Small-shaped network with random weights through onnxruntime on the CPU), scale recovery, the
     scale checks, cloud + ground + map + costmap, the plan and the setpoint. ``latency_ms`` is the
-    sum per frame (median, p90); ``setpoints`` counts the timed frames that ended in one. The daemon adds waits this does not: the telemetry sample after the
+    sum per frame (median, p90); ``setpoints`` counts the timed frames that ended in one. The daemon
+    runs the odometry on a stage of its own, concurrently with the network: with a core for each,
+    its critical path is ``latency_concurrent_ms`` (the larger of the two, then the rest). The daemon adds waits this does not: the telemetry sample after the
     capture (half the position period on average) and the next control tick (half the setpoint
     period); missions measure those too (``latency_ms`` in the daemon summary).
     """
@@ -396,6 +398,7 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     goal = (float(world.goal_ne_m[0]), float(world.goal_ne_m[1]))
     times: dict[str, list[float]] = {st: [] for st in LATENCY_STAGES}
     totals: list[float] = []
+    concurrent: list[float] = []
     setpoints = 0
     cm = None
     for k in range(warmup + frames):
@@ -438,10 +441,12 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
             for st, a, b in zip(LATENCY_STAGES, t[:-1], t[1:]):
                 times[st].append((b - a) * 1e3)
             totals.append((t[-1] - t[0]) * 1e3)
+            concurrent.append((max(t[1] - t[0], t[2] - t[1]) + t[-1] - t[2]) * 1e3)
             setpoints += int(path is not None)
     return {"depth": depth, "note": note, "resolution": f"{width}x{height}", "frames": frames, "setpoints": setpoints,
             "latency_ms": round(statistics.median(totals), 1),
             "latency_p90_ms": round(float(np.percentile(totals, 90)), 1),
+            "latency_concurrent_ms": round(statistics.median(concurrent), 1),
             "stages_ms": {st: round(statistics.median(v), 2) for st, v in times.items()}}
 
 
@@ -634,7 +639,8 @@ def main(argv: list[str]) -> int:
         print(f"  cloud+ground+map+costmap+plan: median {r.total_ms['mapping_plan_median']:.3f} ms, "
               f"p90 {r.total_ms['mapping_plan_p90']:.3f} ms, cpu median {r.total_ms['mapping_plan_cpu_median']:.3f} ms; path found in {100 * r.path_found_fraction:.0f} % of frames")
         for src, v in latency.items():
-            print(f"  camera-to-setpoint latency, {src}: {v['latency_ms']} ms median ({v['note']})")
+            print(f"  camera-to-setpoint latency, {src}: {v['latency_ms']} ms median, "
+                  f"{v.get('latency_concurrent_ms')} ms with the odometry beside the network ({v['note']})")
             if v.get("stages_ms"):
                 print("    " + ", ".join(f"{k} {ms:.1f}" for k, ms in v["stages_ms"].items()) + " ms")
     return 0

@@ -1,8 +1,8 @@
 """Whole missions end to end: the simulated vehicle, world and camera in this process, the real daemon
 as a separate process over loopback MAVLink, judged from the truth (sitl.harness.mission).
 
-They run in real time (about 15-30 s each) in easy forests on the real pipeline: the depth-network emulator,
-scale recovery from EKF-triangulated tracks and the flat-ground prior, mapping, planning and the gate.
+They run in real time (about 15-60 s each) in easy forests on the real pipeline: the depth-network emulator,
+scale recovery from EKF-triangulated tracks (or the VIO) and the flat-ground prior, mapping, planning and the gate.
 """
 
 from __future__ import annotations
@@ -31,6 +31,28 @@ def test_short_rover_mission_reaches_the_goal_without_collision(tmp_path):
     assert "companion: started" in texts
     assert any(t.startswith("PROCEED") for t in texts)
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the_metric_scale(tmp_path):
+    """The metric points from the visual-inertial estimator instead of EKF triangulation: it
+    initialises from the stop-and-go the daemon drives while it waits (at one speed the scale is
+    unobservable), and the ODOMETRY it sends the autopilot covers the distances the truth does."""
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0,
+                                  timeout_s=150.0, metric="vio", send_odometry=True), tmp_path, progress=False)
+    assert res["success"], res["outcome"]
+    assert res["collisions"] == 0
+    assert "VIO initialised" in (tmp_path / "daemon.log").read_text()
+    odo = np.load(tmp_path / "odometry.npy")  # boot_s, x, y, z (the VIO's own world), quality, resets
+    odo = odo[odo[:, 4] > 0]  # valid: initialised, scale not refuted
+    truth = np.load(tmp_path / "truth_track.npy")  # boot_s, north, east, down
+    assert odo.shape[0] > 20
+    # the VIO's world has its own yaw and origin: compare how far it says the rover went from its
+    # first valid estimate with how far the rover really went over the same time
+    p_true = np.stack([np.interp(odo[:, 0], truth[:, 0], truth[:, k]) for k in (1, 2, 3)], axis=1)
+    d_vio = np.linalg.norm(odo[:, 1:4] - odo[0, 1:4], axis=1)
+    d_true = np.linalg.norm(p_true - p_true[0], axis=1)
+    assert d_true[-1] > 3.0
+    assert abs(d_vio[-1] - d_true[-1]) < 0.1 * d_true[-1], (d_vio[-1], d_true[-1])
 
 
 def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):

@@ -16,6 +16,10 @@ def test_latency_chain_times_every_stage_and_reaches_a_setpoint() -> None:
     assert min(stages[s] for s in ("odometry", "metric", "mapping", "plan")) > 0
     # a frame's latency is the sum of its stages (medians of sums and sums of medians differ a little)
     assert r["latency_ms"] == pytest.approx(sum(stages.values()), rel=0.5)
+    # with the odometry beside the network the shorter of the two leaves the critical path
+    shorter = min(stages["odometry"], stages["network"])
+    assert r["latency_concurrent_ms"] == pytest.approx(sum(stages.values()) - shorter, rel=0.5)
+    assert r["latency_concurrent_ms"] <= r["latency_ms"]
     assert r["setpoints"] == 3
 
 
