@@ -44,6 +44,11 @@ def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the
     assert "VIO initialised" in (tmp_path / "daemon.log").read_text()
     odo = np.load(tmp_path / "odometry.npy")  # boot_s, x, y, z (the VIO's own world), quality, resets
     odo = odo[odo[:, 4] > 0]  # valid: initialised, scale not refuted
+    # each re-initialisation starts a new world (reset_counter says so): take the longest stretch
+    # of one (a first mission on a fresh machine compiles the estimator's kernels in the loop, and
+    # the odometry that fell behind then resets once)
+    counters, counts = np.unique(odo[:, 5], return_counts=True)
+    odo = odo[odo[:, 5] == counters[np.argmax(counts)]]
     truth = np.load(tmp_path / "truth_track.npy")  # boot_s, north, east, down
     assert odo.shape[0] > 20
     # the VIO's world has its own yaw and origin: compare how far it says the rover went from its
