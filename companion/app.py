@@ -261,6 +261,13 @@ class Daemon:
         # one BLAS thread: the stages already run concurrently, and multi-threaded BLAS on a few
         # shared cores is several times slower for the small solves of VIO and the scale fit
         limit_blas_threads(1)
+        if cfg.vio.source == "vio":
+            from companion.vio.warmup import warm_up_estimator
+
+            # compiled once per install (about 20 s on two cores), then loaded from numba's cache
+            t0 = time.monotonic()
+            ok = warm_up_estimator(cfg.vio)
+            log.info("VIO kernels ready in %.1f s%s", time.monotonic() - t0, "" if ok else " (warm-up did not initialise)")
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
         try:

@@ -388,3 +388,21 @@ def test_an_estimator_that_fell_behind_its_imu_buffer_resets_instead_of_waiting_
     assert before[-1].health.initialised
     assert any(r.startswith("reset: IMU no longer reaches back") for r in after[0].health.reasons), after[0].health.reasons
     assert after[-1].health.initialised and after[-1].pose is not None
+
+
+def test_the_warm_up_initialises_a_throw_away_estimator_so_every_back_end_kernel_runs(monkeypatch):
+    """The daemon compiles the back end's kernels before it goes live (a fresh install otherwise
+    compiled them at the first initialisation, in the loop: its odometry fell behind and reset)."""
+    import companion.vio.estimator as est_mod
+    from companion.vio.warmup import warm_up_estimator
+
+    solved = []
+    real = est_mod.VioEstimator._solve
+
+    def counting(self, *a, **kw):
+        solved.append(len(self.window))
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(est_mod.VioEstimator, "_solve", counting)
+    assert warm_up_estimator()
+    assert solved  # the window solve (IMU, reprojection and normal-equation kernels) ran
