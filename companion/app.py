@@ -478,7 +478,7 @@ class Daemon:
         if vo is None:
             self.stats.depth_maps_without_odometry += 1
             log.debug("no metric points for frame %d in time: fitted without them", frame.frame_no)
-            points = SparsePoints(frame.stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), "none")
+            points = SparsePoints.empty(frame.stamp_s, "none")
         else:
             points = vo.points
         t2 = time.monotonic()

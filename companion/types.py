@@ -139,6 +139,11 @@ class SparsePoints:
     def __len__(self) -> int:
         return len(self.depth_m)
 
+    @classmethod
+    def empty(cls, stamp_s: float, source: str = "unknown") -> "SparsePoints":
+        """No points (a frame with nothing metric in it)."""
+        return cls(stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), source=source)
+
     def concat(self, other: "SparsePoints") -> "SparsePoints":
         """These points followed by ``other``'s (with this stamp; ``other`` itself when these are none)."""
         if len(self) == 0:

@@ -157,11 +157,10 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
         hold.append("no pose" if x.pose_stamp_s is None else f"pose stale {age:.1f}s")
     if x.imu_rate_hz is None or x.imu_rate_hz < cfg.imu_min_rate_hz:
         hold.append("no IMU" if x.imu_rate_hz is None else f"IMU {x.imu_rate_hz:.0f}Hz")
-    vio_age = None if x.vio is None else now - x.vio.stamp_s
     if x.vio is None:
         hold.append("no VIO")
-    elif vio_age > (cfg.vio_max_age_s if x.vio.initialised else cfg.vio_attempt_max_age_s):
-        hold.append(f"VIO stale {vio_age:.1f}s")
+    elif now - x.vio.stamp_s > (cfg.vio_max_age_s if x.vio.initialised else cfg.vio_attempt_max_age_s):
+        hold.append(f"VIO stale {now - x.vio.stamp_s:.1f}s")
     elif not x.vio.initialised:
         # a visual-inertial estimator initialises from motion: on the ground (a rover, a copter
         # before takeoff) slow motion is how it gets there, while the depth's scale rests on the

@@ -135,7 +135,7 @@ class EkfTriangulator:
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         if uv.shape[0] != ids.shape[0]:
             raise ContractError(f"ids [N] and uv_px [N,2] disagree: {ids.shape} vs {uv.shape}")
-        empty = SparsePoints(stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), source="ekf")
+        empty = SparsePoints.empty(stamp_s, "ekf")
         if T_world_body_ekf is None or not ekf_healthy:
             self.reset("EKF position not healthy")
             self.reasons = ("EKF position not healthy: no triangulation",)

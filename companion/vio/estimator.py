@@ -224,12 +224,11 @@ class VioEstimator:
                 self.reset(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
             self._reasons.append(f"IMU {assess.verdict.value}: {'; '.join(assess.reasons)}")
             return self._output(stamp_s, assess.rate_hz, t0, ids.size)
-        t_imu = self.imu.arrays()[0]
-        if self.window and t_imu.size and t_imu[0] > self.window[-1].stamp_s:
+        if self.window and self.imu.oldest_s > self.window[-1].stamp_s:
             # the samples since the last frame are gone (the buffer keeps imu.buffer_s): no IMU will
             # ever bridge this gap, so waiting for it would stall the estimator for good
             self.reset(f"IMU no longer reaches back to the last frame at {self.window[-1].stamp_s:.3f} s "
-                       f"(oldest sample {t_imu[0]:.3f} s): the odometry fell behind")
+                       f"(oldest sample {self.imu.oldest_s:.3f} s): the odometry fell behind")
         if self.window:
             prev = self.window[-1]
             if not self.imu.covers(prev.stamp_s, stamp_s):
@@ -721,7 +720,7 @@ class VioEstimator:
     def _output(self, stamp_s: float, rate_hz: float, t0: float, n_tracks: int) -> VioOutput:
         reasons = list(self._reasons)
         pose = None
-        pts = SparsePoints(stamp_s, np.zeros((0, 2)), np.zeros(0), np.zeros(0), source="vio")
+        pts = SparsePoints.empty(stamp_s, "vio")
         tracked = 0
         excitation = self._excitation() if len(self.window) > 3 else 0.0
         scale_obs = False

@@ -226,6 +226,12 @@ class ImuBuffer:
         """Stamp of the newest sample [s], -inf when empty."""
         return self._last_t
 
+    @property
+    def oldest_s(self) -> float:
+        """Stamp of the oldest sample kept [s], -inf when empty."""
+        t, _, _ = self.arrays()
+        return float(t[0]) if t.size else -np.inf
+
     def arrays(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """All buffered samples: stamps ``[N]`` [s], gyro ``[N, 3]`` [rad/s], accel ``[N, 3]`` [m/s^2]."""
         self._consolidate()

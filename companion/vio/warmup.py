@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.geometry import R_body_cam_forward, make_T
+from companion.geometry.camera import project
 from companion.types import CameraIntrinsics, ImuSample
 from companion.vio.config import VioConfig
 from companion.vio.estimator import VioEstimator
@@ -62,8 +63,7 @@ def _sway_through(cfg: VioConfig, frame_hz: float, imu_hz: float) -> bool:
             est.add_imu(ImuSample(float(t_imu[j]), (0.0, 0.0, 0.0), tuple(f_body[j])))
             j += 1
         p, _ = _sway(np.array([t]))
-        P_c = (pts_w - p[0]) @ T_bc[:3, :3]  # camera at the body origin: R_bc^T (P - p) per row
-        uv = np.stack([K.fx * P_c[:, 0] / P_c[:, 2] + K.cx, K.fy * P_c[:, 1] / P_c[:, 2] + K.cy], axis=1)
+        uv, _ = project(K, (pts_w - p[0]) @ T_bc[:3, :3])  # camera at the body origin: R_bc^T (P - p) per row
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
         est.add_tracks(float(t), np.flatnonzero(inside), uv[inside])
         if est.initialised and est.window and len(est.window) >= est.ec.window_size:
