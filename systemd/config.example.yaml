@@ -185,7 +185,7 @@ vio:
     keyframe_min_tracks: 60
     opencv_threads: 1
   estimator:
-    window_size: 10
+    window_size: 12
     max_pending_frames: 3
     gyro_noise_rad_s_rt_hz: 0.002
     accel_noise_m_s2_rt_hz: 0.02

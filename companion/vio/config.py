@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
 if TYPE_CHECKING:
@@ -72,7 +72,7 @@ class EstimatorConfig:
     ``outlier_px``) are image pixels (a tracker's noise is about constant in pixels), while
     ``init_min_parallax_px`` is pixels at ``REFERENCE_FOCAL_PX`` (a geometric threshold, scaled)."""
 
-    window_size: int = 10  # frames in the sliding window
+    window_size: int = 12  # frames in the sliding window (a copter: COPTER_WINDOW_SIZE, see vio_config_for)
     max_pending_frames: int = 3  # frames waiting for the IMU to reach them (link latency)
     gyro_noise_rad_s_rt_hz: float = 2.0e-3  # gyro white noise density [rad/s/sqrt(Hz)]
     accel_noise_m_s2_rt_hz: float = 2.0e-2  # accelerometer white noise density [m/s^2/sqrt(Hz)]
@@ -206,6 +206,13 @@ class ExcitationConfig:
                              f"{self.period_s}, {self.depth}")
 
 
+# A rover observes its scale only while it speeds up, brakes or turns: 12 frames hold more of that
+# than 10 (rendered rover, 40 Hz IMU: median landmark depth error 3.2 -> 2.7 %, back end 10.9 -> 14.2
+# ms). A copter's manoeuvres observe it within 10 (0.8 % either way), where its larger landmark count
+# keeps the back end at 13 ms instead of 16.
+COPTER_WINDOW_SIZE = 10
+
+
 @dataclass
 class VioConfig:
     source: Literal["vio", "ekf"] = "vio"  # vio: visual-inertial estimator; ekf: triangulate from EKF poses
@@ -233,3 +240,12 @@ class VioConfig:
             raise ValueError(f"estimator.window_size must be >= 4, got {self.estimator.window_size}")
         if self.max_features < 20:
             raise ValueError(f"max_features must be >= 20, got {self.max_features}")
+
+
+def vio_config_for(kind: str, base: VioConfig | None = None) -> VioConfig:
+    """``base`` (default: the defaults) as a user would set it for a vehicle of ``kind`` ("rover" or
+    "copter"): a copter's estimator window is :data:`COPTER_WINDOW_SIZE` frames."""
+    base = base or VioConfig()
+    if kind == "copter":
+        return replace(base, estimator=replace(base.estimator, window_size=COPTER_WINDOW_SIZE))
+    return base

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.types import ImuSample
-from companion.vio.config import VioConfig
+from companion.vio.config import VioConfig, vio_config_for
 from companion.vio.estimator import VioEstimator, VioOutput
 from companion.vio.threads import limit_blas_threads
 from sitl.harness.vio_sequences import ImuModel, Sequence, copter_trajectory, make_sequence, rover_trajectory
@@ -365,13 +365,14 @@ def _run_mode(args: argparse.Namespace, mode: str) -> dict[str, object]:
         t0 = time.perf_counter()
         if mode == "rendered":
             seq, world = _rendered_sequence(args.vehicle, rate, args.seed, size=args.size)
-            res = run_rendered(seq, world)
+            res = run_rendered(seq, world, vio_config_for(args.vehicle))
         else:
             seq = _sequence(args.vehicle, rate, args.seed)
-            res = run_sequence(seq)
+            res = run_sequence(seq, vio_config_for(args.vehicle))
         m = metrics(seq, res)
         if mode == "rendered":
             m["frontend_ms_per_frame"] = float(np.median(res.frontend_ms))  # type: ignore[attr-defined]
+        m["window_frames"] = vio_config_for(args.vehicle).estimator.window_size
         m["wall_s"] = time.perf_counter() - t0
         runs[f"imu_{int(rate)}hz"] = m
     return runs

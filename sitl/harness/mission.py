@@ -35,6 +35,7 @@ from companion.app import T_body_cam_from_config
 from companion.config import Config, from_dict, to_dict
 from companion.geometry import make_T
 from companion.types import CameraIntrinsics
+from companion.vio.config import vio_config_for
 from sitl.truth import VehicleTruth
 
 log = logging.getLogger("sitl.mission")
@@ -187,7 +188,8 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
     mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}")
-    vio = replace(base.vio, source=spec.metric, odometry=replace(base.vio.odometry, send=spec.send_odometry))
+    vio = replace(vio_config_for(spec.vehicle, base.vio), source=spec.metric,
+                  odometry=replace(base.vio.odometry, send=spec.send_odometry))
     mapping = replace(base.mapping, **spec.mapping_overrides)
     return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping)
 

@@ -2,6 +2,7 @@ import pytest
 
 from companion.config import Config, dump_config, from_dict, load_config
 from companion.errors import ConfigError
+from companion.vio.config import COPTER_WINDOW_SIZE, vio_config_for
 
 
 def test_defaults_load_and_dump_round_trip(tmp_path):
@@ -58,3 +59,12 @@ def test_config_command_prints_a_loadable_file(tmp_path, capsys):
     bad.write_text("planning: {replan_hz: fast}\n")
     assert main(["--file", str(bad)]) == 2
     assert "planning.replan_hz: must be a number" in capsys.readouterr().out
+
+
+def test_a_copter_gets_the_shorter_estimator_window_and_keeps_everything_else():
+    base = Config().vio
+    base.source = "ekf"
+    copter = vio_config_for("copter", base)
+    assert copter.estimator.window_size == COPTER_WINDOW_SIZE < base.estimator.window_size
+    assert copter.source == "ekf" and copter.frontend == base.frontend
+    assert vio_config_for("rover", base) == base

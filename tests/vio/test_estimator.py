@@ -7,6 +7,7 @@ import pytest
 
 from companion.geometry import so3_log
 from companion.types import ImuSample
+from companion.vio.config import VioConfig
 from sitl.harness.bench_vio import align_yaw_translation, metrics, run_sequence
 from sitl.harness.vio_sequences import (
     ImuModel,
@@ -189,7 +190,9 @@ def test_scale_reported_unobservable_once_motion_becomes_constant_velocity():
     from sitl.harness.vio_sequences import excite_then_cruise_trajectory
 
     seq = make_sequence(excite_then_cruise_trajectory(4.0), 20.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=4)
-    est, outs = feed(seq)
+    cfg = VioConfig()
+    cfg.estimator.window_size = 10  # the times below are a 10-frame window's (the default 12 holds the manoeuvre ~3 s longer)
+    est, outs = feed(seq, cfg)
     by_t = dict(zip(seq.cam_t[: len(outs)], outs))
     excited = [o for t, o in by_t.items() if 3.0 < t < 3.8 and o.health.initialised]
     # the window (keyframes every ~1.3 s when cruising: 24 px of parallax, the 12 reference px at this
@@ -368,7 +371,6 @@ def test_an_estimator_that_fell_behind_its_imu_buffer_resets_instead_of_waiting_
     IMU will ever arrive for them. The estimator resets and initialises again (it waited for good)."""
     from dataclasses import replace as _replace
 
-    from companion.vio.config import VioConfig
     from companion.vio.estimator import VioEstimator
 
     cfg = VioConfig()
