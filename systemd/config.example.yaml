@@ -243,6 +243,7 @@ mapping:
   hidden_spacing_factor: 3.0
   negative_obstacle_width_m: 0.8
   fusion_gate_sigma: 3.0
+  ground_view_tol_deg: 3.0
   top_lower_min_points: 8
   top_lower_sparse_weight_inv: 10.0
   min_height_var_m2: 0.0004

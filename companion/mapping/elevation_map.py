@@ -6,6 +6,7 @@ Layers, all ``[size, size]`` on a :class:`~companion.mapping.grid.GridSpec` (ele
 - ``ground`` / ``ground_var``: the ground under it (from :mod:`companion.mapping.ground`),
 - ``count``: observations fused since the cell was last (re)set; 0 = unknown,
 - ``last_update_s``: capture time of the last depth that observed the cell,
+- ``ground_view``: the steepest angle below the horizontal the ground was seen at [rad] (see below),
 - ``hidden``: ground that should have been visible but was not (negative-obstacle cue; uint8, 0,
   ``HIDDEN_SHALLOW`` or ``HIDDEN_STEEP`` of :mod:`companion.mapping.ground`, the worst seen so far),
   cleared when the cell is observed.
@@ -18,7 +19,13 @@ cell (something moved, or the old estimate was wrong). A frame with fewer than
 small obstacle often misses its top: such a value is closer to a lower bound than a measurement).
 That rule is for a ground vehicle, which must not drive into a low rock; it also ratchets the top of
 noisy flat ground upwards (by about twice the noise), so a copter's map, whose only judgement of low
-things is whether a landing spot is clear, fuses every frame alike. Every cell's variance grows by
+things is whether a landing spot is clear, fuses every frame alike. The ground is its steepest views': ``ground_view`` keeps the steepest angle below the
+horizontal at which the camera has seen the cell's ground, and a frame that sees it more than
+``ground_view_tol_deg`` shallower leaves the ground alone. A grazing view cannot see into what a
+steeper one saw: a ditch seen from a metre is a drop; from three metres only its far wall's rim shows,
+a few centimetres below the ground, and the phantoms the network smears over its lip are shallower
+still; fused alike, a rover backing away from a ditch watched it fill in until the map offered a
+route through it. Every cell's variance grows by
 ``decay_var_rate_m2_s`` per second of age; above ``unknown_var_m2`` the cell becomes unknown again.
 The map re-centres on the vehicle by an integer shift of all layers, keeping the overlap.
 """
@@ -65,9 +72,9 @@ class GroundBelow:
 
 
 @numba.njit(cache=True, nogil=True)
-def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
+def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview,
                  f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate, lower_min_pts,
-                 lower_weight_inv):  # pragma: no cover
+                 lower_weight_inv, cam_n, cam_e, cam_elev, oi, oj, res, view_tol):  # pragma: no cover
     n0, n1 = elev.shape
     g2 = gate * gate
     for i in range(n0):
@@ -82,11 +89,16 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
             zg = s_ground[i, j]
             hidden[i, j] = 0
             last[i, j] = stamp
+            # how steeply the camera looks down at the cell's ground (angle below the horizontal) [rad]
+            dn = (oi + i + 0.5) * res - cam_n
+            de = (oj + j + 0.5) * res - cam_e
+            tv = math.atan2(cam_elev - zg, max(math.sqrt(dn * dn + de * de), 0.5 * res))
             if count[i, j] == 0:
                 elev[i, j] = z
                 evar[i, j] = r
                 gnd[i, j] = zg
                 gvar[i, j] = r
+                gview[i, j] = tv
                 count[i, j] = 1
                 continue
             # top surface: S = v + r; reject-and-replace outside the gate. A frame that put only a
@@ -111,13 +123,17 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden,
                 evar[i, j] = (1.0 - k) * v
             v = gvar[i, j]
             d = zg - gnd[i, j]
-            if d * d > g2 * (v + r):
+            if tv < gview[i, j] - view_tol:
+                pass  # the ground is its steepest views' (module doc)
+            elif d * d > g2 * (v + r):
                 gnd[i, j] = zg
                 gvar[i, j] = r
+                gview[i, j] = tv
             else:
                 k = v / (v + r)
                 gnd[i, j] += k * d
                 gvar[i, j] = (1.0 - k) * v
+                gview[i, j] = max(gview[i, j], tv)
             # the ground never lies above the top surface
             if gnd[i, j] > elev[i, j]:
                 gnd[i, j] = elev[i, j]
@@ -183,6 +199,7 @@ class ElevationMap:
         self.count = np.zeros((n, n), dtype=np.int32)
         self.last_update_s = np.full((n, n), -np.inf, dtype=np.float64)
         self.hidden = np.zeros((n, n), dtype=np.uint8)
+        self.ground_view = np.full((n, n), -np.inf, dtype=np.float32)  # steepest view of the ground [rad] (module doc)
         self.stamp_s = -math.inf  # capture time of the newest depth fused
         self._decay_stamp_s: float | None = None
 
@@ -203,6 +220,7 @@ class ElevationMap:
         self.count = shift_layer(self.count, di, dj, 0)
         self.last_update_s = shift_layer(self.last_update_s, di, dj, -np.inf)
         self.hidden = shift_layer(self.hidden, di, dj, 0)
+        self.ground_view = shift_layer(self.ground_view, di, dj, -np.inf)
         self.grid = new
         log.debug("map re-centred by (%d, %d) cells to origin (%d, %d)", di, dj, new.origin_i, new.origin_j)
         return True
@@ -230,11 +248,14 @@ class ElevationMap:
             raise ContractError(f"segmentation grid {seg.cells.grid} differs from the map grid {self.grid}")
         self.decay(stamp_s)
         c = seg.cells
+        cam = seg.camera_ned_m
         _fuse_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
-                     self.last_update_s, self.hidden, c.count, c.high, c.sigma, seg.ground, seg.hidden,
-                     float(stamp_s), np.float32(self.config.min_height_var_m2),
+                     self.last_update_s, self.hidden, self.ground_view, c.count, c.high, c.sigma, seg.ground,
+                     seg.hidden, float(stamp_s), np.float32(self.config.min_height_var_m2),
                      np.float32(self.config.fusion_gate_sigma), int(self.top_lower_min_points),
-                     np.float32(self.config.top_lower_sparse_weight_inv))
+                     np.float32(self.config.top_lower_sparse_weight_inv), float(cam[0]), float(cam[1]),
+                     -float(cam[2]), int(self.grid.origin_i), int(self.grid.origin_j), float(self.grid.resolution_m),
+                     math.radians(self.config.ground_view_tol_deg))
         self.stamp_s = max(self.stamp_s, stamp_s)
 
     def cloud(self, depth: DepthMap) -> PointCloud:

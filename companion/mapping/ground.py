@@ -73,6 +73,7 @@ class GroundSegmentation:
     obstacle_height: NDArray[np.float32]
     label: NDArray[np.int8]
     hidden: NDArray[np.bool_]
+    camera_ned_m: NDArray[np.float64]  # the camera centre the frame was seen from (world NED) [m]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -371,7 +372,7 @@ def segment_ground(
             hidden = np.zeros(label.shape, dtype=np.uint8)
     else:
         hidden = np.zeros(label.shape, dtype=np.uint8)
-    return GroundSegmentation(cells, ground, oh, label, hidden)
+    return GroundSegmentation(cells, ground, oh, label, hidden, np.asarray(cloud.camera_ned_m, dtype=np.float64))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -48,12 +48,16 @@ straight back, if the map has seen the ground behind it and it is clear (no came
 or back along the track the vehicle itself came in on (``track_ne_m``), steering to follow it when it
 curved; at most ``no_route_back_up_m`` from where the backing began, until the vehicle has driven on
 a metre beyond that (a route that flips between ahead and behind must not shuttle it to and fro
-along its track); else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
+along its track); with neither, back on its turning circle over seen, clear ground, the nose coming
+round towards the turn (the reverse leg of a three-point turn), within the same budget; else it stops (the planner and the map then have to offer something else; a stop is the safe failure).
 A stop that lasts ``stuck_relax_after_s`` (the map did not change its mind) is retried with the
 recovery clearance: the same arcs and the same way back, judged on cells no nearer a lethal cell
 than the footprint radius plus ``recovery_clearance_m``, without the rest of the clearance margin and
 the uncertainty inflation (a rover boxed in by inflated phantoms otherwise waited out its mission
-there; with no margin at all, a map a few centimetres off let one graze a trunk).
+there; with no margin at all, a map a few centimetres off let one graze a trunk). A vehicle still
+boxed in after backing up its ``no_route_back_up_m`` gets another stretch back along its own track
+after each such wait (a corridor between trees too narrow to turn in, ending at a ditch, held one
+for the rest of its mission 2 m back from the ditch).
 ArduPilot Rover reverses when a velocity+yaw target's north component is negative, whatever the
 heading: a reverse is sent as velocity ``(-v, 0, 0)`` with a yaw (2535), which reads "back up at v,
 steering to (or holding) this heading".
@@ -391,6 +395,15 @@ class SetpointGenerator:
             self._boxed_in_since_s = stamp_s
         if stamp_s - self._boxed_in_since_s < self.planning.stuck_relax_after_s:
             return direction, 0.0
+        a = self._turn_reverse_from_ne
+        if a is not None and float(np.hypot(*(p_ne - a))) >= self.planning.no_route_back_up_m:
+            # it backed up its stretch and is still boxed in (a corridor too narrow to turn in, a
+            # ditch across its end): another stretch back along its own track, after another wait
+            log.info("boxed in after backing up %.1f m: backing up further along the track",
+                     self.planning.no_route_back_up_m)
+            self._turn_reverse_from_ne = None
+            self._boxed_in_since_s = stamp_s
+            return direction, 0.0
         d, s = self._turn_options(direction, v, p_ne, yaw, err, costmap, self._recovery_cost(costmap), track_ne_m)
         if s != 0.0 and not self._relaxed_logged:
             self._relaxed_logged = True
@@ -411,6 +424,8 @@ class SetpointGenerator:
         a = self._turn_reverse_from_ne
         budget_left = a is None or float(np.hypot(*(p_ne - a))) < self.planning.no_route_back_up_m
         back_yaw = self._reverse_heading(costmap, cost, p_ne, yaw, track_ne_m) if budget_left else None
+        if back_yaw is None and budget_left:
+            back_yaw = self._reverse_arc_heading(costmap, cost, p_ne, yaw, err)
         if back_yaw is not None:
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
             if a is None:
@@ -428,6 +443,32 @@ class SetpointGenerator:
         if self._behind_known_and_clear(costmap, cost, p_ne, yaw):
             return yaw
         return self._reverse_along_track(track_ne_m, p_ne, yaw, math.radians(self.planning.sharp_turn_deg))
+
+    def _reverse_arc_heading(self, costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float,
+                             err: float) -> float | None:
+        """The heading to steer to while backing up on the turning circle, the rear swinging so that the
+        nose comes round towards the turn of ``err`` (the short way, else the long way): the reverse leg
+        of a three-point turn, over ``REVERSE_STEP_M`` plus the blocking radius of seen ground clear on
+        ``cost`` (no camera looks backwards). None where neither arc is clear."""
+        R = self.vehicle.turning_radius_m
+        if R <= 0:
+            return None
+        g = costmap.grid
+        L = REVERSE_STEP_M + costmap.robot_radius_m
+        n = max(int(math.ceil(L / (0.5 * g.resolution_m))), 1)
+        s = L * np.arange(n + 1) / n
+        for sign in (math.copysign(1.0, err), -math.copysign(1.0, err)):
+            # backing up with the yaw growing by ``sign``: the circle on the other side, run backwards
+            qs = arc_points(p_ne, yaw, -sign, R, -s)
+            ok = True
+            for d, q in zip(s, qs):
+                i, j = g.cell_of(float(q[0]), float(q[1]))
+                if not g.contains(i, j) or (d > 0.5 and (not np.isfinite(cost[i, j]) or costmap.unknown[i, j])):
+                    ok = False
+                    break
+            if ok:
+                return _wrap(yaw + sign * REVERSE_STEP_M / R)
+        return None
 
     def back_out(self, position_ned_m: tuple[float, float, float], stamp_s: float, yaw_rad: float,
                  costmap: "Costmap", track_ne_m: NDArray | None = None) -> Setpoint:

@@ -64,6 +64,37 @@ def test_measurement_outside_the_gate_replaces_the_cell() -> None:
     assert m.elevation_var[i, j] == pytest.approx(0.05**2)
 
 
+def test_the_ground_is_its_steepest_views_so_a_ditch_seen_up_close_stays_a_ditch() -> None:
+    # a rover 0.8 m from a ditch cell sees its bottom (-0.3 m); backing away to 3 m it sees only the
+    # far wall's rim there (-0.1 m, well within the fusion gate of a far view's sigma), frame after
+    # frame: the ground must stay the near view's; a view at least as steep updates it as usual
+    cfg = _small_cfg(decay_var_rate_m2_s=0.0)
+    m = ElevationMap(cfg)
+    i, j = m.grid.cell_of(1.1, 0.5)
+
+    def see(elev: float, cam_north: float, sigma: float, t: float) -> None:
+        cloud = _cloud_at([[1.1, 0.5, elev]] * cfg.top_lower_min_points, sigma, cam_ned=(cam_north, 0.5, -0.6))
+        m.fuse(segment_ground(cloud, m.grid, hidden_range_m=0.0), t)
+
+    for k in range(5):
+        see(-0.3, 0.3, 0.03, 0.1 * k)
+    assert m.ground[i, j] == pytest.approx(-0.3, abs=0.01)
+    assert math.degrees(m.ground_view[i, j]) == pytest.approx(math.degrees(math.atan2(0.9, 0.8)), abs=1.0)
+    for k in range(30):
+        see(-0.1, -1.9, 0.15, 1.0 + 0.1 * k)
+    assert m.ground[i, j] == pytest.approx(-0.3, abs=0.01), "a grazing view filled the ditch in"
+    assert m.count[i, j] == 35 and m.elevation[i, j] > -0.28  # the top surface still takes every view
+    # the same far frames on a cell first seen from afar do move its ground (views no steeper)
+    i2, j2 = m.grid.cell_of(1.9, 0.5)
+    for k in range(10):
+        m.fuse(segment_ground(_cloud_at([[1.9, 0.5, -0.2 if k < 5 else -0.1]] * cfg.top_lower_min_points, 0.15,
+                                        cam_ned=(-1.1, 0.5, -0.6)), m.grid, hidden_range_m=0.0), 5.0 + 0.1 * k)
+    assert -0.2 < m.ground[i2, j2] < -0.12
+    # a steeper view of the first cell than any before replaces its ground with what it sees
+    see(0.0, 0.9, 0.03, 9.0)
+    assert m.ground[i, j] == pytest.approx(0.0, abs=0.01)
+
+
 def test_sparse_lower_samples_keep_a_small_obstacles_top() -> None:
     # a small rock's top (0.2 m) is hit in every other frame; the frames in between put only a
     # couple of points in the cell, lower down (its face): a plain average would settle near

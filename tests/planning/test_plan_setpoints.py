@@ -308,6 +308,16 @@ def _lethal_costmap(lethal_ne_boxes: list[tuple[float, float, float, float]], ro
                    np.zeros((100, 100), bool))
 
 
+def _unseen_south_of(cm, north_m: float):
+    """``cm`` with every cell south of ``north_m`` unknown: the ground behind a rover heading north that
+    no camera has seen (it may not back up there, straight or on its turning circle)."""
+    from dataclasses import replace as _replace
+
+    unseen = cm.unknown.copy()
+    unseen[: int(round(north_m / cm.grid.resolution_m)) - cm.grid.origin_i, :] = True
+    return _replace(cm, unknown=unseen)
+
+
 def test_a_rover_boxed_in_by_the_inflation_turns_with_its_recovery_clearance_after_a_pause() -> None:
     # heading north at (5, 5), the path goes back south-east (a 162 deg right turn). The right-hand
     # circle passes 0.45-0.55 m from a rock to the north (inside the 0.65 m inflation, clear of the 0.35 m
@@ -316,7 +326,7 @@ def test_a_rover_boxed_in_by_the_inflation_turns_with_its_recovery_clearance_aft
     vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
     back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
     rocks = [(6.4, 6.5, 5.8, 6.0), (3.0, 7.0, 3.0, 3.1), (3.4, 3.5, 4.9, 5.1)]
-    cm = _lethal_costmap(rocks)
+    cm = _unseen_south_of(_lethal_costmap(rocks), 4.8)
     gen = SetpointGenerator(planning, vehicle)
     for t in (0.0, 1.0, 2.9):  # the margin is kept for a while: the map may yet clear
         sp = gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=cm)
@@ -328,7 +338,7 @@ def test_a_rover_boxed_in_by_the_inflation_turns_with_its_recovery_clearance_aft
     gen.step(back, (5.0, 5.0, 0.0), 4.0, 30.0, math.atan2(1.0, -3.0), costmap=cm)
     assert gen.step(back, (5.0, 5.0, 0.0), 5.0, 30.0, 0.0, costmap=cm).velocity_ned_m_s[:2] == (0.0, 0.0)
     # a rock on the right-hand circle itself: the bare footprint does not pass either, so it stays put
-    blocked = _lethal_costmap(rocks + [(5.5, 5.6, 5.8, 6.0)])
+    blocked = _unseen_south_of(_lethal_costmap(rocks + [(5.5, 5.6, 5.8, 6.0)]), 4.8)
     gen = SetpointGenerator(planning, vehicle)
     for t in (0.0, 3.0, 10.0):
         assert gen.step(back, (5.0, 5.0, 0.0), t, 30.0, 0.0, costmap=blocked).velocity_ned_m_s[:2] == (0.0, 0.0)
@@ -340,7 +350,7 @@ def test_the_boxed_in_turn_keeps_a_recovery_margin_beyond_the_bare_footprint() -
     the rover turned there (a map a few cm off let one graze a trunk); with it, it stays put."""
     vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
     back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
-    cm = _lethal_costmap([(6.25, 6.35, 5.8, 6.0), (3.0, 7.0, 3.0, 3.1), (3.4, 3.5, 4.9, 5.1)])
+    cm = _unseen_south_of(_lethal_costmap([(6.25, 6.35, 5.8, 6.0), (3.0, 7.0, 3.0, 3.1), (3.4, 3.5, 4.9, 5.1)]), 4.8)
     for margin, turns in ((0.0, True), (0.1, False)):
         planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0,
                                   recovery_clearance_m=margin)
@@ -477,7 +487,8 @@ def test_the_setpoint_generator_says_why_it_stands_still() -> None:
     gen.step(ahead, (5.0, 5.0, 0.0), 0.1, 0.5, 0.0)  # 0.5 m of trusted depth: inside the stop reserve
     assert "trusted depth range 0.5 m" in gen.stop_reason
     back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
-    boxed = _lethal_costmap([(6.4, 6.5, 3.0, 7.0), (3.0, 7.0, 3.0, 3.1), (3.0, 7.0, 6.0, 6.1), (3.4, 3.5, 4.0, 6.0)])
+    boxed = _unseen_south_of(_lethal_costmap([(6.4, 6.5, 3.0, 7.0), (3.0, 7.0, 3.0, 3.1), (3.0, 7.0, 6.0, 6.1),
+                                              (3.4, 3.5, 4.0, 6.0)]), 4.8)
     gen.step(back, (5.0, 5.0, 0.0), 0.2, 30.0, 0.0, costmap=boxed)
     assert gen.stop_reason is not None and gen.stop_reason.startswith("boxed in")
     gen.step(ahead, (5.0, 5.0, 0.0), 0.3, 30.0, 0.0)
@@ -581,3 +592,59 @@ def test_a_car_steering_away_from_a_ditch_is_slowed_by_the_arc_it_sweeps_not_the
     v_aligned = float(np.hypot(*gen.step(along, (5.0, 3.0, 0.0), 0.1, 30.0, math.radians(40),
                                          costmap=cm).velocity_ned_m_s[:2]))
     assert v_car < v_aligned
+
+
+def test_a_rover_boxed_in_at_the_end_of_a_narrow_corridor_backs_out_stretch_by_stretch() -> None:
+    # seed 4 of the medium forest: it drove north up a corridor between trees too narrow to turn in,
+    # to a ditch across its end; the route doubles back. One stretch of backing up (2 m) was all it
+    # had: it waited there for the rest of its mission. Still boxed in after a stretch and a wait,
+    # it gets another stretch back along its own track.
+    from dataclasses import replace as _replace
+
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0,
+                              no_route_back_up_m=2.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    cm = _lethal_costmap([(0.0, 10.0, 4.0, 4.1), (0.0, 10.0, 5.9, 6.0), (7.0, 7.2, 4.0, 6.0)])
+    unseen = cm.unknown.copy()
+    unseen[:75, :] = True  # the ground behind it never seen: only its track says it can back up
+    blind = _replace(cm, unknown=unseen)
+    track = np.column_stack([np.linspace(0.5, 6.0, 56), np.full(56, 5.0)])
+    back = Path(0.0, np.array([[6.0, 5.0], [0.5, 5.2]]), np.zeros(2), 5.5)
+    gen = SetpointGenerator(planning, vehicle)
+
+    def v_at(t: float, north: float) -> float:
+        sp = gen.step(back, (north, 5.0, 0.0), t, 30.0, 0.0, costmap=blind, track_ne_m=track[track[:, 0] <= 6.0])
+        return sp.velocity_ned_m_s[0]
+
+    assert v_at(0.0, 6.0) == pytest.approx(-0.5) and v_at(2.0, 5.0) == pytest.approx(-0.5)
+    assert v_at(4.0, 3.9) == 0.0  # its stretch backed up: boxed in again
+    assert v_at(6.9, 3.9) == 0.0  # waiting (the map may yet change its mind)
+    assert v_at(7.0, 3.9) == 0.0  # the wait is over: a new stretch, after one more stop
+    assert v_at(7.1, 3.9) == pytest.approx(-0.5)
+    assert v_at(9.0, 2.9) == pytest.approx(-0.5)
+    assert v_at(11.0, 1.8) == 0.0  # that stretch done too
+
+
+def test_a_boxed_in_rover_with_no_way_straight_back_backs_on_its_turning_circle_towards_the_turn() -> None:
+    # heading north at (5, 5), the route doubles back to the south-east (a right turn of ~160 deg); a
+    # wall ahead closes both forward arcs, a rock just behind and to the right closes straight back,
+    # and it has no track behind. The ground behind to the left was seen clear: back up on the
+    # turning circle, steering so that the nose swings right (the reverse leg of a three-point turn)
+    from dataclasses import replace as _replace
+
+    planning = PlanningConfig(sharp_turn_deg=45.0, sharp_turn_speed_m_s=0.5, stuck_relax_after_s=3.0)
+    vehicle = VehicleConfig(kind="rover", turning_radius_m=0.9, max_speed_m_s=2.0, footprint_radius_m=0.35)
+    cm = _lethal_costmap([(6.3, 6.5, 2.0, 8.0), (3.6, 3.7, 5.1, 5.2)])
+    back = Path(0.0, np.array([[5.0, 5.0], [2.0, 6.0]]), np.zeros(2), 3.2)
+    gen = SetpointGenerator(planning, vehicle)
+    assert gen._reverse_heading(cm, cm.cost, np.array([5.0, 5.0]), 0.0, None) is None  # no way straight back
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=cm)
+    assert sp.type_mask == ROVER_MASK_VEL_YAW and sp.velocity_ned_m_s == pytest.approx((-0.5, 0.0, 0.0))
+    assert sp.yaw_rad == pytest.approx(1.0 / 0.9)  # steering so its heading grows by a metre's worth of the circle
+    # the ground behind to the left never seen: it may not back there, and the other circle passes the rock
+    unseen = cm.unknown.copy()
+    gi, gj = cm.grid.cell_of(5.0, 5.0)
+    unseen[:gi, :gj] = True
+    gen = SetpointGenerator(planning, vehicle)
+    sp = gen.step(back, (5.0, 5.0, 0.0), 0.0, 30.0, 0.0, costmap=_replace(cm, unknown=unseen))
+    assert sp.velocity_ned_m_s[:2] == (0.0, 0.0) and gen.stop_reason.startswith("boxed in")
