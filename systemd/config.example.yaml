@@ -204,6 +204,7 @@ vio:
     init_max_scale_rel_sigma: 0.25
     init_max_window_scale_rel_sigma: 0.05
     init_min_parallax_px: 15.0
+    init_max_gyro_bias_rad_s: 0.03
     scale_min_accel_std_m_s2: 0.1
     scale_max_rel_sigma: 0.2
     min_landmark_obs: 3

@@ -91,6 +91,10 @@ class EstimatorConfig:
     init_max_scale_rel_sigma: float = 0.25  # linear-alignment scale 1-sigma above this (relative): refuse [-]
     init_max_window_scale_rel_sigma: float = 0.05  # after the window solve: scale 1-sigma above this refuses the initialisation [-]
     init_min_parallax_px: float = 15.0  # parallax of the SfM reference pair [px]
+    # the initialisation's gyro bias estimate above this refuses it: a calibrated MEMS gyro's bias is a
+    # few mrad/s, a larger estimate says the window's visual rotations are wrong (a climbing copter's
+    # structure from motion gave 0.074 rad/s, and a scale 25 % off) [rad/s]
+    init_max_gyro_bias_rad_s: float = 0.03
     scale_min_accel_std_m_s2: float = 0.1  # window excitation below this: scale reported unobservable [m/s^2]
     scale_max_rel_sigma: float = 0.2  # window scale 1-sigma (from the window's covariance) above this: scale reported unobservable [-]
     min_landmark_obs: int = 3  # frames that must see a landmark before it enters the optimisation

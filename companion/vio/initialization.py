@@ -435,8 +435,11 @@ def initialise(
         return InitResult(False, reasons, excitation_m_s2=ex)
     R_c0_b = np.einsum("nij,kj->nik", R_c, R_bc)  # R_c0_ck R_bc^T
     bg = gyro_bias_from_rotations(R_c0_b, pres)
-    if np.linalg.norm(bg) > 0.2:
-        return InitResult(False, (f"gyro bias estimate {np.linalg.norm(bg):.3f} rad/s implausible",), structure=True, excitation_m_s2=ex)
+    if np.linalg.norm(bg) > cfg.init_max_gyro_bias_rad_s:
+        # a calibrated MEMS gyro's bias is a few mrad/s: the window's visual rotations are wrong
+        return InitResult(False, (f"gyro bias estimate {np.linalg.norm(bg):.3f} rad/s > {cfg.init_max_gyro_bias_rad_s:.3f}: "
+                                  "the structure from motion's rotations disagree with the gyro",),
+                          structure=True, excitation_m_s2=ex)
     for p in pres:
         p.repropagate(bg, p.ba_lin)
     u, g_c0, s, rel, g_free = linear_alignment(R_c0_b, c_c, pres, t_bc)

@@ -47,6 +47,23 @@ def test_estimates_gyro_bias_on_noise_free_pixels():
     np.testing.assert_allclose(est.window[-1].bg, imu.gyro_bias0, atol=3e-4)
 
 
+def test_an_initialisation_with_an_implausible_gyro_bias_is_refused_with_the_reason():
+    # the window's visual rotations and the gyro disagree by 0.05 rad/s: either the gyro is far off
+    # its calibration or (what a climbing copter showed) the structure from motion's rotations are
+    # wrong and so is the scale it would align; either way it is not an initialisation to accept
+    imu = ImuModel(gyro_noise=0.0, accel_noise=0.0, gyro_bias_rw=0.0, accel_bias_rw=0.0,
+                   gyro_bias0=(0.04, -0.03, 0.0), accel_bias0=(0.0, 0.0, 0.0))
+    seq = make_sequence(copter_trajectory(40.0), 3.5, imu_rate_hz=200.0, imu=imu, pixel_sigma_px=0.0, seed=2)
+    est, outs = feed(seq)
+    assert not est.initialised
+    assert any("gyro bias estimate 0.050 rad/s > 0.030" in r for o in outs for r in o.health.reasons)
+    cfg = VioConfig()
+    cfg.estimator.init_max_gyro_bias_rad_s = 0.06  # a gyro known to be that far off: it initialises and finds it
+    est, _ = feed(seq, cfg)
+    assert est.initialised
+    np.testing.assert_allclose(est.window[-1].bg, imu.gyro_bias0, atol=3e-4)
+
+
 def test_noisy_sequence_depths_have_honest_sigma():
     seq = make_sequence(copter_trajectory(40.0), 5.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.7, seed=1)
     res = run_sequence(seq)
