@@ -29,7 +29,7 @@ class MappingConfig:
     negative_obstacle_width_m: float = 0.8
     # fusion and decay
     fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
-    ground_view_tol_deg: float = 3.0  # a cell's ground is fused from views no shallower than its steepest by more than this (mapping.elevation_map) [deg]
+    ground_view_tol_deg: float = 3.0  # rover: a cell's ground is fused from views no shallower than its steepest by more than this (mapping.elevation_map) [deg]
     top_lower_min_points: int = 8  # ground vehicles: a frame with fewer points in a cell lowers its top surface only weakly [-]
     top_lower_sparse_weight_inv: float = 10.0  # such a sparse, lower sample counts as 1/this of a measurement [-]
     min_height_var_m2: float = 0.0004  # floor of a measurement's height variance [m^2]

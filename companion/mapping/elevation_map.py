@@ -25,7 +25,9 @@ horizontal at which the camera has seen the cell's ground, and a frame that sees
 steeper one saw: a ditch seen from a metre is a drop; from three metres only its far wall's rim shows,
 a few centimetres below the ground, and the phantoms the network smears over its lip are shallower
 still; fused alike, a rover backing away from a ditch watched it fill in until the map offered a
-route through it. Every cell's variance grows by
+route through it. That rule is a ground vehicle's: a copter looks down steeply from its cruise
+height, and its map fuses every view alike (a frame mapped in the instant before the checks refuted
+its scale could otherwise stand as a landing spot's steepest view). Every cell's variance grows by
 ``decay_var_rate_m2_s`` per second of age; above ``unknown_var_m2`` the cell becomes unknown again.
 The map re-centres on the vehicle by an integer shift of all layers, keeping the overlap.
 """
@@ -190,6 +192,10 @@ class ElevationMap:
         self.hidden_steep_deg = (vehicle or VehicleConfig()).max_slope_deg  # see mapping.ground
         # the sparse-lower-sample rule (module doc) protects a ground vehicle from low rocks
         self.top_lower_min_points = 0 if vehicle is not None and vehicle.kind == "copter" else config.top_lower_min_points
+        # the steepest-view rule (module doc) is for a ground vehicle's grazing views; a copter looks
+        # down steeply from its cruise height, and its landing spot must follow the newest depth
+        copter = vehicle is not None and vehicle.kind == "copter"
+        self.ground_view_tol_rad = math.inf if copter else math.radians(config.ground_view_tol_deg)
         n = config.size_cells
         self.grid = GridSpec.centred(north_m, east_m, n, config.resolution_m)
         self.elevation = np.full((n, n), np.nan, dtype=np.float32)
@@ -255,7 +261,7 @@ class ElevationMap:
                      np.float32(self.config.fusion_gate_sigma), int(self.top_lower_min_points),
                      np.float32(self.config.top_lower_sparse_weight_inv), float(cam[0]), float(cam[1]),
                      -float(cam[2]), int(self.grid.origin_i), int(self.grid.origin_j), float(self.grid.resolution_m),
-                     math.radians(self.config.ground_view_tol_deg))
+                     float(self.ground_view_tol_rad))
         self.stamp_s = max(self.stamp_s, stamp_s)
 
     def cloud(self, depth: DepthMap) -> PointCloud:

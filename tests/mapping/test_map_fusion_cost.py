@@ -93,6 +93,13 @@ def test_the_ground_is_its_steepest_views_so_a_ditch_seen_up_close_stays_a_ditch
     # a steeper view of the first cell than any before replaces its ground with what it sees
     see(0.0, 0.9, 0.03, 9.0)
     assert m.ground[i, j] == pytest.approx(0.0, abs=0.01)
+    # a copter's map (steep views from its cruise height; a landing spot follows the newest depth) fuses every view
+    m = ElevationMap(cfg, vehicle=VehicleConfig(kind="copter"))
+    for k in range(5):
+        see(-0.3, 0.3, 0.03, 0.1 * k)
+    for k in range(30):
+        see(-0.1, -1.9, 0.15, 1.0 + 0.1 * k)
+    assert m.ground[i, j] > -0.28
 
 
 def test_sparse_lower_samples_keep_a_small_obstacles_top() -> None:
