@@ -305,6 +305,11 @@ class SetpointGenerator:
         self.stop_reason: str | None = None  # why the latest setpoint stands still, when it is known
         self._turn_reverse_from_ne: NDArray | None = None  # where backing up for a blocked turn began
 
+    def _backed_up_m(self, p_ne: NDArray) -> float | None:
+        """How far [m] the vehicle is from where backing up for a blocked turn began; None: it has not."""
+        a = self._turn_reverse_from_ne
+        return None if a is None else float(np.hypot(*(np.asarray(p_ne)[:2] - a)))
+
     @property
     def stop_reserve_m(self) -> float:
         """Distance [m] the stopping budget keeps short of the trusted range: the vehicle's centre must
@@ -395,8 +400,8 @@ class SetpointGenerator:
             self._boxed_in_since_s = stamp_s
         if stamp_s - self._boxed_in_since_s < self.planning.stuck_relax_after_s:
             return direction, 0.0
-        a = self._turn_reverse_from_ne
-        if a is not None and float(np.hypot(*(p_ne - a))) >= self.planning.no_route_back_up_m:
+        backed = self._backed_up_m(p_ne)
+        if backed is not None and backed >= self.planning.no_route_back_up_m:
             # it backed up its stretch and is still boxed in (a corridor too narrow to turn in, a
             # ditch across its end): another stretch back along its own track, after another wait
             log.info("boxed in after backing up %.1f m: backing up further along the track",
@@ -421,14 +426,14 @@ class SetpointGenerator:
             psi = yaw + math.copysign(math.pi / 2, long_way)
             log.debug("sharp turn of %.0f deg blocked the short way: turning the long way", math.degrees(err))
             return np.array([math.cos(psi), math.sin(psi)]), v
-        a = self._turn_reverse_from_ne
-        budget_left = a is None or float(np.hypot(*(p_ne - a))) < self.planning.no_route_back_up_m
+        backed = self._backed_up_m(p_ne)
+        budget_left = backed is None or backed < self.planning.no_route_back_up_m
         back_yaw = self._reverse_heading(costmap, cost, p_ne, yaw, track_ne_m) if budget_left else None
         if back_yaw is None and budget_left:
             back_yaw = self._reverse_arc_heading(costmap, cost, p_ne, yaw, err)
         if back_yaw is not None:
             log.debug("sharp turn of %.0f deg blocked both ways: backing up", math.degrees(err))
-            if a is None:
+            if backed is None:
                 self._turn_reverse_from_ne = np.array(p_ne, dtype=np.float64)
             return np.array([math.cos(back_yaw), math.sin(back_yaw)]), -min(v, self.planning.sharp_turn_speed_m_s)
         log.debug("sharp turn of %.0f deg blocked both ways: stopping", math.degrees(err))
@@ -453,20 +458,10 @@ class SetpointGenerator:
         R = self.vehicle.turning_radius_m
         if R <= 0:
             return None
-        g = costmap.grid
-        L = REVERSE_STEP_M + costmap.robot_radius_m
-        n = max(int(math.ceil(L / (0.5 * g.resolution_m))), 1)
-        s = L * np.arange(n + 1) / n
+        s = self._reverse_samples(costmap)
         for sign in (math.copysign(1.0, err), -math.copysign(1.0, err)):
             # backing up with the yaw growing by ``sign``: the circle on the other side, run backwards
-            qs = arc_points(p_ne, yaw, -sign, R, -s)
-            ok = True
-            for d, q in zip(s, qs):
-                i, j = g.cell_of(float(q[0]), float(q[1]))
-                if not g.contains(i, j) or (d > 0.5 and (not np.isfinite(cost[i, j]) or costmap.unknown[i, j])):
-                    ok = False
-                    break
-            if ok:
+            if self._seen_and_clear(costmap, cost, arc_points(p_ne, yaw, -sign, R, -s), s):
                 return _wrap(yaw + sign * REVERSE_STEP_M / R)
         return None
 
@@ -499,22 +494,31 @@ class SetpointGenerator:
         return np.where(costmap.clearance_m >= r, np.float32(1.0), np.float32(np.inf)).astype(np.float32)
 
     @staticmethod
-    def _behind_known_and_clear(costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:
-        """True when the track straight behind the vehicle, ``REVERSE_STEP_M`` plus the blocking radius,
-        is free on ``cost`` and *seen* beyond the first half metre (no camera looks backwards: only
-        what the map saw earlier counts, never unknown ground)."""
-        h = np.array([math.cos(yaw), math.sin(yaw)])
-        g = costmap.grid
+    def _reverse_samples(costmap: "Costmap") -> NDArray[np.float64]:
+        """Distances [m] every half cell over ``REVERSE_STEP_M`` plus the blocking radius: what a
+        backing-up check samples."""
         L = REVERSE_STEP_M + costmap.robot_radius_m
-        n = max(int(math.ceil(L / (0.5 * g.resolution_m))), 1)
-        for k in range(n + 1):
-            d = L * k / n
-            i, j = g.cell_of(*(p_ne - d * h))
-            if not g.contains(i, j):
-                return False
-            if d > 0.5 and (not np.isfinite(cost[i, j]) or costmap.unknown[i, j]):
+        n = max(int(math.ceil(L / (0.5 * costmap.grid.resolution_m))), 1)
+        return L * np.arange(n + 1) / n
+
+    @staticmethod
+    def _seen_and_clear(costmap: "Costmap", cost: NDArray, qs: NDArray, s: NDArray) -> bool:
+        """True when every point ``qs`` ``[N, 2]`` (``s`` [m] along the way back) lies in the map, free
+        on ``cost`` and *seen* beyond the first half metre (no camera looks backwards: only what the
+        map saw earlier counts, never unknown ground)."""
+        g = costmap.grid
+        for d, q in zip(s, qs):
+            i, j = g.cell_of(float(q[0]), float(q[1]))
+            if not g.contains(i, j) or (d > 0.5 and (not np.isfinite(cost[i, j]) or costmap.unknown[i, j])):
                 return False
         return True
+
+    def _behind_known_and_clear(self, costmap: "Costmap", cost: NDArray, p_ne: NDArray, yaw: float) -> bool:
+        """True when the track straight behind the vehicle, ``REVERSE_STEP_M`` plus the blocking radius,
+        is seen and clear (:meth:`_seen_and_clear`)."""
+        s = self._reverse_samples(costmap)
+        qs = np.asarray(p_ne, dtype=np.float64) - s[:, None] * np.array([math.cos(yaw), math.sin(yaw)])
+        return self._seen_and_clear(costmap, cost, qs, s)
 
     @staticmethod
     def _reverse_along_track(track_ne_m: NDArray | None, p_ne: NDArray, yaw: float, max_turn_rad: float,
@@ -564,8 +568,8 @@ class SetpointGenerator:
             raise ContractError(f"path waypoints must be [N>=1, 2], got {w.shape}")
         self._back_out_from_ne = None
         p = np.asarray(position_ned_m, dtype=np.float64)
-        a = self._turn_reverse_from_ne
-        if a is not None and float(np.hypot(*(p[:2] - a))) > self.planning.no_route_back_up_m + REVERSE_STEP_M:
+        backed = self._backed_up_m(p)
+        if backed is not None and backed > self.planning.no_route_back_up_m + REVERSE_STEP_M:
             self._turn_reverse_from_ne = None  # it drove on: the next blocked turn may back up again
         prog = project_on_path(w, p[:2])
         v = self.speed_limit(trusted_range, path, prog)

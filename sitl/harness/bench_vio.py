@@ -361,18 +361,19 @@ def main(argv: list[str]) -> int:
 
 def _run_mode(args: argparse.Namespace, mode: str) -> dict[str, object]:
     runs: dict[str, object] = {}
+    cfg = vio_config_for(args.vehicle)
     for rate in [float(r) for r in args.rates.split(",")]:
         t0 = time.perf_counter()
         if mode == "rendered":
             seq, world = _rendered_sequence(args.vehicle, rate, args.seed, size=args.size)
-            res = run_rendered(seq, world, vio_config_for(args.vehicle))
+            res = run_rendered(seq, world, cfg)
         else:
             seq = _sequence(args.vehicle, rate, args.seed)
-            res = run_sequence(seq, vio_config_for(args.vehicle))
+            res = run_sequence(seq, cfg)
         m = metrics(seq, res)
         if mode == "rendered":
             m["frontend_ms_per_frame"] = float(np.median(res.frontend_ms))  # type: ignore[attr-defined]
-        m["window_frames"] = vio_config_for(args.vehicle).estimator.window_size
+        m["window_frames"] = cfg.estimator.window_size
         m["wall_s"] = time.perf_counter() - t0
         runs[f"imu_{int(rate)}hz"] = m
     return runs
