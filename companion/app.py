@@ -44,6 +44,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import clock
 from companion.config import Config, dump_config, load_config
 from companion.errors import CameraError, CompanionError, LinkError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
@@ -111,6 +112,15 @@ def note_track(track: deque[tuple[float, float]], position_ned_m: Any, spacing_m
     p = (float(position_ned_m[0]), float(position_ned_m[1]))
     if not track or math.hypot(p[0] - track[-1][0], p[1] - track[-1][1]) >= spacing_m:
         track.append(p)
+
+
+def clock_rate_faults(ratio: float | None, mav: Any) -> tuple[str, ...]:
+    """A fault while the autopilot's clock runs at another rate than the daemon's: every age the
+    gate judges would be wrong (a simulator at a speedup ``mavlink.speedup`` does not say)."""
+    if ratio is None or abs(ratio - 1.0) <= mav.clock_rate_tol:
+        return ()
+    return (f"autopilot clock runs at {ratio * mav.speedup:.2f}x real time, the daemon's at "
+            f"{mav.speedup:g}x (mavlink.speedup)",)
 
 
 def T_body_cam_from_config(cfg: Config) -> NDArray[np.float64]:
@@ -258,6 +268,10 @@ class Daemon:
         from companion.vio.threads import limit_blas_threads
 
         cfg = self.cfg
+        clock.set_speedup(cfg.mavlink.speedup)
+        if cfg.mavlink.speedup != 1.0:
+            log.warning("the daemon's clock runs at %gx the wall clock (mavlink.speedup): a simulator's pace, "
+                        "never a vehicle's", cfg.mavlink.speedup)
         # one BLAS thread: the stages already run concurrently, and multi-threaded BLAS on a few
         # shared cores is several times slower for the small solves of VIO and the scale fit
         limit_blas_threads(1)
@@ -265,9 +279,9 @@ class Daemon:
             from companion.vio.warmup import warm_up_estimator
 
             # compiled once per install (about 20 s on two cores), then loaded from numba's cache
-            t0 = time.monotonic()
+            t0 = time.perf_counter()
             ok = warm_up_estimator(cfg.vio)
-            log.info("VIO kernels ready in %.1f s%s", time.monotonic() - t0, "" if ok else " (warm-up did not initialise)")
+            log.info("VIO kernels ready in %.1f s%s", time.perf_counter() - t0, "" if ok else " (warm-up did not initialise)")
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
         try:
@@ -422,7 +436,7 @@ class Daemon:
             return
         if frame is None:
             return
-        t0 = time.monotonic()
+        t0 = clock.now()
         self.stats.add_ms("frame_age_at_arrival", (t0 - frame.stamp_s) * 1e3)
         self.stats.frames += 1
         # interpolate the pose at the capture time: wait for the telemetry sample after it (it is
@@ -442,19 +456,19 @@ class Daemon:
 
     def _odometry_step(self) -> None:
         if not self._odometry_queue:
-            self._odometry_ready.wait(0.5)
+            clock.wait(self._odometry_ready, 0.5)
             self._odometry_ready.clear()
             return
         posed = self._odometry_queue.popleft()
         frame, T_wb = posed.frame, posed.T_world_body
-        t1 = time.monotonic()
+        t1 = clock.now()
         odometry = self._odometry_for(frame)
         vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
                                 ekf_healthy=self.link.state.ekf_ok)
         # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
         self.out.odometry.put(vo, vo.health.stamp_s)
         self.out.vio.put(vo.health, vo.health.stamp_s)
-        self.stats.add_ms("odometry", (time.monotonic() - t1) * 1e3)
+        self.stats.add_ms("odometry", (clock.now() - t1) * 1e3)
         if self.odometry_out is not None:
             self._send_odometry(vo)
 
@@ -468,10 +482,10 @@ class Daemon:
         T_wc = T_wb @ frame.T_body_cam
         st = self.link.state
         ekf_ok = st.ekf_ok
-        t0 = time.monotonic()
+        t0 = clock.now()
         # the network runs while the odometry stage tracks the same frame
         rel = self.backend.infer(frame) if self.backend is not None else None
-        t1 = time.monotonic()
+        t1 = clock.now()
         # frames queued for the odometry are still ahead of this one's: it will not come in time
         behind = len(self._odometry_queue) > 1
         vo = self.out.odometry.wait_for(frame.stamp_s, timeout_s=0.0 if behind else ODOMETRY_WAIT_S)
@@ -481,7 +495,7 @@ class Daemon:
             points = SparsePoints.empty(frame.stamp_s, "none")
         else:
             points = vo.points
-        t2 = time.monotonic()
+        t2 = clock.now()
         # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
         # the fit where motion gives no parallax yet (standing still, driving straight at the points)
         bootstrap = len(points) < cfg.depth.fit.min_points
@@ -509,10 +523,10 @@ class Daemon:
             if h_home is not None:
                 points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                             max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-        t3 = time.monotonic()
+        t3 = clock.now()
         dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
               else self.estimator.update(rel, points, T_wc, frame.intrinsics))
-        t4 = time.monotonic()
+        t4 = clock.now()
         if rel is None:
             consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
         else:
@@ -524,7 +538,7 @@ class Daemon:
                 # not an independent vouch, so slow motion only until parallax gives points
                 consensus = replace(consensus, verdict=Verdict.DEGRADED,
                                     reasons=consensus.reasons + ("scale from the flat-ground prior only",))
-        t5 = time.monotonic()
+        t5 = clock.now()
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
         self.stats.depth_maps += 1
@@ -550,9 +564,9 @@ class Daemon:
             # meanwhile, on the scale and then on the map's age)
             self.stats.depth_maps_unmapped += 1
             return
-        t0 = time.monotonic()
+        t0 = clock.now()
         cm = self.mapper.update(dm, st.position_ned_m)
-        t1 = time.monotonic()
+        t1 = clock.now()
         self.out.costmap.put(cm, dm.stamp_s)
         self.blocked_history.mark(cm.grid, ~np.isfinite(cm.cost))
         self.out.trusted_range_m.put(self._sensing_range_m(dm, st), dm.stamp_s)
@@ -570,7 +584,7 @@ class Daemon:
                 self.stats.plan_failures += 1
                 self._planner_failing = True
                 log.warning("no path: %s", e)
-        t2 = time.monotonic()
+        t2 = clock.now()
         self.stats.add_ms("map_costmap", (t1 - t0) * 1e3)
         self.stats.add_ms("plan", (t2 - t1) * 1e3)
 
@@ -579,7 +593,7 @@ class Daemon:
 
         st = self.link.state
         home_down = st.home_ned_m[2] if st.home_ned_m is not None else 0.0
-        inp = MissionInputs(time.monotonic(), st.link_ok, st.ekf_ok, st.mode, st.armed,
+        inp = MissionInputs(clock.now(), st.link_ok, st.ekf_ok, st.mode, st.armed,
                             st.landed_state in (None, "on_ground"), st.position_ned_m, home_down,
                             self.gate.may_land())
         was_refused = self.executor.landing_refused
@@ -686,6 +700,7 @@ class Daemon:
         cam_health = self.camera.health()
         if not cam_health.ok:
             faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
+        faults += clock_rate_faults(self.link.clock_rate_ratio(), self.cfg.mavlink)
         ground = None
         g = self.executor.goal
         if self.executor.hovering_at_goal and g is not None:
@@ -723,7 +738,7 @@ class Daemon:
             if out.setpoint is None:
                 return
             # a position target is held by the autopilot: resend it only when it moved or once a second
-            now = time.monotonic()
+            now = clock.now()
             p = np.asarray(out.setpoint.position_ned_m)
             last = self._last_hold
             if last is not None and now - last[0] < 1.0 and float(np.linalg.norm(p - last[1])) < 0.05:
@@ -737,10 +752,10 @@ class Daemon:
 
     def _control_loop(self) -> int:
         period = 1.0 / self.cfg.planning.setpoint_hz
-        next_t = time.monotonic()
+        next_t = clock.now()
         last_progress = 0.0
         while not self._stop.is_set():
-            now = time.monotonic()
+            now = clock.now()
             st = self.link.state
             decision = self.gate.update(self._gate_inputs(now, st))
             for ev in self.gate.pop_events():
@@ -775,7 +790,7 @@ class Daemon:
                     self._watch_progress(now, st, decision)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
                         self._last_path_seq = path_item.seq
-                        self.stats.latency_ms.append((time.monotonic() - path_item.stamp_s) * 1e3)
+                        self.stats.latency_ms.append((clock.now() - path_item.stamp_s) * 1e3)
             elif self.executor.hovering_at_goal and st.position_ned_m is not None and self.executor.goal is not None:
                 self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
             else:
@@ -785,10 +800,10 @@ class Daemon:
                 last_progress = now
                 self._log_progress(st, decision)
             next_t += period
-            delay = next_t - time.monotonic()
+            delay = next_t - clock.now()
             if delay < -period:
-                next_t = time.monotonic()
-            self._stop.wait(max(0.0, delay))
+                next_t = clock.now()
+            clock.wait(self._stop, delay)
         phase = self.executor.phase.value
         log.info("mission ended in phase %s (%s)", phase, self.executor.reason)
         return 0 if phase == "done" else 1
@@ -833,7 +848,7 @@ class Daemon:
             h = vio.value
             log.info("VIO: %s, %d tracks, report %.1f s old, %d frames queued%s",
                      "initialised" if h.initialised else "not initialised", h.tracked_features,
-                     time.monotonic() - h.stamp_s, len(self._odometry_queue),
+                     clock.now() - h.stamp_s, len(self._odometry_queue),
                      f" ({'; '.join(h.reasons)})" if h.reasons else "")
         log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",

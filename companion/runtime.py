@@ -15,9 +15,10 @@ import math
 import os
 import socket
 import threading
-import time
 from dataclasses import dataclass
 from typing import Callable, Generic, TypeVar
+
+from companion import clock
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +28,7 @@ T = TypeVar("T")
 @dataclass(frozen=True)
 class Stamped(Generic[T]):
     value: T
-    stamp_s: float  # capture time of the data the value was computed from [s, daemon clock]
+    stamp_s: float  # capture time of the data the value was computed from [s, companion.clock]
     seq: int
 
 
@@ -51,13 +52,13 @@ class Latest(Generic[T]):
 
     def wait_newer(self, seq: int, timeout_s: float) -> Stamped[T] | None:
         """The newest item with ``seq`` greater than the given one, or None after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
+        deadline = clock.now() + timeout_s
         with self._cond:
             while self._item is None or self._item.seq <= seq:
-                remaining = deadline - time.monotonic()
+                remaining = deadline - clock.now()
                 if remaining <= 0:
                     return None
-                self._cond.wait(remaining)
+                self._cond.wait(clock.wall_s(remaining))
             return self._item
 
 
@@ -87,13 +88,13 @@ class Recent(Generic[T]):
     def wait_for(self, stamp_s: float, timeout_s: float) -> T | None:
         """The value stamped ``stamp_s``; None once a later stamp has come without it (the producer
         skipped it) or after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
+        deadline = clock.now() + timeout_s
         with self._cond:
             while stamp_s not in self._items and self._newest < stamp_s:
-                remaining = deadline - time.monotonic()
+                remaining = deadline - clock.now()
                 if remaining <= 0:
                     return None
-                self._cond.wait(remaining)
+                self._cond.wait(clock.wall_s(remaining))
             return self._items.get(stamp_s)
 
 
@@ -113,7 +114,7 @@ class Stage:
         self.hang_timeout_s = hang_timeout_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"stage-{name}", daemon=True)
-        self.last_beat_s = time.monotonic()
+        self.last_beat_s = clock.now()
         self.last_step_ms = 0.0
         self.errors = 0
         self.last_error = ""
@@ -134,7 +135,7 @@ class Stage:
 
     def healthy(self, now_s: float | None = None) -> tuple[bool, str]:
         """(ok, reason): not ok if the last step raised or no step finished within the hang timeout."""
-        now_s = time.monotonic() if now_s is None else now_s
+        now_s = clock.now() if now_s is None else now_s
         if self._error_active:
             return False, f"{self.name} failed: {self.last_error}"
         age = now_s - self.last_beat_s
@@ -144,7 +145,7 @@ class Stage:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            t0 = time.monotonic()
+            t0 = clock.now()
             try:
                 self._step()
                 self._error_active = False
@@ -154,12 +155,12 @@ class Stage:
                 if not self._error_active:
                     log.exception("stage %s raised", self.name)
                 self._error_active = True
-                self._stop.wait(0.2)
-            t1 = time.monotonic()
+                clock.wait(self._stop, 0.2)
+            t1 = clock.now()
             self.last_beat_s = t1
             self.last_step_ms = (t1 - t0) * 1e3
             if self.period_s > 0:
-                self._stop.wait(max(0.0, self.period_s - (t1 - t0)))
+                clock.wait(self._stop, self.period_s - (t1 - t0))
 
 
 def sd_notify(message: str) -> bool:

@@ -52,6 +52,8 @@ mavlink:
   record_tlog: ''
   signing_key_hex: ''
   heartbeat_watchdog_s: 0.0
+  speedup: 1.0
+  clock_rate_tol: 0.02
 camera:
   source: sim
   uri: tcp:127.0.0.1:5600

@@ -12,6 +12,7 @@ import threading
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.clock import wall_s
 from companion.geometry.se3 import R_from_quat
 
 
@@ -98,7 +99,7 @@ class PoseHistory:
             return bool(self._pos.t and self._att.t and min(self._pos.t[-1], self._att.t[-1]) >= stamp_s)
 
         with self._lock:
-            return self._added.wait_for(covered, timeout=max(timeout_s, 0.0))
+            return self._added.wait_for(covered, timeout=wall_s(timeout_s))
 
     def T_world_body_at(self, stamp_s: float) -> NDArray[np.float64] | None:
         with self._lock:

@@ -1,7 +1,7 @@
 """Camera sources of the daemon: one interface, several sources, chosen by :class:`CameraConfig`.
 
 Every source delivers :class:`~companion.types.Frame` objects stamped on the daemon's monotonic clock
-(``time.monotonic`` unless another clock is given), reports its health (frame rate, age of the last
+(:func:`companion.clock.now` unless another clock is given), reports its health (frame rate, age of the last
 frame, stalled / disconnected / frozen / ended) and reopens a lost connection with a doubling backoff.
 
 Sources:
@@ -30,7 +30,6 @@ import csv
 import logging
 import re
 import threading
-import time
 import zlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -41,6 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.clock import now as daemon_now, wall_s
 from companion.errors import CameraError
 from companion.io.calibration import load_calibration
 from companion.io.config import CameraConfig
@@ -112,7 +112,7 @@ class CameraSource(ABC):
     def __init__(self, uri: str, T_body_cam: NDArray[np.float64], calibration: CameraIntrinsics | None = None,
                  stall_timeout_s: float = 1.0, reconnect_after_stall_s: float = 5.0,
                  reconnect_initial_s: float = 0.5, reconnect_max_s: float = 5.0, frozen_after_frames: int = 5,
-                 replay: bool = False, queue_size: int = 2, clock: Clock = time.monotonic):
+                 replay: bool = False, queue_size: int = 2, clock: Clock = daemon_now):
         self.uri = uri
         self.name = f"{self.kind}:{uri}"
         self.T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
@@ -171,17 +171,17 @@ class CameraSource(ABC):
         Raises :class:`SourceUnusable` once the source has failed for good and :class:`EndOfStream`
         after the last frame of a finite source.
         """
-        deadline = time.monotonic() + timeout_s
+        deadline = daemon_now() + timeout_s
         with self._cond:
             while not self._queue:
                 if self._fatal is not None:
                     raise self._fatal
                 if self._ended:
                     raise EndOfStream(f"camera {self.name}: end of stream after {self._frames} frames")
-                left = deadline - time.monotonic()
+                left = deadline - daemon_now()
                 if left <= 0:
                     return None
-                self._cond.wait(left)
+                self._cond.wait(wall_s(left))
             frame = self._queue.popleft()
             self._cond.notify_all()
         self._on_consumed(frame)
@@ -259,7 +259,7 @@ class CameraSource(ABC):
                 except CameraError as e:
                     self._last_error = str(e)
                     log.debug("camera %s: reopening failed (%s); next try in %.2f s", self.name, e, backoff)
-                    self._stop.wait(backoff)
+                    self._stop.wait(wall_s(backoff))
                     backoff = min(2.0 * backoff, self.reconnect_max_s)
                     continue
                 with self._cond:
@@ -511,7 +511,7 @@ class OpenCVSource(CameraSource):
             if self.realtime:
                 delay = stamp - self.clock()
                 if delay > 0:
-                    self._stop.wait(delay)
+                    self._stop.wait(wall_s(delay))
         self._n += 1
         return Grab(np.ascontiguousarray(img, dtype=np.uint8), stamp_s=stamp)
 
@@ -606,7 +606,7 @@ class FolderSource(CameraSource):
             if self.realtime:
                 delay = local - self.clock()
                 if delay > 0:
-                    self._stop.wait(delay)
+                    self._stop.wait(wall_s(delay))
             raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint8 or raw.ndim not in (2, 3):
                 log.warning("camera %s: unreadable image %s skipped", self.name, path.name)
@@ -622,7 +622,7 @@ class FolderSource(CameraSource):
 
 
 def open_camera(cfg: CameraConfig, boot_to_local: Callable[[float], float | None] | None = None,
-                clock: Clock = time.monotonic, start: bool = True) -> CameraSource:
+                clock: Clock = daemon_now, start: bool = True) -> CameraSource:
     """Build the source ``cfg`` names (and open it unless ``start`` is False).
 
     Raises :class:`CameraError` naming what is missing (device, library, file, calibration).

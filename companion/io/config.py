@@ -42,6 +42,8 @@ class MavlinkConfig:
     record_tlog: str = ""  # write everything received to this .tlog ("" = no recording)
     signing_key_hex: str = ""  # MAVLink 2 signing secret, 64 hex digits ("" = unsigned)
     heartbeat_watchdog_s: float = 0.0  # stop HEARTBEAT when the daemon loop has not called link.alive() this long [s] (0 = off)
+    speedup: float = 1.0  # the autopilot's clock rate / the wall clock's: 1 on a vehicle, a simulator's speedup (the daemon's clock runs at it)
+    clock_rate_tol: float = 0.02  # the gate holds while the autopilot's clock runs this fraction faster or slower than the daemon's
 
     def validate(self) -> None:
         if not 0 < self.source_component < 256:
@@ -52,6 +54,10 @@ class MavlinkConfig:
                      "command_timeout_s", "setpoint_rate_hz", "setpoint_max_age_s", "timesync_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.clock_rate_tol < 1:
+            raise ValueError(f"clock_rate_tol must be in (0, 1), got {self.clock_rate_tol}")
+        if not 0 < self.speedup <= 100:
+            raise ValueError(f"speedup must be in (0, 100] (1 on a vehicle), got {self.speedup}")
         if self.command_retries < 1:
             raise ValueError(f"command_retries must be >= 1, got {self.command_retries}")
         if not self.imu_messages:

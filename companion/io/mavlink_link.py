@@ -77,6 +77,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
+from companion import clock
 from companion.errors import CommandError, ConfigError, ContractError, LinkError
 from companion.io.config import MavlinkConfig
 from companion.io.recorder import TlogRecorder
@@ -230,10 +231,10 @@ class MavlinkLink:
         self.stream_report: StreamReport | None = None
         self._streams_done = threading.Event()
         self._statustext_id = 0
-        self._boot_mono = time.monotonic()
+        self._boot_mono = clock.now()
         self.sent_heartbeats = 0
         self.system_status = MAV_STATE_ACTIVE  # reported in our HEARTBEAT; see set_system_status()
-        self._alive_mono = time.monotonic()
+        self._alive_mono = clock.now()
         self._watchdog_tripped = False
         self._recorder: TlogRecorder | None = None
         if cfg.record_tlog and not replay:
@@ -320,7 +321,12 @@ class MavlinkLink:
         """The link's clock: companion monotonic time, or the log's time when replaying."""
         if self.replay:
             return self._tracker.last_stamp_s or 0.0
-        return time.monotonic()
+        return clock.now()
+
+    def clock_rate_ratio(self) -> float | None:
+        """The autopilot's clock seconds per daemon clock second (TIMESYNC rounds); None until known."""
+        with self._lock:
+            return self.timesync.rate_ratio()
 
     @property
     def state(self) -> VehicleState:
@@ -344,17 +350,17 @@ class MavlinkLink:
 
     def wait_for(self, predicate: Callable[[VehicleState], bool], timeout_s: float) -> VehicleState:
         """Block until ``predicate(state)`` holds; raises :class:`LinkError` after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
+        deadline = clock.now() + timeout_s
         with self._cond:
             while True:
                 st = self._tracker.snapshot(self.now_s())
                 if predicate(st):
                     return st
-                left = deadline - time.monotonic()
+                left = deadline - clock.now()
                 if left <= 0 or self._stop.is_set() or self.replay_done.is_set():
                     raise LinkError(f"vehicle state condition not reached within {timeout_s:.1f} s "
                                     f"(mode {st.mode}, armed {st.armed}, link_ok {st.link_ok})")
-                self._cond.wait(min(left, 0.2))
+                self._cond.wait(clock.wall_s(min(left, 0.2)))
 
     def wait_connected(self, timeout_s: float = 10.0, check_kind: bool = True) -> VehicleState:
         """Wait for the autopilot's HEARTBEAT. With ``check_kind`` a vehicle type that contradicts
@@ -389,18 +395,18 @@ class MavlinkLink:
 
     def _rx_loop(self) -> None:
         last_replay_t: float | None = None
-        replay_wall0 = time.monotonic()
+        replay_wall0 = clock.now()
         replay_t0: float | None = None
         last_error: str | None = None
         while not self._stop.is_set():
-            t_call = time.monotonic()
+            t_call = clock.now()
             try:
                 msg = self._conn.recv_match(blocking=not self.replay, timeout=0.05)
             except Exception as e:  # noqa: BLE001 - a transport fault must not kill the link
                 if str(e) != last_error:
                     log.warning("MAVLink receive failed on %s: %s (retrying)", self.cfg.connection, e)
                     last_error = str(e)
-                self._stop.wait(0.2)
+                clock.wait(self._stop, 0.2)
                 continue
             if last_error is not None and msg is not None:
                 log.warning("MAVLink receive on %s works again", self.cfg.connection)
@@ -411,17 +417,17 @@ class MavlinkLink:
                     with self._cond:
                         self._cond.notify_all()
                     return
-                if time.monotonic() - t_call < 0.01:
-                    self._stop.wait(0.005)  # closed peer: pymavlink returns at once, do not spin
+                if clock.now() - t_call < 0.01:
+                    clock.wait(self._stop, 0.005)  # closed peer: pymavlink returns at once, do not spin
                 continue
             if self.replay and self.cfg.replay_speed > 0:
                 ts = float(getattr(msg, "_timestamp", 0.0))
                 if replay_t0 is None:
-                    replay_t0, replay_wall0 = ts, time.monotonic()
+                    replay_t0, replay_wall0 = ts, clock.now()
                 elif last_replay_t is not None and ts >= last_replay_t:
-                    delay = replay_wall0 + (ts - replay_t0) / self.cfg.replay_speed - time.monotonic()
+                    delay = replay_wall0 + (ts - replay_t0) / self.cfg.replay_speed - clock.now()
                     if delay > 0:
-                        self._stop.wait(delay)
+                        clock.wait(self._stop, delay)
                 last_replay_t = ts
             try:
                 self._on_message(msg)
@@ -437,7 +443,7 @@ class MavlinkLink:
             return
         if self._recorder is not None:
             self._recorder.write(msg.get_msgbuf(), float(getattr(msg, "_timestamp", time.time())))
-        now = float(msg._timestamp) if self.replay else time.monotonic()
+        now = float(msg._timestamp) if self.replay else clock.now()
         reply: Any = None
         with self._cond:
             tr = self._tracker
@@ -480,7 +486,7 @@ class MavlinkLink:
         self._ack = ack
 
     def _handle_timesync(self, msg: Any) -> Any:
-        now_ns = time.monotonic_ns()
+        now_ns = clock.now_ns()
         if msg.tc1 == 0:  # a request from the autopilot: answer with our clock
             return self._mavlink.MAVLink_timesync_message(now_ns, msg.ts1)
         if self.timesync.is_ours(int(msg.ts1)):  # our round: tc1 is the autopilot's boot clock now
@@ -534,15 +540,15 @@ class MavlinkLink:
     # ---------------------------------------------------------------- housekeeping
 
     def _housekeeping_loop(self) -> None:
-        self._next_hb = self._next_ts = time.monotonic()
-        while not self._stop.wait(0.02):
+        self._next_hb = self._next_ts = clock.now()
+        while not clock.wait(self._stop, 0.02):
             try:
                 self._housekeeping_step()
             except Exception:  # noqa: BLE001 - the heartbeat must outlive any single failure
                 log.exception("MAVLink housekeeping step failed; continuing")
 
     def _housekeeping_step(self) -> None:
-        now = time.monotonic()
+        now = clock.now()
         with self._lock:
             sysid = self._tracker.m.system_id
             reboot, self._reboot_pending = self._reboot_pending, False
@@ -569,7 +575,7 @@ class MavlinkLink:
             # fast rounds until the window has a few answers, then the configured period
             self._next_ts = now + (0.1 if rounds < 5 else self.cfg.timesync_period_s)
             with self._lock:
-                ts1 = self.timesync.make_request(time.monotonic_ns())
+                ts1 = self.timesync.make_request(clock.now_ns())
             self._send(self._mavlink.MAVLink_timesync_message(0, ts1))
         if self.cfg.request_streams and (not self._streams_requested or reboot):
             self._streams_requested = True
@@ -587,7 +593,7 @@ class MavlinkLink:
     def alive(self) -> None:
         """Called by the daemon loop each cycle; with ``cfg.heartbeat_watchdog_s`` > 0 the HEARTBEAT
         stops when these calls stop, as if the companion's main loop sent it."""
-        self._alive_mono = time.monotonic()
+        self._alive_mono = clock.now()
 
     def _request_streams_bg(self) -> None:
         try:
@@ -642,21 +648,21 @@ class MavlinkLink:
                 with self._lock:
                     self._pending_cmd, self._ack = command, None
                 self._send(self._mavlink.MAVLink_command_long_message(tsys, tcomp, command, attempt, *p))
-                deadline = time.monotonic() + timeout_s
+                deadline = clock.now() + timeout_s
                 ack = None
                 with self._cond:
                     while not self._stop.is_set():
                         if self._ack is not None:
                             if self._ack.result == MAV_RESULT_IN_PROGRESS:
                                 self._ack = None
-                                deadline = time.monotonic() + timeout_s  # still working on it
+                                deadline = clock.now() + timeout_s  # still working on it
                                 continue
                             ack = self._ack
                             break
-                        left = deadline - time.monotonic()
+                        left = deadline - clock.now()
                         if left <= 0:
                             break
-                        self._cond.wait(left)
+                        self._cond.wait(clock.wall_s(left))
                     self._pending_cmd = None
                 if ack is None:
                     log.info("no COMMAND_ACK for command %d (try %d/%d)", command, attempt + 1, retries)
@@ -777,7 +783,7 @@ class MavlinkLink:
         mask = type_mask_for(self.vehicle_kind, position_ned_m is not None, velocity_ned_m_s is not None,
                              yaw_rad is not None)
         tsys, tcomp = self._target()
-        t_ms = int((time.monotonic() - self._boot_mono) * 1000) & 0xFFFFFFFF
+        t_ms = int((clock.now() - self._boot_mono) * 1000) & 0xFFFFFFFF
         self._send(self._mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms, tsys, tcomp, frame, mask, *pos, *vel, 0.0, 0.0, 0.0, yaw, 0.0))
         return mask
@@ -840,7 +846,7 @@ class MavlinkLink:
             tries.append((rate_hz, MAV_RESULT.get(result, str(result))))
             if result != MAV_RESULT_TEMPORARILY_REJECTED:
                 return result
-            self._stop.wait(0.2)
+            clock.wait(self._stop, 0.2)
         return result
 
     def request_message_interval(self, name: str, rate_hz: float) -> StreamRequest:
@@ -915,7 +921,7 @@ class MavlinkLink:
 
     def wait_streams(self, timeout_s: float = 15.0) -> StreamReport:
         """Wait for the automatic stream requests made after connecting; the report."""
-        if not self._streams_done.wait(timeout_s) or self.stream_report is None:
+        if not clock.wait(self._streams_done, timeout_s) or self.stream_report is None:
             raise LinkError(f"stream requests not completed within {timeout_s:.1f} s")
         return self.stream_report
 
@@ -926,7 +932,7 @@ class MavlinkLink:
             raise LinkError("no streams requested yet")
         if not 0 < window_s <= self._tracker.rates.keep_s:
             raise ContractError(f"window_s must be in (0, {self._tracker.rates.keep_s}] s, got {window_s}")
-        self._stop.wait(window_s)
+        clock.wait(self._stop, window_s)
         with self._lock:
             rates = self._tracker.rates.window_rates_hz(self.now_s(), window_s)
         new = {}
@@ -975,7 +981,7 @@ class SetpointStreamer:
         type_mask_for(self.link.vehicle_kind, position_ned_m is not None, velocity_ned_m_s is not None,
                       yaw_rad is not None)  # reject impossible targets in the caller's thread
         with self._lock:
-            self._latest = (time.monotonic(), kw)
+            self._latest = (clock.now(), kw)
         self._send(kw)
 
     def update_setpoint(self, sp: Setpoint, use_velocity: bool = True) -> None:
@@ -994,13 +1000,13 @@ class SetpointStreamer:
             log.warning("setpoint not sent: %s", e)
 
     def _loop(self) -> None:
-        while not self._stop.wait(self.period_s):
+        while not clock.wait(self._stop, self.period_s):
             with self._lock:
                 latest = self._latest
             if latest is None:
                 continue
             t, kw = latest
-            if time.monotonic() - t > self.max_age_s:
+            if clock.now() - t > self.max_age_s:
                 continue
             self._send(kw)
 

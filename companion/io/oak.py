@@ -3,7 +3,7 @@
 depthai is an optional dependency (``pip install companion-nav[oak]``) imported only when the source
 is opened. Intrinsics and distortion come from the device's factory calibration (a calibration file
 overrides them). depthai stamps messages on the host's steady clock, which on Linux is the clock of
-``time.monotonic``; with another daemon clock frames are stamped on arrival.
+``time.monotonic``, the daemon's clock at speedup 1; with another clock frames are stamped on arrival.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.clock import now as daemon_now, speedup
 from companion.errors import CameraError
 from companion.io.camera import CameraSource, Grab, SourceUnusable
 from companion.types import CameraIntrinsics
@@ -72,7 +73,7 @@ class OakSource(CameraSource):
         return out
 
     def _stamp(self, msg: Any) -> float:
-        if self.clock is time.monotonic:
+        if self.clock is daemon_now and speedup() == 1.0:  # the device stamps on the host's time.monotonic
             return float(msg.getTimestamp().total_seconds())
         return self.clock()
 

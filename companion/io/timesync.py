@@ -11,6 +11,12 @@ Rounds with the smallest round-trip time carry the least queueing delay, so the 
 offset of the minimum-RTT round among the most recent ``window`` rounds (a sliding window keeps
 up with the slow drift of the autopilot's crystal).
 
+The offsets of the rounds in the window also give the *rate* of the autopilot's clock against ours
+(:meth:`TimeSync.rate_ratio`, the least-squares slope of offset over time, plus one). A crystal is
+off by parts per million; a ratio away from 1 by per cent means the two clocks do not run at the
+same speed at all (a simulator at a speedup the daemon was not told of), and every age the daemon
+judges is then wrong: the safety gate holds on it.
+
 Until a round has been answered (or when replaying a log, where our requests are not recorded),
 :meth:`TimeSync.observe_arrival` gives a fallback: each message stamped on the boot clock bounds
 the offset from above (``boot - arrival <= offset`` up to the transport latency), so the running
@@ -78,12 +84,14 @@ class TimeSync:
         self.window = window
         self.max_rtt_ns = int(max_rtt_s * 1e9)
         self._rounds: collections.deque[tuple[int, int]] = collections.deque(maxlen=window)
+        self._round_t_ns: collections.deque[int] = collections.deque(maxlen=window)  # our time of each round
         self._pending: dict[int, int] = {}  # ts1 we sent -> ts1 (set semantics, bounded below)
         self._arrival_min_ns: int | None = None  # min over messages of (arrival - boot) [ns]
 
     def reset(self) -> None:
         """Forget everything (the autopilot rebooted: its boot clock restarted)."""
         self._rounds.clear()
+        self._round_t_ns.clear()
         self._pending.clear()
         self._arrival_min_ns = None
 
@@ -110,7 +118,21 @@ class TimeSync:
             log.debug("TIMESYNC round dropped: rtt %.1f ms > %.1f ms", rtt * 1e-6, self.max_rtt_ns * 1e-6)
             return False
         self._rounds.append((offset, rtt))
+        self._round_t_ns.append(now_ns)
         return True
+
+    def rate_ratio(self, min_rounds: int = 5, min_span_s: float = 3.0) -> float | None:
+        """Autopilot clock seconds per companion clock second, from the window's rounds (least-squares
+        slope of their offsets); None until ``min_rounds`` rounds span ``min_span_s``."""
+        if len(self._rounds) < min_rounds:
+            return None
+        t = [x * 1e-9 for x in self._round_t_ns]
+        if t[-1] - t[0] < min_span_s:
+            return None
+        off = [o * 1e-9 for o, _ in self._rounds]
+        tm, om = sum(t) / len(t), sum(off) / len(off)
+        stt = sum((a - tm) ** 2 for a in t)
+        return 1.0 + sum((a - tm) * (b - om) for a, b in zip(t, off)) / stt
 
     def observe_arrival(self, boot_ns: int, now_ns: int) -> None:
         """Fallback evidence: a message stamped ``boot_ns`` on the boot clock arrived at ``now_ns``."""

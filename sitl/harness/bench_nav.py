@@ -44,8 +44,18 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "collisions": sum(r["collisions"] for r in results),
         "unsafe_descents": sum(r["unsafe_descents"] for r in results),
         "mean_time_s": round(statistics.fmean(times), 2) if times else None,
+        "wall_s_total": round(sum(r["wall_s"] for r in results), 1),
+        # simulated seconds per wall second, and what that cost: the daemon's camera-to-setpoint
+        # latency on its (simulated) clock, against the latency its speed limit assumes
+        "achieved_speedup_median": _median(r.get("achieved_speedup") for r in results),
+        "latency_ms_median": _median(r.get("latency_ms_median") for r in results),
         "outcomes": {o: sum(r["outcome"] == o for r in results) for o in sorted({r["outcome"] for r in results})},
     }
+
+
+def _median(values: Any) -> float | None:
+    v = [x for x in values if x is not None]
+    return round(statistics.median(v), 3) if v else None
 
 
 def main(argv: list[str]) -> int:
@@ -61,7 +71,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-smoothing", action="store_true")
     ap.add_argument("--fit-mode", choices=("scale_shift", "scale_only"), default=None,
                     help="depth.fit.mode of the daemon (default: scale_only for a rover, scale_shift for a copter)")
-    ap.add_argument("--timeout-s", type=float, default=240.0)
+    ap.add_argument("--timeout-s", type=float, default=240.0, help="mission time limit [simulated s]")
+    ap.add_argument("--speedup", type=float, default=1.0,
+                    help="simulated seconds per wall second (the daemon's clock runs with the simulator)")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
     ap.add_argument("--json", action="store_true")
@@ -70,17 +82,18 @@ def main(argv: list[str]) -> int:
     for seed in parse_seeds(args.seeds):
         spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
                            depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
-                           smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
+                           smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                            max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode)
         r = run_mission(spec, args.report / f"seed{seed:03d}", progress=False)
-        results.append({k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
-                                          "shortest_path_m", "time_s", "wall_s", "min_clearance_m",
-                                          "unsafe_descents")})
+        results.append({**{k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
+                                             "shortest_path_m", "time_s", "wall_s", "achieved_speedup",
+                                             "min_clearance_m", "unsafe_descents")},
+                        "latency_ms_median": r["daemon"].get("latency_ms_median")})
         if not args.json:
             print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
                   f"time {r['time_s']} s (wall {r['wall_s']} s)", flush=True)
     out = {"vehicle": args.vehicle, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
-           "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing,
+           "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing, "speedup": args.speedup,
            "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], **aggregate(results),
            "per_seed": results}
     if args.json:

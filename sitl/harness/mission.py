@@ -64,7 +64,10 @@ class MissionSpec:
     width: int = 320
     height: int = 240
     camera_hz: float = 10.0
-    timeout_s: float = 240.0  # wall-clock limit of the mission [s]
+    timeout_s: float = 240.0  # limit of the mission, simulated seconds from the daemon's start [s]
+    # the simulator runs at this multiple of real time and the daemon's clock with it (mavlink.speedup);
+    # the daemon's compute then takes speedup x longer in simulated time, as on a slower computer
+    speedup: float = 1.0
     goal_radius_m: float = 1.0
     max_goal_distance_m: float | None = None  # shorten the mission: goal at most this far from the start
     speed_m_s: float | None = None  # override the daemon's cruise speed
@@ -187,7 +190,7 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     cam = replace(base.camera, source="sim", uri=f"tcp:127.0.0.1:{camera_port}")
     if spec.vehicle == "copter":
         cam = replace(cam, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
-    mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}")
+    mav = replace(base.mavlink, connection=f"tcp:127.0.0.1:{mavlink_port}", speedup=spec.speedup)
     vio = replace(vio_config_for(spec.vehicle, base.vio), source=spec.metric,
                   odometry=replace(base.vio.odometry, send=spec.send_odometry))
     mapping = replace(base.mapping, **spec.mapping_overrides)
@@ -215,7 +218,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         return float(world.terrain_down_m(n + start_n, e + start_e)) - start_d
 
     sim = Simulator(
-        SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed,
+        SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
                         yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
                         # a copter carries a downward rangefinder, as most do: an independent scale reference
                         rangefinder_max_m=20.0 if spec.vehicle == "copter" else 0.0),
@@ -246,7 +249,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
            "--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}", "--report", str(report_dir / "daemon"),
            "--exit-when-done", "--log-level", spec.daemon_log_level] + (["--land"] if spec.land_at_goal else [])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    t_start = time.monotonic()
+    t_start, boot_start = time.monotonic(), sim.boot_s
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
@@ -255,7 +258,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         last_print = 0.0
         while True:
             time.sleep(0.2)
-            elapsed = time.monotonic() - t_start
+            elapsed = sim.boot_s - boot_start  # the mission's (simulated) time
             with jsensor.lock:
                 collided = judge.collisions > 0
                 reached = judge.reached_goal
@@ -279,7 +282,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             if proc.poll() is not None:
                 outcome = "goal" if reached else "daemon_exit"
                 break
-            if elapsed > spec.timeout_s:
+            # the wall-clock guard is for a simulator that stalls
+            if elapsed > spec.timeout_s or time.monotonic() - t_start > spec.timeout_s + 120.0:
                 outcome = "timeout"
                 break
     finally:
@@ -291,6 +295,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 proc.kill()
                 proc.wait()
         daemon_log.close()
+        wall_s, sim_s = time.monotonic() - t_start, sim.boot_s - boot_start
         sim.stop()
         camera.close()
         server.close()
@@ -319,7 +324,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "path_length_m": round(travelled, 3),
         "shortest_path_m": round(shortest, 3) if math.isfinite(shortest) else None,
         "time_s": round(t_goal, 2) if t_goal is not None else None,
-        "wall_s": round(time.monotonic() - t_start, 1),
+        "wall_s": round(wall_s, 1),
+        "speedup": spec.speedup,
+        "achieved_speedup": round(sim_s / wall_s, 3) if wall_s > 0 else None,  # simulated / wall seconds
         "min_clearance_m": js["min_clearance_m"],
         "final_goal_distance_m": js["final_goal_distance_m"],
         "unsafe_descents": jsensor.unsafe_descents,
@@ -381,7 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the daemon sends its VIO to the vehicle as ODOMETRY (with --metric vio); kept in odometry.npy")
     ap.add_argument("--no-edge-mask", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true")
-    ap.add_argument("--timeout-s", type=float, default=240.0)
+    ap.add_argument("--timeout-s", type=float, default=240.0, help="mission time limit [simulated s]")
+    ap.add_argument("--speedup", type=float, default=1.0,
+                    help="run the simulator, and the daemon's clock, at this multiple of real time")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -397,7 +406,7 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
-                       smoothing=not args.no_smoothing, timeout_s=args.timeout_s,
+                       smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,
                        mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)

@@ -61,6 +61,24 @@ def test_min_rtt_filter_beats_asymmetric_queueing(rng):
     assert err < np.median(errs_single)
 
 
+@pytest.mark.parametrize("ratio", [1.0, 1.00002, 2.0, 0.5])
+def test_timesync_measures_the_rate_of_the_autopilot_clock_against_ours(rng, ratio):
+    # the autopilot's boot clock runs at ``ratio`` x ours (a simulator at a speedup, or a crystal
+    # 20 ppm fast), with a few ms of queueing on each leg of every round
+    ts = TimeSync(window=16, max_rtt_s=0.5)
+    t = 3_000_000_000
+    for k in range(16):
+        if k == 4:
+            assert ts.rate_ratio() is None  # four rounds: not enough to tell
+        up, down = (int(rng.exponential(2e6)) + 200_000 for _ in range(2))
+        ts1 = ts.make_request(t)
+        assert ts.handle_reply(int((t + up) * ratio) + 50_000_000_000, ts1, t + up + down)
+        t += 1_000_000_000
+    assert ts.rate_ratio() == pytest.approx(ratio, abs=1e-3)
+    ts.reset()
+    assert ts.rate_ratio() is None
+
+
 def test_timesync_ignores_foreign_and_stale_replies():
     ts = TimeSync(max_rtt_s=0.1)
     assert not ts.handle_reply(123, 999, 1000)  # never requested

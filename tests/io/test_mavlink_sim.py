@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 from mavpeer import m2
 
+from companion import clock
+from companion.app import clock_rate_faults
 from companion.io import inspect
 from companion.io.config import MavlinkConfig
 from companion.io.mavlink_link import MavlinkLink
@@ -87,11 +89,11 @@ class Relay:
             s.close()
 
 
-def _start_sim(vehicle: str) -> tuple[subprocess.Popen, int, int]:
+def _start_sim(vehicle: str, *extra: str) -> tuple[subprocess.Popen, int, int]:
     port, ctl = _free_port(), _free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "sitl", "vehicle", "--vehicle", vehicle, "--mavlink", f"tcpin:127.0.0.1:{port}",
-         "--ekf-delay-s", "1.0", "--control", str(ctl), "--log-level", "WARNING"],
+         "--ekf-delay-s", "1.0", "--control", str(ctl), "--log-level", "WARNING", *extra],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         _wait_port(port, proc)
@@ -114,8 +116,8 @@ def _control(ctl: int, req: dict) -> dict:
     return json.loads(buf)
 
 
-def _sim(vehicle: str):
-    proc, port, ctl = _start_sim(vehicle)
+def _sim(vehicle: str, *extra: str):
+    proc, port, ctl = _start_sim(vehicle, *extra)
     yield port, ctl
     proc.terminate()
     try:
@@ -132,6 +134,51 @@ def rover_sim():
 @pytest.fixture
 def copter_sim():
     yield from _sim("copter")
+
+
+@pytest.fixture
+def rover_sim_3x():
+    yield from _sim("rover", "--speedup", "3")
+
+
+@pytest.fixture
+def daemon_clock():
+    yield clock
+    clock.set_speedup(1.0)
+
+
+def test_a_simulator_at_3x_needs_the_daemon_clock_at_3x_and_the_gate_is_told_otherwise(rover_sim_3x, daemon_clock):
+    port, _ = rover_sim_3x
+    # the daemon not told of the speedup: the TIMESYNC rounds show the autopilot's clock running
+    # three times as fast as ours, and that is a fault the gate holds on, with the reason
+    with MavlinkLink.open(MavlinkConfig(connection=f"tcp:127.0.0.1:{port}"), "rover") as link:
+        link.wait_connected(10.0)
+        deadline = time.monotonic() + 15.0
+        while link.clock_rate_ratio() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        ratio = link.clock_rate_ratio()
+        assert ratio == pytest.approx(3.0, rel=0.03)
+        (fault,) = clock_rate_faults(ratio, link.cfg)
+        assert "autopilot clock runs at 3.0" in fault and "the daemon's at 1x (mavlink.speedup)" in fault
+
+    # told (mavlink.speedup 3): the clocks agree, ages and rates are in simulated seconds
+    cfg = MavlinkConfig(connection=f"tcp:127.0.0.1:{port}", speedup=3.0)
+    daemon_clock.set_speedup(cfg.speedup)
+    with MavlinkLink.open(cfg, "rover") as link:
+        link.wait_connected(10.0)
+        rep = link.wait_streams(20.0)
+        accepted = rep.requests[rep.imu_message].accepted_hz
+        deadline = time.monotonic() + 15.0
+        while link.clock_rate_ratio() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert link.clock_rate_ratio() == pytest.approx(1.0, abs=0.02)
+        assert clock_rate_faults(link.clock_rate_ratio(), cfg) == ()
+        while not link.imu_queue.empty():
+            link.imu_queue.get_nowait()
+        sample = link.imu_queue.get(timeout=2.0)
+        assert abs(sample.stamp_s - daemon_clock.now()) < 0.5
+        # the IMU's rate on the daemon's clock is the rate the autopilot sends at (not 3x it)
+        assert link.state.imu_rate_hz == pytest.approx(accepted, rel=0.2)
 
 
 def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_path, capsys):

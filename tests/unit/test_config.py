@@ -30,6 +30,10 @@ def test_wrong_type_and_literal_are_named():
 def test_validate_rejects_impossible_values():
     with pytest.raises(ConfigError, match="footprint_radius_m must be > 0"):
         from_dict(Config, {"vehicle": {"footprint_radius_m": -1.0}})
+    with pytest.raises(ConfigError, match=r"speedup must be in \(0, 100\] \(1 on a vehicle\), got 0.0"):
+        from_dict(Config, {"mavlink": {"speedup": 0.0}})
+    with pytest.raises(ConfigError, match="clock_rate_tol must be in"):
+        from_dict(Config, {"mavlink": {"clock_rate_tol": 1.5}})
 
 
 def test_bad_yaml_and_missing_file(tmp_path):

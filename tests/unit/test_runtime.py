@@ -3,7 +3,45 @@ import threading
 
 import time
 
+import pytest
+
+from companion import clock
 from companion.runtime import Latest, Recent, Stage, sd_notify
+
+
+@pytest.fixture
+def fast_clock():
+    clock.set_speedup(4.0)
+    yield clock
+    clock.set_speedup(1.0)
+
+
+def test_at_a_speedup_timeouts_and_stage_periods_are_on_the_daemon_clock(fast_clock):
+    slot: Latest[int] = Latest()
+    t0, w0 = fast_clock.now(), time.monotonic()
+    assert slot.wait_newer(0, timeout_s=2.0) is None
+    # 2 s of the daemon's clock passed, which at 4x is 0.5 s of the wall's (not 2)
+    assert fast_clock.now() - t0 >= 2.0
+    assert time.monotonic() - w0 < 1.5
+    beats = []
+    stage = Stage("tick", lambda: beats.append(fast_clock.now()), period_s=0.4)
+    stage.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while len(beats) < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        stage.stop()
+    gaps = [b - a for a, b in zip(beats, beats[1:])]
+    # the period holds on the daemon's clock (on the wall's it would be 1.6 s of the daemon's)
+    assert len(gaps) >= 5 and all(g >= 0.39 for g in gaps) and sorted(gaps)[len(gaps) // 2] < 1.0
+
+
+def test_the_clock_refuses_a_speedup_it_cannot_run_at():
+    for bad in (0.0, -1.0, float("nan"), 1000.0, "2"):
+        with pytest.raises(ValueError, match="speedup must be in"):
+            clock.set_speedup(bad)
+    assert clock.speedup() == 1.0
 
 
 def test_latest_wait_newer_returns_only_newer_items():
