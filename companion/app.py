@@ -901,6 +901,8 @@ class Daemon:
             "plan_failures": self.stats.plan_failures,
             "setpoints": self.stats.setpoints,
             "holds": self.stats.holds,
+            # milliseconds on the daemon's clock: at a simulator's speedup K, K x the wall's
+            "clock_speedup": clock.speedup(),
             "latency_ms_median": float(np.median(self.stats.latency_ms)) if self.stats.latency_ms else None,
             "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},
             "gate_events": self.stats.gate_events,

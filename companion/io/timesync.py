@@ -123,11 +123,13 @@ class TimeSync:
 
     def rate_ratio(self, min_rounds: int = 5, min_span_s: float = 3.0) -> float | None:
         """Autopilot clock seconds per companion clock second, from the window's rounds (least-squares
-        slope of their offsets); None until ``min_rounds`` rounds span ``min_span_s``."""
+        slope of their offsets); None until ``min_rounds`` rounds span ``min_span_s`` and 100 times
+        their largest round-trip time (a round's offset is off by up to half its RTT, so the slope
+        is then good to about 1 %, also on a slow telemetry radio)."""
         if len(self._rounds) < min_rounds:
             return None
         t = [x * 1e-9 for x in self._round_t_ns]
-        if t[-1] - t[0] < min_span_s:
+        if t[-1] - t[0] < max(min_span_s, 100.0 * max(r for _, r in self._rounds) * 1e-9):
             return None
         off = [o * 1e-9 for o, _ in self._rounds]
         tm, om = sum(t) / len(t), sum(off) / len(off)

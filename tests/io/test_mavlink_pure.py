@@ -79,6 +79,19 @@ def test_timesync_measures_the_rate_of_the_autopilot_clock_against_ours(rng, rat
     assert ts.rate_ratio() is None
 
 
+def test_timesync_does_not_judge_the_clock_rate_from_rounds_too_slow_for_their_span():
+    # a slow radio link: 200 ms round trips, all the delay on the uplink one round and on the
+    # downlink the next (offsets 100 ms apart); 16 rounds over 15 s cannot tell 1 % apart, so no ratio
+    ts = TimeSync(window=16, max_rtt_s=0.5)
+    t = 0
+    for k in range(16):
+        up = 190_000_000 if k % 2 else 10_000_000
+        ts1 = ts.make_request(t)
+        assert ts.handle_reply(t + up + 9_000_000_000, ts1, t + 200_000_000)
+        t += 1_000_000_000
+    assert ts.rate_ratio() is None
+
+
 def test_timesync_ignores_foreign_and_stale_replies():
     ts = TimeSync(max_rtt_s=0.1)
     assert not ts.handle_reply(123, 999, 1000)  # never requested
