@@ -28,7 +28,9 @@ from companion.errors import ContractError
 
 # fastmath without nnan/ninf: the NaN handling below must survive. float32 and branch-free so that
 # LLVM vectorises the loop; the edge factor exp(-d / decay) is computed before (OpenCV's SIMD exp).
-@numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True)
+# numpy's error model: a pixel whose inverse depth is exactly 0 (a network's ReLU output on the sky,
+# with a scale-only fit's zero shift) divides by zero to inf and is invalid; Python's would raise.
+@numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True, error_model="numpy")
 def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
             depth, sigma, valid):  # pragma: no cover - numba
     H, W = rel.shape

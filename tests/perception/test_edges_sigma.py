@@ -79,6 +79,20 @@ def test_depth_is_recovered_and_masked_pixels_are_invalid():
     np.testing.assert_allclose(d[v], z[v], rtol=1e-5)
 
 
+def test_a_zero_inverse_depth_with_no_shift_is_an_invalid_pixel_not_an_error():
+    # a network's ReLU gives exactly 0 on the sky; a scale-only fit has no shift: 1 / (s * 0 + 0)
+    z = scene_depth()
+    s = 0.04
+    rel = (1.0 / z / s).astype(np.float32)
+    rel[:20] = 0.0
+    keep = np.ones(rel.shape, bool)
+    d, sg, v = metric_depth_arrays(rel, s, 0.0, np.eye(2) * 1e-8, keep, np.full(rel.shape, 50.0, np.float32),
+                                   0.05, 0.2, 6.0, 0.2, 20.0)
+    assert not v[:20].any() and np.isnan(d[:20]).all() and np.isnan(sg[:20]).all()
+    np.testing.assert_allclose(d[v], z[v], rtol=1e-5)
+    assert v[20:].mean() > 0.5
+
+
 def test_sigma_grows_with_depth_on_the_ground():
     z, dist, _, args = _maps()
     d, s, v = metric_depth_arrays(*args)
