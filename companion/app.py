@@ -282,6 +282,11 @@ class Daemon:
             t0 = time.perf_counter()
             ok = warm_up_estimator(cfg.vio)
             log.info("VIO kernels ready in %.1f s%s", time.perf_counter() - t0, "" if ok else " (warm-up did not initialise)")
+        from companion.warmup import warm_up_pipeline
+
+        t0 = time.perf_counter()
+        warm_up_pipeline(cfg, CameraIntrinsics.from_fov(320, 240, 90.0), T_body_cam_from_config(cfg))
+        log.info("depth, mapping and planning kernels ready in %.1f s", time.perf_counter() - t0)
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
         try:

@@ -64,7 +64,7 @@ class MissionSpec:
     width: int = 320
     height: int = 240
     camera_hz: float = 10.0
-    timeout_s: float = 240.0  # limit of the mission, simulated seconds from the daemon's start [s]
+    timeout_s: float = 240.0  # limit of the mission, simulated seconds from the daemon's connection [s]
     # the simulator runs at this multiple of real time and the daemon's clock with it (mavlink.speedup);
     # the daemon's compute then takes speedup x longer in simulated time, as on a slower computer
     speedup: float = 1.0
@@ -220,6 +220,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     sim = Simulator(
         SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
                         yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
+                        # like ArduPilot SITL: time starts when the daemon connects, so its start-up
+                        # (imports, compiling its kernels on a fresh install) is not mission time
+                        wait_for_client=True,
                         # a copter carries a downward rangefinder, as most do: an independent scale reference
                         rangefinder_max_m=20.0 if spec.vehicle == "copter" else 0.0),
         terrain=terrain,
@@ -236,6 +239,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
     jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle,
                           landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0)
+    # compile the renderer (a fresh install's first frame takes tens of seconds) before time starts
+    camera.renderer.render(np.eye(4))
     sim.add_sensor(camera)
     sim.add_sensor(jsensor)
     sim.start()
@@ -250,6 +255,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
            "--exit-when-done", "--log-level", spec.daemon_log_level] + (["--land"] if spec.land_at_goal else [])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t_start, boot_start = time.monotonic(), sim.boot_s
+    t_connected: float | None = None  # wall time at which the daemon connected (simulated time started)
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
@@ -258,7 +264,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         last_print = 0.0
         while True:
             time.sleep(0.2)
-            elapsed = sim.boot_s - boot_start  # the mission's (simulated) time
+            elapsed = sim.boot_s - boot_start  # the mission's (simulated) time, from the daemon's connection
+            if t_connected is None and elapsed > 0:
+                t_connected = time.monotonic()
             with jsensor.lock:
                 collided = judge.collisions > 0
                 reached = judge.reached_goal
@@ -282,8 +290,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             if proc.poll() is not None:
                 outcome = "goal" if reached else "daemon_exit"
                 break
-            # the wall-clock guard is for a simulator that stalls
-            if elapsed > spec.timeout_s or time.monotonic() - t_start > spec.timeout_s + 120.0:
+            # the wall-clock guard is for a daemon that never connects or a simulator that stalls
+            if elapsed > spec.timeout_s or time.monotonic() - t_start > spec.timeout_s / spec.speedup + 300.0:
                 outcome = "timeout"
                 break
     finally:
@@ -295,7 +303,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 proc.kill()
                 proc.wait()
         daemon_log.close()
-        wall_s, sim_s = time.monotonic() - t_start, sim.boot_s - boot_start
+        t_end, sim_s = time.monotonic(), sim.boot_s - boot_start
         sim.stop()
         camera.close()
         server.close()
@@ -324,9 +332,11 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "path_length_m": round(travelled, 3),
         "shortest_path_m": round(shortest, 3) if math.isfinite(shortest) else None,
         "time_s": round(t_goal, 2) if t_goal is not None else None,
-        "wall_s": round(wall_s, 1),
+        "wall_s": round(t_end - t_start, 1),
+        "startup_wall_s": round(t_connected - t_start, 1) if t_connected is not None else None,  # until the daemon connected
         "speedup": spec.speedup,
-        "achieved_speedup": round(sim_s / wall_s, 3) if wall_s > 0 else None,  # simulated / wall seconds
+        # simulated per wall second once the daemon connected
+        "achieved_speedup": round(sim_s / (t_end - t_connected), 3) if t_connected is not None and t_end > t_connected else None,
         "min_clearance_m": js["min_clearance_m"],
         "final_goal_distance_m": js["final_goal_distance_m"],
         "unsafe_descents": jsensor.unsafe_descents,
