@@ -54,7 +54,3 @@ def wall_s(duration_s: float) -> float:
 def wait(event: threading.Event, duration_s: float) -> bool:
     """``event.wait`` for ``duration_s`` of the daemon's clock; True if the event was set."""
     return event.wait(wall_s(duration_s))
-
-
-def sleep(duration_s: float) -> None:
-    time.sleep(wall_s(duration_s))

@@ -147,15 +147,18 @@ def daemon_clock():
     clock.set_speedup(1.0)
 
 
+def _wait_clock_rate(link: MavlinkLink) -> None:
+    """Until the TIMESYNC rounds span enough time to give the autopilot clock's rate (woken by every message)."""
+    link.wait_for(lambda _st: link.clock_rate_ratio() is not None, 15.0)
+
+
 def test_a_simulator_at_3x_needs_the_daemon_clock_at_3x_and_the_gate_is_told_otherwise(rover_sim_3x, daemon_clock):
     port, _ = rover_sim_3x
     # the daemon not told of the speedup: the TIMESYNC rounds show the autopilot's clock running
     # three times as fast as ours, and that is a fault the gate holds on, with the reason
     with MavlinkLink.open(MavlinkConfig(connection=f"tcp:127.0.0.1:{port}"), "rover") as link:
         link.wait_connected(10.0)
-        deadline = time.monotonic() + 15.0
-        while link.clock_rate_ratio() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
+        _wait_clock_rate(link)
         ratio = link.clock_rate_ratio()
         assert ratio == pytest.approx(3.0, rel=0.03)
         (fault,) = clock_rate_faults(ratio, link.cfg)
@@ -168,9 +171,7 @@ def test_a_simulator_at_3x_needs_the_daemon_clock_at_3x_and_the_gate_is_told_oth
         link.wait_connected(10.0)
         rep = link.wait_streams(20.0)
         accepted = rep.requests[rep.imu_message].accepted_hz
-        deadline = time.monotonic() + 15.0
-        while link.clock_rate_ratio() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
+        _wait_clock_rate(link)
         assert link.clock_rate_ratio() == pytest.approx(1.0, abs=0.02)
         assert clock_rate_faults(link.clock_rate_ratio(), cfg) == ()
         while not link.imu_queue.empty():

@@ -23,13 +23,18 @@ def test_at_a_speedup_timeouts_and_stage_periods_are_on_the_daemon_clock(fast_cl
     # 2 s of the daemon's clock passed, which at 4x is 0.5 s of the wall's (not 2)
     assert fast_clock.now() - t0 >= 2.0
     assert time.monotonic() - w0 < 1.5
-    beats = []
-    stage = Stage("tick", lambda: beats.append(fast_clock.now()), period_s=0.4)
+    beats: list[float] = []
+    six = threading.Event()
+
+    def beat() -> None:
+        beats.append(fast_clock.now())
+        if len(beats) >= 6:
+            six.set()
+
+    stage = Stage("tick", beat, period_s=0.4)
     stage.start()
     try:
-        deadline = time.monotonic() + 5.0
-        while len(beats) < 6 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert six.wait(5.0)
     finally:
         stage.stop()
     gaps = [b - a for a, b in zip(beats, beats[1:])]
