@@ -54,7 +54,7 @@ class MissionSpec:
     metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
     # None: per vehicle. Rover scale_only: its sparse points lie within a few metres; scale_shift
     # (with the fit holding a shift it cannot pin) measured better depth beyond 8 m on rendered drives
-    # but fewer goals in missions (0.7 against 0.9 of ten, README). Copter scale_shift: from 3 m up
+    # but fewer goals in missions (0.7 against 0.9 of ten, docs/perception.md). Copter scale_shift: from 3 m up
     # its points span 3-15 m, which pins the shift, and a scale-only fit of a shifted network is off
     # by 10-15 % away from its points
     fit_mode: str | None = None
