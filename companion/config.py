@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import types
 import typing
 from pathlib import Path
@@ -89,8 +90,14 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
             raise ConfigError(f"{path}: must be true or false, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _looks_like_float(value):
+            # YAML 1.1 reads 1e-3 (no dot) as text
+            raise ConfigError(f"{path}: must be a number, got the text {value!r} (YAML needs a dot: write "
+                              f"{value.lower().replace('e', '.0e', 1)})")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: must be a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -101,6 +108,14 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
             raise ConfigError(f"{path}: must be a string, got {value!r}")
         return value
     raise ConfigError(f"{path}: unsupported config type {tp}")
+
+
+def _looks_like_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return "e" in text.lower() and "." not in text
 
 
 def from_dict(cls: type[T], data: Any, path: str = "config") -> T:
@@ -135,9 +150,11 @@ def load_config(path: str | Path | None) -> Config:
         return Config()
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"cannot read config file {p}: {e}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {e.start}: {e.reason})") from e
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -172,6 +189,7 @@ EXAMPLE_HEADER = """# Example configuration of the companion daemon (every key s
 def main(argv: list[str]) -> int:
     """``companion config [--file FILE] [--example]``: print the effective configuration as YAML."""
     import argparse
+    import sys
 
     ap = argparse.ArgumentParser(prog="companion config", description="print the effective configuration")
     ap.add_argument("--file", help="YAML file to load (default: all defaults)")
@@ -180,7 +198,7 @@ def main(argv: list[str]) -> int:
     try:
         cfg = load_config(args.file)
     except ConfigError as e:
-        print(f"companion config: {e}")
+        print(f"companion config: {e}", file=sys.stderr)
         return 2
     print((EXAMPLE_HEADER if args.example else "") + dump_config(cfg), end="")
     return 0

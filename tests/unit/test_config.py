@@ -62,7 +62,7 @@ def test_config_command_prints_a_loadable_file(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("planning: {replan_hz: fast}\n")
     assert main(["--file", str(bad)]) == 2
-    assert "planning.replan_hz: must be a number" in capsys.readouterr().out
+    assert "planning.replan_hz: must be a number" in capsys.readouterr().err
 
 
 def test_a_copter_gets_the_shorter_estimator_window_and_keeps_everything_else():
