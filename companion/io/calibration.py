@@ -21,6 +21,7 @@ Format (version 1); every key below is required unless marked optional, unknown 
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ FORMAT = "companion-camera-calibration"
 VERSION = 1
 _REQUIRED = ("format", "version", "model", "width", "height", "fx", "fy", "cx", "cy", "distortion")
 _OPTIONAL = ("rms_reprojection_px", "board", "n_images", "created_utc")
+MAX_IMAGE_SIDE_PX = 16384  # larger is a corrupted file, not a camera
 
 
 def calibration_to_dict(K: CameraIntrinsics, rms_reprojection_px: float | None = None,
@@ -66,8 +68,8 @@ def write_calibration(path: str | Path, K: CameraIntrinsics, rms_reprojection_px
 
 def _number(d: dict[str, Any], key: str, path: str) -> float:
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise CameraError(f"calibration file {path}: {key} must be a number, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise CameraError(f"calibration file {path}: {key} must be a finite number, got {v!r}")
     return float(v)
 
 
@@ -75,9 +77,11 @@ def load_calibration(path: str | Path) -> CameraIntrinsics:
     """Read a calibration file. Raises :class:`CameraError` naming the problem when it is malformed."""
     p = Path(path)
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise CameraError(f"cannot read calibration file {p}: {e}") from e
+    except UnicodeDecodeError as e:
+        raise CameraError(f"calibration file {p} is not UTF-8 text (byte {e.start}: {e.reason})") from e
     except yaml.YAMLError as e:
         raise CameraError(f"calibration file {p} is not valid YAML: {e}") from e
     if not isinstance(data, dict):
@@ -96,12 +100,18 @@ def load_calibration(path: str | Path) -> CameraIntrinsics:
         raise CameraError(f"calibration file {p}: model must be 'pinhole', got {data['model']!r}")
     dist = data["distortion"]
     if not isinstance(dist, list) or len(dist) not in (4, 5, 8) or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in dist
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in dist
     ):
-        raise CameraError(f"calibration file {p}: distortion must be a list of 4, 5 or 8 numbers, got {dist!r}")
+        raise CameraError(f"calibration file {p}: distortion must be a list of 4, 5 or 8 finite numbers, got {dist!r}")
     for key in ("width", "height"):
         if isinstance(data[key], bool) or not isinstance(data[key], int):
             raise CameraError(f"calibration file {p}: {key} must be an integer, got {data[key]!r}")
+        if not 1 <= data[key] <= MAX_IMAGE_SIDE_PX:
+            raise CameraError(f"calibration file {p}: {key} must be 1-{MAX_IMAGE_SIDE_PX} px, got {data[key]}")
+    for key, side in (("cx", "width"), ("cy", "height")):
+        c = _number(data, key, str(p))
+        if not 0.0 <= c <= data[side]:
+            raise CameraError(f"calibration file {p}: {key} {c:g} px lies outside the image (0-{data[side]} px)")
     try:
         return CameraIntrinsics(
             _number(data, "fx", str(p)), _number(data, "fy", str(p)), _number(data, "cx", str(p)),
