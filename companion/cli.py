@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("companion.io.inspect", "connect to a MAVLink link or .tlog and report what it provides"),
     "calibrate": ("companion.io.calibrate", "write a camera calibration file from chessboard images"),
     "config": ("companion.config", "print the effective configuration (a file's, or the defaults)"),
+    "preflight": ("companion.preflight.cli", "check link, IMU, EKF, TIMESYNC, camera, model, mounting, disk and clock before a flight"),
 }
 # name -> (arguments for `python -m sitl`, one-line help)
 SIM_COMMANDS: dict[str, tuple[list[str], str]] = {

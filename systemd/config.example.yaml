@@ -313,3 +313,15 @@ safety:
   descent_min_known_fraction: 0.8
   descent_max_ground_sigma_m: 0.15
   descent_radius_m: 1.0
+preflight:
+  observe_s: 8.0
+  camera_min_fps: 8.0
+  depth_budget_ms: 150.0
+  depth_runs: 3
+  timesync_max_rtt_ms: 20.0
+  clock_max_offset_s: 2.0
+  clock_max_step_s: 0.5
+  extrinsics_max_roll_deg: 5.0
+  extrinsics_min_ground_fraction: 0.5
+  recording_dir: ''
+  min_free_disk_mb: 1024.0

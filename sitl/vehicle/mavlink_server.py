@@ -13,6 +13,7 @@ import collections
 import logging
 import math
 import queue
+import time
 from typing import TYPE_CHECKING, Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -98,7 +99,8 @@ class MavlinkServer:
         self.received_odometry: collections.deque[tuple[float, float, float, float, int, int]] = \
             collections.deque(maxlen=5000)
         self._statustext_id = 0
-        self._unix_start_us = int(sim.config.unix_start_s * 1e6)
+        unix_start_s = time.time() if sim.config.unix_start_s is None else sim.config.unix_start_s
+        self._unix_start_us = int(unix_start_s * 1e6)
 
     # ------------------------------------------------------------ links and streams
     def default_streams(self) -> dict[int, list[float]]:

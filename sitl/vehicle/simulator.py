@@ -52,7 +52,9 @@ class SimulatorConfig:
     physics_rate_hz: float = 400.0  # fixed physics step rate [Hz]
     control: tuple[str, int] | None = None  # fault-injection control socket (host, port)
     yaw_deg: float = 0.0  # initial heading [deg]
-    unix_start_s: float = 1.7e9  # SYSTEM_TIME's unix time at sim_s = 0 [s]
+    # SYSTEM_TIME's unix time at sim_s = 0 [s]; None: the host's clock when the simulator is made (as
+    # ArduPilot SITL's GPS: the host's time at start plus simulated time), so a companion's clock check agrees
+    unix_start_s: float | None = None
     gps_noise_m: float = 0.2  # GPS_RAW_INT horizontal white noise, 1 sigma [m]
     imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
     wait_for_client: bool = False  # like ArduPilot SITL: time starts when the first client connects (tcpin/udpin)
