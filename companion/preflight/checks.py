@@ -194,36 +194,44 @@ class GroundDirection:
 
 
 def fit_ground_direction(inv_depth: NDArray, K: CameraIntrinsics, lower_fraction: float, stride_px: int,
-                         valid: NDArray | None = None, inlier_rel: float = 0.1) -> GroundDirection | None:
-    """Robust least-squares plane of the relative inverse depth over the lower ``lower_fraction`` of the
-    image (every ``stride_px`` pixels): fit, keep residuals within ``inlier_rel`` of the median |r|,
-    refit (three rounds). None with fewer than 10 finite samples or a flat fit."""
+                         valid: NDArray | None = None, inlier_rel: float = 0.1, seed: int = 0) -> GroundDirection | None:
+    """The dominant plane of the relative inverse depth over the lower ``lower_fraction`` of the image
+    (every ``stride_px`` pixels): 3-point RANSAC (256 draws), inliers within ``inlier_rel`` of the median
+    |r|, refined by least squares on its inliers. None with fewer than 10 finite samples, or when the
+    dominant plane does not change across the region by more than the inlier band (constant inverse
+    depth: a wall facing the camera, not the ground)."""
     inv = np.asarray(inv_depth, dtype=np.float64)
     H, W = inv.shape
     v0 = int(H * (1.0 - lower_fraction))
     vv, uu = np.mgrid[v0:H:stride_px, 0:W:stride_px]
     r = inv[vv, uu].ravel()
-    x = ((uu - K.cx) / K.fx).ravel()
-    y = ((vv - K.cy) / K.fy).ravel()
     ok = np.isfinite(r)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)[vv, uu].ravel()
-    if ok.sum() < 10:
+    n = int(ok.sum())
+    if n < 10:
         return None
-    A = np.column_stack([np.ones_like(x), x, y])
-    tol = inlier_rel * float(np.median(np.abs(r[ok])))
-    inl = ok.copy()
-    for _ in range(3):
-        coef, *_ = np.linalg.lstsq(A[inl], r[inl], rcond=None)
-        inl = ok & (np.abs(A @ coef - r) <= tol)
-        if inl.sum() < 10:
+    r = r[ok]
+    A = np.column_stack([np.ones(n), ((uu - K.cx) / K.fx).ravel()[ok], ((vv - K.cy) / K.fy).ravel()[ok]])
+    tol = inlier_rel * float(np.median(np.abs(r)))
+    tri = np.random.default_rng(seed).integers(0, n, size=(256, 3))
+    M = A[tri]
+    keep = np.abs(np.linalg.det(M)) > 1e-12
+    if not keep.any():
+        return None
+    coef = np.linalg.solve(M[keep], r[tri[keep]][..., None])[..., 0]  # [m, 3]
+    inl = np.abs(A @ coef.T - r[:, None]) <= tol  # [n, m]
+    best = inl[:, int(np.argmax(inl.sum(axis=0)))]
+    for _ in range(2):  # refine on the inliers, re-select
+        c, *_ = np.linalg.lstsq(A[best], r[best], rcond=None)
+        best = np.abs(A @ c - r) <= tol
+        if best.sum() < 3:
             return None
-    coef, *_ = np.linalg.lstsq(A[inl], r[inl], rcond=None)
-    g = np.array([coef[1], coef[2]])
-    ng = float(np.linalg.norm(g))
-    if not ng > 0:
+    g = np.array([c[1], c[2]])
+    span = A[:, 1:] @ g
+    if not float(span.max() - span.min()) > 2.0 * tol:
         return None
-    return GroundDirection(g / ng, float(inl.sum()) / float(ok.sum()), int(ok.sum()))
+    return GroundDirection(g / float(np.linalg.norm(g)), float(best.sum()) / n, n)
 
 
 def predicted_ground_direction(R_body_cam: NDArray) -> NDArray[np.float64]:
@@ -254,7 +262,8 @@ def check_extrinsics(on_ground: bool | None, error: str | None, measured: Ground
     if error is not None:
         return Check(name, FAIL, error)
     if measured is None or predicted_xy is None:
-        return Check(name, FAIL, "no ground plane in the lower image (too few valid depth pixels)")
+        return Check(name, FAIL, "no ground plane in the lower image (too few valid depth pixels, or one surface "
+                     "facing the camera): clear the camera's view of the ground ahead")
     cosang = float(np.clip(np.dot(measured.direction_xy, predicted_xy), -1.0, 1.0))
     ang = math.degrees(math.acos(cosang))
     vals: dict[str, Any] = {"angle_deg": round(ang, 2), "ground_fraction": round(measured.inlier_fraction, 3),

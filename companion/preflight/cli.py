@@ -15,6 +15,7 @@ any fails, 2 on bad input (an unreadable or invalid configuration, naming the ke
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -198,7 +199,9 @@ def run_preflight(cfg: Config, timeout_s: float = 10.0) -> list[Check]:
     out: list[Check] = []
     try:
         try:
-            link = MavlinkLink.open(cfg.mavlink, vehicle_kind=cfg.vehicle.kind)
+            # pymavlink prints its connection retries on stdout: keep stdout for the table / JSON
+            with contextlib.redirect_stdout(sys.stderr):
+                link = MavlinkLink.open(cfg.mavlink, vehicle_kind=cfg.vehicle.kind)
             link.add_imu_listener(obs.on_imu)
             link.add_message_listener("SYSTEM_TIME", obs.on_system_time)
             link.wait_connected(timeout_s=timeout_s, check_kind=False)
