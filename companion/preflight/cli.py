@@ -153,8 +153,9 @@ def _depth_source(cfg: Config, frame: Frame | None, checks_out: list[Check]) -> 
     return (rel if frame is not None else None), None if frame is None else frame.attachments.get(STEREO_ATTACHMENT)
 
 
-def _extrinsics(cfg: Config, frame: Frame | None, rel: Any, metric: Any, landed_state: str | None,
-                camera_error: str | None) -> Check:
+def _extrinsics(cfg: Config, frame: Frame | None, rel: Any, metric: Any, landed_state: str | None) -> Check:
+    """The mounting check on ``frame``'s depth (``rel``: relative inverse depth; ``metric``: metric depth
+    [m] or None); a copter's ``landed_state`` (EXTENDED_SYS_STATE) says whether the ground is under it."""
     from companion.perception.checks import ground_plane_check
 
     if cfg.vehicle.kind == "rover":
@@ -162,8 +163,8 @@ def _extrinsics(cfg: Config, frame: Frame | None, rel: Any, metric: Any, landed_
     else:
         on_ground = {"on_ground": True, "in_air": False, "takeoff": False, "landing": False}.get(landed_state or "")
     pre = cfg.preflight
-    if frame is None or rel is None:
-        why = camera_error if frame is None and camera_error else "no depth of the ground (see camera and depth_model)"
+    if on_ground is not True or frame is None or rel is None:
+        why = "no frame (see camera)" if frame is None else "no depth of the ground (see depth_model)"
         return pc.check_extrinsics(on_ground, why, None, None, pre.extrinsics_max_roll_deg, pre.extrinsics_min_ground_fraction)
     K = frame.intrinsics
     cc = cfg.depth.checks
@@ -217,11 +218,12 @@ def run_preflight(cfg: Config, timeout_s: float = 10.0) -> list[Check]:
         except CompanionError as e:
             camera_error = f"cannot open the camera ({cfg.camera.source} {cfg.camera.uri}): {e}"
         # -- the observation: camera frames read as the daemon reads them, the link in its own threads
-        mono0, wall0 = time.monotonic(), time.time()
+        mono0, wall0, t_obs0 = time.monotonic(), time.time(), clock.now()
         c0 = link.history()["message_counts"] if link is not None else {}
         with obs.lock:
             obs.active = True
-        t_end = clock.now() + pre.observe_s
+        # nothing to watch when neither the link nor the camera opened
+        t_end = clock.now() + (pre.observe_s if link_error is None or camera_error is None else 0.0)
         frames, first_s, last_frame = 0, math.nan, None
         while clock.now() < t_end:
             if camera is None or camera_error is not None:
@@ -244,14 +246,14 @@ def run_preflight(cfg: Config, timeout_s: float = 10.0) -> list[Check]:
         # -- link, imu, ekf, timesync
         st = link.state if link is not None and link_error is None else None
         if st is None:
-            why = f"no autopilot link ({link_error})"
+            why = "no autopilot link (see link)"
             out.append(pc.check_link(link_error, None, "unknown", "unknown", cfg.vehicle.kind))
             out += [_not_measured(n, why) for n in ("imu", "ekf", "timesync")]
         else:
             out.append(pc.check_link(None if st.link_ok else "autopilot HEARTBEAT lost during the check",
                                      st.system_id, st.vehicle_type, st.autopilot, cfg.vehicle.kind))
             counts = link.history()["message_counts"]
-            dt = max(clock.now() - (t_end - pre.observe_s), 1e-6)
+            dt = max(clock.now() - t_obs0, 1e-6)
             src_rate = (counts.get(st.imu_source, 0) - c0.get(st.imu_source, 0)) / dt if st.imu_source else 0.0
             rate = obs.imu_rate_hz()
             c = pc.check_imu(st.imu_source if obs.imu_n else None, rate, cfg.vio.imu.min_rate_hz,
@@ -278,11 +280,11 @@ def run_preflight(cfg: Config, timeout_s: float = 10.0) -> list[Check]:
         out.append(pc.check_camera(camera_error, frames, fps, need, size, expected, expected_from))
         # -- depth model, extrinsics (on the last frame)
         rel, metric = _depth_source(cfg, last_frame, out)
-        out.append(_extrinsics(cfg, last_frame, rel, metric, None if st is None else st.landed_state, camera_error))
+        out.append(_extrinsics(cfg, last_frame, rel, metric, None if st is None else st.landed_state))
         # -- disk, clock
         out.append(measure_disk(recording_dir(cfg), pre.min_free_disk_mb))
         if st is None:
-            out.append(_not_measured("clock", f"no autopilot link ({link_error})"))
+            out.append(_not_measured("clock", "no autopilot link (see link)"))
         else:
             with obs.lock:
                 sys_time = obs.system_time

@@ -175,6 +175,11 @@ def test_extrinsics_in_the_air_and_without_a_landed_state():
     c = pc.check_extrinsics(False, None, None, None, 5.0, 0.5)
     assert c.status == SKIP and c.ok and "in the air" in c.reason
     assert pc.check_extrinsics(None, None, None, None, 5.0, 0.5).status == FAIL
+    copter = Config()
+    copter.vehicle.kind = "copter"
+    assert _extrinsics(copter, None, None, None, "in_air").status == SKIP  # no frame needed in the air
+    assert "landed state unknown" in _extrinsics(copter, None, None, None, None).reason
+    assert _extrinsics(copter, None, None, None, "on_ground").reason == "no frame (see camera)"
 
 
 def _metric_frame(cfg: Config, true_height_m: float) -> Frame:
@@ -192,11 +197,11 @@ def test_with_metric_depth_the_ground_must_be_at_the_mounting_height():
     cfg.camera = replace(cfg.camera, position_body_m=(0.2, 0.0, -0.5), pitch_down_deg=20.0)
     good = _metric_frame(cfg, 0.5)
     depth = good.attachments["oak_stereo_depth_m"]
-    c = _extrinsics(cfg, good, 1.0 / depth, depth, None, None)
+    c = _extrinsics(cfg, good, 1.0 / depth, depth, None)
     assert c.status == PASS and "mounting height 0.500 m" in c.reason
     bad = _metric_frame(cfg, 0.8)  # the camera sits 0.8 m up, the configuration says 0.5
     depth = bad.attachments["oak_stereo_depth_m"]
-    c = _extrinsics(cfg, bad, 1.0 / depth, depth, None, None)
+    c = _extrinsics(cfg, bad, 1.0 / depth, depth, None)
     assert c.status == FAIL and "ground plane 0.800 m below the camera" in c.reason
 
 
