@@ -80,12 +80,14 @@ def _control(ctl: int, req: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def sim():
-    """The rover (EKF ready after 1 s) and its camera at the world's start, 160x120 at 10 Hz."""
+    """The rover (EKF ready after 1 s) and its camera at the world's start, 160x120 at 10 Hz, mounted as
+    the default configuration says (0.2 m ahead of and 0.5 m above the wheels' contact, 10 deg down)."""
     veh, p1, p2, ctl = _vehicle("--ekf-delay-s", "1.0")
     cam_port = free_port()
     cam = subprocess.Popen(
         [sys.executable, "-m", "sitl", "camera", "--follow", f"tcp:127.0.0.1:{p2}", "--port", str(cam_port),
-         "--width", "160", "--height", "120", "--rate-hz", "10", "--scenario", "forest", "--seed", "0"],
+         "--width", "160", "--height", "120", "--rate-hz", "10", "--scenario", "forest", "--seed", "0",
+         "--oracle"],  # the truth depth, for the oracle backend's metric mounting check only
         cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         from companion.io.camera import SimStreamSource
@@ -187,6 +189,24 @@ def test_the_onnx_path_with_a_real_network(sim, tmp_path, capsys):
     assert len(c["depth_model"]["values"]["latency_ms"]) == 3
     assert c["extrinsics"]["status"] == "pass", c["extrinsics"]  # judged on the network's output
     assert rc == 0, c
+
+
+@pytest.mark.parametrize("height_m, status", [(0.5, "pass"), (0.8, "fail")])
+def test_with_metric_depth_the_mounting_height_is_checked(sim, tmp_path, capsys, height_m, status):
+    """The simulator's oracle backend (its true depth, simulation only) is metric: the ground plane must
+    lie at the configured mounting height (the camera sits 0.5 m up; a configuration saying 0.8 fails)."""
+    def edit(d: dict) -> None:
+        d["depth"]["backend"] = "oracle"
+        d["camera"]["position_body_m"][2] = -height_m
+        _short(d)
+    rc, c = _preflight(capsys, _config(tmp_path, sim["mavlink"], sim["camera"], edit))
+    ext = c["extrinsics"]
+    assert ext["status"] == status, ext
+    assert ext["values"]["mounting_height_m"] == pytest.approx(height_m)
+    assert ext["values"]["height_est_m"] == pytest.approx(0.5, rel=0.1)
+    if status == "fail":
+        assert "m below the camera, mounting height 0.800 m" in ext["reason"] and rc == 1
+    assert c["depth_model"]["status"] == "skip" and "oracle" in c["depth_model"]["reason"]
 
 
 def test_a_model_too_slow_for_its_budget_fails(sim, tmp_path, capsys):
