@@ -33,15 +33,14 @@ import numpy as np
 from companion import clock
 from companion.config import Config, load_config
 from companion.errors import CameraError, CompanionError, ConfigError, LinkError
+from companion.io.framestream import ATTACH_EMULATOR_INV_DEPTH, ATTACH_ORACLE_DEPTH
+from companion.io.oak import ATTACH_OAK_STEREO_DEPTH
 from companion.preflight import checks as pc
 from companion.preflight.checks import FAIL, Check
 from companion.types import DepthMap, Frame
 
 log = logging.getLogger(__name__)
 
-EMULATOR_ATTACHMENT = "emulator_inv_depth"  # companion.io.framestream.ATTACH_EMULATOR_INV_DEPTH
-ORACLE_ATTACHMENT = "oracle_depth_m"  # companion.io.framestream.ATTACH_ORACLE_DEPTH
-STEREO_ATTACHMENT = "oak_stereo_depth_m"  # companion.io.oak.ATTACH_OAK_STEREO_DEPTH
 DEFAULT_STATE_DIR = "/var/lib/companion"  # systemd's StateDirectory=companion
 
 
@@ -114,12 +113,12 @@ def _depth_source(cfg: Config, frame: Frame | None, checks_out: list[Check]) -> 
     ``(relative inverse depth [H, W] or None, metric depth [H, W] [m] or None)``."""
     backend = cfg.depth.backend
     if backend == "emulator":
-        rel = None if frame is None else frame.attachments.get(EMULATOR_ATTACHMENT)
+        rel = None if frame is None else frame.attachments.get(ATTACH_EMULATOR_INV_DEPTH)
         checks_out.append(pc.check_model(backend, None, [], cfg.preflight.depth_budget_ms,
                                          emulator_output=None if frame is None else rel is not None))
-        return rel, None if frame is None else frame.attachments.get(STEREO_ATTACHMENT)
+        return rel, None if frame is None else frame.attachments.get(ATTACH_OAK_STEREO_DEPTH)
     if backend == "oracle":
-        metric = None if frame is None else frame.attachments.get(ORACLE_ATTACHMENT)
+        metric = None if frame is None else frame.attachments.get(ATTACH_ORACLE_DEPTH)
         checks_out.append(pc.check_model(backend, None, [], cfg.preflight.depth_budget_ms))
         if metric is None:
             return None, None
@@ -150,7 +149,7 @@ def _depth_source(cfg: Config, frame: Frame | None, checks_out: list[Check]) -> 
         checks_out.append(pc.check_model(backend, str(e), lat, cfg.preflight.depth_budget_ms, model.provider))
         return None, None
     checks_out.append(pc.check_model(backend, None, lat, cfg.preflight.depth_budget_ms, model.provider))
-    return (rel if frame is not None else None), None if frame is None else frame.attachments.get(STEREO_ATTACHMENT)
+    return (rel if frame is not None else None), None if frame is None else frame.attachments.get(ATTACH_OAK_STEREO_DEPTH)
 
 
 def _extrinsics(cfg: Config, frame: Frame | None, rel: Any, metric: Any, landed_state: str | None) -> Check:

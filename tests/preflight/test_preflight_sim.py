@@ -256,6 +256,79 @@ def test_an_imu_too_slow_for_the_vio_fails(sim, tmp_path, capsys):
     assert "< 30 Hz (vio.imu.min_rate_hz)" in c["imu"]["reason"] and c["imu"]["values"]["rate_hz"] < 15.0
 
 
+class PtyBridge:
+    """A pseudo-terminal whose other end is a TCP connection to the simulator: what a UART wired to the
+    autopilot looks like to the daemon (pyserial opens the terminal; its baud rate is not simulated)."""
+
+    def __init__(self, port: int) -> None:
+        import pty
+        import threading
+
+        self.master, slave = pty.openpty()
+        self.name = os.ttyname(slave)
+        self.slave = slave  # kept open so the terminal stays while the daemon reopens it
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self._stop = threading.Event()
+        self.threads = [threading.Thread(target=self._up, daemon=True), threading.Thread(target=self._down, daemon=True)]
+        for t in self.threads:
+            t.start()
+
+    def _up(self) -> None:  # terminal -> simulator
+        import select
+
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.1)
+            if r:
+                try:
+                    data = os.read(self.master, 4096)
+                    self.sock.sendall(data)
+                except OSError:
+                    return
+
+    def _down(self) -> None:  # simulator -> terminal
+        self.sock.settimeout(0.1)
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            try:
+                os.write(self.master, data)
+            except OSError:
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self.threads:
+            t.join(2.0)
+        self.sock.close()
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def test_over_a_serial_link_at_921600(tmp_path, capsys):
+    """The vehicle example's kind of connection (a serial device with its baud rate) through a
+    pseudo-terminal bridged to a fresh simulator."""
+    pytest.importorskip("serial", reason="pyserial is needed for serial links")
+    veh, p1, _, _ = _vehicle("--ekf-delay-s", "1.0")
+    bridge = PtyBridge(p1)
+    try:
+        def edit(d: dict) -> None:
+            d["mavlink"]["connection"] = f"{bridge.name},921600"
+            _short(d)
+        rc, c = _preflight(capsys, _config(tmp_path, 0, free_port(), edit))
+    finally:
+        bridge.close()
+        _stop(veh)
+    for name in ("link", "imu", "ekf", "timesync", "clock"):
+        assert c[name]["status"] == "pass", c[name]
+    assert c["camera"]["status"] == "fail" and rc == 1  # no camera in this test
+
+
 def test_no_autopilot_at_the_address_fails(tmp_path, capsys):
     rc, c = _preflight(capsys, _config(tmp_path, free_port(), free_port(), _short), "--timeout", "2")
     assert rc == 1
