@@ -1,6 +1,7 @@
-# Example configuration of the companion daemon (every key shown with its default).
-# Copy to /etc/companion/config.yaml and edit at least mavlink.connection, camera.* and
-# depth.model_path. Units are in the key names; unknown keys are rejected at start-up.
+# Example configuration of the companion daemon (every key shown with its default: the
+# simulator's TCP link and camera). For a vehicle start from systemd/config.vehicle.example.yaml,
+# which names the keys an owner must set, and check it with `companion preflight --config FILE`.
+# Units are in the key names; unknown keys are rejected at start-up.
 # Regenerate with: companion config --example > systemd/config.example.yaml
 vehicle:
   kind: rover
