@@ -22,6 +22,7 @@ from companion.io.config import CameraConfig, MavlinkConfig
 from companion.mapping.config import MappingConfig
 from companion.perception.config import DepthConfig
 from companion.planning.config import PlanningConfig
+from companion.preflight.config import PreflightConfig
 from companion.safety.config import SafetyConfig
 from companion.vehicle import VehicleConfig
 from companion.vio.config import VioConfig
@@ -41,6 +42,7 @@ class Config:
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
     planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    preflight: PreflightConfig = dataclasses.field(default_factory=PreflightConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:
@@ -179,9 +181,10 @@ def dump_config(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
 
-EXAMPLE_HEADER = """# Example configuration of the companion daemon (every key shown with its default).
-# Copy to /etc/companion/config.yaml and edit at least mavlink.connection, camera.* and
-# depth.model_path. Units are in the key names; unknown keys are rejected at start-up.
+EXAMPLE_HEADER = """# Example configuration of the companion daemon (every key shown with its default: the
+# simulator's TCP link and camera). For a vehicle start from systemd/config.vehicle.example.yaml,
+# which names the keys an owner must set, and check it with `companion preflight --config FILE`.
+# Units are in the key names; unknown keys are rejected at start-up.
 # Regenerate with: companion config --example > systemd/config.example.yaml
 """
 

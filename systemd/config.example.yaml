@@ -1,6 +1,7 @@
-# Example configuration of the companion daemon (every key shown with its default).
-# Copy to /etc/companion/config.yaml and edit at least mavlink.connection, camera.* and
-# depth.model_path. Units are in the key names; unknown keys are rejected at start-up.
+# Example configuration of the companion daemon (every key shown with its default: the
+# simulator's TCP link and camera). For a vehicle start from systemd/config.vehicle.example.yaml,
+# which names the keys an owner must set, and check it with `companion preflight --config FILE`.
+# Units are in the key names; unknown keys are rejected at start-up.
 # Regenerate with: companion config --example > systemd/config.example.yaml
 vehicle:
   kind: rover
@@ -313,3 +314,15 @@ safety:
   descent_min_known_fraction: 0.8
   descent_max_ground_sigma_m: 0.15
   descent_radius_m: 1.0
+preflight:
+  observe_s: 8.0
+  camera_min_fps: 8.0
+  depth_budget_ms: 150.0
+  depth_runs: 3
+  timesync_max_rtt_ms: 20.0
+  clock_max_offset_s: 2.0
+  clock_max_step_s: 0.5
+  extrinsics_max_roll_deg: 5.0
+  extrinsics_min_ground_fraction: 0.5
+  recording_dir: ''
+  min_free_disk_mb: 1024.0
