@@ -37,7 +37,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -46,14 +45,25 @@ from numpy.typing import NDArray
 
 from companion import clock
 from companion.config import Config, dump_config, load_config
-from companion.errors import CameraError, CompanionError, LinkError, PlanningError
+from companion.errors import CameraError, CompanionError, LinkError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
-from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
+from companion.record.recorder import Recorder
 from companion.runtime import Latest, Recent, Stage, sd_notify
+from companion.stages import (
+    EMULATOR_ATTACHMENT,
+    ORACLE_ATTACHMENT,
+    MappingInputs,
+    PerceptionInputs,
+    RangefinderReading,
+    build_stages,
+    camera_height_on_ground_m,
+    map_and_plan,
+    perceive,
+)
 from companion.vio.odometry import OdometryReporter
 from companion.types import (
     Action,
@@ -73,8 +83,6 @@ from companion.types import (
 log = logging.getLogger("companion.app")
 PATH_RECORD_S = 2.0  # the report keeps a planned path this often [s]
 
-EMULATOR_ATTACHMENT = "emulator_inv_depth"
-ORACLE_ATTACHMENT = "oracle_depth_m"
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
 POSE_WAIT_S = 0.1
 # how long perception waits, after the network, for its frame's metric points from the odometry
@@ -169,18 +177,6 @@ class OnnxBackend:
         return self.model.predict(image, frame.stamp_s)
 
 
-def oracle_depth_map(frame: Frame, T_world_cam: NDArray[np.float64], max_range_m: float) -> DepthMap:
-    """Simulation upper bound: the simulator's *true* depth, explicitly named ``oracle``."""
-    d = frame.attachments.get(ORACLE_ATTACHMENT)
-    if d is None:
-        raise CameraError(f"frame {frame.frame_no} carries no '{ORACLE_ATTACHMENT}': start the simulator with the oracle attached")
-    d = np.asarray(d, dtype=np.float32)
-    valid = np.isfinite(d) & (d > 0) & (d <= max_range_m)
-    depth = np.where(valid, d, np.nan).astype(np.float32)
-    sigma = np.where(valid, 0.01 * d, np.nan).astype(np.float32)
-    return DepthMap(frame.stamp_s, depth, sigma, valid, frame.intrinsics, T_world_cam, "oracle")
-
-
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class PosedFrame:
@@ -245,6 +241,7 @@ class Daemon:
         self.stages: list[Stage] = []
         self.link: Any = None
         self.camera: Any = None
+        self.recorder = Recorder.disabled()  # opened by run() when record.enabled
         self._last_frame: Frame | None = None
         self._last_path_seq = 0
         self._fault: str = ""
@@ -287,8 +284,10 @@ class Daemon:
         t0 = time.perf_counter()
         warm_up_pipeline(cfg, CameraIntrinsics.from_fov(320, 240, 90.0), T_body_cam_from_config(cfg))
         log.info("depth, mapping and planning kernels ready in %.1f s", time.perf_counter() - t0)
+        self._open_recorder()
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
+        self.link.add_frame_listener(self.recorder.mavlink)
         try:
             st = self.link.wait_connected(timeout_s=30.0)
             log.info("autopilot: %s %s, system %s, mode %s", st.autopilot, st.vehicle_type, st.system_id, st.mode)
@@ -339,31 +338,39 @@ class Daemon:
             self.camera.close()
         if link is not None:
             link.close()
+        self._close_recorder()
+
+    def _open_recorder(self) -> None:
+        """The recording of this run (``record.enabled``): what the stages consumed and decided."""
+        if not self.cfg.record.enabled:
+            return
+        self.recorder = Recorder(self.cfg.record, dump_config(self.cfg))
+        self._record_log = self.recorder.log_handler()
+        logging.getLogger().addHandler(self._record_log)
+
+    def _close_recorder(self) -> None:
+        if not self.cfg.record.enabled:
+            return
+        logging.getLogger().removeHandler(self._record_log)
+        self.recorder.close()
+        log.info("recording: %s", self.recorder.summary())
 
     # -- pipeline construction --------------------------------------------------------------------
     def _build_pipeline(self) -> None:
-        from companion.mapping.mapper import Mapper
-        from companion.perception.pipeline import MetricDepthEstimator
-        from companion.planning.planner import Planner
-        from companion.planning.setpoints import SetpointGenerator
-        from companion.safety.gate import SafetyGate
-
         cfg = self.cfg
-        self.backend: DepthBackend | None
+        backend: DepthBackend | None
         if cfg.depth.backend == "emulator":
-            self.backend = EmulatorBackend()
+            backend = EmulatorBackend()
         elif cfg.depth.backend == "onnx":
             from companion.io.onnx_model import load_depth_model
 
-            self.backend = OnnxBackend(load_depth_model(cfg.depth))
+            backend = OnnxBackend(load_depth_model(cfg.depth))
         else:
-            self.backend = None  # oracle
-        self.estimator = MetricDepthEstimator(cfg.depth)
-        self.mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
+            backend = None  # oracle
+        s = build_stages(cfg, backend)  # the same objects replay builds
+        self.backend, self.estimator, self.mapper, self.planner = s.backend, s.estimator, s.mapper, s.planner
+        self.setpoints, self.gate = s.setpoints, s.gate
         self.blocked_history = CellHistory()  # every cell any costmap blocked (for the report)
-        self.planner = Planner(cfg.planning, cfg.vehicle)
-        self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
-        self.gate = SafetyGate(cfg.safety, cfg.vehicle)
         self.odometry: Any = None
         self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
                              if cfg.vio.odometry.send else None)
@@ -389,23 +396,12 @@ class Daemon:
         return self.odometry
 
     @staticmethod
-    def _rangefinder_args(st: Any, frame: Frame, max_age_s: float = 0.5) -> dict[str, Any]:
-        """The downward rangefinder for the scale check (none without a fresh reading): its axis (the
-        body's down axis) and position (the body origin) in the camera frame, its reading and limits."""
+    def _fresh_rangefinder(st: Any, frame: Frame, max_age_s: float = 0.5) -> RangefinderReading | None:
+        """The downward rangefinder's reading when it is within ``max_age_s`` of the frame's capture."""
         rf = st.rangefinder
         if rf is None or abs(frame.stamp_s - rf.stamp_s) > max_age_s:
-            return {}
-        R_cb = frame.T_body_cam[:3, :3].T
-        return {"rangefinder_m": rf.distance_m, "rangefinder_ray_cam": R_cb @ np.array([0.0, 0.0, 1.0]),
-                "rangefinder_origin_cam_m": -R_cb @ frame.T_body_cam[:3, 3],
-                "rangefinder_limits_m": (rf.min_m, rf.max_m)}
-
-    def _camera_height_on_ground_m(self, st: Any) -> float | None:
-        """The camera's height above the ground while the vehicle stands on it (None when airborne or
-        when the mounting puts the camera at or below the body origin, which sits on the ground)."""
-        on_ground = self.kind == "rover" or st.landed_state == "on_ground"
-        h = -float(self.cfg.camera.position_body_m[2])
-        return h if on_ground and h > 0.05 else None
+            return None
+        return RangefinderReading(rf.distance_m, rf.min_m, rf.max_m)
 
     def _send_odometry(self, vo: Any) -> None:
         """The VIO estimate to the autopilot as ODOMETRY (``vio.odometry.send``), stamped on the
@@ -424,14 +420,6 @@ class Daemon:
         except LinkError as e:
             log.warning("ODOMETRY not sent: %s", e)
 
-    @staticmethod
-    def _camera_height_above_home_m(st: Any, T_world_cam: NDArray) -> float | None:
-        """Camera height above the home point's level [m] (None without home or outside 0.5-15 m)."""
-        if st.home_ned_m is None:
-            return None
-        h = float(st.home_ned_m[2] - T_world_cam[2, 3])
-        return h if 0.5 <= h <= 15.0 else None
-
     # -- stages -----------------------------------------------------------------------------------
     def _camera_step(self) -> None:
         try:
@@ -444,6 +432,7 @@ class Daemon:
         t0 = clock.now()
         self.stats.add_ms("frame_age_at_arrival", (t0 - frame.stamp_s) * 1e3)
         self.stats.frames += 1
+        self.recorder.frame(frame)
         # interpolate the pose at the capture time: wait for the telemetry sample after it (it is
         # usually in flight while the frame arrives) rather than hold the one before
         self.poses.wait_covering(frame.stamp_s, timeout_s=POSE_WAIT_S)
@@ -484,7 +473,6 @@ class Daemon:
             return
         self._frame_seq = item.seq
         frame, T_wb = item.value.frame, item.value.T_world_body
-        T_wc = T_wb @ frame.T_body_cam
         st = self.link.state
         ekf_ok = st.ekf_ok
         t0 = clock.now()
@@ -501,57 +489,20 @@ class Daemon:
         else:
             points = vo.points
         t2 = clock.now()
-        # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
-        # the fit where motion gives no parallax yet (standing still, driving straight at the points)
-        bootstrap = len(points) < cfg.depth.fit.min_points
-        mount_h = self._camera_height_on_ground_m(st)
-        level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
-        mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
-        if mount_h is not None:
-            cm = self.out.costmap.get()
-            if cm is not None:
-                R_bc = frame.T_body_cam[:3, :3]
-                cc = cfg.depth.checks
-                level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.value.level_at)
-                # the body origin sits on the ground (see _camera_height_on_ground_m): the wheels' contact
-                mapped = mapped_ground_points(
-                    frame.intrinsics, R_bc, mount_h, T_wc, cm.value.ground_up_at, T_wb[:3, 3],
-                    usable_at=partial(cm.value.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
-                    lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
-            prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
-                                       pixel_mask=level)
-            points = points.concat(prior)
-        elif bootstrap:
-            # airborne without parallax (hovering): the ground near home as a flat plane under
-            # gravity, a weaker prior (terrain relief), used only until tracks give points again
-            h_home = self._camera_height_above_home_m(st, T_wc)
-            if h_home is not None:
-                points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
-                                            max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-        t3 = clock.now()
-        dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
-              else self.estimator.update(rel, points, T_wc, frame.intrinsics))
-        t4 = clock.now()
-        if rel is None:
-            consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
-        else:
-            consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
-                                                   ground_mask=level, mapped_ground=mapped,
-                                                   **self._rangefinder_args(st, frame))
-            if bootstrap and consensus.verdict is Verdict.HEALTHY:
-                # without points from motion the ground-plane check compares the prior with itself:
-                # not an independent vouch, so slow motion only until parallax gives points
-                consensus = replace(consensus, verdict=Verdict.DEGRADED,
-                                    reasons=consensus.reasons + ("scale from the flat-ground prior only",))
-        t5 = clock.now()
+        cm = self.out.costmap.get()
+        inp = PerceptionInputs(frame, T_wb, rel, points, camera_height_on_ground_m(cfg, st.landed_state), ekf_ok,
+                               self._fresh_rangefinder(st, frame), st.home_ned_m, cm.value if cm is not None else None)
+        res = perceive(cfg, self.estimator, inp)
+        dm, consensus = res.depth, res.consensus
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
+        self.recorder.perception(inp, res, vo is not None, cm.stamp_s if cm is not None else None,
+                                 self.estimator.status)
         self.stats.depth_maps += 1
         self.stats.add_ms("network", (t1 - t0) * 1e3)
         self.stats.add_ms("odometry_wait", (t2 - t1) * 1e3)
-        self.stats.add_ms("ground_prior", (t3 - t2) * 1e3)
-        self.stats.add_ms("depth", (t4 - t3) * 1e3)
-        self.stats.add_ms("scale_checks", (t5 - t4) * 1e3)
+        for name, ms in res.ms.items():
+            self.stats.add_ms(name, ms)
 
     def _mapping_step(self) -> None:
         item = self.out.depth.wait_newer(getattr(self, "_depth_seq", 0), timeout_s=0.5)
@@ -563,35 +514,32 @@ class Daemon:
         if st.position_ned_m is None:
             return
         scale = self.out.scale.get()
-        if scale is not None and scale.stamp_s >= dm.stamp_s and scale.value.verdict is Verdict.FAILED:
-            # depth whose metric scale the checks refute would put obstacles and ground at the wrong
-            # ranges and heights, and the cells it wrote would outlive the failure (the gate holds
-            # meanwhile, on the scale and then on the map's age)
+        goal = self.executor.goal
+        inp = MappingInputs(dm, st.position_ned_m, scale.value if scale is not None else None,
+                            (goal.north_m, goal.east_m) if goal is not None else None,
+                            camera_height_on_ground_m(self.cfg, st.landed_state))
+        res = map_and_plan(self.cfg, self.mapper, self.planner, inp)
+        self.recorder.mapping(inp, res)
+        cm = res.costmap
+        if cm is None:
             self.stats.depth_maps_unmapped += 1
             return
-        t0 = clock.now()
-        cm = self.mapper.update(dm, st.position_ned_m)
-        t1 = clock.now()
         self.out.costmap.put(cm, dm.stamp_s)
         self.blocked_history.mark(cm.grid, ~np.isfinite(cm.cost))
-        self.out.trusted_range_m.put(self._sensing_range_m(dm, st), dm.stamp_s)
-        goal = self.executor.goal
-        if goal is not None:
-            try:
-                res = self.planner.plan(cm, st.position_ned_m, (goal.north_m, goal.east_m), dm.stamp_s)
-                self.out.path.put(res.path, dm.stamp_s)
-                self.stats.plans += 1
-                if dm.stamp_s - self._path_recorded_s >= PATH_RECORD_S:
-                    self._path_recorded_s = dm.stamp_s
-                    self.stats.paths_ne_m.append(np.asarray(res.path.waypoints_ne_m, dtype=np.float64))
-                self._planner_failing = False
-            except PlanningError as e:
-                self.stats.plan_failures += 1
-                self._planner_failing = True
-                log.warning("no path: %s", e)
-        t2 = clock.now()
-        self.stats.add_ms("map_costmap", (t1 - t0) * 1e3)
-        self.stats.add_ms("plan", (t2 - t1) * 1e3)
+        self.out.trusted_range_m.put(res.trusted_range_m, dm.stamp_s)
+        if res.path is not None:
+            self.out.path.put(res.path, dm.stamp_s)
+            self.stats.plans += 1
+            if dm.stamp_s - self._path_recorded_s >= PATH_RECORD_S:
+                self._path_recorded_s = dm.stamp_s
+                self.stats.paths_ne_m.append(np.asarray(res.path.waypoints_ne_m, dtype=np.float64))
+            self._planner_failing = False
+        elif res.plan_error is not None:
+            self.stats.plan_failures += 1
+            self._planner_failing = True
+            log.warning("no path: %s", res.plan_error)
+        for name, ms in res.ms.items():
+            self.stats.add_ms(name, ms)
 
     def _mission_step(self) -> None:
         from mission.executor import CommandKind, MissionInputs
@@ -627,21 +575,6 @@ class Daemon:
             self.executor.report_result(cmd, False, str(e))
 
     # -- the control loop ---------------------------------------------------------------------
-    def _sensing_range_m(self, dm: DepthMap, st: Any) -> float:
-        """The range the speed limit lets the vehicle stop within: where depth is trusted, and for a
-        rover no further than where a ditch ``mapping.negative_obstacle_width_m`` wide is first flagged
-        as hidden ground (a forward camera low over the ground sees one late)."""
-        from companion.mapping.ground import hidden_ground_range_m
-        from companion.planning.setpoints import trusted_range_m
-
-        r = trusted_range_m(dm, self.cfg.planning.trusted_sigma_m)
-        h = self._camera_height_on_ground_m(st) if self.kind == "rover" else None
-        if h is not None:
-            m = self.cfg.mapping
-            r = min(r, hidden_ground_range_m(m.negative_obstacle_width_m, h, m.cloud_stride_px / dm.intrinsics.fy,
-                                             m.hidden_min_gap_m, m.hidden_spacing_factor))
-        return r
-
     def _landing_hover(self, now: float, st: Any, decision: Any) -> Setpoint:
         """Where a copter waiting to land hovers (the goal's ground is what the gate judges then).
 
@@ -694,7 +627,18 @@ class Daemon:
         R = R_from_quat(np.asarray(st.attitude_q_wxyz))
         return math.atan2(R[1, 0], R[0, 0])
 
-    def _gate_inputs(self, now: float, st: Any) -> Any:
+    def _ground_query(self, st: Any) -> tuple[float, float, float] | None:
+        """Where the gate judges a descent: (north_m, east_m, radius_m) of the mapped ground, or None."""
+        g = self.executor.goal
+        if self.executor.hovering_at_goal and g is not None:
+            # waiting to land: the descent the gate judges is the one at the goal, over every spot
+            # the vehicle may touch down on (its footprint anywhere within the landing tolerance)
+            return g.north_m, g.east_m, self.cfg.vehicle.footprint_radius_m + self.executor.land_tolerance_m
+        if st.position_ned_m is not None:
+            return st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m
+        return None
+
+    def _gate_inputs(self, now: float, st: Any, ground_query: tuple[float, float, float] | None) -> Any:
         from companion.safety.gate import GateInputs
 
         depth = self.out.depth.get()
@@ -706,15 +650,7 @@ class Daemon:
         if not cam_health.ok:
             faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
         faults += clock_rate_faults(self.link.clock_rate_ratio(), self.cfg.mavlink)
-        ground = None
-        g = self.executor.goal
-        if self.executor.hovering_at_goal and g is not None:
-            # waiting to land: the descent the gate judges is the one at the goal, over every spot
-            # the vehicle may touch down on (its footprint anywhere within the landing tolerance)
-            ground = self.mapper.ground_below(g.north_m, g.east_m,
-                                            self.cfg.vehicle.footprint_radius_m + self.executor.land_tolerance_m)
-        elif st.position_ned_m is not None:
-            ground = self.mapper.ground_below(st.position_ned_m[0], st.position_ned_m[1], self.cfg.vehicle.footprint_radius_m)
+        ground = self.mapper.ground_below(*ground_query) if ground_query is not None else None
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
         return GateInputs(
             stamp_s=now,
@@ -738,6 +674,7 @@ class Daemon:
         from companion.safety.gate import HoldCommand
 
         self._last_out = out
+        self.recorder.setpoint(out)
         if isinstance(out, HoldCommand):
             self.stats.holds += 1
             if out.setpoint is None:
@@ -762,8 +699,12 @@ class Daemon:
         while not self._stop.is_set():
             now = clock.now()
             st = self.link.state
-            decision = self.gate.update(self._gate_inputs(now, st))
-            for ev in self.gate.pop_events():
+            query = self._ground_query(st)
+            inputs = self._gate_inputs(now, st, query)
+            decision = self.gate.update(inputs)
+            events = self.gate.pop_events()
+            self.recorder.gate_tick(inputs, query, decision, events)
+            for ev in events:
                 self.link.statustext(ev.text, severity=ev.severity)
                 self.stats.gate_events.append({"t_s": now, "text": ev.text, "action": decision.action.value,
                                                "allow_descent": decision.allow_descent, "reasons": list(decision.reasons)})

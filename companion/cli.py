@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("companion.io.inspect", "connect to a MAVLink link or .tlog and report what it provides"),
     "calibrate": ("companion.io.calibrate", "write a camera calibration file from chessboard images"),
     "config": ("companion.config", "print the effective configuration (a file's, or the defaults)"),
+    "replay": ("companion.record.replay", "rerun perception, mapping, planning and the gate on a recording; report differences"),
 }
 # name -> (arguments for `python -m sitl`, one-line help)
 SIM_COMMANDS: dict[str, tuple[list[str], str]] = {

@@ -21,6 +21,7 @@ from companion.io.config import CameraConfig, MavlinkConfig
 from companion.mapping.config import MappingConfig
 from companion.perception.config import DepthConfig
 from companion.planning.config import PlanningConfig
+from companion.record.config import RecordConfig
 from companion.safety.config import SafetyConfig
 from companion.vehicle import VehicleConfig
 from companion.vio.config import VioConfig
@@ -40,6 +41,7 @@ class Config:
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
     planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

@@ -313,3 +313,19 @@ safety:
   descent_min_known_fraction: 0.8
   descent_max_ground_sigma_m: 0.15
   descent_radius_m: 1.0
+record:
+  enabled: false
+  directory: recordings
+  max_file_mb: 256.0
+  max_file_s: 600.0
+  max_files: 20
+  min_free_mb: 1024.0
+  flush_period_s: 1.0
+  queue_mb: 64.0
+  camera: true
+  image_format: jpeg
+  jpeg_quality: 80
+  input_depth: float32
+  depth_map_hz: 1.0
+  costmap_hz: 1.0
+  mavlink: true

@@ -215,6 +215,7 @@ class MavlinkLink:
         self.imu_queue: queue.Queue[ImuSample] = queue.Queue(maxsize=cfg.imu_queue_size)
         self.imu_dropped = 0
         self._imu_listeners: list[Callable[[ImuSample], None]] = []
+        self._frame_listeners: list[Callable[[bytes, float], None]] = []
         self._msg_listeners: dict[str, list[Callable[[dict[str, Any], float], None]]] = {}
         self._statustext_listeners: list[Callable[[StatusText], None]] = []
         self._pose_listeners: list[Callable[[str, float, tuple[float, ...]], None]] = []
@@ -384,6 +385,11 @@ class MavlinkLink:
         ("attitude", quaternion wxyz) sample, stamped on the autopilot's clock mapped to ours (receive thread)."""
         self._pose_listeners.append(fn)
 
+    def add_frame_listener(self, fn: Callable[[bytes, float], None]) -> None:
+        """Call ``fn(frame_bytes, stamp_s)`` for every MAVLink frame received, raw, stamped on our clock
+        (receive thread): what a recording keeps of the link."""
+        self._frame_listeners.append(fn)
+
     def add_statustext_listener(self, fn: Callable[[StatusText], None]) -> None:
         self._statustext_listeners.append(fn)
 
@@ -444,6 +450,8 @@ class MavlinkLink:
         if self._recorder is not None:
             self._recorder.write(msg.get_msgbuf(), float(getattr(msg, "_timestamp", time.time())))
         now = float(msg._timestamp) if self.replay else clock.now()
+        for frame_fn in self._frame_listeners:
+            frame_fn(bytes(msg.get_msgbuf()), now)
         reply: Any = None
         with self._cond:
             tr = self._tracker

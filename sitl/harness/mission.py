@@ -72,11 +72,13 @@ class MissionSpec:
     max_goal_distance_m: float | None = None  # shorten the mission: goal at most this far from the start
     speed_m_s: float | None = None  # override the daemon's cruise speed
     # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}];
-    # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead
+    # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead;
+    # {"at_s": 20, "kill_daemon": true} SIGKILLs the daemon (its monotonic clock then is result["daemon_killed_at_s"])
     faults: list[dict[str, Any]] = field(default_factory=list)
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
     send_odometry: bool = False  # the daemon sends its VIO as ODOMETRY (needs metric "vio"); kept in odometry.npy
     daemon_log_level: str = "INFO"
+    record: bool = False  # the daemon records the run (MCAP) into <report>/recording
 
 
 class OffsetRenderer:
@@ -172,7 +174,7 @@ def shorten_mission(world: Any, max_distance_m: float) -> Any:
     return World(replace(world.spec, goal=Pose2D(n, e)))
 
 
-def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Config:
+def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int, report_dir: Path = Path(".")) -> Config:
     """The daemon's configuration for this mission (everything a user would set for such a vehicle)."""
     base = Config()
     vehicle = replace(base.vehicle, kind=spec.vehicle)
@@ -194,7 +196,8 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     vio = replace(vio_config_for(spec.vehicle, base.vio), source=spec.metric,
                   odometry=replace(base.vio.odometry, send=spec.send_odometry))
     mapping = replace(base.mapping, **spec.mapping_overrides)
-    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping)
+    record = replace(base.record, enabled=spec.record, directory=str(report_dir / "recording")) if spec.record else base.record
+    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping, record=record)
 
 
 def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> dict[str, Any]:
@@ -245,7 +248,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     sim.add_sensor(jsensor)
     sim.start()
     mav_port = _port(sim.endpoints[0])
-    cfg = daemon_config(spec, mav_port, _port(server.uri))
+    cfg = daemon_config(spec, mav_port, _port(server.uri), report_dir)
     cfg_path = report_dir / "daemon_config.yaml"
     cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     from_dict(Config, yaml.safe_load(cfg_path.read_text()))  # what we wrote must load
@@ -258,6 +261,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     t_connected: float | None = None  # wall time at which the daemon connected (simulated time started)
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
+    killed_at_s: float | None = None
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
     try:
@@ -272,7 +276,13 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 reached = judge.reached_goal
                 pos = jsensor.truth_ne_m[-1] if jsensor.truth_ne_m else (start_n, start_e)
             while pending_faults and elapsed >= pending_faults[0]["at_s"]:
-                _apply_fault(pending_faults.pop(0), camera, sim)
+                fault = pending_faults.pop(0)
+                if fault.get("kill_daemon"):
+                    log.warning("injecting fault: SIGKILL of the daemon")
+                    killed_at_s = time.monotonic() * spec.speedup  # the daemon's clock (companion.clock)
+                    proc.kill()
+                else:
+                    _apply_fault(fault, camera, sim)
             if reached and goal_faults:
                 for f in goal_faults:
                     _apply_fault(f, camera, sim)
@@ -342,6 +352,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "unsafe_descents": jsensor.unsafe_descents,
         "landed_at_goal": jsensor.landed_at_goal,
         "daemon_exit_code": proc.returncode,
+        "daemon_killed_at_s": killed_at_s,
         "gate_events": (daemon_summary or {}).get("gate_events", []),
         # what a ground station behind the autopilot was told by the companion
         "statustexts": [{"boot_s": round(t, 2), "severity": sev, "text": text}
@@ -404,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    ap.add_argument("--record", action="store_true",
+                    help="the daemon records the run (MCAP, `companion replay` reruns it) into REPORT/recording")
+    ap.add_argument("--resolution", default="320x240", metavar="WxH", help="camera resolution [px]")
     ap.add_argument("--set-mapping", action="append", default=[], metavar="KEY=VALUE",
                     help="override a mapping setting of the daemon, e.g. sigma_inflation_k=1.0")
     return ap
@@ -413,8 +427,12 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.send_odometry and args.metric != "vio":
         build_parser().error("--send-odometry needs --metric vio (the ekf source's pose is the autopilot's own)")
+    try:
+        width, height = (int(v) for v in args.resolution.lower().split("x"))
+    except ValueError:
+        build_parser().error(f"--resolution must be WIDTHxHEIGHT, got {args.resolution!r}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
-    spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
+    spec = MissionSpec(width=width, height=height, record=args.record, vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,

@@ -1,0 +1,248 @@
+"""The perception and mapping stages as calls on explicit inputs.
+
+The daemon's stage threads gather these inputs from the link, the camera and each other's newest
+outputs, then call :func:`perceive` and :func:`map_and_plan`; ``companion replay`` builds the same
+inputs from a recording and calls the same functions in the recorded order. Nothing here reads a
+link or another stage's mailbox (the clock only to time itself), so the same inputs give the same outputs either way.
+"""
+
+from __future__ import annotations
+
+import math
+
+from dataclasses import dataclass, replace
+from functools import partial
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion import clock
+from companion.errors import CameraError, PlanningError
+from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
+from companion.types import DepthMap, Frame, Path as PlanPath, RelativeDepth, ScaleConsensus, SparsePoints, Verdict
+
+EMULATOR_ATTACHMENT = "emulator_inv_depth"
+ORACLE_ATTACHMENT = "oracle_depth_m"
+
+
+@dataclass(frozen=True)
+class RangefinderReading:
+    """A fresh downward rangefinder reading [m] (the body's down axis, from the body origin)."""
+
+    distance_m: float
+    min_m: float
+    max_m: float
+
+
+@dataclass(frozen=True)
+class PerceptionInputs:
+    """What perception turns one frame into metric depth from.
+
+    ``rel`` the network's relative depth of ``frame`` (None: the oracle, whose true depth rides on the
+    frame); ``points`` the frame's metric points from the odometry (empty when they came too late);
+    ``camera_height_on_ground_m`` set while the vehicle stands on the ground; ``home_ned_m`` the home
+    point (None before the autopilot sends it); ``costmap`` the newest costmap at the time (None
+    before the first).
+    """
+
+    frame: Frame
+    T_world_body: NDArray[np.float64]
+    rel: RelativeDepth | None
+    points: SparsePoints
+    camera_height_on_ground_m: float | None
+    ekf_ok: bool
+    rangefinder: RangefinderReading | None
+    home_ned_m: tuple[float, float, float] | None
+    costmap: Any
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    depth: DepthMap
+    consensus: ScaleConsensus
+    ms: dict[str, float]  # ground_prior, depth, scale_checks [ms]
+
+
+@dataclass(frozen=True)
+class MappingInputs:
+    """What mapping and planning take from one depth map: the vehicle's position then, the newest scale
+    consensus then (None before the first), the goal (None: map only) and the camera's height while the
+    vehicle stands on the ground."""
+
+    depth: DepthMap
+    position_ned_m: tuple[float, float, float]
+    scale: ScaleConsensus | None
+    goal_ne_m: tuple[float, float] | None
+    camera_height_on_ground_m: float | None
+
+
+@dataclass(frozen=True)
+class MappingResult:
+    """``costmap`` None: the depth map was not fused (its scale verdict was "failed"); ``path`` None with
+    ``plan_error`` set: the planner found no route (``plan_error`` None and no path: no goal)."""
+
+    costmap: Any
+    trusted_range_m: float | None
+    path: PlanPath | None
+    plan_error: str | None
+    ms: dict[str, float]  # map_costmap, plan [ms]
+
+
+def oracle_depth_map(frame: Frame, T_world_cam: NDArray[np.float64], max_range_m: float) -> DepthMap:
+    """Simulation upper bound: the simulator's *true* depth, explicitly named ``oracle``."""
+    d = frame.attachments.get(ORACLE_ATTACHMENT)
+    if d is None:
+        raise CameraError(f"frame {frame.frame_no} carries no '{ORACLE_ATTACHMENT}': start the simulator with the oracle attached")
+    d = np.asarray(d, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0) & (d <= max_range_m)
+    depth = np.where(valid, d, np.nan).astype(np.float32)
+    sigma = np.where(valid, 0.01 * d, np.nan).astype(np.float32)
+    return DepthMap(frame.stamp_s, depth, sigma, valid, frame.intrinsics, T_world_cam, "oracle")
+
+
+def camera_height_on_ground_m(cfg: Any, landed_state: str | None) -> float | None:
+    """The camera's height above the ground while the vehicle stands on it (None when airborne or
+    when the mounting puts the camera at or below the body origin, which sits on the ground)."""
+    on_ground = cfg.vehicle.kind == "rover" or landed_state == "on_ground"
+    h = -float(cfg.camera.position_body_m[2])
+    return h if on_ground and h > 0.05 else None
+
+
+def rangefinder_args(rf: RangefinderReading | None, frame: Frame) -> dict[str, Any]:
+    """The downward rangefinder for the scale check (none without a reading): its axis (the body's
+    down axis) and position (the body origin) in the camera frame, its reading and limits."""
+    if rf is None:
+        return {}
+    R_cb = frame.T_body_cam[:3, :3].T
+    return {"rangefinder_m": rf.distance_m, "rangefinder_ray_cam": R_cb @ np.array([0.0, 0.0, 1.0]),
+            "rangefinder_origin_cam_m": -R_cb @ frame.T_body_cam[:3, 3],
+            "rangefinder_limits_m": (rf.min_m, rf.max_m)}
+
+
+def camera_height_above_home_m(home_ned_m: tuple[float, float, float] | None, T_world_cam: NDArray) -> float | None:
+    """Camera height above the home point's level [m] (None without home or outside 0.5-15 m)."""
+    if home_ned_m is None:
+        return None
+    h = float(home_ned_m[2] - T_world_cam[2, 3])
+    return h if 0.5 <= h <= 15.0 else None
+
+
+def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
+    """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
+    scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
+    frame, T_wb, points = inp.frame, inp.T_world_body, inp.points
+    T_wc = T_wb @ frame.T_body_cam
+    t2 = clock.now()
+    # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
+    # the fit where motion gives no parallax yet (standing still, driving straight at the points)
+    bootstrap = len(points) < cfg.depth.fit.min_points
+    mount_h = inp.camera_height_on_ground_m
+    level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
+    mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
+    if mount_h is not None:
+        cm = inp.costmap
+        if cm is not None:
+            R_bc = frame.T_body_cam[:3, :3]
+            cc = cfg.depth.checks
+            level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.level_at)
+            # the body origin sits on the ground (see camera_height_on_ground_m): the wheels' contact
+            mapped = mapped_ground_points(
+                frame.intrinsics, R_bc, mount_h, T_wc, cm.ground_up_at, T_wb[:3, 3],
+                usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
+                lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
+        prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
+                                   pixel_mask=level)
+        points = points.concat(prior)
+    elif bootstrap:
+        # airborne without parallax (hovering): the ground near home as a flat plane under
+        # gravity, a weaker prior (terrain relief), used only until tracks give points again
+        h_home = camera_height_above_home_m(inp.home_ned_m, T_wc)
+        if h_home is not None:
+            points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
+                                        max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
+    t3 = clock.now()
+    rel = inp.rel
+    dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
+          else estimator.update(rel, points, T_wc, frame.intrinsics))
+    t4 = clock.now()
+    if rel is None:
+        consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
+    else:
+        consensus = estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=inp.ekf_ok,
+                                          ground_mask=level, mapped_ground=mapped,
+                                          **rangefinder_args(inp.rangefinder, frame))
+        if bootstrap and consensus.verdict is Verdict.HEALTHY:
+            # without points from motion the ground-plane check compares the prior with itself:
+            # not an independent vouch, so slow motion only until parallax gives points
+            consensus = replace(consensus, verdict=Verdict.DEGRADED,
+                                reasons=consensus.reasons + ("scale from the flat-ground prior only",))
+    t5 = clock.now()
+    return PerceptionResult(dm, consensus, {"ground_prior": (t3 - t2) * 1e3, "depth": (t4 - t3) * 1e3,
+                                            "scale_checks": (t5 - t4) * 1e3})
+
+
+def sensing_range_m(cfg: Any, dm: DepthMap, camera_height_on_ground: float | None) -> float:
+    """The range the speed limit lets the vehicle stop within: where depth is trusted, and for a
+    rover no further than where a ditch ``mapping.negative_obstacle_width_m`` wide is first flagged
+    as hidden ground (a forward camera low over the ground sees one late)."""
+    from companion.mapping.ground import hidden_ground_range_m
+    from companion.planning.setpoints import trusted_range_m
+
+    r = trusted_range_m(dm, cfg.planning.trusted_sigma_m)
+    h = camera_height_on_ground if cfg.vehicle.kind == "rover" else None
+    if h is not None:
+        m = cfg.mapping
+        r = min(r, hidden_ground_range_m(m.negative_obstacle_width_m, h, m.cloud_stride_px / dm.intrinsics.fy,
+                                         m.hidden_min_gap_m, m.hidden_spacing_factor))
+    return r
+
+
+def map_and_plan(cfg: Any, mapper: Any, planner: Any, inp: MappingInputs) -> MappingResult:
+    """Depth map -> elevation map -> traversability -> costmap -> plan (A*) to the goal.
+
+    Depth whose metric scale the checks refute (the newest consensus, of this frame or a later one,
+    says "failed") is not fused: it would put obstacles and ground at the wrong ranges and heights,
+    and the cells it wrote would outlive the failure (the gate holds meanwhile, on the scale and then
+    on the map's age).
+    """
+    dm = inp.depth
+    s = inp.scale
+    if s is not None and s.stamp_s >= dm.stamp_s and s.verdict is Verdict.FAILED:
+        return MappingResult(None, None, None, None, {})
+    t0 = clock.now()
+    cm = mapper.update(dm, inp.position_ned_m)
+    t1 = clock.now()
+    tr = sensing_range_m(cfg, dm, inp.camera_height_on_ground_m)
+    path, err = None, None
+    if inp.goal_ne_m is not None:
+        try:
+            path = planner.plan(cm, inp.position_ned_m, inp.goal_ne_m, dm.stamp_s).path
+        except PlanningError as e:
+            err = str(e)
+    t2 = clock.now()
+    return MappingResult(cm, tr, path, err, {"map_costmap": (t1 - t0) * 1e3, "plan": (t2 - t1) * 1e3})
+
+
+@dataclass
+class StageSet:
+    """The stateful stage objects of one daemon (or one replay), built from its configuration."""
+
+    backend: Any  # a DepthBackend (None: the oracle)
+    estimator: Any  # MetricDepthEstimator
+    mapper: Any  # Mapper
+    planner: Any  # Planner
+    setpoints: Any  # SetpointGenerator
+    gate: Any  # SafetyGate
+
+
+def build_stages(cfg: Any, backend: Any) -> StageSet:
+    from companion.mapping.mapper import Mapper
+    from companion.perception.pipeline import MetricDepthEstimator
+    from companion.planning.planner import Planner
+    from companion.planning.setpoints import SetpointGenerator
+    from companion.safety.gate import SafetyGate
+
+    return StageSet(backend, MetricDepthEstimator(cfg.depth), Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m),
+                    Planner(cfg.planning, cfg.vehicle), SetpointGenerator(cfg.planning, cfg.vehicle),
+                    SafetyGate(cfg.safety, cfg.vehicle))
