@@ -73,7 +73,9 @@ class MissionSpec:
     speed_m_s: float | None = None  # override the daemon's cruise speed
     # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}];
     # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead;
-    # {"at_s": 20, "kill_daemon": true} SIGKILLs the daemon (its monotonic clock then is result["daemon_killed_at_s"])
+    # {"after_motion_s": 5, ...} fires that long after the vehicle first moved (a start-up's length varies
+    # with the machine's load); {"at_s": 20, "kill_daemon": true} SIGKILLs the daemon (its clock then is
+    # result["daemon_killed_at_s"])
     faults: list[dict[str, Any]] = field(default_factory=list)
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
     send_odometry: bool = False  # the daemon sends its VIO as ODOMETRY (needs metric "vio"); kept in odometry.npy
@@ -263,7 +265,18 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     outcome = "timeout"
     killed_at_s: float | None = None
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
+    motion_faults = sorted((f for f in spec.faults if "after_motion_s" in f), key=lambda f: f["after_motion_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
+
+    def fire(fault: dict[str, Any]) -> None:
+        nonlocal killed_at_s
+        if fault.get("kill_daemon"):
+            log.warning("injecting fault: SIGKILL of the daemon")
+            killed_at_s = time.monotonic() * spec.speedup  # the daemon's clock (companion.clock)
+            proc.kill()
+        else:
+            _apply_fault(fault, camera, sim)
+
     try:
         last_print = 0.0
         while True:
@@ -275,14 +288,11 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 collided = judge.collisions > 0
                 reached = judge.reached_goal
                 pos = jsensor.truth_ne_m[-1] if jsensor.truth_ne_m else (start_n, start_e)
+                moved_s = jsensor.first_motion_s
             while pending_faults and elapsed >= pending_faults[0]["at_s"]:
-                fault = pending_faults.pop(0)
-                if fault.get("kill_daemon"):
-                    log.warning("injecting fault: SIGKILL of the daemon")
-                    killed_at_s = time.monotonic() * spec.speedup  # the daemon's clock (companion.clock)
-                    proc.kill()
-                else:
-                    _apply_fault(fault, camera, sim)
+                fire(pending_faults.pop(0))
+            while motion_faults and moved_s is not None and sim.boot_s - moved_s >= motion_faults[0]["after_motion_s"]:
+                fire(motion_faults.pop(0))
             if reached and goal_faults:
                 for f in goal_faults:
                     _apply_fault(f, camera, sim)

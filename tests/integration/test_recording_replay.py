@@ -1,0 +1,93 @@
+"""A recorded simulated mission, replayed: the real daemon (``companion run`` with ``record.enabled``)
+drives the simulated rover, the depth network's emulator jumps in scale mid-mission (the gate must
+hold on it), and the daemon is SIGKILLed mid-run. The recording must read back with mcap's own reader
+to within 2 s of the kill, name Foxglove's schemas, and ``companion replay`` must find the same
+decisions: exactly the same gate action, descent flag and reasons at every recorded control tick
+(replay runs at the ticks' own stamps, so the tolerance is zero, not one control period), the same
+scale verdicts, and the same paths (within 1 mm)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from companion.record.schemas import FOXGLOVE_SCHEMAS
+from sitl.harness.mission import MissionSpec, run_mission
+
+pytestmark = pytest.mark.timeout(300)
+
+FAULT_S = 4.0  # seconds after the rover first moved at which the emulator's scale jumps
+KILL_S = 14.0  # ... and at which the daemon is SIGKILLed
+
+
+@pytest.fixture(scope="module")
+def killed_mission(tmp_path_factory):
+    d = tmp_path_factory.mktemp("recorded")
+    spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=18.0, timeout_s=120.0,
+                       record=True, faults=[{"after_motion_s": FAULT_S, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}},
+                                            {"after_motion_s": KILL_S, "kill_daemon": True}])
+    res = run_mission(spec, d, progress=False)
+    return d, res
+
+
+def test_recording_of_a_killed_daemon_reads_back_to_within_two_seconds_of_the_kill(killed_mission):
+    from mcap.reader import NonSeekingReader
+
+    d, res = killed_mission
+    assert res["daemon_killed_at_s"] is not None and res["daemon_exit_code"] == -9, res["outcome"]
+    files = sorted((d / "recording").glob("companion-*.mcap"))
+    assert files
+    schemas, last_ns, topics = set(), 0, set()
+    with open(files[-1], "rb") as f:
+        try:
+            for schema, channel, msg in NonSeekingReader(f).iter_messages(log_time_order=False):
+                schemas.add(schema.name)
+                topics.add(channel.topic)
+                last_ns = max(last_ns, msg.log_time)
+        except Exception as e:  # noqa: BLE001 - a file cut by the kill ends inside a record, or just after one
+            print(f"the killed file ends in a partial record: {type(e).__name__}: {e}")
+    assert set(FOXGLOVE_SCHEMAS) <= schemas, schemas
+    assert {"/camera/image", "/depth/input", "/perception", "/mapping", "/gate", "/setpoint", "/mavlink"} <= topics
+    from companion.record.reader import RecordingReader
+
+    offset = RecordingReader(files[-1]).clock_offset_s
+    last_s = last_ns * 1e-9 - offset  # the daemon's clock, as the harness read it at the kill
+    assert res["daemon_killed_at_s"] - 2.0 <= last_s <= res["daemon_killed_at_s"], (last_s, res["daemon_killed_at_s"])
+
+
+def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mission, tmp_path):
+    from companion.record.replay import replay_recording
+
+    d, res = killed_mission
+    r = replay_recording(d / "recording")
+    assert r.ticks > 100 and r.frames > 30 and r.maps > 20, r.as_dict()
+    recorded = [(e["stamp_s"], e["recorded"]) for e in r.gate_events if "recorded" in e]
+    replayed = [(e["stamp_s"], e["replayed"]) for e in r.gate_events if "replayed" in e]
+    # the fault did what the mission test says it does: the gate held on the scale
+    from companion.record.reader import RecordingReader
+
+    ticks = [m.data["decision"] for m in RecordingReader(d / "recording").messages(("/gate",))]
+    assert any(t["action"] == "hold" and any("scale" in x for x in t["reasons"]) for t in ticks), recorded
+    assert replayed == recorded
+    assert r.gate_differences == [] and r.verdict_differences == [] and r.mapping_differences == [], r.as_dict()
+    assert r.path_max_deviation_m <= 1e-3
+    # at most the last few events, waiting for inputs the kill cut off
+    assert len(r.not_replayed) <= 3, r.not_replayed
+
+
+def test_replay_command_of_a_recording_cut_mid_file_replays_what_is_complete(killed_mission, tmp_path):
+    d, _ = killed_mission
+    f = sorted((d / "recording").glob("companion-*.mcap"))[0]
+    data = f.read_bytes()
+    cut = tmp_path / "companion-cut-000.mcap"
+    cut.write_bytes(data[: len(data) // 3])
+    out = subprocess.run([sys.executable, "-m", "companion.cli", "replay", str(cut), "--json",
+                          "--report", str(tmp_path / "report")], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rep = json.loads((tmp_path / "report" / "replay.json").read_text())
+    assert rep == json.loads(out.stdout)
+    assert rep["truncated"] is not None and "ends inside a record" in rep["truncated"]
+    assert rep["identical"] and rep["ticks"] > 20, rep
