@@ -324,7 +324,8 @@ LATENCY_STAGES = ("odometry", "network", "metric", "checks", "mapping", "plan", 
 
 def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, seed: int = 1,
                     difficulty: str = "medium", width: int = 640, height: int = 480,
-                    model_input_hw: tuple[int, int] = (308, 406), cache_dir: object = None) -> dict[str, object]:
+                    model_input_hw: tuple[int, int] = (308, 406), cache_dir: object = None,
+                    record_dir: str | None = None, camera_hz: float = 10.0) -> dict[str, object]:
     """Camera-to-setpoint processing latency of one frame through the daemon's own stage code.
 
     A rover drives the forest's shortest path (rendered frames 0.1 m apart; the true pose stands in
@@ -339,6 +340,11 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     its critical path is ``latency_concurrent_ms`` (the larger of the two, then the rest). The daemon adds waits this does not: the telemetry sample after the
     capture (half the position period on average) and the next control tick (half the setpoint
     period); missions measure those too (``latency_ms`` in the daemon summary).
+
+    ``record_dir``: the daemon's recorder (``record.*`` defaults) records every frame into that
+    directory as the daemon's stages would: ``record`` is then the stages' own cost of handing it
+    the data, and ``recorder`` gives its writer thread's CPU per frame and the size of a minute at
+    ``camera_hz`` (without the MAVLink stream and the control ticks, which missions add).
     """
     import cv2
     import numba
@@ -350,19 +356,13 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     from sitl.world import generate_world
 
     from companion.app import EMULATOR_ATTACHMENT, EmulatorBackend, OnnxBackend
-    from companion.errors import PlanningError
-    from companion.mapping.config import MappingConfig
+    from companion.config import Config
     from companion.mapping.mapper import Mapper
-    from companion.perception.config import DepthConfig
-    from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
-    from companion.perception.pipeline import MetricDepthEstimator
-    from companion.planning.config import PlanningConfig
-    from companion.planning.planner import Planner
-    from companion.planning.setpoints import SetpointGenerator, trusted_range_m
+    from companion.record.recorder import Recorder
+    from companion.stages import MappingInputs, PerceptionInputs, build_stages, map_and_plan, perceive
     from companion.types import Frame, Pose
     from companion.vio.config import VioConfig
     from companion.vio.source import MetricOdometry
-    from companion.vehicle import VehicleConfig
 
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
@@ -386,17 +386,20 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     renderer = Renderer(world, K, max_range_m=30.0)
     _, wp = world.shortest_path(resolution_m=0.2)
     T_body_cam = cam.T_body_cam()
-    vehicle = VehicleConfig(kind="rover")
-    mcfg, pcfg, dcfg = MappingConfig(), PlanningConfig(), DepthConfig()
-    estimator = MetricDepthEstimator(replace(dcfg, fit=replace(dcfg.fit, mode=FIT_MODES["rover"])))
+    base = Config()
+    cfg = replace(base, vehicle=replace(base.vehicle, kind="rover"),
+                  depth=replace(base.depth, fit=replace(base.depth.fit, mode=FIT_MODES["rover"])))
+    st = build_stages(cfg, backend)  # the daemon's own stage objects, its map centred on the start
+    st.mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m, float(wp[0][0]), float(wp[0][1]))
     odometry = MetricOdometry(VioConfig(source="ekf"), K, T_body_cam)  # the missions' metric points
     emulator = DepthNetworkEmulator(seed=seed)
     mount_h = -float(T_body_cam[2, 3])
-    mapper = Mapper(mcfg, vehicle, pcfg.clearance_m, float(wp[0][0]), float(wp[0][1]))
-    planner = Planner(pcfg, vehicle)
-    gen = SetpointGenerator(pcfg, vehicle)
     goal = (float(world.goal_ne_m[0]), float(world.goal_ne_m[1]))
-    times: dict[str, list[float]] = {st: [] for st in LATENCY_STAGES}
+    recorder = None
+    if record_dir is not None:
+        recorder = Recorder(replace(cfg.record, enabled=True, directory=record_dir, min_free_mb=0.0), "")
+    stage_names = LATENCY_STAGES + (("record",) if recorder is not None else ())
+    times: dict[str, list[float]] = {name: [] for name in stage_names}
     totals: list[float] = []
     concurrent: list[float] = []
     setpoints = 0
@@ -417,37 +420,45 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
         rel = backend.infer(frame)
         t.append(time.perf_counter())
         # as the daemon: the prior and the ground-plane check against the latest costmap
-        level = None if cm is None else level_ground_mask(K, T_body_cam[:3, :3], mount_h, T_wc, cm.level_at)
-        points = vo.points.concat(flat_ground_points(K, T_body_cam[:3, :3], mount_h, stamp, pixel_mask=level))
-        dm = estimator.update(rel, points, T_wc, K)
-        t.append(time.perf_counter())
-        mapped = None if cm is None else mapped_ground_points(
-            K, T_body_cam[:3, :3], mount_h, T_wc, cm.ground_up_at, T_wb[:3, 3],
-            usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),
-            lower_fraction=dcfg.checks.ground_region_rows, stride_px=dcfg.checks.ground_stride_px)
-        estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=True, ground_mask=level, mapped_ground=mapped)
-        t.append(time.perf_counter())
-        cm = mapper.update(dm, pos)
-        t.append(time.perf_counter())
-        try:
-            path = planner.plan(cm, pos, goal, stamp).path
-        except PlanningError:
-            path = None
-        t.append(time.perf_counter())
+        inp = PerceptionInputs(frame, T_wb, rel, vo.points, mount_h, True, None, None, cm)
+        res = perceive(cfg, st.estimator, inp)
+        t.append(t[-1] + (res.ms["ground_prior"] + res.ms["depth"]) * 1e-3)  # metric
+        t.append(time.perf_counter())  # checks
+        minp = MappingInputs(res.depth, pos, res.consensus, goal, mount_h)
+        mres = map_and_plan(cfg, st.mapper, st.planner, minp)
+        if mres.costmap is not None:
+            cm = mres.costmap
+        t.append(t[-1] + mres.ms.get("map_costmap", 0.0) * 1e-3)  # mapping
+        t.append(time.perf_counter())  # plan
+        path = mres.path
         if path is not None:
-            gen.step(path, pos, stamp, trusted_range_m(dm, pcfg.trusted_sigma_m), yaw, costmap=cm)
+            st.setpoints.step(path, pos, stamp, mres.trusted_range_m, yaw, costmap=cm)
         t.append(time.perf_counter())
+        if recorder is not None:  # what the daemon's stage threads hand the recorder for this frame
+            recorder.frame(frame)
+            recorder.perception(inp, res, True, cm.stamp_s if cm is not None else None, st.estimator.status)
+            recorder.mapping(minp, mres)
+            t.append(time.perf_counter())
         if k >= warmup:
-            for st, a, b in zip(LATENCY_STAGES, t[:-1], t[1:]):
-                times[st].append((b - a) * 1e3)
+            for name, a, b in zip(stage_names, t[:-1], t[1:]):
+                times[name].append((b - a) * 1e3)
             totals.append((t[-1] - t[0]) * 1e3)
             concurrent.append((max(t[1] - t[0], t[2] - t[1]) + t[-1] - t[2]) * 1e3)
             setpoints += int(path is not None)
+    rec_out: dict[str, object] = {}
+    if recorder is not None:
+        recorder.close()
+        n = warmup + frames
+        rec_out = {"writer_cpu_ms_per_frame": round(1e3 * recorder.writer_cpu_s / n, 2),
+                   "bytes_per_frame": round(recorder.bytes_written / n),
+                   "mb_per_min": round(recorder.bytes_written / n * camera_hz * 60 / 2**20, 1),
+                   "camera_hz": camera_hz, "input_depth": cfg.record.input_depth, "dropped": recorder.dropped}
     return {"depth": depth, "note": note, "resolution": f"{width}x{height}", "frames": frames, "setpoints": setpoints,
+            **({"recorder": rec_out} if rec_out else {}),
             "latency_ms": round(statistics.median(totals), 1),
             "latency_p90_ms": round(float(np.percentile(totals, 90)), 1),
             "latency_concurrent_ms": round(statistics.median(concurrent), 1),
-            "stages_ms": {st: round(statistics.median(v), 2) for st, v in times.items()}}
+            "stages_ms": {name: round(statistics.median(v), 2) for name, v in times.items()}}
 
 
 def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
@@ -598,7 +609,14 @@ def main(argv: list[str]) -> int:
                     help="depth of the kinematic missions: true depth, or the emulator through scale recovery")
     ap.add_argument("--no-edge-mask", action="store_true", help="kinematic missions: ablate the depth-edge mask")
     ap.add_argument("--no-smoothing", action="store_true", help="kinematic missions: ablate the temporal scale filter")
+    ap.add_argument("--resolution", default="640x480", metavar="WxH", help="camera resolution of the latency chain")
+    ap.add_argument("--record", metavar="DIR", default=None,
+                    help="also time the emulator chain with the daemon's recorder on, recording into DIR")
     a = ap.parse_args(argv)
+    try:
+        width, height = (int(v) for v in a.resolution.lower().split("x"))
+    except ValueError:
+        ap.error(f"--resolution must be WIDTHxHEIGHT, got {a.resolution!r}")
     if a.kinematic_seeds:
         overrides = {"edge_mask": not a.no_edge_mask, "smoothing": not a.no_smoothing}
         runs = [kinematic_loop(s, a.vehicle, a.difficulty, max_step_m=a.max_step_m, depth=a.loop_depth,
@@ -622,11 +640,15 @@ def main(argv: list[str]) -> int:
     if a.latency_frames > 0:
         from companion.errors import CompanionError
 
-        for src in ("emulator", "dav2-small"):
+        runs = [("emulator", "emulator", None), ("dav2-small", "dav2-small", None)]
+        if a.record is not None:
+            runs.insert(1, ("emulator+record", "emulator", a.record))
+        for name, src, rec_dir in runs:
             try:
-                latency[src] = measure_latency(src, a.latency_frames, seed=a.seed, difficulty=a.difficulty)
+                latency[name] = measure_latency(src, a.latency_frames, seed=a.seed, difficulty=a.difficulty,
+                                                width=width, height=height, record_dir=rec_dir)
             except (CompanionError, ImportError) as e:  # no renderer, or no network without the bench extra
-                latency[src] = {"depth": src, "latency_ms": None, "note": str(e)}
+                latency[name] = {"depth": src, "latency_ms": None, "note": str(e)}
     out = {**r.to_dict(), "latency_ms": {k: v["latency_ms"] for k, v in latency.items()}, "latency": latency}
     if a.json:
         print(json.dumps(out, indent=2))
@@ -643,4 +665,6 @@ def main(argv: list[str]) -> int:
                   f"{v.get('latency_concurrent_ms')} ms with the odometry beside the network ({v['note']})")
             if v.get("stages_ms"):
                 print("    " + ", ".join(f"{k} {ms:.1f}" for k, ms in v["stages_ms"].items()) + " ms")
+            if v.get("recorder"):
+                print(f"    recorder: {v['recorder']}")
     return 0
