@@ -18,7 +18,7 @@ from typing import Any, Iterator
 import yaml
 
 from companion.config import Config, from_dict
-from companion.errors import CompanionError
+from companion.errors import CompanionError, ConfigError
 from companion.record.recorder import FILE_PREFIX
 from companion.record.schemas import METADATA_NAME
 
@@ -53,15 +53,29 @@ def recording_files(path: str | Path) -> list[Path]:
 
 
 class RecordingReader:
-    """Reads a recording's files in order (``topics``: only these channels)."""
+    """Reads a recording's files in order; ``overrides`` (dotted key -> value, e.g.
+    ``{"safety.min_hold_s": 1.0}``) change the recorded configuration (ConfigError on a bad key)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, overrides: dict[str, Any] | None = None) -> None:
         self.files = recording_files(path)
         self.truncated: str | None = None  # where a file ended inside a record
         meta = self._metadata(self.files[0])
         try:
-            self.config: Config = from_dict(Config, yaml.safe_load(meta["config_yaml"]), path=f"{self.files[0]} config")
+            data = yaml.safe_load(meta["config_yaml"])
+            for key, value in (overrides or {}).items():
+                node = data
+                *parents, leaf = key.split(".")
+                for k in parents:
+                    if not isinstance(node.get(k), dict):
+                        raise ConfigError(f"--set {key}: no section {k!r} in the configuration")
+                    node = node[k]
+                if leaf not in node:
+                    raise ConfigError(f"--set {key}: no key {leaf!r} in {'.'.join(parents) or 'the configuration'}")
+                node[leaf] = value
+            self.config: Config = from_dict(Config, data, path=f"{self.files[0]} config")
             self.clock_offset_s = float(meta["clock_offset_s"])
+        except ConfigError:
+            raise
         except (KeyError, ValueError, yaml.YAMLError, CompanionError) as e:
             raise RecordingError(f"{self.files[0]}: its configuration metadata is unreadable: {e}") from e
 

@@ -197,7 +197,9 @@ class Recorder:
         """The gate-filtered output of a control tick: a setpoint, or a hold (with its setpoint, if any)."""
         if not self.active:
             return
-        hold = hasattr(out, "reasons") and hasattr(out, "mode")
+        from companion.safety.gate import HoldCommand
+
+        hold = isinstance(out, HoldCommand)
         sp = out.setpoint if hold else out
         msg = {"stamp_s": out.stamp_s, "kind": "hold" if hold else "setpoint", "setpoint": encode(sp),
                "mode": out.mode if hold else None, "reasons": list(out.reasons) if hold else []}

@@ -36,8 +36,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
-from companion.errors import CompanionError
+from companion.errors import CompanionError, ConfigError
 from companion.record.reader import RecordedMessage, RecordingError, RecordingReader
 from companion.record.schemas import decode, decode_float, unb64
 
@@ -289,9 +290,11 @@ class Replay:
             del store[min(store)]
 
 
-def replay_recording(path: str | Path, from_s: float | None = None) -> ReplayReport:
-    """Replay the recording at ``path`` (a file or a directory of one session's files)."""
-    reader = RecordingReader(path)
+def replay_recording(path: str | Path, from_s: float | None = None,
+                     overrides: dict[str, Any] | None = None) -> ReplayReport:
+    """Replay the recording at ``path`` (a file or a directory of one session's files), with its
+    configuration changed by ``overrides`` (dotted key -> value) if given."""
+    reader = RecordingReader(path, overrides)
     if reader.config.record.input_depth == "off":
         raise RecordingError(f"{reader.files[0]}: recorded with record.input_depth 'off': perception cannot be rerun")
     rp = Replay(reader, from_s)
@@ -334,6 +337,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--from", dest="from_s", type=float, default=None, metavar="T",
                     help="start T seconds after the recording's first event, the stages empty then (as a daemon "
                          "started at T: the scale filter and the map rebuild, so early decisions may differ)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="replay with this configuration key changed, e.g. safety.min_hold_s=1.0 (repeatable): "
+                         "what the changed stages would have decided in the recorded situation")
     ap.add_argument("--report", type=Path, help="write replay.json (every difference, both sides) here")
     ap.add_argument("--json", action="store_true", help="print the report as JSON")
     ap.add_argument("--log-level", default="ERROR", help="the stages' own log (WARNING: the gate's decision changes)")
@@ -344,7 +350,13 @@ def main(argv: list[str]) -> int:
         print("companion replay: --from must be >= 0 s", file=sys.stderr)
         return 2
     try:
-        r = replay_recording(args.recording, args.from_s)
+        overrides = {}
+        for kv in args.set:
+            key, sep, value = kv.partition("=")
+            if not sep or not key:
+                raise ConfigError(f"--set needs KEY=VALUE, got {kv!r}")
+            overrides[key] = yaml.safe_load(value)
+        r = replay_recording(args.recording, args.from_s, overrides)
     except CompanionError as e:
         print(f"companion replay: {e}", file=sys.stderr)
         return 2

@@ -78,6 +78,20 @@ def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mi
     assert len(r.not_replayed) <= 3, r.not_replayed
 
 
+
+def test_replay_with_a_changed_configuration_finds_the_decisions_it_changes(killed_mission):
+    """Replay reruns the stages, it does not copy the recorded decisions: a gate that needs three times
+    the good ticks to release a hold, and a fit that also estimates the shift, decide otherwise."""
+    from companion.record.replay import replay_recording
+
+    d, _ = killed_mission
+    r = replay_recording(d / "recording", overrides={"safety.good_ticks_to_release": 30,
+                                                     "depth.fit.mode": "scale_shift"})
+    later = [g for g in r.gate_differences if g["recorded"]["action"] != "hold" and g["replayed"]["action"] == "hold"]
+    assert later, r.gate_differences[:5]
+    assert r.scale_max_rel_difference > 1e-3
+
+
 def test_replay_command_of_a_recording_cut_mid_file_replays_what_is_complete(killed_mission, tmp_path):
     d, _ = killed_mission
     f = sorted((d / "recording").glob("companion-*.mcap"))[0]

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.config import load_config
+from companion.config import Config, dump_config, load_config
 from companion.errors import ConfigError
 from companion.record.config import RecordConfig
 from companion.record.reader import RecordingError, RecordingReader
@@ -145,7 +145,7 @@ def test_replay_of_garbage_or_a_cut_header_is_a_clear_error_exit_2(tmp_path):
     r = _replay_cli(str(garbage))
     assert r.returncode == 2 and "not an MCAP file" in r.stderr and "Traceback" not in r.stderr, r.stderr
     # a real recording cut inside its header records, before the configuration
-    rec = Recorder(RecordConfig(enabled=True, directory=str(tmp_path / "rec"), min_free_mb=0.0), "vehicle: {}\n")
+    rec = Recorder(RecordConfig(enabled=True, directory=str(tmp_path / "rec"), min_free_mb=0.0), dump_config(Config()))
     rec.mavlink(b"\xfd" * 20, 1.0)
     rec.close()
     cut = tmp_path / "cut.mcap"
@@ -155,6 +155,10 @@ def test_replay_of_garbage_or_a_cut_header_is_a_clear_error_exit_2(tmp_path):
     # a recording with no stage events in it (the daemon never processed a frame)
     r = _replay_cli(str(rec.files[0]))
     assert r.returncode == 2 and "no recorded events" in r.stderr, r.stderr
+    r = _replay_cli(str(rec.files[0]), "--set", "safety.min_hold_secs=1")
+    assert r.returncode == 2 and "no key 'min_hold_secs' in safety" in r.stderr, r.stderr
+    r = _replay_cli(str(rec.files[0]), "--set", "safety.min_hold_s=soon")
+    assert r.returncode == 2 and "min_hold_s: must be a number" in r.stderr, r.stderr
     r = _replay_cli(str(tmp_path / "missing"))
     assert r.returncode == 2 and "no such recording" in r.stderr
     with pytest.raises(RecordingError, match="no companion-"):
