@@ -55,7 +55,6 @@ from companion.record.recorder import Recorder
 from companion.runtime import Latest, Recent, Stage, sd_notify
 from companion.stages import (
     EMULATOR_ATTACHMENT,
-    ORACLE_ATTACHMENT,
     MappingInputs,
     PerceptionInputs,
     RangefinderReading,

@@ -19,8 +19,8 @@ from sitl.harness.mission import MissionSpec, run_mission
 
 pytestmark = pytest.mark.timeout(300)
 
-FAULT_S = 4.0  # seconds after the rover first moved at which the emulator's scale jumps
-KILL_S = 14.0  # ... and at which the daemon is SIGKILLed
+FAULT_S = 3.0  # seconds after the rover first moved at which the emulator's scale jumps
+KILL_S = 35.0  # mission seconds at which the daemon is SIGKILLed
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def killed_mission(tmp_path_factory):
     d = tmp_path_factory.mktemp("recorded")
     spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=18.0, timeout_s=120.0,
                        record=True, faults=[{"after_motion_s": FAULT_S, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}},
-                                            {"after_motion_s": KILL_S, "kill_daemon": True}])
+                                            {"at_s": KILL_S, "kill_daemon": True}])
     res = run_mission(spec, d, progress=False)
     return d, res
 
@@ -80,15 +80,16 @@ def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mi
 
 
 def test_replay_with_a_changed_configuration_finds_the_decisions_it_changes(killed_mission):
-    """Replay reruns the stages, it does not copy the recorded decisions: a gate that needs three times
-    the good ticks to release a hold, and a fit that also estimates the shift, decide otherwise."""
+    """Replay reruns the stages, it does not copy the recorded decisions: a gate that asks for a faster
+    IMU than the autopilot sends, and a fit that also estimates the shift, decide otherwise."""
     from companion.record.replay import replay_recording
 
     d, _ = killed_mission
-    r = replay_recording(d / "recording", overrides={"safety.good_ticks_to_release": 30,
-                                                     "depth.fit.mode": "scale_shift"})
-    later = [g for g in r.gate_differences if g["recorded"]["action"] != "hold" and g["replayed"]["action"] == "hold"]
-    assert later, r.gate_differences[:5]
+    r = replay_recording(d / "recording", overrides={"safety.imu_min_rate_hz": 1000.0, "depth.fit.mode": "scale_shift"})
+    imu = [g for g in r.gate_differences if any(x.startswith("IMU") for x in g["replayed"]["reasons"])
+           and not any(x.startswith("IMU") for x in g["recorded"]["reasons"])]
+    assert len(imu) > 0.5 * r.ticks, r.gate_differences[:5]
+    assert all(g["replayed"]["action"] == "hold" for g in imu)
     assert r.scale_max_rel_difference > 1e-3
 
 
