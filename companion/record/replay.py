@@ -126,33 +126,40 @@ class Replay:
         self.costmaps: dict[float, Any] = {}
         self.mapped: set[float] = set()
         self.last_perception_s = -math.inf
+        self.first_frame_s: float | None = None  # the first frame perception reruns
         self._zero_images: dict[tuple[int, int], np.ndarray] = {}
 
     # -- readiness -----------------------------------------------------------------------------------
     def _before_start(self, stamp: float | None) -> bool:
         return stamp is not None and self.start_s is not None and stamp < self.start_s
 
+    def _gone(self, stamp: float) -> bool:
+        """A frame's output that this replay will never have: before ``--from``, or older than the
+        first frame it replays (a later file of a session, replayed alone); judged as missing."""
+        return self._before_start(stamp) or (self.first_frame_s is not None and stamp < self.first_frame_s)
+
     @property
     def start_s(self) -> float | None:
-        if self.t0 is None:
+        """Events stamped before this are skipped (``--from``; None: nothing is)."""
+        if self.t0 is None or self.from_s is None:
             return None
-        return self.t0 + (self.from_s or 0.0)
+        return self.t0 + self.from_s
 
     def _ready(self, m: RecordedMessage) -> bool:
         d = m.data
         if m.topic == "/perception":
             s = d["stamp_s"]
             c = d["costmap_stamp_s"]
-            return (s in self.points and (s in self.input_depth or self.cfg.record.input_depth == "off")
-                    and (c is None or c in self.costmaps or self._before_start(c)))
+            return (s in self.points and s in self.input_depth
+                    and (c is None or c in self.costmaps or self._gone(c)))
         if m.topic == "/mapping":
             s, sc = d["stamp_s"], d["scale_stamp_s"]
-            return s in self.depth_maps and (sc is None or sc in self.consensus or self._before_start(sc))
+            return s in self.depth_maps and (sc is None or sc in self.consensus or self._gone(sc))
         scale = d["inputs"].get("scale")
         sc = scale["stamp_s"] if scale else None
         mp = d["inputs"].get("map_stamp_s")
-        return ((sc is None or sc in self.consensus or self._before_start(sc) or sc <= self.last_perception_s)
-                and (mp is None or mp in self.mapped or self._before_start(mp)))
+        return ((sc is None or sc in self.consensus or self._gone(sc) or sc <= self.last_perception_s)
+                and (mp is None or mp in self.mapped or self._gone(mp)))
 
     def feed(self, m: RecordedMessage) -> None:
         d = m.data
@@ -166,6 +173,8 @@ class Replay:
         elif m.topic == "/depth/input":
             self.input_depth[stamp] = (_image(d), d.get("kind", "relative_inverse"))
         elif m.topic in EVENT_TOPICS:
+            if m.topic == "/perception" and self.first_frame_s is None:
+                self.first_frame_s = stamp
             self.pending.append(m)
         self._drain()
 

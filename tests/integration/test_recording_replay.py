@@ -33,6 +33,13 @@ def killed_mission(tmp_path_factory):
     return d, res
 
 
+@pytest.fixture(scope="module")
+def replayed(killed_mission):
+    from companion.record.replay import replay_recording
+
+    return replay_recording(killed_mission[0] / "recording")
+
+
 def test_recording_of_a_killed_daemon_reads_back_to_within_two_seconds_of_the_kill(killed_mission):
     from mcap.reader import NonSeekingReader
 
@@ -58,11 +65,9 @@ def test_recording_of_a_killed_daemon_reads_back_to_within_two_seconds_of_the_ki
     assert res["daemon_killed_at_s"] - 2.0 <= last_s <= res["daemon_killed_at_s"], (last_s, res["daemon_killed_at_s"])
 
 
-def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mission, tmp_path):
-    from companion.record.replay import replay_recording
-
-    d, res = killed_mission
-    r = replay_recording(d / "recording")
+def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mission, replayed):
+    d, _ = killed_mission
+    r = replayed
     assert r.ticks > 100 and r.frames > 30 and r.maps > 20, r.as_dict()
     recorded = [(e["stamp_s"], e["recorded"]) for e in r.gate_events if "recorded" in e]
     replayed = [(e["stamp_s"], e["replayed"]) for e in r.gate_events if "replayed" in e]
@@ -80,16 +85,17 @@ def test_replay_of_the_recorded_scale_failure_makes_the_same_decisions(killed_mi
 
 
 def test_replay_with_a_changed_configuration_finds_the_decisions_it_changes(killed_mission):
-    """Replay reruns the stages, it does not copy the recorded decisions: a gate that asks for a faster
-    IMU than the autopilot sends, and a fit that also estimates the shift, decide otherwise."""
+    """Replay reruns the stages, it does not copy the recorded decisions: a gate that calls the link
+    silent after 10 ms (heartbeats come once a second), and a fit that also estimates the shift,
+    decide otherwise."""
     from companion.record.replay import replay_recording
 
     d, _ = killed_mission
-    r = replay_recording(d / "recording", overrides={"safety.imu_min_rate_hz": 1000.0, "depth.fit.mode": "scale_shift"})
-    imu = [g for g in r.gate_differences if any(x.startswith("IMU") for x in g["replayed"]["reasons"])
-           and not any(x.startswith("IMU") for x in g["recorded"]["reasons"])]
-    assert len(imu) > 0.5 * r.ticks, r.gate_differences[:5]
-    assert all(g["replayed"]["action"] == "hold" for g in imu)
+    r = replay_recording(d / "recording", overrides={"safety.link_max_silence_s": 0.01, "depth.fit.mode": "scale_shift"})
+    silent = [g for g in r.gate_differences if any(x.startswith("link silent") for x in g["replayed"]["reasons"])
+              and not any(x.startswith("link silent") for x in g["recorded"]["reasons"])]
+    assert len(silent) > 0.5 * r.ticks, r.gate_differences[:5]
+    assert all(g["replayed"]["action"] == "hold" for g in silent)
     assert r.scale_max_rel_difference > 1e-3
 
 
@@ -106,3 +112,13 @@ def test_replay_command_of_a_recording_cut_mid_file_replays_what_is_complete(kil
     assert rep == json.loads(out.stdout)
     assert rep["truncated"] is not None and "ends inside a record" in rep["truncated"]
     assert rep["identical"] and rep["ticks"] > 20, rep
+
+
+def test_replay_from_a_later_time_starts_there_with_empty_stages(killed_mission, replayed):
+    from companion.record.replay import replay_recording
+
+    d, _ = killed_mission
+    full = replayed
+    late = replay_recording(d / "recording", from_s=15.0)
+    assert late.span_s[0] >= full.span_s[0] + 15.0 and late.span_s[1] == full.span_s[1]
+    assert 0 < late.ticks < full.ticks and 0 < late.frames < full.frames
