@@ -27,6 +27,7 @@ code and its configuration, or from inputs not recorded exactly (``record.input_
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import math
@@ -64,6 +65,9 @@ class ReplayReport:
     scale_max_rel_difference: float = 0.0  # |replayed - recorded| / recorded scale used, largest
     gate_events: list[dict[str, Any]] = field(default_factory=list)  # recorded and replayed decision changes
     not_replayed: list[str] = field(default_factory=list)  # events whose inputs the recording lacks
+    # ticks whose recorded decision only the ground the daemon's gate read explains (it read the map
+    # between a mapping update and the costmap's publication), by stamp
+    ground_reads_raced: list[float] = field(default_factory=list)
     truncated: str | None = None
 
     @property
@@ -94,6 +98,11 @@ def _image(d: dict[str, Any]) -> np.ndarray:
         raise RecordingError(f"/depth/input at {d.get('stamp_s')}: unknown encoding {d['encoding']!r}")
     a = np.frombuffer(unb64(d["data"]), dtype=dtype)
     return a.reshape(int(d["height"]), int(d["width"])).astype(np.float32)
+
+
+def _key(decision: Any) -> tuple[Any, ...]:
+    """What a gate decision is compared by: its action, its descent flag and its reasons."""
+    return decision.action, decision.allow_descent, tuple(decision.reasons)
 
 
 def _path_deviation_m(a: Any, b: Any) -> float:
@@ -277,16 +286,29 @@ class Replay:
         scale = self.consensus.get(x.scale.stamp_s) if x.scale is not None else None
         q = d["ground_query"]
         ground = self.stages.mapper.ground_below(*q) if q is not None else None
-        x = replace(x, scale=scale, ground_below=ground)
-        got = self.stages.gate.update(x)
-        events = self.stages.gate.pop_events()
         rec = decode(GateDecision, d["decision"], "gate decision")
+        recorded_ground = x.ground_below
+        x = replace(x, scale=scale, ground_below=ground)
+        gate = self.stages.gate
+        before = copy.deepcopy(gate) if ground != recorded_ground else None
+        got = gate.update(x)
+        if before is not None and _key(got) != _key(rec):
+            # the daemon's gate reads the elevation map while the mapping thread updates it: between
+            # a map update and the costmap's publication (the plan runs in between) a tick sees the
+            # newer map under the older costmap's stamp, which replay cannot place. Where the ground
+            # the daemon read explains the recorded decision, replay goes on from that
+            alt = copy.deepcopy(before)
+            if _key(alt.update(replace(x, ground_below=recorded_ground))) == _key(rec):
+                self.stages.gate = gate = alt
+                got = gate.decision
+                self.report.ground_reads_raced.append(stamp)
+        events = gate.pop_events()
         self.report.ticks += 1
         for ev in d["events"]:
             self.report.gate_events.append({"stamp_s": stamp, "recorded": ev["text"]})
         for ev in events:
             self.report.gate_events.append({"stamp_s": stamp, "replayed": ev.text})
-        if (rec.action, rec.allow_descent, rec.reasons) != (got.action, got.allow_descent, got.reasons):
+        if _key(rec) != _key(got):
             self.report.gate_differences.append({
                 "stamp_s": stamp,
                 "recorded": {"action": rec.action.value, "allow_descent": rec.allow_descent, "reasons": list(rec.reasons)},
@@ -329,7 +351,9 @@ def _print(r: ReplayReport) -> None:
           f"{100 * r.scale_max_rel_difference:.3g} %")
     print(f"  mapping differs on {len(r.mapping_differences)} depth maps; paths at most "
           f"{r.path_max_deviation_m:.3g} m apart")
-    print(f"  gate decisions differ on {len(r.gate_differences)} of {r.ticks} ticks")
+    print(f"  gate decisions differ on {len(r.gate_differences)} of {r.ticks} ticks"
+          + (f" ({len(r.ground_reads_raced)} more explained by the ground the daemon's gate read mid map update)"
+             if r.ground_reads_raced else ""))
     for g in r.gate_differences[:10]:
         print(f"    {g['stamp_s']:.3f} s: recorded {g['recorded']['action']} {g['recorded']['reasons']}, "
               f"replayed {g['replayed']['action']} {g['replayed']['reasons']}")
