@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("companion.io.calibrate", "write a camera calibration file from chessboard images"),
     "config": ("companion.config", "print the effective configuration (a file's, or the defaults)"),
     "preflight": ("companion.preflight.cli", "check link, IMU, EKF, TIMESYNC, camera, model, mounting, disk and clock before a flight"),
+    "replay": ("companion.record.replay", "rerun perception, mapping, planning and the gate on a recording; report differences"),
 }
 # name -> (arguments for `python -m sitl`, one-line help)
 SIM_COMMANDS: dict[str, tuple[list[str], str]] = {

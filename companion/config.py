@@ -23,6 +23,7 @@ from companion.mapping.config import MappingConfig
 from companion.perception.config import DepthConfig
 from companion.planning.config import PlanningConfig
 from companion.preflight.config import PreflightConfig
+from companion.record.config import RecordConfig
 from companion.safety.config import SafetyConfig
 from companion.vehicle import VehicleConfig
 from companion.vio.config import VioConfig
@@ -43,6 +44,7 @@ class Config:
     planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     preflight: PreflightConfig = dataclasses.field(default_factory=PreflightConfig)
+    record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

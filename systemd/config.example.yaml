@@ -326,3 +326,19 @@ preflight:
   extrinsics_min_ground_fraction: 0.5
   recording_dir: ''
   min_free_disk_mb: 1024.0
+record:
+  enabled: false
+  directory: recordings
+  max_file_mb: 256.0
+  max_file_s: 600.0
+  max_files: 20
+  min_free_mb: 1024.0
+  flush_period_s: 1.0
+  queue_mb: 64.0
+  camera: true
+  image_format: jpeg
+  jpeg_quality: 80
+  input_depth: float32
+  depth_map_hz: 1.0
+  costmap_hz: 1.0
+  mavlink: true
