@@ -158,6 +158,11 @@ class Autopilot:
         self.history.append((self.boot_s, kind, payload))
 
     @property
+    def mode_name(self) -> str:
+        """The mode as the autopilot names it (a PX4 flavour names its own modes)."""
+        return self.mode
+
+    @property
     def custom_mode(self) -> int:
         return self.modes[self.mode]
 

@@ -34,6 +34,10 @@ def _control(text: str) -> tuple[str, int]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sitl vehicle", description="A simulated MAVLink vehicle that behaves like ArduPilot.")
     p.add_argument("--vehicle", choices=("rover", "copter"), default="copter")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="whose protocol the vehicle speaks (px4: a copter only)")
+    p.add_argument("--px4-streams", choices=("onboard", "normal"), default="onboard",
+                   help="PX4: default streams of a MAVLink instance in this mode (onboard: the companion port)")
     p.add_argument("--mavlink", action="append", metavar="ENDPOINT",
                    help="tcpin:HOST:PORT, udpout:HOST:PORT or udpin:HOST:PORT; repeat for several (default tcpin:127.0.0.1:5760)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time factor")
@@ -51,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = SimulatorConfig(vehicle=args.vehicle, endpoints=args.mavlink or ["tcpin:127.0.0.1:5760"], speedup=args.speedup, lockstep=args.lockstep,
+    cfg = SimulatorConfig(vehicle=args.vehicle, autopilot=args.autopilot, px4_streams=args.px4_streams, endpoints=args.mavlink or ["tcpin:127.0.0.1:5760"], speedup=args.speedup, lockstep=args.lockstep,
                           seed=args.seed, home=args.home, ekf_delay_s=args.ekf_delay_s, control=args.control, yaw_deg=args.yaw_deg,
                           wait_for_client=args.wait_for_client)
     try:

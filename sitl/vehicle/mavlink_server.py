@@ -87,7 +87,7 @@ class MavlinkServer:
         self.mission = MissionProtocol(self._send_named, self._home_item)
         self.vehicle = sim.config.vehicle
         self.mav_type = mavlink.MAV_TYPE_QUADROTOR if self.vehicle == "copter" else mavlink.MAV_TYPE_GROUND_ROVER
-        self.loop_rate_hz = self.params.get("SCHED_LOOP_RATE")
+        self.loop_rate_hz = self._loop_rate_hz()
         self.ignored = 0  # messages dropped as foreign, malformed or out of range
         # STATUSTEXTs other systems/components sent us (a companion's reasons), as a ground station
         # routed through the autopilot would see them: (boot_s, severity, text), bounded
@@ -110,8 +110,12 @@ class MavlinkServer:
     def on_new_link(self, link: Link) -> None:
         link.streams = self.default_streams()
 
+    def _loop_rate_hz(self) -> float:
+        """The main loop rate that caps stream rates at 0.8x (ArduPilot's SCHED_LOOP_RATE)."""
+        return self.params.get("SCHED_LOOP_RATE")
+
     def reboot(self) -> None:
-        self.loop_rate_hz = self.params.get("SCHED_LOOP_RATE")
+        self.loop_rate_hz = self._loop_rate_hz()
         for lk in self._links():
             lk.streams = self.default_streams()
 

@@ -43,6 +43,8 @@ DEFAULT_HOME = (-35.363262, 149.165237, 584.0)  # ArduPilot SITL's default locat
 @dataclass
 class SimulatorConfig:
     vehicle: str = "copter"  # 'rover' or 'copter'
+    autopilot: str = "ardupilot"  # 'ardupilot' or 'px4' (sitl.vehicle.px4: a PX4 copter on the link)
+    px4_streams: str = "onboard"  # PX4's default streams of a MAVLink instance in this mode: 'onboard' or 'normal'
     endpoints: list[str] = field(default_factory=lambda: ["tcpin:127.0.0.1:5760"])  # MAVLink endpoints
     speedup: float = 1.0  # real-time factor (ignored in lockstep)
     lockstep: bool = False  # run as fast as possible; sensors may block
@@ -64,6 +66,12 @@ class SimulatorConfig:
     def validate(self) -> None:
         if self.vehicle not in ("rover", "copter"):
             raise ContractError(f"vehicle must be 'rover' or 'copter', got {self.vehicle!r}")
+        if self.autopilot not in ("ardupilot", "px4"):
+            raise ContractError(f"autopilot must be 'ardupilot' or 'px4', got {self.autopilot!r}")
+        if self.autopilot == "px4" and self.vehicle != "copter":
+            raise ContractError(f"the PX4 flavour simulates a copter only, got vehicle {self.vehicle!r}")
+        if self.px4_streams not in ("onboard", "normal"):
+            raise ContractError(f"px4_streams must be 'onboard' or 'normal', got {self.px4_streams!r}")
         if not (math.isfinite(self.speedup) and 0 < self.speedup <= 1000):
             raise ContractError(f"speedup must be in (0, 1000], got {self.speedup}")
         if not (math.isfinite(self.ekf_delay_s) and 0 <= self.ekf_delay_s <= 600):
@@ -94,7 +102,10 @@ class Simulator:
         self.config = config
         self.dt_s = 1.0 / config.physics_rate_hz
         self.rng = np.random.default_rng(config.seed)
-        self.params = ParamStore(config.vehicle)
+        px4 = None
+        if config.autopilot == "px4":
+            from sitl.vehicle import px4
+        self.params = px4.Px4ParamStore(config.vehicle) if px4 else ParamStore(config.vehicle)
         self.origin = GeoOrigin(*config.home)
         self.faults = FaultState()
         self.sim_s = 0.0
@@ -107,11 +118,12 @@ class Simulator:
         self._gps_noise = np.zeros(3)
         self._rf_noise = 0.0
         self.links: LinkSet | None = None
-        self.autopilot = Autopilot(config.vehicle, self.params, self.origin, EkfTiming(config.ekf_delay_s), terrain, self._mission_items)
+        autopilot_cls = px4.Px4Autopilot if px4 else Autopilot
+        self.autopilot = autopilot_cls(config.vehicle, self.params, self.origin, EkfTiming(config.ekf_delay_s), terrain, self._mission_items)
         if config.yaw_deg:
             self.autopilot.model.place(0.0, 0.0, math.radians(config.yaw_deg))
         self.imu = ImuModel(self.rng, config.imu)
-        self.server = MavlinkServer(self, None)
+        self.server = px4.Px4MavlinkServer(self, None) if px4 else MavlinkServer(self, None)
         self.error: BaseException | None = None
 
     def _mission_items(self) -> list[Any]:
@@ -159,7 +171,7 @@ class Simulator:
             a = self.autopilot
             p = a.truth.position_ned_m
             return {
-                "sim_s": self.sim_s, "boot_s": a.boot_s, "vehicle": self.config.vehicle, "mode": a.mode, "armed": a.armed,
+                "sim_s": self.sim_s, "boot_s": a.boot_s, "vehicle": self.config.vehicle, "mode": a.mode_name, "armed": a.armed,
                 "landed_state": a.landed_state, "ekf_flags": a.ekf_flags(), "truth_ned_m": [float(x) for x in p],
                 "faults": self.faults.summary(self.sim_s), "ignored_messages": self.server.ignored,
             }

@@ -1,7 +1,8 @@
 """Acceptance: unmodified real clients against the simulated vehicle.
 
 MAVSDK-Python 4 (in this process, over TCP) arms, takes off, flies to a point and lands a copter,
-and drives a rover to a point and holds; MAVProxy (a real subprocess, non-interactive) reads the
+and drives a rover to a point and holds; against the PX4 flavour it also flies its offboard plugin
+(position NED setpoints) and its mission plugin (upload, start, progress, pause, resume); MAVProxy (a real subprocess, non-interactive) reads the
 parameters and the mission of a ``python -m sitl vehicle`` process.
 """
 
@@ -162,3 +163,64 @@ def test_mavproxy_reads_parameters_and_mission(tmp_path: Path):
                 except subprocess.TimeoutExpired:
                     p.kill()
     assert sim.returncode == 0  # SIGTERM: a clean exit
+
+
+async def _mavsdk_px4(port: int, sim) -> None:
+    """Action, offboard (position NED) and mission plugins, unmodified, against the PX4 flavour."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.mission.mission import MissionAsync, MissionItem, MissionPlan
+    from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync, PositionNedYaw
+    from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
+
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as m:
+        await m.add_any_connection(f"tcpout://127.0.0.1:{port}")
+        system = await m.first_autopilot(timeout_s=10)
+        assert system is not None
+        action, tel, offboard, mission = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system), MissionAsync(system)
+        p0 = await _until(tel.subscribe_position(), lambda p: p.latitude_deg != 0.0, 15)
+        end = time.monotonic() + 20
+        while True:  # PX4 refuses arming (TEMPORARILY_REJECTED) until its estimate is good
+            try:
+                await action.arm()
+                break
+            except ActionError:
+                if time.monotonic() > end:
+                    raise
+                await asyncio.sleep(0.2)
+        await action.set_takeoff_altitude(4.0)  # PX4: the MIS_TAKEOFF_ALT parameter
+        assert sim.params.get("MIS_TAKEOFF_ALT") == pytest.approx(4.0)
+        await action.takeoff()
+        await _until(tel.subscribe_position(), lambda p: p.relative_altitude_m > 3.6, 20)
+        assert sim.autopilot.px4_mode in ("AUTO.TAKEOFF", "AUTO.LOITER")
+        # offboard: a setpoint first, then start (MAVSDK streams it at 20 Hz)
+        await offboard.set_position_ned(PositionNedYaw(5.0, 0.0, -4.0, 0.0))
+        await offboard.start()
+        assert sim.autopilot.px4_mode == "OFFBOARD"
+        await _until(tel.subscribe_position_velocity_ned(),
+                     lambda pv: abs(pv.position.north_m - 5.0) < 0.3 and abs(pv.position.down_m + 4.0) < 0.3, 20)
+        await offboard.stop()  # MAVSDK switches to Hold
+        assert sim.autopilot.px4_mode == "AUTO.LOITER"
+        # mission: upload, start, progress, pause, resume, finish
+        lat, lon = p0.latitude_deg, p0.longitude_deg
+        items = [MissionItem(lat + n / M_PER_DEG_LAT, lon, 4.0, 3.0, True, acceptance_radius_m=1.0) for n in (12.0, 20.0)]
+        await mission.upload_mission(MissionPlan(items))
+        await mission.start_mission()
+        assert sim.autopilot.px4_mode == "AUTO.MISSION"
+        prog = await _until(mission.subscribe_mission_progress(), lambda pr: pr.current >= 1, 30)
+        assert prog.total == 2
+        await mission.pause_mission()
+        assert sim.autopilot.px4_mode == "AUTO.LOITER"
+        await mission.start_mission()
+        await _until(mission.subscribe_mission_progress(), lambda pr: pr.current == pr.total, 40)
+        assert await mission.is_mission_finished()
+        assert abs(sim.truth().position_ned_m[0] - 20.0) < 1.5
+        await action.land()
+        await _until(tel.subscribe_armed(), lambda a: not a, 40)
+
+
+def test_mavsdk_px4_offboard_and_mission():
+    with running_simulator(autopilot="px4", vehicle="copter", speedup=2.0, ekf_delay_s=1.0) as sim:
+        asyncio.run(asyncio.wait_for(_mavsdk_px4(tcp_port(sim), sim), 150))
+        assert sim.error is None
