@@ -1,9 +1,10 @@
 """Acceptance: unmodified real clients against the simulated vehicle.
 
 MAVSDK-Python 4 (in this process, over TCP) arms, takes off, flies to a point and lands a copter,
-and drives a rover to a point and holds; against the PX4 flavour it also flies its offboard plugin
-(position NED setpoints) and its mission plugin (upload, start, progress, pause, resume); MAVProxy (a real subprocess, non-interactive) reads the
-parameters and the mission of a ``python -m sitl vehicle`` process.
+and drives a rover to a point and holds; against the PX4 flavour it also flies its offboard
+plugin (position NED setpoints) and its mission plugin (upload, start, progress, pause, resume);
+MAVProxy (a real subprocess, non-interactive) reads the parameters and the mission of a
+``python -m sitl vehicle`` process.
 """
 
 from __future__ import annotations
