@@ -49,6 +49,7 @@ from companion.config import Config, dump_config, load_config
 from companion.errors import CameraError, CompanionError, LinkError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.trajectory import PoseHistory
+from companion.io.autopilot_profile import profile_for
 from companion.mapping.grid import CellHistory
 from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
@@ -236,7 +237,9 @@ class Daemon:
         self.kind = cfg.vehicle.kind
         self.report_dir = report_dir
         self.exit_when_done = exit_when_done
-        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m)
+        # ArduPilot's until the HEARTBEAT names the autopilot
+        self.profile = profile_for(None, self.kind)
+        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m, profile=self.profile)
         self.T_body_cam = T_body_cam_from_config(cfg)
         self.out = Outputs()
         self.stats = Stats()
@@ -292,6 +295,8 @@ class Daemon:
         try:
             st = self.link.wait_connected(timeout_s=30.0)
             log.info("autopilot: %s %s, system %s, mode %s", st.autopilot, st.vehicle_type, st.system_id, st.mode)
+            self.profile = self.link.profile  # modes, start-up order, setpoint rules (from the HEARTBEAT)
+            self.executor.profile = self.profile
             report = self.link.wait_streams(timeout_s=15.0)
             log.info("streams: %s", report.as_dict() if hasattr(report, "as_dict") else report)
             self.camera = open_camera(cfg.camera, boot_to_local=self.link.timesync.boot_to_local_s)
@@ -320,12 +325,12 @@ class Daemon:
         if link is not None:
             try:
                 st = link.state
-                if st.link_ok and st.armed and st.mode not in ("HOLD", "BRAKE", "LAND", "RTL"):
+                if st.link_ok and st.armed and st.mode not in self.profile.safe_modes:
                     cmd = self.gate.shutdown_command(self._yaw(st)) if hasattr(self, "gate") else None
                     if cmd is not None and cmd.setpoint is not None:
                         link.send_setpoint(cmd.setpoint, use_velocity=True)
-                    link.hold()
-                    log.info("left the vehicle holding (%s)", "BRAKE" if self.kind == "copter" else "HOLD")
+                    link.hold()  # never left in OFFBOARD (PX4) with no stream, nor moving in GUIDED
+                    log.info("left the vehicle holding (%s)", self.profile.hold_mode)
                 why = f" ({self._fault})" if self._fault else ""
                 link.statustext(f"companion: stopped{why}"[:50], severity=4 if self._fault else 6)
             except CompanionError as e:
@@ -363,7 +368,9 @@ class Daemon:
         self.blocked_history = CellHistory()  # every cell any costmap blocked (for the report)
         self.planner = Planner(cfg.planning, cfg.vehicle)
         self.setpoints = SetpointGenerator(cfg.planning, cfg.vehicle)
-        self.gate = SafetyGate(cfg.safety, cfg.vehicle)
+        # the gate commands motion in the autopilot's own guided mode too (PX4: OFFBOARD)
+        own = tuple(dict.fromkeys((*cfg.safety.guided_mode_names, self.profile.guided_mode)))
+        self.gate = SafetyGate(replace(cfg.safety, guided_mode_names=own), cfg.vehicle)
         self.odometry: Any = None
         self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
                              if cfg.vio.odometry.send else None)
@@ -743,10 +750,12 @@ class Daemon:
             if out.setpoint is None:
                 return
             # a position target is held by the autopilot: resend it only when it moved or once a second
+            # (PX4: at every tick, as OFFBOARD needs a live stream)
             now = clock.now()
             p = np.asarray(out.setpoint.position_ned_m)
             last = self._last_hold
-            if last is not None and now - last[0] < 1.0 and float(np.linalg.norm(p - last[1])) < 0.05:
+            if (last is not None and now - last[0] < self.profile.hold_resend_s
+                    and float(np.linalg.norm(p - last[1])) < 0.05):
                 return
             self._last_hold = (now, p)
             self.link.send_setpoint(out.setpoint)
@@ -798,6 +807,12 @@ class Daemon:
                         self.stats.latency_ms.append((clock.now() - path_item.stamp_s) * 1e3)
             elif self.executor.hovering_at_goal and st.position_ned_m is not None and self.executor.goal is not None:
                 self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
+            elif self.executor.prestreaming and st.position_ned_m is not None:
+                # PX4: a live stream before OFFBOARD is asked for; a hold where the vehicle is (no
+                # motion), not yet through the gate, which commands only in the companion's modes
+                from companion.safety.gate import hold_command
+
+                self._send(hold_command(now, self.kind, st.position_ned_m, self._yaw(st), ("pre-stream",), False))
             else:
                 self._landing_view_yaw = None
             sd_notify("WATCHDOG=1")
@@ -855,11 +870,12 @@ class Daemon:
                      "initialised" if h.initialised else "not initialised", h.tracked_features,
                      clock.now() - h.stamp_s, len(self._odometry_queue),
                      f" ({'; '.join(h.reasons)})" if h.reasons else "")
-        log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
+        log.info("phase %s, mode %s, armed %s, gate %s%s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",
                  self.executor.phase.value, st.mode, st.armed, decision.action.value,
-                 "" if decision.allow_descent else " (no descent)", dist, self.stats.frames, self.stats.plans,
-                 v, tr.value if tr else float("nan"))
+                 "" if decision.allow_descent else " (no descent)",
+                 f" [{'; '.join(decision.reasons)}]" if decision.reasons else "", dist, self.stats.frames,
+                 self.stats.plans, v, tr.value if tr else float("nan"))
 
     # -- report -------------------------------------------------------------------------------------
     def _write_report(self, d: Path) -> None:

@@ -5,9 +5,15 @@ asks :meth:`MissionExecutor.tick` for at most one :class:`Command` to issue (set
 off, land). Streaming setpoints along the path is not a command: while ``executor.navigating`` is
 true the daemon's control loop streams (through the gate); otherwise it streams nothing.
 
+The autopilot's profile (:mod:`companion.io.autopilot_profile`, from the HEARTBEAT) names the
+modes and the order: ArduPilot GUIDED, arm, take off, navigate; PX4 arm, take off (AUTO.TAKEOFF),
+pre-stream setpoints for ``prestream_s`` (``executor.prestreaming``: the daemon streams a hold at
+the current position), switch to OFFBOARD, navigate.
+
 Rules it keeps:
-- it never fights the operator: if the mode leaves GUIDED after we took control, the executor goes
-  to ``OVERRIDDEN`` and issues nothing more;
+- it never fights the operator: if the mode leaves the companion's own modes (GUIDED/LAND,
+  OFFBOARD/AUTO.LAND) after we took control, the executor goes to ``OVERRIDDEN`` and issues
+  nothing more;
 - a landing is only commanded after the vehicle has hovered ``land_settle_s`` at the goal, while the
   gate allows descent there, and with the vehicle within ``land_tolerance_m`` of it; otherwise the
   vehicle holds near the goal and the refusal is reported;
@@ -20,6 +26,7 @@ import enum
 import logging
 from dataclasses import dataclass
 
+from companion.io.autopilot_profile import AutopilotProfile, profile_for
 from mission.goals import Goal
 
 log = logging.getLogger(__name__)
@@ -76,10 +83,13 @@ class MissionExecutor:
         max_retries: int = 10,
         land_settle_s: float = 2.0,
         land_tolerance_m: float = 0.4,
+        profile: AutopilotProfile | None = None,
     ) -> None:
         if vehicle_kind not in ("rover", "copter"):
             raise ValueError(f"vehicle_kind must be rover or copter, got {vehicle_kind!r}")
         self.vehicle_kind = vehicle_kind
+        self.profile = profile or profile_for(None, vehicle_kind)
+        self._guided_asked_s: float | None = None  # when the pre-stream before the guided mode began
         self.goals = list(goals)
         self.goal_index = 0
         self.cruise_height_m = cruise_height_m
@@ -105,6 +115,12 @@ class MissionExecutor:
     def navigating(self) -> bool:
         """True while the control loop should stream setpoints toward :attr:`goal`."""
         return self.phase is Phase.NAVIGATE
+
+    @property
+    def prestreaming(self) -> bool:
+        """True while the daemon should stream a hold at the current position before the guided mode
+        is asked for (PX4: OFFBOARD engages only with a live setpoint stream)."""
+        return self.phase is Phase.GUIDED and self.profile.prestream_s > 0
 
     @property
     def hovering_at_goal(self) -> bool:
@@ -138,17 +154,22 @@ class MissionExecutor:
         self._last_issue_s = now_s
         return cmd
 
+    def _first_phase(self) -> Phase:
+        """ArduPilot: the guided mode first; PX4: arm (and take off) first, OFFBOARD in the air."""
+        return Phase.ARM if self.profile.takeoff_before_guided else Phase.GUIDED
+
     def add_goal(self, goal: Goal) -> None:
         """Append a goal (e.g. from a ground station); an idle executor starts on the next tick."""
         self.goals.append(goal)
         if self.phase is Phase.DONE:
-            self._to(Phase.NAVIGATE if self._took_control else Phase.GUIDED)
+            self._to(Phase.NAVIGATE if self._took_control else self._first_phase())
 
     def tick(self, inp: MissionInputs) -> Command | None:
         """Advance the state machine; return the one command to issue now, if any."""
         if self.finished:
             return None
-        if self._took_control and inp.link_ok and inp.mode not in ("GUIDED", "LAND"):
+        prof = self.profile
+        if self._took_control and inp.link_ok and inp.mode not in prof.own_modes:
             self._to(Phase.OVERRIDDEN, f"mode changed to {inp.mode} by someone else")
             return None
         if self.phase is Phase.WAIT_LINK:
@@ -159,18 +180,23 @@ class MissionExecutor:
             return None  # the gate holds on link loss; the state machine waits
         if self.phase is Phase.WAIT_EKF:
             if inp.ekf_ok and inp.position_ned_m is not None:
-                self._to(Phase.GUIDED if self.goal is not None else Phase.IDLE)
+                self._to(self._first_phase() if self.goal is not None else Phase.IDLE)
             return None
         if self.phase is Phase.IDLE:
             if self.goal is not None:
-                self._to(Phase.GUIDED)
+                self._to(self._first_phase())
             return None
         if self.phase is Phase.GUIDED:
-            if inp.mode == "GUIDED":
+            if inp.mode == prof.guided_mode:
                 self._took_control = True
-                self._to(Phase.ARM)
+                self._guided_asked_s = None
+                self._to(Phase.NAVIGATE if prof.takeoff_before_guided else Phase.ARM)
                 return None
-            return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode="GUIDED"))
+            if self._guided_asked_s is None:
+                self._guided_asked_s = inp.now_s
+            if inp.now_s - self._guided_asked_s < prof.prestream_s:
+                return None  # the daemon streams a hold setpoint meanwhile
+            return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode=prof.guided_mode))
         if self.phase is Phase.ARM:
             if inp.armed:
                 airborne_needed = self.vehicle_kind == "copter"
@@ -184,7 +210,8 @@ class MissionExecutor:
                 self._to(Phase.FAILED, "disarmed during takeoff")
                 return None
             if height_m >= 0.9 * self.cruise_height_m:
-                self._to(Phase.NAVIGATE)
+                self._to(Phase.GUIDED if self.profile.takeoff_before_guided else Phase.NAVIGATE)
+                self._guided_asked_s = inp.now_s  # the pre-stream starts now
                 return None
             # one takeoff command; re-issued only if the vehicle has not left the ground
             if inp.landed or self._tries == 0:

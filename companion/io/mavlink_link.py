@@ -79,12 +79,12 @@ from typing import Any, Callable, Sequence
 
 from companion import clock
 from companion.errors import CommandError, ConfigError, ContractError, LinkError
+from companion.io.autopilot_profile import AutopilotProfile, profile_for
 from companion.io.config import MavlinkConfig
 from companion.io.recorder import TlogRecorder
 from companion.io.timesync import TimeSync
 from companion.io.vehicle_state import (
     MAV_AUTOPILOT_ARDUPILOTMEGA,
-    MAV_AUTOPILOT_PX4,
     StatusText,
     VehicleState,
     VehicleStateTracker,
@@ -630,14 +630,15 @@ class MavlinkLink:
 
     def command(self, command: int, params: Sequence[float] = (), timeout_s: float | None = None,
                 retries: int | None = None, check: bool = True) -> int:
-        """Send COMMAND_LONG ``command`` with up to 7 ``params``; return the MAV_RESULT.
+        """Send COMMAND_LONG ``command`` with up to 7 ``params``; return the MAV_RESULT. A NaN param
+        is MAVLink's "no value" (e.g. PX4's NAV_TAKEOFF yaw/lat/lon: keep the current ones).
 
         With ``check`` a result other than ACCEPTED raises :class:`CommandError`; silence after
         all tries always raises it.
         """
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        if len(p) != 7 or not all(math.isfinite(x) for x in p):
-            raise ContractError(f"command {command} needs at most 7 finite params, got {list(params)}")
+        if len(p) != 7 or any(math.isinf(x) for x in p):
+            raise ContractError(f"command {command} needs at most 7 params, finite or NaN, got {list(params)}")
         if threading.current_thread() in (self._rx, self._hk):
             raise ContractError("blocking commands cannot be sent from a link callback (receive thread)")
         timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
@@ -683,6 +684,13 @@ class MavlinkLink:
         vclass = st.vehicle_type if st.vehicle_type != "unknown" else self.vehicle_kind
         return ap, vclass
 
+    @property
+    def profile(self) -> AutopilotProfile:
+        """The autopilot's profile (modes, start-up order, setpoint rules) from its HEARTBEAT."""
+        with self._lock:
+            ap = self._tracker.m.autopilot_id
+        return profile_for(ap, self.vehicle_kind)
+
     def set_mode(self, name: str, confirm: bool = True) -> None:
         """Command mode ``name`` (e.g. "GUIDED", "BRAKE", "HOLD", PX4 "OFFBOARD" / "AUTO.LOITER")
         and wait until the HEARTBEAT shows it. Raises :class:`CommandError` (rejected, not
@@ -720,12 +728,20 @@ class MavlinkLink:
                                f"{self.cfg.mode_confirm_timeout_s:.1f} s", command=cmd, result=0) from None
 
     def takeoff(self, altitude_m: float) -> None:
-        """NAV_TAKEOFF to ``altitude_m`` above home (copter, in GUIDED and armed)."""
+        """NAV_TAKEOFF to ``altitude_m`` above home (copter, armed; ArduPilot in GUIDED). PX4 takes
+        param7 as an altitude above sea level: home's altitude is added (no home yet: CommandError)."""
         if self.vehicle_kind != "copter":
             raise ContractError(f"takeoff needs a copter, this link drives a {self.vehicle_kind}")
         if not (math.isfinite(altitude_m) and altitude_m > 0):
             raise ContractError(f"takeoff altitude must be > 0 m, got {altitude_m}")
-        self.command(MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, altitude_m))
+        alt = altitude_m
+        if self.profile.takeoff_altitude_amsl:
+            home = self.state.home
+            if home is None:
+                raise CommandError("takeoff needs the home position (AMSL altitude) first", command=MAV_CMD_NAV_TAKEOFF, result=None)
+            alt = home.alt_m + altitude_m
+        nan = math.nan if self.profile.takeoff_altitude_amsl else 0.0  # PX4: NaN yaw/lat/lon = keep
+        self.command(MAV_CMD_NAV_TAKEOFF, (0, 0, 0, nan, nan, nan, alt))
 
     def land(self) -> None:
         """NAV_LAND at the current position (copter)."""
@@ -735,11 +751,7 @@ class MavlinkLink:
 
     def hold(self) -> None:
         """The safe stop: BRAKE (ArduCopter), HOLD (ArduRover), AUTO.LOITER (PX4)."""
-        ap, vclass = self._mode_ids()
-        if ap == MAV_AUTOPILOT_PX4:
-            self.set_mode("AUTO.LOITER")
-        else:
-            self.set_mode("BRAKE" if vclass == "copter" else "HOLD")
+        self.set_mode(self.profile.hold_mode)
 
     def request_message(self, name: str) -> int:
         """MAV_CMD_REQUEST_MESSAGE for one message by name (e.g. "AUTOPILOT_VERSION")."""
@@ -913,8 +925,16 @@ class MavlinkLink:
                 break
         for name in cfg.telemetry_streams:
             report.requests[name] = self.request_message_interval(name, cfg.telemetry_rate_hz)
+        estimator = self.profile.estimator_status
         for name in cfg.status_streams:
+            name = estimator if name == "EKF_STATUS_REPORT" else name  # PX4 sends ESTIMATOR_STATUS
             report.requests[name] = self.request_message_interval(name, cfg.status_rate_hz)
+        for name in self.profile.stop_streams:
+            try:
+                result = self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (self._msg_id(name), -1), check=False)
+            except CommandError:
+                result = None
+            log.info("default stream %s stopped: %s", name, MAV_RESULT.get(result, result) if result is not None else "no ack")
         self.stream_report = report
         log.info("streams requested: %s", {k: (r.result, r.accepted_hz) for k, r in report.requests.items()})
         return report

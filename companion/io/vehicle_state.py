@@ -12,7 +12,8 @@ What it derives, all in SI units (MAVLink's scaled integers never leave this mod
   (``"ardupilot"``, ``"px4"``); messages from any other system/component are counted and ignored;
 - mode by name per vehicle type (ArduPilot copter and rover tables, PX4 main/sub custom mode),
   armed, system status, landed state (EXTENDED_SYS_STATE);
-- EKF health from EKF_STATUS_REPORT flags, home (HOME_POSITION), EKF origin (GPS_GLOBAL_ORIGIN),
+- EKF health from EKF_STATUS_REPORT flags (PX4: ESTIMATOR_STATUS, the same flag bits),
+  home (HOME_POSITION), EKF origin (GPS_GLOBAL_ORIGIN),
   local position and velocity NED (LOCAL_POSITION_NED), attitude quaternion (ATTITUDE_QUATERNION,
   or ATTITUDE converted), global position, GPS fix, battery, downward rangefinder
   (DISTANCE_SENSOR with orientation PITCH_270);
@@ -603,12 +604,13 @@ class VehicleStateTracker:
     def _ekf_status(self, msg: Any, now_s: float) -> None:
         flags = int(msg.flags)
         if flags < 0 or flags >= 1 << 16:
-            self._reject("EKF_STATUS_REPORT", f"flags {flags} out of uint16")
+            self._reject(msg.get_type(), f"flags {flags} out of uint16")
             return
-        self.m.ekf = EkfStatus(
-            now_s, flags, ekf_flag_names(flags), ekf_ok_for_guided(flags), bool(flags & 16),
-            float(msg.velocity_variance), float(msg.pos_horiz_variance), float(msg.pos_vert_variance),
-        )
+        if msg.get_type() == "ESTIMATOR_STATUS":  # PX4: innovation test ratios in place of variances
+            variances = (float(msg.vel_ratio), float(msg.pos_horiz_ratio), float(msg.pos_vert_ratio))
+        else:
+            variances = (float(msg.velocity_variance), float(msg.pos_horiz_variance), float(msg.pos_vert_variance))
+        self.m.ekf = EkfStatus(now_s, flags, ekf_flag_names(flags), ekf_ok_for_guided(flags), bool(flags & 16), *variances)
 
     @staticmethod
     def _geo(lat_e7: int, lon_e7: int, alt_mm: int) -> GeoPoint | None:
@@ -848,6 +850,7 @@ _HANDLERS: dict[str, Callable[[VehicleStateTracker, Any, float], None]] = {
     "SYSTEM_TIME": VehicleStateTracker._system_time,
     "EXTENDED_SYS_STATE": VehicleStateTracker._extended_sys_state,
     "EKF_STATUS_REPORT": VehicleStateTracker._ekf_status,
+    "ESTIMATOR_STATUS": VehicleStateTracker._ekf_status,
     "HOME_POSITION": VehicleStateTracker._home,
     "GPS_GLOBAL_ORIGIN": VehicleStateTracker._origin,
     "LOCAL_POSITION_NED": VehicleStateTracker._local_position,

@@ -47,6 +47,7 @@ FIT_MODES = {"rover": "scale_only", "copter": "scale_shift"}  # see MissionSpec.
 @dataclass
 class MissionSpec:
     vehicle: str = "rover"
+    autopilot: str = "ardupilot"  # ardupilot | px4 (the simulator's PX4 flavour, a copter only)
     scenario: str = "forest"
     difficulty: str = "medium"
     seed: int = 1
@@ -218,7 +219,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         return float(world.terrain_down_m(n + start_n, e + start_e)) - start_d
 
     sim = Simulator(
-        SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
+        SimulatorConfig(vehicle=spec.vehicle, autopilot=spec.autopilot, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
                         yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
                         # like ArduPilot SITL: time starts when the daemon connects, so its start-up
                         # (imports, compiling its kernels on a fresh install) is not mission time
@@ -386,6 +387,8 @@ def _read_json(p: Path) -> dict[str, Any] | None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="companion sim", description="Run one simulated mission end to end.")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
+    ap.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                    help="whose protocol the simulated vehicle speaks (px4: a copter only)")
     ap.add_argument("--scenario", default="forest")
     # the default is the scene class the pipeline crosses reliably today (3 of 3 runs); medium is the
     # benchmark's target (companion bench nav), where it succeeds in a minority of seeds so far
@@ -414,7 +417,9 @@ def main(argv: list[str]) -> int:
     if args.send_odometry and args.metric != "vio":
         build_parser().error("--send-odometry needs --metric vio (the ekf source's pose is the autopilot's own)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
-    spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
+    if args.autopilot == "px4" and args.vehicle != "copter":
+        build_parser().error("--autopilot px4 flies a copter only (add --vehicle copter)")
+    spec = MissionSpec(vehicle=args.vehicle, autopilot=args.autopilot, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,

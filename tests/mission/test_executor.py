@@ -125,3 +125,42 @@ def test_without_a_goal_nothing_is_commanded_until_one_arrives():
     ex.add_goal(Goal(3.0, 4.0))
     ex.tick(inputs(6.0))
     assert ex.tick(inputs(6.1)).kind is CommandKind.SET_MODE
+
+
+def test_px4_copter_arms_and_takes_off_in_hold_then_prestreams_before_offboard():
+    from companion.io.autopilot_profile import PX4_COPTER
+
+    ex = MissionExecutor("copter", [Goal(5.0, 0.0, land_at_goal=True)], cruise_height_m=3.0, profile=PX4_COPTER)
+    hold = dict(mode="AUTO.LOITER")
+    ex.tick(inputs(0.0, **hold))
+    ex.tick(inputs(0.1, **hold))
+    assert ex.phase is Phase.ARM  # no mode change first: PX4 arms in Hold
+    assert ex.tick(inputs(0.2, **hold)).kind is CommandKind.ARM
+    ex.tick(inputs(0.3, armed=True, **hold))
+    cmd = ex.tick(inputs(0.4, armed=True, **hold))
+    assert cmd.kind is CommandKind.TAKEOFF and cmd.altitude_m == 3.0
+    flying = dict(armed=True, landed=False, position_ned_m=(0.0, 0.0, -2.9))
+    ex.tick(inputs(3.0, mode="AUTO.TAKEOFF", **flying))
+    assert ex.phase is Phase.GUIDED and ex.prestreaming and not ex.navigating
+    # setpoints stream for prestream_s (1 s) before OFFBOARD is asked for
+    assert ex.tick(inputs(3.2, **hold, **flying)) is None
+    assert ex.tick(inputs(3.9, **hold, **flying)) is None
+    cmd = ex.tick(inputs(4.1, **hold, **flying))
+    assert cmd.kind is CommandKind.SET_MODE and cmd.mode == "OFFBOARD"
+    ex.tick(inputs(4.3, mode="OFFBOARD", **flying))
+    assert ex.navigating and not ex.prestreaming
+    # AUTO.LAND is the companion's own landing; any other mode is the operator (or a failsafe)
+    ex.tick(inputs(5.0, mode="AUTO.LOITER", **flying))
+    assert ex.phase is Phase.OVERRIDDEN and "AUTO.LOITER" in ex.reason
+
+
+def test_ardupilot_profile_is_the_default_and_px4_rovers_are_refused():
+    from companion.io.autopilot_profile import ARDUCOPTER, ARDUROVER, PX4_COPTER, profile_for
+
+    assert profile_for(None, "copter") is ARDUCOPTER and profile_for(3, "rover") is ARDUROVER
+    assert profile_for(12, "copter") is PX4_COPTER
+    assert PX4_COPTER.guided_mode == "OFFBOARD" and PX4_COPTER.hold_mode == "AUTO.LOITER"
+    assert PX4_COPTER.hold_resend_s < 0.5  # inside PX4's COM_OF_LOSS_T (1 s) with margin
+    with pytest.raises(ValueError, match="copter only"):
+        profile_for(12, "rover")
+    assert MissionExecutor("rover", []).profile is ARDUROVER
