@@ -61,6 +61,8 @@ def _median(values: Any) -> float | None:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench nav", description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
+    ap.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                    help="whose protocol the simulated vehicle speaks (px4: a copter only)")
     ap.add_argument("--scenario", default="forest")
     ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
     ap.add_argument("--seeds", default="1-10")
@@ -78,9 +80,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.autopilot == "px4" and args.vehicle != "copter":
+        ap.error("--autopilot px4 flies a copter only (add --vehicle copter)")
     results = []
     for seed in parse_seeds(args.seeds):
-        spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
+        spec = MissionSpec(vehicle=args.vehicle, autopilot=args.autopilot, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
                            depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                            smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                            max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode)
@@ -92,7 +96,7 @@ def main(argv: list[str]) -> int:
         if not args.json:
             print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
                   f"time {r['time_s']} s (wall {r['wall_s']} s)", flush=True)
-    out = {"vehicle": args.vehicle, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
+    out = {"vehicle": args.vehicle, "autopilot": args.autopilot, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
            "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing, "speedup": args.speedup,
            "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], **aggregate(results),
            "per_seed": results}
