@@ -33,6 +33,7 @@ from typing import Any, Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.errors import ContractError
 from companion.geometry import quat_from_R
 from sitl.vehicle import autopilot as ap
 from sitl.vehicle import guidance as gd
@@ -128,8 +129,6 @@ class Px4ParamStore(ParamStore):
 
     def __init__(self, vehicle: str) -> None:  # noqa: D107 - same contract as the base
         if vehicle != "copter":
-            from companion.errors import ContractError
-
             raise ContractError(f"the PX4 flavour of the simulator flies a copter only, got vehicle {vehicle!r}")
         self._params = [Param(n, float(v), t, lo, hi) for n, v, t, lo, hi in _PX4_COPTER]
         self._by_name = {p.name: i for i, p in enumerate(self._params)}
@@ -381,9 +380,10 @@ class Px4Autopilot(ap.Autopilot):
         super()._start_item()
 
     def _mission_complete(self) -> None:
+        """PX4 loiters at the last waypoint (not where its acceptance radius was entered)."""
         self.say(6, "Mission finished, loitering")
-        p = self.est_pos()
-        self.nav = ap.Nav("hold", p) if not self.landed else ap.Nav("idle")
+        last = self.nav.pos if self.nav.kind == "goto" and self.nav.pos is not None else self.est_pos()
+        self.nav = ap.Nav("hold", last) if not self.landed else ap.Nav("idle")
 
     # -- step
     def step(self, dt_s: float) -> Any:

@@ -216,7 +216,9 @@ async def _mavsdk_px4(port: int, sim) -> None:
         await mission.start_mission()
         await _until(mission.subscribe_mission_progress(), lambda pr: pr.current == pr.total, 40)
         assert await mission.is_mission_finished()
-        assert abs(sim.truth().position_ned_m[0] - 20.0) < 1.5
+        # PX4 loiters at the last waypoint
+        await _until(tel.subscribe_position_velocity_ned(), lambda pv: abs(pv.position.north_m - 20.0) < 0.5, 15)
+        assert abs(sim.truth().position_ned_m[0] - 20.0) < 0.6
         await action.land()
         await _until(tel.subscribe_armed(), lambda a: not a, 40)
 
