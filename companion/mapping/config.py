@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+MAX_MAP_CELLS = 4000  # a map side beyond this is a typo (16 M cells a layer), not a map
+
+
 @dataclass
 class MappingConfig:
     resolution_m: float = 0.2  # cell size [m]
@@ -71,5 +74,7 @@ class MappingConfig:
             raise ValueError(f"ground_view_tol_deg must be >= 0, got {self.ground_view_tol_deg}")
         if not 0 < self.ground_slope_limit_deg < 89:
             raise ValueError(f"ground_slope_limit_deg must be in (0, 89), got {self.ground_slope_limit_deg}")
-        if self.size_cells < 10:
-            raise ValueError(f"map must be at least 10 cells wide, got {self.size_cells}")
+        n_cells = self.size_m / self.resolution_m
+        if not 10 <= n_cells <= MAX_MAP_CELLS:
+            raise ValueError(f"size_m / resolution_m must give a map {10}-{MAX_MAP_CELLS} cells wide, got "
+                             f"{self.size_m:g} m / {self.resolution_m:g} m = {n_cells:.3g}")

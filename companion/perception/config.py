@@ -21,8 +21,9 @@ class ModelConfig:
         known = {"TensorRT", "CUDA", "CPU"}
         if not self.providers or not set(self.providers) <= known:
             raise ValueError(f"providers must be a non-empty subset of {sorted(known)}, got {self.providers}")
-        if self.intra_op_threads < 0 or self.inter_op_threads < 0:
-            raise ValueError("thread counts must be >= 0")
+        for name in ("intra_op_threads", "inter_op_threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: onnxruntime's choice), got {getattr(self, name)}")
 
 
 @dataclass

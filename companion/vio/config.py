@@ -27,8 +27,9 @@ class ImuMonitorConfig:
     buffer_s: float = 10.0  # samples older than this are dropped [s]
 
     def validate(self) -> None:
-        if self.min_rate_hz <= 0 or self.max_gap_s <= 0 or self.window_s <= 0:
-            raise ValueError("imu monitor rates, gaps and windows must be > 0")
+        for name in ("min_rate_hz", "max_gap_s", "window_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.buffer_s < self.window_s:
             raise ValueError(f"buffer_s {self.buffer_s} must be >= window_s {self.window_s}")
 

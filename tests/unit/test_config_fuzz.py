@@ -109,3 +109,19 @@ def test_the_command_line_exits_2_with_one_clear_line_and_no_traceback(tmp_path,
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "Traceback" not in r.stderr + r.stdout
     assert str(p.name) in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("value", [-1, 0, -1e9, 1e308, 10**30, "x", [], True, None, math.nan])
+def test_every_key_set_to_a_bad_value_loads_or_gets_an_error_naming_that_key(value):
+    """The whole sweep (each key of the shipped configuration in turn), deterministic: what the random
+    mutations above sample."""
+    unnamed = []
+    for path in LEAVES:
+        data = copy.deepcopy(DEFAULTS)
+        _set(data, path, value)
+        try:
+            from_dict(Config, data)
+        except ConfigError as e:
+            if path[-1] not in str(e):
+                unnamed.append((".".join(path), str(e)))
+    assert not unnamed, unnamed
