@@ -1,7 +1,8 @@
 """Temporal filters on the network's (scale, shift): a Kalman filter on (log s, t) and an EMA baseline.
 
 The network's affine parameters drift slowly (exposure, scene content); the per-frame fit is noisy and
-occasionally wrong. :class:`ScaleKalmanFilter` models ``x = (log s, t)`` as a random walk:
+occasionally wrong. :class:`ScaleKalmanFilter` models ``x = (log s, t)`` as a random walk (filterpy's
+linear Kalman filter with F = H = I; the gate is computed on its prior):
 
     predict:  P <- P + Q dt,          Q = diag(q_logs^2, q_t^2)
     measure:  z = (log s_fit, t_fit), R = J C J^T + diag(floor^2),  J = diag(1/s_fit, 1)
@@ -25,6 +26,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
+from filterpy.stats import mahalanobis
 from numpy.typing import NDArray
 
 from companion.perception.config import ScaleFilterConfig
@@ -83,33 +86,43 @@ class ScaleKalmanFilter:
     def __init__(self, cfg: ScaleFilterConfig | None = None, scale_only: bool = False) -> None:
         self.cfg = cfg or ScaleFilterConfig()
         self.scale_only = scale_only
-        self.x: NDArray | None = None
-        self.P: NDArray | None = None
+        self._kf: KalmanFilter | None = None  # F = H = I; None before the first measurement
         self.stamp_s: float | None = None
         self.last_accept_s: float | None = None
         self.n_rejected = 0
         self.n_resets = 0
         self.consecutive = 0
 
+    @property
+    def x(self) -> NDArray | None:
+        """State (log s, t), or None before the first accepted measurement."""
+        return None if self._kf is None else self._kf.x[:, 0]
+
+    @property
+    def P(self) -> NDArray | None:
+        """Covariance of (log s, t), or None before the first accepted measurement."""
+        return None if self._kf is None else self._kf.P
+
     def reset(self) -> None:
         """Forget everything (e.g. after a camera or model change)."""
         self.__init__(self.cfg, self.scale_only)  # type: ignore[misc]
 
     def _predict(self, stamp_s: float) -> None:
-        assert self.x is not None and self.P is not None and self.stamp_s is not None
+        assert self._kf is not None and self.stamp_s is not None
         dt = stamp_s - self.stamp_s
         if not dt > 0:
             dt = self.cfg.default_dt_s
         q = np.diag([self.cfg.process_logs_per_sqrt_s**2, self.cfg.process_shift_per_sqrt_s**2])
         if self.scale_only:
             q[1, 1] = 0.0
-        self.P = self.P + q * dt
+        self._kf.predict(Q=q * dt)
         self.stamp_s = stamp_s
 
     def _out(self, stamp_s: float, accepted: bool, d2: float, reasons: list[str], state: FilterState | None = None
              ) -> FilteredScale:
         age = math.inf if self.last_accept_s is None else stamp_s - self.last_accept_s
-        if self.x is None:
+        x, P = self.x, self.P
+        if x is None or P is None:
             st = FilterState.UNINITIALISED
             return FilteredScale(stamp_s, math.nan, math.nan, np.full((2, 2), np.nan), st, age, accepted, d2,
                                  self.n_rejected, self.n_resets, self.consecutive, tuple(reasons))
@@ -118,13 +131,15 @@ class ScaleKalmanFilter:
         if age > self.cfg.max_age_s:
             state = FilterState.STALE
             reasons = reasons + [f"scale stale: last accepted measurement {age:.2f} s ago > {self.cfg.max_age_s} s"]
-        assert self.P is not None
-        return FilteredScale(stamp_s, math.exp(self.x[0]), float(self.x[1]), _cov_st(self.x, self.P), state, age,
+        return FilteredScale(stamp_s, math.exp(x[0]), float(x[1]), _cov_st(x, P), state, age,
                              accepted, d2, self.n_rejected, self.n_resets, self.consecutive, tuple(reasons))
 
     def _init(self, z: NDArray, R: NDArray, stamp_s: float) -> None:
-        self.x = z.copy()
-        self.P = R.copy()
+        kf = KalmanFilter(dim_x=2, dim_z=2)  # F = I by default
+        kf.H = np.eye(2)
+        kf.x = z.reshape(2, 1).copy()
+        kf.P = R.copy()
+        self._kf = kf
         self.stamp_s = stamp_s
         self.last_accept_s = stamp_s
         self.consecutive = 0
@@ -132,20 +147,19 @@ class ScaleKalmanFilter:
     def update(self, est: ScaleEstimate | None, stamp_s: float) -> FilteredScale:
         """Advance to ``stamp_s`` and fuse ``est`` when it is healthy (``None``: prediction only)."""
         reasons: list[str] = []
-        if self.x is not None:
+        if self._kf is not None:
             self._predict(stamp_s)
         if est is None or not est.healthy:
             why = "no scale measurement" if est is None else "fit unhealthy: " + "; ".join(est.reasons)
             reasons.append(why)
             return self._out(stamp_s, False, math.nan, reasons)
         z, R = _meas_from_estimate(est, self.cfg)
-        if self.x is None:
+        kf = self._kf
+        if kf is None:
             self._init(z, R, stamp_s)
             return self._out(stamp_s, True, 0.0, ["initialised"], FilterState.TRACKING)
-        assert self.P is not None
-        y = z - self.x
-        S = self.P + R
-        d2 = float(y @ np.linalg.solve(S, y))
+        # the gate on the prior: d^2 = y^T S^-1 y with S = H P H^T + R
+        d2 = mahalanobis(z, (kf.H @ kf.x)[:, 0], kf.H @ kf.P @ kf.H.T + R) ** 2
         if d2 > self.cfg.gate_chi2:
             self.n_rejected += 1
             self.consecutive += 1
@@ -157,13 +171,9 @@ class ScaleKalmanFilter:
                             n, est.scale, est.shift)
                 return self._out(stamp_s, True, d2, [f"reset after {n} consecutive rejections"], FilterState.RESET)
             reasons.append(f"measurement gated: Mahalanobis^2 {d2:.1f} > {self.cfg.gate_chi2:.1f} "
-                           f"(scale {est.scale:.4g} vs {math.exp(self.x[0]):.4g})")
+                           f"(scale {est.scale:.4g} vs {math.exp(kf.x[0, 0]):.4g})")
             return self._out(stamp_s, False, d2, reasons)
-        # K = P S^-1 ; x += K y ; P = (I - K) P  (Joseph form for symmetry)
-        K = np.linalg.solve(S.T, self.P.T).T
-        self.x = self.x + K @ y
-        I_K = np.eye(2) - K
-        self.P = I_K @ self.P @ I_K.T + K @ R @ K.T
+        kf.update(z, R=R)  # K = P S^-1 ; x += K y ; P in Joseph form
         self.last_accept_s = stamp_s
         self.consecutive = 0
         return self._out(stamp_s, True, d2, reasons)

@@ -95,3 +95,71 @@ def test_ema_baseline_follows_the_reference_numbers():
     np.testing.assert_allclose(got, [11.0, 11.7, 11.52, 11.456], rtol=1e-12)
     out = ema.update(None, 5.0)
     assert out.state is FilterState.STALE and not out.usable
+
+
+class _TextbookScaleKF:
+    """The filter's equations written out (the module docstring), as the scale filter computed them
+    before it ran on filterpy: the reference the filterpy-based filter must agree with."""
+
+    def __init__(self, cfg: ScaleFilterConfig, scale_only: bool) -> None:
+        self.cfg, self.scale_only = cfg, scale_only
+        self.x = self.P = self.stamp_s = None
+        self.consecutive = 0
+
+    def update(self, est: ScaleEstimate | None, stamp_s: float) -> tuple[bool, float]:
+        cfg = self.cfg
+        if self.x is not None:
+            dt = stamp_s - self.stamp_s
+            dt = dt if dt > 0 else cfg.default_dt_s
+            q = np.diag([cfg.process_logs_per_sqrt_s**2, 0.0 if self.scale_only else cfg.process_shift_per_sqrt_s**2])
+            self.P, self.stamp_s = self.P + q * dt, stamp_s
+        if est is None or not est.healthy:
+            return False, math.nan
+        J = np.diag([1.0 / est.scale, 1.0])
+        R = J @ np.array(est.cov_2x2) @ J.T + np.diag([cfg.meas_floor_logs**2, cfg.meas_floor_shift**2])
+        z = np.array([math.log(est.scale), est.shift])
+        if self.x is None:
+            self.x, self.P, self.stamp_s, self.consecutive = z, R, stamp_s, 0
+            return True, 0.0
+        y, S = z - self.x, self.P + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > cfg.gate_chi2:
+            self.consecutive += 1
+            if self.consecutive >= cfg.reset_after_rejections:
+                self.x, self.P, self.stamp_s, self.consecutive = z, R, stamp_s, 0
+                return True, d2
+            return False, d2
+        K = self.P @ np.linalg.inv(S)
+        self.x = self.x + K @ y
+        I_K = np.eye(2) - K
+        self.P = I_K @ self.P @ I_K.T + K @ R @ K.T
+        self.consecutive = 0
+        return True, d2
+
+
+@pytest.mark.parametrize("scale_only", [False, True])
+def test_kalman_on_filterpy_agrees_with_the_textbook_equations(rng, scale_only):
+    # a long sequence through every branch: noisy tracking, unhealthy fits, gaps, jumps that are
+    # gated, a persistent jump that resets, repeated stamps (default dt)
+    cfg = ScaleFilterConfig(reset_after_rejections=3)
+    kf, ref = ScaleKalmanFilter(cfg, scale_only=scale_only), _TextbookScaleKF(cfg, scale_only)
+    s, t, stamp = S0, T0, 0.0
+    branches = set()
+    for k in range(400):
+        stamp += 0.0 if k % 97 == 5 else float(rng.uniform(0.03, 0.3))
+        if k % 53 == 20:
+            s *= 1.6  # a jump: gated, and reset onto once it persists
+        s *= math.exp(0.01 * rng.standard_normal())
+        r = rng.uniform()
+        est = None if r < 0.05 else meas(s * math.exp(0.02 * rng.standard_normal()), t + SD_T * rng.standard_normal(),
+                                         healthy=r > 0.1)
+        out = kf.update(est, stamp)
+        accepted, d2 = ref.update(est, stamp)
+        assert out.accepted == accepted, k
+        branches.add(out.state)
+        if not math.isnan(d2):
+            assert out.mahalanobis2 == pytest.approx(d2, rel=1e-9, abs=1e-12), k
+        np.testing.assert_allclose(kf.x, ref.x, rtol=1e-10, atol=1e-14, err_msg=f"state at step {k}")
+        np.testing.assert_allclose(kf.P, ref.P, rtol=1e-9, atol=1e-18, err_msg=f"covariance at step {k}")
+    assert {FilterState.TRACKING, FilterState.COASTING, FilterState.RESET} <= branches
+    assert kf.n_rejected > 0 and kf.n_resets > 0
