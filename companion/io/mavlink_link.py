@@ -276,6 +276,9 @@ class MavlinkLink:
                     autoreconnect=conn_str.startswith("tcp:"), retries=3)
         except (OSError, ValueError) as e:
             raise LinkError(f"cannot open MAVLink connection {cfg.connection!r}: {e}") from e
+        except ImportError as e:  # pymavlink imports pyserial only when it opens a serial device
+            raise LinkError(f"cannot open MAVLink connection {cfg.connection!r}: {e} (a runtime dependency of "
+                            "companion-nav: reinstall it with `pip install .`)") from e
         if not replay:
             conn.mav.robust_parsing = True
             if cfg.signing_key_hex:

@@ -1,6 +1,8 @@
 """MAVLink endpoints: ``tcpin:HOST:PORT`` (any number of clients, one channel each),
-``udpout:HOST:PORT`` (one channel to a fixed peer) and ``udpin:HOST:PORT`` (one channel per peer
-that sends to it). One I/O thread reads every socket, parses bytes into messages with a parser per
+``udpout:HOST:PORT`` (one channel to a fixed peer), ``udpin:HOST:PORT`` (one channel per peer
+that sends to it) and ``pty:PATH`` (one channel on a pseudo-terminal, as an autopilot serves
+MAVLink on a UART: the terminal's device is linked at PATH, and a client opens PATH like a serial
+port, e.g. ``companion inspect --mavlink PATH,921600``). One I/O thread reads every socket, parses bytes into messages with a parser per
 channel, and queues ``(link, message)`` for the simulator loop; sending happens on the simulator's
 thread, non-blocking, with a bounded backlog per TCP client.
 """
@@ -9,10 +11,12 @@ from __future__ import annotations
 
 import errno
 import logging
+import os
 import queue
 import selectors
 import socket
 import threading
+import tty
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -26,10 +30,17 @@ MAX_BACKLOG_BYTES = 4 * 1024 * 1024  # a TCP client this far behind is dropped [
 
 
 def parse_endpoint(spec: str) -> tuple[str, str, int]:
-    """``"tcpin:127.0.0.1:5760"`` -> ``("tcpin", "127.0.0.1", 5760)``; raises ContractError."""
+    """``"tcpin:127.0.0.1:5760"`` -> ``("tcpin", "127.0.0.1", 5760)``, ``"pty:/tmp/ttyAP"`` ->
+    ``("pty", "/tmp/ttyAP", 0)``; raises ContractError."""
+    if spec.startswith("pty:"):
+        path = spec[len("pty:"):]
+        if not path:
+            raise ContractError(f"MAVLink endpoint pty:PATH needs the path of the link to create, got {spec!r}")
+        return "pty", path, 0
     parts = spec.split(":")
     if len(parts) != 3 or parts[0] not in ("tcpin", "udpout", "udpin"):
-        raise ContractError(f"MAVLink endpoint must be tcpin:HOST:PORT, udpout:HOST:PORT or udpin:HOST:PORT, got {spec!r}")
+        raise ContractError("MAVLink endpoint must be tcpin:HOST:PORT, udpout:HOST:PORT, udpin:HOST:PORT or pty:PATH, "
+                            f"got {spec!r}")
     try:
         port = int(parts[2])
     except ValueError:
@@ -37,6 +48,54 @@ def parse_endpoint(spec: str) -> tuple[str, str, int]:
     if not 0 <= port <= 65535:
         raise ContractError(f"MAVLink endpoint port must be in 0..65535, got {port} in {spec!r}")
     return parts[0], parts[1], port
+
+
+class PtyPort:
+    """The simulator's side of a pseudo-terminal whose device is linked at ``path``.
+
+    The terminal is raw (no echo, no line editing: a UART's bytes), and the simulator keeps its
+    device open too, so a client may open and close it at any time, as a serial port stays
+    powered whether or not a companion listens; what it writes while no one reads is dropped once
+    the terminal's buffer is full (a UART's overrun).
+    """
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.master_fd, self._device_fd = os.openpty()
+        tty.setraw(self._device_fd)
+        os.set_blocking(self.master_fd, False)
+        self.device = os.ttyname(self._device_fd)
+        try:
+            if os.path.islink(path):
+                os.unlink(path)
+            os.symlink(self.device, path)
+        except OSError:
+            self.close()
+            raise
+
+    def fileno(self) -> int:
+        return self.master_fd
+
+    def send(self, data: bytes) -> int:
+        return os.write(self.master_fd, data)
+
+    def recv(self, n: int) -> bytes:
+        return os.read(self.master_fd, n)
+
+    def close(self) -> None:
+        if self.master_fd < 0:
+            return
+        for fd in (self.master_fd, self._device_fd):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.master_fd = self._device_fd = -1
+        try:
+            if os.path.islink(self.path) and os.readlink(self.path) == self.device:
+                os.unlink(self.path)
+        except OSError:
+            pass
 
 
 @dataclass(eq=False)
@@ -48,7 +107,7 @@ class Link:
     """
 
     name: str
-    sock: socket.socket
+    sock: socket.socket | PtyPort
     peer: tuple[str, int] | None
     kind: str
     tx: Any = None
@@ -75,6 +134,8 @@ class Link:
                 if len(self.backlog) > MAX_BACKLOG_BYTES:
                     log.warning("%s: client %d bytes behind: dropped", self.name, len(self.backlog))
                     self.close()
+            elif self.kind == "pty":
+                self.sock.send(data)  # a full terminal drops the rest, as a UART overruns
             else:
                 assert self.peer is not None
                 self.sock.sendto(data, self.peer)
@@ -113,7 +174,7 @@ class LinkSet:
         self._on_new_link = on_new_link
         self._sel = selectors.DefaultSelector()
         self._listeners: list[socket.socket] = []
-        self._udp: list[tuple[str, socket.socket, tuple[str, int] | None]] = []
+        self._ptys: list[PtyPort] = []
         self._lock = threading.Lock()
         self.links: list[Link] = []
         self.bound: list[str] = []
@@ -131,7 +192,15 @@ class LinkSet:
         self._thread.start()
 
     def _open(self, kind: str, host: str, port: int) -> None:
-        if kind == "tcpin":
+        if kind == "pty":
+            pty_port = PtyPort(host)
+            self._ptys.append(pty_port)
+            link = Link(f"pty:{host}", pty_port, None, "pty")
+            self._sel.register(pty_port, selectors.EVENT_READ, ("pty", link))
+            self._add(link)
+            self.bound.append(f"pty:{host}")
+            log.info("MAVLink on pseudo-terminal %s -> %s", host, pty_port.device)
+        elif kind == "tcpin":
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind((host, port))
@@ -212,6 +281,8 @@ class LinkSet:
                     elif what == "udpout":
                         data, _ = obj.sock.recvfrom(65536)
                         self._parse(obj, data)
+                    elif what == "pty":
+                        self._parse(obj, obj.sock.recv(65536))
                     elif what == "udpin":
                         data, addr = obj.recvfrom(65536)
                         lk = self._udp_peers.get((obj.fileno(), addr))
@@ -262,6 +333,12 @@ class LinkSet:
                 s.close()
             except OSError:
                 pass
+        for pty_port in self._ptys:
+            try:
+                self._sel.unregister(pty_port)
+            except (KeyError, ValueError):
+                pass
+            pty_port.close()
         for key in list(self._sel.get_map().values()):
             try:
                 key.fileobj.close()  # type: ignore[union-attr]

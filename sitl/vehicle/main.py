@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sitl vehicle", description="A simulated MAVLink vehicle that behaves like ArduPilot.")
     p.add_argument("--vehicle", choices=("rover", "copter"), default="copter")
     p.add_argument("--mavlink", action="append", metavar="ENDPOINT",
-                   help="tcpin:HOST:PORT, udpout:HOST:PORT or udpin:HOST:PORT; repeat for several (default tcpin:127.0.0.1:5760)")
+                   help="tcpin:HOST:PORT, udpout:HOST:PORT, udpin:HOST:PORT or pty:PATH (a pseudo-terminal linked at PATH, as a UART); "
+                        "repeat for several (default tcpin:127.0.0.1:5760)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time factor")
     p.add_argument("--lockstep", action="store_true", help="run as fast as possible (deterministic per seed)")
     p.add_argument("--seed", type=int, default=0)

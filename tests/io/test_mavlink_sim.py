@@ -7,43 +7,20 @@ A byte relay between the link and the simulator parses what the companion sends,
 from __future__ import annotations
 
 import json
-import os
 import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from mavpeer import m2
+from netutil import free_port
+from simproc import control, start_vehicle, stop
 
 from companion import clock
 from companion.app import clock_rate_faults
 from companion.io import inspect
 from companion.io.config import MavlinkConfig
 from companion.io.mavlink_link import MavlinkLink
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"simulator exited with {proc.returncode}: {proc.stderr.read().decode()[-2000:]}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            threading.Event().wait(0.05)
-    raise TimeoutError(f"simulator did not listen on {port} within {timeout_s} s")
 
 
 class Relay:
@@ -89,41 +66,11 @@ class Relay:
             s.close()
 
 
-def _start_sim(vehicle: str, *extra: str) -> tuple[subprocess.Popen, int, int]:
-    port, ctl = _free_port(), _free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl", "vehicle", "--vehicle", vehicle, "--mavlink", f"tcpin:127.0.0.1:{port}",
-         "--ekf-delay-s", "1.0", "--control", str(ctl), "--log-level", "WARNING", *extra],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        _wait_port(port, proc)
-        _wait_port(ctl, proc)
-    except Exception:
-        proc.kill()
-        raise
-    return proc, port, ctl
-
-
-def _control(ctl: int, req: dict) -> dict:
-    with socket.create_connection(("127.0.0.1", ctl), timeout=5.0) as s:
-        s.sendall((json.dumps(req) + "\n").encode())
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(4096)
-            if not chunk:
-                break
-            buf += chunk
-    return json.loads(buf)
-
-
 def _sim(vehicle: str, *extra: str):
-    proc, port, ctl = _start_sim(vehicle, *extra)
+    port = free_port()
+    proc, ctl = start_vehicle(vehicle, [f"tcpin:127.0.0.1:{port}"], *extra)
     yield port, ctl
-    proc.terminate()
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    stop(proc)
 
 
 @pytest.fixture
@@ -228,7 +175,7 @@ def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_p
             assert link.state.mode == "HOLD"
 
             # autopilot reboot through the simulator's fault injection
-            assert _control(ctl, {"fault": "reboot"}).get("ok")
+            assert control(ctl, {"fault": "reboot"}).get("ok")
             st = link.wait_for(lambda s: s.reboot_count >= 1, 15.0)
             n = st.imu_count
             link.wait_for(lambda s: s.imu_count > n + 20 and s.link_ok, 15.0)  # streams requested again
@@ -280,7 +227,7 @@ def test_copter_takeoff_setpoint_brake_land_and_link_loss(copter_sim):
         assert link.state.mode == "BRAKE"
 
         # link loss: HEARTBEATs stop, the state says so, and the link recovers by itself
-        assert _control(ctl, {"fault": "link_loss", "duration_s": 2.0}).get("ok")
+        assert control(ctl, {"fault": "link_loss", "duration_s": 2.0}).get("ok")
         link.wait_for(lambda s: not s.link_ok, 5.0)
         link.wait_for(lambda s: s.link_ok, 10.0)
 
