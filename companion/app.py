@@ -53,7 +53,7 @@ from companion.mapping.grid import CellHistory
 from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
-from companion.runtime import Latest, Recent, Stage, sd_notify
+from companion.runtime import Latest, Recent, Stage, SystemdWatchdog, sd_notify
 from companion.vio.odometry import OdometryReporter
 from companion.types import (
     Action,
@@ -287,6 +287,8 @@ class Daemon:
         t0 = time.perf_counter()
         warm_up_pipeline(cfg, CameraIntrinsics.from_fov(320, 240, 90.0), T_body_cam_from_config(cfg))
         log.info("depth, mapping and planning kernels ready in %.1f s", time.perf_counter() - t0)
+        if self._stop.is_set():  # stopped while compiling: nothing to hold yet
+            return 0
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
         try:
@@ -314,6 +316,7 @@ class Daemon:
             self._shutdown()
 
     def _shutdown(self) -> None:
+        sd_notify("STOPPING=1")
         for s in self.stages:
             s.stop()
         link = self.link
@@ -759,6 +762,7 @@ class Daemon:
         period = 1.0 / self.cfg.planning.setpoint_hz
         next_t = clock.now()
         last_progress = 0.0
+        watchdog = SystemdWatchdog()
         while not self._stop.is_set():
             now = clock.now()
             st = self.link.state
@@ -800,7 +804,7 @@ class Daemon:
                 self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
             else:
                 self._landing_view_yaw = None
-            sd_notify("WATCHDOG=1")
+            watchdog.pet()
             if now - last_progress > 5.0:
                 last_progress = now
                 self._log_progress(st, decision)
@@ -952,13 +956,18 @@ def main(argv: list[str]) -> int:
         log.warning("no goal given: the daemon will hold the vehicle and wait")
     daemon = Daemon(cfg, goals, args.report, args.exit_when_done)
 
+    signalled: list[str] = []
+
     def on_signal(signum: int, _frame: Any) -> None:
-        daemon.stop(f"signal {signal.Signals(signum).name}")
+        signalled.append(signal.Signals(signum).name)
+        daemon.stop(f"signal {signalled[-1]}")
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        return daemon.run()
+        rc = daemon.run()
+        # a stop asked for (systemctl stop, Ctrl-C) that left the vehicle holding is a success
+        return 0 if signalled else rc
     except CompanionError as e:
         log.error("daemon stopped: %s", e)
         return 1

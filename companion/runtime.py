@@ -1,4 +1,5 @@
-"""Concurrency plumbing for the daemon: latest-value slots, supervised stage threads, sd_notify.
+"""Concurrency plumbing for the daemon: latest-value slots, supervised stage threads, sd_notify and
+systemd's watchdog.
 
 Stages never wait on each other's work: each publishes its newest output into a :class:`Latest`
 slot stamped with the *capture* time of the data it came from, and consumers read whatever is
@@ -15,6 +16,7 @@ import math
 import os
 import socket
 import threading
+import time
 from dataclasses import dataclass
 from typing import Callable, Generic, TypeVar
 
@@ -178,3 +180,41 @@ def sd_notify(message: str) -> bool:
     except OSError as e:
         log.warning("sd_notify(%s) failed: %s", message, e)
         return False
+
+
+class SystemdWatchdog:
+    """Pets systemd's watchdog: ``WATCHDOG=1`` at half the interval systemd asks for.
+
+    systemd passes ``WatchdogSec=`` as ``WATCHDOG_USEC`` (and ``WATCHDOG_PID``, the process it
+    watches); without them, or when they name another process, :meth:`pet` does nothing. Call
+    :meth:`pet` from the loop whose liveness it vouches for (the control loop): a loop that hangs
+    stops the pets, and systemd kills and restarts the service. The interval is on the wall clock
+    (systemd's), never on a simulator's sped-up clock.
+    """
+
+    def __init__(self, environ: dict[str, str] | None = None) -> None:
+        env = os.environ if environ is None else environ
+        self.interval_s: float | None = None
+        usec, pid = env.get("WATCHDOG_USEC", ""), env.get("WATCHDOG_PID", "")
+        if not usec or (pid and pid != str(os.getpid())):
+            return
+        try:
+            value = int(usec)
+            if value <= 0:
+                raise ValueError
+        except ValueError:
+            log.error("WATCHDOG_USEC=%r is not a positive integer: not petting systemd's watchdog", usec)
+            return
+        self.interval_s = value / 2e6
+        self._last_s = -math.inf
+        log.info("systemd watchdog: %.3g s, petted every %.3g s", value / 1e6, self.interval_s)
+
+    def pet(self) -> bool:
+        """Send ``WATCHDOG=1`` when half the watchdog interval has passed since the last one."""
+        if self.interval_s is None:
+            return False
+        now = time.monotonic()
+        if now - self._last_s < self.interval_s:
+            return False
+        self._last_s = now
+        return sd_notify("WATCHDOG=1")

@@ -1,6 +1,8 @@
-"""The simulated vehicle as its own process (``python -m sitl vehicle``) for tests (importable as
-``simproc``: pytest puts ``tests/`` on the path): start it on given MAVLink endpoints with a
-fault-control socket, wait until it serves them, and query or fault it through that socket."""
+"""The simulated vehicle and camera as their own processes (``python -m sitl vehicle``, ``python -m
+sitl camera --follow``) for tests and CI checks (importable as ``simproc``: pytest puts ``tests/``
+on the path; standard library only, so a bare install's interpreter can use it): start the vehicle
+on given MAVLink endpoints with a fault-control socket and the camera following it, wait until
+they serve, and query or fault the vehicle through its socket."""
 
 from __future__ import annotations
 
@@ -49,16 +51,17 @@ def wait_path(path: Path, proc: subprocess.Popen, timeout_s: float = 20.0) -> No
 
 
 def start_vehicle(vehicle: str, endpoints: list[str], *extra: str, python: str = sys.executable,
-                  log_level: str = "WARNING") -> tuple[subprocess.Popen, int]:
+                  cwd: Path = ROOT, log_level: str = "WARNING") -> tuple[subprocess.Popen, int]:
     """Start the simulator serving every endpoint (``tcpin:...``, ``pty:PATH``, ...) with a control
     socket; returns (process, control port) once all of them are up. stderr is piped (read it on
-    failure); the caller terminates the process."""
+    failure); the caller terminates the process. ``python`` and ``cwd`` choose which install runs
+    (a directory outside the checkout imports the installed package)."""
     ctl = free_port()
     args = [python, "-m", "sitl", "vehicle", "--vehicle", vehicle, "--ekf-delay-s", "1.0",
             "--control", str(ctl), "--log-level", log_level, *extra]
     for ep in endpoints:
         args += ["--mavlink", ep]
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         for ep in endpoints:
@@ -72,6 +75,25 @@ def start_vehicle(vehicle: str, endpoints: list[str], *extra: str, python: str =
         proc.wait()
         raise
     return proc, ctl
+
+
+def start_camera(follow: str, *extra: str, python: str = sys.executable, cwd: Path = ROOT,
+                 timeout_s: float = 120.0) -> tuple[subprocess.Popen, int]:
+    """Start the simulated camera following the vehicle on the pymavlink connection ``follow``
+    (a small, easy forest at 320x240, 10 Hz); returns (process, frame server port) once it
+    listens (its ray caster compiles first: up to a minute on a cold cache)."""
+    port = free_port()
+    args = [python, "-m", "sitl", "camera", "--follow", follow, "--port", str(port), "--width", "320",
+            "--height", "240", "--rate-hz", "10", "--scenario", "forest", "--difficulty", "easy", "--seed", "1", *extra]
+    proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        wait_port(port, proc, timeout_s)
+    except Exception:
+        proc.kill()
+        proc.wait()
+        raise
+    return proc, port
 
 
 def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:

@@ -1,3 +1,4 @@
+import os
 import socket
 import threading
 
@@ -6,7 +7,7 @@ import time
 import pytest
 
 from companion import clock
-from companion.runtime import Latest, Recent, Stage, sd_notify
+from companion.runtime import Latest, Recent, Stage, SystemdWatchdog, sd_notify
 
 
 @pytest.fixture
@@ -128,3 +129,26 @@ def test_sd_notify_sends_datagram(tmp_path, monkeypatch):
     srv.close()
     monkeypatch.delenv("NOTIFY_SOCKET")
     assert not sd_notify("READY=1")
+
+
+def test_systemd_watchdog_pets_at_half_the_interval_systemd_asks_for(tmp_path, monkeypatch):
+    path = str(tmp_path / "notify")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)
+    srv.setblocking(False)
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    wd = SystemdWatchdog({"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": str(os.getpid())})
+    assert wd.interval_s == 1.5
+    assert wd.pet()  # the first call pets
+    assert srv.recv(64) == b"WATCHDOG=1"
+    assert not wd.pet()  # and the next one only once 1.5 s have passed
+    with pytest.raises(BlockingIOError):
+        srv.recv(64)
+    srv.close()
+
+
+@pytest.mark.parametrize("env", [{}, {"WATCHDOG_USEC": "3000000", "WATCHDOG_PID": "1"},
+                                 {"WATCHDOG_USEC": "soon"}, {"WATCHDOG_USEC": "0"}])
+def test_systemd_watchdog_is_off_unless_systemd_watches_this_process(env):
+    wd = SystemdWatchdog(env)
+    assert wd.interval_s is None and not wd.pet()
