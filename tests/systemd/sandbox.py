@@ -17,6 +17,8 @@ Mapping (systemd setting -> mechanism used here):
 - ``ProtectHome=yes``: /home, /root and /run/user hidden under empty, inaccessible tmpfs (``--keep
   DIR`` binds one directory back, read-only, for an interpreter that is installed under a home);
 - ``PrivateTmp=yes``: fresh tmpfs on /tmp and /var/tmp;
+- ``ProtectProc=invisible`` (and ``ProcSubset=pid``): a procfs of its own on /proc mounted with
+  ``hidepid=invisible`` (and ``subset=pid``);
 - ``User=``/``Group=``/``SupplementaryGroups=``: setgroups/setgid/setuid to that user;
 - ``NoNewPrivileges=yes``: ``prctl(PR_SET_NO_NEW_PRIVS)``;
 - ``CapabilityBoundingSet=`` (empty): ``prctl(PR_CAPBSET_DROP)`` of every capability;
@@ -159,6 +161,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--keep", action="append", default=[], metavar="DIR",
                     help="with --protect-home: a directory under a home to bind back read-only (an interpreter installed there)")
     ap.add_argument("--private-tmp", action="store_true")
+    ap.add_argument("--protect-proc-invisible", action="store_true")
+    ap.add_argument("--proc-subset-pid", action="store_true")
     ap.add_argument("--user", default=None)
     ap.add_argument("--groups", default="", help="supplementary groups, comma separated")
     ap.add_argument("--no-new-privileges", action="store_true")
@@ -174,9 +178,13 @@ def main(argv: list[str]) -> int:
     if os.geteuid() != 0:
         print("sandbox.py: must run as root (it drops every privilege before the command)", file=sys.stderr)
         return 2
-    if a.protect_system_strict or a.protect_home or a.private_tmp:
+    if a.protect_system_strict or a.protect_home or a.private_tmp or a.protect_proc_invisible or a.proc_subset_pid:
         _check(libc.unshare(CLONE_NEWNS), "unshare(CLONE_NEWNS)")
         _mount(None, "/", None, MS_REC | MS_PRIVATE)
+        if a.protect_proc_invisible or a.proc_subset_pid:
+            opts = ",".join(o for o, on in (("hidepid=invisible", a.protect_proc_invisible),
+                                            ("subset=pid", a.proc_subset_pid)) if on)
+            _mount("proc", "/proc", "proc", MS_NOSUID | MS_NODEV, opts)
         if a.private_tmp:
             hide(["/tmp", "/var/tmp"], "1777")
         if a.protect_system_strict:
@@ -253,6 +261,10 @@ def unit_args(unit: Path, state_dir: Path, cache_dir: Path, user: str, keep: lis
         args += ["--protect-home"] + [f"--keep={k}" for k in keep]
     if on("PrivateTmp"):
         args.append("--private-tmp")
+    if on("ProtectProc", "invisible"):
+        args.append("--protect-proc-invisible")
+    if on("ProcSubset", "pid"):
+        args.append("--proc-subset-pid")
     if on("NoNewPrivileges"):
         args.append("--no-new-privileges")
     if s.get("CapabilityBoundingSet") == [""]:
