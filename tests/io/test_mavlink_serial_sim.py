@@ -53,3 +53,12 @@ def test_a_serial_device_that_is_not_there_is_a_clear_error(tmp_path):
 
     with pytest.raises(LinkError, match="ttyNONE"):
         MavlinkLink.open(MavlinkConfig(connection=f"{tmp_path}/ttyNONE,921600"), "rover")
+
+
+def test_a_pty_endpoint_needs_a_path():
+    from companion.errors import ContractError
+    from sitl.vehicle.links import parse_endpoint
+
+    assert parse_endpoint("pty:/run/ttyAP") == ("pty", "/run/ttyAP", 0)
+    with pytest.raises(ContractError, match="pty:PATH"):
+        parse_endpoint("pty:")
