@@ -317,8 +317,13 @@ class Daemon:
 
     def _shutdown(self) -> None:
         sd_notify("STOPPING=1")
+        # all stages at once, within one bound: the hold must not wait for each of them in turn
+        # (systemd kills the service TimeoutStopSec= after SIGTERM)
         for s in self.stages:
-            s.stop()
+            s.request_stop()
+        deadline = time.monotonic() + 2.0
+        for s in self.stages:
+            s.stop(max(0.0, deadline - time.monotonic()))
         link = self.link
         if link is not None:
             try:

@@ -126,8 +126,12 @@ class Stage:
         self._thread.start()
         return self
 
-    def stop(self, join_timeout_s: float = 2.0) -> None:
+    def request_stop(self) -> None:
+        """Ask the stage to stop after its current step, without waiting for it."""
         self._stop.set()
+
+    def stop(self, join_timeout_s: float = 2.0) -> None:
+        self.request_stop()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(join_timeout_s)
 

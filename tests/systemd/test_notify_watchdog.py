@@ -253,6 +253,7 @@ def test_ready_watchdog_hang_and_stop_over_the_notify_socket(tmp_path):
         proc.send_signal(signal.SIGTERM)
         notify.wait("STOPPING=1", 10.0, after_s=t_term)
         assert proc.wait(15.0) == 0, log_text()
+        print(f"companion run: exit 0 {time.monotonic() - t_term:.1f} s after SIGTERM")
         st = control(ctl, {"query": "status"})["status"]
         assert st["mode"] == "HOLD", (st, log_text())
         assert "left the vehicle holding (HOLD)" in log_text()
