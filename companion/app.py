@@ -53,7 +53,7 @@ from companion.mapping.grid import CellHistory
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.record.recorder import Recorder
-from companion.runtime import Latest, Recent, Stage, sd_notify
+from companion.runtime import Latest, Recent, Stage, SystemdWatchdog, sd_notify
 from companion.stages import (
     EMULATOR_ATTACHMENT,
     MappingInputs,
@@ -286,6 +286,8 @@ class Daemon:
         t0 = time.perf_counter()
         warm_up_pipeline(cfg, CameraIntrinsics.from_fov(320, 240, 90.0), T_body_cam_from_config(cfg))
         log.info("depth, mapping and planning kernels ready in %.1f s", time.perf_counter() - t0)
+        if self._stop.is_set():  # stopped while compiling: nothing to hold yet
+            return 0
         self._open_recorder()
         self.link = MavlinkLink.open(cfg.mavlink, vehicle_kind=self.kind)
         self.link.add_pose_listener(self._on_pose_sample)
@@ -317,8 +319,14 @@ class Daemon:
             self._shutdown()
 
     def _shutdown(self) -> None:
+        sd_notify("STOPPING=1")
+        # all stages at once, within one bound: the hold must not wait for each of them in turn
+        # (systemd kills the service TimeoutStopSec= after SIGTERM)
         for s in self.stages:
-            s.stop()
+            s.request_stop()
+        deadline = time.monotonic() + 2.0
+        for s in self.stages:
+            s.stop(max(0.0, deadline - time.monotonic()))
         link = self.link
         if link is not None:
             try:
@@ -704,6 +712,7 @@ class Daemon:
         period = 1.0 / self.cfg.planning.setpoint_hz
         next_t = clock.now()
         last_progress = 0.0
+        watchdog = SystemdWatchdog()
         while not self._stop.is_set():
             now = clock.now()
             st = self.link.state
@@ -755,7 +764,7 @@ class Daemon:
                 self._send(hold_command(now, self.kind, st.position_ned_m, self._yaw(st), ("pre-stream",), False))
             else:
                 self._landing_view_yaw = None
-            sd_notify("WATCHDOG=1")
+            watchdog.pet()
             if now - last_progress > 5.0:
                 last_progress = now
                 self._log_progress(st, decision)
@@ -908,13 +917,18 @@ def main(argv: list[str]) -> int:
         log.warning("no goal given: the daemon will hold the vehicle and wait")
     daemon = Daemon(cfg, goals, args.report, args.exit_when_done)
 
+    signalled: list[str] = []
+
     def on_signal(signum: int, _frame: Any) -> None:
-        daemon.stop(f"signal {signal.Signals(signum).name}")
+        signalled.append(signal.Signals(signum).name)
+        daemon.stop(f"signal {signalled[-1]}")
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        return daemon.run()
+        rc = daemon.run()
+        # a stop asked for (systemctl stop, Ctrl-C) that left the vehicle holding is a success
+        return 0 if signalled else rc
     except CompanionError as e:
         log.error("daemon stopped: %s", e)
         return 1
