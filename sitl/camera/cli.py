@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 last_truth_s = time.monotonic()
                 p = truth.position_ned_m
-                judge.update(float(p[0]), float(p[1]), float(p[2]))
+                judge.update(float(p[0]), float(p[1]), float(p[2]), truth.velocity_ned_m_s)
                 sensor.step(truth)
         else:
             period = 1.0 / args.rate_hz

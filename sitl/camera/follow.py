@@ -13,8 +13,9 @@ SET_MESSAGE_INTERVAL asks for. :class:`SimStateFollower` turns those into
 - time: SIM_STATE carries no stamp; the boot time is the latest SYSTEM_TIME.time_boot_ms (requested
   at the same rate) plus the wall time since it arrived (at most one interval).
 
-:class:`TruthJudge` accumulates what the harness reports: collisions (entries into contact),
-minimum clearance, path length and whether the goal was reached.
+:class:`TruthJudge` accumulates what the harness reports: collisions (entries into contact; for a
+copter, not its own ground under it: standing, taking off and landing are counted apart), minimum
+clearance, path length and whether the goal was reached.
 """
 
 from __future__ import annotations
@@ -48,27 +49,56 @@ GROUND_TYPES = (10, 11)  # MAV_TYPE_GROUND_ROVER, MAV_TYPE_SURFACE_BOAT
 class TruthJudge:
     """Judges a run from true positions: collisions, minimum clearance, path length, goal reached.
 
-    ``update(north_m, east_m, down_m)`` per truth sample in world NED. Ground vehicles use the
-    horizontal footprint clearance; with ``three_d`` the 3-D clearance of a ball (copters).
+    ``update(north_m, east_m, down_m, velocity_ned_m_s)`` per truth sample in world NED. Ground
+    vehicles use the horizontal footprint clearance. With ``three_d`` (copters) the vehicle is a
+    ball of ``radius_m`` around its body origin, which rests on the terrain on its legs: while it is
+    within ``radius_m + ground_band_m`` of the terrain (standing, taking off, landing; the band keeps
+    a sloped terrain under a ball just clear of it from counting) it is *on the ground*, judged
+    by its footprint against trunks, rocks, logs, holes and ditches as a ground vehicle is (the
+    ground it stands on is not an obstacle); above that, by the 3-D clearance of the ball to
+    everything, the terrain included. Each arrival on the ground is a touchdown, each departure a
+    takeoff; a touchdown faster than ``hard_touchdown_m_s`` (vertical) or ``hard_touchdown_slide_m_s``
+    (horizontal) is a crash into the ground, and counts as a collision.
     """
 
-    def __init__(self, world: Any, radius_m: float, goal_radius_m: float = 1.0, three_d: bool = False):
+    def __init__(self, world: Any, radius_m: float, goal_radius_m: float = 1.0, three_d: bool = False,
+                 hard_touchdown_m_s: float = 1.5, hard_touchdown_slide_m_s: float = 1.0, ground_band_m: float = 0.25):
         self.world = world
         self.radius_m = float(radius_m)
         self.goal_radius_m = float(goal_radius_m)
         self.three_d = three_d
+        self.hard_touchdown_m_s = hard_touchdown_m_s
+        self.hard_touchdown_slide_m_s = hard_touchdown_slide_m_s
+        self.ground_band_m = ground_band_m
         self.samples = 0
         self.collisions = 0
+        self.obstacle_contacts = 0  # entries into contact with an obstacle
+        self.touchdowns = 0
+        self.hard_touchdowns = 0
+        self.takeoffs = 0
+        self.ground_samples = 0  # samples judged on the ground
         self.min_clearance_m = math.inf
         self.path_length_m = 0.0
         self.reached_goal = False
         self.final_goal_distance_m = math.inf
         self._in_contact = False
+        self._on_ground: bool | None = None
         self._last: NDArray[np.float64] | None = None
+        self._last_on_ground = False
 
-    def update(self, north_m: float, east_m: float, down_m: float) -> None:
+    def update(self, north_m: float, east_m: float, down_m: float, velocity_ned_m_s: Any = None) -> None:
         p = np.array([north_m, east_m, down_m], dtype=np.float64)
+        on_ground = False
         if self.three_d:
+            height = float(self.world.terrain_down_m(north_m, east_m)) - down_m
+            on_ground = height < self.radius_m + self.ground_band_m
+            if self._on_ground is not None and on_ground != self._on_ground:
+                self._ground_change(on_ground, north_m, east_m, velocity_ned_m_s)
+            self._on_ground = on_ground
+        if on_ground:
+            self.ground_samples += 1
+            c = float(self.world.clearance_m(north_m, east_m))
+        elif self.three_d:
             c = float(self.world.clearance_m(north_m, east_m, down_m))
         else:
             c = float(self.world.clearance_m(north_m, east_m))
@@ -78,21 +108,39 @@ class TruthJudge:
         contact = edge < 0.0
         if contact and not self._in_contact:
             self.collisions += 1
-            log.warning("truth: collision #%d at N %.2f E %.2f (clearance %.2f m)", self.collisions, north_m,
-                        east_m, edge)
+            self.obstacle_contacts += 1
+            log.warning("truth: collision #%d at N %.2f E %.2f (clearance %.2f m%s)", self.collisions, north_m,
+                        east_m, edge, ", on the ground" if on_ground else "")
         self._in_contact = contact
-        if self._last is not None:
+        if self._last is not None and not (on_ground and self._last_on_ground):  # a copter's path is its flight
             d = p - self._last
             self.path_length_m += float(np.linalg.norm(d if self.three_d else d[:2]))
         self._last = p
+        self._last_on_ground = on_ground
         g = float(np.hypot(north_m - self.world.goal_ne_m[0], east_m - self.world.goal_ne_m[1]))
         self.final_goal_distance_m = g
         if g <= self.goal_radius_m:
             self.reached_goal = True
         self.samples += 1
 
+    def _ground_change(self, on_ground: bool, north_m: float, east_m: float, velocity_ned_m_s: Any) -> None:
+        if not on_ground:
+            self.takeoffs += 1
+            log.info("truth: takeoff at N %.2f E %.2f", north_m, east_m)
+            return
+        self.touchdowns += 1
+        v = np.zeros(3) if velocity_ned_m_s is None else np.asarray(velocity_ned_m_s, dtype=np.float64)
+        down_speed, slide = float(v[2]), float(np.hypot(v[0], v[1]))
+        if down_speed > self.hard_touchdown_m_s or slide > self.hard_touchdown_slide_m_s:
+            self.hard_touchdowns += 1
+            self.collisions += 1
+            log.warning("truth: hard touchdown (collision #%d) at N %.2f E %.2f: %.2f m/s down, %.2f m/s across",
+                        self.collisions, north_m, east_m, down_speed, slide)
+        else:
+            log.info("truth: touchdown at N %.2f E %.2f (%.2f m/s down)", north_m, east_m, down_speed)
+
     def summary(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "collisions": self.collisions,
             "min_clearance_m": None if math.isinf(self.min_clearance_m) else round(self.min_clearance_m, 4),
             "path_length_m": round(self.path_length_m, 4),
@@ -102,6 +150,18 @@ class TruthJudge:
             "footprint_radius_m": self.radius_m,
             "goal_radius_m": self.goal_radius_m,
         }
+        if self.three_d:
+            out.update({
+                "obstacle_contacts": self.obstacle_contacts, "takeoffs": self.takeoffs, "touchdowns": self.touchdowns,
+                "hard_touchdowns": self.hard_touchdowns, "ground_samples": self.ground_samples,
+                "counted": (f"collisions = contacts with obstacles ({self.obstacle_contacts}) + touchdowns faster than "
+                            f"{self.hard_touchdown_m_s:g} m/s down or {self.hard_touchdown_slide_m_s:g} m/s across "
+                            f"({self.hard_touchdowns}); resting on the ground, taking off ({self.takeoffs}) and "
+                            f"landing ({self.touchdowns - self.hard_touchdowns}) are not collisions: within "
+                            f"{self.radius_m + self.ground_band_m:g} m of the terrain the copter is judged by its footprint, as a ground "
+                            "vehicle"),
+            })
+        return out
 
 
 def terrain_attitude(world: Any, north_m: float, east_m: float, yaw_rad: float) -> NDArray[np.float64]:

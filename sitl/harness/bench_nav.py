@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sitl.harness.mission import FIT_MODES, MissionSpec, run_mission
+from sitl.harness.mission import FIT_MODES, MissionSpec, add_realism_args, run_mission
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -44,6 +44,11 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "collisions": sum(r["collisions"] for r in results),
         "unsafe_descents": sum(r["unsafe_descents"] for r in results),
         "mean_time_s": round(statistics.fmean(times), 2) if times else None,
+        "spl_median": _median(r["spl"] for r in results),
+        "time_s_median": _median(times),
+        # arming to the first metre moved [s]
+        "start_delay_s_median": _median(r.get("start_delay_s") for r in results),
+        "start_delay_s_max": max((r["start_delay_s"] for r in results if r.get("start_delay_s") is not None), default=None),
         "wall_s_total": round(sum(r["wall_s"] for r in results), 1),
         # simulated seconds per wall second, and what that cost: the daemon's camera-to-setpoint
         # latency on its (simulated) clock, against the latency its speed limit assumes
@@ -75,6 +80,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--speedup", type=float, default=1.0,
                     help="simulated seconds per wall second (the daemon's clock runs with the simulator)")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    add_realism_args(ap)
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -83,18 +89,20 @@ def main(argv: list[str]) -> int:
         spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
                            depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                            smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
-                           max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode)
+                           max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode,
+                           ideal_ekf=args.ideal_ekf, rangefinder=args.rangefinder)
         r = run_mission(spec, args.report / f"seed{seed:03d}", progress=False)
         results.append({**{k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
                                              "shortest_path_m", "time_s", "wall_s", "achieved_speedup",
-                                             "min_clearance_m", "unsafe_descents")},
+                                             "min_clearance_m", "unsafe_descents", "start_delay_s", "daemon_exit_code")},
                         "latency_ms_median": r["daemon"].get("latency_ms_median")})
         if not args.json:
             print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
-                  f"time {r['time_s']} s (wall {r['wall_s']} s)", flush=True)
+                  f"time {r['time_s']} s, start delay {r['start_delay_s']} s (wall {r['wall_s']} s)", flush=True)
     out = {"vehicle": args.vehicle, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
            "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing, "speedup": args.speedup,
-           "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], **aggregate(results),
+           "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], "ideal_ekf": args.ideal_ekf,
+           "rangefinder": args.vehicle == "copter" and args.rangefinder, **aggregate(results),
            "per_seed": results}
     if args.json:
         print(json.dumps(out, indent=1))

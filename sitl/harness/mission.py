@@ -76,6 +76,10 @@ class MissionSpec:
     faults: list[dict[str, Any]] = field(default_factory=list)
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
     send_odometry: bool = False  # the daemon sends its VIO as ODOMETRY (needs metric "vio"); kept in odometry.npy
+    # the simulated EKF errs as ArduPilot SITL's does (sitl.vehicle.ekf_error); True: an error-free estimate
+    ideal_ekf: bool = False
+    # a copter's downward rangefinder (20 m); off by default, as in ArduPilot's default copter SITL
+    rangefinder: bool = False
     daemon_log_level: str = "INFO"
 
 
@@ -94,7 +98,8 @@ class JudgeSensor:
     """A SimSensor feeding the truth (in world coordinates) to the judge at ``rate_hz``."""
 
     def __init__(self, judge: Any, T_world_sim: NDArray[np.float64], world: Any, cruise_height_m: float,
-                 rate_hz: float = 20.0, vehicle: str = "rover", landing_radius_m: float = 0.0):
+                 rate_hz: float = 20.0, vehicle: str = "rover", landing_radius_m: float = 0.0,
+                 armed: Any = None):
         self.judge = judge
         self.T = T_world_sim
         self.world = world
@@ -107,6 +112,10 @@ class JudgeSensor:
         self.lock = threading.Lock()
         self.t_boot_s = 0.0
         self.first_motion_s: float | None = None
+        self.armed = armed  # () -> bool: whether the vehicle is armed (the simulator's autopilot)
+        self.armed_s: float | None = None  # when it was first armed [boot s]
+        self.first_metre_s: float | None = None  # when it was first 1 m (horizontally) from its start [boot s]
+        self._start_ne: tuple[float, float] | None = None
         self.goal_time_s: float | None = None
         self.unsafe_descents = 0
         self._low = False
@@ -124,31 +133,33 @@ class JudgeSensor:
             speed = float(np.linalg.norm(truth.velocity_ned_m_s[:2]))
             if self.first_motion_s is None and speed > 0.1:
                 self.first_motion_s = truth.boot_s
+            if self._start_ne is None:
+                self._start_ne = (float(p[0]), float(p[1]))
+            if self.armed_s is None and self.armed is not None and self.armed():
+                self.armed_s = truth.boot_s
+            if self.first_metre_s is None and math.hypot(p[0] - self._start_ne[0], p[1] - self._start_ne[1]) >= 1.0:
+                self.first_metre_s = truth.boot_s
             height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
             self.truth_ne_m.append((float(p[0]), float(p[1])))
             self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
             if self.vehicle == "copter":
-                # the copter's clearance is 3-D and includes the ground it stands on before takeoff:
-                # judge it once it has climbed clear; after that a low pass counts as an unsafe
-                # descent (no mission here commands a landing) and touching anything as a collision
+                # the judge tells standing, taking off and landing from touching something (see
+                # TruthJudge); once the copter has climbed clear, a low pass is an unsafe descent
+                # unless it is the landing asked for at the goal
                 if height > 0.5 * self.cruise_height_m:
                     self.airborne = True
                 at_goal = self.landing_radius_m > 0 and math.hypot(
                     p[0] - self.world.goal_ne_m[0], p[1] - self.world.goal_ne_m[1]) <= self.landing_radius_m
                 if at_goal and self.airborne and height < 0.4 * self.cruise_height_m:
-                    # the landing that was asked for: neither an unsafe descent nor (touching the
-                    # ground) a collision; judged no further
                     self.landed_at_goal = self.landed_at_goal or height < 0.3
-                    return
-                low = self.airborne and height < 0.4 * self.cruise_height_m
+                    low = False
+                else:
+                    low = self.airborne and height < 0.4 * self.cruise_height_m
                 if low and not self._low:
                     self.unsafe_descents += 1
                     log.warning("truth: unsafe descent to %.2f m above ground at N %.1f E %.1f", height, p[0], p[1])
                 self._low = low
-                if self.airborne:
-                    self.judge.update(p[0], p[1], p[2])
-            else:
-                self.judge.update(p[0], p[1], p[2])
+            self.judge.update(p[0], p[1], p[2], self.T[:3, :3] @ truth.velocity_ned_m_s)
             if self.judge.reached_goal and self.goal_time_s is None:
                 self.goal_time_s = truth.boot_s
 
@@ -202,6 +213,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     from sitl.camera.render import Renderer
     from sitl.camera.server import CameraSensor, FrameServer
     from sitl.emulator import DepthNetworkEmulator
+    from sitl.vehicle.ekf_error import EkfErrorConfig
     from sitl.vehicle.simulator import Simulator, SimulatorConfig
     from sitl.world import generate_world
 
@@ -223,8 +235,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                         # like ArduPilot SITL: time starts when the daemon connects, so its start-up
                         # (imports, compiling its kernels on a fresh install) is not mission time
                         wait_for_client=True,
-                        # a copter carries a downward rangefinder, as most do: an independent scale reference
-                        rangefinder_max_m=20.0 if spec.vehicle == "copter" else 0.0),
+                        ekf_error=EkfErrorConfig(ideal=spec.ideal_ekf),
+                        # a copter's downward rangefinder only when asked (ArduPilot's default copter SITL has none)
+                        rangefinder_max_m=20.0 if spec.vehicle == "copter" and spec.rangefinder else 0.0),
         terrain=terrain,
     )
     cfg0 = daemon_config(spec, 0, 0)
@@ -238,7 +251,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     )
     judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
     jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle,
-                          landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0)
+                          landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0,
+                          armed=lambda: sim.autopilot.armed)
     # compile the renderer (a fresh install's first frame takes tens of seconds) before time starts
     camera.renderer.render(np.eye(4))
     sim.add_sensor(camera)
@@ -260,6 +274,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     outcome = "timeout"
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
+    ekf_err = EkfErrorStats()
     try:
         last_print = 0.0
         while True:
@@ -271,6 +286,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 collided = judge.collisions > 0
                 reached = judge.reached_goal
                 pos = jsensor.truth_ne_m[-1] if jsensor.truth_ne_m else (start_n, start_e)
+            ekf_err.add(sim.autopilot.ekf_error.snapshot())
             while pending_faults and elapsed >= pending_faults[0]["at_s"]:
                 _apply_fault(pending_faults.pop(0), camera, sim)
             if reached and goal_faults:
@@ -341,6 +357,12 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "final_goal_distance_m": js["final_goal_distance_m"],
         "unsafe_descents": jsensor.unsafe_descents,
         "landed_at_goal": jsensor.landed_at_goal,
+        # arming to the first metre moved (truth) [s]
+        "start_delay_s": (round(jsensor.first_metre_s - jsensor.armed_s, 2)
+                          if jsensor.first_metre_s is not None and jsensor.armed_s is not None else None),
+        "ideal_ekf": spec.ideal_ekf,
+        "rangefinder": spec.vehicle == "copter" and spec.rangefinder,
+        "ekf_error": ekf_err.summary(),  # how the simulated EKF erred (truth; the daemon never sees it)
         "daemon_exit_code": proc.returncode,
         "gate_events": (daemon_summary or {}).get("gate_events", []),
         # what a ground station behind the autopilot was told by the companion
@@ -360,6 +382,30 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     except Exception:  # a picture must never turn a mission result into a crash
         log.exception("drawing the report picture failed")
     return result
+
+
+class EkfErrorStats:
+    """The simulated EKF's errors over a mission, from :meth:`sitl.vehicle.ekf_error.EkfError.snapshot`
+    samples (truth)."""
+
+    def __init__(self) -> None:
+        self.down: list[float] = []
+        self.horizontal: list[float] = []
+        self.yaw_aligned: list[float] = []
+
+    def add(self, snap: dict[str, Any]) -> None:
+        self.down.append(float(snap["down_error_m"]))
+        self.horizontal.append(math.hypot(float(snap["north_error_m"]), float(snap["east_error_m"])))
+        if snap["yaw_aligned"]:
+            self.yaw_aligned.append(abs(float(snap["yaw_error_deg"])))
+
+    def summary(self) -> dict[str, float | None]:
+        def r(v: Any) -> float | None:
+            return round(float(v), 3) if v is not None else None
+        d = np.asarray(self.down)
+        return {"down_p2p_m": r(np.ptp(d)) if len(d) else None, "down_max_abs_m": r(np.abs(d).max()) if len(d) else None,
+                "horizontal_max_m": r(max(self.horizontal)) if self.horizontal else None,
+                "yaw_aligned_max_deg": r(max(self.yaw_aligned)) if self.yaw_aligned else None}
 
 
 def _apply_fault(fault: dict[str, Any], camera: Any, sim: Any) -> None:
@@ -383,6 +429,15 @@ def _read_json(p: Path) -> dict[str, Any] | None:
         return None
 
 
+def add_realism_args(ap: argparse.ArgumentParser) -> None:
+    """``--ideal-ekf`` and ``--rangefinder`` (``companion sim`` and ``companion bench nav``)."""
+    ap.add_argument("--ideal-ekf", action="store_true",
+                    help="an error-free EKF estimate (default: it errs as ArduPilot SITL's does: barometer wander, "
+                         "yaw error and alignment, drift; docs/ekf-realism.md)")
+    ap.add_argument("--rangefinder", action="store_true",
+                    help="fit the copter with a downward rangefinder (default: none, as ArduPilot's default copter SITL)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="companion sim", description="Run one simulated mission end to end.")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
@@ -402,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speedup", type=float, default=1.0,
                     help="run the simulator, and the daemon's clock, at this multiple of real time")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    add_realism_args(ap)
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--set-mapping", action="append", default=[], metavar="KEY=VALUE",
@@ -418,6 +474,7 @@ def main(argv: list[str]) -> int:
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,
+                       ideal_ekf=args.ideal_ekf, rangefinder=args.rangefinder,
                        mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)
     if args.json:

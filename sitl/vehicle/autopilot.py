@@ -21,6 +21,7 @@ from companion.geometry import euler_from_R
 from sitl.vehicle import guidance as gd
 from sitl.vehicle import mission as ms
 from sitl.vehicle.dynamics import CopterModel, RigidState, RoverModel, TerrainFn
+from sitl.vehicle.ekf_error import EkfError, EkfErrorConfig
 from sitl.vehicle.geo import GeoOrigin, wrap_pi
 from sitl.vehicle.params import ParamStore
 
@@ -107,8 +108,11 @@ class Autopilot:
         ekf: EkfTiming,
         terrain: TerrainFn | None,
         mission: Callable[[], list[ms.MissionItem]],
+        ekf_error: EkfError | None = None,
     ) -> None:
         self.vehicle = vehicle
+        # how the estimate errs from the truth (none: ideal)
+        self.ekf_error = ekf_error if ekf_error is not None else EkfError(EkfErrorConfig(ideal=True), 0)
         self.params = params
         self.origin = origin
         self.ekf = ekf
@@ -139,6 +143,7 @@ class Autopilot:
         self.ekf_ready = False
         self.ekf_block_until_s = -1.0
         self.est_offset = np.zeros(3)
+        self.ekf_error.reset_state()
         self.target: gd.GuidedTarget | None = None
         self.target_timed_out = False
         self.nav = Nav()
@@ -166,7 +171,7 @@ class Autopilot:
         return self.model.state
 
     def est_pos(self) -> tuple[float, float, float]:
-        p = self.model.state.position_ned_m + self.est_offset
+        p = self.model.state.position_ned_m + self.est_offset + np.asarray(self.ekf_error.position_error_ned_m())
         return float(p[0]), float(p[1]), float(p[2])
 
     def est_vel(self) -> tuple[float, float, float]:
@@ -174,7 +179,15 @@ class Autopilot:
         return float(v[0]), float(v[1]), float(v[2])
 
     def yaw(self) -> float:
-        return euler_from_R(self.model.state.R_world_body)[2]
+        """The estimated heading [rad] (what the autopilot steers by and reports)."""
+        return wrap_pi(euler_from_R(self.model.state.R_world_body)[2] + self.ekf_error.yaw_error_rad())
+
+    def est_R_world_body(self) -> np.ndarray:
+        """The estimated attitude: the truth turned about the vertical by the yaw error."""
+        e = self.ekf_error.yaw_error_rad()
+        c, s = math.cos(e), math.sin(e)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return Rz @ self.model.state.R_world_body
 
     def position_ok(self) -> bool:
         return self.ekf_ready and self.boot_s >= self.ekf_block_until_s
@@ -413,6 +426,8 @@ class Autopilot:
             speed, yaw_rate = self._rover_control()
             self._rover_limits()
             st = self.model.step(dt_s, speed, yaw_rate)  # type: ignore[call-arg, arg-type]
+        if self.ekf_error.step(self.boot_s, float(np.linalg.norm(st.velocity_ned_m_s[:2])), float(st.gyro_rad_s[2])):
+            self.say(6, "EKF3 IMU0 MAG0 initial yaw alignment complete")
         return st
 
     def _ekf_phases(self) -> None:

@@ -9,6 +9,7 @@ import sys
 import threading
 
 from companion.errors import CompanionError
+from sitl.vehicle.ekf_error import EkfErrorConfig
 from sitl.vehicle.simulator import DEFAULT_HOME, Simulator, SimulatorConfig
 
 
@@ -44,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control", type=_control, default=None, metavar="[HOST:]PORT", help="fault-injection control socket")
     p.add_argument("--wait-for-client", action="store_true", help="start time when the first client connects (as ArduPilot SITL)")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="initial heading [deg]")
+    p.add_argument("--ideal-ekf", action="store_true",
+                   help="an error-free EKF estimate (default: it errs as ArduPilot SITL's does, see docs/ekf-realism.md)")
+    p.add_argument("--rangefinder-max-m", type=float, default=0.0,
+                   help="fit a downward rangefinder reading up to this range [m] (default 0: none, as ArduPilot's default SITL)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -53,7 +58,8 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = SimulatorConfig(vehicle=args.vehicle, endpoints=args.mavlink or ["tcpin:127.0.0.1:5760"], speedup=args.speedup, lockstep=args.lockstep,
                           seed=args.seed, home=args.home, ekf_delay_s=args.ekf_delay_s, control=args.control, yaw_deg=args.yaw_deg,
-                          wait_for_client=args.wait_for_client)
+                          wait_for_client=args.wait_for_client, ekf_error=EkfErrorConfig(ideal=args.ideal_ekf),
+                          rangefinder_max_m=args.rangefinder_max_m)
     try:
         sim = Simulator(cfg)
         sim.open()

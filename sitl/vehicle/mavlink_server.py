@@ -227,17 +227,21 @@ class MavlinkServer:
         if mid in IMU_IDS:
             return self._imu_message(mid, boot_ms, boot_us)
         if mid in (ATTITUDE, ATTITUDE_QUATERNION):
-            roll, pitch, yaw = euler_from_R(st.R_world_body)
+            R_est = a.est_R_world_body()
+            roll, pitch, yaw = euler_from_R(R_est)
             g = st.gyro_rad_s
             if mid == ATTITUDE:
                 return mavlink.MAVLink_attitude_message(boot_ms, roll, pitch, yaw, _f(g[0]), _f(g[1]), _f(g[2]))
-            q = quat_from_R(st.R_world_body)
+            q = quat_from_R(R_est)
             return mavlink.MAVLink_attitude_quaternion_message(boot_ms, _f(q[0]), _f(q[1]), _f(q[2]), _f(q[3]), _f(g[0]), _f(g[1]), _f(g[2]), [0.0] * 4)
         if mid == LOCAL_POSITION_NED:
             # ArduPilot sends nothing before the EKF origin exists (a rover already from its GPS fix)
             if not (a.origin_set or (self.vehicle == "rover" and a.gps_ok)):
                 return None
             p, v = a.est_pos(), a.est_vel()
+            if not a.origin_set and a.ekf_error.config.amsl_z_before_origin and not a.ekf_error.ideal:
+                # as ArduPilot SITL measured: z reads the altitude above sea level until the origin is set
+                p = (p[0], p[1], a.origin.alt_m - p[2])
             return mavlink.MAVLink_local_position_ned_message(boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
         if mid == GLOBAL_POSITION_INT:
             if not a.origin_set:

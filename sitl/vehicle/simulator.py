@@ -27,6 +27,7 @@ import numpy as np
 from companion.errors import ContractError
 from sitl.truth import SimSensor, VehicleTruth
 from sitl.vehicle.autopilot import Autopilot, EkfTiming
+from sitl.vehicle.ekf_error import EkfError, EkfErrorConfig
 from sitl.vehicle.dynamics import TerrainFn
 from sitl.vehicle.faults import REBOOT_SILENCE_S, ControlServer, FaultState, validate_fault
 from sitl.vehicle.geo import GeoOrigin
@@ -55,6 +56,8 @@ class SimulatorConfig:
     unix_start_s: float = 1.7e9  # SYSTEM_TIME's unix time at sim_s = 0 [s]
     gps_noise_m: float = 0.2  # GPS_RAW_INT horizontal white noise, 1 sigma [m]
     imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
+    # how the EKF's estimate errs (ArduPilot SITL's sizes by default; EkfErrorConfig(ideal=True): none)
+    ekf_error: EkfErrorConfig = field(default_factory=EkfErrorConfig)
     wait_for_client: bool = False  # like ArduPilot SITL: time starts when the first client connects (tcpin/udpin)
     # a downward rangefinder (DISTANCE_SENSOR, orientation PITCH_270, like ArduPilot SITL's RNGFND1_TYPE
     # 100) reading up to this range [m]; 0 = none fitted (the stream is then DENIED, as on ArduPilot)
@@ -70,6 +73,7 @@ class SimulatorConfig:
             raise ContractError(f"ekf_delay_s must be in [0, 600] s, got {self.ekf_delay_s}")
         if not 50 <= self.physics_rate_hz <= 2000:
             raise ContractError(f"physics_rate_hz must be in [50, 2000], got {self.physics_rate_hz}")
+        self.ekf_error.validate()
         lat, lon, _ = self.home
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
             raise ContractError(f"home must be lat in [-90, 90], lon in [-180, 180], got {self.home}")
@@ -107,7 +111,8 @@ class Simulator:
         self._gps_noise = np.zeros(3)
         self._rf_noise = 0.0
         self.links: LinkSet | None = None
-        self.autopilot = Autopilot(config.vehicle, self.params, self.origin, EkfTiming(config.ekf_delay_s), terrain, self._mission_items)
+        self.autopilot = Autopilot(config.vehicle, self.params, self.origin, EkfTiming(config.ekf_delay_s), terrain, self._mission_items,
+                                   EkfError(config.ekf_error, config.seed))
         if config.yaw_deg:
             self.autopilot.model.place(0.0, 0.0, math.radians(config.yaw_deg))
         self.imu = ImuModel(self.rng, config.imu)
@@ -162,6 +167,7 @@ class Simulator:
                 "sim_s": self.sim_s, "boot_s": a.boot_s, "vehicle": self.config.vehicle, "mode": a.mode, "armed": a.armed,
                 "landed_state": a.landed_state, "ekf_flags": a.ekf_flags(), "truth_ned_m": [float(x) for x in p],
                 "faults": self.faults.summary(self.sim_s), "ignored_messages": self.server.ignored,
+                "ekf_error": a.ekf_error.snapshot(),  # truth: how the estimate errs now
             }
 
     def gps_global(self) -> tuple[float, float, float]:

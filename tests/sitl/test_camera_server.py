@@ -252,6 +252,71 @@ def test_truth_judge_counts_collisions_and_path(world) -> None:
     assert j2.collisions == 0 and j2.min_clearance_m == pytest.approx(world.clearance_m(n0, e0) - 0.35)
 
 
+def _copter_flight(world, judge: TruthJudge, start, end, cruise_m: float = 3.0, rate_hz: float = 20.0,
+                   land_speed_m_s: float = 0.5) -> None:
+    """Feed ``judge`` a copter's truth: resting 2 s at ``start``, climbing at 1 m/s, flying to ``end``
+    at 2 m/s, descending at ``land_speed_m_s`` and resting 2 s there (world NED, on the terrain)."""
+    dt = 1.0 / rate_hz
+
+    def at(n, e, h, v):
+        judge.update(n, e, float(world.terrain_down_m(n, e)) - h, np.asarray(v, dtype=float))
+
+    n0, e0 = start
+    for _ in range(int(2 * rate_hz)):
+        at(n0, e0, 0.0, (0, 0, 0))
+    for h in np.arange(0.0, cruise_m, 1.0 * dt):
+        at(n0, e0, h, (0, 0, -1.0))
+    d = np.array(end) - np.array(start)
+    steps = max(int(np.linalg.norm(d) / (2.0 * dt)), 1)
+    v = np.append(d / (steps * dt), 0.0)
+    for k in range(1, steps + 1):
+        n, e = np.array(start) + d * k / steps
+        at(n, e, cruise_m, v)
+    n1, e1 = end
+    for h in np.arange(cruise_m, -1e-9, -land_speed_m_s * dt):
+        at(n1, e1, max(h, 0.0), (0, 0, land_speed_m_s))
+    for _ in range(int(2 * rate_hz)):
+        at(n1, e1, 0.0, (0, 0, 0))
+
+
+def _clear_spot(world, near, radius: float = 1.5):
+    """A point near ``near`` with ``radius`` of ground clearance (no trunk, rock, log or hole)."""
+    for r in np.arange(0.0, 10.0, 0.25):
+        for a in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+            n, e = near[0] + r * np.cos(a), near[1] + r * np.sin(a)
+            if world.clearance_m(n, e) > radius and world.clearance_m(n, e, float(world.terrain_down_m(n, e)) - 3.0) > radius:
+                return float(n), float(e)
+    raise AssertionError("no clear spot")
+
+
+def test_copter_judge_tells_resting_taking_off_and_landing_from_hitting_something(world) -> None:
+    """The --follow judge for a copter: resting on its legs, taking off and landing softly are not
+    collisions (the ground under it is no obstacle); touching a trunk is, on the ground or in the
+    air, and so is a touchdown fast enough to be a crash. The summary says what it counted."""
+    start = _clear_spot(world, world.start_ne_m)
+    goal = _clear_spot(world, (start[0] + 6.0, start[1]))
+    judge = TruthJudge(world, radius_m=0.35, three_d=True)
+    _copter_flight(world, judge, start, goal)
+    s = judge.summary()
+    assert s["collisions"] == 0 and s["min_clearance_m"] > 0, s
+    assert (s["takeoffs"], s["touchdowns"], s["hard_touchdowns"], s["obstacle_contacts"]) == (1, 1, 0, 0)
+    assert s["ground_samples"] > 60 and "not collisions" in s["counted"]
+    # the same flight ending in a fall (4 m/s down) is a crash into the ground
+    crash = TruthJudge(world, radius_m=0.35, three_d=True)
+    _copter_flight(world, crash, start, goal, land_speed_m_s=4.0)
+    c = crash.summary()
+    assert c["collisions"] == 1 and c["hard_touchdowns"] == 1 and c["obstacle_contacts"] == 0
+    # a copter landing beside a trunk, touching it with its footprint: a collision on the ground
+    tree = min(world.trees, key=lambda t: np.hypot(t.north_m - start[0], t.east_m - start[1]))
+    beside = (tree.north_m + tree.radius_m + 0.2, tree.east_m)
+    trunk = TruthJudge(world, radius_m=0.35, three_d=True)
+    _copter_flight(world, trunk, start, beside, cruise_m=1.0)
+    t = trunk.summary()
+    assert t["obstacle_contacts"] >= 1 and t["collisions"] >= 1 and t["min_clearance_m"] < 0
+    # a ground vehicle's judge has no ground phases to tell
+    assert "touchdowns" not in TruthJudge(world, radius_m=0.35).summary()
+
+
 def test_camera_rides_on_the_simulated_vehicle(world, renderer) -> None:
     from sitl.vehicle import Simulator, SimulatorConfig
 

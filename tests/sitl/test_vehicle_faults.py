@@ -130,7 +130,8 @@ def test_gps_glitch_and_ekf_reset_show_in_messages(sim_and_client):
     assert control(port, {"fault": "ekf_reset", "offset_m": [0.0, 5.0, 0.0]})["ok"]
     c.wait("STATUSTEXT", lambda m: "reset" in m.text)
     lp = c.wait("LOCAL_POSITION_NED", lambda m: m.y > 4.0)
-    assert lp.y == pytest.approx(5.0, abs=0.01)
+    # the reset's 5 m on top of the EKF's own slow drift (the truth side knows it)
+    assert lp.y == pytest.approx(5.0 + sim.status()["ekf_error"]["east_error_m"], abs=0.02)
     # the truth did not move: the estimate is now 5 m off
     assert abs(sim.truth().position_ned_m[1]) < 1e-6
 

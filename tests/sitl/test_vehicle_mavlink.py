@@ -112,7 +112,8 @@ def test_no_local_position_before_origin(copter):
     assert c.set_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50) == 0
     lp = c.wait("LOCAL_POSITION_NED")
     assert lp.time_boot_ms >= 500
-    assert (lp.x, lp.y, lp.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    # at the origin, within the simulated EKF's own error (sitl.vehicle.ekf_error: centimetres)
+    assert (lp.x, lp.y, lp.z) == pytest.approx((0.0, 0.0, 0.0), abs=0.3)
 
 
 def test_requests_autopilot_version_home_and_landed_state(copter):
@@ -126,7 +127,9 @@ def test_requests_autopilot_version_home_and_landed_state(copter):
     c.wait("EKF_STATUS_REPORT", lambda m: m.flags & 8 or m.flags & 2)  # origin set
     assert c.command(512, mavlink.MAVLINK_MSG_ID_HOME_POSITION) == 0
     h = c.wait("HOME_POSITION")
-    assert (h.latitude, h.longitude, h.altitude) == (-353632620, 1491652370, 584000)
+    # home is where the EKF puts the vehicle when the origin is set: the start, within its error (< 0.3 m)
+    assert (h.latitude, h.longitude) == pytest.approx((-353632620, 1491652370), abs=30)
+    assert h.altitude == pytest.approx(584000, abs=300)
     assert c.command(512, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE) == 0
     assert c.wait("EXTENDED_SYS_STATE").landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
     assert c.command(512, 9999) == 2
