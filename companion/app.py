@@ -48,6 +48,7 @@ from companion import clock
 from companion.config import Config, dump_config, load_config
 from companion.errors import CameraError, CompanionError, LinkError, PlanningError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
+from companion.geometry.estimate import EstimateJump, EstimateJumps, GroundTrack
 from companion.geometry.trajectory import PoseHistory
 from companion.mapping.grid import CellHistory
 from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
@@ -72,6 +73,10 @@ from companion.types import (
 
 log = logging.getLogger("companion.app")
 PATH_RECORD_S = 2.0  # the report keeps a planned path this often [s]
+# exit codes of ``companion run --exit-when-done``: 0 the mission is done, 1 it failed or was taken
+# over (or a fault), 2 bad input, 3 a copter that ended at its goal without landing (the landing was
+# refused safety.land_refused_timeout_s; it was handed over in safety.land_refused_mode)
+EXIT_DONE, EXIT_FAILED, EXIT_NOT_LANDED = 0, 1, 3
 
 EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
@@ -211,6 +216,7 @@ class Stats:
     depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
     depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
     frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
+    estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
     plans: int = 0
     plan_failures: int = 0
     setpoints: int = 0
@@ -236,11 +242,22 @@ class Daemon:
         self.kind = cfg.vehicle.kind
         self.report_dir = report_dir
         self.exit_when_done = exit_when_done
-        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m)
+        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m,
+                                        land_refused_timeout_s=cfg.safety.land_refused_timeout_s,
+                                        land_refused_mode=cfg.safety.land_refused_mode)
         self.T_body_cam = T_body_cam_from_config(cfg)
         self.out = Outputs()
         self.stats = Stats()
         self.poses = PoseHistory(maxlen=2000, max_extrapolation_s=0.15)
+        # the EKF's jumps (yaw alignment, resets, the origin) and, on a rover, its height from the
+        # ground it drives on rather than the barometer (companion.geometry.estimate)
+        self._jumps = EstimateJumps()
+        self._jump_seq = 0  # estimate jumps so far (receive thread); the stages compare their own copy
+        self._last_jump: EstimateJump | None = None
+        self._ground_track = GroundTrack() if self.kind == "rover" else None
+        self._last_q: NDArray | None = None
+        self._map_jump_seq = 0
+        self._odometry_jump_seq = 0
         self._stop = threading.Event()
         self.stages: list[Stage] = []
         self.link: Any = None
@@ -320,7 +337,7 @@ class Daemon:
         if link is not None:
             try:
                 st = link.state
-                if st.link_ok and st.armed and st.mode not in ("HOLD", "BRAKE", "LAND", "RTL"):
+                if st.link_ok and st.armed and st.mode not in ("HOLD", "BRAKE", "LAND", "RTL", "LOITER"):
                     cmd = self.gate.shutdown_command(self._yaw(st)) if hasattr(self, "gate") else None
                     if cmd is not None and cmd.setpoint is not None:
                         link.send_setpoint(cmd.setpoint, use_velocity=True)
@@ -424,6 +441,23 @@ class Daemon:
         except LinkError as e:
             log.warning("ODOMETRY not sent: %s", e)
 
+    def _takeoff_ground(self, st: Any, frame: Frame, T_wc: NDArray) -> tuple[float | None, Any]:
+        """An airborne copter's camera height above its take-off point (home, where it stood: EKF) and
+        where the lower image's rays meet the mapped ground with the map's relief hung from that point
+        (the take-off ground check; None, None for a rover or without home or height)."""
+        if self.kind != "copter":
+            return None, None
+        h = self._camera_height_above_home_m(st, T_wc)
+        cm = self._since_jump(self.out.costmap.get())
+        if h is None or cm is None:
+            return h, None
+        cc = self.cfg.depth.checks
+        return h, mapped_ground_points(
+            frame.intrinsics, T_wc[:3, :3], h, T_wc, cm.value.ground_up_at, np.asarray(st.home_ned_m, dtype=np.float64),
+            usable_at=partial(cm.value.level_at, tol_m=math.inf, unknown=False),
+            lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px,
+            anchor_radius_m=cc.takeoff_anchor_radius_m)
+
     @staticmethod
     def _camera_height_above_home_m(st: Any, T_world_cam: NDArray) -> float | None:
         """Camera height above the home point's level [m] (None without home or outside 0.5-15 m)."""
@@ -468,6 +502,9 @@ class Daemon:
         frame, T_wb = posed.frame, posed.T_world_body
         t1 = clock.now()
         odometry = self._odometry_for(frame)
+        if self._odometry_jump_seq != self._jump_seq and odometry.ekf is not None:
+            self._odometry_jump_seq = self._jump_seq
+            odometry.ekf.reset("the EKF estimate jumped")
         vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
                                 ekf_healthy=self.link.state.ekf_ok)
         # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
@@ -508,7 +545,7 @@ class Daemon:
         level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
         mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
         if mount_h is not None:
-            cm = self.out.costmap.get()
+            cm = self._since_jump(self.out.costmap.get())
             if cm is not None:
                 R_bc = frame.T_body_cam[:3, :3]
                 cc = cfg.depth.checks
@@ -528,6 +565,7 @@ class Daemon:
             if h_home is not None:
                 points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                             max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
+        h_takeoff, takeoff = self._takeoff_ground(st, frame, T_wc) if mount_h is None else (None, None)
         t3 = clock.now()
         dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
               else self.estimator.update(rel, points, T_wc, frame.intrinsics))
@@ -537,6 +575,7 @@ class Daemon:
         else:
             consensus = self.estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=ekf_ok,
                                                    ground_mask=level, mapped_ground=mapped,
+                                                   height_above_takeoff_m=h_takeoff, takeoff_ground=takeoff,
                                                    **self._rangefinder_args(st, frame))
             if bootstrap and consensus.verdict is Verdict.HEALTHY:
                 # without points from motion the ground-plane check compares the prior with itself:
@@ -562,6 +601,14 @@ class Daemon:
         st = self.link.state
         if st.position_ned_m is None:
             return
+        if self._map_jump_seq != self._jump_seq:
+            self._map_jump_seq = self._jump_seq
+            from companion.mapping.mapper import Mapper
+
+            self.mapper = Mapper(self.cfg.mapping, self.cfg.vehicle, self.cfg.planning.clearance_m)
+        jump = self._last_jump
+        if jump is not None and dm.stamp_s <= jump.stamp_s:
+            return  # posed before the jump: in the old frame
         scale = self.out.scale.get()
         if scale is not None and scale.stamp_s >= dm.stamp_s and scale.value.verdict is Verdict.FAILED:
             # depth whose metric scale the checks refute would put obstacles and ground at the wrong
@@ -594,7 +641,7 @@ class Daemon:
         self.stats.add_ms("plan", (t2 - t1) * 1e3)
 
     def _mission_step(self) -> None:
-        from mission.executor import CommandKind, MissionInputs
+        from mission.executor import LANDING_NEEDS, CommandKind, MissionInputs, Phase
 
         st = self.link.state
         home_down = st.home_ned_m[2] if st.home_ned_m is not None else 0.0
@@ -602,7 +649,10 @@ class Daemon:
                             st.landed_state in (None, "on_ground"), st.position_ned_m, home_down,
                             self.gate.may_land())
         was_refused = self.executor.landing_refused
+        was_phase = self.executor.phase
         cmd = self.executor.tick(inp)
+        if self.executor.phase is Phase.HAND_OVER and was_phase is not Phase.HAND_OVER:
+            self.link.statustext(LANDING_NEEDS, severity=4)
         if self.executor.landing_refused and not was_refused:
             # the ground station hears why the copter is not landing (the gate's reasons)
             why = ", ".join(self.gate.decision.reasons) or "descent not allowed"
@@ -681,11 +731,43 @@ class Daemon:
             return None
 
     def _on_pose_sample(self, kind: str, stamp_s: float, value: tuple[float, ...]) -> None:
-        """Every position and attitude sample goes into the trajectory (receive thread)."""
+        """Every position and attitude sample goes into the trajectory (receive thread); a jump of the
+        estimate first empties it (the map and the odometry start again at their next step), and a
+        rover's height is its ground track's."""
+        v = np.asarray(value, dtype=np.float64)
         if kind == "position":
-            self.poses.add_position(stamp_s, np.asarray(value))
+            v, vel = v[:3], v[3:]
+            jump = self._jumps.position(stamp_s, v, vel)
         else:
-            self.poses.add_attitude(stamp_s, np.asarray(value))
+            jump = self._jumps.attitude(stamp_s, v)
+            self._last_q = v
+        if jump is not None:
+            self._on_estimate_jump(jump)
+        if kind == "position":
+            if self._ground_track is not None:
+                v = v.copy()
+                v[2] = self._ground_track.update(v, self._last_q)
+            self.poses.add_position(stamp_s, v)
+        else:
+            self.poses.add_attitude(stamp_s, v)
+
+    def _since_jump(self, item: Any) -> Any:
+        """A stage output (stamped) only if made from data after the last estimate jump (None otherwise:
+        the map and paths from before are in another frame)."""
+        jump = self._last_jump
+        if item is None or (jump is not None and item.stamp_s <= jump.stamp_s):
+            return None
+        return item
+
+    def _on_estimate_jump(self, jump: EstimateJump) -> None:
+        log.warning("%s: the map and the pose history start again", jump.describe())
+        self.poses.clear()
+        if self._ground_track is not None:
+            self._ground_track.reset()
+        self._track_ne_m.clear()
+        self._last_jump = jump
+        self._jump_seq += 1
+        self.stats.estimate_jumps += 1
 
     @staticmethod
     def _yaw(st: Any) -> float:
@@ -700,7 +782,7 @@ class Daemon:
         depth = self.out.depth.get()
         scale = self.out.scale.get()
         vio = self.out.vio.get()
-        cm = self.out.costmap.get()
+        cm = self._since_jump(self.out.costmap.get())
         faults = tuple(r for ok, r in (s.healthy(now) for s in self.stages) if not ok)
         cam_health = self.camera.health()
         if not cam_health.ok:
@@ -771,12 +853,12 @@ class Daemon:
                 self.stats.driven_ne_m.append((now, st.position_ned_m[0], st.position_ned_m[1]))
                 note_track(self._track_ne_m, st.position_ned_m)
             if self.executor.navigating and st.position_ned_m is not None:
-                path_item = self.out.path.get()
+                path_item = self._since_jump(self.out.path.get())
                 tr = self.out.trusted_range_m.get()
                 if path_item is None or tr is None:
                     self._send(self.gate.hold(self._yaw(st)))
                 else:
-                    cm_item = self.out.costmap.get()
+                    cm_item = self._since_jump(self.out.costmap.get())
                     track = np.array(self._track_ne_m)
                     cm_now = cm_item.value if cm_item is not None else None
                     # the planner itself says there is no route (not merely no new map: a scale hold
@@ -811,7 +893,7 @@ class Daemon:
             clock.wait(self._stop, delay)
         phase = self.executor.phase.value
         log.info("mission ended in phase %s (%s)", phase, self.executor.reason)
-        return 0 if phase == "done" else 1
+        return {"done": EXIT_DONE, "not_landed": EXIT_NOT_LANDED}.get(phase, EXIT_FAILED)
 
     def _with_excitation(self, decision: Any, now: float) -> Any:
         """The gate's decision, its speed limit swung stop-and-go (``vio.excitation``) while a rover's
@@ -856,10 +938,11 @@ class Daemon:
                      clock.now() - h.stamp_s, len(self._odometry_queue),
                      f" ({'; '.join(h.reasons)})" if h.reasons else "")
         log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
-                 "setpoint %.2f m/s, trusted range %.1f m",
+                 "setpoint %.2f m/s, trusted range %.1f m%s",
                  self.executor.phase.value, st.mode, st.armed, decision.action.value,
                  "" if decision.allow_descent else " (no descent)", dist, self.stats.frames, self.stats.plans,
-                 v, tr.value if tr else float("nan"))
+                 v, tr.value if tr else float("nan"),
+                 f"; gate: {'; '.join(decision.reasons)}" if decision.action is not Action.PROCEED and decision.reasons else "")
 
     # -- report -------------------------------------------------------------------------------------
     def _write_report(self, d: Path) -> None:
@@ -902,6 +985,7 @@ class Daemon:
             "depth_maps_unmapped": self.stats.depth_maps_unmapped,
             "depth_maps_without_odometry": self.stats.depth_maps_without_odometry,
             "frames_not_tracked": self.stats.frames_not_tracked,
+            "estimate_jumps": self.stats.estimate_jumps,
             "plans": self.stats.plans,
             "plan_failures": self.stats.plan_failures,
             "setpoints": self.stats.setpoints,
@@ -935,7 +1019,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--land", action="store_true",
                     help="copter: land at the goal (only once the safety gate allows descent there)")
     ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
-    ap.add_argument("--exit-when-done", action="store_true", help="exit once the mission has ended")
+    ap.add_argument("--exit-when-done", action="store_true",
+                    help="exit once the mission has ended: 0 done, 1 failed or taken over, 3 a copter that ended at "
+                         "its goal without landing (safety.land_refused_timeout_s)")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)

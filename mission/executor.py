@@ -10,7 +10,9 @@ Rules it keeps:
   to ``OVERRIDDEN`` and issues nothing more;
 - a landing is only commanded after the vehicle has hovered ``land_settle_s`` at the goal, while the
   gate allows descent there, and with the vehicle within ``land_tolerance_m`` of it; otherwise the
-  vehicle holds near the goal and the refusal is reported;
+  vehicle holds near the goal and the refusal is reported; still refused ``land_refused_timeout_s``
+  after it reached the goal, it stops waiting: it hands the vehicle over in ``land_refused_mode`` (LOITER: it holds there for the
+  operator; RTL) and ends in ``NOT_LANDED``, saying what the landing needs (:data:`LANDING_NEEDS`);
 - retries are rate-limited and bounded; running out of them ends in ``FAILED`` with the reason.
 """
 
@@ -24,6 +26,9 @@ from mission.goals import Goal
 
 log = logging.getLogger(__name__)
 
+# what the ground station is told when a copter stops waiting for its landing to be allowed
+LANDING_NEEDS = "landing needs a scale-checked ground: fit a rangefinder or land manually"
+
 
 class Phase(enum.Enum):
     WAIT_LINK = "wait_link"
@@ -35,6 +40,8 @@ class Phase(enum.Enum):
     NAVIGATE = "navigate"
     LAND = "land"
     DONE = "done"
+    HAND_OVER = "hand_over"  # the landing was refused too long: switching to land_refused_mode
+    NOT_LANDED = "not_landed"  # ended at the goal without landing, handed over (see LANDING_NEEDS)
     OVERRIDDEN = "overridden"
     FAILED = "failed"
 
@@ -76,6 +83,8 @@ class MissionExecutor:
         max_retries: int = 10,
         land_settle_s: float = 2.0,
         land_tolerance_m: float = 0.4,
+        land_refused_timeout_s: float = 0.0,
+        land_refused_mode: str = "LOITER",
     ) -> None:
         if vehicle_kind not in ("rover", "copter"):
             raise ValueError(f"vehicle_kind must be rover or copter, got {vehicle_kind!r}")
@@ -95,6 +104,8 @@ class MissionExecutor:
         self.land_tolerance_m = land_tolerance_m
         self._at_goal_since_s: float | None = None
         self._land_commanded = False
+        self.land_refused_timeout_s = land_refused_timeout_s  # 0: wait for ever
+        self.land_refused_mode = land_refused_mode
 
     # -- queries -----------------------------------------------------------------------------
     @property
@@ -114,7 +125,7 @@ class MissionExecutor:
 
     @property
     def finished(self) -> bool:
-        return self.phase in (Phase.DONE, Phase.FAILED, Phase.OVERRIDDEN)
+        return self.phase in (Phase.DONE, Phase.NOT_LANDED, Phase.FAILED, Phase.OVERRIDDEN)
 
     @property
     def landing_refused(self) -> bool:
@@ -148,6 +159,11 @@ class MissionExecutor:
         """Advance the state machine; return the one command to issue now, if any."""
         if self.finished:
             return None
+        if self.phase is Phase.HAND_OVER:
+            if inp.link_ok and inp.mode == self.land_refused_mode:
+                self._to(Phase.NOT_LANDED, f"{LANDING_NEEDS} (left in {inp.mode})")
+                return None
+            return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode=self.land_refused_mode))
         if self._took_control and inp.link_ok and inp.mode not in ("GUIDED", "LAND"):
             self._to(Phase.OVERRIDDEN, f"mode changed to {inp.mode} by someone else")
             return None
@@ -218,6 +234,12 @@ class MissionExecutor:
                 if not self._landing_refused:
                     log.warning("mission: landing refused by the safety gate; holding at the goal")
                 self._landing_refused = True
+                waited = inp.now_s - (self._at_goal_since_s if self._at_goal_since_s is not None else inp.now_s)
+                if self.land_refused_timeout_s > 0 and waited >= self.land_refused_timeout_s:
+                    log.warning("mission: landing still refused %.0f s after reaching the goal: %s; handing over in %s",
+                                waited, LANDING_NEEDS, self.land_refused_mode)
+                    self._to(Phase.HAND_OVER, LANDING_NEEDS)
+                    return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode=self.land_refused_mode))
                 return None
             self._landing_refused = False
             if not over_spot:

@@ -86,6 +86,13 @@ class PoseHistory:
             self._att.add(stamp_s, q_wxyz)
             self._added.notify_all()
 
+    def clear(self) -> None:
+        """Forget every sample (the estimate jumped: the old ones are in another frame)."""
+        with self._lock:
+            for series in (self._pos, self._att):
+                series.t.clear()
+                series.v.clear()
+
     def wait_covering(self, stamp_s: float, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` until both position and attitude have a sample at or after
         ``stamp_s`` (so the pose at ``stamp_s`` is interpolated, not held from an older sample).

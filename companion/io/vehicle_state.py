@@ -425,7 +425,7 @@ class VehicleStateTracker:
     ``imu_source``: the IMU message type turned into samples (None = the first one seen).
     ``on_imu``, ``on_reboot``, ``on_statustext``: callbacks (called with the tracker's caller's lock held);
     ``on_pose``: ``fn(kind, stamp_s, value)`` for every accepted pose sample, ``kind`` "position" (NED
-    metres) or "attitude" (quaternion w, x, y, z), so a trajectory can keep every sample, not only the latest.
+    metres, then the velocity NED in m/s: six values) or "attitude" (quaternion w, x, y, z), so a trajectory can keep every sample, not only the latest.
     ``require_timesync``: emit IMU samples only once a TIMESYNC round gives the clock offset (live
     links), so the switch from the arrival-time fallback cannot make stamps jump; replays use the
     fallback, and so does a live link whose autopilot leaves TIMESYNC unanswered for
@@ -650,7 +650,7 @@ class VehicleStateTracker:
         self.m.velocity_ned_m_s = (float(msg.vx), float(msg.vy), float(msg.vz))
         self.m.position_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
         if self.on_pose is not None:
-            self.on_pose("position", self.m.position_stamp_s, self.m.position_ned_m)
+            self.on_pose("position", self.m.position_stamp_s, self.m.position_ned_m + self.m.velocity_ned_m_s)
 
     def _imu_period(self, dt_s: float) -> None:
         """Track the IMU period (EMA over normal steps) and count gaps (> 3 periods)."""

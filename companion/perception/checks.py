@@ -8,6 +8,9 @@ Each check returns a :class:`ScaleCheck` (agree / disagree / unavailable, with t
   already knows in that view where it knows it.
 - :func:`rangefinder_check`: a DISTANCE_SENSOR range against the metric depth along the sensor's axis
   (sampled in the image where the axis is in view, else intersected with the ground plane).
+- :func:`takeoff_ground_check`: for an airborne copter without a rangefinder, the ground plane in
+  view against the EKF's height above its take-off point (where it stood on the ground, which it
+  knows), the ground's relief from the map hung from that point, within the barometer's drift bound.
 - :func:`vio_ekf_check`: the VIO's metric displacement over a window against the autopilot EKF's,
   where the EKF is healthy (GPS or other absolute aiding) and the baseline is long enough.
 - :func:`fit_health_check`: the fit's own health (inliers, residual, covariance) and its jump
@@ -216,6 +219,37 @@ def rangefinder_check(
         return ScaleCheck(name, CheckResult.DISAGREE,
                           f"rangefinder {distance_m:.2f} m vs depth {est:.2f} m {how} (ratio {ratio:.3f})", vals)
     return ScaleCheck(name, CheckResult.AGREE, f"rangefinder {distance_m:.2f} m vs depth {est:.2f} m {how}", vals)
+
+
+def takeoff_ground_check(measured: GroundPlane | None, predicted: GroundPlane | None, height_above_takeoff_m: float,
+                         cfg: ChecksConfig, known_fraction: float | None) -> ScaleCheck:
+    """The ground plane in the metric depth against the plane the map predicts in the same view when its
+    relief is hung from the take-off point, the camera ``height_above_takeoff_m`` above it (EKF).
+
+    The map's *level* is the depth's (a wrong scale moves it with the depth); the take-off point's is
+    the vehicle's own (it stood there), so a scale error shows as a plane at the wrong distance. The
+    tolerance is ``ground_tolerance_rel`` plus the barometer's drift bound over the predicted distance.
+    ``known_fraction`` None: nothing mapped around the take-off point (it is out of the map).
+    """
+    name = "takeoff_ground"
+    if known_fraction is None:
+        return ScaleCheck(name, CheckResult.UNAVAILABLE, "the take-off point's ground is not in the map")
+    if known_fraction < cfg.ground_known_min_fraction:
+        return ScaleCheck(name, CheckResult.UNAVAILABLE,
+                          f"the ground in view is not mapped ({known_fraction:.0%} of the rays)",
+                          {"known_fraction": known_fraction})
+    if measured is None or predicted is None:
+        return ScaleCheck(name, CheckResult.UNAVAILABLE, "no ground plane in the lower image region",
+                          {"height_above_takeoff_m": height_above_takeoff_m})
+    ratio = measured.distance_m / predicted.distance_m
+    tol = cfg.ground_tolerance_rel + cfg.baro_drift_bound_m / predicted.distance_m
+    vals = {"height_est_m": measured.distance_m, "height_ref_m": predicted.distance_m,
+            "height_above_takeoff_m": height_above_takeoff_m, "ratio": ratio, "tolerance": tol}
+    what = (f"ground plane {measured.distance_m:.2f} m below the camera, {predicted.distance_m:.2f} m from the "
+            f"take-off point's height {height_above_takeoff_m:.2f} m and the mapped relief")
+    if abs(ratio - 1.0) > tol:
+        return ScaleCheck(name, CheckResult.DISAGREE, f"{what} (ratio {ratio:.3f}, tolerance {tol:.0%})", vals)
+    return ScaleCheck(name, CheckResult.AGREE, what, vals)
 
 
 def vio_ekf_check(

@@ -122,6 +122,12 @@ class ChecksConfig:
     vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this (+ 3 sigma / baseline) disagrees [-]
     vio_ekf_sigma_m: float = 0.05  # 1-sigma of the VIO - EKF displacement difference over the window [m]
     max_scale_jump_rel: float = 0.25  # |fit / filtered scale - 1| above this: unhealthy fit [-]
+    # take-off ground (an airborne copter without a rangefinder): the ground in view against the EKF's
+    # height above the point it took off from, the mapped relief hung from that point (within this
+    # radius of it the map must know the ground) [m]
+    takeoff_anchor_radius_m: float = 3.0
+    # the barometer's drift bound over a flight: added to the tolerance as this over the height [m]
+    baro_drift_bound_m: float = 0.3
 
 
 @dataclass

@@ -172,7 +172,8 @@ class MetricDepthEstimator:
         rangefinder_origin_cam_m: NDArray | None = None,
         vio_displacement_m: NDArray | None = None, ekf_displacement_m: NDArray | None = None,
         ekf_healthy: bool = False, include_vio: bool = False, ground_mask: NDArray | None = None,
-        mapped_ground: MappedGround | None = None,
+        mapped_ground: MappedGround | None = None, height_above_takeoff_m: float | None = None,
+        takeoff_ground: MappedGround | None = None,
     ) -> ScaleConsensus:
         """Run the configured scale checks on ``depth`` (the map this estimator just produced).
 
@@ -210,12 +211,29 @@ class MetricDepthEstimator:
             out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,
                                                  min_distance_m=rangefinder_limits_m[0],
                                                  max_distance_m=rangefinder_limits_m[1], plane=plane))
+        if height_above_takeoff_m is not None:
+            out.append(self._takeoff_ground_check(depth, height_above_takeoff_m, takeoff_ground))
         if include_vio:
             out.append(_checks.vio_ekf_check(vio_displacement_m, ekf_displacement_m, ekf_healthy, cc))
         if not self.status.usable:
             out.append(ScaleCheck("scale_state", _checks.CheckResult.DISAGREE,
                                   "; ".join(self.status.reasons) or "no usable scale"))
         return _checks.consensus(out, depth.stamp_s)
+
+    def _takeoff_ground_check(self, depth: DepthMap, height_m: float, takeoff: MappedGround | None) -> ScaleCheck:
+        """:func:`~companion.perception.checks.takeoff_ground_check` on ``depth``: the plane fitted on the
+        pixels whose rays meet the mapped ground, and the plane through where the map (its relief hung from
+        the take-off point, ``height_m`` below the camera) puts them."""
+        cc = self.cfg.checks
+        if takeoff is None:
+            return _checks.takeoff_ground_check(None, None, height_m, cc, None)
+        measured = predicted = None
+        if takeoff.known_fraction >= cc.ground_known_min_fraction and depth.valid.any():
+            down = _checks.down_in_camera(depth.T_world_cam)
+            measured = _checks.fit_ground_plane(depth, cc, down_cam=down, scale_hint_m=height_m,
+                                                pixel_mask=takeoff.pixel_mask(*depth.depth_m.shape))
+            predicted = _checks.fit_plane_to_points(takeoff.points_cam, down, cc, scale_hint_m=height_m)
+        return _checks.takeoff_ground_check(measured, predicted, height_m, cc, takeoff.known_fraction)
 
 
 def _raw_as_filtered(est: ScaleEstimate, stamp_s: float) -> FilteredScale:

@@ -34,6 +34,10 @@ class SafetyConfig:
     descent_min_known_fraction: float = 0.8  # share of the landing disc that must be mapped [-]
     descent_max_ground_sigma_m: float = 0.15  # ground below less certain than this refuses descent [m]
     descent_radius_m: float = 1.0  # radius of the disc below the vehicle judged for descent [m]
+    # a copter whose landing the gate has refused this long at the goal stops waiting: it says what it
+    # needs and hands over in land_refused_mode; 0 = wait for ever [s]
+    land_refused_timeout_s: float = 60.0
+    land_refused_mode: str = "LOITER"  # LOITER (hold there for the operator) or RTL
 
     def validate(self) -> None:
         for name in ("depth_max_age_s", "map_max_age_s", "pose_max_age_s", "link_max_silence_s", "scale_max_age_s",
@@ -44,5 +48,9 @@ class SafetyConfig:
             raise ValueError("depth_slow_age_s must not exceed depth_max_age_s")
         if self.good_ticks_to_release < 1 or self.descent_good_ticks < 1:
             raise ValueError("good_ticks_to_release and descent_good_ticks must be >= 1")
+        if self.land_refused_timeout_s < 0:
+            raise ValueError(f"land_refused_timeout_s must be >= 0, got {self.land_refused_timeout_s}")
+        if self.land_refused_mode not in ("LOITER", "RTL"):
+            raise ValueError(f"land_refused_mode must be LOITER or RTL, got {self.land_refused_mode!r}")
         if self.slow_speed_m_s < 0:
             raise ValueError(f"slow_speed_m_s must be >= 0, got {self.slow_speed_m_s}")

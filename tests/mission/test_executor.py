@@ -125,3 +125,62 @@ def test_without_a_goal_nothing_is_commanded_until_one_arrives():
     ex.add_goal(Goal(3.0, 4.0))
     ex.tick(inputs(6.0))
     assert ex.tick(inputs(6.1)).kind is CommandKind.SET_MODE
+
+
+def _copter_at_goal(ex: MissionExecutor) -> tuple[float, dict]:
+    """Drive a landing copter's executor to its goal; returns the time and the at-goal inputs."""
+    t = 0.0
+    for _ in range(3):
+        ex.tick(inputs(t))
+        t += 0.1
+    ex.tick(inputs(t, mode="GUIDED"))
+    ex.tick(inputs(t + 0.1, mode="GUIDED", armed=True))
+    ex.tick(inputs(t + 0.2, mode="GUIDED", armed=True))
+    ex.tick(inputs(t + 3, mode="GUIDED", armed=True, landed=False, position_ned_m=(0, 0, -2.9)))
+    at_goal = dict(mode="GUIDED", armed=True, landed=False, position_ned_m=(5.0, 0.0, -3.0))
+    ex.tick(inputs(t + 6, **at_goal))
+    assert ex.phase is Phase.LAND
+    return t + 6, at_goal
+
+
+@pytest.mark.parametrize("mode", ["LOITER", "RTL"])
+def test_a_landing_refused_too_long_ends_the_mission_handed_over(mode):
+    """Refused at the goal for land_refused_timeout_s, the copter stops waiting: it switches to the
+    configured mode (retried until the vehicle is in it) and ends NOT_LANDED, saying what it needs."""
+    from mission.executor import LANDING_NEEDS
+
+    ex = MissionExecutor("copter", [Goal(5.0, 0.0, land_at_goal=True)], land_refused_timeout_s=30.0,
+                         land_refused_mode=mode)
+    t0, at_goal = _copter_at_goal(ex)
+    for dt in (3.0, 10.0, 29.5):
+        assert ex.tick(inputs(t0 + dt, allow_descent=False, **at_goal)) is None
+        assert ex.phase is Phase.LAND and ex.landing_refused and not ex.finished
+    cmd = ex.tick(inputs(t0 + 30.1, allow_descent=False, **at_goal))
+    assert cmd is not None and cmd.kind is CommandKind.SET_MODE and cmd.mode == mode
+    assert ex.phase is Phase.HAND_OVER and ex.reason == LANDING_NEEDS and not ex.finished
+    assert not ex.hovering_at_goal
+    # still GUIDED (the mode change not confirmed yet): asked again, rate-limited; not an override
+    assert ex.tick(inputs(t0 + 30.6, allow_descent=False, **at_goal)) is None
+    again = ex.tick(inputs(t0 + 32.6, allow_descent=False, **at_goal))
+    assert again is not None and again.mode == mode and ex.phase is Phase.HAND_OVER
+    ex.tick(inputs(t0 + 33.0, **{**at_goal, "mode": mode}))
+    assert ex.phase is Phase.NOT_LANDED and ex.finished
+    assert LANDING_NEEDS in ex.reason and mode in ex.reason
+    assert ex.tick(inputs(t0 + 40.0, **{**at_goal, "mode": mode})) is None  # ended: nothing more
+
+
+def test_without_a_landing_timeout_the_copter_waits_at_the_goal():
+    ex = MissionExecutor("copter", [Goal(5.0, 0.0, land_at_goal=True)], land_refused_timeout_s=0.0)
+    t0, at_goal = _copter_at_goal(ex)
+    assert ex.tick(inputs(t0 + 3600.0, allow_descent=False, **at_goal)) is None
+    assert ex.phase is Phase.LAND and ex.landing_refused and ex.hovering_at_goal
+
+
+def test_the_landing_timeout_and_mode_are_checked_config():
+    from companion.safety.config import SafetyConfig
+
+    SafetyConfig().validate()
+    with pytest.raises(ValueError, match="land_refused_mode"):
+        SafetyConfig(land_refused_mode="LAND").validate()
+    with pytest.raises(ValueError, match="land_refused_timeout_s"):
+        SafetyConfig(land_refused_timeout_s=-1.0).validate()

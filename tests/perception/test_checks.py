@@ -356,3 +356,38 @@ def test_a_ditch_the_map_knows_is_predicted_and_one_it_hides_is_left_out() -> No
     assert ok.values["height_est_m"] == pytest.approx(CAM_HEIGHT_M, rel=0.03)
     assert _ground_check(bad, hidden, known_min_fraction=0.3).values["ratio"] == pytest.approx(1.4, rel=0.03)
     assert _ground_check(dm, hidden, known_min_fraction=0.9).result is CheckResult.UNAVAILABLE
+
+
+def test_takeoff_ground_check_an_airborne_copter_without_a_rangefinder() -> None:
+    """A copter 1 m above the level of the point it took off from (home, NED origin): the ground in
+    view against that height, the mapped relief hung from home. The map's own level took in whatever
+    scale it was built with (here 0.4 m too low): it must not matter; a scale error must show; with
+    home out of the map the check has no reference."""
+    from companion.perception.ground_prior import mapped_ground_points
+
+    def lowered(p: np.ndarray) -> np.ndarray:
+        return np.full(len(p), -0.4)
+
+    cfg = DepthConfig()
+    cc = cfg.checks
+    home = np.array([0.0, 0.0, 0.0])
+
+    def check(dm: DepthMap, ground_up_at) -> ScaleCheck:
+        tk = mapped_ground_points(K, T_WORLD_CAM[:3, :3], CAM_HEIGHT_M, T_WORLD_CAM, ground_up_at, home,
+                                  lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px,
+                                  anchor_radius_m=cc.takeoff_anchor_radius_m)
+        cons = MetricDepthEstimator(cfg).check_scale(dm, height_above_takeoff_m=CAM_HEIGHT_M, takeoff_ground=tk)
+        return next(c for c in cons.checks if c.name == "takeoff_ground")
+
+    ok = check(depth_map(), lowered)
+    assert ok.result is CheckResult.AGREE, ok.detail
+    assert ok.values["ratio"] == pytest.approx(1.0, abs=0.03)
+    # the tolerance grows by the barometer's drift bound over the height: 0.2 + 0.3 / 1 m
+    assert ok.values["tolerance"] == pytest.approx(cc.ground_tolerance_rel + cc.baro_drift_bound_m / CAM_HEIGHT_M, rel=0.05)
+    for err in (1.7, 0.4):
+        bad = check(depth_map(scale_error=err), lowered)
+        assert bad.result is CheckResult.DISAGREE, (err, bad.detail)
+    gone = check(depth_map(), lambda p: np.full(len(p), np.nan))
+    assert gone.result is CheckResult.UNAVAILABLE and "not in the map" in gone.detail
+    # an independent reference: with it agreeing the consensus is no longer "no reference agrees"
+    assert "no independent scale reference agrees" not in consensus([ok], 0.0).reasons
