@@ -59,6 +59,7 @@ class MissionSpec:
     # by 10-15 % away from its points
     fit_mode: str | None = None
     mapping_overrides: dict[str, Any] = field(default_factory=dict)  # MappingConfig fields to change
+    safety_overrides: dict[str, Any] = field(default_factory=dict)  # SafetyConfig fields to change
     edge_mask: bool = True
     smoothing: bool = True
     width: int = 320
@@ -205,7 +206,8 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int) -> Con
     vio = replace(vio_config_for(spec.vehicle, base.vio), source=spec.metric,
                   odometry=replace(base.vio.odometry, send=spec.send_odometry))
     mapping = replace(base.mapping, **spec.mapping_overrides)
-    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping)
+    safety = replace(base.safety, **spec.safety_overrides)
+    return replace(base, vehicle=vehicle, depth=depth, camera=cam, mavlink=mav, vio=vio, mapping=mapping, safety=safety)
 
 
 def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> dict[str, Any]:
@@ -364,6 +366,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "rangefinder": spec.vehicle == "copter" and spec.rangefinder,
         "ekf_error": ekf_err.summary(),  # how the simulated EKF erred (truth; the daemon never sees it)
         "daemon_exit_code": proc.returncode,
+        "final_mode": sim.autopilot.mode,
         "gate_events": (daemon_summary or {}).get("gate_events", []),
         # what a ground station behind the autopilot was told by the companion
         "statustexts": [{"boot_s": round(t, 2), "severity": sev, "text": text}

@@ -113,9 +113,11 @@ def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_check
 def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_lands(tmp_path):
     """Copter on the real pipeline, asked to land at the goal. As it arrives, the emulator's depth
     network jumps in scale (x1.7): the gate must hold (STATUSTEXT with the reason), the copter must
-    keep its height while the landing is refused, and land at the goal once the checks agree again."""
+    keep its height while the landing is refused, and land at the goal once the checks agree again.
+    The copter carries a downward rangefinder here (not ArduPilot's default): the test is about the
+    refusal and the recovery, which need a reference that vouches for the new scale at the goal."""
     spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=10.0, timeout_s=150.0,
-                       land_at_goal=True,
+                       land_at_goal=True, rangefinder=True,
                        faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}])
     res = run_mission(spec, tmp_path, progress=False)
     texts = res["statustexts"]
@@ -142,3 +144,23 @@ def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_land
     assert res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
     assert res["success"], res["outcome"]
 
+
+
+def test_copter_whose_landing_stays_refused_hands_over_and_exits_3(tmp_path):
+    """No rangefinder (ArduPilot's default copter), asked to land; at the goal the depth network's
+    scale and shift jump for good, so no check can vouch for the ground. After
+    safety.land_refused_timeout_s the daemon stops waiting: it says what the landing needs, leaves
+    the copter in LOITER at its height, and --exit-when-done exits with 3."""
+    from mission.executor import LANDING_NEEDS
+
+    spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=8.0, timeout_s=150.0,
+                       land_at_goal=True, safety_overrides={"land_refused_timeout_s": 15.0},
+                       faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.8, "shift_rel": 0.5}}])
+    res = run_mission(spec, tmp_path, progress=False)
+    texts = _texts(res)
+    assert any(LANDING_NEEDS in t for t in texts), texts
+    assert res["daemon_exit_code"] == 3, res["daemon_exit_code"]
+    assert res["final_mode"] == "LOITER"
+    assert not res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
+    track = np.load(tmp_path / "truth_track.npy")
+    assert (-track[-20:, 3]).min() > 1.5  # still in the air, holding for the operator
