@@ -2,11 +2,12 @@
 4.7-dev, measured with pymavlink on a standing vehicle; see docs/ekf-realism.md):
 
 - height: the barometer. A first-order Gauss-Markov wander (``baro_wander_m`` 1 sigma, correlation
-  time ``baro_tau_s``) plus white noise per estimate; at rest LOCAL_POSITION_NED.z wanders by about
+  time ``baro_tau_s``), low-passed (``smooth_tau_s``: the EKF's output is smooth), plus a little
+  white noise per estimate; at rest LOCAL_POSITION_NED.z wanders by about
   +-0.1 m (a fifth of a rover camera's 0.5 m height);
 - yaw: ``initial_yaw_error_deg`` (about 13 deg in ArduPilot's first ATTITUDE messages) until the
   initial yaw alignment (``yaw_align_s`` after boot, with the STATUSTEXT ArduPilot sends), then a
-  Gauss-Markov wander of ``yaw_wander_deg`` whose clock runs faster while the vehicle moves or turns
+  low-passed Gauss-Markov wander of ``yaw_wander_deg`` whose clock runs faster while the vehicle moves or turns
   (ArduPilot's yaw error is 1-2 deg at rest and moves as the vehicle moves);
 - horizontal position: a slow Gauss-Markov drift of ``horizontal_drift_m`` per axis;
 - before the EKF origin is set, LOCAL_POSITION_NED.z reads the altitude above sea level (ArduPilot
@@ -38,7 +39,7 @@ class EkfErrorConfig:
     ideal: bool = False  # no estimate error at all (the estimate is the truth)
     baro_wander_m: float = 0.05  # Gauss-Markov height wander, 1 sigma [m]
     baro_tau_s: float = 8.0  # its correlation time [s]
-    baro_noise_m: float = 0.01  # white height noise per estimate, 1 sigma [m]
+    baro_noise_m: float = 0.003  # white height noise per estimate, 1 sigma [m]
     initial_yaw_error_deg: float = 13.0  # yaw error before the initial yaw alignment [deg] (sign drawn)
     yaw_align_s: float = 1.0  # boot to the initial yaw alignment [s]
     yaw_wander_deg: float = 1.5  # Gauss-Markov yaw wander after it, 1 sigma [deg]
@@ -46,6 +47,10 @@ class EkfErrorConfig:
     yaw_motion_factor: float = 4.0  # its clock runs (1 + this x (speed / 1 m/s + |yaw rate| / 1 rad/s)) times faster
     horizontal_drift_m: float = 0.05  # Gauss-Markov horizontal drift per axis, 1 sigma [m]
     horizontal_tau_s: float = 30.0  # its correlation time [s]
+    # the EKF's output is smooth (gyro-propagated, corrected a little at a time): the height and yaw
+    # wanders are low-passed with this time constant, so frame to frame they change by millimetres
+    # and hundredths of a degree, not by a random walk's steps [s]
+    smooth_tau_s: float = 2.0
     amsl_z_before_origin: bool = True  # LOCAL_POSITION_NED.z reads the altitude above sea level before the origin
 
     def validate(self) -> None:
@@ -54,7 +59,7 @@ class EkfErrorConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ContractError(f"ekf error {name} must be finite and >= 0, got {v}")
-        for name in ("baro_tau_s", "yaw_tau_s", "horizontal_tau_s"):
+        for name in ("baro_tau_s", "yaw_tau_s", "horizontal_tau_s", "smooth_tau_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ContractError(f"ekf error {name} must be > 0 s, got {v}")
@@ -86,8 +91,9 @@ class EkfError:
         self.aligned = c.ideal or c.initial_yaw_error_deg == 0.0
         sign = 1.0 if self.rng.random() < 0.5 else -1.0
         self._initial_yaw_rad = sign * math.radians(c.initial_yaw_error_deg)
-        self.yaw_wander_rad = float(self.rng.normal(0.0, math.radians(c.yaw_wander_deg)))
-        self.height_wander_m = float(self.rng.normal(0.0, c.baro_wander_m))
+        self._yaw_gm_rad = float(self.rng.normal(0.0, math.radians(c.yaw_wander_deg)))
+        self._height_gm_m = float(self.rng.normal(0.0, c.baro_wander_m))
+        self.yaw_wander_rad, self.height_wander_m = self._yaw_gm_rad, self._height_gm_m
         self.horizontal_m = self.rng.normal(0.0, c.horizontal_drift_m, 2)
         self.height_noise_m = 0.0
         self._last_s = 0.0
@@ -104,10 +110,13 @@ class EkfError:
         dt = boot_s - self._last_s
         self._last_s = boot_s
         w = self.rng.normal(0.0, 1.0, 5)
-        self.height_wander_m = _gm_step(self.height_wander_m, c.baro_wander_m, c.baro_tau_s, dt, float(w[0]))
+        self._height_gm_m = _gm_step(self._height_gm_m, c.baro_wander_m, c.baro_tau_s, dt, float(w[0]))
         self.height_noise_m = c.baro_noise_m * float(w[1])
         motion = 1.0 + c.yaw_motion_factor * (abs(speed_m_s) + abs(yaw_rate_rad_s))
-        self.yaw_wander_rad = _gm_step(self.yaw_wander_rad, math.radians(c.yaw_wander_deg), c.yaw_tau_s, dt * motion, float(w[2]))
+        self._yaw_gm_rad = _gm_step(self._yaw_gm_rad, math.radians(c.yaw_wander_deg), c.yaw_tau_s, dt * motion, float(w[2]))
+        k = 1.0 - math.exp(-dt / c.smooth_tau_s)
+        self.height_wander_m += k * (self._height_gm_m - self.height_wander_m)
+        self.yaw_wander_rad += k * (self._yaw_gm_rad - self.yaw_wander_rad)
         for i in range(2):
             self.horizontal_m[i] = _gm_step(float(self.horizontal_m[i]), c.horizontal_drift_m, c.horizontal_tau_s, dt, float(w[3 + i]))
         if not self.aligned and boot_s >= c.yaw_align_s:
