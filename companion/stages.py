@@ -128,6 +128,23 @@ def camera_height_above_home_m(home_ned_m: tuple[float, float, float] | None, T_
     return h if 0.5 <= h <= 15.0 else None
 
 
+def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tuple[float, float, float] | None,
+                   costmap: Any) -> tuple[float | None, Any]:
+    """An airborne copter's camera height above its take-off point (home, where it stood: EKF) and
+    where the lower image's rays meet the mapped ground with the map's relief hung from that point
+    (the take-off ground check; None, None for a rover or without home or height)."""
+    if cfg.vehicle.kind != "copter":
+        return None, None
+    h = camera_height_above_home_m(home_ned_m, T_world_cam)
+    if h is None or costmap is None or home_ned_m is None:
+        return h, None
+    cc = cfg.depth.checks
+    return h, mapped_ground_points(
+        frame.intrinsics, T_world_cam[:3, :3], h, T_world_cam, costmap.ground_up_at,
+        np.asarray(home_ned_m, dtype=np.float64), usable_at=partial(costmap.level_at, tol_m=math.inf, unknown=False),
+        lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px, anchor_radius_m=cc.takeoff_anchor_radius_m)
+
+
 def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
     """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
     scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
@@ -161,6 +178,8 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
         if h_home is not None:
             points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                         max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
+    h_takeoff, takeoff = (takeoff_ground(cfg, frame, T_wc, inp.home_ned_m, inp.costmap) if mount_h is None
+                          else (None, None))
     t3 = clock.now()
     rel = inp.rel
     dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
@@ -171,6 +190,7 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
     else:
         consensus = estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=inp.ekf_ok,
                                           ground_mask=level, mapped_ground=mapped,
+                                          height_above_takeoff_m=h_takeoff, takeoff_ground=takeoff,
                                           **rangefinder_args(inp.rangefinder, frame))
         if bootstrap and consensus.verdict is Verdict.HEALTHY:
             # without points from motion the ground-plane check compares the prior with itself:

@@ -148,6 +148,8 @@ depth:
     vio_tolerance_rel: 0.1
     vio_ekf_sigma_m: 0.05
     max_scale_jump_rel: 0.25
+    takeoff_anchor_radius_m: 3.0
+    baro_drift_bound_m: 0.3
 vio:
   source: vio
   max_features: 200
@@ -314,6 +316,8 @@ safety:
   descent_min_known_fraction: 0.8
   descent_max_ground_sigma_m: 0.15
   descent_radius_m: 1.0
+  land_refused_timeout_s: 60.0
+  land_refused_mode: LOITER
 preflight:
   observe_s: 8.0
   camera_min_fps: 8.0

@@ -33,10 +33,11 @@ class AutopilotProfile:
     stop_streams: tuple[str, ...] = ()
 
 
+# LOITER is where a copter whose landing was refused is handed to the operator (safety.land_refused_mode)
 ARDUCOPTER = AutopilotProfile("ardupilot", "GUIDED", "BRAKE", ("GUIDED", "LAND"),
-                              ("HOLD", "BRAKE", "LAND", "RTL"), False, 0.0, 1.0, "EKF_STATUS_REPORT", False)
+                              ("HOLD", "BRAKE", "LAND", "RTL", "LOITER"), False, 0.0, 1.0, "EKF_STATUS_REPORT", False)
 ARDUROVER = AutopilotProfile("ardupilot", "GUIDED", "HOLD", ("GUIDED", "LAND"),
-                             ("HOLD", "BRAKE", "LAND", "RTL"), False, 0.0, 1.0, "EKF_STATUS_REPORT", False)
+                             ("HOLD", "BRAKE", "LAND", "RTL", "LOITER"), False, 0.0, 1.0, "EKF_STATUS_REPORT", False)
 # PX4 leaves OFFBOARD when setpoints stop for COM_OF_LOSS_T (default 1 s): a held setpoint is resent
 # at 10 Hz like any other, and setpoints stream for 1 s (> 2 Hz, PX4's documented rule) first.
 PX4_COPTER = AutopilotProfile("px4", "OFFBOARD", "AUTO.LOITER", ("OFFBOARD", "AUTO.LAND"),
