@@ -1,4 +1,5 @@
-"""Mission goals and where they come from: the command line, QGroundControl ``.plan`` files.
+"""Mission goals and where they come from: the command line, QGroundControl ``.plan`` and Mission
+Planner ``.waypoints`` files (their items are converted by :mod:`mission.items`).
 
 A goal is a point in the world frame (local NED of the EKF origin). Goals given as latitude and
 longitude are converted through :class:`companion.geometry.geodetic.GeoOrigin`.
@@ -10,13 +11,12 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion.errors import MissionError
-from companion.geometry.geodetic import GeoOrigin
 
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LAND = 21
+if TYPE_CHECKING:
+    from mission.items import MissionContext, MissionItem, MissionPlan
 
 
 @dataclass(frozen=True)
@@ -28,9 +28,12 @@ class Goal:
     down_m: float | None = None
     acceptance_radius_m: float = 1.0
     land_at_goal: bool = False  # copter: land there once reached (only if the gate allows descent)
+    item_seq: int | None = None  # the mission item it came from (progress to the autopilot and the operator)
+    loiter_s: float = 0.0  # hold there this long once reached [s]
+    speed_m_s: float | None = None  # speed limit on the way there (DO_CHANGE_SPEED); None: the vehicle's [m/s]
 
     def __post_init__(self) -> None:
-        vals = [self.north_m, self.east_m, self.acceptance_radius_m] + ([self.down_m] if self.down_m is not None else [])
+        vals = [self.north_m, self.east_m, self.acceptance_radius_m, self.loiter_s] + ([self.down_m] if self.down_m is not None else [])
         if not all(math.isfinite(v) for v in vals):
             raise MissionError(f"goal coordinates must be finite, got {self}")
         if self.acceptance_radius_m <= 0:
@@ -52,14 +55,17 @@ def parse_cli_goal(text: str, acceptance_radius_m: float = 1.0) -> Goal:
     return Goal(vals[0], vals[1], vals[2] if len(vals) == 3 else None, acceptance_radius_m)
 
 
-def load_plan(path: str | Path, origin: GeoOrigin, acceptance_radius_m: float = 1.0) -> list[Goal]:
-    """Waypoints of a QGroundControl ``.plan`` file (JSON, ``mission.items`` of SimpleItems).
+def _num(v: object, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise MissionError(f"{where}: expected a number, got {v!r}")
+    return float(v)
 
-    NAV_WAYPOINT items become goals; NAV_TAKEOFF is skipped (the executor takes off by itself);
-    NAV_LAND marks the previous goal ``land_at_goal``. Altitudes are relative to home
-    (``AltitudeMode``/frame 3) and become ``down_m = -alt`` relative to the origin's altitude.
-    Anything else (unknown commands, complex items, wrong frames) is rejected with its index.
-    """
+
+def read_plan_items(path: str | Path) -> list["MissionItem"]:
+    """The mission items of a QGroundControl ``.plan`` file (JSON, ``mission.items`` of SimpleItems;
+    a null param, QGC's NaN, becomes NaN). Complex items (surveys) are refused with their index."""
+    from mission.items import MissionItem
+
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -69,36 +75,67 @@ def load_plan(path: str | Path, origin: GeoOrigin, acceptance_radius_m: float = 
         raise MissionError(f"plan file {p} is not valid JSON: {e}") from e
     if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
         raise MissionError(f"{p}: not a QGroundControl plan (fileType must be 'Plan')")
-    items = doc.get("mission", {}).get("items")
+    items = doc.get("mission", {}).get("items") if isinstance(doc.get("mission"), dict) else None
     if not isinstance(items, list) or not items:
         raise MissionError(f"{p}: mission.items must be a non-empty list")
-    goals: list[Goal] = []
+    out: list[MissionItem] = []
     for i, item in enumerate(items):
+        where = f"{p}: item {i + 1}"
         if not isinstance(item, dict) or item.get("type") != "SimpleItem":
-            raise MissionError(f"{p}: item {i}: only SimpleItem is supported, got {item.get('type') if isinstance(item, dict) else item!r}")
-        cmd = item.get("command")
+            kind = item.get("complexItemType", item.get("type")) if isinstance(item, dict) else item
+            raise MissionError(f"{where}: only SimpleItem is supported, got {kind!r}")
         params = item.get("params")
-        if cmd == MAV_CMD_NAV_TAKEOFF:
-            continue
-        if cmd == MAV_CMD_NAV_LAND:
-            if not goals:
-                raise MissionError(f"{p}: item {i}: LAND before any waypoint")
-            last = goals[-1]
-            goals[-1] = Goal(last.north_m, last.east_m, last.down_m, last.acceptance_radius_m, land_at_goal=True)
-            continue
-        if cmd != MAV_CMD_NAV_WAYPOINT:
-            raise MissionError(f"{p}: item {i}: unsupported command {cmd} (waypoint 16, takeoff 22, land 21)")
-        if item.get("frame") not in (3, 6):
-            raise MissionError(f"{p}: item {i}: frame must be 3 (relative altitude), got {item.get('frame')}")
         if not isinstance(params, list) or len(params) != 7:
-            raise MissionError(f"{p}: item {i}: params must be a list of 7 numbers")
-        lat, lon, alt = params[4], params[5], params[6]
-        if not all(isinstance(v, (int, float)) for v in (lat, lon, alt)):
-            raise MissionError(f"{p}: item {i}: latitude/longitude/altitude must be numbers")
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            raise MissionError(f"{p}: item {i}: latitude/longitude out of range: {lat}, {lon}")
-        north, east, _ = origin.to_ned(lat, lon, origin.alt_m)
-        goals.append(Goal(north, east, -float(alt) if alt else None, acceptance_radius_m))
-    if not goals:
-        raise MissionError(f"{p}: no waypoint in the mission")
-    return goals
+            raise MissionError(f"{where}: params must be a list of 7 numbers")
+        vals = [math.nan if v is None else _num(v, where) for v in params]
+        out.append(MissionItem(i + 1, int(_num(item.get("command"), where)), int(_num(item.get("frame"), where)),
+                               *vals[:4], x=vals[4], y=vals[5], z=vals[6],
+                               autocontinue=int(bool(item.get("autoContinue", True)))))
+    return out
+
+
+def read_waypoints_items(path: str | Path) -> list["MissionItem"]:
+    """The mission items of a Mission Planner ``.waypoints`` file (``QGC WPL 110``: one item a line,
+    tab-separated: index, current, frame, command, param1-4, x, y, z, autocontinue). Line 1 after the
+    header is home, as ArduPilot numbers it (item 0); it is dropped by the conversion."""
+    from mission.items import MissionItem
+
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise MissionError(f"cannot read waypoints file {p}: {e}") from e
+    if not lines or not lines[0].strip().startswith("QGC WPL 110"):
+        raise MissionError(f"{p}: line 1 must be 'QGC WPL 110' (a Mission Planner waypoints file)")
+    out: list[MissionItem] = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        f = line.split("\t") if "\t" in line else line.split()
+        if len(f) != 12:
+            raise MissionError(f"{p}: line {n}: 12 fields expected (index current frame command p1-p4 x y z "
+                               f"autocontinue), got {len(f)}")
+        try:
+            v = [float(x) for x in f]
+        except ValueError:
+            raise MissionError(f"{p}: line {n}: fields must be numbers: {line.strip()!r}") from None
+        if int(v[0]) != len(out):
+            raise MissionError(f"{p}: line {n}: index {int(v[0])}, expected {len(out)}")
+        out.append(MissionItem(int(v[0]), int(v[3]), int(v[2]), v[4], v[5], v[6], v[7], x=v[8], y=v[9], z=v[10],
+                               current=int(v[1]), autocontinue=int(v[11])))
+    if len(out) < 2:
+        raise MissionError(f"{p}: no mission item after the home line")
+    return out
+
+
+def load_mission_file(path: str | Path, ctx: "MissionContext") -> "MissionPlan":
+    """A ``.plan`` (QGroundControl) or ``.waypoints`` (QGC WPL 110) file, converted and checked by
+    :func:`mission.items.plan_from_items` exactly as a mission downloaded from the autopilot."""
+    from mission.items import plan_from_items
+
+    p = Path(path)
+    if p.suffix == ".plan":
+        return plan_from_items(read_plan_items(p), ctx, source=str(p))
+    if p.suffix in (".waypoints", ".txt"):
+        return plan_from_items(read_waypoints_items(p), ctx, skip_home=True, source=str(p))
+    raise MissionError(f"{p}: mission files are .plan (QGroundControl) or .waypoints (Mission Planner)")

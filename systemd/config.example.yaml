@@ -29,6 +29,7 @@ mavlink:
   - ATTITUDE_QUATERNION
   - LOCAL_POSITION_NED
   - DISTANCE_SENSOR
+  - POSITION_TARGET_GLOBAL_INT
   status_rate_hz: 2.0
   status_streams:
   - SYSTEM_TIME
@@ -39,6 +40,7 @@ mavlink:
   - GPS_RAW_INT
   - HOME_POSITION
   - GPS_GLOBAL_ORIGIN
+  - MISSION_CURRENT
   rate_ok_fraction: 0.8
   command_timeout_s: 1.0
   command_retries: 3

@@ -23,12 +23,14 @@ class MavlinkConfig:
     target_component: int = 1  # autopilot component id: MAV_COMP_ID_AUTOPILOT1
     request_streams: bool = True  # request the streams below on connect (and again after a reboot)
     imu_messages: tuple[str, ...] = ("HIGHRES_IMU", "RAW_IMU")  # IMU message types by preference
-    telemetry_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR")  # at telemetry_rate_hz
+    # at telemetry_rate_hz; POSITION_TARGET_GLOBAL_INT shows a ground station's GUIDED "fly here"
+    telemetry_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR",
+                                          "POSITION_TARGET_GLOBAL_INT")
     status_rate_hz: float = 2.0  # requested rate of the status streams [Hz]
     status_streams: tuple[str, ...] = (
         "SYSTEM_TIME", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS", "GLOBAL_POSITION_INT",
-        "GPS_RAW_INT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN",
-    )  # at status_rate_hz
+        "GPS_RAW_INT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "MISSION_CURRENT",
+    )  # at status_rate_hz (MISSION_CURRENT: its plan ids say when the mission or fence changed)
     rate_ok_fraction: float = 0.8  # a stream is verified when achieved >= this x accepted rate
     command_timeout_s: float = 1.0  # wait for a COMMAND_ACK this long per try [s]
     command_retries: int = 3  # tries per command (COMMAND_LONG confirmation counts them)

@@ -159,6 +159,21 @@ def statustext_chunks(text: str) -> list[str]:
     return [c.decode("utf-8", "ignore") for c in chunks]
 
 
+def mission_current_ids(msg: Any) -> dict[str, int]:
+    """MISSION_CURRENT's MAVLink 2 extensions (``mission_id``, ``fence_id``, ``rally_points_id``:
+    uint32 each at payload bytes 6-17, after seq, total, mission_state, mission_mode), read from the
+    frame itself: pymavlink's bundled dialect predates them. Absent (a MAVLink 1 frame, an older
+    autopilot; trailing zeros are truncated on the wire) means 0."""
+    import struct
+
+    buf = bytes(msg.get_msgbuf() or b"")
+    if len(buf) < 10 or buf[0] != 0xFD:
+        return {"mission_id": 0, "fence_id": 0, "rally_points_id": 0}
+    payload = buf[10:10 + buf[1]].ljust(18, b"\0")
+    mission_id, fence_id, rally_id = struct.unpack_from("<III", payload, 6)
+    return {"mission_id": mission_id, "fence_id": fence_id, "rally_points_id": rally_id}
+
+
 def _pymavlink() -> tuple[Any, Any]:
     """mavutil and the MAVLink 2 ardupilotmega dialect (imported on first use, not at import)."""
     os.environ["MAVLINK20"] = "1"
@@ -387,9 +402,34 @@ class MavlinkLink:
     def add_statustext_listener(self, fn: Callable[[StatusText], None]) -> None:
         self._statustext_listeners.append(fn)
 
-    def add_message_listener(self, msg_type: str, fn: Callable[[dict[str, Any], float], None]) -> None:
-        """Call ``fn(fields, stamp_s)`` for every message of ``msg_type`` from the autopilot."""
-        self._msg_listeners.setdefault(msg_type, []).append(fn)
+    def add_message_listener(self, msg_type: str, fn: Callable[[dict[str, Any], float], None],
+                             any_source: bool = False) -> None:
+        """Call ``fn(fields, stamp_s)`` for every message of ``msg_type`` from the autopilot (with
+        ``any_source``: from anyone, e.g. a ground station's traffic on a routed link; ``fields``
+        then carries ``_src_system`` / ``_src_component``). MISSION_CURRENT's fields include its
+        MAVLink 2 extensions ``mission_id``, ``fence_id``, ``rally_points_id`` (0 when absent)."""
+        key = ("*" if any_source else "") + msg_type
+        self._msg_listeners.setdefault(key, []).append(fn)
+
+    @property
+    def own_ids(self) -> tuple[int, int]:
+        """Our (system, component) as sent in every message."""
+        return int(self._conn.mav.srcSystem), int(self._conn.mav.srcComponent)
+
+    def send_message(self, name: str, **fields: Any) -> None:
+        """Send any message by its lower-case name (``"mission_request_list"``) and fields; target
+        fields left out are filled with the autopilot's ids. Raises :class:`ContractError` for an
+        unknown name or fields, :class:`LinkError` when the link cannot send."""
+        cls = getattr(self._mavlink, f"MAVLink_{name}_message", None)
+        if cls is None:
+            raise ContractError(f"unknown MAVLink message {name!r}")
+        if "target_system" in cls.fieldnames and "target_system" not in fields:
+            fields["target_system"], fields["target_component"] = self._target()
+        try:
+            msg = cls(**fields)
+        except TypeError as e:
+            raise ContractError(f"{name}: {e}") from e
+        self._send(msg)
 
     # ---------------------------------------------------------------- receive side
 
@@ -462,9 +502,12 @@ class MavlinkLink:
                 self._send(reply)
             except LinkError as e:
                 log.debug("reply not sent: %s", e)
-        listeners = self._msg_listeners.get(mtype)
-        if listeners and from_vehicle:
+        listeners = (self._msg_listeners.get(mtype, []) if from_vehicle else []) + self._msg_listeners.get("*" + mtype, [])
+        if listeners:
             fields = msg.to_dict()
+            fields["_src_system"], fields["_src_component"] = msg.get_srcSystem(), msg.get_srcComponent()
+            if mtype == "MISSION_CURRENT":
+                fields.update(mission_current_ids(msg))
             for fn in listeners:
                 try:
                     fn(fields, now)
@@ -617,10 +660,6 @@ class MavlinkLink:
                 self._conn.mav.send(msg)
             except OSError as e:
                 raise LinkError(f"MAVLink send failed on {self.cfg.connection}: {e}") from e
-
-    def send_message(self, msg: Any) -> None:
-        """Send an already-built pymavlink message (for io-internal helpers)."""
-        self._send(msg)
 
     def _target(self) -> tuple[int, int]:
         sysid = self._tracker.m.system_id or self.cfg.target_system

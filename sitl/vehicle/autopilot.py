@@ -333,9 +333,18 @@ class Autopilot:
         else:
             n, e, _ = self.origin.to_ned(lat_deg, lon_deg, self.origin.alt_m)
         d = p[2] if alt_amsl_m is None else self.origin.alt_m - alt_amsl_m
-        self.target = gd.GuidedTarget("pos", pos=(n, e, d if self.vehicle == "copter" else 0.0), yaw_rad=yaw_rad, stamp_s=self.boot_s)
-        self.target_timed_out = False
+        self.goto(n, e, d, yaw_rad)
         return ACCEPTED
+
+    def goto(self, north_m: float, east_m: float, down_m: float, yaw_rad: float | None = None) -> bool:
+        """A GUIDED position destination (a ground station's "fly to here"); False outside GUIDED or
+        while a copter is on the ground."""
+        if self.mode != "GUIDED" or not self.armed or (self.vehicle == "copter" and self.landed):
+            return False
+        pos = (north_m, east_m, down_m if self.vehicle == "copter" else 0.0)
+        self.target = gd.GuidedTarget("pos", pos=pos, yaw_rad=yaw_rad, stamp_s=self.boot_s)
+        self.target_timed_out = False
+        return True
 
     def set_target(self, target: gd.GuidedTarget) -> bool:
         """Apply a resolved GUIDED target; False (logged) when the vehicle cannot take it now."""
@@ -387,6 +396,16 @@ class Autopilot:
         if self.mode == "AUTO" and self.armed:
             self._start_item()
         return True
+
+    def guided_destination(self) -> tuple[float, float, float] | None:
+        """The GUIDED position destination, as POSITION_TARGET_GLOBAL_INT reports it (copter and rover;
+        none for a velocity target)."""
+        if self.mode != "GUIDED":
+            return None
+        if self.vehicle == "copter":
+            t = self.position_target()
+            return t.pos if t is not None else None
+        return self.target.pos if self.target is not None and self.target.kind == "pos" else None
 
     def position_target(self) -> gd.GuidedTarget | None:
         """The GUIDED target as POSITION_TARGET_LOCAL_NED would report it (copter, GUIDED only)."""

@@ -13,6 +13,7 @@ import collections
 import logging
 import math
 import queue
+import struct
 from typing import TYPE_CHECKING, Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -74,6 +75,22 @@ def _f(x: float) -> float:
     return float(x)
 
 
+class MissionCurrentWithIds(mavlink.MAVLink_mission_current_message):
+    """MISSION_CURRENT with its MAVLink 2 extensions ``mission_id``, ``fence_id`` and
+    ``rally_points_id`` (uint32 each, after ``mission_mode``), which pymavlink's bundled dialect
+    predates. The CRC extra covers only the base field (``seq``), so it is unchanged; receivers
+    that do not know the extensions ignore the extra bytes."""
+
+    def __init__(self, seq: int, total: int, state: int, mode: int, mission_id: int, fence_id: int, rally_id: int) -> None:
+        super().__init__(seq, total, state, mode)
+        self.mission_id, self.fence_id, self.rally_points_id = mission_id, fence_id, rally_id
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        payload = struct.pack("<HHBBIII", self.seq, self.total, self.mission_state, self.mission_mode,
+                              self.mission_id, self.fence_id, self.rally_points_id)
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
 class MavlinkServer:
     """MAVLink behaviour of the simulated autopilot for one :class:`Simulator`."""
 
@@ -97,6 +114,10 @@ class MavlinkServer:
         # reset_counter), bounded; the simulated EKF does not fuse it (its estimate is the truth's)
         self.received_odometry: collections.deque[tuple[float, float, float, float, int, int]] = \
             collections.deque(maxlen=5000)
+        # OBSTACLE_DISTANCE a companion sent, as ArduPilot's proximity library would read it, bounded
+        self.received_obstacle_distance: collections.deque[tuple[float, float, int, float]] = collections.deque(maxlen=5000)
+        # NAMED_VALUE_FLOAT a companion sent (a ground station graphs them): name -> (boot_s, value)
+        self.received_named_values: dict[str, tuple[float, float]] = {}
         self._statustext_id = 0
         self._unix_start_us = int(sim.config.unix_start_s * 1e6)
 
@@ -251,7 +272,9 @@ class MavlinkServer:
         if mid == MISSION_CURRENT:
             total = max(self.mission.count(0), 1)
             state = 0 if total <= 1 else (3 if a.mode == "AUTO" else 4)  # NO_MISSION / ACTIVE / PAUSED
-            return mavlink.MAVLink_mission_current_message(a.mission_seq if total > 1 else 0, total, state, 0)
+            ids = self.mission.plan_ids
+            return MissionCurrentWithIds(a.mission_seq if total > 1 else 0, total, state, 1 if a.mode == "AUTO" else 2,
+                                         ids[0], ids[1], ids[2])
         if mid == VFR_HUD:
             p, v = a.est_pos(), a.est_vel()
             lat, lon, alt = a.origin.to_global(*p)
@@ -260,13 +283,15 @@ class MavlinkServer:
         if mid == POSITION_TARGET_LOCAL_NED:
             return self._position_target_local(boot_ms)
         if mid == POSITION_TARGET_GLOBAL_INT:
-            t = a.position_target()
-            if t is None or t.pos is None:
+            pos = a.guided_destination()
+            if pos is None:
                 return None
-            lat, lon, alt = a.origin.to_global(*t.pos)
-            yaw = t.yaw_rad if t.yaw_rad is not None else 0.0
-            return mavlink.MAVLink_position_target_global_int_message(boot_ms, mavlink.MAV_FRAME_GLOBAL_INT, 0xDF8 if t.yaw_rad is None else 0x9F8,
-                                                                      int(lat * 1e7), int(lon * 1e7), alt, 0, 0, 0, 0, 0, 0, yaw, 0)
+            t = a.target
+            yaw_t = t.yaw_rad if t is not None and self.vehicle == "copter" else None
+            lat, lon, alt = a.origin.to_global(*pos)
+            return mavlink.MAVLink_position_target_global_int_message(boot_ms, mavlink.MAV_FRAME_GLOBAL_INT, 0xDF8 if yaw_t is None else 0x9F8,
+                                                                      int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0, 0, 0, 0, 0, 0,
+                                                                      yaw_t or 0.0, 0)
         if mid == SIM_STATE:
             R = st.R_world_body
             q = quat_from_R(R)
@@ -411,6 +436,8 @@ class MavlinkServer:
             self._param_read(link, msg)
         elif t == "PARAM_SET":
             self._param_set(msg)
+        elif t in ("MISSION_ITEM_INT", "MISSION_ITEM") and msg.current == 2:
+            self._guided_item(link, msg)
         elif t.startswith("MISSION_") and t not in ("MISSION_SET_CURRENT",):
             self.mission.handle(link, msg, self.sim.boot_s)
         elif t == "MISSION_SET_CURRENT":
@@ -431,6 +458,11 @@ class MavlinkServer:
                 self.ignored += 1
                 log.warning("ODOMETRY in frames %d/%d dropped (ArduPilot takes LOCAL_FRD/BODY_FRD only)",
                             msg.frame_id, msg.child_frame_id)
+        elif t == "NAMED_VALUE_FLOAT":
+            name = msg.name if isinstance(msg.name, str) else bytes(msg.name).decode("ascii", "replace")
+            self.received_named_values[name.rstrip("\x00")] = (self.sim.boot_s, float(msg.value))
+        elif t == "OBSTACLE_DISTANCE":
+            self._obstacle_distance(msg)
         elif t == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             text = text.rstrip("\x00")
@@ -634,6 +666,39 @@ class MavlinkServer:
             a.home = a.origin.to_ned(lat, lon, alt)
         a._event("home", None)
         return ACCEPTED
+
+    def _guided_item(self, link: Link, msg: Any) -> None:
+        """MISSION_ITEM(_INT) with current = 2: a GUIDED destination (Mission Planner's "fly to here",
+        MAVProxy's ``guided``), answered with MISSION_ACK (ERROR when not in GUIDED or unusable)."""
+        a = self.ap
+        result = 1  # MAV_MISSION_ERROR
+        if msg.get_type() == "MISSION_ITEM":
+            lat, lon = float(msg.x), float(msg.y)
+        else:
+            lat, lon = msg.x * 1e-7, msg.y * 1e-7
+        if (msg.command == mavlink.MAV_CMD_NAV_WAYPOINT and a.mode == "GUIDED" and all(math.isfinite(v) for v in (lat, lon, msg.z))
+                and abs(lat) <= 90 and abs(lon) <= 180):
+            n, e, _ = a.origin.to_ned(lat, lon, a.origin.alt_m)
+            d = self._alt_to_down(msg.frame, float(msg.z), n, e)
+            if d is not None and a.goto(n, e, d):
+                result = 0
+        if result:
+            log.info("guided MISSION_ITEM to %.7f %.7f refused (mode %s)", lat, lon, a.mode)
+        self._send_named(link, "mission_ack", target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
+                         type=result, mission_type=0)
+
+    def _obstacle_distance(self, msg: Any) -> None:
+        """OBSTACLE_DISTANCE as ArduPilot's proximity backend (PRXn_TYPE 2) takes it: distances [cm]
+        over sectors of ``increment_f`` (or ``increment``) degrees from ``angle_offset``, clockwise from
+        the vehicle's front; 0, UINT16_MAX and readings outside min/max_distance are skipped. Kept as
+        (boot_s, min distance [m] or inf, number of valid sectors, increment [deg]), bounded."""
+        inc = float(msg.increment_f) if msg.increment_f > 0 else float(msg.increment)
+        if not inc > 0 or msg.max_distance <= msg.min_distance:
+            self.ignored += 1
+            log.warning("OBSTACLE_DISTANCE with increment %s, min/max %s/%s cm dropped", inc, msg.min_distance, msg.max_distance)
+            return
+        valid = [d for d in msg.distances if d not in (0, 65535) and msg.min_distance <= d <= msg.max_distance]
+        self.received_obstacle_distance.append((self.sim.boot_s, min(valid) / 100.0 if valid else math.inf, len(valid), inc))
 
     # -- GUIDED targets (never acknowledged, as ArduPilot)
     def _set_target_local(self, msg: Any) -> None:

@@ -5,12 +5,18 @@ Download: MISSION_REQUEST_LIST -> MISSION_COUNT -> MISSION_REQUEST_INT(seq) -> M
 (MISSION_REQUEST gets a float MISSION_ITEM) -> MISSION_ACK from the client. Item 0 of the plan is
 home: whatever is uploaded as seq 0 is replaced by the current home when downloaded.
 Fence and rally lists are stored but not acted on.
+
+Each stored list has an opaque id (MISSION_CURRENT ``mission_id`` / ``fence_id`` /
+``rally_points_id``, 0 when the list is empty), which changes with every upload or clear, as
+ArduPilot's do. While an upload is in progress, other clients' downloads are refused with
+MISSION_ACK DENIED (ArduPilot refuses to hand out a list it is receiving).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import zlib
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
@@ -100,6 +106,8 @@ class MissionProtocol:
         self._send = send
         self._home_item = home_item
         self.lists: dict[int, list[MissionItem]] = {0: [], 1: [], 2: []}
+        self.plan_ids: dict[int, int] = {0: 0, 1: 0, 2: 0}
+        self._uploads = 0
         self._upload: _Upload | None = None
         self.on_mission_changed: Callable[[], None] | None = None
 
@@ -116,6 +124,21 @@ class MissionProtocol:
             return len(self.lists[0]) if self.lists[0] else 1
         return len(self.lists.get(mission_type, []))
 
+    def _stored(self, mtype: int, items: list[MissionItem]) -> None:
+        """Keep a new list, give it a new id, tell AUTO when the main mission changed."""
+        self.lists[mtype] = items
+        self._uploads += 1
+        self.plan_ids[mtype] = (zlib.crc32(repr((self._uploads, items)).encode()) or 1) if items else 0
+        if mtype == 0 and self.on_mission_changed:
+            self.on_mission_changed()
+
+    def _refused_while_uploading(self, link: Any, msg: Any, mtype: int) -> bool:
+        up = self._upload
+        if up is None or (up.link is link and (up.sysid, up.compid) == (msg.get_srcSystem(), msg.get_srcComponent())):
+            return False
+        self._ack(link, msg, MAV_MISSION_DENIED, mtype)
+        return True
+
     # -- protocol --
     def handle(self, link: Any, msg: Any, now_s: float) -> None:
         t = msg.get_type()
@@ -128,15 +151,17 @@ class MissionProtocol:
         elif t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
             self._item(link, msg, now_s)
         elif t == "MISSION_REQUEST_LIST":
+            if self._refused_while_uploading(link, msg, mtype):
+                return
             self._send(link, "mission_count", target_system=msg.get_srcSystem(), target_component=msg.get_srcComponent(),
                        count=self.count(mtype), mission_type=mtype)
         elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if self._refused_while_uploading(link, msg, mtype):
+                return
             self._download_item(link, msg, mtype, as_int=(t == "MISSION_REQUEST_INT"))
         elif t == "MISSION_CLEAR_ALL":
-            self.lists[mtype] = []
             self._ack(link, msg, MAV_MISSION_ACCEPTED, mtype)
-            if mtype == 0 and self.on_mission_changed:
-                self.on_mission_changed()
+            self._stored(mtype, [])
         elif t == "MISSION_ACK":
             log.debug("mission ack from %d/%d: %d", msg.get_srcSystem(), msg.get_srcComponent(), msg.type)
 
@@ -169,10 +194,8 @@ class MissionProtocol:
             self._ack(link, msg, MAV_MISSION_NO_SPACE, mtype)
             return
         if count == 0:
-            self.lists[mtype] = []
             self._ack(link, msg, MAV_MISSION_ACCEPTED, mtype)
-            if mtype == 0 and self.on_mission_changed:
-                self.on_mission_changed()
+            self._stored(mtype, [])
             return
         self._upload = _Upload(link, msg.get_srcSystem(), msg.get_srcComponent(), mtype, count, [], 0, now_s, 0.0)
         self._request(self._upload, now_s)
@@ -198,13 +221,11 @@ class MissionProtocol:
         if up.next_seq < up.count:
             self._request(up, now_s)
             return
-        self.lists[up.mission_type] = up.items
         self._upload = None
         self._send(link, "mission_ack", target_system=up.sysid, target_component=up.compid,
                    type=MAV_MISSION_ACCEPTED, mission_type=up.mission_type)
         log.info("mission type %d uploaded: %d items", up.mission_type, up.count)
-        if up.mission_type == 0 and self.on_mission_changed:
-            self.on_mission_changed()
+        self._stored(up.mission_type, up.items)
 
     def _download_item(self, link: Any, msg: Any, mtype: int, as_int: bool) -> None:
         seq = int(msg.seq)

@@ -118,6 +118,26 @@ class MavClient:
         if result != 0:
             raise CommandError(f"arming refused with result {result}", 400, result)
 
+    def upload(self, items: list[tuple[int, int, float, float, float, float, float, float, float]], mission_type: int = 0,
+               finish: bool = True, timeout_s: float = 5.0) -> int:
+        """Upload a list as a ground station does (MISSION_COUNT, then MISSION_ITEM_INT for each
+        MISSION_REQUEST_INT): items are (command, frame, p1, p2, p3, p4, lat_deg | x_m, lon_deg | y_m, z).
+        Returns the MISSION_ACK result; with ``finish`` False it stops after the count (an upload
+        left in progress) and returns -1."""
+        self.mav.mission_count_send(1, 1, len(items), mission_type)
+        if not finish:
+            return -1
+        while True:
+            m = self.wait(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"],
+                          lambda m: m.target_system == self.sysid and m.target_component == self.compid
+                          and getattr(m, "mission_type", 0) == mission_type, timeout_s)
+            if m.get_type() == "MISSION_ACK":
+                return int(m.type)
+            cmd, frame, p1, p2, p3, p4, x, y, z = items[m.seq]
+            scale = 1e4 if frame in (1, 7, 8, 9) else 1e7
+            self.mav.mission_item_int_send(1, 1, m.seq, frame, cmd, 0, 1, p1, p2, p3, p4, int(round(x * scale)),
+                                           int(round(y * scale)), z, mission_type)
+
     def close(self) -> None:
         self.conn.close()
 

@@ -5,7 +5,8 @@ import pytest
 from companion.errors import MissionError
 from companion.geometry.geodetic import GeoOrigin
 from mission.executor import CommandKind, MissionExecutor, MissionInputs, Phase
-from mission.goals import Goal, load_plan, parse_cli_goal
+from mission.goals import Goal, load_mission_file, parse_cli_goal
+from mission.items import MissionContext
 
 
 def inputs(t, **kw):
@@ -105,17 +106,19 @@ def test_plan_file_waypoints_and_errors(tmp_path):
     land = {"type": "SimpleItem", "command": 21, "frame": 3, "params": [0, 0, 0, 0, lat, lon, 0]}
     p = tmp_path / "m.plan"
     p.write_text(json.dumps(_plan([{"type": "SimpleItem", "command": 22, "frame": 3, "params": [0] * 7}, wp, land])))
-    (g,) = load_plan(p, o)
-    assert abs(g.north_m - 20.0) < 1e-6 and abs(g.east_m - 10.0) < 1e-6 and g.down_m == -4.0 and g.land_at_goal
+    ctx = MissionContext(o, "copter")
+    wp_goal, land_goal = load_mission_file(p, ctx).goals
+    assert abs(wp_goal.north_m - 20.0) < 1e-6 and abs(wp_goal.east_m - 10.0) < 1e-6 and wp_goal.down_m == -4.0
+    assert not wp_goal.land_at_goal and land_goal.land_at_goal and land_goal.item_seq == 3
     p.write_text(json.dumps(_plan([{**wp, "command": 183}])))
-    with pytest.raises(MissionError, match="item 0: unsupported command 183"):
-        load_plan(p, o)
+    with pytest.raises(MissionError, match=r"item 1: DO_SET_SERVO \(183\) not supported"):
+        load_mission_file(p, ctx)
     p.write_text("{not json")
     with pytest.raises(MissionError, match="not valid JSON"):
-        load_plan(p, o)
+        load_mission_file(p, ctx)
     p.write_text(json.dumps({"fileType": "KML"}))
     with pytest.raises(MissionError, match="fileType"):
-        load_plan(p, o)
+        load_mission_file(p, ctx)
 
 
 def test_without_a_goal_nothing_is_commanded_until_one_arrives():
