@@ -1,4 +1,8 @@
-"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M [--land]]``.
+"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M [--land] | --mission FILE]``.
+
+Goals come from ``--goal`` (the daemon takes control: GUIDED, arm, go), a mission file, or the
+autopilot's own mission and a ground station's "fly here" (the operator switches to GUIDED to
+start; :mod:`companion.ground_station`, docs/operator.md).
 
 Stages run concurrently and exchange only their newest outputs (:class:`companion.runtime.Latest`),
 each stamped with the *capture* time of the camera frame behind it:
@@ -16,7 +20,8 @@ each stamped with the *capture* time of the camera frame behind it:
   initialisation attempt) delays only the VIO, never the depth;
 - ``mapping`` (per depth map): elevation map -> traversability -> costmap -> plan (A*);
 - ``mission`` (5 Hz): the executor state machine; mode changes, arming, takeoff, landing (the
-  only blocking MAVLink commands, kept off the control loop);
+  only blocking MAVLink commands, kept off the control loop); the ground station's side (mission
+  downloads, progress, system status);
 - the control loop (main thread, ``planning.setpoint_hz``): fills the safety gate's snapshot,
   sends its decision changes as STATUSTEXT, and streams the gate-filtered setpoint or the hold.
 
@@ -229,14 +234,21 @@ class Stats:
 
 
 class Daemon:
-    def __init__(self, cfg: Config, goals: list[Any], report_dir: Path | None = None, exit_when_done: bool = False):
+    def __init__(self, cfg: Config, goals: list[Any], report_dir: Path | None = None, exit_when_done: bool = False,
+                 mission_file: Path | None = None, start_by_operator: bool | None = None):
+        from companion.ground_station import GroundStation
         from mission.executor import MissionExecutor
 
         self.cfg = cfg
         self.kind = cfg.vehicle.kind
         self.report_dir = report_dir
         self.exit_when_done = exit_when_done
-        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m)
+        # a --goal is the daemon's to start; a mission (file or the autopilot's) the operator's
+        by_operator = not goals if start_by_operator is None else start_by_operator
+        self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m,
+                                        start_by_operator=by_operator)
+        self.gcs = GroundStation(cfg, self.executor, mission_file,
+                                 autopilot_mission=cfg.mission.autopilot_mission and not goals and mission_file is None)
         self.T_body_cam = T_body_cam_from_config(cfg)
         self.out = Outputs()
         self.stats = Stats()
@@ -294,6 +306,7 @@ class Daemon:
             log.info("autopilot: %s %s, system %s, mode %s", st.autopilot, st.vehicle_type, st.system_id, st.mode)
             report = self.link.wait_streams(timeout_s=15.0)
             log.info("streams: %s", report.as_dict() if hasattr(report, "as_dict") else report)
+            self.gcs.start(self.link)
             self.camera = open_camera(cfg.camera, boot_to_local=self.link.timesync.boot_to_local_s)
             self._build_pipeline()
             self.stages = [
@@ -303,6 +316,10 @@ class Daemon:
                 Stage("mapping", self._mapping_step, hang_timeout_s=2.0).start(),
                 Stage("mission", self._mission_step, period_s=0.2, hang_timeout_s=30.0).start(),
             ]
+            hz = max(cfg.mission.obstacle_distance_hz, cfg.mission.health_hz)
+            if hz > 0:
+                self.stages.append(Stage("ground_station", self._ground_station_step, period_s=1.0 / hz,
+                                         hang_timeout_s=5.0).start())
             sd_notify("READY=1")
             self.link.statustext("companion: started", severity=6)
             return self._control_loop()
@@ -320,7 +337,8 @@ class Daemon:
         if link is not None:
             try:
                 st = link.state
-                if st.link_ok and st.armed and st.mode not in ("HOLD", "BRAKE", "LAND", "RTL"):
+                # only a vehicle the companion was commanding: an operator's own mode is theirs
+                if st.link_ok and st.armed and st.mode == "GUIDED":
                     cmd = self.gate.shutdown_command(self._yaw(st)) if hasattr(self, "gate") else None
                     if cmd is not None and cmd.setpoint is not None:
                         link.send_setpoint(cmd.setpoint, use_velocity=True)
@@ -570,7 +588,7 @@ class Daemon:
             self.stats.depth_maps_unmapped += 1
             return
         t0 = clock.now()
-        cm = self.mapper.update(dm, st.position_ned_m)
+        cm = self.gcs.apply_fence(self.mapper.update(dm, st.position_ned_m))
         t1 = clock.now()
         self.out.costmap.put(cm, dm.stamp_s)
         self.blocked_history.mark(cm.grid, ~np.isfinite(cm.cost))
@@ -603,6 +621,7 @@ class Daemon:
                             self.gate.may_land())
         was_refused = self.executor.landing_refused
         cmd = self.executor.tick(inp)
+        self.gcs.tick(inp.now_s, st, self._planner_failing, self.gate.decision.action is Action.HOLD)
         if self.executor.landing_refused and not was_refused:
             # the ground station hears why the copter is not landing (the gate's reasons)
             why = ", ".join(self.gate.decision.reasons) or "descent not allowed"
@@ -625,6 +644,18 @@ class Daemon:
             self.executor.report_result(cmd, True)
         except CompanionError as e:
             self.executor.report_result(cmd, False, str(e))
+
+    def _ground_station_step(self) -> None:
+        """OBSTACLE_DISTANCE and the health values for the ground station (companion.ground_station)."""
+        st = self.link.state
+        cm = self.out.costmap.get()
+        depth = self.out.depth.get()
+        es = self.estimator.status
+        fit = es.fit
+        sigma = (math.sqrt(max(fit.cov_2x2[0][0], 0.0)) / abs(fit.scale)
+                 if fit is not None and fit.scale and math.isfinite(fit.cov_2x2[0][0]) else None)
+        self.gcs.send_telemetry(clock.now(), st, self._yaw(st), cm.value if cm is not None else None,
+                                depth.stamp_s if depth is not None else None, sigma, self.gate.decision.speed_limit_m_s)
 
     # -- the control loop ---------------------------------------------------------------------
     def _sensing_range_m(self, dm: DepthMap, st: Any) -> float:
@@ -750,9 +781,11 @@ class Daemon:
                 return
             self._last_hold = (now, p)
             self.link.send_setpoint(out.setpoint)
+            self.gcs.note_sent(now, out.setpoint.position_ned_m)
             return
         self._last_hold = None
         self.link.send_setpoint(out)
+        self.gcs.note_sent(clock.now(), out.position_ned_m)
         self.stats.setpoints += 1
 
     def _control_loop(self) -> int:
@@ -770,6 +803,11 @@ class Daemon:
             if st.position_ned_m is not None:
                 self.stats.driven_ne_m.append((now, st.position_ned_m[0], st.position_ned_m[1]))
                 note_track(self._track_ne_m, st.position_ned_m)
+            cm_item = self.out.costmap.get()
+            self.gcs.poll_targets(now, st, cm_item.value if cm_item is not None else None)
+            # DO_CHANGE_SPEED of the mission, never above the gate's limit
+            decision = replace(decision, speed_limit_m_s=self.gcs.operator.with_speed(self.executor.goal,
+                                                                                     decision.speed_limit_m_s))
             if self.executor.navigating and st.position_ned_m is not None:
                 path_item = self.out.path.get()
                 tr = self.out.trusted_range_m.get()
@@ -791,6 +829,8 @@ class Daemon:
                         sp = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
                                                  costmap=cm_now, track_ne_m=track if len(track) else None)
                     out = self.gate.filter_setpoint(sp, self._with_excitation(decision, now))
+                    if isinstance(out, Setpoint) and not self.gcs.setpoint_allowed(out.position_ned_m):
+                        out = self.gate.hold(self._yaw(st))  # never a target outside the fence
                     self._send(out)
                     self._watch_progress(now, st, decision)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
@@ -798,6 +838,8 @@ class Daemon:
                         self.stats.latency_ms.append((clock.now() - path_item.stamp_s) * 1e3)
             elif self.executor.hovering_at_goal and st.position_ned_m is not None and self.executor.goal is not None:
                 self._send(self.gate.filter_setpoint(self._landing_hover(now, st, decision)))
+            elif self.executor.holding and st.position_ned_m is not None:
+                self._send(self.gate.hold(self._yaw(st)))  # loitering at a reached goal
             else:
                 self._landing_view_yaw = None
             sd_notify("WATCHDOG=1")
@@ -855,10 +897,11 @@ class Daemon:
                      "initialised" if h.initialised else "not initialised", h.tracked_features,
                      clock.now() - h.stamp_s, len(self._odometry_queue),
                      f" ({'; '.join(h.reasons)})" if h.reasons else "")
-        log.info("phase %s, mode %s, armed %s, gate %s%s, %.1f m to goal, frames %d, plans %d, "
+        log.info("phase %s, mode %s, armed %s, gate %s%s%s, %.1f m to goal, frames %d, plans %d, "
                  "setpoint %.2f m/s, trusted range %.1f m",
                  self.executor.phase.value, st.mode, st.armed, decision.action.value,
-                 "" if decision.allow_descent else " (no descent)", dist, self.stats.frames, self.stats.plans,
+                 "" if decision.allow_descent else " (no descent)",
+                 f" [{'; '.join(decision.reasons)}]" if decision.reasons else "", dist, self.stats.frames, self.stats.plans,
                  v, tr.value if tr else float("nan"))
 
     # -- report -------------------------------------------------------------------------------------
@@ -927,13 +970,19 @@ def setup_logging(level: str) -> None:
 
 def main(argv: list[str]) -> int:
     from companion.errors import MissionError
-    from mission.goals import parse_cli_goal
+    from mission.goals import parse_cli_goal, read_mission_items
 
     ap = argparse.ArgumentParser(prog="companion run", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML configuration file (defaults for every missing key)")
     ap.add_argument("--goal", help="goal NORTH_M,EAST_M in local NED metres from the EKF origin")
     ap.add_argument("--land", action="store_true",
                     help="copter: land at the goal (only once the safety gate allows descent there)")
+    ap.add_argument("--mission", type=Path,
+                    help="fly this mission file (.plan from QGroundControl, .waypoints from Mission Planner) "
+                         "instead of the autopilot's mission")
+    ap.add_argument("--start", choices=("operator", "companion"), default=None,
+                    help="who switches to GUIDED to start: the operator (default with a mission) or the "
+                         "companion itself (default with --goal)")
     ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
     ap.add_argument("--exit-when-done", action="store_true", help="exit once the mission has ended")
     ap.add_argument("--log-level", default="INFO")
@@ -944,13 +993,20 @@ def main(argv: list[str]) -> int:
         goals = [replace(parse_cli_goal(args.goal), land_at_goal=args.land)] if args.goal else []
         if args.land and not args.goal:
             raise MissionError("--land needs a --goal to land at")
+        if args.goal and args.mission:
+            raise MissionError("give a --goal or a --mission, not both")
+        if args.mission is not None:
+            # the file's syntax now (exit 2); its waypoints are checked once the EKF origin is known
+            read_mission_items(args.mission)
     except (CompanionError, MissionError) as e:
         log.error("%s", e)
         return 2
     log.info("configuration:\n%s", dump_config(cfg))
-    if not goals:
-        log.warning("no goal given: the daemon will hold the vehicle and wait")
-    daemon = Daemon(cfg, goals, args.report, args.exit_when_done)
+    if not goals and args.mission is None:
+        log.warning("no goal given: the daemon waits for the autopilot's mission%s and for GUIDED",
+                    "" if cfg.mission.autopilot_mission else " (mission.autopilot_mission is off: a fly-here only)")
+    start = None if args.start is None else args.start == "operator"
+    daemon = Daemon(cfg, goals, args.report, args.exit_when_done, args.mission, start)
 
     def on_signal(signum: int, _frame: Any) -> None:
         daemon.stop(f"signal {signal.Signals(signum).name}")

@@ -24,6 +24,7 @@ from companion.planning.config import PlanningConfig
 from companion.safety.config import SafetyConfig
 from companion.vehicle import VehicleConfig
 from companion.vio.config import VioConfig
+from mission.config import MissionConfig
 
 T = TypeVar("T")
 
@@ -40,6 +41,7 @@ class Config:
     mapping: MappingConfig = dataclasses.field(default_factory=MappingConfig)
     planning: PlanningConfig = dataclasses.field(default_factory=PlanningConfig)
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    mission: MissionConfig = dataclasses.field(default_factory=MissionConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

@@ -5,9 +5,12 @@ asks :meth:`MissionExecutor.tick` for at most one :class:`Command` to issue (set
 off, land). Streaming setpoints along the path is not a command: while ``executor.navigating`` is
 true the daemon's control loop streams (through the gate); otherwise it streams nothing.
 
-Rules it keeps:
+Rules it keeps (docs/operator.md is the operator's side of them):
 - it never fights the operator: if the mode leaves GUIDED after we took control, the executor goes
-  to ``OVERRIDDEN`` and issues nothing more;
+  to ``OVERRIDDEN`` and issues nothing; back in GUIDED it resumes from the goal it was flying to;
+- with ``start_by_operator`` it never sets GUIDED itself: the operator's switch to GUIDED starts
+  the mission (it then arms and, for a copter, takes off, as ArduPilot's GUIDED takeoff would);
+- a goal with ``loiter_s`` is held that long once reached (``LOITER``), then the next one follows;
 - a landing is only commanded after the vehicle has hovered ``land_settle_s`` at the goal, while the
   gate allows descent there, and with the vehicle within ``land_tolerance_m`` of it; otherwise the
   vehicle holds near the goal and the refusal is reported;
@@ -33,6 +36,7 @@ class Phase(enum.Enum):
     ARM = "arm"
     TAKEOFF = "takeoff"
     NAVIGATE = "navigate"
+    LOITER = "loiter"  # holding at a reached goal for its loiter_s
     LAND = "land"
     DONE = "done"
     OVERRIDDEN = "overridden"
@@ -76,6 +80,7 @@ class MissionExecutor:
         max_retries: int = 10,
         land_settle_s: float = 2.0,
         land_tolerance_m: float = 0.4,
+        start_by_operator: bool = False,
     ) -> None:
         if vehicle_kind not in ("rover", "copter"):
             raise ValueError(f"vehicle_kind must be rover or copter, got {vehicle_kind!r}")
@@ -95,6 +100,8 @@ class MissionExecutor:
         self.land_tolerance_m = land_tolerance_m
         self._at_goal_since_s: float | None = None
         self._land_commanded = False
+        self.start_by_operator = start_by_operator
+        self._reached: list[int] = []  # goal indices reached since the last pop_reached()
 
     # -- queries -----------------------------------------------------------------------------
     @property
@@ -113,8 +120,18 @@ class MissionExecutor:
         return self.phase is Phase.LAND and not self._land_commanded
 
     @property
+    def holding(self) -> bool:
+        """True while the control loop should hold the vehicle where it is told (loitering at a goal)."""
+        return self.phase is Phase.LOITER
+
+    @property
     def finished(self) -> bool:
-        return self.phase in (Phase.DONE, Phase.FAILED, Phase.OVERRIDDEN)
+        return self.phase in (Phase.DONE, Phase.FAILED)
+
+    def pop_reached(self) -> list[int]:
+        """Indices of the goals reached since the last call (for progress reports)."""
+        out, self._reached = self._reached, []
+        return out
 
     @property
     def landing_refused(self) -> bool:
@@ -144,12 +161,39 @@ class MissionExecutor:
         if self.phase is Phase.DONE:
             self._to(Phase.NAVIGATE if self._took_control else Phase.GUIDED)
 
+    def replace_goals(self, goals: list[Goal], start_index: int = 0) -> None:
+        """A new mission (or a ground station's "fly here"): fly ``goals[start_index:]`` from now on.
+        Flying, loitering or done, the executor navigates to the new goal at once; paused
+        (OVERRIDDEN) it stays paused; before take-off it carries on starting. Empty: nothing to fly
+        (a refused mission): the vehicle holds."""
+        self.goals = list(goals)
+        self.goal_index = min(max(start_index, 0), len(self.goals))
+        self._at_goal_since_s = None
+        self._landing_refused = False
+        if self.phase in (Phase.NAVIGATE, Phase.LOITER, Phase.DONE):
+            self._to(Phase.NAVIGATE if self.goal is not None else Phase.DONE,
+                     "new goals" if self.goal is not None else "no goals")
+        elif self.phase is Phase.IDLE and self.goal is not None:
+            self._to(Phase.GUIDED)
+
     def tick(self, inp: MissionInputs) -> Command | None:
         """Advance the state machine; return the one command to issue now, if any."""
-        if self.finished:
+        if self.phase is Phase.FAILED:
+            return None
+        if self.phase is Phase.OVERRIDDEN:
+            if inp.link_ok and inp.mode == "GUIDED":
+                # back in GUIDED: resume where the mission was (airborne or driving: the goal it was
+                # flying to; on the ground: arm / take off again)
+                flying = inp.armed and (self.vehicle_kind == "rover" or not inp.landed)
+                if self.goal is None:
+                    self._to(Phase.DONE, "resumed with nothing left to fly")
+                else:
+                    self._to(Phase.NAVIGATE if flying else Phase.ARM, "GUIDED again: resumed")
             return None
         if self._took_control and inp.link_ok and inp.mode not in ("GUIDED", "LAND"):
             self._to(Phase.OVERRIDDEN, f"mode changed to {inp.mode} by someone else")
+            return None
+        if self.phase is Phase.DONE:
             return None
         if self.phase is Phase.WAIT_LINK:
             if inp.link_ok:
@@ -170,6 +214,8 @@ class MissionExecutor:
                 self._took_control = True
                 self._to(Phase.ARM)
                 return None
+            if self.start_by_operator:
+                return None  # the operator's switch to GUIDED starts it
             return self._issue(inp.now_s, Command(CommandKind.SET_MODE, mode="GUIDED"))
         if self.phase is Phase.ARM:
             if inp.armed:
@@ -198,14 +244,24 @@ class MissionExecutor:
                     self._to(Phase.LAND)
                     self._at_goal_since_s = inp.now_s
                     return None
-                self.goal_index += 1
-                if self.goal is None:
-                    self._to(Phase.DONE, "goal reached")
+                if goal.loiter_s > 0:
+                    self._to(Phase.LOITER, f"holding {goal.loiter_s:g} s")
+                    self._at_goal_since_s = inp.now_s
+                    return None
+                self._next_goal()
+            return None
+        if self.phase is Phase.LOITER:
+            goal = self.goal
+            if goal is None or self._at_goal_since_s is None or inp.now_s - self._at_goal_since_s >= goal.loiter_s:
+                self._next_goal()
+                if self.goal is not None:
+                    self._to(Phase.NAVIGATE)
             return None
         if self.phase is Phase.LAND:
             goal = self.goal
             over_spot = goal is not None and goal.distance_m(inp.position_ned_m[0], inp.position_ned_m[1]) <= self.land_tolerance_m
             if inp.landed:
+                self._reached.append(self.goal_index)
                 self.goal_index += 1
                 self._to(Phase.DONE, "landed at goal")
                 return None
@@ -226,6 +282,13 @@ class MissionExecutor:
             self._land_commanded = self._land_commanded or cmd is not None
             return cmd
         return None
+
+    def _next_goal(self) -> None:
+        self._reached.append(self.goal_index)
+        self.goal_index += 1
+        self._at_goal_since_s = None
+        if self.goal is None:
+            self._to(Phase.DONE, "goal reached")
 
     def report_result(self, cmd: Command, ok: bool, detail: str = "") -> None:
         """Tell the executor how a command it issued went (for logging; progress is judged from state)."""

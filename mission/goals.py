@@ -128,14 +128,20 @@ def read_waypoints_items(path: str | Path) -> list["MissionItem"]:
     return out
 
 
+def read_mission_items(path: str | Path) -> tuple[list["MissionItem"], bool]:
+    """The items of a ``.plan`` or ``.waypoints`` file, and whether item 0 is home (.waypoints)."""
+    p = Path(path)
+    if p.suffix == ".plan":
+        return read_plan_items(p), False
+    if p.suffix in (".waypoints", ".txt"):
+        return read_waypoints_items(p), True
+    raise MissionError(f"{p}: mission files are .plan (QGroundControl) or .waypoints (Mission Planner)")
+
+
 def load_mission_file(path: str | Path, ctx: "MissionContext") -> "MissionPlan":
     """A ``.plan`` (QGroundControl) or ``.waypoints`` (QGC WPL 110) file, converted and checked by
     :func:`mission.items.plan_from_items` exactly as a mission downloaded from the autopilot."""
     from mission.items import plan_from_items
 
-    p = Path(path)
-    if p.suffix == ".plan":
-        return plan_from_items(read_plan_items(p), ctx, source=str(p))
-    if p.suffix in (".waypoints", ".txt"):
-        return plan_from_items(read_waypoints_items(p), ctx, skip_home=True, source=str(p))
-    raise MissionError(f"{p}: mission files are .plan (QGroundControl) or .waypoints (Mission Planner)")
+    items, skip_home = read_mission_items(path)
+    return plan_from_items(items, ctx, skip_home=skip_home, source=Path(path).name)

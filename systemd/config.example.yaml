@@ -29,6 +29,7 @@ mavlink:
   - ATTITUDE_QUATERNION
   - LOCAL_POSITION_NED
   - DISTANCE_SENSOR
+  - HEARTBEAT
   - POSITION_TARGET_GLOBAL_INT
   status_rate_hz: 2.0
   status_streams:
@@ -315,3 +316,14 @@ safety:
   descent_min_known_fraction: 0.8
   descent_max_ground_sigma_m: 0.15
   descent_radius_m: 1.0
+mission:
+  autopilot_mission: true
+  fly_here: true
+  fence: true
+  max_range_m: 500.0
+  download_retry_s: 1.0
+  download_retries: 5
+  own_target_tol_m: 1.0
+  blocked_report_s: 3.0
+  health_hz: 2.0
+  obstacle_distance_hz: 10.0

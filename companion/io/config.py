@@ -23,9 +23,11 @@ class MavlinkConfig:
     target_component: int = 1  # autopilot component id: MAV_COMP_ID_AUTOPILOT1
     request_streams: bool = True  # request the streams below on connect (and again after a reboot)
     imu_messages: tuple[str, ...] = ("HIGHRES_IMU", "RAW_IMU")  # IMU message types by preference
-    # at telemetry_rate_hz; POSITION_TARGET_GLOBAL_INT shows a ground station's GUIDED "fly here"
+    # at telemetry_rate_hz; HEARTBEAT so an operator's mode change is seen within a control period
+    # (the default 1 Hz would leave the companion commanding for up to a second after an override),
+    # POSITION_TARGET_GLOBAL_INT for a ground station's GUIDED "fly here"
     telemetry_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR",
-                                          "POSITION_TARGET_GLOBAL_INT")
+                                          "HEARTBEAT", "POSITION_TARGET_GLOBAL_INT")
     status_rate_hz: float = 2.0  # requested rate of the status streams [Hz]
     status_streams: tuple[str, ...] = (
         "SYSTEM_TIME", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS", "GLOBAL_POSITION_INT",

@@ -9,6 +9,13 @@ success, collisions, SPL, path length, time, minimum clearance, unsafe descents.
 
 Frames: the simulator's local NED has its origin at the vehicle's start (its home and EKF origin);
 the world's frame is offset from it by ``T_world_sim`` (the world's start point on its terrain).
+
+Missions from a ground station: with ``MissionSpec.gcs`` the simulator opens a second MAVLink port
+and the callable runs in a thread as the ground station (a pymavlink client uploading missions,
+switching modes, sending "fly here"), the daemon gets no goal and follows the autopilot's mission;
+with ``mission_file`` the daemon flies that file. ``waypoints_sim_ne_m`` are judged one by one
+from the truth (each reached within ``goal_radius_m``, in any order), and success then means every
+waypoint reached without a collision.
 """
 
 from __future__ import annotations
@@ -77,6 +84,53 @@ class MissionSpec:
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
     send_odometry: bool = False  # the daemon sends its VIO as ODOMETRY (needs metric "vio"); kept in odometry.npy
     daemon_log_level: str = "INFO"
+    # a ground station: called as gcs(GcsContext) in a thread once the simulator runs; the mission ends
+    # when it sets ctx.stop (or on the usual outcomes)
+    gcs: Any = None
+    mission_file: Path | None = None  # the daemon flies this file (started by itself: --start companion)
+    waypoints_sim_ne_m: list[tuple[float, float]] = field(default_factory=list)  # judged one by one
+
+
+@dataclass
+class GcsContext:
+    """What a scripted ground station gets: its own MAVLink port on the simulated autopilot, the
+    simulator (its geodetic origin turns map points into latitude/longitude, as a GCS's map does;
+    what a GCS would see of the companion's STATUSTEXTs: ``texts()``) and the stop event."""
+
+    port: int
+    sim: Any
+    stop: threading.Event
+    judge: Any
+
+    def lat_lon(self, north_m: float, east_m: float) -> tuple[float, float]:
+        lat, lon, _ = self.sim.autopilot.origin.to_global(north_m, east_m, 0.0)
+        return lat, lon
+
+    def texts(self) -> list[str]:
+        return [t for _, _, t in list(self.sim.server.received_statustexts)]
+
+    def wait_text(self, pred: Any, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not self.stop.is_set():
+            for t in self.texts():
+                if pred(t):
+                    return t
+            time.sleep(0.05)
+        raise TimeoutError(f"no such STATUSTEXT within {timeout_s} s; heard: {self.texts()[-12:]}")
+
+
+def path_waypoints(world: Any, distances_m: list[float]) -> list[tuple[float, float]]:
+    """Points on the world's shortest path to its goal at these straight-line distances from the
+    start, in the simulator's frame (north/east from the start): waypoints known to be reachable."""
+    _, wps = world.shortest_path()
+    start = np.asarray(world.start_ne_m, dtype=np.float64)
+    dense = np.concatenate([np.linspace(a, b, max(int(np.linalg.norm(b - a) / 0.1), 2)) for a, b in zip(wps[:-1], wps[1:])])
+    d = np.linalg.norm(dense - start, axis=1)
+    out = []
+    for r in distances_m:
+        k = int(np.argmax(d >= r)) if (d >= r).any() else len(dense) - 1
+        out.append((float(dense[k, 0] - start[0]), float(dense[k, 1] - start[1])))
+    return out
 
 
 class OffsetRenderer:
@@ -113,6 +167,9 @@ class JudgeSensor:
         self.airborne = False
         self.truth_ne_m: list[tuple[float, float]] = []
         self.track: list[tuple[float, float, float, float]] = []  # (boot_s, north, east, down) in the world
+        self.waypoints_ne_m: list[tuple[float, float]] = []  # in the world frame, judged with goal_radius_m
+        self.goal_radius_m = 1.0
+        self.waypoint_reached_s: list[float | None] = []
 
     def step(self, truth: VehicleTruth) -> None:
         if truth.boot_s + 1e-9 < self._next:
@@ -127,6 +184,9 @@ class JudgeSensor:
             height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
             self.truth_ne_m.append((float(p[0]), float(p[1])))
             self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
+            for k, (wn, we) in enumerate(self.waypoints_ne_m):
+                if self.waypoint_reached_s[k] is None and math.hypot(p[0] - wn, p[1] - we) <= self.goal_radius_m:
+                    self.waypoint_reached_s[k] = truth.boot_s
             if self.vehicle == "copter":
                 # the copter's clearance is 3-D and includes the ground it stands on before takeoff:
                 # judge it once it has climbed clear; after that a low pass counts as an unsafe
@@ -217,8 +277,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     def terrain(n: float, e: float) -> float:
         return float(world.terrain_down_m(n + start_n, e + start_e)) - start_d
 
+    endpoints = ["tcpin:127.0.0.1:0"] + (["tcpin:127.0.0.1:0"] if spec.gcs is not None else [])
     sim = Simulator(
-        SimulatorConfig(vehicle=spec.vehicle, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
+        SimulatorConfig(vehicle=spec.vehicle, endpoints=endpoints, seed=spec.seed, speedup=spec.speedup,
                         yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
                         # like ArduPilot SITL: time starts when the daemon connects, so its start-up
                         # (imports, compiling its kernels on a fresh install) is not mission time
@@ -239,6 +300,10 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
     jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle,
                           landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0)
+    jsensor.goal_radius_m = spec.goal_radius_m
+    for wn, we in spec.waypoints_sim_ne_m:
+        jsensor.waypoints_ne_m.append((wn + start_n, we + start_e))
+        jsensor.waypoint_reached_s.append(None)
     # compile the renderer (a fresh install's first frame takes tens of seconds) before time starts
     camera.renderer.render(np.eye(4))
     sim.add_sensor(camera)
@@ -250,14 +315,35 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     from_dict(Config, yaml.safe_load(cfg_path.read_text()))  # what we wrote must load
     daemon_log = open(report_dir / "daemon.log", "w")
-    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path),
-           "--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}", "--report", str(report_dir / "daemon"),
-           "--exit-when-done", "--log-level", spec.daemon_log_level] + (["--land"] if spec.land_at_goal else [])
+    if spec.gcs is not None:
+        goal_args: list[str] = []  # the ground station sets the goals
+    elif spec.mission_file is not None:
+        goal_args = ["--mission", str(spec.mission_file), "--start", "companion"]
+    else:
+        goal_args = ["--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}"] + (["--land"] if spec.land_at_goal else [])
+    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path), *goal_args,
+           "--report", str(report_dir / "daemon"), "--log-level", spec.daemon_log_level] + (
+           [] if spec.gcs is not None else ["--exit-when-done"])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t_start, boot_start = time.monotonic(), sim.boot_s
     t_connected: float | None = None  # wall time at which the daemon connected (simulated time started)
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
+    gcs_ctx: GcsContext | None = None
+    gcs_error: list[str] = []
+    if spec.gcs is not None:
+        gcs_ctx = GcsContext(_port(sim.endpoints[1]), sim, threading.Event(), jsensor)
+
+        def run_gcs() -> None:
+            try:
+                spec.gcs(gcs_ctx)
+            except Exception as e:  # the test reads it from the result
+                log.exception("ground station script failed")
+                gcs_error.append(f"{type(e).__name__}: {e}")
+            finally:
+                gcs_ctx.stop.set()
+
+        threading.Thread(target=run_gcs, name="gcs", daemon=True).start()
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
     try:
@@ -290,6 +376,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             if proc.poll() is not None:
                 outcome = "goal" if reached else "daemon_exit"
                 break
+            if gcs_ctx is not None and gcs_ctx.stop.is_set():
+                outcome = "gcs_done" if not gcs_error else "gcs_failed"
+                break
             # the wall-clock guard is for a daemon that never connects or a simulator that stalls
             if elapsed > spec.timeout_s or time.monotonic() - t_start > spec.timeout_s / spec.speedup + 300.0:
                 outcome = "timeout"
@@ -310,7 +399,10 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     daemon_summary = _read_json(report_dir / "daemon" / "daemon_summary.json")
     js = judge.summary()
     shortest = float(world.shortest_path_length_m(world.vehicle_radius_m))
-    success = bool(js["reached_goal"] and js["collisions"] == 0)
+    if spec.waypoints_sim_ne_m:
+        success = bool(all(t is not None for t in jsensor.waypoint_reached_s) and js["collisions"] == 0 and not gcs_error)
+    else:
+        success = bool(js["reached_goal"] and js["collisions"] == 0)
     travelled = float(js["path_length_m"])
     spl = success * shortest / max(travelled, shortest) if math.isfinite(shortest) and shortest > 0 else 0.0
     t_goal = None
@@ -348,6 +440,11 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                         for t, sev, text in sim.server.received_statustexts],
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
         "odometry_received": len(sim.server.received_odometry),
+        "waypoints_reached_s": list(jsensor.waypoint_reached_s),
+        "gcs_error": gcs_error[0] if gcs_error else None,
+        "mission_current_seq": sim.autopilot.mission_seq,
+        "obstacle_distance_received": len(sim.server.received_obstacle_distance),
+        "named_values": {k: v[1] for k, v in sim.server.received_named_values.items()},
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))

@@ -116,6 +116,8 @@ class MavlinkServer:
             collections.deque(maxlen=5000)
         # OBSTACLE_DISTANCE a companion sent, as ArduPilot's proximity library would read it, bounded
         self.received_obstacle_distance: collections.deque[tuple[float, float, int, float]] = collections.deque(maxlen=5000)
+        # every position target received: (boot_s, source system, source component), bounded
+        self.received_setpoints: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=20000)
         # NAMED_VALUE_FLOAT a companion sent (a ground station graphs them): name -> (boot_s, value)
         self.received_named_values: dict[str, tuple[float, float]] = {}
         self._statustext_id = 0
@@ -426,8 +428,10 @@ class MavlinkServer:
                 result = self.ap.set_mode(msg.custom_mode)
             self._ack(link, msg, mavlink.MAVLINK_MSG_ID_SET_MODE, result)
         elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            self.received_setpoints.append((self.sim.boot_s, msg.get_srcSystem(), msg.get_srcComponent()))
             self._set_target_local(msg)
         elif t == "SET_POSITION_TARGET_GLOBAL_INT":
+            self.received_setpoints.append((self.sim.boot_s, msg.get_srcSystem(), msg.get_srcComponent()))
             self._set_target_global(msg)
         elif t == "PARAM_REQUEST_LIST":
             for i in range(len(self.params)):
