@@ -416,7 +416,7 @@ class MavlinkLink:
         """Our (system, component) as sent in every message."""
         return int(self._conn.mav.srcSystem), int(self._conn.mav.srcComponent)
 
-    def send_message(self, name: str, **fields: Any) -> None:
+    def send_message(self, name: str, /, **fields: Any) -> None:
         """Send any message by its lower-case name (``"mission_request_list"``) and fields; target
         fields left out are filled with the autopilot's ids. Raises :class:`ContractError` for an
         unknown name or fields, :class:`LinkError` when the link cannot send."""

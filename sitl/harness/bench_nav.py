@@ -49,6 +49,10 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         # latency on its (simulated) clock, against the latency its speed limit assumes
         "achieved_speedup_median": _median(r.get("achieved_speedup") for r in results),
         "latency_ms_median": _median(r.get("latency_ms_median") for r in results),
+        # per waypoint (missions of --waypoints N): the share of all waypoints reached
+        "waypoint_success_rate": (round(sum(r.get("waypoints_reached", 0) for r in results)
+                                        / sum(r.get("waypoints_total", 0) for r in results), 4)
+                                  if any(r.get("waypoints_total") for r in results) else None),
         "outcomes": {o: sum(r["outcome"] == o for r in results) for o in sorted({r["outcome"] for r in results})},
     }
 
@@ -75,6 +79,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--speedup", type=float, default=1.0,
                     help="simulated seconds per wall second (the daemon's clock runs with the simulator)")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    ap.add_argument("--waypoints", type=int, default=0,
+                    help="fly a mission of N waypoints along the way to each world's goal; success per waypoint too")
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -83,11 +89,13 @@ def main(argv: list[str]) -> int:
         spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
                            depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                            smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
-                           max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode)
+                           max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode,
+                           waypoints=max(args.waypoints, 0))
         r = run_mission(spec, args.report / f"seed{seed:03d}", progress=False)
         results.append({**{k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
                                              "shortest_path_m", "time_s", "wall_s", "achieved_speedup",
-                                             "min_clearance_m", "unsafe_descents")},
+                                             "min_clearance_m", "unsafe_descents", "waypoints_reached",
+                                             "waypoints_total")},
                         "latency_ms_median": r["daemon"].get("latency_ms_median")})
         if not args.json:
             print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "

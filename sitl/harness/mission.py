@@ -89,6 +89,9 @@ class MissionSpec:
     gcs: Any = None
     mission_file: Path | None = None  # the daemon flies this file (started by itself: --start companion)
     waypoints_sim_ne_m: list[tuple[float, float]] = field(default_factory=list)  # judged one by one
+    # > 0: a mission of this many waypoints evenly along the world's shortest path to its goal, written
+    # as a Mission Planner .waypoints file and flown with --mission (the last waypoint is the goal)
+    waypoints: int = 0
 
 
 @dataclass
@@ -216,6 +219,31 @@ class JudgeSensor:
         pass
 
 
+def write_waypoints_file(path: Path, points_sim_ne_m: list[tuple[float, float]], origin: Any) -> Path:
+    """A Mission Planner ``QGC WPL 110`` file: home, then a waypoint (relative altitude 0) per point."""
+    lines = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{origin.lat_deg:.8f}\t{origin.lon_deg:.8f}\t{origin.alt_m:.2f}\t1"]
+    for k, (n, e) in enumerate(points_sim_ne_m, start=1):
+        lat, lon, _ = origin.to_global(n, e, 0.0)
+        lines.append(f"{k}\t0\t3\t16\t0\t0\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def mission_file_waypoints(path: Path, origin: Any) -> list[tuple[float, float]]:
+    """The positions of a mission file's waypoints in the simulator's frame (for the judge)."""
+    from mission.goals import read_mission_items
+
+    items, skip_home = read_mission_items(path)
+    out = []
+    for it in items:
+        if (skip_home and it.seq == 0) or it.command not in (16, 19, 21) or (it.x == 0 and it.y == 0):
+            continue
+        n, e, _ = origin.to_ned(it.x, it.y, origin.alt_m) if it.frame != 1 else (it.x, it.y, 0.0)
+        out.append((float(n), float(e)))
+    return out
+
+
 def shorten_mission(world: Any, max_distance_m: float) -> Any:
     """The same world with the goal moved to where its shortest path first gets ``max_distance_m``
     (straight line) from the start: a shorter mission whose goal is known to be reachable."""
@@ -288,6 +316,14 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                         rangefinder_max_m=20.0 if spec.vehicle == "copter" else 0.0),
         terrain=terrain,
     )
+    if spec.waypoints > 0:
+        d_goal = float(np.hypot(*goal_sim))
+        spec = replace(spec, waypoints_sim_ne_m=path_waypoints(world, [d_goal * (k + 1) / spec.waypoints
+                                                                       for k in range(spec.waypoints)]))
+        spec = replace(spec, mission_file=write_waypoints_file(report_dir / "mission.waypoints",
+                                                               spec.waypoints_sim_ne_m, sim.autopilot.origin))
+    elif spec.mission_file is not None and not spec.waypoints_sim_ne_m:
+        spec = replace(spec, waypoints_sim_ne_m=mission_file_waypoints(spec.mission_file, sim.autopilot.origin))
     cfg0 = daemon_config(spec, 0, 0)
     K = CameraIntrinsics.from_fov(spec.width, spec.height, 90.0)
     server = FrameServer(port=0)
@@ -441,6 +477,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
         "odometry_received": len(sim.server.received_odometry),
         "waypoints_reached_s": list(jsensor.waypoint_reached_s),
+        "waypoints_reached": sum(t is not None for t in jsensor.waypoint_reached_s),
+        "waypoints_total": len(jsensor.waypoint_reached_s),
         "gcs_error": gcs_error[0] if gcs_error else None,
         "mission_current_seq": sim.autopilot.mission_seq,
         "obstacle_distance_received": len(sim.server.received_obstacle_distance),
@@ -499,6 +537,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speedup", type=float, default=1.0,
                     help="run the simulator, and the daemon's clock, at this multiple of real time")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
+    ap.add_argument("--mission", type=Path, default=None,
+                    help="fly this mission file (.plan / .waypoints; coordinates around the simulator's home "
+                         "-35.363261, 149.165230) instead of the world's goal")
+    ap.add_argument("--waypoints", type=int, default=0,
+                    help="a mission of this many waypoints along the way to the world's goal (as a .waypoints file)")
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--set-mapping", action="append", default=[], metavar="KEY=VALUE",
@@ -510,16 +553,31 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.send_odometry and args.metric != "vio":
         build_parser().error("--send-odometry needs --metric vio (the ekf source's pose is the autopilot's own)")
+    if args.mission is not None and args.waypoints:
+        build_parser().error("give --mission FILE or --waypoints N, not both")
+    if args.waypoints < 0:
+        build_parser().error("--waypoints must be >= 0")
+    if args.mission is not None:
+        from companion.errors import MissionError
+        from mission.goals import read_mission_items
+
+        try:
+            read_mission_items(args.mission)
+        except MissionError as e:
+            build_parser().error(str(e))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     spec = MissionSpec(vehicle=args.vehicle, scenario=args.scenario, difficulty=args.difficulty, seed=args.seed,
                        depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,
+                       mission_file=args.mission, waypoints=args.waypoints,
                        mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)
     if args.json:
         print(json.dumps(res, indent=1))
     else:
+        if res["waypoints_total"]:
+            print(f"waypoints reached: {res['waypoints_reached']}/{res['waypoints_total']}")
         print(f"{'SUCCESS' if res['success'] else 'FAILED'} ({res['outcome']}): collisions {res['collisions']}, "
               f"SPL {res['spl']:.2f}, path {res['path_length_m']:.1f} m (shortest {res['shortest_path_m']}), "
               f"time {res['time_s']} s, min clearance {res['min_clearance_m']} m; report in {args.report}")

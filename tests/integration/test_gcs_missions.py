@@ -73,3 +73,117 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
     assert seen["mission_seq"] == 3
     texts = [t["text"] for t in res["statustexts"]]
     assert texts.index("WP 1/3 reached") < texts.index("WP 2/3 reached") < texts.index("WP 3/3 reached")
+
+
+def _moved_since(ctx: GcsContext, t_s: float) -> float:
+    with ctx.judge.lock:
+        tr = np.array(ctx.judge.track)
+    tr = tr[tr[:, 0] >= t_s]
+    return float(np.linalg.norm(tr[:, 1:3] - tr[0, 1:3], axis=1).max()) if len(tr) else 0.0
+
+
+def test_unflyable_and_out_of_range_missions_are_refused_before_the_start_and_a_new_mission_replaces_one_mid_flight(tmp_path):
+    world = _world(12.0)
+    wp_a, wp_b = path_waypoints(world, [7.0, 11.0])
+
+    def gcs(ctx: GcsContext) -> None:
+        c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
+        lat, lon = ctx.lat_lon(*wp_a)
+        servo = (183, 0, 9, 1500, 0, 0, 0.0, 0.0, 0.0)  # DO_SET_SERVO: not something the companion flies
+        assert c.upload(_mission_items(ctx, [wp_a], [servo])) == 0
+        ctx.wait_text(lambda t: t.startswith("mission refused: item 2: DO_SET_SERVO (183) not supported"), 60.0)
+        assert c.set_mode(ROVER_GUIDED) == 0
+        t0 = ctx.sim.boot_s
+        time.sleep(3.0)
+        assert _moved_since(ctx, t0) < 0.2, "the rover moved on a refused mission"
+        assert not _companion_setpoints_after(ctx, t0 + 0.5)
+        # a latitude out of range (a corrupt upload): refused, named
+        assert c.upload([(16, 0, 0, 0, 0, 0, lat, lon, 0.0), (16, 3, 0, 0, 0, 0, 95.0, lon, 0.0)]) == 0
+        ctx.wait_text(lambda t: "item 1: WAYPOINT: latitude/longitude out of range" in t, 10.0)
+        # a good mission: flown at once (already in GUIDED); a new one uploaded mid-flight replaces it
+        assert c.upload(_mission_items(ctx, [wp_a])) == 0
+        ctx.wait_text(lambda t: t.startswith("mission: 1 WP from autopilot"), 10.0)
+        t1 = ctx.sim.boot_s
+        while _moved_since(ctx, t1) < 1.5:
+            time.sleep(0.2)
+        assert c.upload(_mission_items(ctx, [wp_b])) == 0
+        ctx.wait_text(lambda t: t.startswith("new mission: 1 WP from autopilot"), 10.0)
+        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0)
+        c.close()
+
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0, timeout_s=200.0,
+                                  gcs=gcs, waypoints_sim_ne_m=[wp_b]), tmp_path, progress=False)
+    assert res["gcs_error"] is None, res["gcs_error"]
+    assert res["success"] and res["collisions"] == 0, res["outcome"]
+
+
+def _segment_blocked(world, a_sim, b_sim, radius_m: float) -> bool:
+    s = np.linspace(0.0, 1.0, 60)[:, None]
+    p = np.asarray(a_sim) + s * (np.asarray(b_sim) - np.asarray(a_sim)) + np.asarray(world.start_ne_m)
+    return bool((world.clearance_m(p[:, 0], p[:, 1]) < radius_m).any())
+
+
+def test_fly_here_mid_mission_is_adopted_and_reached_around_the_obstacle_between(tmp_path):
+    world = _world(16.0)
+    (wp1,) = path_waypoints(world, [5.0])
+    # the fly-here point: the nearest open spot 4-9 m on with a tree on the straight line to it from WP 1
+    start = np.asarray(world.start_ne_m)
+    cands = sorted((math.hypot(n - wp1[0], e - wp1[1]), (float(n), float(e)))
+                   for n in np.arange(wp1[0], wp1[0] + 9.0, 0.5) for e in np.arange(-6.0, 6.5, 0.5)
+                   if 4.0 <= math.hypot(n - wp1[0], e - wp1[1]) <= 9.0
+                   and world.clearance_m(n + start[0], e + start[1]) > 1.5
+                   and _segment_blocked(world, wp1, (n, e), world.vehicle_radius_m))
+    assert cands, "no open spot with an obstacle between in this world: pick another"
+    here = cands[0][1]
+
+    def gcs(ctx: GcsContext) -> None:
+        c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
+        assert c.upload(_mission_items(ctx, [wp1, (wp1[0] - 4.0, wp1[1])])) == 0
+        ctx.wait_text(lambda t: t.startswith("mission: 2 WP"), 60.0)
+        assert c.set_mode(ROVER_GUIDED) == 0
+        ctx.wait_text(lambda t: t == "WP 1/2 reached", 60.0)
+        lat, lon = ctx.lat_lon(*here)  # MAVProxy's `guided LAT LON ALT` / Mission Planner's fly-to-here
+        c.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 2, 1, 0, 0, 0, 0,
+                                    int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
+        assert c.wait("MISSION_ACK", lambda m: m.target_system == 255, 5.0).type == 0
+        ctx.wait_text(lambda t: t.startswith("fly-here adopted"), 2.0)
+        ctx.wait_text(lambda t: t == "fly-here reached", 90.0)
+        c.close()
+
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=16.0, timeout_s=200.0,
+                                  gcs=gcs, waypoints_sim_ne_m=[wp1, here]), tmp_path, progress=False)
+    assert res["gcs_error"] is None, res["gcs_error"]
+    assert res["success"] and res["collisions"] == 0, res["outcome"]
+
+
+def test_a_fence_excluding_the_shortcut_is_respected_by_the_path(tmp_path):
+    world = _world(9.0)
+    (wp,) = path_waypoints(world, [8.0])
+    mid = (wp[0] / 2.0, wp[1] / 2.0)
+    u = np.array(wp) / np.linalg.norm(wp)
+    v = np.array([-u[1], u[0]])
+    # a 1.6 m x 1.6 m exclusion zone across the straight line, half way
+    box = [tuple(np.array(mid) + a * 0.8 * u + b * 0.8 * v) for a, b in ((-1, -1), (-1, 1), (1, 1), (1, -1))]
+
+    def gcs(ctx: GcsContext) -> None:
+        c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
+        fence = [(5002, 5, 4, 0, 0, 0, *ctx.lat_lon(*p), 0.0) for p in box]
+        assert c.upload(fence, mission_type=1) == 0
+        assert c.upload(_mission_items(ctx, [wp])) == 0
+        ctx.wait_text(lambda t: t.startswith("fence: 4 items"), 60.0)
+        ctx.wait_text(lambda t: t.startswith("mission: 1 WP"), 60.0)
+        assert c.set_mode(ROVER_GUIDED) == 0
+        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0)
+        c.close()
+
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=9.0, timeout_s=150.0,
+                                  gcs=gcs, waypoints_sim_ne_m=[wp]), tmp_path, progress=False)
+    assert res["gcs_error"] is None, res["gcs_error"]
+    assert res["success"] and res["collisions"] == 0, res["outcome"]
+    from mission.fence import points_in_polygon
+
+    track = np.load(tmp_path / "truth_track.npy")
+    start = np.asarray(world.start_ne_m)
+    ne = track[:, 1:3] - start
+    inside = points_in_polygon(ne[:, 0], ne[:, 1], np.array(box))
+    assert not inside.any(), f"{inside.sum()} truth samples inside the exclusion zone"

@@ -78,3 +78,30 @@ def test_the_fence_is_lethal_in_the_costmap_inflated_by_the_vehicle():
     i, j = cm.grid.cell_of(1.0, 0.0)
     assert out.cost[i, j] == 1.0
     assert np.isfinite(cm.cost).all()  # the input is not modified
+
+
+def test_health_values_and_obstacle_distance_go_out_on_a_real_link():
+    """The senders against the simulator's MAVLink server (NAMED_VALUE_FLOAT's own field is called
+    ``name``, as is the message argument of the link's sender)."""
+    import time
+
+    from companion.io.config import MavlinkConfig
+    from companion.io.mavlink_link import MavlinkLink
+    from companion.io.telemetry_out import send_named_value, send_obstacle_distance
+    from sitl.vehicle.testing import running_simulator, tcp_port
+
+    with running_simulator(vehicle="rover", speedup=1.0, ekf_delay_s=1.0) as sim:
+        cfg = MavlinkConfig(connection=f"tcp:127.0.0.1:{tcp_port(sim)}", request_streams=False)
+        with MavlinkLink.open(cfg, vehicle_kind="rover") as link:
+            link.wait_connected(10.0)
+            d = np.full(72, np.inf)
+            d[3] = 4.0
+            send_obstacle_distance(link, d, 0.2, 15.0, 1000)
+            send_named_value(link, "obst_m", 4.0, 1)
+            with pytest.raises(ContractError, match="1-10 ASCII"):
+                send_named_value(link, "a_much_too_long_name", 1.0, 1)
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and not (sim.server.received_obstacle_distance and sim.server.received_named_values):
+                time.sleep(0.05)
+    assert sim.server.received_obstacle_distance[0][1:] == (4.0, 1, 5.0)
+    assert sim.server.received_named_values["obst_m"][1] == 4.0

@@ -180,3 +180,16 @@ def test_sync_downloads_again_when_the_plan_id_changes_and_backs_off_while_anoth
     s.on_ack(0, MAV_MISSION_DENIED, 2.2)  # ... or is still uploading one: back off, quietly
     assert s.pop_results() == []
     assert s.poll(3.0) == [] and [o.kind for o in s.poll(4.3)] == ["request_list"]
+
+
+def test_the_harness_writes_a_waypoints_file_the_daemon_reads_back_to_the_same_points(tmp_path):
+    from sitl.harness.mission import mission_file_waypoints, write_waypoints_file
+    from sitl.vehicle.geo import GeoOrigin as SimOrigin
+
+    o = SimOrigin(ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_m)
+    pts = [(4.0, 0.5), (8.0, -1.0), (12.0, 2.0)]
+    p = write_waypoints_file(tmp_path / "m.waypoints", pts, o)
+    assert np.allclose(mission_file_waypoints(p, o), pts, atol=0.01)
+    goals = load_mission_file(p, _ctx("rover")).goals
+    # the daemon's WGS-84 tangent plane and the simulator's sphere differ by 0.3 % northwards
+    assert np.allclose([(g.north_m, g.east_m) for g in goals], pts, rtol=0.005, atol=0.01)
