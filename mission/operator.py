@@ -50,6 +50,7 @@ class OperatorProtocol:
         self._blocked_told = False
         self._fly_here: tuple[float, float] | None = None
         self._refused_target: tuple[float, float] | None = None
+        self._report_items = False
 
     # -- queries ---------------------------------------------------------------------------
     @staticmethod
@@ -79,6 +80,8 @@ class OperatorProtocol:
                     break
         replacing = self.plan is not None
         self.plan, self.source, self._fly_here = plan, source, None
+        # only the autopilot's own mission has item numbers worth showing on the GCS
+        self._report_items = source == "autopilot"
         self.executor.replace_goals(list(plan.goals), start)
         for note in plan.notes:
             self._say(SEV_NOTICE, note)
@@ -133,7 +136,7 @@ class OperatorProtocol:
             g = ex.goals[i] if i < len(ex.goals) else None
             self._say(SEV_INFO, f"{self._label(i)} reached")
             nxt = ex.goals[i + 1] if i + 1 < len(ex.goals) else None
-            if nxt is not None and nxt.item_seq is not None and self._fly_here is None:
+            if nxt is not None and nxt.item_seq is not None and self._fly_here is None and self._report_items:
                 self.set_current.append(nxt.item_seq)
             elif g is not None and nxt is None and self._fly_here is None and self.plan is not None:
                 self._say(SEV_INFO, "mission complete, holding")

@@ -143,8 +143,8 @@ class SyncResult:
 @dataclass
 class _Want:
     stale: bool = True  # a download is needed
-    plan_id: int | None = None  # last id seen on MISSION_CURRENT
-    total: int | None = None
+    seen: object = None  # the plan's version last seen on MISSION_CURRENT (its id, or ("total", n) without ids)
+    got: object = None  # the version of the last completed download (None: unknown)
 
 
 class MissionSync:
@@ -159,6 +159,7 @@ class MissionSync:
         self.backoff_s = backoff_s
         self._want = {t: _Want() for t in types}
         self._active: MissionDownload | None = None
+        self._active_version: object = None  # the plan version the running download fetches (None unknown)
         self._foreign_s = -1e9
         self._not_before_s = -1e9
         self._results: list[SyncResult] = []
@@ -176,24 +177,26 @@ class MissionSync:
                 w.stale = True
 
     def on_mission_current(self, mission_id: int, fence_id: int, total: int, now_s: float) -> None:
-        """MISSION_CURRENT: a changed plan id (or, without ids, a changed item count) makes a copy stale;
-        a change during our own download of that type abandons it (a new upload replaced the plan)."""
+        """MISSION_CURRENT: a plan version (its id; without ids, the mission's item count) other than
+        the one last downloaded makes a copy stale; a change during our own download of that type
+        abandons it (a new upload replaced the plan)."""
         for t, pid in ((MISSION_TYPE_MISSION, mission_id), (MISSION_TYPE_FENCE, fence_id)):
             w = self._want.get(t)
-            if w is None:
+            key: object = pid if pid else (("total", total) if t == MISSION_TYPE_MISSION else None)
+            if w is None or key is None:
                 continue
-            changed = False
-            if pid:
-                changed = w.plan_id is not None and pid != w.plan_id
-                w.plan_id = pid
-            elif t == MISSION_TYPE_MISSION:
-                changed = w.total is not None and total != w.total
-                w.total = total
-            if changed:
-                log.info("the autopilot's %s changed (id %s): downloading it again", MISSION_TYPE_NAMES[t], pid or total)
+            w.seen = key
+            d = self._active
+            if d is not None and d.mission_type == t:
+                if self._active_version is None:
+                    self._active_version = key
+                elif key != self._active_version:
+                    log.info("the autopilot's %s changed during our download: starting again", MISSION_TYPE_NAMES[t])
+                    self._active = None
+                    w.stale = True
+            elif key != w.got and not w.stale:
+                log.info("the autopilot's %s changed (%s): downloading it again", MISSION_TYPE_NAMES[t], key)
                 w.stale = True
-                if self._active is not None and self._active.mission_type == t:
-                    self._active = None  # what it was fetching is gone; start over at the next poll
 
     def on_foreign_transfer(self, now_s: float) -> None:
         """Another client's MISSION_* traffic with the autopilot: stay out of its way for a while."""
@@ -228,6 +231,7 @@ class MissionSync:
             if w.stale:
                 w.stale = False
                 self._active = MissionDownload(t, now_s, self.retry_s, self.max_retries)
+                self._active_version = w.seen
                 self.downloads += 1
                 return [self._active.first]
         return []
@@ -239,7 +243,9 @@ class MissionSync:
         self._active = None
         w = self._want[d.mission_type]
         if d.state == "done":
-            self._results.append(SyncResult(d.mission_type, tuple(d.items), plan_id=w.plan_id or 0))
+            w.got = self._active_version
+            pid = self._active_version if isinstance(self._active_version, int) else 0
+            self._results.append(SyncResult(d.mission_type, tuple(d.items), plan_id=pid))
         elif d.busy:
             w.stale = True  # the GCS is uploading: the id will change; try again once it is quiet
         else:

@@ -96,7 +96,7 @@ log = logging.getLogger(__name__)
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
+MAV_STATE_STANDBY = 3
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
@@ -248,7 +248,7 @@ class MavlinkLink:
         self._statustext_id = 0
         self._boot_mono = clock.now()
         self.sent_heartbeats = 0
-        self.system_status = MAV_STATE_ACTIVE  # reported in our HEARTBEAT; see set_system_status()
+        self.system_status = MAV_STATE_STANDBY  # reported in our HEARTBEAT (waiting, until the daemon says otherwise); see set_system_status()
         self._alive_mono = clock.now()
         self._watchdog_tripped = False
         self._recorder: TlogRecorder | None = None

@@ -219,12 +219,14 @@ class JudgeSensor:
         pass
 
 
-def write_waypoints_file(path: Path, points_sim_ne_m: list[tuple[float, float]], origin: Any) -> Path:
-    """A Mission Planner ``QGC WPL 110`` file: home, then a waypoint (relative altitude 0) per point."""
+def write_waypoints_file(path: Path, points_sim_ne_m: list[tuple[float, float]], origin: Any,
+                         radius_m: float = 0.8) -> Path:
+    """A Mission Planner ``QGC WPL 110`` file: home, then a waypoint (relative altitude 0, acceptance
+    radius ``radius_m``: inside the judge's ``goal_radius_m``) per point."""
     lines = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{origin.lat_deg:.8f}\t{origin.lon_deg:.8f}\t{origin.alt_m:.2f}\t1"]
     for k, (n, e) in enumerate(points_sim_ne_m, start=1):
         lat, lon, _ = origin.to_global(n, e, 0.0)
-        lines.append(f"{k}\t0\t3\t16\t0\t0\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
+        lines.append(f"{k}\t0\t3\t16\t0\t{radius_m:g}\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -483,6 +485,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "mission_current_seq": sim.autopilot.mission_seq,
         "obstacle_distance_received": len(sim.server.received_obstacle_distance),
         "named_values": {k: v[1] for k, v in sim.server.received_named_values.items()},
+        # the companion's HEARTBEAT system_status changes: [boot_s, MAV_STATE]
+        "companion_status": [list(x) for x in sim.server.received_status.get((1, 191), [])],
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))

@@ -116,6 +116,8 @@ class MavlinkServer:
             collections.deque(maxlen=5000)
         # OBSTACLE_DISTANCE a companion sent, as ArduPilot's proximity library would read it, bounded
         self.received_obstacle_distance: collections.deque[tuple[float, float, int, float]] = collections.deque(maxlen=5000)
+        # HEARTBEAT system_status of every other component, as changes: (system, component) -> [(boot_s, status)]
+        self.received_status: dict[tuple[int, int], list[tuple[float, int]]] = {}
         # every position target received: (boot_s, source system, source component), bounded
         self.received_setpoints: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=20000)
         # NAMED_VALUE_FLOAT a companion sent (a ground station graphs them): name -> (boot_s, value)
@@ -453,7 +455,10 @@ class MavlinkServer:
         elif t == "REQUEST_DATA_STREAM":
             self._request_data_stream(link, msg)
         elif t == "HEARTBEAT":
-            pass
+            key = (msg.get_srcSystem(), msg.get_srcComponent())
+            hist = self.received_status.setdefault(key, [])
+            if not hist or hist[-1][1] != msg.system_status:  # a ground station graphs the changes
+                hist.append((self.sim.boot_s, int(msg.system_status)))
         elif t == "ODOMETRY":
             if msg.frame_id == mavlink.MAV_FRAME_LOCAL_FRD and msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
                 self.received_odometry.append((self.sim.boot_s, float(msg.x), float(msg.y), float(msg.z),

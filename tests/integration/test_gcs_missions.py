@@ -20,6 +20,8 @@ from sitl.world import generate_world
 pytestmark = pytest.mark.timeout(300)
 M = mavutil.mavlink
 ROVER_GUIDED, ROVER_HOLD = 15, 4
+SPEEDUP = float(__import__("os").environ.get("GCS_TEST_SPEEDUP", "1.0"))
+WP_RADIUS_M = 0.8  # each item's acceptance radius (param2), inside the judge's 1 m
 
 
 def _world(max_goal_m: float):
@@ -31,7 +33,7 @@ def _mission_items(ctx: GcsContext, points: list[tuple[float, float]], extra: li
     items = [(16, 0, 0, 0, 0, 0, lat0, lon0, 0.0)]  # item 0: home, as ArduPilot numbers it
     for n, e in points:
         lat, lon = ctx.lat_lon(n, e)
-        items.append((16, 3, 0, 0, 0, 0, lat, lon, 0.0))
+        items.append((16, 3, 0, WP_RADIUS_M, 0, 0, lat, lon, 0.0))
     return items + list(extra)
 
 
@@ -64,7 +66,7 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
         c.close()
 
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=14.0, timeout_s=200.0,
-                                  gcs=gcs, waypoints_sim_ne_m=wps), tmp_path, progress=False)
+                                  gcs=gcs, waypoints_sim_ne_m=wps, speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"], res["outcome"]
     assert res["collisions"] == 0
@@ -73,6 +75,12 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
     assert seen["mission_seq"] == 3
     texts = [t["text"] for t in res["statustexts"]]
     assert texts.index("WP 1/3 reached") < texts.index("WP 2/3 reached") < texts.index("WP 3/3 reached")
+    # what the GCS saw: STANDBY waiting, then ACTIVE (or CRITICAL while the gate held) flying, the
+    # health values, and OBSTACLE_DISTANCE at about 10 Hz all along
+    states = [s for _, s in res["companion_status"]]
+    assert states[0] == 3 and 4 in states, states
+    assert {"scale_sig", "obst_m", "depth_age", "spd_lim"} <= set(res["named_values"])
+    assert res["obstacle_distance_received"] > 50, res["obstacle_distance_received"]
 
 
 def _moved_since(ctx: GcsContext, t_s: float) -> float:

@@ -45,7 +45,7 @@ def test_identifies_as_onboard_computer_with_vehicle_sysid(peer, link):
     assert peer.received and all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in peer.received)
     st = link.state
     assert st.vehicle_type == "rover" and st.autopilot == "ardupilot" and st.system_id == 1 and st.link_ok
-    assert hb.system_status == m2.MAV_STATE_ACTIVE
+    assert hb.system_status == m2.MAV_STATE_STANDBY
     link.set_system_status(m2.MAV_STATE_CRITICAL)
     peer.wait_received(lambda m: m.get_type() == "HEARTBEAT" and m.system_status == m2.MAV_STATE_CRITICAL, 3.0)
 

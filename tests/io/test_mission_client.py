@@ -72,6 +72,8 @@ def test_mission_and_fence_download_beside_a_gcs_and_again_after_each_upload(sim
         time.sleep(0.05)
     assert client.mission_current["mission_id"] == sim.server.mission.plan_ids[0] != 0
     assert client.mission_current["fence_id"] == sim.server.mission.plan_ids[1] != 0
+    # the first MISSION_CURRENT came after the first downloads: each copy is checked against it once
+    _results(client, 2, timeout_s=3.0)
     client.request_params(("WP_RADIUS", "NO_SUCH_PARAM"))
     while "WP_RADIUS" not in client.params and time.monotonic() < end:
         time.sleep(0.05)

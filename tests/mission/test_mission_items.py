@@ -193,3 +193,20 @@ def test_the_harness_writes_a_waypoints_file_the_daemon_reads_back_to_the_same_p
     goals = load_mission_file(p, _ctx("rover")).goals
     # the daemon's WGS-84 tangent plane and the simulator's sphere differ by 0.3 % northwards
     assert np.allclose([(g.north_m, g.east_m) for g in goals], pts, rtol=0.005, atol=0.01)
+
+
+def test_a_download_done_before_the_first_mission_current_is_checked_once_against_it():
+    """Regression: a GCS upload finishing before the companion's first MISSION_CURRENT left the
+    companion with the empty mission it had fetched at start-up."""
+    s = MissionSync(types=(0,))
+    s.poll(0.0)
+    s.on_count(0, 1, 0.1)
+    s.on_item(MissionItem(0, 16, 0), 0.2)  # home only: the GCS had not uploaded yet
+    assert len(s.pop_results()) == 1
+    s.on_mission_current(555, 0, 4, 1.0)  # the first id seen, already the GCS's new mission
+    assert [o.kind for o in s.poll(1.1)] == ["request_list"]
+    s.on_count(0, 1, 1.2)
+    s.on_item(MissionItem(0, 16, 0), 1.3)
+    assert s.pop_results()[0].plan_id == 555
+    s.on_mission_current(555, 0, 4, 2.0)
+    assert s.poll(2.1) == []  # known version: nothing more
