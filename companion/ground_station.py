@@ -85,6 +85,7 @@ class GroundStation:
         self._origin: GeoOrigin | None = None
         self._status = -1
         self._health_next_s = -math.inf
+        self._mission_items: list[Any] | None = None  # the autopilot's mission last taken (without home)
 
     # -- start -------------------------------------------------------------------------------
     def start(self, link: Any) -> None:
@@ -153,6 +154,9 @@ class GroundStation:
 
     def _take_mission(self, items: list[Any], ctx: MissionContext) -> None:
         body = [it for it in items if it.seq != 0]
+        if body == self._mission_items:
+            return  # the same mission again (a check after start-up, a fence change): nothing to do
+        self._mission_items = body
         if not body:
             if self.operator.plan is not None:
                 self.operator.refuse("the autopilot's mission was cleared", "autopilot")

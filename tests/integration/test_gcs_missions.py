@@ -7,6 +7,7 @@ second port, scripted as an operator flies: upload a mission, switch to GUIDED, 
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -20,7 +21,8 @@ from sitl.world import generate_world
 pytestmark = pytest.mark.timeout(300)
 M = mavutil.mavlink
 ROVER_GUIDED, ROVER_HOLD = 15, 4
-SPEEDUP = float(__import__("os").environ.get("GCS_TEST_SPEEDUP", "1.0"))
+# the simulator's pace (real time; GCS_TEST_SPEEDUP=0.5 on a starved machine: the daemon's clock follows)
+SPEEDUP = float(os.environ.get("GCS_TEST_SPEEDUP", "1.0"))
 WP_RADIUS_M = 0.8  # each item's acceptance radius (param2), inside the judge's 1 m
 
 
@@ -49,19 +51,19 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
         assert c.upload(_mission_items(ctx, wps)) == 0
-        ctx.wait_text(lambda t: t.startswith("mission: 3 WP from autopilot"), 60.0)
+        ctx.wait_text(lambda t: t.startswith("mission: 3 WP from autopilot"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0  # the operator starts the mission
-        ctx.wait_text(lambda t: t == "WP 1/3 reached", 60.0)
+        ctx.wait_text(lambda t: t == "WP 1/3 reached", 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_HOLD) == 0  # takes over
         t_hold = ctx.sim.boot_s
-        ctx.wait_text(lambda t: t.startswith("HOLD: override"), 5.0)
-        time.sleep(2.0)
+        ctx.wait_text(lambda t: t.startswith("HOLD: override"), 5.0 / SPEEDUP)
+        time.sleep(2.0 / SPEEDUP)
         late = _companion_setpoints_after(ctx, t_hold + 0.2)
         assert not late, f"{len(late)} setpoints after the override, the last {late[-1] - t_hold:.2f} s after it"
         seen["stopped_after_s"] = max(_companion_setpoints_after(ctx, t_hold) or [t_hold]) - t_hold
         assert c.set_mode(ROVER_GUIDED) == 0  # hands back
-        ctx.wait_text(lambda t: t.startswith("GUIDED: companion flying WP 2/3"), 5.0)
-        ctx.wait_text(lambda t: t == "WP 3/3 reached", 90.0)
+        ctx.wait_text(lambda t: t.startswith("GUIDED: companion flying WP 2/3"), 5.0 / SPEEDUP)
+        ctx.wait_text(lambda t: t == "WP 3/3 reached", 90.0 / SPEEDUP)
         seen["mission_seq"] = ctx.sim.autopilot.mission_seq
         c.close()
 
@@ -99,28 +101,28 @@ def test_unflyable_and_out_of_range_missions_are_refused_before_the_start_and_a_
         lat, lon = ctx.lat_lon(*wp_a)
         servo = (183, 0, 9, 1500, 0, 0, 0.0, 0.0, 0.0)  # DO_SET_SERVO: not something the companion flies
         assert c.upload(_mission_items(ctx, [wp_a], [servo])) == 0
-        ctx.wait_text(lambda t: t.startswith("mission refused: item 2: DO_SET_SERVO (183) not supported"), 60.0)
+        ctx.wait_text(lambda t: t.startswith("mission refused: item 2: DO_SET_SERVO (183) not supported"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0
         t0 = ctx.sim.boot_s
-        time.sleep(3.0)
+        time.sleep(3.0 / SPEEDUP)
         assert _moved_since(ctx, t0) < 0.2, "the rover moved on a refused mission"
         assert not _companion_setpoints_after(ctx, t0 + 0.5)
         # a latitude out of range (a corrupt upload): refused, named
         assert c.upload([(16, 0, 0, 0, 0, 0, lat, lon, 0.0), (16, 3, 0, 0, 0, 0, 95.0, lon, 0.0)]) == 0
-        ctx.wait_text(lambda t: "item 1: WAYPOINT: latitude/longitude out of range" in t, 10.0)
+        ctx.wait_text(lambda t: "item 1: WAYPOINT: latitude/longitude out of range" in t, 10.0 / SPEEDUP)
         # a good mission: flown at once (already in GUIDED); a new one uploaded mid-flight replaces it
         assert c.upload(_mission_items(ctx, [wp_a])) == 0
-        ctx.wait_text(lambda t: t.startswith("mission: 1 WP from autopilot"), 10.0)
+        ctx.wait_text(lambda t: t.startswith("mission: 1 WP from autopilot"), 10.0 / SPEEDUP)
         t1 = ctx.sim.boot_s
         while _moved_since(ctx, t1) < 1.5:
             time.sleep(0.2)
         assert c.upload(_mission_items(ctx, [wp_b])) == 0
-        ctx.wait_text(lambda t: t.startswith("new mission: 1 WP from autopilot"), 10.0)
-        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0)
+        ctx.wait_text(lambda t: t.startswith("new mission: 1 WP from autopilot"), 10.0 / SPEEDUP)
+        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0 / SPEEDUP)
         c.close()
 
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0, timeout_s=200.0,
-                                  gcs=gcs, waypoints_sim_ne_m=[wp_b]), tmp_path, progress=False)
+                                  gcs=gcs, waypoints_sim_ne_m=[wp_b], speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"] and res["collisions"] == 0, res["outcome"]
 
@@ -147,19 +149,19 @@ def test_fly_here_mid_mission_is_adopted_and_reached_around_the_obstacle_between
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
         assert c.upload(_mission_items(ctx, [wp1, (wp1[0] - 4.0, wp1[1])])) == 0
-        ctx.wait_text(lambda t: t.startswith("mission: 2 WP"), 60.0)
+        ctx.wait_text(lambda t: t.startswith("mission: 2 WP"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0
-        ctx.wait_text(lambda t: t == "WP 1/2 reached", 60.0)
+        ctx.wait_text(lambda t: t == "WP 1/2 reached", 60.0 / SPEEDUP)
         lat, lon = ctx.lat_lon(*here)  # MAVProxy's `guided LAT LON ALT` / Mission Planner's fly-to-here
         c.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 2, 1, 0, 0, 0, 0,
                                     int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
         assert c.wait("MISSION_ACK", lambda m: m.target_system == 255, 5.0).type == 0
-        ctx.wait_text(lambda t: t.startswith("fly-here adopted"), 2.0)
-        ctx.wait_text(lambda t: t == "fly-here reached", 90.0)
+        ctx.wait_text(lambda t: t.startswith("fly-here adopted"), 2.0 / SPEEDUP)
+        ctx.wait_text(lambda t: t == "fly-here reached", 90.0 / SPEEDUP)
         c.close()
 
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=16.0, timeout_s=200.0,
-                                  gcs=gcs, waypoints_sim_ne_m=[wp1, here]), tmp_path, progress=False)
+                                  gcs=gcs, waypoints_sim_ne_m=[wp1, here], speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"] and res["collisions"] == 0, res["outcome"]
 
@@ -178,14 +180,14 @@ def test_a_fence_excluding_the_shortcut_is_respected_by_the_path(tmp_path):
         fence = [(5002, 5, 4, 0, 0, 0, *ctx.lat_lon(*p), 0.0) for p in box]
         assert c.upload(fence, mission_type=1) == 0
         assert c.upload(_mission_items(ctx, [wp])) == 0
-        ctx.wait_text(lambda t: t.startswith("fence: 4 items"), 60.0)
-        ctx.wait_text(lambda t: t.startswith("mission: 1 WP"), 60.0)
+        ctx.wait_text(lambda t: t.startswith("fence: 4 items"), 60.0 / SPEEDUP)
+        ctx.wait_text(lambda t: t.startswith("mission: 1 WP"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0
-        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0)
+        ctx.wait_text(lambda t: t == "WP 1/1 reached", 90.0 / SPEEDUP)
         c.close()
 
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=9.0, timeout_s=150.0,
-                                  gcs=gcs, waypoints_sim_ne_m=[wp]), tmp_path, progress=False)
+                                  gcs=gcs, waypoints_sim_ne_m=[wp], speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"] and res["collisions"] == 0, res["outcome"]
     from mission.fence import points_in_polygon

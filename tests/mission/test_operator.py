@@ -122,3 +122,17 @@ def test_speed_of_a_waypoint_never_exceeds_the_gate():
     assert op.with_speed(Goal(1.0, 1.0, speed_m_s=0.8), 1.5) == 0.8
     assert op.with_speed(Goal(1.0, 1.0, speed_m_s=3.0), 1.5) == 1.5
     assert op.with_speed(Goal(1.0, 1.0), 1.5) == 1.5
+
+
+def test_companion_run_rejects_a_bad_mission_file_with_exit_code_2(tmp_path, caplog):
+    from companion.app import main
+
+    bad = tmp_path / "m.waypoints"
+    bad.write_text("QGC WPL 110\n0\t1\t0\t16\n")
+    assert main(["--mission", str(bad)]) == 2
+    assert "line 2: 12 fields expected" in caplog.text
+    assert main(["--mission", str(tmp_path / "m.kml")]) == 2
+    assert "mission files are .plan (QGroundControl) or .waypoints" in caplog.text
+    assert main(["--mission", str(tmp_path / "missing.plan")]) == 2
+    assert "cannot read plan file" in caplog.text
+    assert main(["--goal", "1,2", "--mission", str(bad)]) == 2
