@@ -123,6 +123,7 @@ class MavlinkServer:
         # NAMED_VALUE_FLOAT a companion sent (a ground station graphs them): name -> (boot_s, value)
         self.received_named_values: dict[str, tuple[float, float]] = {}
         self._statustext_id = 0
+        self._chunks: dict[tuple[int, int, int], str] = {}  # STATUSTEXT chunks being joined
         self._unix_start_us = int(sim.config.unix_start_s * 1e6)
 
     # ------------------------------------------------------------ links and streams
@@ -475,6 +476,15 @@ class MavlinkServer:
         elif t == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
             text = text.rstrip("\x00")
+            sid = int(getattr(msg, "id", 0) or 0)
+            if sid:
+                # a MAVLink 2 text in 50-character chunks (id, chunk_seq): joined as a GCS joins them,
+                # the last chunk being the first shorter than 50 characters
+                key = (msg.get_srcSystem(), msg.get_srcComponent(), sid)
+                text = self._chunks.pop(key, "") + text
+                if len(msg.text.rstrip("\x00") if isinstance(msg.text, str) else bytes(msg.text).rstrip(b"\x00")) >= 50:
+                    self._chunks[key] = text
+                    return
             self.received_statustexts.append((self.sim.boot_s, int(msg.severity), text))
             log.info("statustext from %d/%d [%d]: %s", msg.get_srcSystem(), msg.get_srcComponent(), msg.severity, text)
         else:

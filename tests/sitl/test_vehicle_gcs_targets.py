@@ -83,3 +83,17 @@ def test_obstacle_distance_and_named_values_are_taken_as_ardupilot_reads_them():
         _, nearest_m, n_valid, inc = sim.server.received_obstacle_distance[0]
         assert (nearest_m, n_valid, inc) == (2.5, 1, 5.0)
         assert sim.server.received_named_values["scale_sig"][1] == pytest.approx(0.04)
+
+
+def test_long_statustexts_in_chunks_are_joined_as_a_ground_station_joins_them():
+    with running_simulator(vehicle="rover", speedup=4.0, ekf_delay_s=1.0) as sim:
+        c = MavClient(f"tcp:127.0.0.1:{tcp_port(sim)}", source_system=1, source_component=191)
+        text = "mission refused: item 2: DO_SET_SERVO (183) not supported; holding"
+        for seq, i in enumerate(range(0, len(text), 50)):
+            c.mav.statustext_send(3, text[i:i + 50].encode(), 7, seq)
+        c.mav.statustext_send(6, b"short", 0, 0)
+        end = sim.boot_s + 3.0
+        while sim.boot_s < end and len(sim.server.received_statustexts) < 2:
+            c.conn.recv_match(blocking=True, timeout=0.1)
+        c.close()
+        assert [t for _, _, t in sim.server.received_statustexts] == [text, "short"]
