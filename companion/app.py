@@ -1,4 +1,8 @@
-"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M [--land]]``.
+"""The daemon: ``companion run --config FILE [--goal NORTH_M,EAST_M [--land] | --mission FILE]``.
+
+Goals come from ``--goal`` (the daemon takes control: GUIDED, arm, go), a mission file, or the
+autopilot's own mission and a ground station's "fly here" (the operator switches to GUIDED to
+start; :mod:`companion.ground_station`, docs/operator.md).
 
 Stages run concurrently and exchange only their newest outputs (:class:`companion.runtime.Latest`),
 each stamped with the *capture* time of the camera frame behind it:
@@ -16,7 +20,8 @@ each stamped with the *capture* time of the camera frame behind it:
   initialisation attempt) delays only the VIO, never the depth;
 - ``mapping`` (per depth map): elevation map -> traversability -> costmap -> plan (A*);
 - ``mission`` (5 Hz): the executor state machine; mode changes, arming, takeoff, landing (the
-  only blocking MAVLink commands, kept off the control loop);
+  only blocking MAVLink commands, kept off the control loop); the ground station's side (mission
+  downloads, progress, system status);
 - the control loop (main thread, ``planning.setpoint_hz``): fills the safety gate's snapshot,
   sends its decision changes as STATUSTEXT, and streams the gate-filtered setpoint or the hold.
 
@@ -231,7 +236,9 @@ class Stats:
 
 
 class Daemon:
-    def __init__(self, cfg: Config, goals: list[Any], report_dir: Path | None = None, exit_when_done: bool = False):
+    def __init__(self, cfg: Config, goals: list[Any], report_dir: Path | None = None, exit_when_done: bool = False,
+                 mission_file: Path | None = None, start_by_operator: bool | None = None):
+        from companion.ground_station import GroundStation
         from mission.executor import MissionExecutor
 
         self.cfg = cfg
@@ -240,9 +247,13 @@ class Daemon:
         self.exit_when_done = exit_when_done
         # ArduPilot's until the HEARTBEAT names the autopilot
         self.profile = profile_for(None, self.kind)
+        # a --goal is the daemon's to start; a mission (file or the autopilot's) the operator's
+        by_operator = not goals if start_by_operator is None else start_by_operator
         self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m, profile=self.profile,
                                         land_refused_timeout_s=cfg.safety.land_refused_timeout_s,
-                                        land_refused_mode=cfg.safety.land_refused_mode)
+                                        land_refused_mode=cfg.safety.land_refused_mode, start_by_operator=by_operator)
+        self.gcs = GroundStation(cfg, self.executor, mission_file,
+                                 autopilot_mission=cfg.mission.autopilot_mission and not goals and mission_file is None)
         self.T_body_cam = T_body_cam_from_config(cfg)
         self.out = Outputs()
         self.stats = Stats()
@@ -316,6 +327,7 @@ class Daemon:
             self.executor.profile = self.profile
             report = self.link.wait_streams(timeout_s=15.0)
             log.info("streams: %s", report.as_dict() if hasattr(report, "as_dict") else report)
+            self.gcs.start(self.link)
             self.camera = open_camera(cfg.camera, boot_to_local=self.link.timesync.boot_to_local_s)
             self._build_pipeline()
             self.stages = [
@@ -325,6 +337,10 @@ class Daemon:
                 Stage("mapping", self._mapping_step, hang_timeout_s=2.0).start(),
                 Stage("mission", self._mission_step, period_s=0.2, hang_timeout_s=30.0).start(),
             ]
+            hz = max(cfg.mission.obstacle_distance_hz, cfg.mission.health_hz)
+            if hz > 0:
+                self.stages.append(Stage("ground_station", self._ground_station_step, period_s=1.0 / hz,
+                                         hang_timeout_s=5.0).start())
             sd_notify("READY=1")
             self.link.statustext("companion: started", severity=6)
             return self._control_loop()
@@ -348,7 +364,8 @@ class Daemon:
         if link is not None:
             try:
                 st = link.state
-                if st.link_ok and st.armed and st.mode not in self.profile.safe_modes:
+                # only a vehicle the companion was commanding: an operator's own mode is theirs
+                if st.link_ok and st.armed and st.mode == self.profile.guided_mode:
                     cmd = self.gate.shutdown_command(self._yaw(st)) if hasattr(self, "gate") else None
                     if cmd is not None and cmd.setpoint is not None:
                         link.send_setpoint(cmd.setpoint, use_velocity=True)
@@ -559,7 +576,7 @@ class Daemon:
         goal = self.executor.goal
         inp = MappingInputs(dm, st.position_ned_m, scale.value if scale is not None else None,
                             (goal.north_m, goal.east_m) if goal is not None else None,
-                            camera_height_on_ground_m(self.cfg, st.landed_state))
+                            camera_height_on_ground_m(self.cfg, st.landed_state), self.gcs.fence)
         res = map_and_plan(self.cfg, self.mapper, self.planner, inp)
         self.recorder.mapping(inp, res)
         cm = res.costmap
@@ -596,6 +613,7 @@ class Daemon:
         cmd = self.executor.tick(inp)
         if self.executor.phase is Phase.HAND_OVER and was_phase is not Phase.HAND_OVER:
             self.link.statustext(LANDING_NEEDS, severity=4)
+        self.gcs.tick(inp.now_s, st, self._planner_failing, self.gate.decision.action is Action.HOLD)
         if self.executor.landing_refused and not was_refused:
             # the ground station hears why the copter is not landing (the gate's reasons)
             why = ", ".join(self.gate.decision.reasons) or "descent not allowed"
@@ -618,6 +636,18 @@ class Daemon:
             self.executor.report_result(cmd, True)
         except CompanionError as e:
             self.executor.report_result(cmd, False, str(e))
+
+    def _ground_station_step(self) -> None:
+        """OBSTACLE_DISTANCE and the health values for the ground station (companion.ground_station)."""
+        st = self.link.state
+        cm = self.out.costmap.get()
+        depth = self.out.depth.get()
+        es = self.estimator.status
+        fit = es.fit
+        sigma = (math.sqrt(max(fit.cov_2x2[0][0], 0.0)) / abs(fit.scale)
+                 if fit is not None and fit.scale and math.isfinite(fit.cov_2x2[0][0]) else None)
+        self.gcs.send_telemetry(clock.now(), st, self._yaw(st), cm.value if cm is not None else None,
+                                depth.stamp_s if depth is not None else None, sigma, self.gate.decision.speed_limit_m_s)
 
     # -- the control loop ---------------------------------------------------------------------
     def _landing_hover(self, now: float, st: Any, decision: Any) -> Setpoint:
@@ -766,9 +796,11 @@ class Daemon:
                 return
             self._last_hold = (now, p)
             self.link.send_setpoint(out.setpoint)
+            self.gcs.note_sent(now, out.setpoint.position_ned_m)
             return
         self._last_hold = None
         self.link.send_setpoint(out)
+        self.gcs.note_sent(clock.now(), out.position_ned_m)
         self.stats.setpoints += 1
 
     def _control_loop(self) -> int:
@@ -791,6 +823,11 @@ class Daemon:
             if st.position_ned_m is not None:
                 self.stats.driven_ne_m.append((now, st.position_ned_m[0], st.position_ned_m[1]))
                 note_track(self._track_ne_m, st.position_ned_m)
+            cm_item = self.out.costmap.get()
+            self.gcs.poll_targets(now, st, cm_item.value if cm_item is not None else None)
+            # DO_CHANGE_SPEED of the mission, never above the gate's limit
+            decision = replace(decision, speed_limit_m_s=self.gcs.operator.with_speed(self.executor.goal,
+                                                                                     decision.speed_limit_m_s))
             if self.executor.navigating and st.position_ned_m is not None:
                 path_item = self._since_jump(self.out.path.get())
                 tr = self.out.trusted_range_m.get()
@@ -812,6 +849,8 @@ class Daemon:
                         sp = self.setpoints.step(path_item.value, st.position_ned_m, now, tr.value, self._yaw(st),
                                                  costmap=cm_now, track_ne_m=track if len(track) else None)
                     out = self.gate.filter_setpoint(sp, self._with_excitation(decision, now))
+                    if isinstance(out, Setpoint) and not self.gcs.setpoint_allowed(out.position_ned_m):
+                        out = self.gate.hold(self._yaw(st))  # never a target outside the fence
                     self._send(out)
                     self._watch_progress(now, st, decision)
                     if path_item.seq != self._last_path_seq and isinstance(out, Setpoint) and decision.action is not Action.HOLD:
@@ -825,6 +864,8 @@ class Daemon:
                 from companion.safety.gate import hold_command
 
                 self._send(hold_command(now, self.kind, st.position_ned_m, self._yaw(st), ("pre-stream",), False))
+            elif self.executor.holding and st.position_ned_m is not None:
+                self._send(self.gate.hold(self._yaw(st)))  # loitering at a reached goal
             else:
                 self._landing_view_yaw = None
             watchdog.pet()
@@ -956,13 +997,19 @@ def setup_logging(level: str) -> None:
 
 def main(argv: list[str]) -> int:
     from companion.errors import MissionError
-    from mission.goals import parse_cli_goal
+    from mission.goals import parse_cli_goal, read_mission_items
 
     ap = argparse.ArgumentParser(prog="companion run", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML configuration file (defaults for every missing key)")
     ap.add_argument("--goal", help="goal NORTH_M,EAST_M in local NED metres from the EKF origin")
     ap.add_argument("--land", action="store_true",
                     help="copter: land at the goal (only once the safety gate allows descent there)")
+    ap.add_argument("--mission", type=Path,
+                    help="fly this mission file (.plan from QGroundControl, .waypoints from Mission Planner) "
+                         "instead of the autopilot's mission")
+    ap.add_argument("--start", choices=("operator", "companion"), default=None,
+                    help="who switches to GUIDED to start: the operator (default with a mission) or the "
+                         "companion itself (default with --goal)")
     ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
     ap.add_argument("--exit-when-done", action="store_true",
                     help="exit once the mission has ended: 0 done, 1 failed or taken over, 3 a copter that ended at "
@@ -975,13 +1022,20 @@ def main(argv: list[str]) -> int:
         goals = [replace(parse_cli_goal(args.goal), land_at_goal=args.land)] if args.goal else []
         if args.land and not args.goal:
             raise MissionError("--land needs a --goal to land at")
+        if args.goal and args.mission:
+            raise MissionError("give a --goal or a --mission, not both")
+        if args.mission is not None:
+            # the file's syntax now (exit 2); its waypoints are checked once the EKF origin is known
+            read_mission_items(args.mission)
     except (CompanionError, MissionError) as e:
         log.error("%s", e)
         return 2
     log.info("configuration:\n%s", dump_config(cfg))
-    if not goals:
-        log.warning("no goal given: the daemon will hold the vehicle and wait")
-    daemon = Daemon(cfg, goals, args.report, args.exit_when_done)
+    if not goals and args.mission is None:
+        log.warning("no goal given: the daemon waits for the autopilot's mission%s and for GUIDED",
+                    "" if cfg.mission.autopilot_mission else " (mission.autopilot_mission is off: a fly-here only)")
+    start = None if args.start is None else args.start == "operator"
+    daemon = Daemon(cfg, goals, args.report, args.exit_when_done, args.mission, start)
 
     signalled: list[str] = []
 

@@ -27,6 +27,7 @@ from companion.record.config import RecordConfig
 from companion.safety.config import SafetyConfig
 from companion.vehicle import VehicleConfig
 from companion.vio.config import VioConfig
+from mission.config import MissionConfig
 
 T = TypeVar("T")
 
@@ -45,6 +46,7 @@ class Config:
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     preflight: PreflightConfig = dataclasses.field(default_factory=PreflightConfig)
     record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
+    mission: MissionConfig = dataclasses.field(default_factory=MissionConfig)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

@@ -75,6 +75,7 @@ class MappingInputs:
     scale: ScaleConsensus | None
     goal_ne_m: tuple[float, float] | None
     camera_height_on_ground_m: float | None
+    fence: Any = None  # mission.fence.Fence from the autopilot (None: none): outside it is lethal
 
 
 @dataclass(frozen=True)
@@ -232,6 +233,10 @@ def map_and_plan(cfg: Any, mapper: Any, planner: Any, inp: MappingInputs) -> Map
         return MappingResult(None, None, None, None, {})
     t0 = clock.now()
     cm = mapper.update(dm, inp.position_ned_m)
+    if inp.fence is not None:
+        from companion.ground_station import fence_costmap
+
+        cm = fence_costmap(cm, inp.fence, cfg.vehicle.footprint_radius_m)
     t1 = clock.now()
     tr = sensing_range_m(cfg, dm, inp.camera_height_on_ground_m)
     path, err = None, None

@@ -30,6 +30,8 @@ mavlink:
   - ATTITUDE_QUATERNION
   - LOCAL_POSITION_NED
   - DISTANCE_SENSOR
+  - HEARTBEAT
+  - POSITION_TARGET_GLOBAL_INT
   status_rate_hz: 2.0
   status_streams:
   - SYSTEM_TIME
@@ -40,6 +42,7 @@ mavlink:
   - GPS_RAW_INT
   - HOME_POSITION
   - GPS_GLOBAL_ORIGIN
+  - MISSION_CURRENT
   rate_ok_fraction: 0.8
   command_timeout_s: 1.0
   command_retries: 3
@@ -346,3 +349,14 @@ record:
   depth_map_hz: 1.0
   costmap_hz: 1.0
   mavlink: true
+mission:
+  autopilot_mission: true
+  fly_here: true
+  fence: true
+  max_range_m: 500.0
+  download_retry_s: 1.0
+  download_retries: 5
+  own_target_tol_m: 1.0
+  blocked_report_s: 3.0
+  health_hz: 2.0
+  obstacle_distance_hz: 10.0

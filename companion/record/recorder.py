@@ -172,6 +172,7 @@ class Recorder:
             "stamp_s": stamp, "position_ned_m": encode(inp.position_ned_m),
             "scale_stamp_s": inp.scale.stamp_s if inp.scale is not None else None,
             "goal_ne_m": encode(inp.goal_ne_m), "camera_height_on_ground_m": inp.camera_height_on_ground_m,
+            "fence": encode(inp.fence),
             "mapped": res.costmap is not None, "trusted_range_m": encode(res.trusted_range_m),
             "path": None if p is None else {"stamp_s": p.stamp_s, "waypoints_ne_m": encode(p.waypoints_ne_m),
                                             "down_m": encode(p.down_m), "cost": encode(p.cost)},

@@ -258,7 +258,8 @@ class Replay:
         sc = d["scale_stamp_s"]
         inp = MappingInputs(self.depth_maps[stamp], decode(tuple[float, float, float], d["position_ned_m"], "position_ned_m"),
                             self.consensus.get(sc) if sc is not None else None,
-                            decode(tuple[float, float] | None, d["goal_ne_m"], "goal_ne_m"), d["camera_height_on_ground_m"])
+                            decode(tuple[float, float] | None, d["goal_ne_m"], "goal_ne_m"), d["camera_height_on_ground_m"],
+                            _fence(d.get("fence")))
         res = map_and_plan(self.cfg, self.stages.mapper, self.stages.planner, inp)
         self.report.maps += 1
         if res.costmap is not None:
@@ -401,3 +402,18 @@ def main(argv: list[str]) -> int:
     else:
         _print(r)
     return 0 if r.identical else 1
+
+
+def _fence(d: Any) -> Any:
+    """The recorded geofence (None: none, or a recording made before fences were recorded)."""
+    if d is None:
+        return None
+    from mission.fence import Fence
+
+    try:
+        return Fence(tuple(np.asarray(p, dtype=np.float64) for p in d["inclusion_polygons"]),
+                     tuple(np.asarray(p, dtype=np.float64) for p in d["exclusion_polygons"]),
+                     tuple(tuple(float(v) for v in c) for c in d["inclusion_circles"]),  # type: ignore[misc]
+                     tuple(tuple(float(v) for v in c) for c in d["exclusion_circles"]))  # type: ignore[misc]
+    except (KeyError, TypeError, ValueError) as e:
+        raise RecordingError(f"/mapping fence is malformed: {e}") from e

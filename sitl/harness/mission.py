@@ -9,6 +9,13 @@ success, collisions, SPL, path length, time, minimum clearance, unsafe descents.
 
 Frames: the simulator's local NED has its origin at the vehicle's start (its home and EKF origin);
 the world's frame is offset from it by ``T_world_sim`` (the world's start point on its terrain).
+
+Missions from a ground station: with ``MissionSpec.gcs`` the simulator opens a second MAVLink port
+and the callable runs in a thread as the ground station (a pymavlink client uploading missions,
+switching modes, sending "fly here"), the daemon gets no goal and follows the autopilot's mission;
+with ``mission_file`` the daemon flies that file. ``waypoints_sim_ne_m`` are judged one by one
+from the truth (each reached within ``goal_radius_m``, in any order), and success then means every
+waypoint reached without a collision.
 """
 
 from __future__ import annotations
@@ -87,6 +94,56 @@ class MissionSpec:
     rangefinder: bool = False
     daemon_log_level: str = "INFO"
     record: bool = False  # the daemon records the run (MCAP) into <report>/recording
+    # a ground station: called as gcs(GcsContext) in a thread once the simulator runs; the mission ends
+    # when it sets ctx.stop (or on the usual outcomes)
+    gcs: Any = None
+    mission_file: Path | None = None  # the daemon flies this file (started by itself: --start companion)
+    waypoints_sim_ne_m: list[tuple[float, float]] = field(default_factory=list)  # judged one by one
+    # > 0: a mission of this many waypoints evenly along the world's shortest path to its goal, written
+    # as a Mission Planner .waypoints file and flown with --mission (the last waypoint is the goal)
+    waypoints: int = 0
+
+
+@dataclass
+class GcsContext:
+    """What a scripted ground station gets: its own MAVLink port on the simulated autopilot, the
+    simulator (its geodetic origin turns map points into latitude/longitude, as a GCS's map does;
+    what a GCS would see of the companion's STATUSTEXTs: ``texts()``) and the stop event."""
+
+    port: int
+    sim: Any
+    stop: threading.Event
+    judge: Any
+
+    def lat_lon(self, north_m: float, east_m: float) -> tuple[float, float]:
+        lat, lon, _ = self.sim.autopilot.origin.to_global(north_m, east_m, 0.0)
+        return lat, lon
+
+    def texts(self) -> list[str]:
+        return [t for _, _, t in list(self.sim.server.received_statustexts)]
+
+    def wait_text(self, pred: Any, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not self.stop.is_set():
+            for t in self.texts():
+                if pred(t):
+                    return t
+            time.sleep(0.05)
+        raise TimeoutError(f"no such STATUSTEXT within {timeout_s} s; heard: {self.texts()[-12:]}")
+
+
+def path_waypoints(world: Any, distances_m: list[float]) -> list[tuple[float, float]]:
+    """Points on the world's shortest path to its goal at these straight-line distances from the
+    start, in the simulator's frame (north/east from the start): waypoints known to be reachable."""
+    _, wps = world.shortest_path()
+    start = np.asarray(world.start_ne_m, dtype=np.float64)
+    dense = np.concatenate([np.linspace(a, b, max(int(np.linalg.norm(b - a) / 0.1), 2)) for a, b in zip(wps[:-1], wps[1:])])
+    d = np.linalg.norm(dense - start, axis=1)
+    out = []
+    for r in distances_m:
+        k = int(np.argmax(d >= r)) if (d >= r).any() else len(dense) - 1
+        out.append((float(dense[k, 0] - start[0]), float(dense[k, 1] - start[1])))
+    return out
 
 
 class OffsetRenderer:
@@ -128,6 +185,9 @@ class JudgeSensor:
         self.airborne = False
         self.truth_ne_m: list[tuple[float, float]] = []
         self.track: list[tuple[float, float, float, float]] = []  # (boot_s, north, east, down) in the world
+        self.waypoints_ne_m: list[tuple[float, float]] = []  # in the world frame, judged with goal_radius_m
+        self.goal_radius_m = 1.0
+        self.waypoint_reached_s: list[float | None] = []
 
     def step(self, truth: VehicleTruth) -> None:
         if truth.boot_s + 1e-9 < self._next:
@@ -148,6 +208,9 @@ class JudgeSensor:
             height = float(self.world.terrain_down_m(p[0], p[1]) - p[2])
             self.truth_ne_m.append((float(p[0]), float(p[1])))
             self.track.append((truth.boot_s, float(p[0]), float(p[1]), float(p[2])))
+            for k, (wn, we) in enumerate(self.waypoints_ne_m):
+                if self.waypoint_reached_s[k] is None and math.hypot(p[0] - wn, p[1] - we) <= self.goal_radius_m:
+                    self.waypoint_reached_s[k] = truth.boot_s
             if self.vehicle == "copter":
                 # the judge tells standing, taking off and landing from touching something (see
                 # TruthJudge); once the copter has climbed clear, a low pass is an unsafe descent
@@ -171,6 +234,33 @@ class JudgeSensor:
 
     def close(self) -> None:
         pass
+
+
+def write_waypoints_file(path: Path, points_sim_ne_m: list[tuple[float, float]], origin: Any,
+                         radius_m: float = 0.8) -> Path:
+    """A Mission Planner ``QGC WPL 110`` file: home, then a waypoint (relative altitude 0, acceptance
+    radius ``radius_m``: inside the judge's ``goal_radius_m``) per point."""
+    lines = ["QGC WPL 110", f"0\t1\t0\t16\t0\t0\t0\t0\t{origin.lat_deg:.8f}\t{origin.lon_deg:.8f}\t{origin.alt_m:.2f}\t1"]
+    for k, (n, e) in enumerate(points_sim_ne_m, start=1):
+        lat, lon, _ = origin.to_global(n, e, 0.0)
+        lines.append(f"{k}\t0\t3\t16\t0\t{radius_m:g}\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def mission_file_waypoints(path: Path, origin: Any) -> list[tuple[float, float]]:
+    """The positions of a mission file's waypoints in the simulator's frame (for the judge)."""
+    from mission.goals import read_mission_items
+
+    items, skip_home = read_mission_items(path)
+    out = []
+    for it in items:
+        if (skip_home and it.seq == 0) or it.command not in (16, 19, 21) or (it.x == 0 and it.y == 0):
+            continue
+        n, e, _ = origin.to_ned(it.x, it.y, origin.alt_m) if it.frame != 1 else (it.x, it.y, 0.0)
+        out.append((float(n), float(e)))
+    return out
 
 
 def shorten_mission(world: Any, max_distance_m: float) -> Any:
@@ -238,8 +328,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     def terrain(n: float, e: float) -> float:
         return float(world.terrain_down_m(n + start_n, e + start_e)) - start_d
 
+    endpoints = ["tcpin:127.0.0.1:0"] + (["tcpin:127.0.0.1:0"] if spec.gcs is not None else [])
     sim = Simulator(
-        SimulatorConfig(vehicle=spec.vehicle, autopilot=spec.autopilot, endpoints=["tcpin:127.0.0.1:0"], seed=spec.seed, speedup=spec.speedup,
+        SimulatorConfig(vehicle=spec.vehicle, autopilot=spec.autopilot, endpoints=endpoints, seed=spec.seed, speedup=spec.speedup,
                         yaw_deg=math.degrees(world.start_yaw_rad), ekf_delay_s=2.0,
                         # like ArduPilot SITL: time starts when the daemon connects, so its start-up
                         # (imports, compiling its kernels on a fresh install) is not mission time
@@ -249,6 +340,14 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                         rangefinder_max_m=20.0 if spec.vehicle == "copter" and spec.rangefinder else 0.0),
         terrain=terrain,
     )
+    if spec.waypoints > 0:
+        d_goal = float(np.hypot(*goal_sim))
+        spec = replace(spec, waypoints_sim_ne_m=path_waypoints(world, [d_goal * (k + 1) / spec.waypoints
+                                                                       for k in range(spec.waypoints)]))
+        spec = replace(spec, mission_file=write_waypoints_file(report_dir / "mission.waypoints",
+                                                               spec.waypoints_sim_ne_m, sim.autopilot.origin))
+    elif spec.mission_file is not None and not spec.waypoints_sim_ne_m:
+        spec = replace(spec, waypoints_sim_ne_m=mission_file_waypoints(spec.mission_file, sim.autopilot.origin))
     cfg0 = daemon_config(spec, 0, 0)
     K = CameraIntrinsics.from_fov(spec.width, spec.height, 90.0)
     server = FrameServer(port=0)
@@ -262,6 +361,10 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     jsensor = JudgeSensor(judge, T_world_sim, world, cfg0.vehicle.cruise_height_m, vehicle=spec.vehicle,
                           landing_radius_m=spec.goal_radius_m + 0.5 if spec.land_at_goal else 0.0,
                           armed=lambda: sim.autopilot.armed)
+    jsensor.goal_radius_m = spec.goal_radius_m
+    for wn, we in spec.waypoints_sim_ne_m:
+        jsensor.waypoints_ne_m.append((wn + start_n, we + start_e))
+        jsensor.waypoint_reached_s.append(None)
     # compile the renderer (a fresh install's first frame takes tens of seconds) before time starts
     camera.renderer.render(np.eye(4))
     sim.add_sensor(camera)
@@ -273,15 +376,36 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     from_dict(Config, yaml.safe_load(cfg_path.read_text()))  # what we wrote must load
     daemon_log = open(report_dir / "daemon.log", "w")
-    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path),
-           "--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}", "--report", str(report_dir / "daemon"),
-           "--exit-when-done", "--log-level", spec.daemon_log_level] + (["--land"] if spec.land_at_goal else [])
+    if spec.gcs is not None:
+        goal_args: list[str] = []  # the ground station sets the goals
+    elif spec.mission_file is not None:
+        goal_args = ["--mission", str(spec.mission_file), "--start", "companion"]
+    else:
+        goal_args = ["--goal", f"{goal_sim[0]:.3f},{goal_sim[1]:.3f}"] + (["--land"] if spec.land_at_goal else [])
+    cmd = [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg_path), *goal_args,
+           "--report", str(report_dir / "daemon"), "--log-level", spec.daemon_log_level] + (
+           [] if spec.gcs is not None else ["--exit-when-done"])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t_start, boot_start = time.monotonic(), sim.boot_s
     t_connected: float | None = None  # wall time at which the daemon connected (simulated time started)
     proc = subprocess.Popen(cmd, stdout=daemon_log, stderr=subprocess.STDOUT, env=env)
     outcome = "timeout"
     killed_at_s: float | None = None
+    gcs_ctx: GcsContext | None = None
+    gcs_error: list[str] = []
+    if spec.gcs is not None:
+        gcs_ctx = GcsContext(_port(sim.endpoints[1]), sim, threading.Event(), jsensor)
+
+        def run_gcs() -> None:
+            try:
+                spec.gcs(gcs_ctx)
+            except Exception as e:  # the test reads it from the result
+                log.exception("ground station script failed")
+                gcs_error.append(f"{type(e).__name__}: {e}")
+            finally:
+                gcs_ctx.stop.set()
+
+        threading.Thread(target=run_gcs, name="gcs", daemon=True).start()
     pending_faults = sorted((f for f in spec.faults if "at_s" in f), key=lambda f: f["at_s"])
     motion_faults = sorted((f for f in spec.faults if "after_motion_s" in f), key=lambda f: f["after_motion_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
@@ -330,6 +454,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             if proc.poll() is not None:
                 outcome = "goal" if reached else "daemon_exit"
                 break
+            if gcs_ctx is not None and gcs_ctx.stop.is_set():
+                outcome = "gcs_done" if not gcs_error else "gcs_failed"
+                break
             # the wall-clock guard is for a daemon that never connects or a simulator that stalls
             if elapsed > spec.timeout_s or time.monotonic() - t_start > spec.timeout_s / spec.speedup + 300.0:
                 outcome = "timeout"
@@ -350,7 +477,10 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     daemon_summary = _read_json(report_dir / "daemon" / "daemon_summary.json")
     js = judge.summary()
     shortest = float(world.shortest_path_length_m(world.vehicle_radius_m))
-    success = bool(js["reached_goal"] and js["collisions"] == 0)
+    if spec.waypoints_sim_ne_m:
+        success = bool(all(t is not None for t in jsensor.waypoint_reached_s) and js["collisions"] == 0 and not gcs_error)
+    else:
+        success = bool(js["reached_goal"] and js["collisions"] == 0)
     travelled = float(js["path_length_m"])
     spl = success * shortest / max(travelled, shortest) if math.isfinite(shortest) and shortest > 0 else 0.0
     t_goal = None
@@ -396,6 +526,15 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                         for t, sev, text in sim.server.received_statustexts],
         "daemon": {k: v for k, v in (daemon_summary or {}).items() if k != "gate_events"},
         "odometry_received": len(sim.server.received_odometry),
+        "waypoints_reached_s": list(jsensor.waypoint_reached_s),
+        "waypoints_reached": sum(t is not None for t in jsensor.waypoint_reached_s),
+        "waypoints_total": len(jsensor.waypoint_reached_s),
+        "gcs_error": gcs_error[0] if gcs_error else None,
+        "mission_current_seq": sim.autopilot.mission_seq,
+        "obstacle_distance_received": len(sim.server.received_obstacle_distance),
+        "named_values": {k: v[1] for k, v in sim.server.received_named_values.items()},
+        # the companion's HEARTBEAT system_status changes: [boot_s, MAV_STATE]
+        "companion_status": [list(x) for x in sim.server.received_status.get((1, 191), [])],
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
@@ -486,6 +625,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the simulator, and the daemon's clock, at this multiple of real time")
     ap.add_argument("--max-goal-distance-m", type=float, default=None)
     add_realism_args(ap)
+    ap.add_argument("--mission", type=Path, default=None,
+                    help="fly this mission file (.plan / .waypoints; coordinates around the simulator's home "
+                         "-35.363261, 149.165230) instead of the world's goal")
+    ap.add_argument("--waypoints", type=int, default=0,
+                    help="a mission of this many waypoints along the way to the world's goal (as a .waypoints file)")
     ap.add_argument("--report", type=Path, default=Path("reports/sim"))
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--record", action="store_true",
@@ -504,6 +648,18 @@ def main(argv: list[str]) -> int:
         width, height = (int(v) for v in args.resolution.lower().split("x"))
     except ValueError:
         build_parser().error(f"--resolution must be WIDTHxHEIGHT, got {args.resolution!r}")
+    if args.mission is not None and args.waypoints:
+        build_parser().error("give --mission FILE or --waypoints N, not both")
+    if args.waypoints < 0:
+        build_parser().error("--waypoints must be >= 0")
+    if args.mission is not None:
+        from companion.errors import MissionError
+        from mission.goals import read_mission_items
+
+        try:
+            read_mission_items(args.mission)
+        except MissionError as e:
+            build_parser().error(str(e))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     if args.autopilot == "px4" and args.vehicle != "copter":
         build_parser().error("--autopilot px4 flies a copter only (add --vehicle copter)")
@@ -513,11 +669,14 @@ def main(argv: list[str]) -> int:
                        smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
                        max_goal_distance_m=args.max_goal_distance_m, send_odometry=args.send_odometry,
                        ideal_ekf=args.ideal_ekf, rangefinder=args.rangefinder,
+                       mission_file=args.mission, waypoints=args.waypoints,
                        mapping_overrides={k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set_mapping)})
     res = run_mission(spec, args.report, progress=not args.json)
     if args.json:
         print(json.dumps(res, indent=1))
     else:
+        if res["waypoints_total"]:
+            print(f"waypoints reached: {res['waypoints_reached']}/{res['waypoints_total']}")
         print(f"{'SUCCESS' if res['success'] else 'FAILED'} ({res['outcome']}): collisions {res['collisions']}, "
               f"SPL {res['spl']:.2f}, path {res['path_length_m']:.1f} m (shortest {res['shortest_path_m']}), "
               f"time {res['time_s']} s, min clearance {res['min_clearance_m']} m; report in {args.report}")
