@@ -158,7 +158,7 @@ def test_copter_whose_landing_stays_refused_hands_over_and_exits_3(tmp_path):
                        faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.8, "shift_rel": 0.5}}])
     res = run_mission(spec, tmp_path, progress=False)
     texts = _texts(res)
-    assert any(LANDING_NEEDS in t for t in texts), texts
+    assert LANDING_NEEDS in "".join(texts), texts  # over 50 characters: it arrives in two chunks
     assert res["daemon_exit_code"] == 3, res["daemon_exit_code"]
     assert res["final_mode"] == "LOITER"
     assert not res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
