@@ -88,9 +88,9 @@ from companion.types import (
 
 log = logging.getLogger("companion.app")
 PATH_RECORD_S = 2.0  # the report keeps a planned path this often [s]
-# exit codes of ``companion run --exit-when-done``: 0 the mission is done, 1 it failed or was taken
-# over (or a fault), 2 bad input, 3 a copter that ended at its goal without landing (the landing was
-# refused safety.land_refused_timeout_s; it was handed over in safety.land_refused_mode)
+# exit codes of ``companion run --exit-when-done``: 0 the mission is done, 1 it failed (or a fault;
+# an operator's takeover only pauses it), 2 bad input, 3 a copter that ended at its goal without
+# landing (refused safety.land_refused_timeout_s; handed over in safety.land_refused_mode)
 EXIT_DONE, EXIT_FAILED, EXIT_NOT_LANDED = 0, 1, 3
 
 # how long a frame may wait for the telemetry sample after its capture [s] (two periods at 20 Hz)
@@ -1012,8 +1012,9 @@ def main(argv: list[str]) -> int:
                          "companion itself (default with --goal)")
     ap.add_argument("--report", type=Path, help="write the daemon's map, path and summary here at exit")
     ap.add_argument("--exit-when-done", action="store_true",
-                    help="exit once the mission has ended: 0 done, 1 failed or taken over, 3 a copter that ended at "
-                         "its goal without landing (safety.land_refused_timeout_s)")
+                    help="exit once the mission has ended: 0 done, 1 failed (an operator's takeover only pauses "
+                         "it: GUIDED resumes), 3 a copter that ended at its goal without landing "
+                         "(safety.land_refused_timeout_s)")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)

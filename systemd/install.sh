@@ -12,7 +12,7 @@
 #                            (e.g. a JetPack image's OpenCV or onnxruntime-gpu)
 # Creates /opt/companion/.venv with the package installed from this checkout (`pip install .`:
 # the runtime dependencies only), a 'companion' system user, /etc/companion/config.yaml from
-# systemd/config.example.yaml when there is none (an existing one is never touched), and
+# systemd/config.vehicle.example.yaml when there is none (an existing one is never touched), and
 # installs and enables companion.service. Running it again upgrades the code in place.
 # PYTHON names the interpreter (default python3); pip's own PIP_* variables apply.
 set -euo pipefail
@@ -118,8 +118,8 @@ fi
 "$opt/.venv/bin/python" -m pip install --quiet "$stage"
 install -m 0644 "$src/README.md" "$opt/README.md"
 if [ ! -f "$etc/config.yaml" ]; then
-  install -m 0644 "$src/systemd/config.example.yaml" "$etc/config.yaml"
-  echo "install.sh: wrote $etc/config.yaml: edit the MAVLink connection and camera before starting"
+  install -m 0644 "$src/systemd/config.vehicle.example.yaml" "$etc/config.yaml"
+  echo "install.sh: wrote $etc/config.yaml: set the keys it marks MUST, then run companion preflight"
 else
   echo "install.sh: kept $etc/config.yaml"
 fi

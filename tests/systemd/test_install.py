@@ -51,7 +51,7 @@ def test_install_twice_then_uninstall_then_purge(tmp_path):
     out = _install(src, root)
     assert "systemctl skipped" in out
     config = root / "etc/companion/config.yaml"
-    assert config.read_text() == (ROOT / "systemd/config.example.yaml").read_text()
+    assert config.read_text() == (ROOT / "systemd/config.vehicle.example.yaml").read_text()
     assert (root / "etc/systemd/system/companion.service").read_text() == (ROOT / "systemd/companion.service").read_text()
     assert (root / "opt/companion/README.md").is_file()
     assert _installed(root, "companion/__init__.py").read_text() == (ROOT / "companion/__init__.py").read_text()
