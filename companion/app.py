@@ -65,6 +65,7 @@ from companion.stages import (
     MappingInputs,
     PerceptionInputs,
     RangefinderReading,
+    build_mapper,
     build_stages,
     camera_height_on_ground_m,
     map_and_plan,
@@ -564,21 +565,20 @@ class Daemon:
         st = self.link.state
         if st.position_ned_m is None:
             return
-        if self._map_jump_seq != self._jump_seq:
-            self._map_jump_seq = self._jump_seq
-            from companion.mapping.mapper import Mapper
-
-            self.mapper = Mapper(self.cfg.mapping, self.cfg.vehicle, self.cfg.planning.clearance_m)
         jump = self._last_jump
         if jump is not None and dm.stamp_s <= jump.stamp_s:
             return  # posed before the jump: in the old frame
+        restarted = self._map_jump_seq != self._jump_seq
+        if restarted:  # the first depth map after an estimate jump starts a new map (replay does the same)
+            self._map_jump_seq = self._jump_seq
+            self.mapper = build_mapper(self.cfg)
         scale = self.out.scale.get()
         goal = self.executor.goal
         inp = MappingInputs(dm, st.position_ned_m, scale.value if scale is not None else None,
                             (goal.north_m, goal.east_m) if goal is not None else None,
                             camera_height_on_ground_m(self.cfg, st.landed_state), self.gcs.fence)
         res = map_and_plan(self.cfg, self.mapper, self.planner, inp)
-        self.recorder.mapping(inp, res)
+        self.recorder.mapping(inp, res, restarted)
         cm = res.costmap
         if cm is None:
             self.stats.depth_maps_unmapped += 1
@@ -757,7 +757,8 @@ class Daemon:
         if not cam_health.ok:
             faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
         faults += clock_rate_faults(self.link.clock_rate_ratio(), self.cfg.mavlink)
-        ground = self.mapper.ground_below(*ground_query) if ground_query is not None else None
+        # the ground below only from a map made since the last estimate jump (replay reads it so too)
+        ground = self.mapper.ground_below(*ground_query) if ground_query is not None and cm is not None else None
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None
         return GateInputs(
             stamp_s=now,

@@ -261,13 +261,19 @@ class StageSet:
     gate: Any  # SafetyGate
 
 
-def build_stages(cfg: Any, backend: Any) -> StageSet:
+def build_mapper(cfg: Any) -> Any:
+    """A new, empty map (at start-up, and after a jump of the EKF's estimate)."""
     from companion.mapping.mapper import Mapper
+
+    return Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
+
+
+def build_stages(cfg: Any, backend: Any) -> StageSet:
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.planning.planner import Planner
     from companion.planning.setpoints import SetpointGenerator
     from companion.safety.gate import SafetyGate
 
-    return StageSet(backend, MetricDepthEstimator(cfg.depth), Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m),
+    return StageSet(backend, MetricDepthEstimator(cfg.depth), build_mapper(cfg),
                     Planner(cfg.planning, cfg.vehicle), SetpointGenerator(cfg.planning, cfg.vehicle),
                     SafetyGate(cfg.safety, cfg.vehicle))

@@ -30,8 +30,8 @@ mavlink:
   - ATTITUDE_QUATERNION
   - LOCAL_POSITION_NED
   - DISTANCE_SENSOR
-  - HEARTBEAT
   - POSITION_TARGET_GLOBAL_INT
+  heartbeat_rate_hz: 10.0
   status_rate_hz: 2.0
   status_streams:
   - SYSTEM_TIME

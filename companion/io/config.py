@@ -23,11 +23,12 @@ class MavlinkConfig:
     target_component: int = 1  # autopilot component id: MAV_COMP_ID_AUTOPILOT1
     request_streams: bool = True  # request the streams below on connect (and again after a reboot)
     imu_messages: tuple[str, ...] = ("HIGHRES_IMU", "RAW_IMU")  # IMU message types by preference
-    # at telemetry_rate_hz; HEARTBEAT so an operator's mode change is seen within a control period
-    # (the default 1 Hz would leave the companion commanding for up to a second after an override),
-    # POSITION_TARGET_GLOBAL_INT for a ground station's GUIDED "fly here"
+    # at telemetry_rate_hz; POSITION_TARGET_GLOBAL_INT for a ground station's GUIDED "fly here"
     telemetry_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR",
-                                          "HEARTBEAT", "POSITION_TARGET_GLOBAL_INT")
+                                          "POSITION_TARGET_GLOBAL_INT")
+    # the autopilot's HEARTBEAT: an operator's mode change is seen within 1 / this (the default 1 Hz
+    # would leave the companion commanding for up to a second after an override) [Hz]
+    heartbeat_rate_hz: float = 10.0
     status_rate_hz: float = 2.0  # requested rate of the status streams [Hz]
     status_streams: tuple[str, ...] = (
         "SYSTEM_TIME", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS", "GLOBAL_POSITION_INT",
@@ -54,7 +55,7 @@ class MavlinkConfig:
             raise ValueError(f"source_component must be 1..255, got {self.source_component}")
         if not 0 <= self.target_system < 255:
             raise ValueError(f"target_system must be 0..254 (255 is a ground station), got {self.target_system}")
-        for name in ("imu_rate_hz", "telemetry_rate_hz", "status_rate_hz", "heartbeat_timeout_s",
+        for name in ("imu_rate_hz", "telemetry_rate_hz", "heartbeat_rate_hz", "status_rate_hz", "heartbeat_timeout_s",
                      "command_timeout_s", "setpoint_rate_hz", "setpoint_max_age_s", "timesync_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

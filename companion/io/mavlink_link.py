@@ -975,6 +975,7 @@ class MavlinkLink:
                 break
         for name in cfg.telemetry_streams:
             report.requests[name] = self.request_message_interval(name, cfg.telemetry_rate_hz)
+        report.requests["HEARTBEAT"] = self.request_message_interval("HEARTBEAT", cfg.heartbeat_rate_hz)
         estimator = self.profile.estimator_status
         for name in cfg.status_streams:
             name = estimator if name == "EKF_STATUS_REPORT" else name  # PX4 sends ESTIMATOR_STATUS

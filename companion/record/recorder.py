@@ -162,8 +162,9 @@ class Recorder:
             self._put("/depth/metric", lambda: _raw_image(dm.depth_m, np.float32, t_unix, stamp, "metric_m"),
                       dm.depth_m.nbytes)
 
-    def mapping(self, inp: Any, res: Any) -> None:
-        """One depth map mapped (or refused), and the plan made from it."""
+    def mapping(self, inp: Any, res: Any, map_restarted: bool = False) -> None:
+        """One depth map mapped (or refused), and the plan made from it; ``map_restarted``: the map was
+        started anew just before (the first depth map after a jump of the EKF's estimate)."""
         if not self.active:
             return
         stamp = inp.depth.stamp_s
@@ -172,7 +173,7 @@ class Recorder:
             "stamp_s": stamp, "position_ned_m": encode(inp.position_ned_m),
             "scale_stamp_s": inp.scale.stamp_s if inp.scale is not None else None,
             "goal_ne_m": encode(inp.goal_ne_m), "camera_height_on_ground_m": inp.camera_height_on_ground_m,
-            "fence": encode(inp.fence),
+            "fence": encode(inp.fence), "map_restarted": bool(map_restarted),
             "mapped": res.costmap is not None, "trusted_range_m": encode(res.trusted_range_m),
             "path": None if p is None else {"stamp_s": p.stamp_s, "waypoints_ne_m": encode(p.waypoints_ne_m),
                                             "down_m": encode(p.down_m), "cost": encode(p.cost)},

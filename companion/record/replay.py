@@ -260,6 +260,10 @@ class Replay:
                             self.consensus.get(sc) if sc is not None else None,
                             decode(tuple[float, float] | None, d["goal_ne_m"], "goal_ne_m"), d["camera_height_on_ground_m"],
                             _fence(d.get("fence")))
+        if d.get("map_restarted"):
+            from companion.stages import build_mapper
+
+            self.stages.mapper = build_mapper(self.cfg)
         res = map_and_plan(self.cfg, self.stages.mapper, self.stages.planner, inp)
         self.report.maps += 1
         if res.costmap is not None:
@@ -286,7 +290,8 @@ class Replay:
         x = decode(GateInputs, d["inputs"], "gate inputs")
         scale = self.consensus.get(x.scale.stamp_s) if x.scale is not None else None
         q = d["ground_query"]
-        ground = self.stages.mapper.ground_below(*q) if q is not None else None
+        # the daemon reads the ground only from a map made since the last estimate jump (a costmap then)
+        ground = self.stages.mapper.ground_below(*q) if q is not None and x.map_stamp_s is not None else None
         rec = decode(GateDecision, d["decision"], "gate decision")
         recorded_ground = x.ground_below
         x = replace(x, scale=scale, ground_below=ground)

@@ -21,15 +21,16 @@ from sitl.harness.mission import MissionSpec, run_mission
 pytestmark = pytest.mark.timeout(300)
 
 FAULT_S = 3.0  # seconds after the rover first moved at which the emulator's scale jumps
-KILL_S = 35.0  # mission seconds at which the daemon is SIGKILLed
+KILL_S = 10.0  # seconds after the rover first moved at which the daemon is SIGKILLed (mid-way on an idle
+# machine, whose rover reaches an 18 m goal about 12 s after it moved; a loaded one's later still)
 
 
 @pytest.fixture(scope="module")
 def killed_mission(tmp_path_factory):
     d = tmp_path_factory.mktemp("recorded")
-    spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=18.0, timeout_s=120.0,
+    spec = MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=30.0, timeout_s=120.0,
                        record=True, faults=[{"after_motion_s": FAULT_S, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}},
-                                            {"at_s": KILL_S, "kill_daemon": True}])
+                                            {"after_motion_s": KILL_S, "kill_daemon": True}])
     res = run_mission(spec, d, progress=False)
     return d, res
 
@@ -122,6 +123,7 @@ def test_replay_from_a_later_time_starts_there_with_empty_stages(killed_mission,
 
     d, _ = killed_mission
     full = replayed
-    late = replay_recording(d / "recording", from_s=15.0)
-    assert late.span_s[0] >= full.span_s[0] + 15.0 and late.span_s[1] == full.span_s[1]
+    half_s = 0.5 * (full.span_s[1] - full.span_s[0])  # seconds into the recording
+    late = replay_recording(d / "recording", from_s=half_s)
+    assert late.span_s[0] >= full.span_s[0] + half_s and late.span_s[1] == full.span_s[1]
     assert 0 < late.ticks < full.ticks and 0 < late.frames < full.frames

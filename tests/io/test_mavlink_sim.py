@@ -188,7 +188,10 @@ def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_p
     r = json.loads(capsys.readouterr().out)
     assert r["vehicle_type"] == "rover" and "GUIDED" in r["modes_seen"] and "HOLD" in r["modes_seen"]
     assert len(r["armed_s"]) >= 1 and r["reboots"] >= 1
-    assert 30.0 <= r["message_rates_hz"][r["imu_message"]] <= 45.0
+    # 40 Hz streamed, less the reboot's gap (the streams stay off until the link has seen the reboot
+    # and asked again: 1.5-2.6 s of the 8 s log); a replay at the wall clock's pace would give
+    # thousands of Hz
+    assert 20.0 <= r["message_rates_hz"][r["imu_message"]] <= 45.0
     assert r["home"] is not None
 
 
