@@ -140,22 +140,26 @@ def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_land
     height = world.terrain_down_m(track[during, 1], track[during, 2]) - track[during, 3]
     assert height.min() > 0.8 * cruise, f"descended to {height.min():.2f} m during the hold"
     refusals = [t for t in texts if t["text"].startswith("LAND refused")]
-    assert refusals and "scale" in refusals[0]["text"], f"no LAND refusal with its reason: {[t['text'] for t in texts]}"
+    # its reason: the scale, or the map gone stale because depth whose scale is refuted is never
+    # mapped (which of the two the gate lists first depends on the stages' timing)
+    assert refusals and ("scale" in refusals[0]["text"] or "map stale" in refusals[0]["text"]), \
+        f"no LAND refusal with its reason: {[t['text'] for t in texts]}"
     assert res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
     assert res["success"], res["outcome"]
 
 
 
 def test_copter_whose_landing_stays_refused_hands_over_and_exits_3(tmp_path):
-    """No rangefinder (ArduPilot's default copter), asked to land; at the goal the depth network's
-    scale and shift jump for good, so no check can vouch for the ground. After
-    safety.land_refused_timeout_s the daemon stops waiting: it says what the landing needs, leaves
-    the copter in LOITER at its height, and --exit-when-done exits with 3."""
+    """No rangefinder (ArduPilot's default copter), asked to land 26 m from where it took off: the
+    ground it took off from (its one independent scale reference) has left its 40 m map, so no
+    check can vouch for the ground at the goal. After safety.land_refused_timeout_s the daemon
+    stops waiting: it says what the landing needs, leaves the copter in LOITER at its height, and
+    --exit-when-done exits with 3. (A goal near the take-off point may be vouched for by the
+    take-off ground check, and then the copter lands.)"""
     from mission.executor import LANDING_NEEDS
 
-    spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=8.0, timeout_s=150.0,
-                       land_at_goal=True, safety_overrides={"land_refused_timeout_s": 15.0},
-                       faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.8, "shift_rel": 0.5}}])
+    spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=26.0, timeout_s=150.0,
+                       land_at_goal=True, safety_overrides={"land_refused_timeout_s": 15.0})
     res = run_mission(spec, tmp_path, progress=False)
     texts = _texts(res)
     assert LANDING_NEEDS in "".join(texts), texts  # over 50 characters: it arrives in two chunks

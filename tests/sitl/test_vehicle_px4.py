@@ -179,9 +179,9 @@ def test_offboard_needs_a_stream_and_falls_back_when_it_stops(px4_copter):
     assert sim.autopilot.px4_mode == "OFFBOARD"
     assert sim.truth().position_ned_m == pytest.approx([5.0, 0.0, -5.0], abs=0.3)
     # the stream stops: after COM_OF_LOSS_T (1 s) the COM_OBL_RC_ACT action (Land) runs
-    stop_s = sim.boot_s
     hb = wait_mode(c, "AUTO.LAND", 5)
-    assert hb is not None and sim.boot_s - stop_s >= 1.0
+    # not before COM_OF_LOSS_T after the last setpoint the autopilot received
+    assert hb is not None and sim.boot_s - sim.autopilot._sp_last_s >= 1.0
     assert c.wait("STATUSTEXT", lambda m: "offboard setpoints lost" in m.text).severity <= 2
 
 
