@@ -17,6 +17,7 @@ import onnx
 import pytest
 import yaml
 from netutil import free_port
+from simproc import control
 from onnx import TensorProto, helper, numpy_helper
 
 from companion.config import Config, to_dict
@@ -64,18 +65,6 @@ def _vehicle(*extra: str) -> tuple[subprocess.Popen, int, int, int]:
         _stop(proc)
         raise
     return proc, p1, p2, ctl
-
-
-def _control(ctl: int, req: dict) -> dict:
-    with socket.create_connection(("127.0.0.1", ctl), timeout=5.0) as s:
-        s.sendall((json.dumps(req) + "\n").encode())
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(4096)
-            if not chunk:
-                break
-            buf += chunk
-    return json.loads(buf)
 
 
 @pytest.fixture(scope="module")
@@ -246,11 +235,11 @@ def test_the_camera_absent_fails(sim, tmp_path, capsys):
 
 
 def test_an_imu_too_slow_for_the_vio_fails(sim, tmp_path, capsys):
-    assert _control(sim["control"], {"fault": "imu_rate", "factor": 0.25, "duration_s": 60})["ok"]
+    assert control(sim["control"], {"fault": "imu_rate", "factor": 0.25, "duration_s": 60})["ok"]
     try:
         rc, c = _preflight(capsys, _config(tmp_path, sim["mavlink"], sim["camera"], _short))
     finally:
-        _control(sim["control"], {"fault": "clear"})
+        control(sim["control"], {"fault": "clear"})
     assert rc == 1
     assert c["imu"]["status"] == "fail"
     assert "< 30 Hz (vio.imu.min_rate_hz)" in c["imu"]["reason"] and c["imu"]["values"]["rate_hz"] < 15.0

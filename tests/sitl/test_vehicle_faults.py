@@ -10,19 +10,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from netutil import free_port
+from simproc import control
 from sitl.vehicle.testing import MavClient, running_simulator, tcp_port
-
-
-def control(port: int, request: dict) -> dict:
-    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
-        s.sendall((json.dumps(request) + "\n").encode())
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(4096)
-            if not chunk:
-                break
-            buf += chunk
-    return json.loads(buf)
 
 
 @pytest.fixture
