@@ -55,7 +55,10 @@ def _daemon_argv(run_dir: Path, config: Path) -> tuple[list[str], dict[str, str]
     """The daemon's command line (under the unit's sandbox where possible), its environment from
     the unit, its working directory, and whether it is sandboxed."""
     companion = [str(Path(sys.executable).parent / "companion"), "run", "--config", str(config), "--goal", "30,0"]
-    why = _sandbox_unavailable()
+    # the unit's PrivateTmp hides /tmp from the daemon: a checkout (or its environment) there could
+    # not start under it, as a service installed there could not
+    hidden = sorted(p for p in {os.path.realpath(sys.prefix), str(ROOT)} if p == "/tmp" or p.startswith("/tmp/"))
+    why = _sandbox_unavailable() or (f"{hidden[0]} lies under /tmp, which the unit's PrivateTmp hides" if hidden else "")
     if why:
         warnings.warn(f"the daemon runs without its unit's sandbox: {why}")
         return companion, {}, ROOT, False
