@@ -116,3 +116,24 @@ def control(ctl: int, req: dict) -> dict:
                 break
             buf += chunk
     return json.loads(buf)
+
+
+
+async def arm_when_ready(action: "object", timeout_s: float = 20.0, refused_as: str = "FAILED") -> None:
+    """Arm through MAVSDK's action plugin as a GCS does, retrying while the autopilot refuses with
+    ``refused_as`` (MAVSDK's result name; ArduPilot: FAILED until its EKF is ready; PX4:
+    TEMPORARILY_REJECTED, COMMAND_DENIED to MAVSDK, until its estimate is good); any other refusal, or one after ``timeout_s``, is raised."""
+    import asyncio
+
+    from mavsdk.asyncio.plugins.action.action import ActionError
+
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            await action.arm()  # type: ignore[attr-defined]
+            return
+        except ActionError as exc:
+            if time.monotonic() > end:
+                raise
+            assert exc.result.name == refused_as, exc
+            await asyncio.sleep(0.1)

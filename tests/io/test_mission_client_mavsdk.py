@@ -18,6 +18,7 @@ from companion.io.mission_client import GuidedTargetWatch, MissionClient
 from mission.items import MissionContext, plan_from_items
 from mission.protocol import MissionSync
 from sitl.vehicle.testing import running_simulator, tcp_port
+from simproc import arm_when_ready
 
 pytestmark = pytest.mark.timeout(120)
 M_PER_DEG_LAT = 111_319.5
@@ -25,7 +26,7 @@ M_PER_DEG_LAT = 111_319.5
 
 async def _gcs(port: int, done: threading.Event, home: tuple[float, float], goto: tuple[float, float]) -> None:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.action.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw.mission_raw import MissionItem, MissionRawAsync
     from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
 
@@ -39,15 +40,7 @@ async def _gcs(port: int, done: threading.Event, home: tuple[float, float], goto
             items.append(MissionItem(i, 3, 16, 0, 1, 0, 0.8, 0, 0, int(round((lat0 + i * 5e-5) * 1e7)), int(round(lon0 * 1e7)), 0.0, 0))
         await MissionRawAsync(system).upload_mission(items)
         action, tel = ActionAsync(system), TelemetryAsync(system)
-        end = time.monotonic() + 20
-        while True:  # arming is refused until the EKF is ready
-            try:
-                await action.arm()
-                break
-            except ActionError:
-                if time.monotonic() > end:
-                    raise
-                await asyncio.sleep(0.2)
+        await arm_when_ready(action)  # arming is refused until the EKF is ready
         here = await tel.position()
         await action.goto_location(goto[0], goto[1], here.absolute_altitude_m, 0.0)
         while not done.is_set():

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from netutil import free_port
+from simproc import arm_when_ready
 from sitl.vehicle.testing import MavClient, running_simulator, tcp_port
 
 M_PER_DEG_LAT = 111_319.5
@@ -33,22 +34,6 @@ async def _until(agen, pred, timeout_s: float):
             if pred(x):
                 return x
     return await asyncio.wait_for(run(), timeout_s)
-
-
-async def _arm_when_ready(action, timeout_s: float = 20.0) -> None:
-    """Arming is refused (FAILED) until the EKF is ready; a GCS retries."""
-    from mavsdk.asyncio.plugins.action.action import ActionError
-
-    end = time.monotonic() + timeout_s
-    while True:
-        try:
-            await action.arm()
-            return
-        except ActionError as exc:
-            if time.monotonic() > end:
-                raise
-            assert exc.result.name == "FAILED", exc  # MAV_RESULT_FAILED, as ArduPilot answers before the EKF is ready
-            await asyncio.sleep(0.1)
 
 
 async def _mavsdk_mission(port: int, vehicle: str, sim) -> None:
@@ -65,7 +50,7 @@ async def _mavsdk_mission(port: int, vehicle: str, sim) -> None:
         await tel.set_rate_position(10)
         await tel.set_rate_in_air(5)
         p0 = await _until(tel.subscribe_position(), lambda p: p.latitude_deg != 0.0, 15)
-        await _arm_when_ready(action)
+        await arm_when_ready(action)
         await _until(tel.subscribe_armed(), bool, 10)
         if vehicle == "copter":
             await action.set_takeoff_altitude(5.0)
@@ -169,7 +154,7 @@ def test_mavproxy_reads_parameters_and_mission(tmp_path: Path):
 async def _mavsdk_px4(port: int, sim) -> None:
     """Action, offboard (position NED) and mission plugins, unmodified, against the PX4 flavour."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.action.action import ActionAsync
     from mavsdk.asyncio.plugins.mission.mission import MissionAsync, MissionItem, MissionPlan
     from mavsdk.asyncio.plugins.offboard.offboard import OffboardAsync, PositionNedYaw
     from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
@@ -181,15 +166,8 @@ async def _mavsdk_px4(port: int, sim) -> None:
         assert system is not None
         action, tel, offboard, mission = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system), MissionAsync(system)
         p0 = await _until(tel.subscribe_position(), lambda p: p.latitude_deg != 0.0, 15)
-        end = time.monotonic() + 20
-        while True:  # PX4 refuses arming (TEMPORARILY_REJECTED) until its estimate is good
-            try:
-                await action.arm()
-                break
-            except ActionError:
-                if time.monotonic() > end:
-                    raise
-                await asyncio.sleep(0.2)
+        # PX4 answers TEMPORARILY_REJECTED until its estimate is good: COMMAND_DENIED in MAVSDK's names
+        await arm_when_ready(action, refused_as="COMMAND_DENIED")
         await action.set_takeoff_altitude(4.0)  # PX4: the MIS_TAKEOFF_ALT parameter
         assert sim.params.get("MIS_TAKEOFF_ALT") == pytest.approx(4.0)
         await action.takeoff()
