@@ -218,6 +218,7 @@ class Stats:
     depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
     depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
     frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
+    frames_tracked_only: int = 0  # tracked by the odometry's front end, not solved (newer frames waited)
     estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
     plans: int = 0
     plan_failures: int = 0
@@ -303,13 +304,14 @@ class Daemon:
         # one BLAS thread: the stages already run concurrently, and multi-threaded BLAS on a few
         # shared cores is several times slower for the small solves of VIO and the scale fit
         limit_blas_threads(1)
-        if cfg.vio.source == "vio":
-            from companion.vio.warmup import warm_up_estimator
+        from companion.vio.warmup import warm_up_estimator, warm_up_frontend
 
-            # compiled once per install (about 20 s on two cores), then loaded from numba's cache
-            t0 = time.perf_counter()
-            ok = warm_up_estimator(cfg.vio)
-            log.info("VIO kernels ready in %.1f s%s", time.perf_counter() - t0, "" if ok else " (warm-up did not initialise)")
+        # compiled once per install (about 20 s on two cores), then loaded from numba's cache
+        t0 = time.perf_counter()
+        n_tracks = warm_up_frontend(cfg.vio)  # both metric sources track features
+        ok = warm_up_estimator(cfg.vio) if cfg.vio.source == "vio" else True
+        log.info("odometry kernels ready in %.1f s%s", time.perf_counter() - t0,
+                 "" if ok and n_tracks else f" (warm-up: {n_tracks} tracks, VIO initialised {ok})")
         from companion.warmup import warm_up_pipeline
 
         t0 = time.perf_counter()
@@ -502,9 +504,18 @@ class Daemon:
             clock.wait(self._odometry_ready, 0.5)
             self._odometry_ready.clear()
             return
+        # behind (newer frames already wait): the front end tracks the older ones, so their tracks
+        # live on, and the back end solves the newest only. Solving every frame of a backlog costs
+        # more than a frame interval per frame, frames then fall out of the queue, the gaps make
+        # every solved frame a keyframe and the next solve dearer: the odometry stayed a full queue
+        # (3 s) behind for good, and the gate held the vehicle on "VIO stale".
+        t1 = clock.now()
+        for _ in range(len(self._odometry_queue) - 1):
+            older = self._odometry_queue.popleft()
+            self._odometry_for(older.frame).track(older.frame)
+            self.stats.frames_tracked_only += 1
         posed = self._odometry_queue.popleft()
         frame, T_wb = posed.frame, posed.T_world_body
-        t1 = clock.now()
         odometry = self._odometry_for(frame)
         if self._odometry_jump_seq != self._jump_seq and odometry.ekf is not None:
             self._odometry_jump_seq = self._jump_seq
@@ -972,6 +983,7 @@ class Daemon:
             "depth_maps_unmapped": self.stats.depth_maps_unmapped,
             "depth_maps_without_odometry": self.stats.depth_maps_without_odometry,
             "frames_not_tracked": self.stats.frames_not_tracked,
+            "frames_tracked_only": self.stats.frames_tracked_only,
             "estimate_jumps": self.stats.estimate_jumps,
             "plans": self.stats.plans,
             "plan_failures": self.stats.plan_failures,

@@ -22,7 +22,7 @@ from companion.types import CameraIntrinsics, Frame, ImuSample, Pose, VioHealth
 from companion.vio.config import VioConfig
 from companion.vio.ekf_triangulation import EkfTriangulator
 from companion.vio.estimator import VioEstimator, VioOutput
-from companion.vio.frontend import FeatureTracker
+from companion.vio.frontend import FeatureTracker, Tracks
 from companion.vio.imu_buffer import PushResult
 
 
@@ -56,12 +56,18 @@ class MetricOdometry:
         # R = R_prev_cur (body); camera: R_cur_prev = R_bc^T R^T R_bc
         return self.R_bc.T @ R.T @ self.R_bc
 
-    def add_frame(self, frame: Frame, ekf_pose: Pose | None = None, ekf_healthy: bool = False) -> VioOutput:
-        """Track ``frame`` and run the configured back end."""
+    def track(self, frame: Frame) -> Tracks:
+        """The front end alone: track ``frame`` (its tracks stay alive for the next frame the back end
+        solves; a frame that is tracked but not solved costs the front end's time only)."""
         t0 = time.perf_counter()
         tracks = self.tracker.track(frame.image, self._R_cur_prev_cam(frame.stamp_s))
         self.frontend_ms = (time.perf_counter() - t0) * 1e3
         self._last_stamp = frame.stamp_s
+        return tracks
+
+    def add_frame(self, frame: Frame, ekf_pose: Pose | None = None, ekf_healthy: bool = False) -> VioOutput:
+        """Track ``frame`` and run the configured back end."""
+        tracks = self.track(frame)
         return self.process_tracks(frame.stamp_s, tracks.ids, tracks.uv_px, ekf_pose, ekf_healthy)
 
     def process_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray, ekf_pose: Pose | None = None,

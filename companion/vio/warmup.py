@@ -1,17 +1,20 @@
-"""Compile the estimator's numba kernels before the daemon goes live.
+"""Compile the odometry's numba kernels before the daemon goes live.
 
-The kernels are cached on disk (``cache=True``), but on a fresh install the first initialisation
-compiles them inside the loop: about 17 s on a 2-core machine, during which the odometry falls
-behind and its VIO resets once. :func:`warm_up_estimator` drives a throw-away estimator through a
-few seconds of an analytic sideways sway in front of a wall of points (exact IMU and pixels), which
-initialises it and runs the window solve, so every kernel of the back end is compiled (or loaded
-from the cache) before the daemon reports ready.
+The kernels are cached on disk (``cache=True``), but on a fresh install the first frames compile
+them inside the loop: about 17 s for the back end and several seconds for the front end's affine
+refinement on a 2-core machine, during which (numba holds the GIL while it compiles) every stage
+stalls and the odometry falls seconds behind. :func:`warm_up_estimator` drives a throw-away
+estimator through a few seconds of an analytic sideways sway in front of a wall of points (exact
+IMU and pixels), which initialises it and runs the window solve, so every kernel of the back end is
+compiled (or loaded from the cache) before the daemon reports ready; :func:`warm_up_frontend`
+tracks a few frames of a shifting random texture through the front end for the same reason.
 """
 
 from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -20,6 +23,7 @@ from companion.geometry.camera import project
 from companion.types import CameraIntrinsics, ImuSample
 from companion.vio.config import VioConfig
 from companion.vio.estimator import VioEstimator
+from companion.vio.frontend import FeatureTracker
 from companion.vio.preintegration import G_WORLD
 
 SWAY_M = 0.6  # amplitude of the sideways sway [m]
@@ -69,3 +73,17 @@ def _sway_through(cfg: VioConfig, frame_hz: float, imu_hz: float) -> bool:
         if est.initialised and est.window and len(est.window) >= est.ec.window_size:
             return True
     return est.initialised
+
+
+def warm_up_frontend(cfg: VioConfig | None = None, n_frames: int = 4) -> int:
+    """Track ``n_frames`` of a random texture sliding 2 px a frame through a throw-away front end
+    (its affine refinement is compiled on the first tracked frame); returns the tracks alive at the end."""
+    cfg = cfg or VioConfig()
+    K = CameraIntrinsics.from_fov(320, 240, 90.0)
+    tracker = FeatureTracker(K, cfg.frontend)
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (K.height, K.width + 2 * n_frames), dtype=np.uint8), (5, 5), 1.5)
+    tracks = None
+    for k in range(n_frames):
+        tracks = tracker.track(np.ascontiguousarray(texture[:, 2 * k : 2 * k + K.width]))
+    return 0 if tracks is None else len(tracks.ids)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -425,3 +427,16 @@ def test_the_warm_up_initialises_a_throw_away_estimator_so_every_back_end_kernel
     monkeypatch.setattr(est_mod.VioEstimator, "_solve", counting)
     assert warm_up_estimator()
     assert solved  # the window solve (IMU, reprojection and normal-equation kernels) ran
+
+
+def test_a_backlog_solved_newest_only_still_initialises_and_converges():
+    """The daemon's odometry, when newer frames already wait, tracks the older ones and solves the
+    newest only (companion.app: a full backlog never drains otherwise): the back end then sees every
+    second frame, its preintegration bridging two frame intervals, and still converges."""
+    full = make_sequence(copter_trajectory(40.0), 8.0, imu_rate_hz=200.0, imu=ImuModel.perfect(), pixel_sigma_px=0.0, seed=1)
+    seq = dataclasses.replace(full, cam_t=full.cam_t[::2], T_world_body=full.T_world_body[::2], velocity=full.velocity[::2],
+                              tracks=full.tracks[::2], depths=full.depths[::2])
+    m = metrics(seq, run_sequence(seq))
+    assert m["initialised"] == 1.0
+    assert m["scale_error_pct"] < 1.0, m
+    assert m["ate_rmse_m"] < 0.05, m

@@ -270,3 +270,21 @@ def test_affine_lk_recovers_a_known_warp_and_flags_what_it_cannot_fit():
     other = sample_templates(_texture(np.random.default_rng(9), 400).astype(np.float32), centre, 7)
     _, _, rms_other, _ = refine_affine(img, other, np.eye(2)[None], uv_true[None], 30, 0.005)
     assert rms_other[0] > 5 * rms[0]
+
+
+def test_the_front_end_warm_up_tracks_its_texture_through_the_affine_refinement(monkeypatch):
+    """The daemon compiles the front end's kernels before it goes live: on a fresh install the first
+    tracked frame compiled the affine refinement in the loop (several seconds, the GIL held)."""
+    import companion.vio.frontend as fe_mod
+    from companion.vio.warmup import warm_up_frontend
+
+    calls = []
+    real = fe_mod.refine_affine
+
+    def counting(*a, **kw):
+        calls.append(len(a[1]))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(fe_mod, "refine_affine", counting)
+    assert warm_up_frontend() > 50
+    assert calls and max(calls) > 50  # refined the tracks it kept
