@@ -219,6 +219,7 @@ class Stats:
     depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
     frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
     frames_tracked_only: int = 0  # tracked by the odometry's front end, not solved (newer frames waited)
+    control_period_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # control loop, tick to tick
     estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
     plans: int = 0
     plan_failures: int = 0
@@ -819,9 +820,13 @@ class Daemon:
         period = 1.0 / self.cfg.planning.setpoint_hz
         next_t = clock.now()
         last_progress = 0.0
+        last_tick: float | None = None
         watchdog = SystemdWatchdog()
         while not self._stop.is_set():
             now = clock.now()
+            if last_tick is not None:
+                self.stats.control_period_ms.append((now - last_tick) * 1e3)
+            last_tick = now
             st = self.link.state
             query = self._ground_query(st)
             inputs = self._gate_inputs(now, st, query)
@@ -993,9 +998,16 @@ class Daemon:
             "clock_speedup": clock.speedup(),
             "latency_ms_median": float(np.median(self.stats.latency_ms)) if self.stats.latency_ms else None,
             "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},
+            "control_period_ms": ({q: round(float(np.percentile(self.stats.control_period_ms, p)), 2)
+                                   for q, p in (("median", 50), ("p99", 99), ("max", 100))}
+                                  if self.stats.control_period_ms else None),
             "gate_events": self.stats.gate_events,
             "landing_refused": self.executor.landing_refused,
         }
+        if hasattr(self, "link"):  # what the link dropped: unparsable bytes, other systems, rejected values
+            st = self.link.state
+            summary["link"] = {"bad_data": st.bad_data, "foreign_messages": st.foreign_messages,
+                               "rejected": dict(st.rejected), "reboots": st.reboot_count}
         (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
 
 

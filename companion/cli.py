@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str | None, str]] = {
     "vio": (None, "VIO accuracy and cost on simulated rover/copter sequences"),
     "nav": (None, "navigation success / SPL over many simulated missions"),
     "pipeline": (None, "per-stage milliseconds and camera-to-setpoint latency"),
+    "fuzz": (None, "missions with fuzzed MAVLink in the daemon's link: safety, control period, memory, accounting"),
 }
 
 

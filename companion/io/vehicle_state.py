@@ -21,7 +21,9 @@ What it derives, all in SI units (MAVLink's scaled integers never leave this mod
   rad/s and m/s^2, stamped on the companion clock through :class:`companion.io.timesync.TimeSync`;
   only one IMU message type (``imu_source``) is turned into samples, so none is counted twice;
 - link health (heartbeat age), autopilot reboot detection (the boot clock, seen in SYSTEM_TIME,
-  TIMESYNC answers and IMU stamps, falls behind its prediction by over 1 s),
+  TIMESYNC answers and the stamps of IMU, position and attitude messages, falls behind its
+  prediction by over 1 s and stays there: a message that alone strays from the clock, replayed or
+  duplicated, is rejected instead),
   joined STATUSTEXT chunks, message rates per type (sliding window and whole-session).
 
 Bad input (non-finite fields, out-of-range enums, non-unit quaternions, unknown senders) is
@@ -92,7 +94,11 @@ _EKF_NEEDED_FOR_GUIDED = 1 | 2 | 8 | 32  # attitude, horizontal velocity, relati
 _EKF_BAD = 128 | 2048  # constant-position mode (no aiding), accelerometer error
 
 IMU_GAP_FACTOR = 3.0  # an IMU step longer than this many periods is a gap
-REBOOT_DROP_S = 1.0  # a boot clock this far behind its prediction means a reboot [s]
+REBOOT_DROP_S = 1.0  # a boot clock this far off its prediction is a reboot, or a stray message [s]
+# a boot clock off its prediction is a reboot only when nothing on the old clock follows for this
+# long and a second message agrees with the first on the new one: a replayed or duplicated frame
+# (a router's retransmission, a fuzzer) is a single message against a stream that goes on [s]
+REBOOT_CONFIRM_S = 0.3
 
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
 
@@ -462,6 +468,8 @@ class VehicleStateTracker:
         self._imu_last_stamp_s: float | None = None
         self._imu_dt_ema: float | None = None
         self._boot_ref: tuple[float, float] | None = None  # (now_s, boot_s) of the last boot-clock evidence
+        # evidence off the clock's prediction: (first now_s, latest (now_s, boot_s), agreeing count)
+        self._boot_candidate: tuple[float, tuple[float, float], int] | None = None
         self.rates = RateMeter()
         self.joiner = StatusTextJoiner()
         self.statustexts: collections.deque[StatusText] = collections.deque(maxlen=statustext_keep)
@@ -563,24 +571,49 @@ class VehicleStateTracker:
 
     def _system_time(self, msg: Any, now_s: float) -> None:
         boot_ms = int(msg.time_boot_ms)
-        self.m.boot_ms = boot_ms
-        self.observe_boot_clock(boot_ms * 1e-3, now_s)
+        if self.observe_boot_clock(boot_ms * 1e-3, now_s, "SYSTEM_TIME"):
+            self.m.boot_ms = boot_ms
 
-    def observe_boot_clock(self, boot_s: float, now_s: float) -> None:
-        """Evidence of the autopilot's boot clock (SYSTEM_TIME, TIMESYNC answers, IMU stamps).
+    def observe_boot_clock(self, boot_s: float, now_s: float, what: str | None = None) -> bool:
+        """Evidence of the autopilot's boot clock (SYSTEM_TIME, TIMESYNC answers, the stamps of IMU,
+        position and attitude messages); False when the message strays from the clock: its sender
+        should not use it (counted in ``rejected[what]`` when ``what`` names it).
 
-        The boot clock advances with ours; one that reads more than ``REBOOT_DROP_S`` behind
-        where the previous observation predicts means the autopilot restarted. This catches a
-        reboot even when the restarted autopilot streams nothing (ArduPilot forgets requested
-        rates), as long as TIMESYNC is answered.
+        The boot clock advances with ours. One that reads more than ``REBOOT_DROP_S`` off where the
+        last evidence predicts is either a reboot (behind) or a stray message (a replayed or
+        duplicated frame). It is a reboot when, for ``REBOOT_CONFIRM_S``, no evidence on the old
+        clock follows and a later message agrees with it on the new one; until then (and for good
+        when the old clock goes on) the stray messages are rejected. A jump ahead confirmed the same
+        way moves the reference without a reboot. This catches a reboot even when the restarted
+        autopilot streams nothing (ArduPilot forgets requested rates), as long as TIMESYNC is answered.
         """
         ref = self._boot_ref
-        self._boot_ref = (now_s, boot_s)
         if ref is None:
-            return
-        expected = ref[1] + (now_s - ref[0])
-        if boot_s < expected - REBOOT_DROP_S:
-            self._rebooted(int(expected * 1e3), int(boot_s * 1e3))
+            self._boot_ref = (now_s, boot_s)
+            return True
+        dev = boot_s - (ref[1] + (now_s - ref[0]))
+        if abs(dev) <= REBOOT_DROP_S:
+            self._boot_ref = (now_s, boot_s)
+            self._boot_candidate = None
+            return True
+        cand = self._boot_candidate
+        if cand is not None and abs(boot_s - (cand[1][1] + (now_s - cand[1][0]))) <= REBOOT_DROP_S:
+            first_s, n = cand[0], cand[2] + 1
+            if now_s - first_s >= REBOOT_CONFIRM_S and n >= 2:
+                self._boot_ref, self._boot_candidate = (now_s, boot_s), None
+                if dev < 0:
+                    self._rebooted(int((boot_s - dev) * 1e3), int(boot_s * 1e3))
+                else:
+                    log.warning("autopilot boot clock jumped %.1f s ahead", dev)
+                    self.timesync.reset()
+                return True
+            self._boot_candidate = (first_s, (now_s, boot_s), n)
+        elif cand is None or now_s - cand[1][0] > REBOOT_CONFIRM_S:
+            self._boot_candidate = (now_s, (now_s, boot_s), 1)
+        if what is not None:
+            self._reject(what, f"boot time {boot_s:.3f} s is {dev:+.1f} s off the autopilot's clock: "
+                               "a replayed or stray message (or a reboot, if the clock stays there)")
+        return False
 
     def _rebooted(self, prev_ms: int, boot_ms: int) -> None:
         self.m.reboot_count += 1
@@ -648,6 +681,8 @@ class VehicleStateTracker:
         if not _finite(*vals) or max(abs(v) for v in vals) > 1e7:
             self._reject("LOCAL_POSITION_NED", f"non-finite or absurd values {vals}")
             return
+        if not self._on_boot_clock(msg.time_boot_ms, now_s, "LOCAL_POSITION_NED"):
+            return
         self.m.position_ned_m = (float(msg.x), float(msg.y), float(msg.z))
         self.m.velocity_ned_m_s = (float(msg.vx), float(msg.vy), float(msg.vz))
         self.m.position_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
@@ -663,6 +698,10 @@ class VehicleStateTracker:
             log.debug("IMU gap of %.3f s (period %.4f s)", dt_s, ema)
             return
         self._imu_dt_ema = dt_s if ema is None else 0.95 * ema + 0.05 * dt_s
+
+    def _on_boot_clock(self, time_boot_ms: int, now_s: float, what: str) -> bool:
+        """A message stamped ``time_boot_ms`` is on the autopilot's clock (0: unstamped, accepted)."""
+        return time_boot_ms <= 0 or self.observe_boot_clock(time_boot_ms * 1e-3, now_s, what)
 
     def _stamp_boot_ms(self, time_boot_ms: int, now_s: float) -> float:
         """The autopilot's sample time on our clock once TIMESYNC is good, else the arrival time."""
@@ -681,6 +720,8 @@ class VehicleStateTracker:
         if abs(n - 1.0) > 0.05:
             self._reject("ATTITUDE_QUATERNION", f"quaternion norm {n:.3f} is not 1")
             return
+        if not self._on_boot_clock(msg.time_boot_ms, now_s, "ATTITUDE_QUATERNION"):
+            return
         self.m.attitude_q = tuple(float(c) / n for c in q)  # type: ignore[assignment]
         self.m.attitude_stamp_s = self._stamp_boot_ms(msg.time_boot_ms, now_s)
         self.m.quat_seen = True
@@ -688,7 +729,7 @@ class VehicleStateTracker:
             self.on_pose("attitude", self.m.attitude_stamp_s, self.m.attitude_q)
 
     def _attitude(self, msg: Any, now_s: float) -> None:
-        if self.m.quat_seen:
+        if not self._on_boot_clock(msg.time_boot_ms, now_s, "ATTITUDE") or self.m.quat_seen:
             return  # ATTITUDE_QUATERNION is the primary source
         rpy = (msg.roll, msg.pitch, msg.yaw)
         if not _finite(*rpy) or max(abs(v) for v in rpy) > 2 * math.pi + 0.1:
@@ -700,6 +741,8 @@ class VehicleStateTracker:
             self.on_pose("attitude", self.m.attitude_stamp_s, self.m.attitude_q)
 
     def _global_position(self, msg: Any, now_s: float) -> None:
+        if not self._on_boot_clock(msg.time_boot_ms, now_s, "GLOBAL_POSITION_INT"):
+            return
         g = self._geo(msg.lat, msg.lon, msg.alt)
         if g is None:
             return  # no fix yet (0, 0): not an error
@@ -759,7 +802,8 @@ class VehicleStateTracker:
         if max(abs(g) for g in gyro) > 70.0 or max(abs(a) for a in acc) > 1600.0:
             self._reject(mtype, f"IMU values out of range gyro {gyro} rad/s accel {acc} m/s^2")
             return
-        self.observe_boot_clock(boot_s, now_s)
+        if not self.observe_boot_clock(boot_s, now_s, mtype):
+            return
         last = self.m.imu_last_boot_s
         if last is not None and boot_s <= last:
             self._reject(mtype, f"IMU stamp {boot_s:.6f} s not after previous {last:.6f} s")

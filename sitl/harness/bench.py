@@ -10,6 +10,7 @@ BENCHES = {
     "vio": "sitl.harness.bench_vio",
     "nav": "sitl.harness.bench_nav",
     "pipeline": "sitl.harness.bench_pipeline",
+    "fuzz": "sitl.harness.bench_fuzz",
 }
 
 

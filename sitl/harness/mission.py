@@ -102,6 +102,9 @@ class MissionSpec:
     # > 0: a mission of this many waypoints evenly along the world's shortest path to its goal, written
     # as a Mission Planner .waypoints file and flown with --mission (the last waypoint is the goal)
     waypoints: int = 0
+    # a noisy link between the daemon and the simulator (sitl.harness.link_fuzz, its own process):
+    # {"rate_hz": 1500, "to_server_rate_hz": 100, "seed": 1, "max_frames": 100000, "categories": [...]}
+    link_fuzz: dict[str, Any] | None = None
 
 
 @dataclass
@@ -371,6 +374,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     sim.add_sensor(jsensor)
     sim.start()
     mav_port = _port(sim.endpoints[0])
+    fuzz_proc = _start_link_fuzz(spec.link_fuzz, mav_port, report_dir) if spec.link_fuzz else None
+    if fuzz_proc is not None:
+        mav_port = fuzz_proc.port  # type: ignore[attr-defined]
     cfg = daemon_config(spec, mav_port, _port(server.uri), report_dir)
     cfg_path = report_dir / "daemon_config.yaml"
     cfg_path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
@@ -420,10 +426,13 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             _apply_fault(fault, camera, sim)
 
     ekf_err = EkfErrorStats()
+    rss_mb: list[float] = []  # the daemon's resident memory, every 2 s [MB]
     try:
         last_print = 0.0
         while True:
             time.sleep(0.2)
+            if len(rss_mb) < (time.monotonic() - t_start) / 2.0:
+                rss_mb.append(_rss_mb(proc.pid))
             elapsed = sim.boot_s - boot_start  # the mission's (simulated) time, from the daemon's connection
             if t_connected is None and elapsed > 0:
                 t_connected = time.monotonic()
@@ -470,6 +479,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 proc.kill()
                 proc.wait()
         daemon_log.close()
+        if fuzz_proc is not None:
+            fuzz_proc.send_signal(signal.SIGTERM)
+            fuzz_proc.wait(timeout=10)
         t_end, sim_s = time.monotonic(), sim.boot_s - boot_start
         sim.stop()
         camera.close()
@@ -535,6 +547,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "named_values": {k: v[1] for k, v in sim.server.received_named_values.items()},
         # the companion's HEARTBEAT system_status changes: [boot_s, MAV_STATE]
         "companion_status": [list(x) for x in sim.server.received_status.get((1, 191), [])],
+        "setpoint_gaps_s": _gaps([t for t, _, comp in list(sim.server.received_setpoints) if comp == 191]),
+        "daemon_rss_mb": _series_summary([r for r in rss_mb if r > 0]),
+        "link_fuzz": _read_json(report_dir / "link_fuzz.json") if fuzz_proc is not None else None,
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
@@ -581,6 +596,51 @@ def _apply_fault(fault: dict[str, Any], camera: Any, sim: Any) -> None:
         camera.set_faults(**fault["camera"])
     if "vehicle" in fault:
         sim.inject(fault["vehicle"])
+
+
+def _start_link_fuzz(opts: dict[str, Any], upstream_port: int, report_dir: Path) -> subprocess.Popen:
+    """The noisy-link proxy in its own process (its parsing must not slow the simulator); ``.port``
+    is where the daemon connects."""
+    args = [sys.executable, "-m", "sitl.harness.link_fuzz", "--upstream", f"127.0.0.1:{upstream_port}",
+            "--summary", str(report_dir / "link_fuzz.json")]
+    for key in ("rate_hz", "to_server_rate_hz", "seed", "max_frames"):
+        if key in opts:
+            args += ["--" + key.replace("_", "-"), str(opts[key])]
+    if "categories" in opts:
+        args += ["--categories", ",".join(opts["categories"])]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if not line.startswith("listening on tcp:"):
+        proc.kill()
+        raise RuntimeError(f"link fuzzer did not start: {line!r}")
+    proc.port = int(line.rsplit(":", 1)[1])  # type: ignore[attr-defined]
+    return proc
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def _gaps(stamps_s: list[float]) -> dict[str, float] | None:
+    """Intervals between successive stamps: the median, 99th percentile and longest [s]."""
+    if len(stamps_s) < 3:
+        return None
+    d = np.diff(np.asarray(stamps_s))
+    return {"median": round(float(np.median(d)), 4), "p99": round(float(np.percentile(d, 99)), 4),
+            "max": round(float(d.max()), 4), "n": int(d.size)}
+
+
+def _series_summary(v: list[float]) -> dict[str, float] | None:
+    if not v:
+        return None
+    return {"first": round(v[0], 1), "max": round(max(v), 1), "last": round(v[-1], 1), "n": len(v)}
 
 
 def _port(uri: str) -> int:

@@ -203,10 +203,38 @@ def test_reboot_seen_from_any_boot_clock_evidence():
     tr.observe_boot_clock(100.9, 11.0)  # 0.1 s behind prediction: latency, not a reboot
     tr.observe_boot_clock(105.0, 15.0)
     assert seen == []
-    tr.observe_boot_clock(2.0, 16.0)  # restarted
+    assert not tr.observe_boot_clock(2.0, 16.0)  # restarted, or a stray message: not yet told apart
+    assert seen == []
+    assert tr.observe_boot_clock(3.0, 17.0)  # the new clock goes on, the old one said nothing since
     assert seen == [1] and tr.m.reboot_count == 1
-    tr.observe_boot_clock(3.0, 17.0)  # the new clock advances normally
+    assert tr.observe_boot_clock(4.0, 18.0)  # the new clock advances normally
     assert seen == [1]
+
+
+def test_a_replayed_or_duplicated_old_stamp_is_rejected_not_taken_for_a_reboot():
+    """A single message whose boot time strays from the clock (a router's duplicate, a replay)
+    while the stream goes on is rejected and counted; the clock and the state are kept."""
+    from companion.io.vehicle_state import VehicleStateTracker
+
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser = m2.MAVLink(None)
+    seen = []
+    tr = VehicleStateTracker(on_reboot=seen.append)
+    tr.handle(parser.parse_buffer(m2.MAVLink_heartbeat_message(10, 3, 1, 0, 3, 3).pack(mav))[0], 0.0)
+    old = None
+    for k in range(100):  # 10 s of position and system time at 10 Hz
+        t = 10.0 + 0.1 * k
+        pos = m2.MAVLink_local_position_ned_message(int(t * 1000), k * 0.1, 0.0, 0.0, 0, 0, 0).pack(mav)
+        for b in (pos, m2.MAVLink_system_time_message(0, int(t * 1000)).pack(mav)):
+            tr.handle(parser.parse_buffer(b)[0], t)
+        if k == 20:
+            old = pos
+        if k > 50 and k % 5 == 0:  # the frame of 2 s+ ago, again and again between genuine ones
+            tr.handle(parser.parse_buffer(old)[0], t + 0.05)
+            tr.handle(parser.parse_buffer(old)[0], t + 0.06)
+    assert seen == [] and tr.m.reboot_count == 0
+    assert tr.rejected["LOCAL_POSITION_NED"] == 2 * 9
+    assert tr.m.position_ned_m[0] == pytest.approx(9.9)  # the newest genuine one, never the replayed 2.0
 
 
 def test_imu_gaps_duplicates_and_reordering_are_counted():
