@@ -102,6 +102,7 @@ POSE_WAIT_S = 0.1
 ODOMETRY_WAIT_S = 0.15
 # frames the odometry may fall behind the camera before the oldest are dropped (2 s at 15 Hz)
 ODOMETRY_QUEUE_FRAMES = 30
+STAGE_SAMPLES = 2000  # per-stage timings kept at the start and at the end of a run
 # the recent track handed to the setpoint generator: a point every 0.1 m, the last 30 m
 TRACK_SPACING_M = 0.1
 TRACK_POINTS = 300
@@ -225,17 +226,20 @@ class Stats:
     plan_failures: int = 0
     setpoints: int = 0
     holds: int = 0
-    latency_ms: list[float] = field(default_factory=list)  # camera capture -> first setpoint from it
-    stage_ms: dict[str, list[float]] = field(default_factory=dict)
-    gate_events: list[dict[str, Any]] = field(default_factory=list)
-    driven_ne_m: list[tuple[float, float, float]] = field(default_factory=list)
-    paths_ne_m: list[NDArray[np.float64]] = field(default_factory=list)  # a planned path every PATH_RECORD_S
+    # bounded, every one: the daemon runs for hours (a soak's memory must not grow with its length);
+    # the report's track and paths are the last hour's
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))  # camera capture -> first setpoint from it
+    stage_ms: dict[str, deque[float]] = field(default_factory=dict)  # the newest STAGE_SAMPLES of each stage
+    stage_ms_first: dict[str, list[float]] = field(default_factory=dict)  # the first STAGE_SAMPLES (start against end)
+    gate_events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=5_000))
+    driven_ne_m: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=36_000))
+    paths_ne_m: deque[NDArray[np.float64]] = field(default_factory=lambda: deque(maxlen=1_800))  # one every PATH_RECORD_S
 
     def add_ms(self, name: str, ms: float) -> None:
-        lst = self.stage_ms.setdefault(name, [])
-        lst.append(ms)
-        if len(lst) > 2000:
-            del lst[:1000]
+        self.stage_ms.setdefault(name, deque(maxlen=STAGE_SAMPLES)).append(ms)
+        first = self.stage_ms_first.setdefault(name, [])
+        if len(first) < STAGE_SAMPLES:
+            first.append(ms)
 
 
 class Daemon:
@@ -997,11 +1001,12 @@ class Daemon:
             # milliseconds on the daemon's clock: at a simulator's speedup K, K x the wall's
             "clock_speedup": clock.speedup(),
             "latency_ms_median": float(np.median(self.stats.latency_ms)) if self.stats.latency_ms else None,
-            "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},
+            "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},  # the newest
+            "stage_ms_first_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms_first.items() if v},
             "control_period_ms": ({q: round(float(np.percentile(self.stats.control_period_ms, p)), 2)
                                    for q, p in (("median", 50), ("p99", 99), ("max", 100))}
                                   if self.stats.control_period_ms else None),
-            "gate_events": self.stats.gate_events,
+            "gate_events": list(self.stats.gate_events),
             "landing_refused": self.executor.landing_refused,
         }
         if hasattr(self, "link"):  # what the link dropped: unparsable bytes, other systems, rejected values

@@ -33,6 +33,7 @@ BENCHES: dict[str, tuple[str | None, str]] = {
     "nav": (None, "navigation success / SPL over many simulated missions"),
     "pipeline": (None, "per-stage milliseconds and camera-to-setpoint latency"),
     "fuzz": (None, "missions with fuzzed MAVLink in the daemon's link: safety, control period, memory, accounting"),
+    "soak": (None, "one daemon driven goal after goal for an hour: memory, threads, latency start against end, stalls"),
 }
 
 

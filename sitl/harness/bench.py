@@ -11,6 +11,7 @@ BENCHES = {
     "nav": "sitl.harness.bench_nav",
     "pipeline": "sitl.harness.bench_pipeline",
     "fuzz": "sitl.harness.bench_fuzz",
+    "soak": "sitl.harness.bench_soak",
 }
 
 

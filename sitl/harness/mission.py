@@ -426,13 +426,13 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             _apply_fault(fault, camera, sim)
 
     ekf_err = EkfErrorStats()
-    rss_mb: list[float] = []  # the daemon's resident memory, every 2 s [MB]
+    resources: list[tuple[float, float, int]] = []  # the daemon's (wall s, resident memory [MB], threads), every 2 s
     try:
         last_print = 0.0
         while True:
             time.sleep(0.2)
-            if len(rss_mb) < (time.monotonic() - t_start) / 2.0:
-                rss_mb.append(_rss_mb(proc.pid))
+            if len(resources) < (time.monotonic() - t_start) / 2.0:
+                resources.append((time.monotonic() - t_start, *_proc_status(proc.pid)))
             elapsed = sim.boot_s - boot_start  # the mission's (simulated) time, from the daemon's connection
             if t_connected is None and elapsed > 0:
                 t_connected = time.monotonic()
@@ -548,11 +548,13 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         # the companion's HEARTBEAT system_status changes: [boot_s, MAV_STATE]
         "companion_status": [list(x) for x in sim.server.received_status.get((1, 191), [])],
         "setpoint_gaps_s": _gaps([t for t, _, comp in list(sim.server.received_setpoints) if comp == 191]),
-        "daemon_rss_mb": _series_summary([r for r in rss_mb if r > 0]),
+        "daemon_rss_mb": _series_summary([r for _, r, _ in resources if r > 0]),
+        "daemon_threads": _series_summary([float(n) for _, _, n in resources if n > 0]),
         "link_fuzz": _read_json(report_dir / "link_fuzz.json") if fuzz_proc is not None else None,
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
+    np.save(report_dir / "daemon_resources.npy", np.array(resources, dtype=np.float64).reshape(-1, 3))
     if sim.server.received_odometry:  # (boot_s, x, y, z, quality, reset_counter) as the autopilot took them
         np.save(report_dir / "odometry.npy", np.array(sim.server.received_odometry, dtype=np.float64))
     try:
@@ -617,15 +619,19 @@ def _start_link_fuzz(opts: dict[str, Any], upstream_port: int, report_dir: Path)
     return proc
 
 
-def _rss_mb(pid: int) -> float:
+def _proc_status(pid: int) -> tuple[float, int]:
+    """A process's resident memory [MB] and thread count from /proc (0, 0 once it is gone)."""
+    rss, threads = 0.0, 0
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                    rss = int(line.split()[1]) / 1024.0
+                elif line.startswith("Threads:"):
+                    threads = int(line.split()[1])
     except OSError:
         pass
-    return 0.0
+    return rss, threads
 
 
 def _gaps(stamps_s: list[float]) -> dict[str, float] | None:
