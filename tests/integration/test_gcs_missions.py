@@ -21,6 +21,7 @@ from sitl.world import generate_world
 pytestmark = pytest.mark.timeout(300)
 M = mavutil.mavlink
 ROVER_GUIDED, ROVER_HOLD = 15, 4
+COPTER_GUIDED, COPTER_LOITER = 4, 5
 # the simulator's pace (real time; GCS_TEST_SPEEDUP=0.5 on a starved machine: the daemon's clock follows)
 SPEEDUP = float(os.environ.get("GCS_TEST_SPEEDUP", "1.0"))
 WP_RADIUS_M = 0.8  # each item's acceptance radius (param2), inside the judge's 1 m
@@ -83,6 +84,40 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
     assert states[0] == 3 and 4 in states, states
     assert {"scale_sig", "obst_m", "depth_age", "spd_lim"} <= set(res["named_values"])
     assert res["obstacle_distance_received"] > 50, res["obstacle_distance_received"]
+
+
+def test_copter_flies_a_three_waypoint_gcs_mission_and_loiter_stops_the_companion_at_once(tmp_path):
+    """The copter's turn: the operator uploads three waypoints and switches to GUIDED; the companion
+    takes off, flies them at its cruise height, and a switch to LOITER mid-mission stops its setpoints
+    at once. It flies on the oracle depth, as the copter mission test does (a hovering copter's scale
+    bootstrap fails from run to run on terrain relief: tests/integration/test_missions.py)."""
+    world = _world(14.0)
+    wps = path_waypoints(world, [4.0, 8.0, 12.0])
+    seen: dict[str, float] = {}
+
+    def gcs(ctx: GcsContext) -> None:
+        c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
+        assert c.upload(_mission_items(ctx, wps)) == 0
+        ctx.wait_text(lambda t: t.startswith("mission: 3 WP from autopilot"), 60.0 / SPEEDUP)
+        assert c.set_mode(COPTER_GUIDED) == 0
+        ctx.wait_text(lambda t: t == "WP 1/3 reached", 90.0 / SPEEDUP)
+        assert c.set_mode(COPTER_LOITER) == 0
+        t_over = ctx.sim.boot_s
+        ctx.wait_text(lambda t: t.startswith("LOITER: override"), 5.0 / SPEEDUP)
+        time.sleep(2.0 / SPEEDUP)
+        seen["stopped_after_s"] = max(_companion_setpoints_after(ctx, t_over) or [t_over]) - t_over
+        assert c.set_mode(COPTER_GUIDED) == 0
+        ctx.wait_text(lambda t: t == "WP 3/3 reached", 120.0 / SPEEDUP)
+        c.close()
+
+    res = run_mission(MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=14.0, timeout_s=240.0,
+                                  depth="oracle", gcs=gcs, waypoints_sim_ne_m=wps, speedup=SPEEDUP), tmp_path, progress=False)
+    assert res["gcs_error"] is None, res["gcs_error"]
+    assert res["success"], res["outcome"]
+    assert res["collisions"] == 0 and res["unsafe_descents"] == 0
+    assert seen["stopped_after_s"] <= 0.2
+    track = np.load(tmp_path / "truth_track.npy")
+    assert (-track[-20:, 3]).min() > 1.5  # flying at the end: the mission has no landing
 
 
 def _moved_since(ctx: GcsContext, t_s: float) -> float:
