@@ -13,8 +13,11 @@ The convention:
   the autopilot no longer has);
 - progress: "WP 3/7 reached" and MISSION_SET_CURRENT to the next item, so the GCS shows it;
   "WP 4/7 blocked: no route, holding" once per episode while the planner finds no way;
-- a GUIDED destination the companion did not send (a GCS's "fly here") replaces the goals, if the
-  fence and the map allow it there; otherwise it is refused with the reason and the vehicle holds.
+- a GUIDED destination the companion did not send (a GCS's "fly here") is flown instead of the
+  goals, if the fence and the map allow it there; otherwise it is refused with the reason and the
+  vehicle holds. Mid-mission it is a detour: the companion holds at the point it reached, and the
+  next entry into GUIDED (after any other mode, as ArduPilot's AUTO resumes after a "fly here")
+  resumes the mission at the waypoint it had left.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ class OperatorProtocol:
         self._fly_here: tuple[float, float] | None = None
         self._refused_target: tuple[float, float] | None = None
         self._report_items = False
+        self._resume: tuple[list[Goal], int] | None = None  # the mission a fly-here left: goals, index
 
     # -- queries ---------------------------------------------------------------------------
     @staticmethod
@@ -79,7 +83,7 @@ class OperatorProtocol:
                     start = i
                     break
         replacing = self.plan is not None
-        self.plan, self.source, self._fly_here = plan, source, None
+        self.plan, self.source, self._fly_here, self._resume = plan, source, None, None
         # only the autopilot's own mission has item numbers worth showing on the GCS
         self._report_items = source == "autopilot"
         self.executor.replace_goals(list(plan.goals), start)
@@ -92,7 +96,7 @@ class OperatorProtocol:
     def refuse(self, error: MissionError | str, source: str) -> None:
         """A mission that cannot be flown: say why, fly none of it (the vehicle holds)."""
         had = self.plan is not None or bool(self.executor.goals)
-        self.plan, self.source, self._fly_here = None, source, None
+        self.plan, self.source, self._fly_here, self._resume = None, source, None, None
         self.executor.replace_goals([])
         self._say(SEV_ERROR, f"mission refused: {error}" + ("; holding" if had else ""))
 
@@ -109,6 +113,8 @@ class OperatorProtocol:
         self._refused_target = None
         cur = self.executor.goal
         radius = cur.acceptance_radius_m if cur is not None else 1.0
+        if self._fly_here is None and self.plan is not None and cur is not None:
+            self._resume = (list(self.executor.goals), self.executor.goal_index)
         self._fly_here = (north_m, east_m)
         self.executor.replace_goals([Goal(north_m, east_m, down_m, radius)])
         self._say(SEV_INFO, f"fly-here adopted: {north_m:.1f} N {east_m:.1f} E, planning around obstacles")
@@ -127,7 +133,12 @@ class OperatorProtocol:
         ex = self.executor
         if mode != self._mode:
             if self._mode is not None and ex.phase is not Phase.WAIT_LINK:
-                if self.may_command(mode) and ex.goal is not None:
+                if self.may_command(mode) and self._resume is not None and ex.goal is None:
+                    goals, index = self._resume  # back in GUIDED after a fly-here it reached
+                    self._resume, self._fly_here = None, None
+                    ex.replace_goals(goals, index)
+                    self._say(SEV_INFO, f"GUIDED: mission resumed, companion flying {self._label(index)}")
+                elif self.may_command(mode) and ex.goal is not None:
                     self._say(SEV_INFO, f"GUIDED: companion flying {self._label(ex.goal_index)}")
                 elif self.may_command(self._mode) and mode not in ("LAND",):
                     self._say(SEV_NOTICE, f"{mode}: override, companion stopped commanding")
@@ -140,6 +151,9 @@ class OperatorProtocol:
                 self.set_current.append(nxt.item_seq)
             elif g is not None and nxt is None and self._fly_here is None and self.plan is not None:
                 self._say(SEV_INFO, "mission complete, holding")
+            elif nxt is None and self._fly_here is not None and self._resume is not None:
+                goals, index = self._resume
+                self._say(SEV_NOTICE, f"holding; another mode, then GUIDED, resumes WP {index + 1}/{len(goals)}")
         if ex.navigating and planner_failing:
             if self._blocked_since is None:
                 self._blocked_since = now_s

@@ -168,7 +168,7 @@ def _segment_blocked(world, a_sim, b_sim, radius_m: float) -> bool:
     return bool((world.clearance_m(p[:, 0], p[:, 1]) < radius_m).any())
 
 
-def test_fly_here_mid_mission_is_adopted_and_reached_around_the_obstacle_between(tmp_path):
+def test_fly_here_mid_mission_is_adopted_reached_around_the_obstacle_between_and_the_mission_resumes(tmp_path):
     world = _world(16.0)
     (wp1,) = path_waypoints(world, [5.0])
     # the fly-here point: the nearest open spot 4-9 m on with a tree on the straight line to it from WP 1
@@ -181,9 +181,11 @@ def test_fly_here_mid_mission_is_adopted_and_reached_around_the_obstacle_between
     assert cands, "no open spot with an obstacle between in this world: pick another"
     here = cands[0][1]
 
+    wp2 = (wp1[0] - 4.0, wp1[1])
+
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
-        assert c.upload(_mission_items(ctx, [wp1, (wp1[0] - 4.0, wp1[1])])) == 0
+        assert c.upload(_mission_items(ctx, [wp1, wp2])) == 0
         ctx.wait_text(lambda t: t.startswith("mission: 2 WP"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0
         ctx.wait_text(lambda t: t == "WP 1/2 reached", 60.0 / SPEEDUP)
@@ -193,10 +195,17 @@ def test_fly_here_mid_mission_is_adopted_and_reached_around_the_obstacle_between
         assert c.wait("MISSION_ACK", lambda m: m.target_system == 255, 5.0).type == 0
         ctx.wait_text(lambda t: t.startswith("fly-here adopted"), 2.0 / SPEEDUP)
         ctx.wait_text(lambda t: t == "fly-here reached", 90.0 / SPEEDUP)
+        # a detour: the mission resumes at WP 2 once the operator toggles out of GUIDED and back
+        ctx.wait_text(lambda t: t == "holding; another mode, then GUIDED, resumes WP 2/2", 2.0 / SPEEDUP)
+        assert c.set_mode(ROVER_HOLD) == 0
+        ctx.wait_text(lambda t: t.startswith("HOLD: override"), 5.0 / SPEEDUP)
+        assert c.set_mode(ROVER_GUIDED) == 0
+        ctx.wait_text(lambda t: t == "GUIDED: mission resumed, companion flying WP 2/2", 5.0 / SPEEDUP)
+        ctx.wait_text(lambda t: t == "WP 2/2 reached", 90.0 / SPEEDUP)
         c.close()
 
-    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=16.0, timeout_s=200.0,
-                                  gcs=gcs, waypoints_sim_ne_m=[wp1, here], speedup=SPEEDUP), tmp_path, progress=False)
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=16.0, timeout_s=240.0,
+                                  gcs=gcs, waypoints_sim_ne_m=[wp1, here, wp2], speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"] and res["collisions"] == 0, res["outcome"]
 

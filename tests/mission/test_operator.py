@@ -103,6 +103,37 @@ def test_fly_here_is_adopted_or_refused_with_the_reason_and_said_once():
     assert _texts(op) == ["fly-here reached"] and ex.phase is Phase.DONE
 
 
+def test_a_fly_here_mid_mission_is_a_detour_and_the_next_guided_resumes_the_mission_where_it_left():
+    ex = MissionExecutor("rover", [], start_by_operator=True)
+    op = OperatorProtocol(ex)
+    ex.tick(_inp(0.0, mode="MANUAL", armed=False))
+    op.tick(0.0, "MANUAL", False)
+    op.load(_plan((5.0, 0.0), (10.0, 0.0), (10.0, 5.0)), "autopilot")
+    ex.tick(_inp(1.0))
+    op.tick(1.0, "GUIDED", False)
+    ex.tick(_inp(1.1))
+    ex.tick(_inp(1.2))
+    assert ex.navigating
+    ex.tick(_inp(2.0, pos=(5.0, 0.0, 0.0)))  # WP 1 reached: flying to WP 2
+    op.tick(2.0, "GUIDED", False)
+    _texts(op)
+    assert op.fly_here(3.0, 4.0, None, lambda n, e: "")
+    ex.tick(_inp(3.0, pos=(3.0, 4.0, 0.0)))
+    op.tick(3.0, "GUIDED", False)
+    assert _texts(op) == ["fly-here adopted: 3.0 N 4.0 E, planning around obstacles", "fly-here reached",
+                          "holding; another mode, then GUIDED, resumes WP 2/3"]
+    assert ex.goal is None and not ex.navigating
+    for t, mode in ((4.0, "HOLD"), (5.0, "GUIDED")):  # the operator toggles the mode
+        ex.tick(_inp(t, mode=mode, pos=(3.0, 4.0, 0.0)))
+        op.tick(t, mode, False)
+    ex.tick(_inp(5.1, pos=(3.0, 4.0, 0.0)))
+    assert ex.navigating and (ex.goal.north_m, ex.goal.east_m) == (10.0, 0.0)
+    assert _texts(op) == ["HOLD: override, companion stopped commanding", "GUIDED: mission resumed, companion flying WP 2/3"]
+    ex.tick(_inp(6.0, pos=(10.0, 0.0, 0.0)))
+    op.tick(6.0, "GUIDED", False)
+    assert _texts(op) == ["WP 2/3 reached"] and op.set_current[-1] == 3
+
+
 def test_blocked_is_told_once_per_episode():
     ex = MissionExecutor("rover", [Goal(5.0, 0.0), Goal(9.0, 0.0)])
     ex._took_control, ex.phase = True, Phase.NAVIGATE
