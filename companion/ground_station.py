@@ -121,7 +121,8 @@ class GroundStation:
         radius = params.get("WP_RADIUS") if kind == "rover" else (params["WPNAV_RADIUS"] / 100.0 if "WPNAV_RADIUS" in params else None)
         return MissionContext(GeoOrigin(st.origin.lat_deg, st.origin.lon_deg, st.origin.alt_m), kind, st.home_ned_m,
                               default_radius_m=radius if radius and radius > 0 else self.cfg.planning.goal_tolerance_m * 2,
-                              max_speed_m_s=self.cfg.vehicle.max_speed_m_s, max_range_m=self.mcfg.max_range_m)
+                              max_speed_m_s=self.cfg.vehicle.max_speed_m_s, max_range_m=self.mcfg.max_range_m,
+                              cruise_height_m=self.cfg.vehicle.cruise_height_m)
 
     def tick(self, now_s: float, st: Any, planner_failing: bool, gate_holds: bool) -> None:
         """Mission downloads and files, progress texts, system status (the mission stage, 5 Hz)."""

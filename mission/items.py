@@ -18,6 +18,9 @@ Items understood (ArduPilot's meaning):
 - NAV_RETURN_TO_LAUNCH (20): back to home, planned around obstacles like any goal;
 - DO_CHANGE_SPEED (178): param2 m/s for the following waypoints, capped at the vehicle's limit
   (-1 or 0: back to the default).
+
+A copter flies every waypoint at its cruise height above the ground it maps (the obstacle map is
+made for that height); waypoint altitudes that differ are named in a note before the start.
 """
 
 from __future__ import annotations
@@ -89,6 +92,7 @@ class MissionContext:
     default_radius_m: float = 1.0  # WP_RADIUS (rover) / WPNAV_RADIUS (copter, cm / 100) when an item has none [m]
     max_speed_m_s: float = 2.0  # the vehicle's (and the gate's) speed limit [m/s]
     max_range_m: float = 500.0  # a waypoint farther than this from home (or the origin) is refused [m]
+    cruise_height_m: float = 3.0  # copter: the height above the mapped ground it flies at (its map is built for it) [m]
 
 
 @dataclass(frozen=True)
@@ -196,4 +200,12 @@ def plan_from_items(items: list[MissionItem], ctx: MissionContext, skip_home: bo
                           loiter_s=float(it.param1) if it.command == NAV_LOITER_TIME else 0.0, speed_m_s=speed))
     if not goals:
         raise MissionError(f"{source}: no waypoint to fly ({len(body)} items)")
+    if ctx.vehicle_kind == "copter":
+        # the companion flies its cruise height above the ground it maps (its obstacle map is made
+        # for that height): an operator who planned other altitudes hears so before the start
+        heights = [ref[2] - g.down_m for g in goals if g.down_m is not None and not g.land_at_goal]
+        off = [h for h in heights if abs(h - ctx.cruise_height_m) > 0.5]
+        if off:
+            notes.append(f"WP altitudes {min(off):.0f}-{max(off):.0f} m above home not flown: the companion "
+                         f"flies {ctx.cruise_height_m:.1f} m above the mapped ground")
     return MissionPlan(tuple(goals), takeoff_height, len(body), tuple(notes))

@@ -50,6 +50,9 @@ def test_waypoints_in_every_supported_frame_land_where_they_are_meant():
     assert g[2].down_m == pytest.approx(584.0 - 590.0)
     # a rover keeps to the ground: no heights
     assert all(x.down_m is None for x in plan_from_items(items, _ctx("rover")).goals)
+    # the copter flies its cruise height above the mapped ground, and says so for altitudes off it
+    assert plan.notes == ("WP altitudes 2-6 m above home not flown: the companion flies 3.0 m above the mapped ground",)
+    assert plan_from_items([_wp(1, 10.0, 0.0, alt_m=3.3)], _ctx()).notes == ()
 
 
 def test_takeoff_land_loiter_rtl_and_speed_become_what_the_executor_does():
