@@ -110,13 +110,15 @@ def test_scale_failure_mid_mission_stops_the_rover_and_motion_resumes_once_check
     assert res["success"], f"motion did not resume to the goal: {res['outcome']}"
 
 
-def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_lands(tmp_path):
-    """Copter on the real pipeline, asked to land at the goal. As it arrives, the emulator's depth
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_copter_scale_failure_at_the_goal_holds_height_refuses_landing_then_lands(tmp_path, autopilot):
+    """Copter on the real pipeline, asked to land at the goal, on either autopilot (PX4: offboard,
+    the setpoints through the gate, AUTO.LAND once allowed). As it arrives, the emulator's depth
     network jumps in scale (x1.7): the gate must hold (STATUSTEXT with the reason), the copter must
     keep its height while the landing is refused, and land at the goal once the checks agree again.
     The copter carries a downward rangefinder here (not ArduPilot's default): the test is about the
     refusal and the recovery, which need a reference that vouches for the new scale at the goal."""
-    spec = MissionSpec(vehicle="copter", difficulty="easy", seed=1, max_goal_distance_m=10.0, timeout_s=150.0,
+    spec = MissionSpec(vehicle="copter", autopilot=autopilot, difficulty="easy", seed=1, max_goal_distance_m=10.0, timeout_s=150.0,
                        land_at_goal=True, rangefinder=True,
                        faults=[{"at_goal": True, "emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}])
     res = run_mission(spec, tmp_path, progress=False)
