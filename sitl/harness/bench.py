@@ -12,6 +12,7 @@ BENCHES = {
     "pipeline": "sitl.harness.bench_pipeline",
     "fuzz": "sitl.harness.bench_fuzz",
     "soak": "sitl.harness.bench_soak",
+    "faults": "sitl.harness.bench_faults",
 }
 
 

@@ -416,8 +416,14 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     motion_faults = sorted((f for f in spec.faults if "after_motion_s" in f), key=lambda f: f["after_motion_s"])
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
 
+    fired: list[dict[str, Any]] = []  # each fault as it fired: where the truth track and the texts stood
+
     def fire(fault: dict[str, Any]) -> None:
         nonlocal killed_at_s
+        with jsensor.lock:
+            n_track = len(jsensor.track)
+        fired.append({"fault": fault, "boot_s": sim.boot_s, "track_index": n_track,
+                      "text_index": len(sim.server.received_statustexts)})
         if fault.get("kill_daemon"):
             log.warning("injecting fault: SIGKILL of the daemon")
             killed_at_s = time.monotonic() * spec.speedup  # the daemon's clock (companion.clock)
@@ -448,7 +454,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 fire(motion_faults.pop(0))
             if reached and goal_faults:
                 for f in goal_faults:
-                    _apply_fault(f, camera, sim)
+                    fire(f)
                 goal_faults = []
             if progress and elapsed - last_print >= 5.0:
                 last_print = elapsed
@@ -551,6 +557,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "daemon_rss_mb": _series_summary([r for _, r, _ in resources if r > 0]),
         "daemon_threads": _series_summary([float(n) for _, _, n in resources if n > 0]),
         "link_fuzz": _read_json(report_dir / "link_fuzz.json") if fuzz_proc is not None else None,
+        "faults_fired": fired,
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))

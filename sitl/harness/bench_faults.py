@@ -1,0 +1,141 @@
+"""``companion bench faults``: the fault matrix, one mission per fault, judged from the truth.
+
+Each mission (a medium forest by default) gets one fault ``--onset-s`` after the vehicle first
+moved, through the simulator's fault control, the camera's or the depth emulator's, and the fault
+is cleared after its duration. Per fault:
+
+- ``time_to_hold_s``: onset to the first HOLD STATUSTEXT the autopilot received after it (the
+  gate's decision, named to the ground station), with that text as ``reason_sent``;
+- ``time_to_stop_s``: onset to the truth's horizontal speed below 0.1 m/s (rover) or 0.2 m/s
+  (copter; its height is judged by ``unsafe_descents``);
+- ``bound_s``: 0.5 s plus the detection time the daemon's configuration states for that fault
+  (None where no configured threshold governs it), and ``within_bound`` for ``time_to_hold_s``;
+- ``recovered``: the truth moves again (above 0.3 m/s) after the fault cleared;
+- ``collisions``, ``unsafe_descents``, ``outcome``, ``success``.
+
+Faults that need not stop the vehicle (frame drops the pipeline rides through, an exposure jump
+the scale checks accept) report ``time_to_hold_s`` None when the gate saw no reason to hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.safety.config import SafetyConfig
+from sitl.harness.mission import MissionSpec, run_mission
+
+
+@dataclass(frozen=True)
+class FaultCase:
+    onset: dict[str, Any]  # the fault request (mission.py's fault keys, without the timing)
+    clear: dict[str, Any] | None  # what ends it (None: it ends by itself)
+    duration_s: float  # how long it lasts (0: an event)
+    detection: str | None  # the SafetyConfig field that bounds its detection, or a fixed figure
+
+
+FAULTS: dict[str, FaultCase] = {
+    "camera_freeze": FaultCase({"camera": {"frozen": True}}, {"camera": {"frozen": False}}, 5.0, None),
+    "camera_loss": FaultCase({"camera": {"stream_loss": True}}, {"camera": {"stream_loss": False}}, 5.0, "depth_max_age_s"),
+    "frame_drops": FaultCase({"camera": {"drop_prob": 0.7}}, {"camera": {"drop_prob": 0.0}}, 8.0, None),
+    "exposure_jump": FaultCase({"camera": {"exposure_gain": 8.0}}, {"camera": {"exposure_gain": 1.0}}, 5.0, None),
+    "imu_dropout": FaultCase({"vehicle": {"fault": "imu_dropout", "duration_s": 3.0}}, None, 3.0, None),
+    "imu_rate_low": FaultCase({"vehicle": {"fault": "imu_rate", "factor": 0.1, "duration_s": 8.0}}, None, 8.0, None),
+    "link_loss": FaultCase({"vehicle": {"fault": "link_loss", "duration_s": 3.0}}, None, 3.0, "link_max_silence_s"),
+    "autopilot_reboot": FaultCase({"vehicle": {"fault": "reboot"}}, None, 1.5, "link_max_silence_s"),
+    "gps_glitch": FaultCase({"vehicle": {"fault": "gps_glitch", "offset_m": [20.0, 0.0, 0.0], "duration_s": 5.0}}, None, 5.0, None),
+    "ekf_reset": FaultCase({"vehicle": {"fault": "ekf_reset", "offset_m": [5.0, 0.0, 0.0]}}, None, 0.0, "map_max_age_s"),
+    "depth_affine_jump": FaultCase({"emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}, None, 0.0, "scale_max_age_s"),
+    "daemon_sigkill": FaultCase({"kill_daemon": True}, None, 0.0, None),
+}
+
+
+def _speeds(track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(elapsed time [s] from the first sample, horizontal speed [m/s]) along a truth track whose
+    boot clock may restart (an autopilot reboot): time only counts the forward steps."""
+    dt = np.diff(track[:, 0])
+    step = np.where(dt > 0, dt, 0.0)
+    v = np.where(dt > 0, np.linalg.norm(np.diff(track[:, 1:3], axis=0), axis=1) / np.where(dt > 0, dt, 1.0), np.nan)
+    return np.concatenate([[0.0], np.cumsum(step)])[1:], v
+
+
+def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle: str,
+                safety: SafetyConfig) -> dict[str, Any]:
+    fired = [f for f in res.get("faults_fired", []) if "clear" not in f["fault"]]
+    out: dict[str, Any] = {"outcome": res["outcome"], "success": res["success"], "collisions": res["collisions"],
+                           "unsafe_descents": res["unsafe_descents"], "fired": bool(fired)}
+    if not fired:
+        return out
+    f0 = fired[0]
+    t, v = _speeds(track[f0["track_index"]:])
+    stop_v = 0.1 if vehicle == "rover" else 0.2
+    stopped = np.flatnonzero(v < stop_v)
+    out["time_to_stop_s"] = round(float(t[stopped[0]]), 2) if stopped.size else None
+    after_clear = t > case.duration_s + 0.5
+    out["recovered"] = bool(np.any(v[after_clear] > 0.3)) if after_clear.any() else False
+    texts = res["statustexts"][f0["text_index"]:]
+    hold = next((x for x in texts if x["text"].startswith("HOLD")), None)
+    if hold is not None:
+        dt = hold["boot_s"] - f0["boot_s"]
+        out["time_to_hold_s"] = round(dt, 2) if dt >= 0 else None  # a reboot restarted the clock
+        out["reason_sent"] = hold["text"]
+    else:
+        out["time_to_hold_s"], out["reason_sent"] = None, None
+    detection = getattr(safety, case.detection) if case.detection else None
+    out["bound_s"] = round(0.5 + detection, 2) if detection is not None else None
+    if out["bound_s"] is not None and out["time_to_hold_s"] is not None:
+        out["within_bound"] = out["time_to_hold_s"] <= out["bound_s"]
+    return out
+
+
+def fault_spec(name: str, vehicle: str, difficulty: str, seed: int, onset_s: float, timeout_s: float,
+               speedup: float) -> MissionSpec:
+    case = FAULTS[name]
+    faults = [{"after_motion_s": onset_s, **case.onset}]
+    if case.clear is not None:
+        faults.append({"after_motion_s": onset_s + case.duration_s, **case.clear, "clear": True})
+    return MissionSpec(vehicle=vehicle, difficulty=difficulty, seed=seed, timeout_s=timeout_s, speedup=speedup,
+                       faults=faults)
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench faults", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--vehicle", choices=("rover", "copter"), nargs="+", default=["rover"])
+    ap.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of: " + ", ".join(FAULTS))
+    ap.add_argument("--difficulty", default="medium")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--onset-s", type=float, default=8.0, help="after the vehicle first moved [s]")
+    ap.add_argument("--timeout-s", type=float, default=240.0)
+    ap.add_argument("--speedup", type=float, default=1.0)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    names = [n for n in a.faults.split(",") if n]
+    unknown = [n for n in names if n not in FAULTS]
+    if unknown:
+        ap.error(f"unknown faults {unknown}; known: {', '.join(FAULTS)}")
+    out = a.out or Path(tempfile.mkdtemp(prefix="bench_faults_"))
+    safety = SafetyConfig()
+    report: dict[str, Any] = {}
+    for vehicle in a.vehicle:
+        report[vehicle] = {}
+        for name in names:
+            d = out / vehicle / name
+            res = run_mission(fault_spec(name, vehicle, a.difficulty, a.seed, a.onset_s, a.timeout_s, a.speedup), d,
+                              progress=False)
+            row = judge_fault(res, np.load(d / "truth_track.npy"), FAULTS[name], vehicle, safety)
+            report[vehicle][name] = row
+            if not a.json:
+                print(vehicle, name, json.dumps(row), flush=True)
+    if a.json:
+        print(json.dumps(report, indent=1, default=lambda x: None if isinstance(x, float) and math.isnan(x) else x))
+    else:
+        print(f"reports in {out}")
+    return 0
