@@ -33,7 +33,6 @@ internal fault the vehicle is left holding (BRAKE / HOLD), never with a moving t
 from __future__ import annotations
 
 import argparse
-import json
 from collections import deque
 import logging
 import math
@@ -59,6 +58,7 @@ from companion.mapping.grid import CellHistory
 from companion.planning.progress import ProgressWatch
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW
 from companion.record.recorder import Recorder
+from companion.run_stats import Stats
 from companion.runtime import Latest, Recent, Stage, SystemdWatchdog, sd_notify
 from companion.stages import (
     EMULATOR_ATTACHMENT,
@@ -102,7 +102,6 @@ POSE_WAIT_S = 0.1
 ODOMETRY_WAIT_S = 0.15
 # frames the odometry may fall behind the camera before the oldest are dropped (2 s at 15 Hz)
 ODOMETRY_QUEUE_FRAMES = 30
-STAGE_SAMPLES = 2000  # per-stage timings kept at the start and at the end of a run
 # the recent track handed to the setpoint generator: a point every 0.1 m, the last 30 m
 TRACK_SPACING_M = 0.1
 TRACK_POINTS = 300
@@ -210,36 +209,6 @@ class Outputs:
     costmap: Latest[Any] = field(default_factory=Latest)
     path: Latest[PlanPath] = field(default_factory=Latest)
     trusted_range_m: Latest[float] = field(default_factory=Latest)
-
-
-@dataclass
-class Stats:
-    frames: int = 0
-    depth_maps: int = 0
-    depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
-    depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
-    frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
-    frames_tracked_only: int = 0  # tracked by the odometry's front end, not solved (newer frames waited)
-    control_period_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # control loop, tick to tick
-    estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
-    plans: int = 0
-    plan_failures: int = 0
-    setpoints: int = 0
-    holds: int = 0
-    # bounded, every one: the daemon runs for hours (a soak's memory must not grow with its length);
-    # the report's track and paths are the last hour's
-    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))  # camera capture -> first setpoint from it
-    stage_ms: dict[str, deque[float]] = field(default_factory=dict)  # the newest STAGE_SAMPLES of each stage
-    stage_ms_first: dict[str, list[float]] = field(default_factory=dict)  # the first STAGE_SAMPLES (start against end)
-    gate_events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=5_000))
-    driven_ne_m: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=36_000))
-    paths_ne_m: deque[NDArray[np.float64]] = field(default_factory=lambda: deque(maxlen=1_800))  # one every PATH_RECORD_S
-
-    def add_ms(self, name: str, ms: float) -> None:
-        self.stage_ms.setdefault(name, deque(maxlen=STAGE_SAMPLES)).append(ms)
-        first = self.stage_ms_first.setdefault(name, [])
-        if len(first) < STAGE_SAMPLES:
-            first.append(ms)
 
 
 class Daemon:
@@ -953,67 +922,11 @@ class Daemon:
 
     # -- report -------------------------------------------------------------------------------------
     def _write_report(self, d: Path) -> None:
-        d.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, Any] = {}
-        em = self.mapper.map if hasattr(self, "mapper") else None
-        if em is not None:
-            for name in ("elevation", "ground", "count"):
-                if hasattr(em, name):
-                    arrays[f"map_{name}"] = np.asarray(getattr(em, name))
-            g = em.grid
-            arrays["map_origin_ij"] = np.array([g.origin_i, g.origin_j])
-            arrays["map_resolution_m"] = np.array(g.resolution_m)
-        cm = self.out.costmap.get()
-        if cm is not None:
-            arrays["costmap_blocked"] = ~np.isfinite(np.asarray(cm.value.cost))
-            arrays["costmap_origin_ij"] = np.array([cm.value.grid.origin_i, cm.value.grid.origin_j])
-        if hasattr(self, "blocked_history"):
-            arrays["ever_blocked_ne_m"] = self.blocked_history.flagged_ne()
-        p = self.out.path.get()
-        if p is not None:
-            arrays["path_ne_m"] = p.value.waypoints_ne_m
-        if self.stats.driven_ne_m:
-            arrays["driven_ne_m"] = np.array(self.stats.driven_ne_m)
-        if self.stats.paths_ne_m:  # one [N, 2] array, paths separated by a NaN row
-            nan = np.full((1, 2), np.nan)
-            arrays["paths_ne_m"] = np.concatenate([q for p in self.stats.paths_ne_m for q in (p, nan)])
-        dep = self.out.depth.get()
-        if dep is not None:
-            arrays["depth_m"] = dep.value.depth_m
-        if self._last_frame is not None:
-            arrays["frame_bgr"] = self._last_frame.image
-        np.savez_compressed(d / "daemon_map.npz", **arrays)
-        summary = {
-            "phase": self.executor.phase.value,
-            "reason": self.executor.reason,
-            "fault": self._fault,
-            "frames": self.stats.frames,
-            "depth_maps": self.stats.depth_maps,
-            "depth_maps_unmapped": self.stats.depth_maps_unmapped,
-            "depth_maps_without_odometry": self.stats.depth_maps_without_odometry,
-            "frames_not_tracked": self.stats.frames_not_tracked,
-            "frames_tracked_only": self.stats.frames_tracked_only,
-            "estimate_jumps": self.stats.estimate_jumps,
-            "plans": self.stats.plans,
-            "plan_failures": self.stats.plan_failures,
-            "setpoints": self.stats.setpoints,
-            "holds": self.stats.holds,
-            # milliseconds on the daemon's clock: at a simulator's speedup K, K x the wall's
-            "clock_speedup": clock.speedup(),
-            "latency_ms_median": float(np.median(self.stats.latency_ms)) if self.stats.latency_ms else None,
-            "stage_ms_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms.items() if v},  # the newest
-            "stage_ms_first_median": {k: float(np.median(v)) for k, v in self.stats.stage_ms_first.items() if v},
-            "control_period_ms": ({q: round(float(np.percentile(self.stats.control_period_ms, p)), 2)
-                                   for q, p in (("median", 50), ("p99", 99), ("max", 100))}
-                                  if self.stats.control_period_ms else None),
-            "gate_events": list(self.stats.gate_events),
-            "landing_refused": self.executor.landing_refused,
-        }
-        if hasattr(self, "link"):  # what the link dropped: unparsable bytes, other systems, rejected values
-            st = self.link.state
-            summary["link"] = {"bad_data": st.bad_data, "foreign_messages": st.foreign_messages,
-                               "rejected": dict(st.rejected), "reboots": st.reboot_count}
-        (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
+        from companion.run_stats import write_report
+
+        write_report(d, self.stats, self.executor, self._fault, self.out,
+                     mapper=getattr(self, "mapper", None), blocked=getattr(self, "blocked_history", None),
+                     last_frame=self._last_frame, link_state=self.link.state if hasattr(self, "link") else None)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,118 @@
+"""The daemon's run statistics and the report it writes when it stops.
+
+:class:`Stats` is what the stages count and time while the daemon runs, every series bounded (a
+daemon runs for hours; its memory must not grow with the run's length). :func:`write_report` writes
+``daemon_map.npz`` (the map, costmap, track and paths, the newest depth and frame, for the run
+report's picture) and ``daemon_summary.json`` (counts, timings, gate events, link counters).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion import clock
+
+STAGE_SAMPLES = 2000  # per-stage timings kept at the start and at the end of a run
+
+
+@dataclass
+class Stats:
+    frames: int = 0
+    depth_maps: int = 0
+    depth_maps_unmapped: int = 0  # not fused: their scale verdict was "failed"
+    depth_maps_without_odometry: int = 0  # fitted without the frame's metric points (they came too late)
+    frames_not_tracked: int = 0  # fell out of the odometry's queue (it was that far behind)
+    frames_tracked_only: int = 0  # tracked by the odometry's front end, not solved (newer frames waited)
+    control_period_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # control loop, tick to tick
+    estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
+    plans: int = 0
+    plan_failures: int = 0
+    setpoints: int = 0
+    holds: int = 0
+    # bounded, every one: the daemon runs for hours (a soak's memory must not grow with its length);
+    # the report's track and paths are the last hour's
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))  # camera capture -> first setpoint from it
+    stage_ms: dict[str, deque[float]] = field(default_factory=dict)  # the newest STAGE_SAMPLES of each stage
+    stage_ms_first: dict[str, list[float]] = field(default_factory=dict)  # the first STAGE_SAMPLES (start against end)
+    gate_events: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=5_000))
+    driven_ne_m: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=36_000))
+    paths_ne_m: deque[NDArray[np.float64]] = field(default_factory=lambda: deque(maxlen=1_800))  # one every PATH_RECORD_S
+
+    def add_ms(self, name: str, ms: float) -> None:
+        self.stage_ms.setdefault(name, deque(maxlen=STAGE_SAMPLES)).append(ms)
+        first = self.stage_ms_first.setdefault(name, [])
+        if len(first) < STAGE_SAMPLES:
+            first.append(ms)
+
+
+def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, mapper: Any = None, blocked: Any = None,
+                 last_frame: Any = None, link_state: Any = None) -> None:
+    """``daemon_map.npz`` and ``daemon_summary.json`` into ``d`` (see the module docstring)."""
+    d.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, Any] = {}
+    em = mapper.map if mapper is not None else None
+    if em is not None:
+        for name in ("elevation", "ground", "count"):
+            if hasattr(em, name):
+                arrays[f"map_{name}"] = np.asarray(getattr(em, name))
+        g = em.grid
+        arrays["map_origin_ij"] = np.array([g.origin_i, g.origin_j])
+        arrays["map_resolution_m"] = np.array(g.resolution_m)
+    cm = out.costmap.get()
+    if cm is not None:
+        arrays["costmap_blocked"] = ~np.isfinite(np.asarray(cm.value.cost))
+        arrays["costmap_origin_ij"] = np.array([cm.value.grid.origin_i, cm.value.grid.origin_j])
+    if blocked is not None:
+        arrays["ever_blocked_ne_m"] = blocked.flagged_ne()
+    p = out.path.get()
+    if p is not None:
+        arrays["path_ne_m"] = p.value.waypoints_ne_m
+    if stats.driven_ne_m:
+        arrays["driven_ne_m"] = np.array(stats.driven_ne_m)
+    if stats.paths_ne_m:  # one [N, 2] array, paths separated by a NaN row
+        nan = np.full((1, 2), np.nan)
+        arrays["paths_ne_m"] = np.concatenate([q for p in stats.paths_ne_m for q in (p, nan)])
+    dep = out.depth.get()
+    if dep is not None:
+        arrays["depth_m"] = dep.value.depth_m
+    if last_frame is not None:
+        arrays["frame_bgr"] = last_frame.image
+    np.savez_compressed(d / "daemon_map.npz", **arrays)
+    summary = {
+        "phase": executor.phase.value,
+        "reason": executor.reason,
+        "fault": fault,
+        "frames": stats.frames,
+        "depth_maps": stats.depth_maps,
+        "depth_maps_unmapped": stats.depth_maps_unmapped,
+        "depth_maps_without_odometry": stats.depth_maps_without_odometry,
+        "frames_not_tracked": stats.frames_not_tracked,
+        "frames_tracked_only": stats.frames_tracked_only,
+        "estimate_jumps": stats.estimate_jumps,
+        "plans": stats.plans,
+        "plan_failures": stats.plan_failures,
+        "setpoints": stats.setpoints,
+        "holds": stats.holds,
+        # milliseconds on the daemon's clock: at a simulator's speedup K, K x the wall's
+        "clock_speedup": clock.speedup(),
+        "latency_ms_median": float(np.median(stats.latency_ms)) if stats.latency_ms else None,
+        "stage_ms_median": {k: float(np.median(v)) for k, v in stats.stage_ms.items() if v},  # the newest
+        "stage_ms_first_median": {k: float(np.median(v)) for k, v in stats.stage_ms_first.items() if v},
+        "control_period_ms": ({q: round(float(np.percentile(stats.control_period_ms, p)), 2)
+                               for q, p in (("median", 50), ("p99", 99), ("max", 100))}
+                              if stats.control_period_ms else None),
+        "gate_events": list(stats.gate_events),
+        "landing_refused": executor.landing_refused,
+    }
+    if link_state is not None:  # what the link dropped: unparsable bytes, other systems, rejected values
+        st = link_state
+        summary["link"] = {"bad_data": st.bad_data, "foreign_messages": st.foreign_messages,
+                           "rejected": dict(st.rejected), "reboots": st.reboot_count}
+    (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))
