@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from companion.safety.config import SafetyConfig
-from sitl.harness.mission import MissionSpec, run_mission
+from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 
 @dataclass(frozen=True)
@@ -109,13 +109,9 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench faults", description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicle", choices=("rover", "copter"), nargs="+", default=["rover"])
     ap.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of: " + ", ".join(FAULTS))
-    ap.add_argument("--difficulty", default="medium")
-    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--onset-s", type=float, default=8.0, help="after the vehicle first moved [s]")
     ap.add_argument("--timeout-s", type=float, default=240.0)
-    ap.add_argument("--speedup", type=float, default=1.0)
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--json", action="store_true")
+    add_run_args(ap, "medium")
     a = ap.parse_args(argv)
     names = [n for n in a.faults.split(",") if n]
     unknown = [n for n in names if n not in FAULTS]

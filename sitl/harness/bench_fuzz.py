@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from sitl.harness.mission import MissionSpec, run_mission
+from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 REJECTED_CATEGORIES = ("absurd", "replayed")  # well-formed frames from the autopilot's ids that must be refused
 
@@ -56,12 +56,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--frames", type=int, default=100_000, help="fuzzed frames in all (both directions)")
     ap.add_argument("--rate-hz", type=float, nargs="+", default=[1000.0],
                     help="fuzzed frames a second towards the daemon, one mission per rate")
-    ap.add_argument("--difficulty", default="easy")
-    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--timeout-s", type=float, default=240.0)
-    ap.add_argument("--speedup", type=float, default=1.0)
-    ap.add_argument("--out", type=Path, default=None, help="keep the missions' reports here")
-    ap.add_argument("--json", action="store_true")
+    add_run_args(ap, "easy")
     a = ap.parse_args(argv)
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_fuzz_"))
     runs: dict[str, Any] = {}

@@ -19,7 +19,6 @@ import os
 import statistics
 import time
 from dataclasses import dataclass, field
-from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray

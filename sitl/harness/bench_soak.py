@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl.harness.mission import GcsContext, MissionSpec, run_mission
+from sitl.harness.mission import GcsContext, MissionSpec, add_run_args, run_mission
 
 GUIDED = {"rover": 15, "copter": 4}
 
@@ -112,12 +112,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench soak", description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicle", choices=("rover", "copter"), nargs="+", default=["rover"])
     ap.add_argument("--minutes", type=float, default=60.0)
-    ap.add_argument("--difficulty", default="easy")
-    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--leg-timeout-s", type=float, default=180.0)
-    ap.add_argument("--speedup", type=float, default=1.0)
-    ap.add_argument("--out", type=Path, default=None, help="keep the runs' reports here")
-    ap.add_argument("--json", action="store_true")
+    add_run_args(ap, "easy")
     a = ap.parse_args(argv)
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_soak_"))
     report = {v: run_soak(v, a.minutes, out / v, a.seed, a.difficulty, a.leg_timeout_s, a.speedup) for v in a.vehicle}

@@ -676,6 +676,15 @@ def add_realism_args(ap: argparse.ArgumentParser) -> None:
                     help="fit the copter with a downward rangefinder (default: none, as ArduPilot's default copter SITL)")
 
 
+def add_run_args(ap: argparse.ArgumentParser, difficulty: str = "easy") -> None:
+    """The mission benchmarks' common options: world, pace, where the reports go, JSON output."""
+    ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default=difficulty)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--speedup", type=float, default=1.0, help="the simulator's (and the daemon's clock's) pace")
+    ap.add_argument("--out", type=Path, default=None, help="keep the missions' reports here (default: a temporary folder)")
+    ap.add_argument("--json", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="companion sim", description="Run one simulated mission end to end.")
     ap.add_argument("--vehicle", choices=("rover", "copter"), default="rover")
