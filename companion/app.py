@@ -223,6 +223,7 @@ class Daemon:
         self.exit_when_done = exit_when_done
         # ArduPilot's until the HEARTBEAT names the autopilot
         self.profile = profile_for(None, self.kind)
+        self.keepalive: Any = None  # PX4: HoldKeepalive, once the autopilot is known
         # a --goal is the daemon's to start; a mission (file or the autopilot's) the operator's
         by_operator = not goals if start_by_operator is None else start_by_operator
         self.executor = MissionExecutor(self.kind, goals, cruise_height_m=cfg.vehicle.cruise_height_m, profile=self.profile,
@@ -318,6 +319,7 @@ class Daemon:
             if hz > 0:
                 self.stages.append(Stage("ground_station", self._ground_station_step, period_s=1.0 / hz,
                                          hang_timeout_s=5.0).start())
+            self._start_keepalive()
             sd_notify("READY=1")
             self.link.statustext("companion: started", severity=6)
             return self._control_loop()
@@ -328,8 +330,29 @@ class Daemon:
         finally:
             self._shutdown()
 
+    def _start_keepalive(self) -> None:
+        """PX4: hold setpoints in the control loop's place while it is late (companion.safety.keepalive)."""
+        if self.profile.stream_keepalive_s <= 0:
+            return
+        from companion.safety.gate import hold_command
+        from companion.safety.keepalive import HoldKeepalive
+
+        period = 1.0 / self.cfg.planning.setpoint_hz
+
+        def hold(now_s: float) -> Any:
+            st = self.link.state
+            if st.position_ned_m is None or st.mode != self.profile.guided_mode:
+                return None
+            return hold_command(now_s, self.kind, st.position_ned_m, self._yaw(st), ("control loop late",), False).setpoint
+
+        self.keepalive = HoldKeepalive(hold, self.link.send_setpoint, period, 3.0 * period,
+                                       self.profile.stream_keepalive_s)
+        self.keepalive.start()
+
     def _shutdown(self) -> None:
         sd_notify("STOPPING=1")
+        if self.keepalive is not None:
+            self.keepalive.stop()
         # all stages at once, within one bound: the hold must not wait for each of them in turn
         # (systemd kills the service TimeoutStopSec= after SIGTERM)
         for s in self.stages:
@@ -783,11 +806,17 @@ class Daemon:
             self._last_hold = (now, p)
             self.link.send_setpoint(out.setpoint)
             self.gcs.note_sent(now, out.setpoint.position_ned_m)
+            self._note_sent(now)
             return
         self._last_hold = None
         self.link.send_setpoint(out)
         self.gcs.note_sent(clock.now(), out.position_ned_m)
+        self._note_sent(clock.now())
         self.stats.setpoints += 1
+
+    def _note_sent(self, now_s: float) -> None:
+        if self.keepalive is not None:
+            self.keepalive.sent(now_s)
 
     def _control_loop(self) -> int:
         period = 1.0 / self.cfg.planning.setpoint_hz
@@ -858,6 +887,8 @@ class Daemon:
                 self._send(self.gate.hold(self._yaw(st)))  # loitering at a reached goal
             else:
                 self._landing_view_yaw = None
+                if self.keepalive is not None:
+                    self.keepalive.stand_down()  # not commanding: nothing to keep alive
             watchdog.pet()
             if now - last_progress > 5.0:
                 last_progress = now
@@ -926,7 +957,8 @@ class Daemon:
 
         write_report(d, self.stats, self.executor, self._fault, self.out,
                      mapper=getattr(self, "mapper", None), blocked=getattr(self, "blocked_history", None),
-                     last_frame=self._last_frame, link_state=self.link.state if hasattr(self, "link") else None)
+                     last_frame=self._last_frame, link_state=self.link.state if hasattr(self, "link") else None,
+                     keepalive=self.keepalive)
 
 
 # --------------------------------------------------------------------------------------------

@@ -53,7 +53,7 @@ class Stats:
 
 
 def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, mapper: Any = None, blocked: Any = None,
-                 last_frame: Any = None, link_state: Any = None) -> None:
+                 last_frame: Any = None, link_state: Any = None, keepalive: Any = None) -> None:
     """``daemon_map.npz`` and ``daemon_summary.json`` into ``d`` (see the module docstring)."""
     d.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {}
@@ -115,4 +115,6 @@ def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, map
         st = link_state
         summary["link"] = {"bad_data": st.bad_data, "foreign_messages": st.foreign_messages,
                            "rejected": dict(st.rejected), "reboots": st.reboot_count}
+    if keepalive is not None:  # PX4: control-loop stalls bridged with hold setpoints
+        summary["keepalive"] = {"episodes": keepalive.episodes, "holds_sent": keepalive.holds_sent}
     (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))

@@ -31,6 +31,10 @@ class AutopilotProfile:
     # default streams the daemon does not read, stopped on connect (PX4's onboard instance sends
     # ATTITUDE at 100 Hz, ODOMETRY at 30 Hz, ... unrequested: load on the link and the receive thread)
     stop_streams: tuple[str, ...] = ()
+    # > 0: the autopilot leaves the guided mode when setpoints stop (PX4's COM_OF_LOSS_T): while the
+    # control loop is late, hold setpoints keep the stream alive for at most this long [s]
+    # (companion.safety.keepalive)
+    stream_keepalive_s: float = 0.0
 
 
 # LOITER is where a copter whose landing was refused is handed to the operator (safety.land_refused_mode)
@@ -43,7 +47,7 @@ ARDUROVER = AutopilotProfile("ardupilot", "GUIDED", "HOLD", ("GUIDED", "LAND"),
 PX4_COPTER = AutopilotProfile("px4", "OFFBOARD", "AUTO.LOITER", ("OFFBOARD", "AUTO.LAND"),
                               ("AUTO.LOITER", "AUTO.LAND", "AUTO.RTL"), True, 1.0, 0.1, "ESTIMATOR_STATUS", True,
                               ("ATTITUDE", "ODOMETRY", "ALTITUDE", "VFR_HUD", "POSITION_TARGET_LOCAL_NED",
-                               "POSITION_TARGET_GLOBAL_INT"))
+                               "POSITION_TARGET_GLOBAL_INT"), 3.0)
 
 
 def profile_for(autopilot_id: int | None, vehicle_kind: str) -> AutopilotProfile:
