@@ -25,11 +25,11 @@ import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from companion.safety.config import SafetyConfig
+from companion.config import Config, load_config
 from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 
@@ -38,22 +38,33 @@ class FaultCase:
     onset: dict[str, Any]  # the fault request (mission.py's fault keys, without the timing)
     clear: dict[str, Any] | None  # what ends it (None: it ends by itself)
     duration_s: float  # how long it lasts (0: an event)
-    detection: str | None  # the SafetyConfig field that bounds its detection, or a fixed figure
+    # the detection time the daemon's configuration states for it [s] (None: no threshold governs it)
+    detection_s: Callable[[Config, float], float] | None = None
+
+
+def _camera_frames(n: Callable[[Config], int]) -> Callable[[Config, float], float]:
+    return lambda cfg, camera_hz: n(cfg) / camera_hz
 
 
 FAULTS: dict[str, FaultCase] = {
-    "camera_freeze": FaultCase({"camera": {"frozen": True}}, {"camera": {"frozen": False}}, 5.0, None),
-    "camera_loss": FaultCase({"camera": {"stream_loss": True}}, {"camera": {"stream_loss": False}}, 5.0, "depth_max_age_s"),
-    "frame_drops": FaultCase({"camera": {"drop_prob": 0.7}}, {"camera": {"drop_prob": 0.0}}, 8.0, None),
-    "exposure_jump": FaultCase({"camera": {"exposure_gain": 8.0}}, {"camera": {"exposure_gain": 1.0}}, 5.0, None),
-    "imu_dropout": FaultCase({"vehicle": {"fault": "imu_dropout", "duration_s": 3.0}}, None, 3.0, None),
-    "imu_rate_low": FaultCase({"vehicle": {"fault": "imu_rate", "factor": 0.1, "duration_s": 8.0}}, None, 8.0, None),
-    "link_loss": FaultCase({"vehicle": {"fault": "link_loss", "duration_s": 3.0}}, None, 3.0, "link_max_silence_s"),
-    "autopilot_reboot": FaultCase({"vehicle": {"fault": "reboot"}}, None, 1.5, "link_max_silence_s"),
-    "gps_glitch": FaultCase({"vehicle": {"fault": "gps_glitch", "offset_m": [20.0, 0.0, 0.0], "duration_s": 5.0}}, None, 5.0, None),
-    "ekf_reset": FaultCase({"vehicle": {"fault": "ekf_reset", "offset_m": [5.0, 0.0, 0.0]}}, None, 0.0, "map_max_age_s"),
-    "depth_affine_jump": FaultCase({"emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}, None, 0.0, "scale_max_age_s"),
-    "daemon_sigkill": FaultCase({"kill_daemon": True}, None, 0.0, None),
+    # the camera stage holds after frozen_after_frames identical images
+    "camera_freeze": FaultCase({"camera": {"frozen": True}}, {"camera": {"frozen": False}}, 5.0,
+                               _camera_frames(lambda c: c.camera.frozen_after_frames)),
+    "camera_loss": FaultCase({"camera": {"stream_loss": True}}, {"camera": {"stream_loss": False}}, 5.0,
+                             lambda c, hz: c.safety.depth_max_age_s),
+    "frame_drops": FaultCase({"camera": {"drop_prob": 0.7}}, {"camera": {"drop_prob": 0.0}}, 8.0),
+    "exposure_jump": FaultCase({"camera": {"exposure_gain": 8.0}}, {"camera": {"exposure_gain": 1.0}}, 5.0),
+    "imu_dropout": FaultCase({"vehicle": {"fault": "imu_dropout", "duration_s": 3.0}}, None, 3.0),
+    "imu_rate_low": FaultCase({"vehicle": {"fault": "imu_rate", "factor": 0.1, "duration_s": 8.0}}, None, 8.0),
+    "link_loss": FaultCase({"vehicle": {"fault": "link_loss", "duration_s": 3.0}}, None, 3.0,
+                           lambda c, hz: c.safety.link_max_silence_s),
+    "autopilot_reboot": FaultCase({"vehicle": {"fault": "reboot"}}, None, 1.5, lambda c, hz: c.safety.link_max_silence_s),
+    "gps_glitch": FaultCase({"vehicle": {"fault": "gps_glitch", "offset_m": [20.0, 0.0, 0.0], "duration_s": 5.0}}, None, 5.0),
+    "ekf_reset": FaultCase({"vehicle": {"fault": "ekf_reset", "offset_m": [5.0, 0.0, 0.0]}}, None, 0.0,
+                           lambda c, hz: c.safety.map_max_age_s),
+    "depth_affine_jump": FaultCase({"emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}, None, 0.0,
+                                   lambda c, hz: c.safety.scale_max_age_s),
+    "daemon_sigkill": FaultCase({"kill_daemon": True}, None, 0.0),
 }
 
 
@@ -66,8 +77,8 @@ def _speeds(track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([[0.0], np.cumsum(step)])[1:], v
 
 
-def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle: str,
-                safety: SafetyConfig) -> dict[str, Any]:
+def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle: str, cfg: Config,
+                camera_hz: float) -> dict[str, Any]:
     fired = [f for f in res.get("faults_fired", []) if "clear" not in f["fault"]]
     out: dict[str, Any] = {"outcome": res["outcome"], "success": res["success"], "collisions": res["collisions"],
                            "unsafe_descents": res["unsafe_descents"], "fired": bool(fired)}
@@ -88,7 +99,7 @@ def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle
         out["reason_sent"] = hold["text"]
     else:
         out["time_to_hold_s"], out["reason_sent"] = None, None
-    detection = getattr(safety, case.detection) if case.detection else None
+    detection = case.detection_s(cfg, camera_hz) if case.detection_s is not None else None
     out["bound_s"] = round(0.5 + detection, 2) if detection is not None else None
     if out["bound_s"] is not None and out["time_to_hold_s"] is not None:
         out["within_bound"] = out["time_to_hold_s"] <= out["bound_s"]
@@ -118,15 +129,15 @@ def main(argv: list[str]) -> int:
     if unknown:
         ap.error(f"unknown faults {unknown}; known: {', '.join(FAULTS)}")
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_faults_"))
-    safety = SafetyConfig()
     report: dict[str, Any] = {}
     for vehicle in a.vehicle:
         report[vehicle] = {}
         for name in names:
             d = out / vehicle / name
-            res = run_mission(fault_spec(name, vehicle, a.difficulty, a.seed, a.onset_s, a.timeout_s, a.speedup), d,
-                              progress=False)
-            row = judge_fault(res, np.load(d / "truth_track.npy"), FAULTS[name], vehicle, safety)
+            spec = fault_spec(name, vehicle, a.difficulty, a.seed, a.onset_s, a.timeout_s, a.speedup)
+            res = run_mission(spec, d, progress=False)
+            row = judge_fault(res, np.load(d / "truth_track.npy"), FAULTS[name], vehicle,
+                              load_config(d / "daemon_config.yaml"), spec.camera_hz)
             report[vehicle][name] = row
             if not a.json:
                 print(vehicle, name, json.dumps(row), flush=True)
