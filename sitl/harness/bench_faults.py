@@ -7,7 +7,8 @@ is cleared after its duration. Per fault:
 - ``time_to_hold_s``: onset to the first HOLD STATUSTEXT the autopilot received after it (the
   gate's decision, named to the ground station), with that text as ``reason_sent``;
 - ``time_to_stop_s``: onset to the truth's horizontal speed below 0.1 m/s (rover) or 0.2 m/s
-  (copter; its height is judged by ``unsafe_descents``);
+  (copter; its height is judged by ``unsafe_descents``), with ``speed_at_onset_m_s`` (the median of
+  the half second before: a vehicle already slow then, e.g. pausing in a turn, stops at once);
 - ``bound_s``: 0.5 s plus the detection time the daemon's configuration states for that fault
   (None where no configured threshold governs it), and ``within_bound`` for ``time_to_hold_s``;
 - ``recovered``: the truth moves again (above 0.3 m/s) after the fault cleared;
@@ -87,6 +88,8 @@ def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle
     f0 = fired[0]
     t, v = _speeds(track[f0["track_index"]:])
     stop_v = 0.1 if vehicle == "rover" else 0.2
+    _, v_before = _speeds(track[max(f0["track_index"] - 6, 0) : f0["track_index"] + 1])
+    out["speed_at_onset_m_s"] = round(float(np.nanmedian(v_before)), 2) if np.isfinite(v_before).any() else None
     stopped = np.flatnonzero(v < stop_v)
     out["time_to_stop_s"] = round(float(t[stopped[0]]), 2) if stopped.size else None
     after_clear = t > case.duration_s + 0.5
