@@ -61,6 +61,13 @@ def _num(v: object, where: str) -> float:
     return float(v)
 
 
+def _whole(v: float, where: str, what: str) -> int:
+    """A field that must be a whole number (an index, a command, a frame, a flag)."""
+    if not math.isfinite(v) or v != int(v) or abs(v) > 2**31:
+        raise MissionError(f"{where}: {what} must be a whole number, got {v!r}")
+    return int(v)
+
+
 def read_plan_items(path: str | Path) -> list["MissionItem"]:
     """The mission items of a QGroundControl ``.plan`` file (JSON, ``mission.items`` of SimpleItems;
     a null param, QGC's NaN, becomes NaN). Complex items (surveys) are refused with their index."""
@@ -69,9 +76,9 @@ def read_plan_items(path: str | Path) -> list["MissionItem"]:
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
-    except OSError as e:
+    except (OSError, UnicodeDecodeError) as e:
         raise MissionError(f"cannot read plan file {p}: {e}") from e
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, RecursionError) as e:
         raise MissionError(f"plan file {p} is not valid JSON: {e}") from e
     if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
         raise MissionError(f"{p}: not a QGroundControl plan (fileType must be 'Plan')")
@@ -88,7 +95,8 @@ def read_plan_items(path: str | Path) -> list["MissionItem"]:
         if not isinstance(params, list) or len(params) != 7:
             raise MissionError(f"{where}: params must be a list of 7 numbers")
         vals = [math.nan if v is None else _num(v, where) for v in params]
-        out.append(MissionItem(i + 1, int(_num(item.get("command"), where)), int(_num(item.get("frame"), where)),
+        out.append(MissionItem(i + 1, _whole(_num(item.get("command"), where), where, "command"),
+                               _whole(_num(item.get("frame"), where), where, "frame"),
                                *vals[:4], x=vals[4], y=vals[5], z=vals[6],
                                autocontinue=int(bool(item.get("autoContinue", True)))))
     return out
@@ -119,10 +127,13 @@ def read_waypoints_items(path: str | Path) -> list["MissionItem"]:
             v = [float(x) for x in f]
         except ValueError:
             raise MissionError(f"{p}: line {n}: fields must be numbers: {line.strip()!r}") from None
-        if int(v[0]) != len(out):
-            raise MissionError(f"{p}: line {n}: index {int(v[0])}, expected {len(out)}")
-        out.append(MissionItem(int(v[0]), int(v[3]), int(v[2]), v[4], v[5], v[6], v[7], x=v[8], y=v[9], z=v[10],
-                               current=int(v[1]), autocontinue=int(v[11])))
+        where = f"{p}: line {n}"
+        index, current, frame, command = (_whole(v[k], where, what) for k, what in
+                                          ((0, "index"), (1, "current"), (2, "frame"), (3, "command")))
+        if index != len(out):
+            raise MissionError(f"{where}: index {index}, expected {len(out)}")
+        out.append(MissionItem(index, command, frame, v[4], v[5], v[6], v[7], x=v[8], y=v[9], z=v[10],
+                               current=current, autocontinue=_whole(v[11], where, "autocontinue")))
     if len(out) < 2:
         raise MissionError(f"{p}: no mission item after the home line")
     return out
