@@ -83,6 +83,7 @@ class EmulatorFailures:
     jump_at_frame: int | None = None  # frame index (0-based count of processed frames) of an affine jump
     jump_scale_factor: float = 2.0  # a is multiplied by this at the jump
     jump_shift_rel: float = 0.05  # b / a is increased by this at the jump [1/m]
+    nan_output: bool = False  # a broken network: every output pixel NaN (while set)
 
 
 # ----------------------------------------------------------------------------------- pure functions
@@ -219,6 +220,8 @@ class DepthNetworkEmulator:
         self._apply_textureless(inv)
         a, b = self.affine
         out = (a * inv + b).astype(np.float32)
+        if self.failures.nan_output:
+            out[:] = np.nan
         self.frames_processed += 1
         return out
 

@@ -65,6 +65,7 @@ FAULTS: dict[str, FaultCase] = {
                            lambda c, hz: c.safety.map_max_age_s),
     "depth_affine_jump": FaultCase({"emulator_jump": {"scale_factor": 1.7, "shift_rel": 0.0}}, None, 0.0,
                                    lambda c, hz: c.safety.scale_max_age_s),
+    "depth_nan": FaultCase({"emulator_nan": True}, {"emulator_nan": False}, 5.0, lambda c, hz: c.safety.depth_max_age_s),
     "daemon_sigkill": FaultCase({"kill_daemon": True}, None, 0.0),
 }
 

@@ -601,6 +601,8 @@ def _apply_fault(fault: dict[str, Any], camera: Any, sim: Any) -> None:
     log.warning("injecting fault: %s", fault)
     if "emulator_jump" in fault:  # the depth network's sudden affine jump
         camera.emulator.trigger_affine_jump(**fault["emulator_jump"])
+    if "emulator_nan" in fault:  # a broken network's NaN output, on (True) or off
+        camera.emulator.failures.nan_output = bool(fault["emulator_nan"])
     if "camera" in fault:
         camera.set_faults(**fault["camera"])
     if "vehicle" in fault:

@@ -205,3 +205,14 @@ def test_on_rendered_forest() -> None:
     vals = [abs_rel_after_alignment(em.process(out.depth_m), out.depth_m) for _ in range(3)]
     print(f"emulator AbsRel after alignment on a rendered forest: {np.round(vals, 4)}")
     assert 0.05 <= float(np.mean(vals)) <= 0.1
+
+
+def test_a_broken_networks_nan_output_while_set_then_the_emulator_carries_on() -> None:
+    d = synthetic_outdoor_depth(seed=4)
+    em = DepthNetworkEmulator(EmulatorParams(**EXACT), seed=1)
+    em.failures.nan_output = True
+    assert np.isnan(em.process(d)).all()
+    em.failures.nan_output = False
+    r = em.process(d)
+    a, b = em.affine
+    np.testing.assert_allclose(r[np.isfinite(d)], a / d[np.isfinite(d)] + b, rtol=1e-5)
