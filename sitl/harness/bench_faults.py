@@ -1,8 +1,8 @@
 """``companion bench faults``: the fault matrix, one mission per fault, judged from the truth.
 
 Each mission (a medium forest by default) gets one fault ``--onset-s`` after the vehicle first
-moved, through the simulator's fault control, the camera's or the depth emulator's, and the fault
-is cleared after its duration. Per fault:
+moved, once the truth moves at 0.5 m/s or more, through the simulator's fault control, the camera's
+or the depth emulator's, and the fault is cleared after its duration. Per fault:
 
 - ``time_to_hold_s``: onset to the first HOLD STATUSTEXT the autopilot received after it (the
   gate's decision, named to the ground station), with that text as ``reason_sent``;
@@ -70,6 +70,9 @@ FAULTS: dict[str, FaultCase] = {
 }
 
 
+ONSET_MIN_SPEED_M_S = 0.5  # a fault fires while the vehicle moves at least this fast (truth)
+
+
 def _speeds(track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(elapsed time [s] from the first sample, horizontal speed [m/s]) along a truth track whose
     boot clock may restart (an autopilot reboot): time only counts the forward steps."""
@@ -81,7 +84,7 @@ def _speeds(track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle: str, cfg: Config,
                 camera_hz: float) -> dict[str, Any]:
-    fired = [f for f in res.get("faults_fired", []) if "clear" not in f["fault"]]
+    fired = res.get("faults_fired", [])
     out: dict[str, Any] = {"outcome": res["outcome"], "success": res["success"], "collisions": res["collisions"],
                            "unsafe_descents": res["unsafe_descents"], "fired": bool(fired)}
     if not fired:
@@ -113,9 +116,10 @@ def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle
 def fault_spec(name: str, vehicle: str, difficulty: str, seed: int, onset_s: float, timeout_s: float,
                speedup: float) -> MissionSpec:
     case = FAULTS[name]
-    faults = [{"after_motion_s": onset_s, **case.onset}]
+    fault: dict[str, Any] = {"after_motion_s": onset_s, "min_speed_m_s": ONSET_MIN_SPEED_M_S, **case.onset}
     if case.clear is not None:
-        faults.append({"after_motion_s": onset_s + case.duration_s, **case.clear, "clear": True})
+        fault.update(clear_after_s=case.duration_s, clear=case.clear)
+    faults = [fault]
     return MissionSpec(vehicle=vehicle, difficulty=difficulty, seed=seed, timeout_s=timeout_s, speedup=speedup,
                        faults=faults)
 

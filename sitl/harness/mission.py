@@ -83,7 +83,9 @@ class MissionSpec:
     # run-time faults: [{"at_s": 20, "emulator_jump": {"scale_factor": 1.6}}, {"at_s": 30, "camera": {...}}];
     # {"at_goal": true, ...} fires when the truth first reaches the goal radius instead;
     # {"after_motion_s": 5, ...} fires that long after the vehicle first moved (a start-up's length varies
-    # with the machine's load); {"at_s": 20, "kill_daemon": true} SIGKILLs the daemon (its clock then is
+    # with the machine's load), and with "min_speed_m_s": 0.5 not before the truth moves that fast;
+    # "clear_after_s": 5, "clear": {...} applies the second fault that long after the first (simulated
+    # time); {"at_s": 20, "kill_daemon": true} SIGKILLs the daemon (its clock then is
     # result["daemon_killed_at_s"])
     faults: list[dict[str, Any]] = field(default_factory=list)
     land_at_goal: bool = False  # copter: the daemon is asked to land at the goal
@@ -178,6 +180,7 @@ class JudgeSensor:
         self.lock = threading.Lock()
         self.t_boot_s = 0.0
         self.first_motion_s: float | None = None
+        self.speed_m_s = 0.0  # the truth's newest horizontal speed [m/s]
         self.armed = armed  # () -> bool: whether the vehicle is armed (the simulator's autopilot)
         self.armed_s: float | None = None  # when it was first armed [boot s]
         self.first_metre_s: float | None = None  # when it was first 1 m (horizontally) from its start [boot s]
@@ -200,6 +203,7 @@ class JudgeSensor:
         with self.lock:
             self.t_boot_s = truth.boot_s
             speed = float(np.linalg.norm(truth.velocity_ned_m_s[:2]))
+            self.speed_m_s = speed
             if self.first_motion_s is None and speed > 0.1:
                 self.first_motion_s = truth.boot_s
             if self._start_ne is None:
@@ -417,6 +421,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     goal_faults = [f for f in spec.faults if f.get("at_goal")]
 
     fired: list[dict[str, Any]] = []  # each fault as it fired: where the truth track and the texts stood
+    clears: list[tuple[float, dict[str, Any]]] = []  # (simulator time [s], the fault that ends one)
 
     def fire(fault: dict[str, Any]) -> None:
         nonlocal killed_at_s
@@ -424,6 +429,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             n_track = len(jsensor.track)
         fired.append({"fault": fault, "boot_s": sim.boot_s, "track_index": n_track,
                       "text_index": len(sim.server.received_statustexts)})
+        if "clear" in fault:
+            clears.append((sim.sim_s + float(fault.get("clear_after_s", 0.0)), fault["clear"]))
         if fault.get("kill_daemon"):
             log.warning("injecting fault: SIGKILL of the daemon")
             killed_at_s = time.monotonic() * spec.speedup  # the daemon's clock (companion.clock)
@@ -450,8 +457,12 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
             ekf_err.add(sim.autopilot.ekf_error.snapshot())
             while pending_faults and elapsed >= pending_faults[0]["at_s"]:
                 fire(pending_faults.pop(0))
-            while motion_faults and moved_s is not None and sim.boot_s - moved_s >= motion_faults[0]["after_motion_s"]:
+            while (motion_faults and moved_s is not None and sim.boot_s - moved_s >= motion_faults[0]["after_motion_s"]
+                   and jsensor.speed_m_s >= motion_faults[0].get("min_speed_m_s", 0.0)):
                 fire(motion_faults.pop(0))
+            for due in [c for c in clears if sim.sim_s >= c[0]]:
+                clears.remove(due)
+                _apply_fault(due[1], camera, sim)
             if reached and goal_faults:
                 for f in goal_faults:
                     fire(f)

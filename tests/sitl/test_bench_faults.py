@@ -19,10 +19,9 @@ def _track(boot0_s: float = 10.0) -> np.ndarray:
 def _result(texts: list[tuple[float, str]], track_index: int, boot_s: float) -> dict:
     return {"outcome": "goal", "success": True, "collisions": 0, "unsafe_descents": 0,
             "statustexts": [{"boot_s": b, "severity": 6, "text": x} for b, x in texts],
-            "faults_fired": [{"fault": {"camera": {"stream_loss": True}}, "boot_s": boot_s, "track_index": track_index,
-                              "text_index": 1},
-                             {"fault": {"camera": {"stream_loss": False}, "clear": True}, "boot_s": boot_s + 5.0,
-                              "track_index": track_index + 50, "text_index": 2}]}
+            "faults_fired": [{"fault": {"camera": {"stream_loss": True}, "clear_after_s": 5.0,
+                                        "clear": {"camera": {"stream_loss": False}}},
+                              "boot_s": boot_s, "track_index": track_index, "text_index": 1}]}
 
 
 def test_time_to_hold_and_to_stop_the_bound_and_the_recovery_come_from_the_truth_and_the_texts():
