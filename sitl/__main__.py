@@ -12,6 +12,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-render": ("sitl.camera.bench", "renderer frames per second"),
     "mission": ("sitl.harness.mission", "a whole mission: vehicle + world + camera + the daemon, judged from the truth"),
     "bench": ("sitl.harness.bench", "simulation benchmarks: depth, vio, nav, pipeline"),
+    "train-depth": ("sitl.depthnet.train", "render a data set and train the small depth network (needs torch)"),
 }
 
 

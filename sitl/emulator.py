@@ -139,6 +139,13 @@ def abs_rel_after_alignment(
     Evaluated on pixels with finite truth in (0, ``max_depth_m``]; aligned inverse depth is clipped
     to ``>= 1 / max_depth_m`` as evaluation code for these networks does.
     """
+    return aligned_errors(pred, depth_m, max_depth_m, mask)["abs_rel"]
+
+
+def aligned_errors(pred: NDArray, depth_m: NDArray, max_depth_m: float = 80.0,
+                   mask: NDArray | None = None) -> dict[str, float]:
+    """``abs_rel`` and ``delta1`` (share with max(z_hat/z, z/z_hat) < 1.25) after the per-frame affine
+    alignment of :func:`abs_rel_after_alignment`."""
     d = np.asarray(depth_m, dtype=np.float64)
     ok = np.isfinite(d) & (d > 0) & (d <= max_depth_m)
     if mask is not None:
@@ -146,7 +153,10 @@ def abs_rel_after_alignment(
     s, t = fit_affine_inverse(pred, d, ok)
     inv_hat = np.maximum(s * np.asarray(pred, dtype=np.float64)[ok] + t, 1.0 / max_depth_m)
     z = d[ok]
-    return float(np.mean(np.abs(1.0 / inv_hat - z) / z))
+    z_hat = 1.0 / inv_hat
+    ratio = z_hat / z
+    return {"abs_rel": float(np.mean(np.abs(z_hat - z) / z)),
+            "delta1": float(np.mean(np.maximum(ratio, 1.0 / ratio) < 1.25))}
 
 
 # ----------------------------------------------------------------------------------- the emulator

@@ -1,9 +1,15 @@
 """``companion bench depth``: metric-depth quality on simulated sequences.
 
-Pipeline per frame: world -> camera renderer (truth z-depth) -> depth-network *emulator* (relative
-inverse depth with drifting affine, distance-growing error, edge smear, sky) -> sparse metric points
--> :class:`companion.perception.pipeline.MetricDepthEstimator` (fit -> filter -> mask -> sigma) ->
-scale checks. The estimator never sees the truth; the truth only scores it.
+Pipeline per frame: world -> camera renderer (truth z-depth) -> relative inverse depth -> sparse
+metric points -> :class:`companion.perception.pipeline.MetricDepthEstimator` (fit -> filter -> mask ->
+sigma) -> scale checks. The estimator never sees the truth; the truth only scores it.
+
+Relative inverse depth (``--backend``): ``emulator``, the depth-network *emulator* on the truth
+(drifting affine, distance-growing error, edge smear, sky); ``onnx``, a depth network run by the
+daemon's own runner on the rendered image (the shipped model unless ``--model PATH``). With ``onnx``
+the emulator runs on the same sequences too, and ``side_by_side`` gives both backends' main figures;
+where scikit-image is installed, ``middlebury`` gives the network's aligned figures on the real
+Middlebury 2014 "Motorcycle" image (outside its training domain; figures only).
 
 Sparse points: the VIO is not wired in here, so points are sampled the way a VIO would see them:
 Shi-Tomasi corners of the rendered image, with the truth depth at the corner pixel, a depth error
@@ -12,8 +18,12 @@ outliers (x0.5-x2), all through the same :class:`~companion.types.SparsePoints` 
 
 Figures (medians/means over all frames after a 5-frame warm-up):
 
+- ``aligned_abs_rel``, ``aligned_delta1``: the relative output itself after a per-frame least-squares
+  affine alignment in inverse depth to the truth (pixels with truth within ``depth.max_range_m``):
+  what the network (or emulator) knows, before any scale fit;
 - ``abs_rel``, ``delta1`` (share with max(d/d*, d*/d) < 1.25), ``rmse_m``: valid output pixels with
-  finite truth, the masked Kalman estimator; ``abs_rel_by_filter`` compares Kalman, EMA (alpha 0.2)
+  finite truth, the masked Kalman estimator (the daemon's own scale fit from the sparse points: what
+  the map gets); ``abs_rel_by_filter`` compares Kalman, EMA (alpha 0.2)
   and no smoothing.
 - ``scale_error_pct``: |median(d / d*) - 1| of the output, in percent (median over frames).
 - ``phantom_rate_masked`` / ``_unmasked``: share of back-projected valid pixels (stride 4) lying in
@@ -42,7 +52,7 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -53,7 +63,7 @@ from companion.perception.config import DepthConfig
 from companion.perception.pipeline import MetricDepthEstimator
 from companion.types import DepthMap, RelativeDepth, SparsePoints, Verdict
 from sitl.camera.render import CameraModel, Renderer
-from sitl.emulator import DepthNetworkEmulator
+from sitl.emulator import DepthNetworkEmulator, aligned_errors
 from sitl.world import generate_world
 
 log = logging.getLogger(__name__)
@@ -71,6 +81,24 @@ class Pose:
     T_world_cam: NDArray[np.float64]
 
 
+def levelled_body_pose(world, north_m: float, east_m: float, yaw_rad: float,  # type: ignore[no-untyped-def]
+                       height_m: float = BODY_HEIGHT_M) -> NDArray[np.float64]:
+    """``T_world_body`` of a body at (north, east) heading ``yaw_rad``, levelled on the terrain slope
+    (roll and pitch from the terrain 0.5 m ahead, behind and to each side), ``height_m`` above it."""
+    n, e = north_m, east_m
+    fwd = np.array([math.cos(yaw_rad), math.sin(yaw_rad)])
+    lat = np.array([-math.sin(yaw_rad), math.cos(yaw_rad)])
+    d_f = world.terrain_down_m(n + 0.5 * fwd[0], e + 0.5 * fwd[1])
+    d_b = world.terrain_down_m(n - 0.5 * fwd[0], e - 0.5 * fwd[1])
+    d_r = world.terrain_down_m(n + 0.5 * lat[0], e + 0.5 * lat[1])
+    d_l = world.terrain_down_m(n - 0.5 * lat[0], e - 0.5 * lat[1])
+    pitch = math.atan2(d_b - d_f, 1.0)  # uphill (down decreasing ahead) = nose up
+    roll = math.atan2(d_r - d_l, 1.0)
+    R = R_from_euler(roll, pitch, yaw_rad)
+    d = world.terrain_down_m(n, e)
+    return make_T(R, np.array([n, e, d]) + R @ np.array([0.0, 0.0, -height_m]))
+
+
 def rover_poses(world, cam: CameraModel, n_frames: int, start_offset_m: float = 0.0) -> list[Pose]:  # type: ignore[no-untyped-def]
     """Poses along the world's reference path at SPEED_M_S, body levelled on the terrain slope."""
     _, path = world.shortest_path()
@@ -84,18 +112,7 @@ def rover_poses(world, cam: CameraModel, n_frames: int, start_offset_m: float = 
         e = float(np.interp(s, s_cum, path[:, 1]))
         n2 = float(np.interp(s + 1.0, s_cum, path[:, 0]))
         e2 = float(np.interp(s + 1.0, s_cum, path[:, 1]))
-        yaw = math.atan2(e2 - e, n2 - n)
-        fwd = np.array([math.cos(yaw), math.sin(yaw)])
-        lat = np.array([-math.sin(yaw), math.cos(yaw)])
-        d_f = world.terrain_down_m(n + 0.5 * fwd[0], e + 0.5 * fwd[1])
-        d_b = world.terrain_down_m(n - 0.5 * fwd[0], e - 0.5 * fwd[1])
-        d_r = world.terrain_down_m(n + 0.5 * lat[0], e + 0.5 * lat[1])
-        d_l = world.terrain_down_m(n - 0.5 * lat[0], e - 0.5 * lat[1])
-        pitch = math.atan2(d_b - d_f, 1.0)  # uphill (down decreasing ahead) = nose up
-        roll = math.atan2(d_r - d_l, 1.0)
-        R = R_from_euler(roll, pitch, yaw)
-        d = world.terrain_down_m(n, e)
-        T_wb = make_T(R, np.array([n, e, d]) + R @ np.array([0.0, 0.0, -BODY_HEIGHT_M]))
+        T_wb = levelled_body_pose(world, n, e, math.atan2(e2 - e, n2 - n))
         out.append(Pose(T_wb, T_wb @ T_body_cam))
     return out
 
@@ -179,9 +196,11 @@ def truth_local_range(truth_m: NDArray, radius_px: int = 9) -> tuple[NDArray, ND
 
 
 def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corruption: float | None,
-                 corrupt_from: int, warmup: int, stats: dict) -> None:
+                 corrupt_from: int, warmup: int, stats: dict, model=None,  # type: ignore[no-untyped-def]
+                 camera_wh: tuple[int, int] = (640, 480)) -> None:
+    """One sequence; ``model`` (an OnnxDepthModel) runs on the rendered image, else the emulator on the truth."""
     world = generate_world(scenario, "medium", seed)
-    cam = CameraModel()
+    cam = CameraModel(width=camera_wh[0], height=camera_wh[1])
     K = cam.intrinsics()
     rend = Renderer(world, K)
     emu = DepthNetworkEmulator(seed=seed)
@@ -201,7 +220,10 @@ def run_sequence(scenario: str, seed: int, n_frames: int, cfg: DepthConfig, corr
     for k, pose in enumerate(poses):
         stamp = k / FPS_HZ
         ro = rend.render(pose.T_world_cam, rng=rng)
-        rel = RelativeDepth(stamp, emu.process(ro.depth_m), "emulator")
+        rel = model.predict(ro.bgr, stamp) if model is not None else \
+            RelativeDepth(stamp, emu.process(ro.depth_m), "emulator")
+        if suite == "clean" and k >= warmup:
+            stats["clean"]["aligned"].append(aligned_errors(rel.inv_depth, ro.depth_m, cfg.max_range_m))
         factor = corruption if (corruption is not None and k >= corrupt_from) else 1.0
         pts = vio_like_points(ro.bgr, ro.depth_m, rng, stamp, factor)
         vio_d = ekf_d = None
@@ -277,37 +299,30 @@ def time_stages(cfg: DepthConfig, n_frames: int = 5, repeats: int = 20) -> dict[
     return out
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="companion bench depth", description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=40, help="frames per sequence (10 Hz)")
-    ap.add_argument("--seeds", type=int, default=2, help="worlds per scenario")
-    ap.add_argument("--scenarios", default="forest,meadow")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.ERROR)
-    cv2.setNumThreads(1)
-    cfg = DepthConfig()
+def run_backend(args: argparse.Namespace, cfg: DepthConfig, model, camera_wh: tuple[int, int]) -> dict:  # type: ignore[no-untyped-def]
+    """Every clean and corrupted sequence with one backend (``model`` None: the emulator); the figures."""
     warmup = 5
-    stats: dict = {"clean": {"errors": [], "verdicts": []}, "corrupt": {"verdicts": [], "frames": 0, "healthy": 0,
-                   "false_accept": 0, "bad_scale_frames": 0}, "stage_ms": [], "by_filter": {},
-                   "phantom": {}}
-    t0 = time.perf_counter()
+    stats: dict = {"clean": {"errors": [], "verdicts": [], "aligned": []},
+                   "corrupt": {"verdicts": [], "frames": 0, "healthy": 0, "false_accept": 0, "bad_scale_frames": 0},
+                   "stage_ms": [], "by_filter": {}, "phantom": {}}
     scen = [s for s in args.scenarios.split(",") if s]
     for sc in scen:
         for seed in range(args.seeds):
-            run_sequence(sc, seed, args.frames, cfg, None, 0, warmup, stats)
+            run_sequence(sc, seed, args.frames, cfg, None, 0, warmup, stats, model, camera_wh)
             # corruption suite: a VIO scale failure mid-run (x1.5, x0.65) and one from the start (x1.3)
             for factor, start in ((1.5, args.frames // 3), (0.65, args.frames // 3), (1.3, 0)):
-                run_sequence(sc, seed, args.frames, cfg, factor, start, 0 if start == 0 else warmup, stats)
-    stage = time_stages(cfg)
+                run_sequence(sc, seed, args.frames, cfg, factor, start, 0 if start == 0 else warmup, stats, model,
+                             camera_wh)
     errs = stats["clean"]["errors"]
+    aligned = stats["clean"]["aligned"]
     ph = stats["phantom"]
 
     def med(key: str) -> float:
         return round(statistics.median(e[key] for e in errs), 4) if errs else math.nan
 
-    def mean(key: str) -> float:
-        return round(statistics.fmean(e[key] for e in errs), 4) if errs else math.nan
+    def mean(key: str, of: list | None = None) -> float:
+        of = errs if of is None else of
+        return round(statistics.fmean(e[key] for e in of), 4) if of else math.nan
 
     stage_seq = {k: round(statistics.median(s[k] for s in stats["stage_ms"]), 3) for k in stats["stage_ms"][0]} \
         if stats["stage_ms"] else {}
@@ -317,8 +332,11 @@ def main(argv: list[str]) -> int:
     def removed(suffix: str) -> float:
         m, u = ph.get("masked" + suffix, 0), ph.get("unmasked" + suffix, 0)
         return round(100.0 * (1.0 - m / u), 1) if u else math.nan
-    result = {
-        "sequences": len(scen) * args.seeds, "frames_per_sequence": args.frames, "resolution": "640x480",
+    return {
+        "backend": "emulator" if model is None else f"onnx:{model.path.name}",
+        "sequences": len(scen) * args.seeds, "frames_per_sequence": args.frames,
+        "resolution": f"{camera_wh[0]}x{camera_wh[1]}",
+        "aligned_abs_rel": mean("abs_rel", aligned), "aligned_delta1": mean("delta1", aligned),
         "abs_rel": mean("abs_rel"), "abs_rel_median": med("abs_rel"), "delta1": mean("delta1"),
         "rmse_m": mean("rmse_m"), "scale_error_pct": med("scale_error_pct"),
         "valid_fraction": mean("valid_fraction"),
@@ -339,10 +357,86 @@ def main(argv: list[str]) -> int:
         "corrupted_frames_bad_scale": stats["corrupt"]["bad_scale_frames"],
         "corrupted_frames_healthy": stats["corrupt"]["healthy"],
         "clean_verdicts": {v.value: verdicts.count(v.value) for v in Verdict},
-        "stage_ms": stage,
         "stage_ms_during_sequences": stage_seq,
-        "wall_s": round(time.perf_counter() - t0, 1),
     }
+
+
+# Middlebury 2014 "Motorcycle" as scikit-image ships it (the full pair down-sampled by 4): the published
+# calibration (cam0 f = 3979.911 px, doffs = 124.343 px, baseline 193.001 mm) scaled by 1/4, the
+# baseline unchanged: z = baseline * f / (disparity + doffs)
+MIDDLEBURY_F_PX = 3979.911 / 4
+MIDDLEBURY_DOFFS_PX = 124.343 / 4
+MIDDLEBURY_BASELINE_M = 0.193001
+MIDDLEBURY_CXY_PX = (311.193, 254.877)
+
+
+def middlebury_motorcycle() -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+    """The left image (RGB uint8 ``[500, 741, 3]``) and its true z-depth [m] (NaN where unknown).
+    ImportError without scikit-image."""
+    from skimage import data as skimage_data
+
+    left, _, disp = skimage_data.stereo_motorcycle()
+    z = MIDDLEBURY_BASELINE_M * MIDDLEBURY_F_PX / (disp.astype(np.float64) + MIDDLEBURY_DOFFS_PX)
+    z[~np.isfinite(disp)] = np.nan
+    return left, z
+
+
+def middlebury_figures(model) -> dict:  # type: ignore[no-untyped-def]
+    """The network's AbsRel / delta1 after affine alignment on the Middlebury image (no bound: a
+    real indoor scene, far outside the simulated worlds it was trained on)."""
+    try:
+        left, z = middlebury_motorcycle()
+    except ImportError:
+        return {"skipped": "scikit-image is not installed (it ships the Middlebury image)"}
+    inv = model.predict(cv2.cvtColor(left, cv2.COLOR_RGB2BGR), 0.0).inv_depth
+    e = aligned_errors(inv, z, max_depth_m=100.0)
+    return {"aligned_abs_rel": round(e["abs_rel"], 4), "aligned_delta1": round(e["delta1"], 4)}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="companion bench depth", description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40, help="frames per sequence (10 Hz)")
+    ap.add_argument("--seeds", type=int, default=2, help="worlds per scenario")
+    ap.add_argument("--scenarios", default="forest,meadow")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--backend", choices=("emulator", "onnx"), default="emulator",
+                    help="relative depth from the emulator, or from the depth network (with the emulator side by side)")
+    ap.add_argument("--model", default="shipped", help="onnx: an ONNX file, or 'shipped' (the packaged model)")
+    ap.add_argument("--resolution", default="640x480", help="camera WIDTHxHEIGHT")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.ERROR)
+    cv2.setNumThreads(1)
+    cfg = DepthConfig()
+    try:
+        w, h = (int(v) for v in args.resolution.lower().split("x"))
+        if w < 64 or h < 48:
+            raise ValueError
+    except ValueError:
+        print(f"companion bench depth: --resolution must be WIDTHxHEIGHT (at least 64x48), got {args.resolution!r}",
+              file=sys.stderr)
+        return 2
+    model = None
+    if args.backend == "onnx":
+        from companion.errors import CompanionError
+        from companion.io.onnx_model import load_depth_model
+
+        try:  # the daemon's loader, one thread as on the benchmark's other stages
+            cfg.model = replace(cfg.model, providers=("CPU",), intra_op_threads=1)
+            model = load_depth_model(cfg, None if args.model == "shipped" else args.model)
+        except CompanionError as e:
+            print(f"companion bench depth: {e}", file=sys.stderr)
+            return 2
+    t0 = time.perf_counter()
+    result = run_backend(args, cfg, model, (w, h))
+    if model is not None:
+        emu = run_backend(args, cfg, None, (w, h))
+        keys = ("aligned_abs_rel", "aligned_delta1", "abs_rel", "delta1", "rmse_m", "scale_error_pct",
+                "valid_fraction", "phantom_rate_masked", "phantom_rate_masked_within_6m", "check_false_accept",
+                "corrupted_frames_healthy")
+        result["side_by_side"] = {"onnx": {k: result[k] for k in keys}, "emulator": {k: emu[k] for k in keys}}
+        result["middlebury"] = middlebury_figures(model)
+    result["stage_ms"] = time_stages(cfg)
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
     if args.json:
         print(json.dumps(result))
     else:

@@ -75,8 +75,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--scenario", default="forest")
     ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="medium")
     ap.add_argument("--seeds", default="1-10")
-    ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
-                    help="emulator = the real pipeline on the depth-network emulator; oracle = true depth (upper bound)")
+    ap.add_argument("--depth", choices=("emulator", "oracle", "onnx"), default="emulator",
+                    help="emulator = the real pipeline on the depth-network emulator; oracle = true depth (upper bound); "
+                         "onnx = the real pipeline on the daemon's depth network (the shipped model)")
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf")
     ap.add_argument("--no-edge-mask", action="store_true")
     ap.add_argument("--no-smoothing", action="store_true")

@@ -1,7 +1,8 @@
 """A whole simulated mission, judged from the truth: ``companion sim`` / ``python -m sitl mission``.
 
 This process hosts the simulated vehicle (MAVLink on loopback TCP), the world and the camera
-(rendering from the vehicle's true pose, with the depth-network emulator's output attached), and a
+(rendering from the vehicle's true pose, with the depth-network emulator's output attached unless the
+daemon runs its own network, ``depth: onnx``), and a
 truth judge. The daemon runs as a *separate process* (``companion run``) that sees only what a real
 vehicle would give it: MAVLink telemetry and camera frames. The harness gives it a goal in local
 NED metres from the EKF origin, exactly as an operator would, and judges the run from the truth:
@@ -40,6 +41,7 @@ from numpy.typing import NDArray
 
 from companion.app import T_body_cam_from_config
 from companion.config import Config, from_dict, to_dict
+from companion.errors import ConfigError
 from companion.geometry import make_T
 from companion.types import CameraIntrinsics
 from companion.vio.config import vio_config_for
@@ -58,7 +60,9 @@ class MissionSpec:
     scenario: str = "forest"
     difficulty: str = "medium"
     seed: int = 1
-    depth: str = "emulator"  # emulator | oracle
+    # emulator | oracle | onnx (the daemon runs its depth network on the rendered image: the shipped
+    # model unless depth.model_path is set; the frames then carry no emulator output)
+    depth: str = "emulator"
     metric: str = "ekf"  # ekf | vio: the daemon's sparse metric points
     # None: per vehicle. Rover scale_only: its sparse points lie within a few metres; scale_shift
     # (with the fit holding a shift it cannot pin) measured better depth beyond 8 m on rendered drives
@@ -316,6 +320,8 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     from sitl.vehicle.simulator import Simulator, SimulatorConfig
     from sitl.world import generate_world
 
+    if spec.depth == "onnx" and any("emulator_jump" in f for f in spec.faults):
+        raise ConfigError("an emulator_jump fault needs depth 'emulator': with 'onnx' the frames carry no emulator")
     report_dir.mkdir(parents=True, exist_ok=True)
     world = generate_world(spec.scenario, spec.difficulty, spec.seed)
     if spec.max_goal_distance_m is not None:
@@ -354,7 +360,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     server.start()
     camera = CameraSensor(
         OffsetRenderer(Renderer(world, K), T_world_sim), K, T_body_cam_from_config(cfg0), server,
-        rate_hz=spec.camera_hz, emulator=DepthNetworkEmulator(seed=spec.seed),
+        rate_hz=spec.camera_hz, emulator=None if spec.depth == "onnx" else DepthNetworkEmulator(seed=spec.seed),
         attach_oracle=spec.depth == "oracle", seed=spec.seed,
     )
     judge = TruthJudge(world, world.vehicle_radius_m, spec.goal_radius_m, three_d=spec.vehicle == "copter")
@@ -446,8 +452,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
                 dist = math.hypot(world.goal_ne_m[0] - pos[0], world.goal_ne_m[1] - pos[1])
                 print(f"[{elapsed:6.1f} s] {spec.vehicle} at N {pos[0]:6.1f} E {pos[1]:6.1f}, "
                       f"{dist:5.1f} m to goal, collisions {judge.collisions}", flush=True)
-                a, b = camera.emulator.affine
-                log.info("truth: emulator inverse-depth affine 1/z = %.4f rel %+.4f", 1.0 / a, -b / a)
+                if camera.emulator is not None:
+                    a, b = camera.emulator.affine
+                    log.info("truth: emulator inverse-depth affine 1/z = %.4f rel %+.4f", 1.0 / a, -b / a)
             if collided:
                 outcome = "collision"
                 break
@@ -613,8 +620,9 @@ def build_parser() -> argparse.ArgumentParser:
     # benchmark's target (companion bench nav), where it succeeds in a minority of seeds so far
     ap.add_argument("--difficulty", choices=("easy", "medium", "hard"), default="easy")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--depth", choices=("emulator", "oracle"), default="emulator",
-                    help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound)")
+    ap.add_argument("--depth", choices=("emulator", "oracle", "onnx"), default="emulator",
+                    help="emulator: the depth-network emulator + scale recovery; oracle: true depth (upper bound); "
+                         "onnx: the daemon's depth network (the shipped model) on the rendered image + scale recovery")
     ap.add_argument("--metric", choices=("ekf", "vio"), default="ekf", help="source of the sparse metric points")
     ap.add_argument("--send-odometry", action="store_true",
                     help="the daemon sends its VIO to the vehicle as ODOMETRY (with --metric vio); kept in odometry.npy")

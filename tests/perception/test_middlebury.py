@@ -1,8 +1,7 @@
 """Real imagery: Middlebury 2014 "Motorcycle" (shipped in scikit-image) with ground-truth disparity.
 
 scikit-image's copy is the full pair down-sampled by 4 (its docstring), so the published calibration
-(cam0 f = 3979.911 px, doffs = 124.343 px, baseline 193.001 mm) scales to f = 994.978 px and
-doffs = 31.086 px, with the baseline unchanged: z = baseline * f / (disparity + doffs).
+scales by 1/4 (:func:`sitl.harness.bench_depth.middlebury_motorcycle`): z = baseline * f / (disparity + doffs).
 """
 
 from __future__ import annotations
@@ -11,23 +10,20 @@ import cv2
 import numpy as np
 import pytest
 
-skimage_data = pytest.importorskip("skimage.data", reason="scikit-image (test extra) provides the Middlebury pair")
+pytest.importorskip("skimage.data", reason="scikit-image (test extra) provides the Middlebury pair")
 
 from companion.perception.config import DepthConfig  # noqa: E402
 from companion.perception.pipeline import MetricDepthEstimator  # noqa: E402
 from companion.types import CameraIntrinsics, RelativeDepth, SparsePoints  # noqa: E402
+from sitl.harness.bench_depth import MIDDLEBURY_CXY_PX, MIDDLEBURY_F_PX, middlebury_motorcycle  # noqa: E402
 
-F_PX = 3979.911 / 4
-DOFFS_PX = 124.343 / 4
-BASELINE_M = 0.193001
-CX, CY = 311.193, 254.877
+F_PX = MIDDLEBURY_F_PX
+CX, CY = MIDDLEBURY_CXY_PX
 
 
 def true_depth() -> tuple[np.ndarray, np.ndarray]:
-    left, _, disp = skimage_data.stereo_motorcycle()
-    assert disp.shape == left.shape[:2] == (500, 741)
-    z = BASELINE_M * F_PX / (disp.astype(np.float64) + DOFFS_PX)
-    z[~np.isfinite(disp)] = np.nan
+    left, z = middlebury_motorcycle()
+    assert z.shape == left.shape[:2] == (500, 741)
     return left, z
 
 
