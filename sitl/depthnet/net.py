@@ -11,10 +11,11 @@ export's contract (``companion/perception/EXPORT.md``).
 
 Loss, per image, on inverse depth (MiDaS, Ranftl et al. 2020):
 
-- scale-and-shift-invariant L1: the prediction is aligned to the target by the least-squares
-  (scale, shift), the mean absolute residual is divided by the target's mean absolute deviation;
+- scale-and-shift-invariant L1: prediction and target each normalised by their median and mean
+  absolute deviation, the mean absolute difference (a least-squares alignment instead lets the
+  network learn depth instead of inverse depth with a negative scale, and one training run did);
 - multi-scale gradient matching of that residual (4 scales, strides 1, 2, 4, 8);
-- scale-only L1 (the prediction aligned by a scale alone): the rover's scale fit assumes no shift
+- scale-only L1 (the prediction aligned by a positive scale alone): the rover's scale fit assumes no shift
   (``depth.fit.mode: scale_only``), so the network is pushed to keep sky at 0 and the shift small;
 - a weak absolute term towards ``10 / z`` (the emulator's magnitude), so the frame-to-frame scale
   the daemon's filter tracks stays near one value.
@@ -71,32 +72,27 @@ class DepthNet(nn.Module):
         return out[:, 0]
 
 
-def _align_scale_shift(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Least-squares ``(s, t)`` per image with ``s * pred + t ~ target``; inputs ``[N, P]``."""
-    n = pred.shape[1]
-    sp, st = pred.sum(1), target.sum(1)
-    spp, spt = (pred * pred).sum(1), (pred * target).sum(1)
-    det = n * spp - sp * sp
-    det = torch.where(det.abs() < 1e-8, torch.full_like(det, 1e-8), det)
-    s = (n * spt - sp * st) / det
-    t = (st - s * sp) / n
-    return s, t
+def _normalise(x: torch.Tensor) -> torch.Tensor:
+    """Per image ``(x - median) / mean |x - median|`` for ``[N, P]``: MiDaS's scale-and-shift
+    normalisation. Its scale is positive, so unlike a least-squares alignment it keeps the sign: a
+    network predicting depth instead of inverse depth is not aligned away."""
+    med = x.median(dim=1, keepdim=True).values
+    return (x - med) / (x - med).abs().mean(dim=1, keepdim=True).clamp_min(1e-6)
 
 
 def depth_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts for predictions and targets ``[N, H, W]`` (target: ``10 / z``, sky 0)."""
     N = pred.shape[0]
     p, g = pred.reshape(N, -1), target.reshape(N, -1)
-    mad = (g - g.mean(1, keepdim=True)).abs().mean(1).clamp_min(1e-3)  # per-image target spread
-    s, t = _align_scale_shift(p, g)
-    res = (s[:, None] * p + t[:, None] - g) / mad[:, None]
+    res = _normalise(p) - _normalise(g)
     l_ssi = res.abs().mean()
     r = res.reshape(pred.shape)
     l_grad = pred.new_zeros(())
     for k in (1, 2, 4, 8):
         rk = r[:, ::k, ::k]
         l_grad = l_grad + (rk[:, :, 1:] - rk[:, :, :-1]).abs().mean() + (rk[:, 1:, :] - rk[:, :-1, :]).abs().mean()
-    s0 = (p * g).sum(1) / (p * p).sum(1).clamp_min(1e-8)
+    mad = (g - g.median(dim=1, keepdim=True).values).abs().mean(1).clamp_min(1e-3)  # target spread per image
+    s0 = ((p * g).sum(1) / (p * p).sum(1).clamp_min(1e-8)).clamp_min(0.0)  # a positive scale alone
     l_so = ((s0[:, None] * p - g).abs().mean(1) / mad).mean()
     l_abs = ((p - g).abs().mean(1) / mad).mean()
     total = l_ssi + W_GRAD * l_grad + W_SCALE_ONLY * l_so + W_ABSOLUTE * l_abs
