@@ -46,7 +46,7 @@ camera:
 
 depth:
   backend: onnx
-  model_path: /var/lib/companion/models/dav2_small_308x406.onnx  # MUST: the exported network (companion/perception/EXPORT.md)
+  model_path: /var/lib/companion/models/dav2_small_308x406.onnx  # MUST: the exported network (companion/perception/EXPORT.md); empty = the shipped model, trained on simulated worlds only
   model:
     input_hw: [308, 406]       # the network input the file was exported for: height, width [px], multiples of 14
     providers: [TensorRT, CUDA, CPU]  # onnxruntime providers, tried in this order

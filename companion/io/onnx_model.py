@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ModelError
-from companion.perception.model import check_input_hw, postprocess, preprocess
+from companion.perception.model import SHIPPED_MODEL_PATH, check_input_hw, postprocess, preprocess
 from companion.types import RelativeDepth
 
 log = logging.getLogger(__name__)
@@ -170,10 +170,16 @@ def _looks_like_bad_file(e: Exception) -> bool:
 
 
 def load_depth_model(cfg: Any, path: str | Path | None = None) -> OnnxDepthModel:
-    """Build an :class:`OnnxDepthModel` from a :class:`companion.perception.config.DepthConfig`."""
+    """Build an :class:`OnnxDepthModel` from a :class:`companion.perception.config.DepthConfig`.
+
+    ``path`` (else ``depth.model_path``) wins; when both are empty, the model shipped in the package
+    (:data:`companion.perception.model.SHIPPED_MODEL_PATH`)."""
     p = path if path is not None else cfg.model_path
     if not p:
-        raise ModelError("depth.model_path is empty; set it to the exported Depth Anything V2 ONNX file")
+        p = SHIPPED_MODEL_PATH
+        if not p.is_file():
+            raise ModelError(f"depth.model_path is empty and the shipped depth model {p.name} is missing from "
+                             "this installation; set depth.model_path to an exported ONNX file (EXPORT.md)")
     m = cfg.model
     return OnnxDepthModel(p, tuple(m.input_hw), m.providers, m.intra_op_threads, m.inter_op_threads,
                           m.min_finite_fraction)

@@ -1,6 +1,6 @@
-"""``companion bench depth-model``: latency of the ONNX depth runner on a Depth Anything V2 Small-shaped net.
+"""``companion bench depth-model``: latency of the ONNX depth runner on a depth network.
 
-The network is Depth Anything V2 Small's architecture (DINOv2 ViT-S/14 encoder + DPT head, about
+``--model dav2-small-random`` (the default): the network is Depth Anything V2 Small's architecture (DINOv2 ViT-S/14 encoder + DPT head, about
 24.8 M parameters) built from its configuration with random weights, so no checkpoint download is
 needed and the figure is the real compute cost; the accuracy of random weights is irrelevant here.
 It is exported to ONNX once per input size into a cache directory and then timed through the
@@ -8,6 +8,10 @@ project's own runner (:class:`companion.io.onnx_model.OnnxDepthModel`), pre- and
 included, on a 640x480 camera frame.
 
 Needs the optional ``bench`` extra (torch + transformers) for the one-off export only.
+
+``--model shipped``: the small network shipped in the package (``models/MODEL_CARD.md``) at its fixed
+input size; ``--model PATH``: any contract-conforming ONNX file (``--input`` must then be its size).
+``--threads 1,2`` times each thread count in turn (``by_threads``).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.errors import CompanionError
-from companion.perception.model import parse_hw
+from companion.perception.model import SHIPPED_MODEL_HW, SHIPPED_MODEL_PATH, parse_hw
 
 log = logging.getLogger(__name__)
 
@@ -112,63 +116,96 @@ def main(argv: list[str]) -> int:
                     help="network input HEIGHTxWIDTH, multiples of 14 (repeatable; default 308x406)")
     ap.add_argument("--runs", type=int, default=10, help="timed runs per size (median reported)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed runs first")
-    ap.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (0 = its default)")
+    ap.add_argument("--threads", default="0",
+                    help="onnxruntime intra-op threads, comma-separated to time several (0 = its default)")
+    ap.add_argument("--model", default="dav2-small-random",
+                    help="dav2-small-random (random weights, for timing), shipped (the packaged network) or an ONNX file")
     ap.add_argument("--providers", default="TensorRT,CUDA,CPU", help="execution providers in order of preference")
     ap.add_argument("--camera", default="480x640", help="camera frame HEIGHTxWIDTH fed to the runner")
     ap.add_argument("--cache-dir", type=Path, default=None, help="where the exported ONNX files are kept")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     try:
-        sizes = [parse_hw(s) for s in (args.input or ["308x406"])]
+        default_hw = f"{SHIPPED_MODEL_HW[0]}x{SHIPPED_MODEL_HW[1]}" if args.model == "shipped" else "308x406"
+        sizes = [parse_hw(s) for s in (args.input or [default_hw])]
         ch, cw = (int(v) for v in args.camera.lower().split("x"))
+        threads = [int(t) for t in args.threads.split(",") if t.strip()]
+        if not threads or min(threads) < 0:
+            raise ValueError(f"--threads must be non-negative integers, got {args.threads!r}")
+        if args.model != "dav2-small-random":
+            path = SHIPPED_MODEL_PATH if args.model == "shipped" else Path(args.model)
+            if not path.is_file():
+                raise ValueError(f"--model: no such ONNX file: {path}")
     except (CompanionError, ValueError) as e:
         print(f"companion bench depth-model: {e}", file=sys.stderr)
         return 2
     from companion.io.onnx_model import OnnxDepthModel
+    from companion.perception.model import preprocess
 
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (ch, cw, 3), dtype=np.uint8)
-    result: dict = {"model": "depth-anything-v2-small architecture, random weights", "camera_hw": [ch, cw],
-                    "runs": args.runs, "threads": args.threads, "latency_ms": {}, "network_ms": {}}
+    names = {"dav2-small-random": "depth-anything-v2-small architecture, random weights",
+             "shipped": f"shipped {SHIPPED_MODEL_PATH.name}"}
+    result: dict = {"model": names.get(args.model, str(args.model)), "camera_hw": [ch, cw],
+                    "runs": args.runs, "threads": threads[0], "latency_ms": {}, "network_ms": {}, "by_threads": {}}
     n_params = None
     for hw in sizes:
         key = f"{hw[0]}x{hw[1]}"
-        try:
-            path, n_params = cached_dav2_small(hw, args.cache_dir, quiet=args.json)
-        except CompanionError as e:
-            print(e, file=sys.stderr)
-            return 2
-        try:
-            m = OnnxDepthModel(path, hw, args.providers.split(","), intra_op_threads=args.threads)
-        except CompanionError as e:
-            print(f"companion bench depth-model: {e}", file=sys.stderr)
-            return 1
-        result["provider"] = m.provider
-        for _ in range(max(0, args.warmup)):
-            m.predict(frame, 0.0)
-        lat, net = [], []
-        from companion.perception.model import preprocess
-
-        for _ in range(max(1, args.runs)):
-            t0 = time.perf_counter()
-            m.predict(frame, 0.0)
-            lat.append((time.perf_counter() - t0) * 1e3)
-            x = preprocess(frame, hw)
-            t1 = time.perf_counter()
-            m.run(x)
-            net.append((time.perf_counter() - t1) * 1e3)
-        result["latency_ms"][key] = round(statistics.median(lat), 2)
-        result["network_ms"][key] = round(statistics.median(net), 2)
+        if args.model == "dav2-small-random":
+            try:
+                path, n_params = cached_dav2_small(hw, args.cache_dir, quiet=args.json)
+            except CompanionError as e:
+                print(e, file=sys.stderr)
+                return 2
+        for nt in threads:
+            try:
+                m = OnnxDepthModel(path, hw, args.providers.split(","), intra_op_threads=nt)
+            except CompanionError as e:
+                print(f"companion bench depth-model: {e}", file=sys.stderr)
+                return 1
+            if n_params is None:
+                n_params = onnx_parameter_count(path)
+            result["provider"] = m.provider
+            for _ in range(max(0, args.warmup)):
+                m.predict(frame, 0.0)
+            lat, net = [], []
+            for _ in range(max(1, args.runs)):
+                t0 = time.perf_counter()
+                m.predict(frame, 0.0)
+                lat.append((time.perf_counter() - t0) * 1e3)
+                x = preprocess(frame, hw)
+                t1 = time.perf_counter()
+                m.run(x)
+                net.append((time.perf_counter() - t1) * 1e3)
+            by = result["by_threads"].setdefault(str(nt), {"latency_ms": {}, "network_ms": {}})
+            by["latency_ms"][key] = round(statistics.median(lat), 2)
+            by["network_ms"][key] = round(statistics.median(net), 2)
+        first = result["by_threads"][str(threads[0])]
+        result["latency_ms"][key] = first["latency_ms"][key]
+        result["network_ms"][key] = first["network_ms"][key]
     result["params"] = n_params
     result["params_m"] = round(n_params / 1e6, 2) if n_params else None
+    result["model_bytes"] = path.stat().st_size
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{result['model']}: {result['params_m']} M parameters, provider {result.get('provider')}")
-        for key, ms in result["latency_ms"].items():
-            print(f"  input {key}: {ms:.1f} ms per frame (network {result['network_ms'][key]:.1f} ms), "
-                  f"median of {args.runs}")
+        for nt, by in result["by_threads"].items():
+            for key, ms in by["latency_ms"].items():
+                print(f"  input {key}, {nt} thread(s): {ms:.1f} ms per frame (network {by['network_ms'][key]:.1f} ms), "
+                      f"median of {args.runs}")
     return 0
+
+
+def onnx_parameter_count(path: Path) -> int | None:
+    """Number of weights stored in an ONNX file (its initializers); None without the onnx package."""
+    try:
+        import onnx
+        from onnx import numpy_helper
+    except ImportError:
+        return None
+    model = onnx.load(str(path))
+    return int(sum(numpy_helper.to_array(t).size for t in model.graph.initializer))
 
 
 if __name__ == "__main__":

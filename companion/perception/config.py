@@ -8,7 +8,10 @@ from typing import Literal
 
 @dataclass
 class ModelConfig:
-    input_hw: tuple[int, int] = (308, 406)  # network input height, width [px]; multiples of 14 (ViT patch)
+    # network input height, width [px]; multiples of 14 (ViT patch). The default is the shipped
+    # model's fixed size (companion/perception/models/MODEL_CARD.md); a Depth Anything V2 export
+    # sets its own (EXPORT.md)
+    input_hw: tuple[int, int] = (238, 322)
     providers: tuple[str, ...] = ("TensorRT", "CUDA", "CPU")  # execution providers, tried in this order
     intra_op_threads: int = 0  # onnxruntime threads inside one operator (0 = onnxruntime's default)
     inter_op_threads: int = 1  # onnxruntime threads across operators
@@ -134,7 +137,9 @@ class ChecksConfig:
 @dataclass
 class DepthConfig:
     backend: Literal["onnx", "emulator", "oracle"] = "onnx"  # onnx: the network; emulator/oracle exist in simulation only (set by `companion sim`)
-    model_path: str = ""  # ONNX file of Depth Anything V2 (backend onnx)
+    # ONNX file of the depth network (backend onnx), e.g. a Depth Anything V2 export (EXPORT.md);
+    # "" = the model shipped in the package, trained on the simulator's worlds only (models/MODEL_CARD.md)
+    model_path: str = ""
     max_range_m: float = 20.0  # depth beyond this is not used [m]
     min_range_m: float = 0.2  # depth nearer than this is not used [m]
     edge_mask: bool = True  # mask depth discontinuities (Sobel + dilation)

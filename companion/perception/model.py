@@ -13,6 +13,8 @@ onnxruntime); this module only shapes arrays:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -20,6 +22,10 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 
 PATCH_PX = 14
+# the depth network shipped in the package (trained on the simulator's worlds: models/MODEL_CARD.md),
+# used when depth.backend is onnx and depth.model_path is empty; its fixed input size [px]
+SHIPPED_MODEL_HW = (238, 322)
+SHIPPED_MODEL_PATH = Path(__file__).resolve().parent / "models" / f"depthnet_{SHIPPED_MODEL_HW[0]}x{SHIPPED_MODEL_HW[1]}.onnx"
 IMAGENET_MEAN_RGB = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD_RGB = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 

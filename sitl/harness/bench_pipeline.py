@@ -333,7 +333,8 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
     stages do with it: the metric odometry (EKF triangulation front end), the depth network
     (``emulator``: the simulator's depth-network emulator output, attached to the frame as the
     simulator's camera does, costing the daemon nothing; ``dav2-small``: a Depth Anything V2
-    Small-shaped network with random weights through onnxruntime on the CPU), scale recovery, the
+    Small-shaped network with random weights through onnxruntime on the CPU; ``shipped``: the
+    network shipped in the package, on the CPU, one thread), scale recovery, the
     scale checks, cloud + ground + map + costmap, the plan and the setpoint. ``latency_ms`` is the
     sum per frame (median, p90); ``setpoints`` counts the timed frames that ended in one. The daemon
     runs the odometry on a stage of its own, concurrently with the network: with a core for each,
@@ -378,8 +379,16 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
         backend = OnnxBackend(model)  # type: ignore[assignment]
         note = (f"Depth Anything V2 Small-shaped network ({n_params / 1e6:.1f} M parameters, random weights), "
                 f"input {model_input_hw[0]}x{model_input_hw[1]}, onnxruntime {model.provider}")
+    elif depth == "shipped":
+        from companion.io.onnx_model import OnnxDepthModel
+        from companion.perception.model import SHIPPED_MODEL_HW, SHIPPED_MODEL_PATH
+
+        model = OnnxDepthModel(SHIPPED_MODEL_PATH, SHIPPED_MODEL_HW, ("CPU",), intra_op_threads=1)
+        backend = OnnxBackend(model)  # type: ignore[assignment]
+        note = (f"the shipped network {SHIPPED_MODEL_PATH.name}, input {SHIPPED_MODEL_HW[0]}x{SHIPPED_MODEL_HW[1]}, "
+                f"onnxruntime {model.provider}, 1 thread")
     else:
-        raise ValueError(f"depth must be 'emulator' or 'dav2-small', got {depth!r}")
+        raise ValueError(f"depth must be 'emulator', 'dav2-small' or 'shipped', got {depth!r}")
     world = generate_world("forest", difficulty, seed)
     cam = CameraModel(width=width, height=height)
     K = cam.intrinsics()
@@ -640,7 +649,7 @@ def main(argv: list[str]) -> int:
     if a.latency_frames > 0:
         from companion.errors import CompanionError
 
-        runs = [("emulator", "emulator", None), ("dav2-small", "dav2-small", None)]
+        runs = [("emulator", "emulator", None), ("dav2-small", "dav2-small", None), ("shipped", "shipped", None)]
         if a.record is not None:
             runs.insert(1, ("emulator+record", "emulator", a.record))
         for name, src, rec_dir in runs:

@@ -5,6 +5,7 @@ import pytest
 from companion.config import Config, from_dict
 from companion.errors import ConfigError
 from companion.perception.config import DepthConfig
+from companion.perception.model import SHIPPED_MODEL_HW
 
 
 def test_nested_sections_load_and_keep_defaults():
@@ -12,7 +13,7 @@ def test_nested_sections_load_and_keep_defaults():
     assert cfg.depth.fit.mode == "scale_only"
     assert cfg.depth.edges.dilate_radius_px == 3
     assert cfg.depth.filter.ema_alpha == 0.2
-    assert cfg.depth.model.input_hw == (308, 406)
+    assert cfg.depth.model.input_hw == SHIPPED_MODEL_HW  # the shipped network's fixed input
 
 
 def test_bad_values_are_named():

@@ -24,5 +24,11 @@ def test_latency_chain_times_every_stage_and_reaches_a_setpoint() -> None:
 
 
 def test_an_unknown_depth_source_is_refused() -> None:
-    with pytest.raises(ValueError, match="dav2-small"):
+    with pytest.raises(ValueError, match="dav2-small.*shipped"):
         measure_latency("midas", frames=1)
+
+
+def test_latency_chain_runs_the_shipped_network() -> None:
+    r = measure_latency("shipped", frames=2, warmup=1, width=160, height=120)
+    assert r["depth"] == "shipped" and "shipped network depthnet_238x322.onnx" in r["note"]
+    assert set(r["stages_ms"]) == set(LATENCY_STAGES)
