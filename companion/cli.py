@@ -27,8 +27,8 @@ SIM_COMMANDS: dict[str, tuple[list[str], str]] = {
 }
 # bench name -> (module with main(argv) or None for simulator benchmarks, help)
 BENCHES: dict[str, tuple[str | None, str]] = {
-    "depth-model": ("companion.perception.bench_model", "latency of the ONNX depth runner on a DAv2-Small-shaped net"),
-    "depth": (None, "metric depth quality on simulated sequences (emulator -> fit -> filter -> mask)"),
+    "depth-model": ("companion.perception.bench_model", "latency of the ONNX depth runner (DAv2-Small-shaped net, or the shipped one)"),
+    "depth": (None, "metric depth quality on simulated sequences (emulator or network -> fit -> filter -> mask)"),
     "vio": (None, "VIO accuracy and cost on simulated rover/copter sequences"),
     "nav": (None, "navigation success / SPL over many simulated missions"),
     "pipeline": (None, "per-stage milliseconds and camera-to-setpoint latency"),

@@ -31,7 +31,6 @@ from sitl.world.generate import DIFFICULTIES, SCENARIOS
 
 log = logging.getLogger(__name__)
 
-CAMERA_HW = (240, 320)  # the missions' camera [px]
 ROVER_CAMERA = CameraModel(width=320, height=240)  # the daemon's default mounting: 0.5 m up, 10 deg down
 COPTER_CAMERA = CameraModel(width=320, height=240, pitch_down_deg=25.0, position_body_m=(0.1, 0.0, 0.05))
 MIN_CLEARANCE_M = 0.4  # no camera nearer than this to any surface [m]
