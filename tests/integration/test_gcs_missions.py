@@ -44,6 +44,23 @@ def _companion_setpoints_after(ctx: GcsContext, t_s: float) -> list[float]:
     return [t for t, _, comp in list(ctx.sim.server.received_setpoints) if comp == 191 and t > t_s]
 
 
+def _start_then_take_over(ctx: GcsContext, c: MavClient, wps: list[tuple[float, float]], guided: int, other: int,
+                          other_name: str, seen: dict[str, float]) -> float:
+    """The operator uploads the waypoints, starts in GUIDED and, once WP 1 is reached, takes over
+    with ``other``; ``seen["stopped_after_s"]``: the companion's last setpoint after that. Returns
+    the autopilot's time of the switch."""
+    assert c.upload(_mission_items(ctx, wps)) == 0
+    ctx.wait_text(lambda t: t.startswith(f"mission: {len(wps)} WP from autopilot"), 60.0 / SPEEDUP)
+    assert c.set_mode(guided) == 0  # the operator starts the mission
+    ctx.wait_text(lambda t: t == f"WP 1/{len(wps)} reached", 90.0 / SPEEDUP)
+    assert c.set_mode(other) == 0  # takes over
+    t_over = ctx.sim.boot_s
+    ctx.wait_text(lambda t: t.startswith(f"{other_name}: override"), 5.0 / SPEEDUP)
+    time.sleep(2.0 / SPEEDUP)  # a stretch in which the companion must stay silent
+    seen["stopped_after_s"] = max(_companion_setpoints_after(ctx, t_over) or [t_over]) - t_over
+    return t_over
+
+
 def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(tmp_path):
     world = _world(14.0)
     wps = path_waypoints(world, [4.0, 8.0, 12.0])
@@ -51,17 +68,9 @@ def test_rover_flies_a_gcs_mission_stops_at_once_on_hold_and_resumes_in_guided(t
 
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
-        assert c.upload(_mission_items(ctx, wps)) == 0
-        ctx.wait_text(lambda t: t.startswith("mission: 3 WP from autopilot"), 60.0 / SPEEDUP)
-        assert c.set_mode(ROVER_GUIDED) == 0  # the operator starts the mission
-        ctx.wait_text(lambda t: t == "WP 1/3 reached", 60.0 / SPEEDUP)
-        assert c.set_mode(ROVER_HOLD) == 0  # takes over
-        t_hold = ctx.sim.boot_s
-        ctx.wait_text(lambda t: t.startswith("HOLD: override"), 5.0 / SPEEDUP)
-        time.sleep(2.0 / SPEEDUP)
+        t_hold = _start_then_take_over(ctx, c, wps, ROVER_GUIDED, ROVER_HOLD, "HOLD", seen)
         late = _companion_setpoints_after(ctx, t_hold + 0.2)
         assert not late, f"{len(late)} setpoints after the override, the last {late[-1] - t_hold:.2f} s after it"
-        seen["stopped_after_s"] = max(_companion_setpoints_after(ctx, t_hold) or [t_hold]) - t_hold
         assert c.set_mode(ROVER_GUIDED) == 0  # hands back
         ctx.wait_text(lambda t: t.startswith("GUIDED: companion flying WP 2/3"), 5.0 / SPEEDUP)
         ctx.wait_text(lambda t: t == "WP 3/3 reached", 90.0 / SPEEDUP)
@@ -97,15 +106,7 @@ def test_copter_flies_a_three_waypoint_gcs_mission_and_loiter_stops_the_companio
 
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
-        assert c.upload(_mission_items(ctx, wps)) == 0
-        ctx.wait_text(lambda t: t.startswith("mission: 3 WP from autopilot"), 60.0 / SPEEDUP)
-        assert c.set_mode(COPTER_GUIDED) == 0
-        ctx.wait_text(lambda t: t == "WP 1/3 reached", 90.0 / SPEEDUP)
-        assert c.set_mode(COPTER_LOITER) == 0
-        t_over = ctx.sim.boot_s
-        ctx.wait_text(lambda t: t.startswith("LOITER: override"), 5.0 / SPEEDUP)
-        time.sleep(2.0 / SPEEDUP)
-        seen["stopped_after_s"] = max(_companion_setpoints_after(ctx, t_over) or [t_over]) - t_over
+        _start_then_take_over(ctx, c, wps, COPTER_GUIDED, COPTER_LOITER, "LOITER", seen)
         assert c.set_mode(COPTER_GUIDED) == 0
         ctx.wait_text(lambda t: t == "WP 3/3 reached", 120.0 / SPEEDUP)
         c.close()
