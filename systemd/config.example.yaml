@@ -88,8 +88,8 @@ depth:
   smoothing: true
   model:
     input_hw:
-    - 308
-    - 406
+    - 238
+    - 322
     providers:
     - TensorRT
     - CUDA
