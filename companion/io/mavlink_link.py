@@ -1021,7 +1021,13 @@ class MavlinkLink:
 
 
 class SetpointStreamer:
-    """Resends the latest setpoint at ``rate_hz`` from its own thread.
+    """Keeps the latest setpoint alive: resent from its own thread whenever nothing was sent for a
+    period (``1 / rate_hz``).
+
+    A target the control loop replaces every period is sent once per update, not again on top: the
+    autopilot hears no duplicates, and a ground station's "fly here" stands at the autopilot as long
+    as possible before the companion's next setpoint replaces it (the companion learns of it only
+    from a POSITION_TARGET_GLOBAL_INT sample inside that window).
 
     A setpoint older than ``max_age_s`` (the producer stalled) is no longer resent, so the
     autopilot's own guided timeout stops a velocity target instead of the companion keeping a
@@ -1036,6 +1042,7 @@ class SetpointStreamer:
         self.max_age_s = max_age_s
         self._lock = threading.Lock()
         self._latest: tuple[float, dict[str, Any]] | None = None
+        self._last_send_s = -math.inf
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="setpoint-streamer", daemon=True)
         self.sent = 0
@@ -1064,6 +1071,7 @@ class SetpointStreamer:
             self._latest = None
 
     def _send(self, kw: dict[str, Any]) -> None:
+        self._last_send_s = clock.now()
         try:
             self.link.send_position_target_local_ned(**kw)
             self.sent += 1
@@ -1071,13 +1079,20 @@ class SetpointStreamer:
             log.warning("setpoint not sent: %s", e)
 
     def _loop(self) -> None:
-        while not clock.wait(self._stop, self.period_s):
+        wait_s = self.period_s
+        while not clock.wait(self._stop, wait_s):
+            wait_s = self.period_s
             with self._lock:
                 latest = self._latest
             if latest is None:
                 continue
             t, kw = latest
-            if clock.now() - t > self.max_age_s:
+            now = clock.now()
+            if now - t > self.max_age_s:
+                continue
+            quiet_s = now - self._last_send_s
+            if quiet_s < self.period_s:
+                wait_s = max(self.period_s - quiet_s, 1e-3)  # the control loop sent lately: wait out the rest
                 continue
             self._send(kw)
 

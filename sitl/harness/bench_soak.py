@@ -32,11 +32,7 @@ def _count(ctx: GcsContext, text: str) -> int:
 def soak_gcs(legs_ne_m: list[tuple[float, float]], minutes: float, leg_timeout_s: float, log: list[dict[str, Any]],
              vehicle: str) -> Any:
     """The ground-station script: fly here to each of ``legs_ne_m`` in turn until ``minutes`` are up."""
-    from pymavlink import mavutil
-
     from sitl.vehicle.testing import MavClient
-
-    M = mavutil.mavlink
 
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
@@ -49,18 +45,19 @@ def soak_gcs(legs_ne_m: list[tuple[float, float]], minutes: float, leg_timeout_s
         k = 0
         while time.monotonic() < end and not ctx.stop.is_set():
             n, e = legs_ne_m[k % len(legs_ne_m)]
-            lat, lon = ctx.lat_lon(n, e)
             before = _count(ctx, "fly-here reached")
             t0 = time.monotonic()
-            c.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 2, 1, 0, 0, 0, 0,
-                                        int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
+            try:
+                clicks = ctx.fly_here(c, n, e)
+            except TimeoutError:
+                clicks = None
             reached = False
             while time.monotonic() - t0 < leg_timeout_s and not ctx.stop.is_set():
                 if _count(ctx, "fly-here reached") > before:
                     reached = True
                     break
                 time.sleep(0.2)
-            log.append({"leg": k, "target_ne_m": [round(n, 2), round(e, 2)], "reached": reached,
+            log.append({"leg": k, "target_ne_m": [round(n, 2), round(e, 2)], "clicks": clicks, "reached": reached,
                         "wall_s": round(time.monotonic() - t0, 1)})
             k += 1
         c.close()
@@ -96,6 +93,7 @@ def run_soak(vehicle: str, minutes: float, out: Path, seed: int = 1, difficulty:
         "vehicle": vehicle, "minutes": minutes, "difficulty": difficulty, "seed": seed,
         "outcome": res["outcome"], "gcs_error": res["gcs_error"], "collisions": res["collisions"],
         "legs_sent": len(legs), "legs_reached": sum(leg["reached"] for leg in legs),
+        "fly_here_first_click_adopted": sum(leg["clicks"] == 1 for leg in legs),
         "leg_wall_s_median": float(np.median([leg["wall_s"] for leg in legs if leg["reached"]])) if any(
             leg["reached"] for leg in legs) else None,
         "rss_mb": res.get("daemon_rss_mb"), "rss_mb_per_hour": _growth_per_hour(resources, 1),

@@ -140,6 +140,30 @@ class GcsContext:
             time.sleep(0.05)
         raise TimeoutError(f"no such STATUSTEXT within {timeout_s} s; heard: {self.texts()[-12:]}")
 
+    def fly_here(self, client: Any, north_m: float, east_m: float, clicks: int = 4, answer_s: float = 1.0) -> int:
+        """A map click's GUIDED "fly here" (MISSION_ITEM_INT, current = 2, as MAVProxy's and Mission
+        Planner's older guided command sends it), clicked again when the companion does not answer
+        within ``answer_s`` (adopted or refused), as an operator would: the companion learns of a
+        fly-here only from a POSITION_TARGET_GLOBAL_INT sample taken before its own next setpoint
+        replaces it at the autopilot (docs/operator.md). Returns the clicks it took."""
+        from pymavlink.dialects.v20 import ardupilotmega as mav
+
+        lat, lon = self.lat_lon(north_m, east_m)
+        answered = ("fly-here adopted", "fly-here refused")
+        for k in range(1, clicks + 1):
+            before = sum(t.startswith(answered) for t in self.texts())
+            client.mav.mission_item_int_send(1, 1, 0, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_NAV_WAYPOINT,
+                                             2, 1, 0, 0, 0, 0, int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
+            ack = client.wait("MISSION_ACK", lambda m: m.target_system == 255, 5.0)
+            if ack.type != mav.MAV_MISSION_ACCEPTED:
+                raise RuntimeError(f"the autopilot refused the fly-here: MISSION_ACK {ack.type}")
+            end = time.monotonic() + answer_s
+            while time.monotonic() < end and not self.stop.is_set():
+                if sum(t.startswith(answered) for t in self.texts()) > before:
+                    return k
+                time.sleep(0.02)
+        raise TimeoutError(f"fly-here not answered after {clicks} clicks; heard: {self.texts()[-12:]}")
+
 
 def path_waypoints(world: Any, distances_m: list[float]) -> list[tuple[float, float]]:
     """Points on the world's shortest path to its goal at these straight-line distances from the

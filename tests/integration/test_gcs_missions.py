@@ -183,6 +183,7 @@ def test_fly_here_mid_mission_is_adopted_reached_around_the_obstacle_between_and
     here = cands[0][1]
 
     wp2 = (wp1[0] - 4.0, wp1[1])
+    clicks: list[int] = []
 
     def gcs(ctx: GcsContext) -> None:
         c = MavClient(f"tcp:127.0.0.1:{ctx.port}")
@@ -190,11 +191,8 @@ def test_fly_here_mid_mission_is_adopted_reached_around_the_obstacle_between_and
         ctx.wait_text(lambda t: t.startswith("mission: 2 WP"), 60.0 / SPEEDUP)
         assert c.set_mode(ROVER_GUIDED) == 0
         ctx.wait_text(lambda t: t == "WP 1/2 reached", 60.0 / SPEEDUP)
-        lat, lon = ctx.lat_lon(*here)  # MAVProxy's `guided LAT LON ALT` / Mission Planner's fly-to-here
-        c.mav.mission_item_int_send(1, 1, 0, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 2, 1, 0, 0, 0, 0,
-                                    int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
-        assert c.wait("MISSION_ACK", lambda m: m.target_system == 255, 5.0).type == 0
-        ctx.wait_text(lambda t: t.startswith("fly-here adopted"), 2.0 / SPEEDUP)
+        clicks.append(ctx.fly_here(c, *here, answer_s=1.0 / SPEEDUP))
+        assert not any(t.startswith("fly-here refused") for t in ctx.texts()), ctx.texts()[-3:]
         ctx.wait_text(lambda t: t == "fly-here reached", 90.0 / SPEEDUP)
         # a detour: the mission resumes at WP 2 once the operator toggles out of GUIDED and back
         ctx.wait_text(lambda t: t == "holding; another mode, then GUIDED, resumes WP 2/2", 2.0 / SPEEDUP)
@@ -209,6 +207,7 @@ def test_fly_here_mid_mission_is_adopted_reached_around_the_obstacle_between_and
                                   gcs=gcs, waypoints_sim_ne_m=[wp1, here, wp2], speedup=SPEEDUP), tmp_path, progress=False)
     assert res["gcs_error"] is None, res["gcs_error"]
     assert res["success"] and res["collisions"] == 0, res["outcome"]
+    print(f"fly-here adopted on click {clicks[0]}")
 
 
 def test_a_fence_excluding_the_shortcut_is_respected_by_the_path(tmp_path):

@@ -38,8 +38,9 @@ def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the
     """The metric points from the visual-inertial estimator instead of EKF triangulation: it
     initialises from the stop-and-go the daemon drives while it waits (at one speed the scale is
     unobservable), and the ODOMETRY it sends the autopilot covers the distances the truth does,
-    within three times the scale 1-sigma its quality field tells the autopilot (0.65 % and 1 % off in
-    two runs, 11.9 % in a fresh clone's whose window said 1-sigma 4.8 %)."""
+    within three times the scale 1-sigma its quality field tells the autopilot and within 20 % (0.65 %
+    and 1 % off in two runs, 11.9 % in a fresh clone's whose window said 1-sigma 4.8 %; a loaded CI
+    machine's said 1-sigma 14 %: a starved estimator solves fewer frames and knows it)."""
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0,
                                   timeout_s=150.0, metric="vio", send_odometry=True), tmp_path, progress=False)
     assert res["success"], res["outcome"]
@@ -61,9 +62,13 @@ def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the
     d_true = np.linalg.norm(p_true - p_true[0], axis=1)
     assert d_true[-1] > 3.0
     # quality falls linearly from 100 at a scale 1-sigma of 0 to 1 at vio.odometry.max_scale_rel_sigma
+    # (quality 50 at most while the scale is not observable: a sigma read from it errs on the large side)
     sigma = (1.0 - float(np.median(odo[:, 4])) / 100.0) * VioConfig().odometry.max_scale_rel_sigma
-    assert sigma < 0.1, sigma
-    assert abs(d_vio[-1] - d_true[-1]) < 3.0 * sigma * d_true[-1], (d_vio[-1], d_true[-1], sigma)
+    err = abs(d_vio[-1] - d_true[-1]) / d_true[-1]
+    print(f"VIO distance {d_vio[-1]:.2f} m, truth {d_true[-1]:.2f} m: {100 * err:.1f} % off, quality says 1-sigma "
+          f"{100 * sigma:.1f} %")
+    assert err < 3.0 * sigma, (d_vio[-1], d_true[-1], sigma)  # consistent with what it tells the autopilot
+    assert err < 0.2, (d_vio[-1], d_true[-1], sigma)  # and metric: no gross scale error whatever it claims
 
 
 def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):

@@ -188,6 +188,29 @@ def test_setpoint_mask_and_streamer_stops_when_stale(peer, link):
         s.stop()
 
 
+def test_streamer_resends_only_into_silence_not_on_top_of_updates(peer, link):
+    """A control loop updating faster than the streamer's period gets no resends on top (the old
+    streamer doubled the traffic and halved the time a GCS's "fly here" stands at the autopilot);
+    once updates stop, the target is kept alive at the period."""
+    def count() -> int:
+        return sum(1 for m in peer.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+
+    s = link.setpoint_streamer(rate_hz=10.0, max_age_s=5.0)
+    try:
+        n0 = count()
+        for k in range(20):  # 20 Hz for 1 s
+            s.update(position_ned_m=(1.0 + 0.01 * k, 0.0, 0.0))
+            threading.Event().wait(0.05)
+        peer.wait_received(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and abs(m.x - 1.19) < 1e-4)
+        threading.Event().wait(0.05)
+        assert count() - n0 <= 22, count() - n0  # the 20 updates, at most a scheduling slip's resend or two
+        n1 = count()
+        threading.Event().wait(1.0)
+        assert 7 <= count() - n1 <= 11, count() - n1  # silence: resent at 10 Hz
+    finally:
+        s.stop()
+
+
 def test_reboot_detected_and_streams_requested_again(peer, link):
     link.wait_streams(10.0)
     link.wait_for(lambda s: s.boot_s is not None and s.boot_s > 50, 5.0)
