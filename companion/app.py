@@ -71,6 +71,7 @@ from companion.stages import (
     map_and_plan,
     perceive,
 )
+from companion.vio.baseline import VioEkfBaseline
 from companion.vio.odometry import OdometryReporter
 from companion.types import (
     Action,
@@ -244,6 +245,7 @@ class Daemon:
         self._last_q: NDArray | None = None
         self._map_jump_seq = 0
         self._odometry_jump_seq = 0
+        self._baseline_jump_seq = 0
         self._stop = threading.Event()
         self.stages: list[Stage] = []
         self.link: Any = None
@@ -422,6 +424,10 @@ class Daemon:
         self.odometry: Any = None
         self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
                              if cfg.vio.odometry.send else None)
+        # the VIO-vs-EKF scale check: the VIO's IMU-borne scale against the EKF's GPS-borne displacement;
+        # not when the autopilot fuses our own ODOMETRY (its displacement would be the VIO's)
+        self.vio_baseline = (VioEkfBaseline(cfg.depth.checks.vio_window_s)
+                             if cfg.vio.source == "vio" and not cfg.vio.odometry.send else None)
         self._imu_queue: deque[Any] = deque(maxlen=10000)
         # posed frames waiting for the odometry (every frame, in order; about 2 s of them at most)
         self._odometry_queue: deque[PosedFrame] = deque(maxlen=ODOMETRY_QUEUE_FRAMES)
@@ -520,6 +526,13 @@ class Daemon:
         vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
                                 ekf_healthy=self.link.state.ekf_ok)
         # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
+        if self.vio_baseline is not None:
+            if self._baseline_jump_seq != self._jump_seq:
+                self._baseline_jump_seq = self._jump_seq
+                self.vio_baseline.clear()
+            T_ekf = self.poses.T_world_body_at(vo.pose.stamp_s) if vo.pose is not None else None
+            if T_ekf is not None:
+                self.vio_baseline.add(vo.pose.stamp_s, vo.pose.position_ned_m, T_ekf[:3, 3], odometry.vio.reset_counter)
         self.out.odometry.put(vo, vo.health.stamp_s)
         self.out.vio.put(vo.health, vo.health.stamp_s)
         self.stats.add_ms("odometry", (clock.now() - t1) * 1e3)
@@ -551,7 +564,8 @@ class Daemon:
         t2 = clock.now()
         cm = self._since_jump(self.out.costmap.get())
         inp = PerceptionInputs(frame, T_wb, rel, points, camera_height_on_ground_m(cfg, st.landed_state), ekf_ok,
-                               self._fresh_rangefinder(st, frame), st.home_ned_m, cm.value if cm is not None else None)
+                               self._fresh_rangefinder(st, frame), st.home_ned_m, cm.value if cm is not None else None,
+                               self.vio_baseline.displacements(frame.stamp_s) if self.vio_baseline is not None else None)
         res = perceive(cfg, self.estimator, inp)
         dm, consensus = res.depth, res.consensus
         self.out.scale.put(consensus, frame.stamp_s)

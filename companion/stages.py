@@ -43,7 +43,9 @@ class PerceptionInputs:
     frame); ``points`` the frame's metric points from the odometry (empty when they came too late);
     ``camera_height_on_ground_m`` set while the vehicle stands on the ground; ``home_ned_m`` the home
     point (None before the autopilot sends it); ``costmap`` the newest costmap at the time (None
-    before the first).
+    before the first); ``vio_baseline`` the VIO's and the EKF's displacement over the same recent
+    window [m] for the VIO-vs-EKF check (None: no such check: the EKF-triangulation source, an
+    autopilot fusing the companion's own ODOMETRY, or no continuous window yet).
     """
 
     frame: Frame
@@ -55,6 +57,7 @@ class PerceptionInputs:
     rangefinder: RangefinderReading | None
     home_ned_m: tuple[float, float, float] | None
     costmap: Any
+    vio_baseline: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
 
 @dataclass(frozen=True)
@@ -192,6 +195,9 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
         consensus = estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=inp.ekf_ok,
                                           ground_mask=level, mapped_ground=mapped,
                                           height_above_takeoff_m=h_takeoff, takeoff_ground=takeoff,
+                                          include_vio=inp.vio_baseline is not None,
+                                          vio_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[0],
+                                          ekf_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[1],
                                           **rangefinder_args(inp.rangefinder, frame))
         if bootstrap and consensus.verdict is Verdict.HEALTHY:
             # without points from motion the ground-plane check compares the prior with itself:

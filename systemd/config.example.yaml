@@ -150,6 +150,7 @@ depth:
     vio_min_baseline_m: 1.0
     vio_tolerance_rel: 0.1
     vio_ekf_sigma_m: 0.05
+    vio_window_s: 3.0
     max_scale_jump_rel: 0.25
     takeoff_anchor_radius_m: 3.0
     baro_drift_bound_m: 0.3

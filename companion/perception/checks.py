@@ -12,7 +12,8 @@ Each check returns a :class:`ScaleCheck` (agree / disagree / unavailable, with t
   view against the EKF's height above its take-off point (where it stood on the ground, which it
   knows), the ground's relief from the map hung from that point, within the barometer's drift bound.
 - :func:`vio_ekf_check`: the VIO's metric displacement over a window against the autopilot EKF's,
-  where the EKF is healthy (GPS or other absolute aiding) and the baseline is long enough.
+  where the EKF is healthy (GPS or other absolute aiding) and the baseline is long enough (the
+  daemon runs it with ``vio.source: vio`` unless the autopilot fuses the companion's own ODOMETRY).
 - :func:`fit_health_check`: the fit's own health (inliers, residual, covariance) and its jump
   against the filtered scale.
 
@@ -222,18 +223,16 @@ def rangefinder_check(
 
 
 def takeoff_ground_check(measured: GroundPlane | None, predicted: GroundPlane | None, height_above_takeoff_m: float,
-                         cfg: ChecksConfig, known_fraction: float | None) -> ScaleCheck:
+                         cfg: ChecksConfig, known_fraction: float) -> ScaleCheck:
     """The ground plane in the metric depth against the plane the map predicts in the same view when its
     relief is hung from the take-off point, the camera ``height_above_takeoff_m`` above it (EKF).
 
     The map's *level* is the depth's (a wrong scale moves it with the depth); the take-off point's is
     the vehicle's own (it stood there), so a scale error shows as a plane at the wrong distance. The
     tolerance is ``ground_tolerance_rel`` plus the barometer's drift bound over the predicted distance.
-    ``known_fraction`` None: nothing mapped around the take-off point (it is out of the map).
+    (With nothing mapped around the take-off point, out of the map, the check is not run at all.)
     """
     name = "takeoff_ground"
-    if known_fraction is None:
-        return ScaleCheck(name, CheckResult.UNAVAILABLE, "the take-off point's ground is not in the map")
     if known_fraction < cfg.ground_known_min_fraction:
         return ScaleCheck(name, CheckResult.UNAVAILABLE,
                           f"the ground in view is not mapped ({known_fraction:.0%} of the rays)",

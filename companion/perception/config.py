@@ -125,6 +125,7 @@ class ChecksConfig:
     vio_min_baseline_m: float = 1.0  # EKF displacement shorter than this: unavailable [m]
     vio_tolerance_rel: float = 0.1  # |VIO / EKF displacement - 1| above this (+ 3 sigma / baseline) disagrees [-]
     vio_ekf_sigma_m: float = 0.05  # 1-sigma of the VIO - EKF displacement difference over the window [m]
+    vio_window_s: float = 3.0  # the VIO-vs-EKF window: the displacements over the last this long [s]
     max_scale_jump_rel: float = 0.25  # |fit / filtered scale - 1| above this: unhealthy fit [-]
     # take-off ground (an airborne copter without a rangefinder): the ground in view against the EKF's
     # height above the point it took off from, the mapped relief hung from that point (within this
@@ -156,3 +157,5 @@ class DepthConfig:
             raise ValueError(f"need 0 < min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
         for sub in (self.model, self.fit, self.filter, self.edges):
             sub.validate()
+        if not self.checks.vio_window_s > 0:
+            raise ValueError(f"checks.vio_window_s must be > 0, got {self.checks.vio_window_s}")

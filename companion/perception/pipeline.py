@@ -178,7 +178,10 @@ class MetricDepthEstimator:
         """Run the configured scale checks on ``depth`` (the map this estimator just produced).
 
         The ground plane runs when a mounting height is known (argument or config); the rangefinder
-        when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``.
+        when ``rangefinder_ray_cam`` is given (the sensor is fitted); VIO-vs-EKF when ``include_vio``
+        and it can judge (a baseline too short, standing or hovering, or an EKF without absolute aiding
+        is no evidence either way: left out, the other references decide); the take-off ground check
+        while the take-off point is in the map (out of it, that reference is gone, not degraded).
         ``ground_mask``: the pixels the ground plane may be fitted on against the mounting height
         (default: all); ``mapped_ground``: where the lower image's rays meet the mapped ground
         (:func:`~companion.perception.ground_prior.mapped_ground_points`; None: nothing mapped at the
@@ -211,22 +214,22 @@ class MetricDepthEstimator:
             out.append(_checks.rangefinder_check(depth, cc, rangefinder_m, rangefinder_ray_cam, rangefinder_origin_cam_m,
                                                  min_distance_m=rangefinder_limits_m[0],
                                                  max_distance_m=rangefinder_limits_m[1], plane=plane))
-        if height_above_takeoff_m is not None:
+        if height_above_takeoff_m is not None and takeoff_ground is not None:
             out.append(self._takeoff_ground_check(depth, height_above_takeoff_m, takeoff_ground))
         if include_vio:
-            out.append(_checks.vio_ekf_check(vio_displacement_m, ekf_displacement_m, ekf_healthy, cc))
+            vio = _checks.vio_ekf_check(vio_displacement_m, ekf_displacement_m, ekf_healthy, cc)
+            if vio.result is not _checks.CheckResult.UNAVAILABLE:
+                out.append(vio)
         if not self.status.usable:
             out.append(ScaleCheck("scale_state", _checks.CheckResult.DISAGREE,
                                   "; ".join(self.status.reasons) or "no usable scale"))
         return _checks.consensus(out, depth.stamp_s)
 
-    def _takeoff_ground_check(self, depth: DepthMap, height_m: float, takeoff: MappedGround | None) -> ScaleCheck:
+    def _takeoff_ground_check(self, depth: DepthMap, height_m: float, takeoff: MappedGround) -> ScaleCheck:
         """:func:`~companion.perception.checks.takeoff_ground_check` on ``depth``: the plane fitted on the
         pixels whose rays meet the mapped ground, and the plane through where the map (its relief hung from
         the take-off point, ``height_m`` below the camera) puts them."""
         cc = self.cfg.checks
-        if takeoff is None:
-            return _checks.takeoff_ground_check(None, None, height_m, cc, None)
         measured = predicted = None
         if takeoff.known_fraction >= cc.ground_known_min_fraction and depth.valid.any():
             down = _checks.down_in_camera(depth.T_world_cam)

@@ -135,6 +135,7 @@ class Recorder:
             "intrinsics": encode(K),
             "camera_height_on_ground_m": inp.camera_height_on_ground_m, "ekf_ok": bool(inp.ekf_ok),
             "rangefinder": encode(inp.rangefinder), "home_ned_m": encode(inp.home_ned_m),
+            "vio_baseline_m": None if inp.vio_baseline is None else [encode(d) for d in inp.vio_baseline],
             "costmap_stamp_s": costmap_stamp_s, "points_in_time": points_in_time,
             "points_source": inp.points.source, "points_n": len(inp.points),
             "input_depth": "oracle" if inp.rel is None else inp.rel.source,

@@ -230,12 +230,14 @@ class Replay:
         frame = Frame(stamp, int(d["frame_no"]), img, K, np.array(d["T_body_cam"], dtype=np.float64), "replay", attachments)
         rel = None if kind == "oracle_m" else RelativeDepth(stamp, arr, d["input_depth"])
         c = d["costmap_stamp_s"]
+        vb = d.get("vio_baseline_m")  # absent in recordings from before the VIO-vs-EKF check ran
         inp = PerceptionInputs(
             frame, np.array(d["T_world_body"], dtype=np.float64), rel, self.points.pop(stamp),
             d["camera_height_on_ground_m"], bool(d["ekf_ok"]),
             decode(RangefinderReading | None, d["rangefinder"], "rangefinder"),
             decode(tuple[float, float, float] | None, d["home_ned_m"], "home_ned_m"),
-            self.costmaps.get(c) if c is not None else None)
+            self.costmaps.get(c) if c is not None else None,
+            None if vb is None else (np.array(vb[0], dtype=np.float64), np.array(vb[1], dtype=np.float64)))
         res = perceive(self.cfg, self.stages.estimator, inp)
         self.consensus[stamp] = res.consensus
         self._keep(self.depth_maps, stamp, res.depth)

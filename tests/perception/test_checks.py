@@ -362,7 +362,7 @@ def test_takeoff_ground_check_an_airborne_copter_without_a_rangefinder() -> None
     """A copter 1 m above the level of the point it took off from (home, NED origin): the ground in
     view against that height, the mapped relief hung from home. The map's own level took in whatever
     scale it was built with (here 0.4 m too low): it must not matter; a scale error must show; with
-    home out of the map the check has no reference."""
+    home out of the map the check has no reference and is not run (a reference gone, not degraded)."""
     from companion.perception.ground_prior import mapped_ground_points
 
     def lowered(p: np.ndarray) -> np.ndarray:
@@ -372,12 +372,12 @@ def test_takeoff_ground_check_an_airborne_copter_without_a_rangefinder() -> None
     cc = cfg.checks
     home = np.array([0.0, 0.0, 0.0])
 
-    def check(dm: DepthMap, ground_up_at) -> ScaleCheck:
+    def check(dm: DepthMap, ground_up_at) -> ScaleCheck | None:
         tk = mapped_ground_points(K, T_WORLD_CAM[:3, :3], CAM_HEIGHT_M, T_WORLD_CAM, ground_up_at, home,
                                   lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px,
                                   anchor_radius_m=cc.takeoff_anchor_radius_m)
         cons = MetricDepthEstimator(cfg).check_scale(dm, height_above_takeoff_m=CAM_HEIGHT_M, takeoff_ground=tk)
-        return next(c for c in cons.checks if c.name == "takeoff_ground")
+        return next((c for c in cons.checks if c.name == "takeoff_ground"), None)
 
     ok = check(depth_map(), lowered)
     assert ok.result is CheckResult.AGREE, ok.detail
@@ -387,7 +387,31 @@ def test_takeoff_ground_check_an_airborne_copter_without_a_rangefinder() -> None
     for err in (1.7, 0.4):
         bad = check(depth_map(scale_error=err), lowered)
         assert bad.result is CheckResult.DISAGREE, (err, bad.detail)
-    gone = check(depth_map(), lambda p: np.full(len(p), np.nan))
-    assert gone.result is CheckResult.UNAVAILABLE and "not in the map" in gone.detail
+    assert check(depth_map(), lambda p: np.full(len(p), np.nan)) is None
     # an independent reference: with it agreeing the consensus is no longer "no reference agrees"
     assert "no independent scale reference agrees" not in consensus([ok], 0.0).reasons
+
+
+def test_the_vio_vs_ekf_check_in_the_consensus_judges_only_a_long_enough_baseline(rng) -> None:
+    """An airborne copter on its VIO, nothing else to check against: a 5 m baseline where the VIO and
+    the EKF agree vouches for the scale (healthy); a VIO 30 % long fails it; standing or hovering
+    (0.3 m) the check is no evidence either way and is left out (degraded: no reference agrees,
+    not "vio_vs_ekf unavailable" holding a vehicle another reference vouches for)."""
+    est = MetricDepthEstimator(DepthConfig())
+    dm, _ = _frames(est, 5, rng)[-1]  # a usable scale
+
+    def cons(vio_m: float, ekf_m: float):
+        return est.check_scale(dm, include_vio=True, ekf_healthy=True, vio_displacement_m=np.array([0.0, vio_m, 0.0]),
+                               ekf_displacement_m=np.array([ekf_m, 0.0, 0.0]))  # the VIO's yaw is its own
+
+    ok = cons(5.05, 5.0)
+    assert "no independent scale reference agrees" not in ok.reasons
+    assert any(c.name == "vio_vs_ekf" and c.result is CheckResult.AGREE for c in ok.checks)
+    assert cons(6.5, 5.0).verdict is Verdict.FAILED
+    short = cons(0.3, 0.3)
+    assert not any(c.name == "vio_vs_ekf" for c in short.checks)
+    assert short.verdict is Verdict.DEGRADED and "no independent scale reference agrees" in short.reasons
+    # beside a ground plane that agrees, a standing rover stays healthy with the short baseline left out
+    rover = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M, include_vio=True, ekf_healthy=True,
+                            vio_displacement_m=np.zeros(3), ekf_displacement_m=np.zeros(3))
+    assert rover.verdict is Verdict.HEALTHY, rover.reasons
