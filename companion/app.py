@@ -520,7 +520,7 @@ class Daemon:
         posed = self._odometry_queue.popleft()
         frame, T_wb = posed.frame, posed.T_world_body
         odometry = self._odometry_for(frame)
-        if self._odometry_jump_seq != self._jump_seq and odometry.ekf is not None:
+        if self._odometry_jump_seq != self._jump_seq:
             self._odometry_jump_seq = self._jump_seq
             odometry.ekf.reset("the EKF estimate jumped")
         vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
@@ -530,14 +530,15 @@ class Daemon:
             if self._baseline_jump_seq != self._jump_seq:
                 self._baseline_jump_seq = self._jump_seq
                 self.vio_baseline.clear()
-            T_ekf = self.poses.T_world_body_at(vo.pose.stamp_s) if vo.pose is not None else None
+            own = vo.pose is not None and vo.pose.source == "vio"  # not the EKF triangulation standing in
+            T_ekf = self.poses.T_world_body_at(vo.pose.stamp_s) if own else None
             if T_ekf is not None:
                 self.vio_baseline.add(vo.pose.stamp_s, vo.pose.position_ned_m, T_ekf[:3, 3], odometry.vio.reset_counter)
         self.out.odometry.put(vo, vo.health.stamp_s)
         self.out.vio.put(vo.health, vo.health.stamp_s)
         self.stats.add_ms("odometry", (clock.now() - t1) * 1e3)
-        if self.odometry_out is not None:
-            self._send_odometry(vo)
+        if self.odometry_out is not None and (vo.pose is None or vo.pose.source == "vio"):
+            self._send_odometry(vo)  # never the EKF's own pose back to it (the triangulation standing in)
 
     def _perception_step(self) -> None:
         cfg = self.cfg
@@ -917,14 +918,13 @@ class Daemon:
         return {"done": EXIT_DONE, "not_landed": EXIT_NOT_LANDED}.get(phase, EXIT_FAILED)
 
     def _with_excitation(self, decision: Any, now: float) -> Any:
-        """The gate's decision, its speed limit swung stop-and-go (``vio.excitation``) while a rover's
-        VIO waits for the motion it initialises from: at one speed its scale stays unobservable."""
+        """The gate's decision, its speed limit swung stop-and-go (``vio.excitation``) while the VIO
+        waits for the motion it initialises from: at one speed its scale stays unobservable."""
         from companion.vio.initialization import excitation_speed_factor
 
         ex = self.cfg.vio.excitation
-        vio = self.out.vio.get()
-        if (not ex.enabled or self.cfg.vio.source != "vio" or self.kind != "rover" or vio is None
-                or vio.value.initialised or decision.action is Action.HOLD):
+        if (not ex.enabled or self.cfg.vio.source != "vio" or self.odometry is None
+                or self.odometry.vio.initialised or decision.action is Action.HOLD):
             return decision
         return replace(decision, speed_limit_m_s=decision.speed_limit_m_s * excitation_speed_factor(now, ex.period_s, ex.depth))
 

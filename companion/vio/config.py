@@ -197,11 +197,11 @@ class OdometryOutputConfig:
 
 @dataclass
 class ExcitationConfig:
-    """Stop-and-go while the VIO initialises on the ground: driving at one speed leaves the metric
-    scale unobservable (the accelerometer sees only gravity), so the speed limit swings between
-    its full value and ``1 - depth`` of it every ``period_s``."""
+    """Stop-and-go while the VIO initialises (on the EKF triangulation's points meanwhile): moving at one
+    speed leaves the metric scale unobservable (the accelerometer sees only gravity), so the speed
+    limit swings between its full value and ``1 - depth`` of it every ``period_s``."""
 
-    enabled: bool = True  # only with source: vio, on the ground, while the VIO is not initialised
+    enabled: bool = True  # only with source: vio, while the VIO is not initialised
     period_s: float = 4.0  # one slow-fast-slow swing [s]
     depth: float = 0.8  # the speed limit falls to (1 - depth) of itself at the slow end [-]
 

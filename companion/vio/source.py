@@ -1,6 +1,10 @@
 """The metric-odometry stage as the daemon sees it: one object, chosen by ``VioConfig.source``.
 
-- ``vio``: front end + :class:`~companion.vio.estimator.VioEstimator` (camera + autopilot IMU);
+- ``vio``: front end + :class:`~companion.vio.estimator.VioEstimator` (camera + autopilot IMU); until
+  it initialises (and while it re-initialises) the EKF triangulation stands in where the EKF has a
+  healthy absolute position: the vehicle moves on those points, and its motion is what the VIO
+  initialises from (a hovering copter whose VIO has no points gets none: it waited for drift, 50 s on
+  medium seed 1). The output then says so (``VioHealth.reasons``, the pose's source "ekf");
 - ``ekf``: front end + :class:`~companion.vio.ekf_triangulation.EkfTriangulator` (camera + the
   autopilot's EKF pose, only while the EKF reports a healthy absolute position).
 
@@ -12,11 +16,11 @@ the perception stage does not know which one it is fed by. Simulation and replay
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.errors import ContractError
 from companion.geometry import so3_exp
 from companion.types import CameraIntrinsics, Frame, ImuSample, Pose, VioHealth
 from companion.vio.config import VioConfig
@@ -34,7 +38,8 @@ class MetricOdometry:
         self.cfg.frontend.max_features = cfg.max_features
         self.tracker = FeatureTracker(intrinsics, cfg.frontend)
         self.vio = VioEstimator(cfg, intrinsics, T_body_cam)
-        self.ekf = EkfTriangulator(intrinsics, T_body_cam, cfg.ekf) if cfg.source == "ekf" else None
+        self.ekf = EkfTriangulator(intrinsics, T_body_cam, cfg.ekf)
+        self._standing_in = False
         self.R_bc = np.asarray(T_body_cam, dtype=np.float64)[:3, :3]
         self._last_stamp: float | None = None
         self.frontend_ms = 0.0
@@ -73,9 +78,23 @@ class MetricOdometry:
     def process_tracks(self, stamp_s: float, ids: NDArray, uv_px: NDArray, ekf_pose: Pose | None = None,
                        ekf_healthy: bool = False) -> VioOutput:
         if self.cfg.source == "vio":
-            return self.vio.add_tracks(stamp_s, ids, uv_px)
-        if self.ekf is None:
-            raise ContractError(f"source {self.cfg.source!r} has no EKF triangulator")
+            out = self.vio.add_tracks(stamp_s, ids, uv_px)
+            if self.vio.initialised:
+                self._standing_in = False
+                return out
+            if not self._standing_in:
+                self._standing_in = True
+                self.ekf.reset("standing in while the VIO initialises")  # no tracks from before the VIO's time
+            stand_in = self._triangulate(stamp_s, ids, uv_px, ekf_pose, ekf_healthy)
+            if not stand_in.health.initialised:
+                return out
+            why = "; ".join(out.health.reasons) or "VIO not initialised"
+            return replace(stand_in, backend_ms=out.backend_ms + stand_in.backend_ms,
+                           health=replace(stand_in.health, reasons=(f"EKF triangulation stands in: {why}",)))
+        return self._triangulate(stamp_s, ids, uv_px, ekf_pose, ekf_healthy)
+
+    def _triangulate(self, stamp_s: float, ids: NDArray, uv_px: NDArray, ekf_pose: Pose | None,
+                     ekf_healthy: bool) -> VioOutput:
         t0 = time.perf_counter()
         pts = self.ekf.add(stamp_s, ekf_pose, ids, uv_px, ekf_healthy=ekf_healthy)
         assess = self.vio.imu.assess(now_s=stamp_s)

@@ -93,3 +93,32 @@ def test_blas_thread_limit_reaches_scipy_too():
         print(f"scipy without a bundled OpenBLAS ({libdir} missing): nothing to limit")
         return
     assert _set_in(libdir, 1)
+
+
+def test_the_ekf_triangulation_stands_in_until_the_vio_initialises():
+    """``source: vio``: before the VIO has initialised, a healthy EKF's triangulated points stand in
+    (a copter gets the motion it initialises from), said so and with the EKF's pose; then the VIO's own
+    output; an EKF without absolute aiding gives no stand-in (the VIO's "not initialised" stays)."""
+    seq = make_sequence(copter_trajectory(40.0), 5.0, imu_rate_hz=200.0, imu=ImuModel(), pixel_sigma_px=0.5, seed=1)
+    mo = MetricOdometry(VioConfig(), seq.intrinsics, seq.T_body_cam)
+    blind = MetricOdometry(VioConfig(), seq.intrinsics, seq.T_body_cam)
+    sources, stand_in_points = [], 0
+    for f, t in enumerate(seq.cam_t):
+        for j in np.flatnonzero((seq.imu_t > t - 0.1) & (seq.imu_t <= t)):
+            s = ImuSample(float(seq.imu_t[j]), tuple(seq.imu_gyro[j]), tuple(seq.imu_accel[j]))
+            mo.add_imu(s)
+            blind.add_imu(s)
+        pose = Pose(float(t), seq.T_world_body[f], np.eye(6) * 1e-4, source="ekf")
+        out = mo.process_tracks(float(t), *seq.tracks[f], ekf_pose=pose, ekf_healthy=True)
+        if out.pose is not None:
+            sources.append(out.pose.source)
+            if out.pose.source == "ekf":
+                assert out.health.initialised and out.health.reasons[0].startswith("EKF triangulation stands in")
+                stand_in_points += len(out.points)
+        b = blind.process_tracks(float(t), *seq.tracks[f], ekf_pose=None, ekf_healthy=False)
+        assert b.pose is None or b.pose.source == "vio"
+    assert mo.vio.initialised and sources[-1] == "vio", sources[-5:]
+    assert sources[0] == "ekf" and stand_in_points > 100
+    # once the VIO has it, the stand-in never returns while the VIO stays initialised
+    first_vio = sources.index("vio")
+    assert set(sources[first_vio:]) == {"vio"}
