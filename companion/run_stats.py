@@ -9,6 +9,7 @@ report's picture) and ``daemon_summary.json`` (counts, timings, gate events, lin
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,22 @@ from numpy.typing import NDArray
 from companion import clock
 
 STAGE_SAMPLES = 2000  # per-stage timings kept at the start and at the end of a run
+
+
+def json_text(obj: Any, indent: int | None = None) -> str:
+    """``obj`` as strict JSON: NaN and infinities (a figure not measured) become null, numpy scalars
+    plain numbers (``json.dumps`` would write NaN, which JSON readers refuse)."""
+    def clean(x: Any) -> Any:
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple, np.ndarray)):
+            return [clean(v) for v in x]
+        if isinstance(x, np.generic):
+            x = x.item()
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        return x
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
 
 
 @dataclass

@@ -17,7 +17,6 @@ input size; ``--model PATH``: any contract-conforming ONNX file (``--input`` mus
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import statistics
@@ -30,6 +29,7 @@ import numpy as np
 
 from companion.errors import CompanionError
 from companion.perception.model import SHIPPED_MODEL_HW, SHIPPED_MODEL_PATH, parse_hw
+from companion.run_stats import json_text
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ def main(argv: list[str]) -> int:
     result["params_m"] = round(n_params / 1e6, 2) if n_params else None
     result["model_bytes"] = path.stat().st_size
     if args.json:
-        print(json.dumps(result))
+        print(json_text(result))
     else:
         print(f"{result['model']}: {result['params_m']} M parameters, provider {result.get('provider')}")
         for nt, by in result["by_threads"].items():

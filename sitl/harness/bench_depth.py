@@ -46,7 +46,6 @@ Figures (medians/means over all frames after a 5-frame warm-up):
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import statistics
@@ -61,6 +60,7 @@ from numpy.typing import NDArray
 from companion.geometry import R_from_euler, backproject_depth_image, make_T, transform_points
 from companion.perception.config import DepthConfig
 from companion.perception.pipeline import MetricDepthEstimator
+from companion.run_stats import json_text
 from companion.types import DepthMap, RelativeDepth, SparsePoints, Verdict
 from sitl.camera.render import CameraModel, Renderer
 from sitl.emulator import DepthNetworkEmulator, aligned_errors
@@ -438,7 +438,7 @@ def main(argv: list[str]) -> int:
     result["stage_ms"] = time_stages(cfg)
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     if args.json:
-        print(json.dumps(result))
+        print(json_text(result))
     else:
         for k, v in result.items():
             print(f"{k:>28}: {v}")

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.config import Config, load_config
+from companion.run_stats import json_text
 from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 
@@ -150,7 +150,7 @@ def main(argv: list[str]) -> int:
             if not a.json:
                 print(vehicle, name, json.dumps(row), flush=True)
     if a.json:
-        print(json.dumps(report, indent=1, default=lambda x: None if isinstance(x, float) and math.isnan(x) else x))
+        print(json_text(report, indent=1))
     else:
         print(f"reports in {out}")
     return 0

@@ -18,6 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from companion.run_stats import json_text
 from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 REJECTED_CATEGORIES = ("absurd", "replayed")  # well-formed frames from the autopilot's ids that must be refused
@@ -70,5 +71,5 @@ def main(argv: list[str]) -> int:
         if not a.json:
             print(name, json.dumps(runs[name]), flush=True)
     report = {"vehicle": a.vehicle, "difficulty": a.difficulty, "seed": a.seed, "frames": a.frames, "runs": runs}
-    print(json.dumps(report, indent=1) if a.json else f"reports in {out}")
+    print(json_text(report, indent=1) if a.json else f"reports in {out}")
     return 0

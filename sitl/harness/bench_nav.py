@@ -9,12 +9,12 @@ the world's own collision-free grid planner for the vehicle's footprint.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
+from companion.run_stats import json_text
 from sitl.harness.mission import FIT_MODES, MissionSpec, add_realism_args, run_mission
 
 
@@ -117,9 +117,9 @@ def main(argv: list[str]) -> int:
            "rangefinder": args.vehicle == "copter" and args.rangefinder, **aggregate(results),
            "per_seed": results}
     if args.json:
-        print(json.dumps(out, indent=1))
+        print(json_text(out, indent=1))
     else:
-        print(json.dumps({k: v for k, v in out.items() if k != "per_seed"}, indent=1))
+        print(json_text({k: v for k, v in out.items() if k != "per_seed"}, indent=1))
     return 0
 
 

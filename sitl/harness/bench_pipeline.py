@@ -12,7 +12,6 @@ depth-network emulator and with a Depth Anything V2 Small-shaped network on the 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import os
@@ -24,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.geometry import R_body_cam_forward, R_from_euler, make_T
+from companion.run_stats import json_text
 from companion.types import CameraIntrinsics, DepthMap
 from companion.vehicle import VehicleConfig as VehicleConfigDefaults
 
@@ -635,7 +635,7 @@ def main(argv: list[str]) -> int:
                    "spl": round(sum(float(r["spl"]) for r in runs) / len(runs), 3),  # type: ignore[arg-type]
                    "collisions": sum(int(r["collisions"]) for r in runs), "runs": runs}  # type: ignore[call-overload]
         if a.json:
-            print(json.dumps(summary, indent=2))
+            print(json_text(summary, indent=2))
         else:
             for r in runs:
                 print(r)
@@ -659,7 +659,7 @@ def main(argv: list[str]) -> int:
                 latency[name] = {"depth": src, "latency_ms": None, "note": str(e)}
     out = {**r.to_dict(), "latency_ms": {k: v["latency_ms"] for k, v in latency.items()}, "latency": latency}
     if a.json:
-        print(json.dumps(out, indent=2))
+        print(json_text(out, indent=2))
     else:
         print(f"pipeline benchmark, {r.scene}, {r.vehicle}, {r.width}x{r.height}, {r.frames} frames, "
               f"{r.points_per_frame:.0f} points/frame, pid {os.getpid()}")

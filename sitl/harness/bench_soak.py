@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.run_stats import json_text
 from sitl.harness.mission import GcsContext, MissionSpec, add_run_args, run_mission
 
 GUIDED = {"rover": 15, "copter": 4}
@@ -116,7 +117,7 @@ def main(argv: list[str]) -> int:
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_soak_"))
     report = {v: run_soak(v, a.minutes, out / v, a.seed, a.difficulty, a.leg_timeout_s, a.speedup) for v in a.vehicle}
     if a.json:
-        print(json.dumps(report, indent=1))
+        print(json_text(report, indent=1))
     else:
         for v, r in report.items():
             print(v, json.dumps({k: x for k, x in r.items() if k != "legs"}))

@@ -16,7 +16,6 @@ of the front end and the back end (median, one thread).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -26,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.run_stats import json_text
 from companion.types import ImuSample
 from companion.vio.config import VioConfig, vio_config_for
 from companion.vio.estimator import VioEstimator, VioOutput
@@ -348,7 +348,7 @@ def main(argv: list[str]) -> int:
         report.update(time_frontend_on_rendered(size=args.size))
     report = _clean(report)  # type: ignore[assignment]
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json_text(report, indent=2))
     else:
         for k, runs in report.items():  # type: ignore[union-attr]
             if isinstance(runs, dict):
