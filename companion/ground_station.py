@@ -149,7 +149,7 @@ class GroundStation:
                     self._take_fence(list(r.items), ctx)
                 elif r.mission_type == MISSION_TYPE_MISSION and self.mission_file is None:
                     self._take_mission(list(r.items), ctx)
-        self.operator.tick(now_s, st.mode, planner_failing)
+        self.operator.tick(now_s, st.mode, planner_failing, st.reboot_count)
         self._flush()
         self._update_status(gate_holds)
 

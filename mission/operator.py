@@ -49,6 +49,7 @@ class OperatorProtocol:
         self.plan: MissionPlan | None = None
         self.source = ""
         self._mode: str | None = None
+        self._reboots = 0
         self._blocked_since: float | None = None
         self._blocked_told = False
         self._fly_here: tuple[float, float] | None = None
@@ -129,8 +130,13 @@ class OperatorProtocol:
         return False
 
     # -- every mission tick ------------------------------------------------------------------
-    def tick(self, now_s: float, mode: str | None, planner_failing: bool) -> None:
+    def tick(self, now_s: float, mode: str | None, planner_failing: bool, reboots: int = 0) -> None:
+        """``reboots``: the autopilot reboots seen so far (its restart leaves it disarmed in its own
+        default mode: the companion never takes it back by itself; the operator's GUIDED does)."""
         ex = self.executor
+        if reboots > self._reboots:
+            self._reboots = reboots
+            self._say(SEV_WARNING, "autopilot rebooted: companion stopped; GUIDED resumes")
         if mode != self._mode:
             if self._mode is not None and ex.phase is not Phase.WAIT_LINK:
                 if self.may_command(mode) and self._resume is not None and ex.goal is None:

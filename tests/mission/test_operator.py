@@ -52,6 +52,31 @@ def test_guided_starts_any_other_mode_pauses_and_guided_resumes_from_the_current
     assert _texts(op) == ["GUIDED: companion flying WP 2/3"]
 
 
+def test_an_autopilot_reboot_is_said_and_the_operators_guided_resumes():
+    ex = MissionExecutor("rover", [], start_by_operator=True)
+    op = OperatorProtocol(ex)
+    for t in (0.0, 0.1, 0.2):
+        ex.tick(_inp(t, mode="MANUAL", armed=False))
+        op.tick(t, "MANUAL", False)
+    op.load(_plan((5.0, 0.0), (10.0, 0.0)), "autopilot")
+    ex.tick(_inp(0.5))
+    op.tick(0.5, "GUIDED", False)
+    ex.tick(_inp(0.6))
+    assert ex.navigating
+    _texts(op)
+    # the autopilot restarts: disarmed, in its default mode; the companion stops and says why
+    ex.tick(_inp(1.0, mode="MANUAL", armed=False))
+    op.tick(1.0, "MANUAL", False, reboots=1)
+    assert ex.phase is Phase.OVERRIDDEN and not ex.navigating
+    assert _texts(op) == ["autopilot rebooted: companion stopped; GUIDED resumes",
+                          "MANUAL: override, companion stopped commanding"]
+    op.tick(1.2, "MANUAL", False, reboots=1)
+    assert _texts(op) == []  # said once per reboot
+    assert ex.tick(_inp(1.3, mode="MANUAL", armed=False)) is None  # never re-arms by itself
+    ex.tick(_inp(2.0, armed=False))  # the operator's GUIDED: arm, then on to WP 1
+    assert ex.phase is Phase.ARM and ex.goal_index == 0
+
+
 def test_a_goal_with_loiter_time_is_held_then_the_next_follows():
     ex = MissionExecutor("rover", [Goal(5.0, 0.0, loiter_s=3.0), Goal(10.0, 0.0)])
     ex._took_control = True
