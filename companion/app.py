@@ -422,7 +422,8 @@ class Daemon:
         self.setpoints, self.gate = s.setpoints, s.gate
         self.blocked_history = CellHistory()  # every cell any costmap blocked (for the report)
         self.odometry: Any = None
-        self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m)
+        self.odometry_out = (OdometryReporter(cfg.vio.odometry.max_scale_rel_sigma, cfg.vio.odometry.jump_m,
+                                              cfg.vio.odometry.settle_s)
                              if cfg.vio.odometry.send else None)
         # the VIO-vs-EKF scale check: the VIO's IMU-borne scale against the EKF's GPS-borne displacement;
         # not when the autopilot fuses our own ODOMETRY (its displacement would be the VIO's)

@@ -232,6 +232,7 @@ vio:
     send: false
     max_scale_rel_sigma: 0.2
     jump_m: 0.5
+    settle_s: 1.0
   excitation:
     enabled: true
     period_s: 4.0

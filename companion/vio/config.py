@@ -188,8 +188,13 @@ class OdometryOutputConfig:
     send: bool = False  # send the VIO to the autopilot as ODOMETRY (needs source: vio; ArduPilot VISO_TYPE 3)
     max_scale_rel_sigma: float = 0.2  # quality falls from 100 to 1 as the window's scale 1-sigma reaches this [-]
     jump_m: float = 0.5  # a position jump beyond this from the previous estimate counts as a reset [m]
+    # nothing is sent for this long after each initialisation: its first poses are the alignment's and
+    # moved 1.0 m within 0.6 s of a rover's initialisation (truth 0.07 m), velocity as rough [s]
+    settle_s: float = 1.0
 
     def validate(self) -> None:
+        if not self.settle_s >= 0:
+            raise ValueError(f"odometry.settle_s must be >= 0, got {self.settle_s}")
         if not (self.max_scale_rel_sigma > 0 and self.jump_m > 0):
             raise ValueError(f"odometry.max_scale_rel_sigma and odometry.jump_m must be > 0, got "
                              f"{self.max_scale_rel_sigma}, {self.jump_m}")

@@ -73,22 +73,32 @@ def odometry_quality(health: VioHealth, scale_rel_sigma: float, scale_trusted: b
 class OdometryReporter:
     """Turns each VIO estimate into an :class:`OdometryMessage`, counting resets and jumps."""
 
-    def __init__(self, max_scale_rel_sigma: float = 0.2, jump_m: float = 0.5):
-        if not (max_scale_rel_sigma > 0 and jump_m > 0):
-            raise ContractError(f"max_scale_rel_sigma and jump_m must be > 0, got {max_scale_rel_sigma}, {jump_m}")
+    def __init__(self, max_scale_rel_sigma: float = 0.2, jump_m: float = 0.5, settle_s: float = 0.0):
+        if not (max_scale_rel_sigma > 0 and jump_m > 0 and settle_s >= 0):
+            raise ContractError(f"max_scale_rel_sigma and jump_m must be > 0 and settle_s >= 0, got "
+                                f"{max_scale_rel_sigma}, {jump_m}, {settle_s}")
         self.max_scale_rel_sigma = float(max_scale_rel_sigma)
         self.jump_m = float(jump_m)
+        self.settle_s = float(settle_s)
         self.jumps = 0
         self._last: Pose | None = None
         self._last_estimator_resets = 0
+        self._world: tuple[int, float] | None = None  # (estimator resets, first pose stamp) of this VIO world
 
     def message(self, pose: Pose | None, health: VioHealth, scale_rel_sigma: float, estimator_resets: int,
                 scale_trusted: bool, time_usec: int) -> OdometryMessage | None:
         """The message for this estimate (None before the VIO has a pose). ``scale_rel_sigma``: the
         window's scale 1-sigma (``VioOutput.scale_rel_sigma``); ``estimator_resets``: the estimator's
-        own re-initialisation count (``VioEstimator.reset_counter``)."""
+        own re-initialisation count (``VioEstimator.reset_counter``). None too for the first ``settle_s``
+        of each initialisation."""
         if pose is None:
-            self._last = None
+            self._last = self._world = None
+            return None
+        if self._world is None or self._world[0] != estimator_resets:
+            self._world = (estimator_resets, pose.stamp_s)
+        if pose.stamp_s - self._world[1] < self.settle_s:
+            # a fresh initialisation's first poses are the alignment's and move by up to a metre as the
+            # window settles (with a velocity as rough, so no jump shows): not sent
             return None
         p = pose.position_ned_m
         if self._last is not None and estimator_resets == self._last_estimator_resets:

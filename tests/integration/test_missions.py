@@ -38,8 +38,9 @@ def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the
     """The metric points from the visual-inertial estimator instead of EKF triangulation: it
     initialises from the stop-and-go the daemon drives while it waits (at one speed the scale is
     unobservable), and the ODOMETRY it sends the autopilot covers the distances the truth does,
-    within 25 % (0.65-3.7 % off in most runs; 11.9 % and 19.8 % in two fresh clones, whose quality
-    said 1-sigma 4.8 % and 2.2 %)."""
+    within three times the scale 1-sigma its quality field tells the autopilot and within 20 % (0.5-3.7 %
+    off; two fresh clones' 11.9 % and 19.8 % were a 1 m jump of the first pose sent after the
+    initialisation, no longer sent: ``vio.odometry.settle_s``)."""
     res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=12.0,
                                   timeout_s=150.0, metric="vio", send_odometry=True), tmp_path, progress=False)
     assert res["success"], res["outcome"]
@@ -66,11 +67,8 @@ def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the
     err = abs(d_vio[-1] - d_true[-1]) / d_true[-1]
     print(f"VIO distance {d_vio[-1]:.2f} m, truth {d_true[-1]:.2f} m: {100 * err:.1f} % off, quality says 1-sigma "
           f"{100 * sigma:.1f} %")
-    # metric: no gross scale error (a wrong or unobservable scale is off by tens of % to 2x). Not
-    # asserted: that the error lies within 3 sigma of what the quality claims. It often does (0.65-3.7 %
-    # off at 1-sigma 4-6 %), but right after its initialisation the VIO can be overconfident (a
-    # fresh clone's run: 19.8 % off over 4.2 m at a claimed 2.2 %; docs/vio.md, open)
-    assert err < 0.25, (d_vio[-1], d_true[-1], sigma)
+    assert err < 3.0 * sigma, (d_vio[-1], d_true[-1], sigma)  # consistent with what it tells the autopilot
+    assert err < 0.2, (d_vio[-1], d_true[-1], sigma)  # and metric: no gross scale error whatever it claims
 
 
 def test_short_copter_mission_flies_to_the_goal_at_height(tmp_path):

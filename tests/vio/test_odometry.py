@@ -75,6 +75,18 @@ def test_reset_counter_counts_reinitialisations_and_jumps_not_motion():
     assert max(counters) == 255 and counters[counters.index(255) + 1] == 0
 
 
+def test_the_first_poses_of_each_initialisation_are_not_sent():
+    """The alignment's first poses move by up to a metre as the window settles (a rover: 1.0 m within
+    0.6 s, the truth 0.07 m): for ``settle_s`` after each initialisation nothing is sent."""
+    rep = OdometryReporter(settle_s=1.0)
+    sent = [rep.message(_yawed_pose(0.1 * k, 0.0, (0.0, 0.0, 0.0), (0, 0, 0)), _health(), 0.02, 0, True, k) is not None
+            for k in range(15)]
+    assert sent == [False] * 10 + [True] * 5
+    again = [rep.message(_yawed_pose(1.5 + 0.1 * k, 0.0, (5.0, 0.0, 0.0), (0, 0, 0)), _health(), 0.02, 1, True, 15 + k)
+             is not None for k in range(12)]  # re-initialised: settles again
+    assert again == [False] * 10 + [True] * 2
+
+
 def test_sending_the_ekf_sources_pose_back_to_the_ekf_is_refused():
     with pytest.raises(ConfigError, match="config.vio: odometry.send needs source: vio"):
         from_dict(Config, {"vio": {"source": "ekf", "odometry": {"send": True}}})
