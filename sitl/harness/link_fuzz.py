@@ -52,6 +52,7 @@ CATEGORIES = ("garbage", "bit_flip", "truncated", "bad_crc", "bad_length", "unkn
 TO_SERVER = ("garbage", "bit_flip", "truncated", "bad_crc", "bad_length", "unknown_id", "wrong_system")
 UNPARSABLE = ("garbage", "bit_flip", "truncated", "bad_crc", "bad_length", "unknown_id")
 MAX_FRAME = 280  # the longest MAVLink 2 frame (with a signature) [bytes]
+UNIX_EPOCH_US = 1_766_000_000_000_000  # the fuzzed SYSTEM_TIME's Unix time at boot (no wall clock: a seed's frames repeat)
 # genuine messages that carry time_boot_ms: the ones worth replaying
 STAMPED = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "HIGHRES_IMU", "SYSTEM_TIME",
            "SCALED_IMU", "RAW_IMU", "GLOBAL_POSITION_INT")
@@ -114,7 +115,7 @@ class FrameFuzzer:
             lambda: mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 217, 15, 4, 3),
             lambda: mavlink.MAVLink_local_position_ned_message(t, r.uniform(-50, 50), r.uniform(-50, 50), -1.0, 0.0, 0.0, 0.0),
             lambda: mavlink.MAVLink_attitude_quaternion_message(t, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4),
-            lambda: mavlink.MAVLink_system_time_message(int(time.time() * 1e6), t),
+            lambda: mavlink.MAVLink_system_time_message(UNIX_EPOCH_US + t * 1000, t),  # from the seed alone
             lambda: mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0),
             lambda: mavlink.MAVLink_statustext_message(6, b"fuzz"),
         ]
@@ -153,6 +154,19 @@ class FrameFuzzer:
             hdr = bytes([0xFD, len(payload), 0, 0, r.randrange(256), 7, 1]) + msgid.to_bytes(3, "little")
             crc = mavlink.x25crc(hdr[1:] + payload)
             return hdr + payload + crc.crc.to_bytes(2, "little")
+        for _ in range(20):
+            out = self._broken(kind)
+            parser = mavlink.MAVLink(None)
+            parser.robust_parsing = True
+            if not [m for m in parser.parse_buffer(out) or [] if m.get_type() != "BAD_DATA"]:
+                return out
+        raise RuntimeError(f"no unparsable {kind} frame in 20 draws")  # a checksum that survives 20 times: a bug
+
+    def _broken(self, kind: str) -> bytes:
+        """A plausible frame broken as ``kind`` says. About one in 65536 still parses (its 16-bit
+        checksum matches by chance: a CRC-16 collision a real link makes too); :meth:`_corrupt` draws
+        again then, so each category's count stays exact."""
+        r = self.rng
         b = bytearray(self._plausible(self.ids or (1, 1)))
         if kind == "bit_flip":
             for _ in range(r.randint(1, 3)):
