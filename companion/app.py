@@ -245,7 +245,6 @@ class Daemon:
         self._last_q: NDArray | None = None
         self._map_jump_seq = 0
         self._odometry_jump_seq = 0
-        self._baseline_jump_seq = 0
         self._stop = threading.Event()
         self.stages: list[Stage] = []
         self.link: Any = None
@@ -524,13 +523,12 @@ class Daemon:
         if self._odometry_jump_seq != self._jump_seq:
             self._odometry_jump_seq = self._jump_seq
             odometry.ekf.reset("the EKF estimate jumped")
+            if self.vio_baseline is not None:
+                self.vio_baseline.clear()  # the EKF's displacement across the jump is not the vehicle's
         vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
                                 ekf_healthy=self.link.state.ekf_ok)
         # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
         if self.vio_baseline is not None:
-            if self._baseline_jump_seq != self._jump_seq:
-                self._baseline_jump_seq = self._jump_seq
-                self.vio_baseline.clear()
             own = vo.pose is not None and vo.pose.source == "vio"  # not the EKF triangulation standing in
             T_ekf = self.poses.T_world_body_at(vo.pose.stamp_s) if own else None
             if T_ekf is not None:

@@ -23,12 +23,17 @@ def _texts(op):
     return out
 
 
-def test_guided_starts_any_other_mode_pauses_and_guided_resumes_from_the_current_waypoint():
-    ex = MissionExecutor("rover", [], start_by_operator=True)
-    op = OperatorProtocol(ex)
+def _link_up_in_manual(ex, op):
+    """The link and the EKF come up while the operator has the vehicle in MANUAL."""
     for t in (0.0, 0.1, 0.2):
         ex.tick(_inp(t, mode="MANUAL", armed=False))
         op.tick(t, "MANUAL", False)
+
+
+def test_guided_starts_any_other_mode_pauses_and_guided_resumes_from_the_current_waypoint():
+    ex = MissionExecutor("rover", [], start_by_operator=True)
+    op = OperatorProtocol(ex)
+    _link_up_in_manual(ex, op)
     op.load(_plan((5.0, 0.0), (10.0, 0.0), (10.0, 5.0)), "autopilot")
     assert _texts(op) == ["mission: 3 WP from autopilot; GUIDED to start"]
     for t in (0.3, 0.4, 0.5):  # the companion never switches to GUIDED by itself
@@ -55,9 +60,7 @@ def test_guided_starts_any_other_mode_pauses_and_guided_resumes_from_the_current
 def test_an_autopilot_reboot_is_said_and_the_operators_guided_resumes():
     ex = MissionExecutor("rover", [], start_by_operator=True)
     op = OperatorProtocol(ex)
-    for t in (0.0, 0.1, 0.2):
-        ex.tick(_inp(t, mode="MANUAL", armed=False))
-        op.tick(t, "MANUAL", False)
+    _link_up_in_manual(ex, op)
     op.load(_plan((5.0, 0.0), (10.0, 0.0)), "autopilot")
     ex.tick(_inp(0.5))
     op.tick(0.5, "GUIDED", False)
