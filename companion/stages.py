@@ -12,15 +12,19 @@ import math
 
 from dataclasses import dataclass, replace
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion import clock
 from companion.errors import CameraError, PlanningError
-from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
-from companion.types import DepthMap, Frame, Path as PlanPath, RelativeDepth, ScaleConsensus, SparsePoints, Verdict
+from companion.perception.ground_prior import MappedGround, flat_ground_points, level_ground_mask, mapped_ground_points
+from companion.types import (CameraIntrinsics, DepthMap, Frame, Path as PlanPath, RelativeDepth, ScaleConsensus,
+                             SparsePoints, Verdict)
+
+if TYPE_CHECKING:
+    from companion.mapping.costmap import Costmap
 
 EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
@@ -149,6 +153,24 @@ def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tup
         lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px, anchor_radius_m=cc.takeoff_anchor_radius_m)
 
 
+def rover_ground_references(cc: Any, K: CameraIntrinsics, T_body_cam: NDArray, T_world_body: NDArray,
+                            mount_h: float, cm: Costmap) -> tuple[NDArray[np.bool_], MappedGround | None]:
+    """What a vehicle on the ground judges its depth's ground against (``cc``: the ChecksConfig):
+    the pixels whose flat-ground hit the map does not contradict (the prior's and the level check's),
+    and where the lower image's rays meet the mapped ground (None: assume level ground). The body
+    origin sits on the ground (see camera_height_on_ground_m): the wheels' contact. Only ground seen
+    from at least ``ground_view_baseline_m`` away judges this view's depth: a map made from the very
+    viewpoint of the depth took in its errors (a rover standing at its start)."""
+    R_bc = T_body_cam[:3, :3]
+    T_wc = T_world_body @ T_body_cam
+    level = level_ground_mask(K, R_bc, mount_h, T_wc, cm.level_at)
+    seen_elsewhere = partial(cm.ground_up_at, seen_away_from_ne_m=T_wc[:2, 3], min_baseline_m=cc.ground_view_baseline_m)
+    mapped = mapped_ground_points(K, R_bc, mount_h, T_wc, seen_elsewhere, T_world_body[:3, 3],
+                                  usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
+                                  lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
+    return level, mapped
+
+
 def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
     """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
     scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
@@ -162,16 +184,9 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
     level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
     mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
     if mount_h is not None:
-        cm = inp.costmap
-        if cm is not None:
-            R_bc = frame.T_body_cam[:3, :3]
-            cc = cfg.depth.checks
-            level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.level_at)
-            # the body origin sits on the ground (see camera_height_on_ground_m): the wheels' contact
-            mapped = mapped_ground_points(
-                frame.intrinsics, R_bc, mount_h, T_wc, cm.ground_up_at, T_wb[:3, 3],
-                usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
-                lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
+        if inp.costmap is not None:
+            level, mapped = rover_ground_references(cfg.depth.checks, frame.intrinsics, frame.T_body_cam, T_wb,
+                                                    mount_h, inp.costmap)
         prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                    pixel_mask=level)
         points = points.concat(prior)

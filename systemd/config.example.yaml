@@ -144,6 +144,7 @@ depth:
     ground_inlier_m: 0.05
     ground_max_tilt_deg: 15.0
     ground_known_min_fraction: 0.5
+    ground_view_baseline_m: 0.5
     ground_tolerance_rel: 0.2
     rangefinder_tolerance_rel: 0.12
     rangefinder_plane_tolerance_rel: 0.25

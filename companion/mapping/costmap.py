@@ -39,7 +39,9 @@ class Costmap:
     """``cost`` float32 ``[size, size]`` per metre (>= 1; ``inf`` = blocked); ``clearance_m`` as in the
     module doc; ``ground`` elevation [m] (NaN unknown) for copter heights; ``stamp_s`` capture time of
     the newest depth behind it; ``robot_radius_m`` = footprint + margin used for blocking; ``negative``
-    the traversability's negative cells (ground hidden where it should be seen, or a drop)."""
+    the traversability's negative cells (ground hidden where it should be seen, or a drop);
+    ``ground_seen_from`` ``[4, size, size]`` the box of camera positions the ground was seen from
+    (:class:`~companion.mapping.elevation_map.ElevationMap`; None: not known)."""
 
     stamp_s: float
     grid: GridSpec
@@ -51,6 +53,7 @@ class Costmap:
     robot_radius_m: float
     stop_clearance_m: NDArray[np.float32]
     negative: NDArray[np.bool_]
+    ground_seen_from: NDArray[np.float32] | None = None
 
     def cell_of(self, north_m: float, east_m: float) -> tuple[int, int]:
         return self.grid.cell_of(north_m, east_m)
@@ -78,14 +81,29 @@ class Costmap:
         inside = (i >= 0) & (i < g.size) & (j >= 0) & (j < g.size)
         return i[inside], j[inside], inside
 
-    def ground_up_at(self, points_ned_m: NDArray) -> NDArray[np.float64]:
+    def ground_up_at(self, points_ned_m: NDArray, seen_away_from_ne_m: NDArray | None = None,
+                     min_baseline_m: float = 0.0) -> NDArray[np.float64]:
         """``[N]`` mapped ground height up [m] under world points ``[N, 3]`` (or ``[N, 2]``) NED; NaN
-        where unmapped or outside the map."""
+        where unmapped or outside the map. With ``seen_away_from_ne_m`` (north, east [m]; e.g. the
+        camera now) also NaN where every view of the cell's ground came from within ``min_baseline_m``
+        of there, or where the map does not say (``ground_seen_from`` None or NaN): ground mapped
+        from the very viewpoint of the depth it would judge is no independent reference."""
         p = np.asarray(points_ned_m, dtype=np.float64)
         p = p.reshape(-1, p.shape[-1])
         ii, jj, inside = self._cells(p)
         out = np.full(len(p), np.nan)
-        out[inside] = self.ground[ii, jj]
+        g = self.ground[ii, jj].astype(np.float64)
+        if seen_away_from_ne_m is not None:
+            if self.ground_seen_from is None:
+                g[:] = np.nan
+            else:
+                box = self.ground_seen_from[:, ii, jj].astype(np.float64)
+                n0, e0 = float(seen_away_from_ne_m[0]), float(seen_away_from_ne_m[1])
+                far_n = np.maximum(np.abs(box[0] - n0), np.abs(box[1] - n0))
+                far_e = np.maximum(np.abs(box[2] - e0), np.abs(box[3] - e0))
+                # the farthest corner of the viewpoints' box (NaN, unknown, compares False)
+                g[~(far_n * far_n + far_e * far_e >= min_baseline_m * min_baseline_m)] = np.nan
+        out[inside] = g
         return out
 
     def cost_at(self, north_m: float, east_m: float) -> float:
@@ -156,9 +174,11 @@ def build_costmap(
     inflation_decay_m: float = 0.6,
     inflation_weight: float = 1.0,
     stop_before_hidden: bool = True,
+    ground_seen_from: NDArray[np.float32] | None = None,
 ) -> Costmap:
     """Inflate ``trav`` into a :class:`Costmap` (see the module doc). ``stop_before_hidden=False``
-    (a copter, which flies over hidden ground) makes ``stop_clearance_m`` the plain clearance."""
+    (a copter, which flies over hidden ground) makes ``stop_clearance_m`` the plain clearance;
+    ``ground_seen_from`` (a copy of the map's layer) goes into the costmap as it is."""
     res = float(trav.grid.resolution_m)
     r = float(footprint_radius_m + clearance_margin_m)
     clear = clearance_map(trav.lethal, trav.sigma_m, res, k_sigma)
@@ -169,4 +189,4 @@ def build_costmap(
     stop_clear = (clearance_map(trav.lethal | soft_negative, trav.sigma_m, res, k_sigma)
                   if stop_before_hidden and soft_negative.any() else clear)
     return Costmap(stamp_s, trav.grid, cost, clear, trav.ground, trav.obstacle_height_m, trav.unknown, r, stop_clear,
-                   trav.negative)
+                   trav.negative, ground_seen_from)

@@ -7,6 +7,10 @@ Layers, all ``[size, size]`` on a :class:`~companion.mapping.grid.GridSpec` (ele
 - ``count``: observations fused since the cell was last (re)set; 0 = unknown,
 - ``last_update_s``: capture time of the last depth that observed the cell,
 - ``ground_view``: the steepest angle below the horizontal the ground was seen at [rad] (see below),
+- ``ground_seen_from``: ``[4, size, size]``, the bounding box (north min, north max, east min, east
+  max [m]) of the camera positions whose views make the cell's ground estimate (NaN unknown; reset
+  with the ground when a measurement replaces it): a check of new depth against the map needs ground
+  seen from elsewhere (:meth:`~companion.mapping.costmap.Costmap.ground_up_at`),
 - ``hidden``: ground that should have been visible but was not (negative-obstacle cue; uint8, 0,
   ``HIDDEN_SHALLOW`` or ``HIDDEN_STEEP`` of :mod:`companion.mapping.ground`, the worst seen so far),
   cleared when the cell is observed.
@@ -73,8 +77,16 @@ class GroundBelow:
     ground_elev_m: float
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _seen_reset(gseen, i, j, cam_n, cam_e):  # pragma: no cover - numba
+    gseen[0, i, j] = cam_n
+    gseen[1, i, j] = cam_n
+    gseen[2, i, j] = cam_e
+    gseen[3, i, j] = cam_e
+
+
 @numba.njit(cache=True, nogil=True)
-def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview,
+def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview, gseen,
                  f_count, f_high, f_sigma, s_ground, s_hidden, stamp, min_var, gate, lower_min_pts,
                  lower_weight_inv, cam_n, cam_e, cam_elev, oi, oj, res, view_tol):  # pragma: no cover
     n0, n1 = elev.shape
@@ -101,6 +113,7 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview,
                 gnd[i, j] = zg
                 gvar[i, j] = r
                 gview[i, j] = tv
+                _seen_reset(gseen, i, j, cam_n, cam_e)
                 count[i, j] = 1
                 continue
             # top surface: S = v + r; reject-and-replace outside the gate. A frame that put only a
@@ -131,11 +144,16 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview,
                 gnd[i, j] = zg
                 gvar[i, j] = r
                 gview[i, j] = tv
+                _seen_reset(gseen, i, j, cam_n, cam_e)
             else:
                 k = v / (v + r)
                 gnd[i, j] += k * d
                 gvar[i, j] = (1.0 - k) * v
                 gview[i, j] = max(gview[i, j], tv)
+                gseen[0, i, j] = min(gseen[0, i, j], cam_n)
+                gseen[1, i, j] = max(gseen[1, i, j], cam_n)
+                gseen[2, i, j] = min(gseen[2, i, j], cam_e)
+                gseen[3, i, j] = max(gseen[3, i, j], cam_e)
             # the ground never lies above the top surface
             if gnd[i, j] > elev[i, j]:
                 gnd[i, j] = elev[i, j]
@@ -143,7 +161,7 @@ def _fuse_kernel(elev, evar, gnd, gvar, count, last, hidden, gview,
 
 
 @numba.njit(cache=True, nogil=True)
-def _decay_kernel(elev, evar, gnd, gvar, count, add_var, unknown_var):  # pragma: no cover - numba
+def _decay_kernel(elev, evar, gnd, gvar, count, gseen, add_var, unknown_var):  # pragma: no cover - numba
     n0, n1 = elev.shape
     for i in range(n0):
         for j in range(n1):
@@ -157,6 +175,8 @@ def _decay_kernel(elev, evar, gnd, gvar, count, add_var, unknown_var):  # pragma
                 gnd[i, j] = np.nan
                 evar[i, j] = np.inf
                 gvar[i, j] = np.inf
+                for k in range(4):
+                    gseen[k, i, j] = np.nan
 
 
 def shift_layer(a: NDArray, di: int, dj: int, fill: float | int | bool) -> NDArray:
@@ -206,6 +226,7 @@ class ElevationMap:
         self.last_update_s = np.full((n, n), -np.inf, dtype=np.float64)
         self.hidden = np.zeros((n, n), dtype=np.uint8)
         self.ground_view = np.full((n, n), -np.inf, dtype=np.float32)  # steepest view of the ground [rad] (module doc)
+        self.ground_seen_from = np.full((4, n, n), np.nan, dtype=np.float32)  # viewpoints' box [m] (module doc)
         self.stamp_s = -math.inf  # capture time of the newest depth fused
         self._decay_stamp_s: float | None = None
 
@@ -227,6 +248,7 @@ class ElevationMap:
         self.last_update_s = shift_layer(self.last_update_s, di, dj, -np.inf)
         self.hidden = shift_layer(self.hidden, di, dj, 0)
         self.ground_view = shift_layer(self.ground_view, di, dj, -np.inf)
+        self.ground_seen_from = np.stack([shift_layer(a, di, dj, np.nan) for a in self.ground_seen_from])
         self.grid = new
         log.debug("map re-centred by (%d, %d) cells to origin (%d, %d)", di, dj, new.origin_i, new.origin_j)
         return True
@@ -246,7 +268,7 @@ class ElevationMap:
             return
         self._decay_stamp_s = stamp_s
         _decay_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
-                      np.float32(self.config.decay_var_rate_m2_s * dt), np.float32(self.config.unknown_var_m2))
+                      self.ground_seen_from, np.float32(self.config.decay_var_rate_m2_s * dt), np.float32(self.config.unknown_var_m2))
 
     def fuse(self, seg: GroundSegmentation, stamp_s: float) -> None:
         """Fuse one frame's segmentation (computed on this map's current grid) into the layers."""
@@ -256,7 +278,7 @@ class ElevationMap:
         c = seg.cells
         cam = seg.camera_ned_m
         _fuse_kernel(self.elevation, self.elevation_var, self.ground, self.ground_var, self.count,
-                     self.last_update_s, self.hidden, self.ground_view, c.count, c.high, c.sigma, seg.ground,
+                     self.last_update_s, self.hidden, self.ground_view, self.ground_seen_from, c.count, c.high, c.sigma, seg.ground,
                      seg.hidden, float(stamp_s), np.float32(self.config.min_height_var_m2),
                      np.float32(self.config.fusion_gate_sigma), int(self.top_lower_min_points),
                      np.float32(self.config.top_lower_sparse_weight_inv), float(cam[0]), float(cam[1]),

@@ -53,7 +53,8 @@ class Mapper:
         self.traversability = assess(self.map, self.vehicle, ne)
         self.costmap = build_costmap(self.traversability, self.map.stamp_s, self.vehicle.footprint_radius_m,
                                      self.clearance_m, cfg.sigma_inflation_k, cfg.inflation_decay_m,
-                                     cfg.inflation_weight, stop_before_hidden=self.vehicle.kind == "rover")
+                                     cfg.inflation_weight, stop_before_hidden=self.vehicle.kind == "rover",
+                                     ground_seen_from=self.map.ground_seen_from.copy())
         t4 = time.thread_time()
         self.timings_ms = {"cloud": (t1 - t0) * 1e3, "ground": (t2 - t1) * 1e3, "map": (t3 - t2) * 1e3,
                            "costmap": (t4 - t3) * 1e3, "points": float(len(cloud))}

@@ -116,6 +116,10 @@ class ChecksConfig:
     # plane is fitted there and judged against the map's prediction; with fewer (and the ground under
     # the vehicle mapped) the check is unavailable: level ground is not assumed [-]
     ground_known_min_fraction: float = 0.5
+    # the map's ground is a reference only where it was seen from at least this far from the camera
+    # now: a map made from the very viewpoint of the depth it judges took in that depth's errors
+    # (a rover standing at its start) [m]
+    ground_view_baseline_m: float = 0.5
     ground_tolerance_rel: float = 0.2  # |height ratio - 1| above this disagrees (rough ground: +-10 % is normal) [-]
     rangefinder_tolerance_rel: float = 0.12  # |rangefinder / depth - 1| above this disagrees, axis in view [-]
     # the same when the axis is out of view and the depth is extrapolated to it along the ground plane
@@ -159,3 +163,5 @@ class DepthConfig:
             sub.validate()
         if not self.checks.vio_window_s > 0:
             raise ValueError(f"checks.vio_window_s must be > 0, got {self.checks.vio_window_s}")
+        if not self.checks.ground_view_baseline_m >= 0:
+            raise ValueError(f"checks.ground_view_baseline_m must be >= 0, got {self.checks.ground_view_baseline_m}")

@@ -418,3 +418,40 @@ def test_costmap_says_where_it_knows_the_ground_is_not_level() -> None:
     assert cm.level_at(pts, tol_m=0.2).tolist() == [True, False, False, True, True, True, False]
     # asked what it *knows* is level: never seen and outside the map are not
     assert cm.level_at(pts, tol_m=0.2, unknown=False).tolist() == [True, False, False, False, False, True, False]
+
+
+def test_the_map_keeps_where_each_cells_ground_was_seen_from_and_the_costmap_filters_by_it() -> None:
+    """``ground_seen_from`` is the box of viewpoints behind a cell's ground (reset when a measurement
+    replaces it, moved with the map, forgotten with the cell); ``Costmap.ground_up_at`` gives no ground
+    where every view came from within the baseline of a point."""
+    cfg = _small_cfg(decay_var_rate_m2_s=0.0)
+    m = ElevationMap(cfg)
+    i, j = m.grid.cell_of(2.1, 0.5)
+
+    def see(elev: float, cam_ne: tuple[float, float], t: float) -> None:
+        cloud = _cloud_at([[2.1, 0.5, elev]] * cfg.top_lower_min_points, 0.05, cam_ned=(*cam_ne, -0.6))
+        m.fuse(segment_ground(cloud, m.grid, hidden_range_m=0.0), t)
+
+    assert np.isnan(m.ground_seen_from[:, i, j]).all()
+    # every view 1.5 m from the cell, as steep as each other (the steepest-view rule stays out of it)
+    see(0.0, (0.6, 0.5), 0.0)
+    see(0.0, (2.1, -1.0), 0.1)
+    np.testing.assert_allclose(m.ground_seen_from[:, i, j], [0.6, 2.1, -1.0, 0.5], atol=1e-6)
+    see(-0.3, (2.1, 2.0), 0.2)  # far outside the fusion gate (and steeper): the ground is this view's alone
+    np.testing.assert_allclose(m.ground_seen_from[:, i, j], [2.1, 2.1, 2.0, 2.0], atol=1e-6)
+    see(-0.3, (3.6, 0.5), 0.3)
+    np.testing.assert_allclose(m.ground_seen_from[:, i, j], [2.1, 3.6, 0.5, 2.0], atol=1e-6)
+    cm = build_costmap(assess(m, VehicleConfig()), 0.3, 0.3, 0.2, ground_seen_from=m.ground_seen_from.copy())
+    p = np.array([[2.1, 0.5, -1.0]])
+    assert cm.ground_up_at(p)[0] == pytest.approx(-0.3, abs=0.05)
+    assert cm.ground_up_at(p, seen_away_from_ne_m=np.array([2.1, 2.0]), min_baseline_m=1.0)[0] == pytest.approx(-0.3, abs=0.05)
+    assert np.isnan(cm.ground_up_at(p, seen_away_from_ne_m=np.array([2.85, 1.25]), min_baseline_m=1.2)[0])
+    no_views = build_costmap(assess(m, VehicleConfig()), 0.3, 0.3, 0.2)  # a costmap that does not say
+    assert np.isnan(no_views.ground_up_at(p, seen_away_from_ne_m=np.array([9.0, 9.0]), min_baseline_m=0.5)[0])
+    m.recenter(2.0, 0.0, slack_cells=0)
+    i2, j2 = m.grid.cell_of(2.1, 0.5)
+    assert (i2, j2) != (i, j)
+    np.testing.assert_allclose(m.ground_seen_from[:, i2, j2], [2.1, 3.6, 0.5, 2.0], atol=1e-6)
+    m.config = _small_cfg(decay_var_rate_m2_s=1e3)  # age the cell out: unknown, and so are its views
+    m.decay(10.0)
+    assert m.count[i2, j2] == 0 and np.isnan(m.ground_seen_from[:, i2, j2]).all()

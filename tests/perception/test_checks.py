@@ -415,3 +415,86 @@ def test_the_vio_vs_ekf_check_in_the_consensus_judges_only_a_long_enough_baselin
     rover = est.check_scale(dm, mounting_height_m=CAM_HEIGHT_M, include_vio=True, ekf_healthy=True,
                             vio_displacement_m=np.zeros(3), ekf_displacement_m=np.zeros(3))
     assert rover.verdict is Verdict.HEALTHY, rover.reasons
+
+
+def _ray_depth(T_world_cam: np.ndarray, slope: float = 0.0, scale_error: float = 1.0) -> DepthMap:
+    """z-depth of the ground ``down = slope x north`` (world NED; 0: level with the wheels at the
+    origin) seen from ``T_world_cam``, times ``scale_error``; sky beyond 20 m."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    d = np.stack([(u + 0.5 - K.cx) / K.fx, (v + 0.5 - K.cy) / K.fy, np.ones_like(u)], -1) @ T_world_cam[:3, :3].T
+    c = T_world_cam[:3, 3]
+    den = d[..., 2] - slope * d[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(den > 1e-6, (slope * c[0] - c[2]) / den, np.inf) * scale_error
+    valid = np.isfinite(z) & (z > 0) & (z < 20.0)
+    return DepthMap(0.0, np.where(valid, z, np.nan).astype(np.float32), np.full(z.shape, 0.05, np.float32), valid, K,
+                    T_world_cam, "test")
+
+
+def _rover_at(north_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T_body_cam of the default mounting, T_world_body, T_world_cam) of a rover at ``north_m``."""
+    from companion.app import T_body_cam_from_config
+    from companion.config import Config
+
+    T_bc = T_body_cam_from_config(Config())
+    T_wb = np.eye(4)
+    T_wb[0, 3] = north_m
+    return T_bc, T_wb, T_wb @ T_bc
+
+
+def _map_from(north_m: float, slope: float = 0.0):
+    """A rover's real map after five frames of the ground ``slope`` seen from ``north_m``."""
+    from companion.mapping.config import MappingConfig
+    from companion.mapping.mapper import Mapper
+    from companion.vehicle import VehicleConfig
+
+    m = Mapper(MappingConfig(), VehicleConfig(kind="rover"), 0.3)
+    _, T_wb, T_wc = _rover_at(north_m)
+    for k in range(5):
+        dm = _ray_depth(T_wc, slope)
+        cm = m.update(DepthMap(0.1 * k, dm.depth_m, dm.sigma_m, dm.valid, K, T_wc, "test"), tuple(T_wb[:3, 3]))
+    return cm
+
+
+def _rover_ground_check(cm, north_m: float, scale_error: float, baseline_m: float):
+    """The ground-plane check as the daemon runs it for a rover at ``north_m`` on level ground."""
+    from companion.stages import rover_ground_references
+
+    cc = ChecksConfig(ground_view_baseline_m=baseline_m)
+    T_bc, T_wb, T_wc = _rover_at(north_m)
+    h = -T_bc[2, 3]
+    level, mapped = rover_ground_references(cc, K, T_bc, T_wb, h, cm)
+    cons = MetricDepthEstimator(DepthConfig(checks=cc)).check_scale(
+        _ray_depth(T_wc, scale_error=scale_error), mounting_height_m=h, mapped_ground=mapped, ground_mask=level)
+    return mapped, next(c for c in cons.checks if c.name == "ground_plane")
+
+
+def test_a_map_made_from_the_same_viewpoint_never_judges_its_depth() -> None:
+    """A rover held for good at its start (issue: one mission in thirty): the map of the ground
+    around it was made from its first frames, whose depth was wrong (here: the ground came out on an
+    11-degree slope), and later, right, depth from the same place disagreed with that map; refuted
+    depth is never mapped and a rover that does not move gets no new view. Ground seen only from
+    within ``ground_view_baseline_m`` is no reference: the check falls back to the mounting height."""
+    start_map = _map_from(0.0, slope=0.2)
+    creep_m = 0.3  # the rover crept forward before it was held: the ground at its wheels is mapped
+    mapped, old = _rover_ground_check(start_map, creep_m, 1.0, baseline_m=0.0)  # every view counts
+    assert mapped is not None and old.result is CheckResult.DISAGREE, old.detail  # the failure, reproduced
+    mapped, now = _rover_ground_check(start_map, creep_m, 1.0, baseline_m=ChecksConfig().ground_view_baseline_m)
+    assert mapped is None and now.result is CheckResult.AGREE, now.detail
+    assert "mounting height" in now.detail and "mapped" not in now.detail
+    # a scale failure at the same place still shows against the mounting height
+    _, bad = _rover_ground_check(start_map, creep_m, 1.4, baseline_m=ChecksConfig().ground_view_baseline_m)
+    assert bad.result is CheckResult.DISAGREE
+
+
+def test_ground_mapped_from_elsewhere_still_judges_the_depth() -> None:
+    """The same kind of map seen from 1 m further on is a reference again: right depth agrees with it, a
+    scale failure disagrees with it (not with an assumed level plane)."""
+    cm = _map_from(0.0)
+    ahead_m = 1.0
+    mapped, ok = _rover_ground_check(cm, ahead_m, 1.0, baseline_m=ChecksConfig().ground_view_baseline_m)
+    assert mapped is not None and mapped.known_fraction >= ChecksConfig().ground_known_min_fraction
+    assert ok.result is CheckResult.AGREE and "mapped ground" in ok.detail, ok.detail
+    _, bad = _rover_ground_check(cm, ahead_m, 1.4, baseline_m=ChecksConfig().ground_view_baseline_m)
+    assert bad.result is CheckResult.DISAGREE and "mapped ground" in bad.detail, bad.detail
+    assert bad.values["ratio"] == pytest.approx(1.4, rel=0.05)
