@@ -31,6 +31,7 @@ import numpy as np
 
 from companion.config import Config, load_config
 from companion.run_stats import json_text
+from sitl.harness.cluster import ClusterError, Task, add_cluster_args, mission_cores, run_tasks
 from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
 
@@ -124,6 +125,13 @@ def fault_spec(name: str, vehicle: str, difficulty: str, seed: int, onset_s: flo
                        faults=faults)
 
 
+def fault_row(spec: MissionSpec, name: str, report_dir: Path) -> dict[str, Any]:
+    """One fault's mission, judged (a task of :func:`sitl.harness.cluster.run_tasks`)."""
+    res = run_mission(spec, report_dir, progress=False)
+    return judge_fault(res, np.load(report_dir / "truth_track.npy"), FAULTS[name], spec.vehicle,
+                       load_config(report_dir / "daemon_config.yaml"), spec.camera_hz)
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench faults", description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicle", choices=("rover", "copter"), nargs="+", default=["rover"])
@@ -131,24 +139,30 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--onset-s", type=float, default=8.0, help="after the vehicle first moved [s]")
     ap.add_argument("--timeout-s", type=float, default=240.0)
     add_run_args(ap, "medium")
+    add_cluster_args(ap)
     a = ap.parse_args(argv)
     names = [n for n in a.faults.split(",") if n]
     unknown = [n for n in names if n not in FAULTS]
     if unknown:
         ap.error(f"unknown faults {unknown}; known: {', '.join(FAULTS)}")
-    out = a.out or Path(tempfile.mkdtemp(prefix="bench_faults_"))
-    report: dict[str, Any] = {}
-    for vehicle in a.vehicle:
-        report[vehicle] = {}
-        for name in names:
-            d = out / vehicle / name
-            spec = fault_spec(name, vehicle, a.difficulty, a.seed, a.onset_s, a.timeout_s, a.speedup)
-            res = run_mission(spec, d, progress=False)
-            row = judge_fault(res, np.load(d / "truth_track.npy"), FAULTS[name], vehicle,
-                              load_config(d / "daemon_config.yaml"), spec.camera_hz)
-            report[vehicle][name] = row
-            if not a.json:
-                print(vehicle, name, json.dumps(row), flush=True)
+    out = (a.out or Path(tempfile.mkdtemp(prefix="bench_faults_"))).resolve()
+    cases = [(vehicle, name) for vehicle in a.vehicle for name in names]
+    tasks = [Task(fault_row, (fault_spec(name, vehicle, a.difficulty, a.seed, a.onset_s, a.timeout_s, a.speedup),
+                              name, out / vehicle / name), f"{vehicle}-{name}",
+                  {"outcome": "error", "success": False, "fired": False}, mission_cores(a.speedup))
+             for vehicle, name in cases]
+
+    def show(i: int, row: dict[str, Any]) -> None:
+        if not a.json:
+            print(*cases[i], json.dumps(row), flush=True)
+
+    try:
+        rows = run_tasks(tasks, a.cluster, a.workers, show)
+    except ClusterError as e:
+        ap.error(str(e))
+    report: dict[str, Any] = {vehicle: {} for vehicle in a.vehicle}
+    for (vehicle, name), row in zip(cases, rows):
+        report[vehicle][name] = row
     if a.json:
         print(json_text(report, indent=1))
     else:

@@ -11,10 +11,12 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 from companion.run_stats import json_text
+from sitl.harness.cluster import ClusterError, Task, add_cluster_args, mission_cores, run_tasks
 from sitl.harness.mission import FIT_MODES, MissionSpec, add_realism_args, run_mission
 
 
@@ -36,30 +38,51 @@ def parse_seeds(text: str) -> list[int]:
 def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(results)
     ok = [r for r in results if r["success"]]
+    ran = [r for r in results if not r.get("error")]
     times = [r["time_s"] for r in ok if r["time_s"] is not None]
     return {
         "missions": n,
         "success_rate": round(len(ok) / n, 4) if n else 0.0,
         "spl": round(sum(r["spl"] for r in results) / n, 4) if n else 0.0,
-        "collisions": sum(r["collisions"] for r in results),
-        "unsafe_descents": sum(r["unsafe_descents"] for r in results),
+        "collisions": sum(r["collisions"] for r in ran),
+        "unsafe_descents": sum(r["unsafe_descents"] for r in ran),
+        # missions that failed twice (no worker could run them: their rows say why) and those run twice
+        "errors": n - len(ran),
+        "retried": sum(r.get("attempts", 1) > 1 for r in results),
         "mean_time_s": round(statistics.fmean(times), 2) if times else None,
         "spl_median": _median(r["spl"] for r in results),
         "time_s_median": _median(times),
         # arming to the first metre moved [s]
         "start_delay_s_median": _median(r.get("start_delay_s") for r in results),
         "start_delay_s_max": max((r["start_delay_s"] for r in results if r.get("start_delay_s") is not None), default=None),
-        "wall_s_total": round(sum(r["wall_s"] for r in results), 1),
+        "wall_s_total": round(sum(r["wall_s"] for r in ran), 1),
         # simulated seconds per wall second, and what that cost: the daemon's camera-to-setpoint
         # latency on its (simulated) clock, against the latency its speed limit assumes
         "achieved_speedup_median": _median(r.get("achieved_speedup") for r in results),
         "latency_ms_median": _median(r.get("latency_ms_median") for r in results),
         # per waypoint (missions of --waypoints N): the share of all waypoints reached
-        "waypoint_success_rate": (round(sum(r.get("waypoints_reached", 0) for r in results)
-                                        / sum(r.get("waypoints_total", 0) for r in results), 4)
+        "waypoint_success_rate": (round(sum(r.get("waypoints_reached") or 0 for r in results)
+                                        / sum(r.get("waypoints_total") or 0 for r in results), 4)
                                   if any(r.get("waypoints_total") for r in results) else None),
         "outcomes": {o: sum(r["outcome"] == o for r in results) for o in sorted({r["outcome"] for r in results})},
     }
+
+
+ROW_KEYS = ("seed", "outcome", "success", "collisions", "spl", "path_length_m", "shortest_path_m", "time_s", "wall_s",
+            "achieved_speedup", "min_clearance_m", "unsafe_descents", "start_delay_s", "daemon_exit_code",
+            "waypoints_reached", "waypoints_total")
+
+
+def nav_row(spec: MissionSpec, report_dir: Path) -> dict[str, Any]:
+    """One seed's mission and its row (a task of :func:`sitl.harness.cluster.run_tasks`)."""
+    r = run_mission(spec, report_dir, progress=False)
+    return {**{k: r[k] for k in ROW_KEYS}, "latency_ms_median": r["daemon"].get("latency_ms_median")}
+
+
+def error_row(seed: int) -> dict[str, Any]:
+    """The row of a seed whose mission failed twice (no outcome judged): not a success."""
+    return {**dict.fromkeys(ROW_KEYS), "latency_ms_median": None, "seed": seed, "outcome": "error", "success": False,
+            "spl": 0.0}
 
 
 def _median(values: Any) -> float | None:
@@ -92,29 +115,42 @@ def main(argv: list[str]) -> int:
                     help="fly a mission of N waypoints along the way to each world's goal; success per waypoint too")
     ap.add_argument("--report", type=Path, default=Path("reports/bench-nav"))
     ap.add_argument("--json", action="store_true")
+    add_cluster_args(ap)
     args = ap.parse_args(argv)
     if args.autopilot == "px4" and args.vehicle != "copter":
         ap.error("--autopilot px4 flies a copter only (add --vehicle copter)")
-    results = []
-    for seed in parse_seeds(args.seeds):
-        spec = MissionSpec(vehicle=args.vehicle, autopilot=args.autopilot, scenario=args.scenario, difficulty=args.difficulty, seed=seed,
-                           depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
-                           smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
-                           max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode,
-                           ideal_ekf=args.ideal_ekf, rangefinder=args.rangefinder, waypoints=max(args.waypoints, 0))
-        r = run_mission(spec, args.report / f"seed{seed:03d}", progress=False)
-        results.append({**{k: r[k] for k in ("seed", "outcome", "success", "collisions", "spl", "path_length_m",
-                                             "shortest_path_m", "time_s", "wall_s", "achieved_speedup",
-                                             "min_clearance_m", "unsafe_descents", "start_delay_s", "daemon_exit_code",
-                                             "waypoints_reached", "waypoints_total")},
-                        "latency_ms_median": r["daemon"].get("latency_ms_median")})
-        if not args.json:
-            print(f"seed {seed}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
-                  f"time {r['time_s']} s, start delay {r['start_delay_s']} s (wall {r['wall_s']} s)", flush=True)
+    specs = [MissionSpec(vehicle=args.vehicle, autopilot=args.autopilot, scenario=args.scenario, difficulty=args.difficulty,
+                         seed=seed, depth=args.depth, metric=args.metric, edge_mask=not args.no_edge_mask,
+                         smoothing=not args.no_smoothing, timeout_s=args.timeout_s, speedup=args.speedup,
+                         max_goal_distance_m=args.max_goal_distance_m, fit_mode=args.fit_mode,
+                         ideal_ekf=args.ideal_ekf, rangefinder=args.rangefinder, waypoints=max(args.waypoints, 0))
+             for seed in parse_seeds(args.seeds)]
+    report = args.report.resolve()
+    tasks = [Task(nav_row, (spec, report / f"seed{spec.seed:03d}"), f"seed{spec.seed:03d}", error_row(spec.seed),
+                  mission_cores(spec.speedup)) for spec in specs]
+
+    def show(_: int, r: dict[str, Any]) -> None:
+        if args.json:
+            return
+        if r.get("error"):
+            print(f"seed {r['seed']}: error after {r['attempts']} attempts: {r['error']}", flush=True)
+        else:
+            print(f"seed {r['seed']}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
+                  f"time {r['time_s']} s, start delay {r['start_delay_s']} s (wall {r['wall_s']} s)"
+                  + (f", attempt {r['attempts']} after {r['first_error']}" if r["attempts"] > 1 else ""), flush=True)
+
+    t0 = time.monotonic()
+    try:
+        results = run_tasks(tasks, args.cluster, args.workers, show)
+    except ClusterError as e:
+        ap.error(str(e))
+    sweep_wall_s = round(time.monotonic() - t0, 1)
     out = {"vehicle": args.vehicle, "autopilot": args.autopilot, "difficulty": args.difficulty, "depth": args.depth, "metric": args.metric,
            "edge_mask": not args.no_edge_mask, "smoothing": not args.no_smoothing, "speedup": args.speedup,
            "fit_mode": args.fit_mode or FIT_MODES[args.vehicle], "ideal_ekf": args.ideal_ekf,
            "rangefinder": args.vehicle == "copter" and args.rangefinder, **aggregate(results),
+           # where the missions ran and how long the whole sweep took (wall_s_total: the missions' own)
+           "cluster": args.cluster, "workers": None if args.cluster else args.workers, "sweep_wall_s": sweep_wall_s,
            "per_seed": results}
     if args.json:
         print(json_text(out, indent=1))

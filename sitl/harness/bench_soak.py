@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from companion.run_stats import json_text
+from sitl.harness.cluster import ClusterError, Task, add_cluster_args, mission_cores, run_tasks
 from sitl.harness.mission import GcsContext, MissionSpec, add_run_args, run_mission
 
 GUIDED = {"rover": 15, "copter": 4}
@@ -113,9 +114,15 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--leg-timeout-s", type=float, default=180.0)
     add_run_args(ap, "easy")
+    add_cluster_args(ap)
     a = ap.parse_args(argv)
-    out = a.out or Path(tempfile.mkdtemp(prefix="bench_soak_"))
-    report = {v: run_soak(v, a.minutes, out / v, a.seed, a.difficulty, a.leg_timeout_s, a.speedup) for v in a.vehicle}
+    out = (a.out or Path(tempfile.mkdtemp(prefix="bench_soak_"))).resolve()
+    tasks = [Task(run_soak, (v, a.minutes, out / v, a.seed, a.difficulty, a.leg_timeout_s, a.speedup), f"soak-{v}",
+                  {"vehicle": v, "minutes": a.minutes, "outcome": "error"}, mission_cores(a.speedup)) for v in a.vehicle]
+    try:
+        report = dict(zip(a.vehicle, run_tasks(tasks, a.cluster, a.workers)))
+    except ClusterError as e:
+        ap.error(str(e))
     if a.json:
         print(json_text(report, indent=1))
     else:
