@@ -187,7 +187,7 @@ def _no_scheduler_retries(dask_scheduler: Any) -> None:
 
 def _slots(client: Any, cores: float) -> int:
     """How many missions of ``cores`` the cluster's workers can run at once."""
-    info = client.scheduler_info(n_workers=-1)["workers"]
+    info = client.scheduler_info()["workers"]  # every worker (a synchronous client fetches them)
     return sum(int(w.get("resources", {}).get("cores", 0.0) // cores) for w in info.values())
 
 

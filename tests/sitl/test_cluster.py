@@ -53,7 +53,7 @@ def test_bench_nav_on_a_two_worker_local_pool_gives_each_seed_its_mission_in_see
     # two short easy rover missions at once, each in its own worker process (with its own simulator
     # and daemon), through the entry point `companion bench nav --workers 2` uses
     assert bench_nav.main(["--vehicle", "rover", "--difficulty", "easy", "--seeds", "1-2", "--max-goal-distance-m", "3",
-                           "--timeout-s", "30", "--workers", "2", "--report", str(tmp_path), "--json"]) == 0
+                           "--timeout-s", "20", "--workers", "2", "--report", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     rows = out["per_seed"]
     assert [r["seed"] for r in rows] == [1, 2]
