@@ -93,6 +93,8 @@ def run_tasks(tasks: list[Task], cluster: str | None = None, workers: int = 1,
     """Run every task, each failed one once more, and return their rows in the order of ``tasks``.
     ``on_row(index, row)`` is called as each task settles. Raises :class:`ClusterError` when the
     cluster cannot run them at all."""
+    if cluster is not None and workers != 1:
+        raise ClusterError("--workers N sizes the local pool; with --cluster the scheduler's workers run the missions")
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
 
     def settle(i: int, row: dict[str, Any]) -> None:

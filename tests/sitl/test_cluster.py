@@ -112,5 +112,8 @@ def test_a_cluster_address_nobody_listens_at_or_a_malformed_one_is_a_clear_error
         assert e.value.code == 2
         assert "expected tcp://HOST:PORT (a Dask scheduler), got 'scheduler-without-port'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
+        bench_nav.main(["--cluster", "tcp://127.0.0.1:8786", "--workers", "3"])
+    assert e.value.code == 2 and "with --cluster the scheduler's workers run the missions" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
         bench_nav.main(["--workers", "0"])
     assert e.value.code == 2 and "--workers: expected a whole number of at least 1" in capsys.readouterr().err
