@@ -35,6 +35,7 @@ BENCHES: dict[str, tuple[str | None, str]] = {
     "fuzz": (None, "missions with fuzzed MAVLink in the daemon's link: safety, control period, memory, accounting"),
     "soak": (None, "one daemon driven goal after goal for an hour: memory, threads, latency start against end, stalls"),
     "faults": (None, "the fault matrix: one mission per fault, time to hold and to stop, reason sent, recovery"),
+    "ditch": (None, "the range at which a rover's map first flags a ditch, against the range its speed limit assumes"),
 }
 
 

@@ -236,7 +236,8 @@ def sensing_range_m(cfg: Any, dm: DepthMap, camera_height_on_ground: float | Non
     if h is not None:
         m = cfg.mapping
         r = min(r, hidden_ground_range_m(m.negative_obstacle_width_m, h, m.cloud_stride_px / dm.intrinsics.fy,
-                                         m.hidden_min_gap_m, m.hidden_spacing_factor))
+                                         m.hidden_min_gap_m, m.hidden_spacing_factor,
+                                         math.radians(m.hidden_edge_loss_deg)))
     return r
 
 

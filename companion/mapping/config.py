@@ -30,6 +30,10 @@ class MappingConfig:
     # rover: the narrowest ditch it must be able to stop for; its speed is capped so that it can stop
     # within the range at which the hidden-ground rule flags one this wide (mapping.ground) [m]
     negative_obstacle_width_m: float = 0.8
+    # the angle of a ditch's hidden gap that the depth's edge blur and the edge mask take away: the
+    # lip's rows are smeared or masked, so the gap the rule sees is this much narrower than the
+    # geometry's (`companion bench ditch`: 5.6 deg on the depth emulator at 320x240, 4.4 at 640x480) [deg]
+    hidden_edge_loss_deg: float = 6.0
     # fusion and decay
     fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
     ground_view_tol_deg: float = 3.0  # rover: a cell's ground is fused from views no shallower than its steepest by more than this (mapping.elevation_map) [deg]
@@ -70,6 +74,8 @@ class MappingConfig:
                              f"hidden_min_gap_m ({self.hidden_min_gap_m}): narrower gaps are never flagged")
         if self.cloud_stride_px < 1:
             raise ValueError(f"cloud_stride_px must be >= 1, got {self.cloud_stride_px}")
+        if not 0.0 <= self.hidden_edge_loss_deg < 45.0:
+            raise ValueError(f"hidden_edge_loss_deg must be in [0, 45), got {self.hidden_edge_loss_deg}")
         if not self.ground_view_tol_deg >= 0:
             raise ValueError(f"ground_view_tol_deg must be >= 0, got {self.ground_view_tol_deg}")
         if not 0 < self.ground_slope_limit_deg < 89:

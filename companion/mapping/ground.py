@@ -266,19 +266,22 @@ def _hidden_kernel(label, ground, cam_e, ci, cj, cam_h, res, max_range, min_gap,
 
 
 def hidden_ground_range_m(width_m: float, camera_height_m: float, row_step_rad: float, min_gap_m: float,
-                          spacing_factor: float) -> float:
+                          spacing_factor: float, edge_loss_rad: float = 0.0) -> float:
     """How far ahead [m] the hidden-ground rule first flags a ditch (or hole) ``width_m`` across.
 
     Seen from a horizontal distance ``d`` by a camera ``camera_height_m`` above the ground, a ditch
-    deeper than ``width_m x h / d`` hides its whole width; the rule flags a gap longer than both
-    ``min_gap_m`` and ``spacing_factor`` x the ground sample spacing ``(d^2 + h^2) / h x row_step_rad``
-    (``row_step_rad``: the angle between sampled pixel rows). Solving for ``d``:
-    ``sqrt(width h / (factor row_step) - h^2)``; 0 when the ditch is no wider than ``min_gap_m``.
+    deeper than ``width_m x h / d`` hides its whole width, an angle of about ``width_m h / (d^2 + h^2)``;
+    the depth's edge blur and the edge mask take ``edge_loss_rad`` of it at the lip. The rule flags a
+    gap longer than both ``min_gap_m`` and ``spacing_factor`` x the ground sample spacing
+    ``(d^2 + h^2) / h x row_step_rad`` (``row_step_rad``: the angle between sampled pixel rows), i.e.
+    an angle over ``spacing_factor x row_step_rad``. Solving for ``d``:
+    ``sqrt(width h / (factor row_step + edge_loss) - h^2)``; 0 when the ditch is no wider than
+    ``min_gap_m``.
     """
     if width_m <= min_gap_m or row_step_rad <= 0 or spacing_factor <= 0:
         return 0.0
     h = max(camera_height_m, 0.05)
-    return math.sqrt(max(width_m * h / (spacing_factor * row_step_rad) - h * h, 0.0))
+    return math.sqrt(max(width_m * h / (spacing_factor * row_step_rad + max(edge_loss_rad, 0.0)) - h * h, 0.0))
 
 
 @numba.njit(cache=True, nogil=True)

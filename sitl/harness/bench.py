@@ -13,6 +13,7 @@ BENCHES = {
     "fuzz": "sitl.harness.bench_fuzz",
     "soak": "sitl.harness.bench_soak",
     "faults": "sitl.harness.bench_faults",
+    "ditch": "sitl.harness.bench_ditch",
 }
 
 

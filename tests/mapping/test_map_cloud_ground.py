@@ -162,6 +162,12 @@ def test_hidden_ground_range_is_where_a_ditch_that_wide_is_first_flagged() -> No
     d = hidden_ground_range_m(width, h, step, 0.5, factor)
     assert factor * (d * d + h * h) / h * step == pytest.approx(width, rel=1e-9)
     assert hidden_ground_range_m(0.5, h, step, 0.5, factor) == 0.0  # no wider than the minimum gap: never
+    # an edge loss (the lip's rows the depth's blur and the edge mask take) shortens it: the hidden
+    # angle w h / (d^2 + h^2) at the shorter range covers the loss and the rule's threshold
+    loss = math.radians(6.0)
+    d_loss = hidden_ground_range_m(width, h, step, 0.5, factor, loss)
+    assert d_loss < d
+    assert width * h / (d_loss * d_loss + h * h) == pytest.approx(factor * step + loss, rel=1e-9)
     # the segmentation itself: a 0.8 m wide, 0.5 m deep ditch across the way is flagged as hidden
     # ground from inside that range and not from well beyond it (camera 0.5 m up, stride 4 px)
     flagged = {}
