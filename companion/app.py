@@ -49,7 +49,7 @@ from numpy.typing import NDArray
 
 from companion import clock
 from companion.config import Config, dump_config, load_config
-from companion.errors import CameraError, CompanionError, LinkError
+from companion.errors import CameraError, CompanionError, LinkError, ModelError
 from companion.geometry import R_body_cam_forward, R_from_quat, make_T
 from companion.geometry.estimate import EstimateJump, EstimateJumps, GroundTrack
 from companion.geometry.trajectory import PoseHistory
@@ -168,10 +168,10 @@ class EmulatorBackend:
 
     def infer(self, frame: Frame) -> RelativeDepth:
         rel = frame.attachments.get(EMULATOR_ATTACHMENT)
-        if rel is None:
-            raise CameraError(
-                f"frame {frame.frame_no} carries no '{EMULATOR_ATTACHMENT}': depth.backend 'emulator' "
-                "needs the simulator's camera with its depth-network emulator"
+        if rel is None:  # the emulated network failed on this frame, or the camera runs none
+            raise ModelError(
+                f"depth network gave no output for frame {frame.frame_no} (no '{EMULATOR_ATTACHMENT}': "
+                "depth.backend 'emulator' needs the simulator's camera with its depth-network emulator)"
             )
         return RelativeDepth(frame.stamp_s, np.asarray(rel, dtype=np.float32), "emulator")
 
@@ -779,6 +779,8 @@ class Daemon:
         if not cam_health.ok:
             faults += ("camera: " + ("; ".join(cam_health.reasons) or "unhealthy"),)
         faults += clock_rate_faults(self.link.clock_rate_ratio(), self.cfg.mavlink)
+        if st.clock_jump_fault is not None:  # stamps through the old offset would be off by the step
+            faults += (st.clock_jump_fault,)
         # the ground below only from a map made since the last estimate jump (replay reads it so too)
         ground = self.mapper.ground_below(*ground_query) if ground_query is not None and cm is not None else None
         hb = now - st.heartbeat_age_s if st.heartbeat_age_s is not None else None

@@ -84,6 +84,12 @@ class EmulatorFailures:
     jump_scale_factor: float = 2.0  # a is multiplied by this at the jump
     jump_shift_rel: float = 0.05  # b / a is increased by this at the jump [1/m]
     nan_output: bool = False  # a broken network: every output pixel NaN (while set)
+    raises: bool = False  # a network that raises on every frame (while set): no output at all
+
+
+class EmulatedNetworkError(RuntimeError):
+    """The emulated network failed on a frame (``EmulatorFailures.raises``), as an inference runtime
+    raises on a broken model or a device error: the frame has no depth output."""
 
 
 # ----------------------------------------------------------------------------------- pure functions
@@ -210,6 +216,8 @@ class DepthNetworkEmulator:
     def process(self, depth_m: NDArray) -> NDArray[np.float32]:
         p = self.params
         z = _check_depth(depth_m)
+        if self.failures.raises:
+            raise EmulatedNetworkError(f"depth network failed on frame {self.frames_processed}")
         h, w = z.shape
         self._advance_affine()
         sky = ~np.isfinite(z) | (z <= 0) | (z > p.max_depth_m)

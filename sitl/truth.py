@@ -25,6 +25,7 @@ class VehicleTruth:
     R_world_body: NDArray[np.float64]
     gyro_rad_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     specific_force_m_s2: NDArray[np.float64] = field(default_factory=lambda: np.array([0.0, 0.0, -9.80665]))
+    clock_offset_s: float = 0.0  # the autopilot's reported boot clock minus ``boot_s`` (a clock_jump fault) [s]
 
     @property
     def T_world_body(self) -> NDArray[np.float64]:

@@ -45,6 +45,7 @@ from companion.errors import CameraError
 from companion.io.calibration import load_calibration
 from companion.io.config import CameraConfig
 from companion.io.framestream import FrameStreamClient, parse_tcp_uri
+from companion.io.timesync import MAX_STAMP_SKEW_S
 from companion.types import CameraIntrinsics, Frame
 
 log = logging.getLogger(__name__)
@@ -395,6 +396,7 @@ class SimStreamSource(CameraSource):
         super().__init__(uri, T_body_cam, **kw)  # type: ignore[arg-type]
         self.lockstep = lockstep
         self.boot_to_local = boot_to_local
+        self.stamps_on_arrival = 0  # frames whose capture time mapped over MAX_STAMP_SKEW_S from their arrival
         self._client = FrameStreamClient(uri, lockstep=lockstep)
 
     def _connect(self) -> None:
@@ -410,6 +412,10 @@ class SimStreamSource(CameraSource):
         if wf is None:
             return None
         stamp = self.boot_to_local(wf.capture_boot_s) if self.boot_to_local is not None else None
+        if stamp is not None and abs(stamp - self.clock()) > MAX_STAMP_SKEW_S:
+            # the vehicle's clock stepped and the offset is not re-estimated yet: arrival time instead
+            self.stamps_on_arrival += 1
+            stamp = None
         return Grab(wf.image, stamp_s=stamp, frame_no=wf.frame_no, intrinsics=wf.intrinsics(),
                     attachments=dict(wf.attachments), capture_boot_s=wf.capture_boot_s)
 

@@ -82,7 +82,7 @@ from companion.errors import CommandError, ConfigError, ContractError, LinkError
 from companion.io.autopilot_profile import AutopilotProfile, profile_for
 from companion.io.config import MavlinkConfig
 from companion.io.recorder import TlogRecorder
-from companion.io.timesync import TimeSync
+from companion.io.timesync import FAST_PERIOD_S, FAST_ROUNDS, TimeSync
 from companion.io.vehicle_state import (
     MAV_AUTOPILOT_ARDUPILOTMEGA,
     StatusText,
@@ -544,7 +544,8 @@ class MavlinkLink:
         if msg.tc1 == 0:  # a request from the autopilot: answer with our clock
             return self._mavlink.MAVLink_timesync_message(now_ns, msg.ts1)
         if self.timesync.is_ours(int(msg.ts1)):  # our round: tc1 is the autopilot's boot clock now
-            self._tracker.observe_boot_clock(msg.tc1 * 1e-9, now_ns * 1e-9)
+            if not self._tracker.observe_boot_clock(msg.tc1 * 1e-9, now_ns * 1e-9, "TIMESYNC"):
+                return None  # off the clock (a step not yet confirmed): its offset would mix two clocks
         self.timesync.handle_reply(int(msg.tc1), int(msg.ts1), now_ns)
         return None
 
@@ -594,7 +595,7 @@ class MavlinkLink:
     # ---------------------------------------------------------------- housekeeping
 
     def _housekeeping_loop(self) -> None:
-        self._next_hb = self._next_ts = clock.now()
+        self._next_hb = self._next_ts = self._ts_sent_s = clock.now()
         while not clock.wait(self._stop, 0.02):
             try:
                 self._housekeeping_step()
@@ -625,9 +626,12 @@ class MavlinkLink:
             self._send(self._mavlink.MAVLink_heartbeat_message(
                 MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, self.system_status, 3))
             self.sent_heartbeats += 1
-        if now >= self._next_ts:
-            # fast rounds until the window has a few answers, then the configured period
-            self._next_ts = now + (0.1 if rounds < 5 else self.cfg.timesync_period_s)
+        fast = rounds < FAST_ROUNDS
+        if now >= self._next_ts or (fast and now >= self._ts_sent_s + FAST_PERIOD_S):
+            # fast rounds until the window has a few answers (again after a reset: a reboot, a clock
+            # step), then the configured period
+            self._ts_sent_s = now
+            self._next_ts = now + (FAST_PERIOD_S if fast else self.cfg.timesync_period_s)
             with self._lock:
                 ts1 = self.timesync.make_request(clock.now_ns())
             self._send(self._mavlink.MAVLink_timesync_message(0, ts1))

@@ -37,6 +37,12 @@ from companion.errors import ContractError
 
 log = logging.getLogger(__name__)
 
+FAST_ROUNDS = 5  # rounds asked for at FAST_PERIOD_S after a start or a reset, then at the configured period
+FAST_PERIOD_S = 0.1  # [s]
+# a sample the offset maps further than this from its arrival is not taken at the mapped time (the
+# offset is stale: the autopilot's clock stepped and the step is not confirmed yet); its arrival time stands in [s]
+MAX_STAMP_SKEW_S = 2.0
+
 
 def round_offset_ns(t1_ns: int, tc1_ns: int, t4_ns: int) -> tuple[int, int]:
     """Offset (boot minus companion) [ns] and round-trip time [ns] of one answered round.

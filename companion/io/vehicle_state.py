@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from companion.geometry.geodetic import GeoOrigin
-from companion.io.timesync import TimeSync, TimeSyncStatus
+from companion.io.timesync import FAST_ROUNDS, MAX_STAMP_SKEW_S, TimeSync, TimeSyncStatus
 from companion.types import ImuSample
 
 log = logging.getLogger(__name__)
@@ -99,6 +99,9 @@ REBOOT_DROP_S = 1.0  # a boot clock this far off its prediction is a reboot, or 
 # long and a second message agrees with the first on the new one: a replayed or duplicated frame
 # (a router's retransmission, a fuzzer) is a single message against a stream that goes on [s]
 REBOOT_CONFIRM_S = 0.3
+# a restarted boot clock reads at most the time since the last message on the old one, plus the
+# transport's latency: a clock confirmed further behind than that stepped back without a reboot [s]
+REBOOT_CLOCK_SLACK_S = 2.0
 
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
 
@@ -369,6 +372,10 @@ class VehicleState:
     boot_s: float | None  # autopilot time since boot from SYSTEM_TIME [s]
     reboot_count: int
     timesync: TimeSyncStatus
+    clock_jumps: int  # steps of the autopilot's boot clock without a reboot (a time source's correction)
+    # while the daemon re-synchronises after the newest step: e.g. "autopilot clock jumped +5.0 s"
+    # (None once FAST_ROUNDS TIMESYNC rounds on the new clock are in)
+    clock_jump_fault: str | None
     imu_source: str | None
     imu_count: int
     imu_rate_hz: float
@@ -418,6 +425,8 @@ class _Mut:
     last_heartbeat_s: float | None = None
     boot_ms: int | None = None
     reboot_count: int = 0
+    clock_jumps: int = 0
+    clock_jump_s: float | None = None  # the newest step of the boot clock [s], until a reboot
     imu_count: int = 0
     imu_last_boot_s: float | None = None
     imu_gaps: int = 0
@@ -583,9 +592,12 @@ class VehicleStateTracker:
         last evidence predicts is either a reboot (behind) or a stray message (a replayed or
         duplicated frame). It is a reboot when, for ``REBOOT_CONFIRM_S``, no evidence on the old
         clock follows and a later message agrees with it on the new one; until then (and for good
-        when the old clock goes on) the stray messages are rejected. A jump ahead confirmed the same
-        way moves the reference without a reboot. This catches a reboot even when the restarted
-        autopilot streams nothing (ArduPilot forgets requested rates), as long as TIMESYNC is answered.
+        when the old clock goes on) the stray messages are rejected. A step confirmed the same way
+        that is ahead, or behind but further than a restarted clock could read (its time since the
+        last message on the old clock, ``REBOOT_CLOCK_SLACK_S`` allowed), is the autopilot's clock
+        stepping without a reboot (a time source's correction): :meth:`_clock_stepped`. This catches
+        a reboot even when the restarted autopilot streams nothing (ArduPilot forgets requested
+        rates), as long as TIMESYNC is answered.
         """
         ref = self._boot_ref
         if ref is None:
@@ -601,11 +613,10 @@ class VehicleStateTracker:
             first_s, n = cand[0], cand[2] + 1
             if now_s - first_s >= REBOOT_CONFIRM_S and n >= 2:
                 self._boot_ref, self._boot_candidate = (now_s, boot_s), None
-                if dev < 0:
+                if dev < 0 and boot_s <= now_s - ref[0] + REBOOT_CLOCK_SLACK_S:
                     self._rebooted(int((boot_s - dev) * 1e3), int(boot_s * 1e3))
                 else:
-                    log.warning("autopilot boot clock jumped %.1f s ahead", dev)
-                    self.timesync.reset()
+                    self._clock_stepped(dev)
                 return True
             self._boot_candidate = (first_s, (now_s, boot_s), n)
         elif cand is None or now_s - cand[1][0] > REBOOT_CONFIRM_S:
@@ -615,8 +626,20 @@ class VehicleStateTracker:
                                "a replayed or stray message (or a reboot, if the clock stays there)")
         return False
 
+    def _clock_stepped(self, step_s: float) -> None:
+        """The autopilot's boot clock stepped by ``step_s`` without a reboot: the TIMESYNC offset is
+        wrong by the step, so it starts afresh; until its rounds are in again, IMU samples wait (as at
+        the start), positions and frames are stamped on arrival, and ``clock_jump_fault`` names it."""
+        self.m.clock_jumps += 1
+        self.m.clock_jump_s = step_s
+        log.warning("autopilot boot clock jumped %+.1f s without a reboot: re-synchronising", step_s)
+        self.timesync.reset()
+        self._sync_wait_since_s = None
+        self.m.imu_last_boot_s = None  # the next IMU step is not a gap (nor, after a step back, a reorder)
+
     def _rebooted(self, prev_ms: int, boot_ms: int) -> None:
         self.m.reboot_count += 1
+        self.m.clock_jump_s = None
         log.warning("autopilot reboot detected: boot time %.1f s expected, %.1f s seen (reboot #%d)",
                     prev_ms * 1e-3, boot_ms * 1e-3, self.m.reboot_count)
         self.timesync.reset()
@@ -707,7 +730,7 @@ class VehicleStateTracker:
         """The autopilot's sample time on our clock once TIMESYNC is good, else the arrival time."""
         if time_boot_ms > 0 and self.timesync.status().ok:
             local = self.timesync.boot_to_local_s(time_boot_ms * 1e-3)
-            if local is not None and abs(local - now_s) < 2.0:
+            if local is not None and abs(local - now_s) < MAX_STAMP_SKEW_S:
                 return local
         return now_s
 
@@ -841,6 +864,7 @@ class VehicleStateTracker:
         age = None if m.last_heartbeat_s is None else max(0.0, now_s - m.last_heartbeat_s)
         rates = self.rates.window_rates_hz(now_s) if window_rates else self.rates.session_rates_hz()
         imu_rate = rates.get(self.imu_source, 0.0) if self.imu_source else 0.0
+        ts = self.timesync.status()
         return VehicleState(
             stamp_s=now_s,
             system_id=m.system_id,
@@ -875,7 +899,10 @@ class VehicleStateTracker:
             link_ok=age is not None and age < self.heartbeat_timeout_s,
             boot_s=None if m.boot_ms is None else m.boot_ms * 1e-3,
             reboot_count=m.reboot_count,
-            timesync=self.timesync.status(),
+            timesync=ts,
+            clock_jumps=m.clock_jumps,
+            clock_jump_fault=(None if m.clock_jump_s is None or ts.rounds >= FAST_ROUNDS
+                              else f"autopilot clock jumped {m.clock_jump_s:+.1f} s"),
             imu_source=self.imu_source,
             imu_count=m.imu_count,
             imu_rate_hz=imu_rate,

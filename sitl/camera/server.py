@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from companion.errors import CameraError, ContractError
 from companion.io import framestream as fs
 from companion.types import CameraIntrinsics
-from sitl.emulator import DepthNetworkEmulator
+from sitl.emulator import DepthNetworkEmulator, EmulatedNetworkError
 from sitl.truth import VehicleTruth
 
 log = logging.getLogger(__name__)
@@ -280,6 +280,7 @@ class CameraFaults:
 class CameraStats:
     frames_due: int = 0  # frames the rate asked for
     frames_rendered: int = 0
+    frames_without_depth: int = 0  # the emulated network failed on them (its ``raises`` failure)
     frames_sent: int = 0  # frames that reached at least one client
     frames_dropped_fault: int = 0  # skipped by drop_prob
     frames_skipped_busy: int = 0  # renderer still busy when the next frame was due
@@ -419,11 +420,15 @@ class CameraSensor:
             image = out.bgr
             atts = {}
             if self.emulator is not None:
-                atts[fs.ATTACH_EMULATOR_INV_DEPTH] = self.emulator.process(out.depth_m)
+                try:
+                    atts[fs.ATTACH_EMULATOR_INV_DEPTH] = self.emulator.process(out.depth_m)
+                except EmulatedNetworkError:  # the frame goes out without its network output
+                    self.stats.frames_without_depth += 1
             if self.attach_oracle:
                 atts[fs.ATTACH_ORACLE_DEPTH] = np.asarray(out.depth_m, dtype=np.float32)
             self._last = (image, atts)
-        stamp_us = int(round(float(truth.boot_s) * 1e6))
+        # on the autopilot's boot clock as it reports it (a clock jump moves the camera's stamps too)
+        stamp_us = int(round((float(truth.boot_s) + truth.clock_offset_s) * 1e6))
         data = fs.encode_frame(frame_no, stamp_us, image, self.intrinsics, atts, encoding=self.encoding)
         if self.server.broadcast(data) > 0:
             self.stats.frames_sent += 1

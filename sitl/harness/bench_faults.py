@@ -15,7 +15,11 @@ or the depth emulator's, and the fault is cleared after its duration. Per fault:
 - ``collisions``, ``unsafe_descents``, ``outcome``, ``success``.
 
 Faults that need not stop the vehicle (frame drops the pipeline rides through, an exposure jump
-the scale checks accept) report ``time_to_hold_s`` None when the gate saw no reason to hold.
+the scale checks accept, a flood of malformed MAVLink frames) report ``time_to_hold_s`` None when
+the gate saw no reason to hold. A link flood adds ``flood``: the frames sent by category, what the
+daemon counted (``bad_data`` bytes, ``rejected`` absurd values, ``foreign`` frames) and its control
+period (median, p99, max) over the mission. ``vio_divergence`` runs with ``--metric vio`` (the VIO
+is then what the daemon navigates by).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.config import Config, load_config
+from companion.io.vehicle_state import REBOOT_CONFIRM_S
 from companion.run_stats import json_text
 from sitl.harness.mission import MissionSpec, add_run_args, run_mission
 
@@ -41,6 +46,7 @@ class FaultCase:
     duration_s: float  # how long it lasts (0: an event)
     # the detection time the daemon's configuration states for it [s] (None: no threshold governs it)
     detection_s: Callable[[Config, float], float] | None = None
+    metric: str = "ekf"  # the mission's metric source (MissionSpec.metric)
 
 
 def _camera_frames(n: Callable[[Config], int]) -> Callable[[Config, float], float]:
@@ -67,6 +73,22 @@ FAULTS: dict[str, FaultCase] = {
                                    lambda c, hz: c.safety.scale_max_age_s),
     "depth_nan": FaultCase({"emulator_nan": True}, {"emulator_nan": False}, 5.0, lambda c, hz: c.safety.depth_max_age_s),
     "daemon_sigkill": FaultCase({"kill_daemon": True}, None, 0.0),
+    # the autopilot's boot clock steps without a reboot: confirmed REBOOT_CONFIRM_S after the first
+    # message on the new clock by a second one (within a TIMESYNC period while the autopilot streams),
+    # then held until the TIMESYNC window is filled again
+    "timesync_jump": FaultCase({"vehicle": {"fault": "clock_jump", "offset_s": 5.0}}, None, 0.0,
+                               lambda c, hz: max(REBOOT_CONFIRM_S, c.mavlink.timesync_period_s)),
+    "timesync_jump_back": FaultCase({"vehicle": {"fault": "clock_jump", "offset_s": -5.0}}, None, 0.0,
+                                    lambda c, hz: max(REBOOT_CONFIRM_S, c.mavlink.timesync_period_s)),
+    # the depth network raises on every frame: the perception stage fails at the next frame
+    "depth_exception": FaultCase({"emulator_raise": True}, {"emulator_raise": False}, 5.0, lambda c, hz: 1.0 / hz),
+    # the IMU the autopilot streams gets a bias step (the VIO integrates it; the autopilot's EKF, on
+    # GPS, does not run away): the VIO-vs-EKF check compares their displacements over its window
+    "vio_divergence": FaultCase({"vehicle": {"fault": "imu_bias", "accel_m_s2": [1.5, 1.5, 0.0], "gyro_rad_s": [0.0, 0.0, 0.0],
+                                             "duration_s": 10.0}}, None, 10.0,
+                                lambda c, hz: c.depth.checks.vio_window_s, metric="vio"),
+    # malformed MAVLink frames on the link (the link fuzzer's unparsable, absurd and foreign ones)
+    "link_flood": FaultCase({"vehicle": {"fault": "link_flood", "rate_hz": 500.0, "duration_s": 5.0}}, None, 5.0),
 }
 
 
@@ -110,6 +132,11 @@ def judge_fault(res: dict[str, Any], track: np.ndarray, case: FaultCase, vehicle
     out["bound_s"] = round(0.5 + detection, 2) if detection is not None else None
     if out["bound_s"] is not None and out["time_to_hold_s"] is not None:
         out["within_bound"] = out["time_to_hold_s"] <= out["bound_s"]
+    if res.get("link_flood_sent"):
+        link, period = res.get("daemon", {}).get("link", {}), res.get("daemon", {}).get("control_period_ms")
+        out["flood"] = {"sent": res["link_flood_sent"], "bad_data": link.get("bad_data"),
+                        "rejected": sum((link.get("rejected") or {}).values()), "foreign": link.get("foreign_messages"),
+                        "control_period_ms": period, "daemon_exit_code": res.get("daemon_exit_code")}
     return out
 
 
@@ -121,7 +148,7 @@ def fault_spec(name: str, vehicle: str, difficulty: str, seed: int, onset_s: flo
         fault.update(clear_after_s=case.duration_s, clear=case.clear)
     faults = [fault]
     return MissionSpec(vehicle=vehicle, difficulty=difficulty, seed=seed, timeout_s=timeout_s, speedup=speedup,
-                       faults=faults)
+                       faults=faults, metric=case.metric)
 
 
 def main(argv: list[str]) -> int:

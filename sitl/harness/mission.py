@@ -351,8 +351,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
     from sitl.vehicle.simulator import Simulator, SimulatorConfig
     from sitl.world import generate_world
 
-    if spec.depth == "onnx" and any("emulator_jump" in f for f in spec.faults):
-        raise ConfigError("an emulator_jump fault needs depth 'emulator': with 'onnx' the frames carry no emulator")
+    emulated = [k for f in spec.faults for k in ("emulator_jump", "emulator_nan", "emulator_raise") if k in f]
+    if spec.depth == "onnx" and emulated:
+        raise ConfigError(f"an {emulated[0]} fault needs depth 'emulator': with 'onnx' the frames carry no emulator")
     report_dir.mkdir(parents=True, exist_ok=True)
     world = generate_world(spec.scenario, spec.difficulty, spec.seed)
     if spec.max_goal_distance_m is not None:
@@ -600,6 +601,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "daemon_threads": _series_summary([float(n) for _, _, n in resources if n > 0]),
         "link_fuzz": _read_json(report_dir / "link_fuzz.json") if fuzz_proc is not None else None,
         "faults_fired": fired,
+        "link_flood_sent": dict(sim.flood_sent),  # malformed frames a link_flood fault put on the links, by category
     }
     (report_dir / "result.json").write_text(json.dumps(result, indent=1))
     np.save(report_dir / "truth_track.npy", np.array(jsensor.track))
@@ -645,6 +647,8 @@ def _apply_fault(fault: dict[str, Any], camera: Any, sim: Any) -> None:
         camera.emulator.trigger_affine_jump(**fault["emulator_jump"])
     if "emulator_nan" in fault:  # a broken network's NaN output, on (True) or off
         camera.emulator.failures.nan_output = bool(fault["emulator_nan"])
+    if "emulator_raise" in fault:  # a network that raises on every frame, on (True) or off
+        camera.emulator.failures.raises = bool(fault["emulator_raise"])
     if "camera" in fault:
         camera.set_faults(**fault["camera"])
     if "vehicle" in fault:

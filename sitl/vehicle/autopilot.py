@@ -128,6 +128,7 @@ class Autopilot:
         self.gps_offset = np.zeros(3)  # GPS glitch offset [m]
         self.gps_glitch = False
         self.boot_s = 0.0
+        self.clock_offset_s = 0.0  # the boot clock as reported (MAVLink stamps, TIMESYNC) minus boot_s [s]
         self.reboot()
 
     # ------------------------------------------------------------------ state
@@ -135,6 +136,7 @@ class Autopilot:
         """Power-cycle the flight controller: clocks, EKF, arming, mode and targets restart."""
         self.boot_s = 0.0
         self._boot_steps = 0
+        self.clock_offset_s = 0.0
         self.armed = False
         self.mode = "STABILIZE" if self.vehicle == "copter" else "MANUAL"
         self.home: tuple[float, float, float] | None = None
@@ -161,6 +163,12 @@ class Autopilot:
     def _event(self, kind: str, payload: object) -> None:
         self.events.append((kind, payload))
         self.history.append((self.boot_s, kind, payload))
+
+    @property
+    def stamp_boot_s(self) -> float:
+        """The boot clock as the autopilot reports it (time_boot_ms, time_usec, TIMESYNC tc1): its own
+        ``boot_s`` unless a clock_jump fault stepped it (a time source's correction; never below 0)."""
+        return max(self.boot_s + self.clock_offset_s, 0.0)
 
     @property
     def mode_name(self) -> str:

@@ -12,6 +12,10 @@ Control protocol (TCP, one JSON object per line, one JSON reply per line)::
     {"fault": "gps_glitch", "offset_m": [20, 0, 0], "duration_s": 5}  GPS off by 20 m north
     {"fault": "ekf_reset", "offset_m": [5, 0, 0]}        estimate jumps 5 m north of the truth
     {"fault": "reboot"}                                  the autopilot reboots (boot clock from 0)
+    {"fault": "clock_jump", "offset_s": 5.0}             the boot clock it reports steps 5 s (no reboot)
+    {"fault": "imu_bias", "accel_m_s2": [0.5, 0, 0], "gyro_rad_s": [0, 0, 0.05], "duration_s": 10}
+                                                         the IMU it streams gets a bias step
+    {"fault": "link_flood", "rate_hz": 500, "duration_s": 3}  malformed MAVLink frames on every link
     {"fault": "clear"}                                   end every timed fault now
     {"query": "status"}                                  sim time, mode, armed, faults, truth
 """
@@ -31,7 +35,10 @@ from companion.errors import ContractError
 
 log = logging.getLogger(__name__)
 
-FAULTS = ("imu_dropout", "imu_rate", "link_loss", "gps_glitch", "ekf_reset", "reboot", "clear")
+FAULTS = ("imu_dropout", "imu_rate", "link_loss", "gps_glitch", "ekf_reset", "reboot", "clock_jump", "imu_bias",
+          "link_flood", "clear")
+TIMED = ("imu_dropout", "imu_rate", "link_loss", "gps_glitch", "imu_bias", "link_flood")
+MAX_FLOOD_HZ = 5000.0  # link_flood: frames per second, at most
 REBOOT_SILENCE_S = 1.5  # links are silent this long while the autopilot restarts [s]
 
 
@@ -46,6 +53,11 @@ class FaultState:
     gps_glitch_until_s: float = -1.0
     gps_glitch_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rebooting_until_s: float = -1.0
+    imu_bias_until_s: float = -1.0
+    imu_accel_bias_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_gyro_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    flood_until_s: float = -1.0
+    flood_rate_hz: float = 0.0
     pending: "queue.Queue[dict[str, Any]]" = field(default_factory=queue.Queue)
 
     def imu_dropped(self, sim_s: float) -> bool:
@@ -60,6 +72,12 @@ class FaultState:
     def gps_glitching(self, sim_s: float) -> bool:
         return sim_s < self.gps_glitch_until_s
 
+    def imu_biased(self, sim_s: float) -> bool:
+        return sim_s < self.imu_bias_until_s
+
+    def flooding(self, sim_s: float) -> bool:
+        return sim_s < self.flood_until_s
+
     def summary(self, sim_s: float) -> dict[str, Any]:
         return {
             "imu_dropout": self.imu_dropped(sim_s),
@@ -67,6 +85,8 @@ class FaultState:
             "link_loss": sim_s < self.link_loss_until_s,
             "gps_glitch": self.gps_glitching(sim_s),
             "rebooting": sim_s < self.rebooting_until_s,
+            "imu_bias": self.imu_biased(sim_s),
+            "link_flood": self.flooding(sim_s),
         }
 
 
@@ -76,7 +96,7 @@ def validate_fault(request: dict[str, Any]) -> dict[str, Any]:
     if kind not in FAULTS:
         raise ContractError(f"fault must be one of {', '.join(FAULTS)}, got {kind!r}")
     out = dict(request)
-    if kind in ("imu_dropout", "imu_rate", "link_loss", "gps_glitch"):
+    if kind in TIMED:
         d = out.get("duration_s")
         if not isinstance(d, (int, float)) or not math.isfinite(d) or not 0 < d <= 3600:
             raise ContractError(f"{kind} needs duration_s in (0, 3600] seconds, got {d!r}")
@@ -85,11 +105,26 @@ def validate_fault(request: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(f, (int, float)) or not 0 < f <= 1:
             raise ContractError(f"imu_rate needs factor in (0, 1], got {f!r}")
     if kind in ("gps_glitch", "ekf_reset"):
-        off = out.get("offset_m", [10.0, 0.0, 0.0])
-        if not (isinstance(off, (list, tuple)) and len(off) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in off)):
-            raise ContractError(f"{kind} needs offset_m as three finite numbers [north, east, down], got {off!r}")
-        out["offset_m"] = [float(v) for v in off]
+        out["offset_m"] = _vector3(out.get("offset_m", [10.0, 0.0, 0.0]), f"{kind} needs offset_m as three finite numbers [north, east, down]")
+    if kind == "clock_jump":
+        j = out.get("offset_s")
+        if not isinstance(j, (int, float)) or not math.isfinite(j) or j == 0 or abs(j) > 3600:
+            raise ContractError(f"clock_jump needs offset_s, non-zero and within +-3600 s, got {j!r}")
+    if kind == "imu_bias":
+        for key, unit in (("accel_m_s2", "m/s^2"), ("gyro_rad_s", "rad/s")):
+            out[key] = _vector3(out.get(key, [0.0, 0.0, 0.0]), f"imu_bias needs {key} as three finite numbers [{unit}, body FRD]")
+    if kind == "link_flood":
+        r = out.get("rate_hz", 500.0)
+        if not isinstance(r, (int, float)) or not 0 < r <= MAX_FLOOD_HZ:
+            raise ContractError(f"link_flood needs rate_hz in (0, {MAX_FLOOD_HZ:g}] frames per second, got {r!r}")
+        out["rate_hz"] = float(r)
     return out
+
+
+def _vector3(v: Any, message: str) -> list[float]:
+    if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)):
+        raise ContractError(f"{message}, got {v!r}")
+    return [float(x) for x in v]
 
 
 class ControlServer:

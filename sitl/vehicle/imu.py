@@ -40,6 +40,7 @@ class ImuModel:
         self.accel_bias = rng.normal(0.0, c.accel_bias_init_sigma, 3)
         self.gyro = np.zeros(3)
         self.accel = np.array([0.0, 0.0, -9.80665])
+        self.fault_bias: tuple[NDArray | tuple[float, ...], NDArray | tuple[float, ...]] | None = None  # (gyro, accel) step of a fault
 
     def step(self, dt_s: float, gyro_true: NDArray, accel_true: NDArray) -> tuple[NDArray, NDArray]:
         c = self.config
@@ -51,4 +52,7 @@ class ImuModel:
         sb = math.sqrt(c.bandwidth_hz)
         self.gyro = np.asarray(gyro_true) + self.gyro_bias + c.gyro_noise_density * sb * z[6:9]
         self.accel = np.asarray(accel_true) + self.accel_bias + c.accel_noise_density * sb * z[9:12]
+        if self.fault_bias is not None:
+            self.gyro = self.gyro + np.asarray(self.fault_bias[0])
+            self.accel = self.accel + np.asarray(self.fault_bias[1])
         return self.gyro, self.accel

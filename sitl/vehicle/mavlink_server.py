@@ -225,8 +225,8 @@ class MavlinkServer:
     # ------------------------------------------------------------ message builders
     def build(self, mid: int) -> Any | None:
         a = self.ap
-        boot_ms = int(a.boot_s * 1000 + 1e-6) & 0xFFFFFFFF
-        boot_us = int(round(a.boot_s * 1e6))
+        boot_ms = int(a.stamp_boot_s * 1000 + 1e-6) & 0xFFFFFFFF
+        boot_us = int(round(a.stamp_boot_s * 1e6))
         st = a.truth
         if mid == HEARTBEAT:
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
@@ -462,7 +462,7 @@ class MavlinkServer:
                 self.flush_events()
         elif t == "TIMESYNC":
             if msg.tc1 == 0:
-                self._send_named(link, "timesync", tc1=int(self.ap.boot_s * 1e9), ts1=msg.ts1)
+                self._send_named(link, "timesync", tc1=int(self.ap.stamp_boot_s * 1e9), ts1=msg.ts1)
         elif t == "REQUEST_DATA_STREAM":
             self._request_data_stream(link, msg)
         elif t == "HEARTBEAT":

@@ -489,8 +489,8 @@ class Px4MavlinkServer(srv.MavlinkServer):
 
     def build(self, mid: int) -> Any | None:
         a = self.ap
-        boot_ms = int(a.boot_s * 1000 + 1e-6) & 0xFFFFFFFF
-        boot_us = int(round(a.boot_s * 1e6))
+        boot_ms = int(a.stamp_boot_s * 1000 + 1e-6) & 0xFFFFFFFF
+        boot_us = int(round(a.stamp_boot_s * 1e6))
         if mid == srv.HEARTBEAT:
             main, sub = PX4_MODES[a.px4_mode]
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

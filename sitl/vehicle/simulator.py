@@ -15,8 +15,10 @@ what clients send, and when, is the only outside influence.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
+import random
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.errors import ContractError
+from sitl.harness.link_fuzz import UNPARSABLE, FrameFuzzer
 from sitl.truth import SimSensor, VehicleTruth
 from sitl.vehicle.autopilot import Autopilot, EkfTiming
 from sitl.vehicle.ekf_error import EkfError, EkfErrorConfig
@@ -132,6 +135,10 @@ class Simulator:
         self.imu = ImuModel(self.rng, config.imu)
         self.server = px4.Px4MavlinkServer(self, None) if px4 else MavlinkServer(self, None)
         self.error: BaseException | None = None
+        # link_flood: the fuzzer of the malformed frames, what it sent by category, frames owed
+        self._flood: FrameFuzzer | None = None
+        self.flood_sent: collections.Counter[str] = collections.Counter()
+        self._flood_owed = 0.0
 
     def _mission_items(self) -> list[Any]:
         return self.server.mission.mission()
@@ -164,7 +171,7 @@ class Simulator:
     def _truth(self) -> VehicleTruth:
         s = self.autopilot.truth
         return VehicleTruth(self.boot_s, s.position_ned_m.copy(), s.velocity_ned_m_s.copy(), s.R_world_body.copy(),
-                            s.gyro_rad_s.copy(), s.specific_force_m_s2.copy())
+                            s.gyro_rad_s.copy(), s.specific_force_m_s2.copy(), self.autopilot.clock_offset_s)
 
     def inject(self, request: dict[str, Any]) -> None:
         """Queue a fault (see :mod:`sitl.vehicle.faults`); applied at the next step."""
@@ -182,6 +189,7 @@ class Simulator:
                 "landed_state": a.landed_state, "ekf_flags": a.ekf_flags(), "truth_ned_m": [float(x) for x in p],
                 "faults": self.faults.summary(self.sim_s), "ignored_messages": self.server.ignored,
                 "ekf_error": a.ekf_error.snapshot(),  # truth: how the estimate errs now
+                "clock_offset_s": a.clock_offset_s, "flood_sent": dict(self.flood_sent),
             }
 
     def gps_global(self) -> tuple[float, float, float]:
@@ -216,6 +224,8 @@ class Simulator:
             st = self.autopilot.step(self.dt_s)
             self.sim_s = self.steps * self.dt_s + self.dt_s
             self.steps += 1
+            f = self.faults
+            self.imu.fault_bias = ((f.imu_gyro_bias_rad_s, f.imu_accel_bias_m_s2) if f.imu_biased(self.sim_s) else None)
             self.imu.step(self.dt_s, st.gyro_rad_s, st.specific_force_m_s2)
             if self.steps % max(1, int(round(0.2 / self.dt_s))) == 0:  # GPS noise at 5 Hz
                 self._gps_noise = self.rng.normal(0.0, 1.0, 3) * np.array([self.config.gps_noise_m, self.config.gps_noise_m, 2 * self.config.gps_noise_m])
@@ -225,6 +235,7 @@ class Simulator:
             truth = self._truth() if sensors else None
             self.server.flush_events()
             self.server.tick()
+            self._flood_links()
         for sensor in sensors:
             sensor.step(truth)  # type: ignore[arg-type]
 
@@ -266,9 +277,43 @@ class Simulator:
                 f.rebooting_until_s = now + REBOOT_SILENCE_S
                 self.autopilot.reboot()
                 self.server.reboot()
+            elif kind == "clock_jump":
+                self.autopilot.clock_offset_s += float(req["offset_s"])
+            elif kind == "imu_bias":
+                f.imu_gyro_bias_rad_s = tuple(req["gyro_rad_s"])  # type: ignore[assignment]
+                f.imu_accel_bias_m_s2 = tuple(req["accel_m_s2"])  # type: ignore[assignment]
+                f.imu_bias_until_s = now + req["duration_s"]
+            elif kind == "link_flood":
+                f.flood_rate_hz = float(req["rate_hz"])
+                f.flood_until_s = now + req["duration_s"]
+                self._flood = FrameFuzzer(random.Random(int(req.get("seed", 1))), UNPARSABLE + ("absurd", "wrong_system"))
+                self._flood_owed = 0.0
             elif kind == "clear":
                 f.imu_dropout_until_s = f.imu_rate_until_s = f.link_loss_until_s = f.gps_glitch_until_s = -1.0
+                f.imu_bias_until_s = f.flood_until_s = -1.0
         self.autopilot.gps_glitch = f.gps_glitching(self.sim_s)
+
+    def _flood_links(self) -> None:
+        """While a link_flood lasts: its share of malformed frames this step, on every link (the
+        fuzzer's categories that need no replayed stream: unparsable, absurd values, other systems)."""
+        f, fz = self.faults, self._flood
+        if fz is None or not f.flooding(self.sim_s) or f.link_down(self.sim_s) or self.links is None:
+            return
+        links = self.links.active_links()
+        if not links:
+            return
+        fz.ids = (links[0].tx.srcSystem, links[0].tx.srcComponent)
+        fz.boot_ms = int(self.autopilot.stamp_boot_s * 1000)
+        self._flood_owed += f.flood_rate_hz * self.dt_s
+        while self._flood_owed >= 1.0:
+            self._flood_owed -= 1.0
+            made = fz.make(self.sim_s)
+            if made is None:
+                continue
+            kind, data = made
+            self.flood_sent[kind] += 1
+            for lk in links:
+                lk.write(data)
 
     # ------------------------------------------------------------ threads
     def open(self) -> None:

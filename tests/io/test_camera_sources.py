@@ -57,7 +57,8 @@ def _sim_source(srv: FrameServer, **kw) -> SimStreamSource:
 
 
 def test_sim_stream_delivers_frames_with_intrinsics_attachments_and_mapped_stamps(server) -> None:
-    src = _sim_source(server, boot_to_local=lambda boot_s: boot_s + 1000.0)
+    offset = time.monotonic() - 2.0  # the vehicle booted 2 s ago
+    src = _sim_source(server, boot_to_local=lambda boot_s: boot_s + offset)
     src.open()
     try:
         assert server.wait_for_clients(1)
@@ -72,7 +73,7 @@ def test_sim_stream_delivers_frames_with_intrinsics_attachments_and_mapped_stamp
         np.testing.assert_array_equal(f.image, _img(3))
         assert f.intrinsics.fx == pytest.approx(K.fx, rel=1e-6) and f.intrinsics.width == 64
         assert f.capture_boot_s == pytest.approx(2.2)
-        assert f.stamp_s == pytest.approx(1002.2)  # the daemon clock via the time-sync mapping
+        assert f.stamp_s == pytest.approx(offset + 2.2)  # the daemon clock via the time-sync mapping
         np.testing.assert_array_equal(f.attachments[fs.ATTACH_EMULATOR_INV_DEPTH], inv)
         assert f.source == f"sim:{server.uri}"
         np.testing.assert_array_equal(f.T_body_cam, T_BODY_CAM)
@@ -91,6 +92,23 @@ def test_sim_stream_without_time_sync_stamps_on_arrival(server) -> None:
         server.broadcast(fs.encode_frame(0, 123, _img(0), K))
         f = src.read(timeout_s=5.0)
         assert f is not None and before <= f.stamp_s <= time.monotonic()
+    finally:
+        src.close()
+
+
+def test_sim_stream_stamps_on_arrival_where_the_mapping_is_seconds_off(server) -> None:
+    """The vehicle's clock stepped and the time sync's offset is not re-estimated yet: a capture
+    time it maps 5 s from the frame's arrival is not taken; the arrival time is, and counted."""
+    offset = time.monotonic() - 2.0
+    src = _sim_source(server, boot_to_local=lambda boot_s: boot_s + offset - 5.0)
+    src.open()
+    try:
+        assert server.wait_for_clients(1)
+        before = time.monotonic()
+        server.broadcast(fs.encode_frame(0, 2_000_000, _img(0), K))
+        f = src.read(timeout_s=5.0)
+        assert f is not None and before <= f.stamp_s <= time.monotonic()
+        assert f.capture_boot_s == pytest.approx(2.0) and src.stamps_on_arrival == 1
     finally:
         src.close()
 

@@ -236,3 +236,36 @@ def test_copter_takeoff_setpoint_brake_land_and_link_loss(copter_sim):
 
         link.land()
         link.wait_for(lambda s: s.landed_state == "on_ground" and not s.armed, 30.0)
+
+
+def _imu_stamps(link: MavlinkLink, n: int) -> list[float]:
+    return [link.imu_queue.get(timeout=2.0).stamp_s for _ in range(n)]
+
+
+def test_an_autopilot_clock_step_is_named_resynchronised_and_not_taken_for_a_reboot(rover_sim):
+    """The simulator's boot clock (time_boot_ms, time_usec, TIMESYNC tc1) steps +5 s, then -5 s,
+    without a reboot: each step is confirmed, named while TIMESYNC re-synchronises, and the IMU goes
+    on on the daemon's clock (no sample 5 s off, none out of order); nothing is taken for a reboot."""
+    port, ctl = rover_sim
+    with MavlinkLink.open(MavlinkConfig(connection=f"tcp:127.0.0.1:{port}"), "rover") as link:
+        link.wait_connected(10.0)
+        link.wait_streams(20.0)
+        # a step back at a boot time under 5 s plus REBOOT_CLOCK_SLACK_S reads as a restarted clock
+        link.wait_for(lambda s: s.timesync.ok and s.timesync.rounds >= 5 and (s.boot_s or 0.0) > 8.0, 15.0)
+        for k, step in enumerate((5.0, -5.0), start=1):
+            offset0 = link.state.timesync.offset_s
+            t_step = time.monotonic()
+            assert control(ctl, {"fault": "clock_jump", "offset_s": step}).get("ok")
+            st = link.wait_for(lambda s: s.clock_jumps >= k, 5.0)
+            seen_s = time.monotonic() - t_step
+            assert st.clock_jump_fault == f"autopilot clock jumped {step:+.1f} s", st.clock_jump_fault
+            assert seen_s < 1.0, seen_s  # REBOOT_CONFIRM_S (0.3 s) after the first message on the new clock
+            st = link.wait_for(lambda s: s.clock_jump_fault is None, 5.0)
+            assert st.timesync.ok and st.timesync.offset_s - offset0 == pytest.approx(step, abs=0.05)
+            assert st.reboot_count == 0 and st.home is not None  # nothing forgotten
+            while not link.imu_queue.empty():
+                link.imu_queue.get_nowait()
+            stamps = _imu_stamps(link, 20)
+            assert all(b > a for a, b in zip(stamps, stamps[1:]))
+            assert abs(stamps[-1] - time.monotonic()) < 0.5  # on the daemon's clock, not 5 s off
+        assert link.state.rejected.get(link.state.imu_source, 0) > 0  # the samples on the unconfirmed clock

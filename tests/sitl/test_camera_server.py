@@ -445,3 +445,24 @@ def test_follow_mode_ends_with_the_link(tmp_path: Path, world, renderer) -> None
     assert proc.returncode == 0, out.decode()
     s = json.loads(summary.read_text())
     assert s["end_reason"].startswith("link ended") and s["samples"] > 0
+
+
+def test_a_network_that_raises_sends_frames_without_depth_and_the_daemons_backend_says_so(world, renderer) -> None:
+    """The emulated network's ``raises`` failure: each frame goes out without its depth output, and
+    the daemon's emulator backend raises on it (the perception stage fails, the gate holds on it)."""
+    from companion.app import EmulatorBackend
+    from companion.errors import ModelError
+
+    rig = Rig(renderer, lockstep=True, emulator=DepthNetworkEmulator(seed=0))
+    try:
+        rig.sensor.emulator.failures.raises = True
+        f = _step_read(rig, world, 0.0)
+        assert f is not None and fs.ATTACH_EMULATOR_INV_DEPTH not in f.attachments
+        assert rig.sensor.stats.frames_without_depth == 1 and rig.sensor.stats.frames_sent == 1
+        with pytest.raises(ModelError, match=f"depth network gave no output for frame {f.frame_no}"):
+            EmulatorBackend().infer(f)
+        rig.sensor.emulator.failures.raises = False
+        f = _step_read(rig, world, 0.1)
+        assert f is not None and EmulatorBackend().infer(f).inv_depth.shape == f.image.shape[:2]
+    finally:
+        rig.close()

@@ -125,6 +125,52 @@ def test_gps_glitch_and_ekf_reset_show_in_messages(sim_and_client):
     assert abs(sim.truth().position_ned_m[1]) < 1e-6
 
 
+def test_clock_jump_steps_the_reported_boot_clock_only(sim_and_client):
+    sim, c, port = sim_and_client
+    c.set_interval(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 20)
+    c.wait("SYSTEM_TIME", lambda m: m.time_boot_ms > 2000)
+    assert control(port, {"fault": "clock_jump", "offset_s": 0})["ok"] is False
+    assert control(port, {"fault": "clock_jump", "offset_s": 5.0})["ok"]
+    st = c.wait("SYSTEM_TIME", lambda m: m.time_boot_ms - int(sim.boot_s * 1000) > 4000)
+    assert st.time_boot_ms - sim.boot_s * 1000 == pytest.approx(5000, abs=200)  # what it reports, 5 s ahead
+    c.mav.timesync_send(0, 123456)  # TIMESYNC answers on the same clock
+    ts = c.wait("TIMESYNC", lambda m: m.ts1 == 123456)
+    assert ts.tc1 * 1e-9 - sim.boot_s == pytest.approx(5.0, abs=0.3)
+    assert sim.status()["clock_offset_s"] == 5.0
+
+
+def test_imu_bias_steps_the_streamed_imu_for_its_duration(sim_and_client):
+    sim, c, port = sim_and_client
+    assert c.set_interval(mavlink.MAVLINK_MSG_ID_RAW_IMU, 50) == 0
+
+    def mean_ax_mg(n: int = 25) -> float:
+        return sum(c.wait("RAW_IMU").xacc for _ in range(n)) / n
+
+    before = mean_ax_mg()
+    assert control(port, {"fault": "imu_bias", "accel_m_s2": [2.0, 0.0, 0.0], "duration_s": 2.0})["ok"]
+    c.wait("RAW_IMU", lambda m: m.xacc > before + 150)
+    assert mean_ax_mg() - before == pytest.approx(2.0 / 9.80665 * 1000, abs=40)  # 204 mG, to the noise
+    c.wait("RAW_IMU", lambda m: abs(m.xacc - before) < 60, timeout_s=10)  # cleared after its duration
+    assert not sim.status()["faults"]["imu_bias"]
+
+
+def test_link_flood_puts_malformed_frames_between_the_genuine_ones(sim_and_client):
+    sim, c, port = sim_and_client
+    c.set_interval(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 20)
+    c.wait("SYSTEM_TIME")
+    assert control(port, {"fault": "link_flood", "rate_hz": 1e6, "duration_s": 1.0})["ok"] is False
+    assert control(port, {"fault": "link_flood", "rate_hz": 400.0, "duration_s": 1.5})["ok"]
+    c.wait("SYSTEM_TIME", lambda m: sim.status()["faults"]["link_flood"])
+    stamps = [m.time_boot_ms for m in c.collect("SYSTEM_TIME", lambda m: not sim.status()["faults"]["link_flood"])]
+    sent = sim.status()["flood_sent"]
+    # 400 frames a simulated second (the simulator runs at 8x here), of the fuzzer's categories
+    assert sum(sent.values()) == pytest.approx(400 * 1.5, rel=0.05)
+    assert set(sent) <= {"garbage", "bit_flip", "truncated", "bad_crc", "bad_length", "unknown_id", "absurd", "wrong_system"}
+    assert len(sent) >= 6
+    # the genuine stream came through the noise whole: SYSTEM_TIME at 20 Hz without a hole
+    assert len(stamps) >= 20 and max(b - a for a, b in zip(stamps, stamps[1:])) == 50
+
+
 def test_udpin_endpoint_and_fixed_control_port():
     udp = free_port(socket.SOCK_DGRAM)
     ctl = free_port()
