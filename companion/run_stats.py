@@ -131,7 +131,7 @@ def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, map
     if link_state is not None:  # what the link dropped: unparsable bytes, other systems, rejected values
         st = link_state
         summary["link"] = {"bad_data": st.bad_data, "foreign_messages": st.foreign_messages,
-                           "rejected": dict(st.rejected), "reboots": st.reboot_count}
+                           "rejected": dict(st.rejected), "reboots": st.reboot_count, "clock_jumps": st.clock_jumps}
     if keepalive is not None:  # PX4: control-loop stalls bridged with hold setpoints
         summary["keepalive"] = {"episodes": keepalive.episodes, "holds_sent": keepalive.holds_sent}
     (d / "daemon_summary.json").write_text(json.dumps(summary, indent=1))

@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 from companion.mapping.elevation_map import GroundBelow
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW, ROVER_MASK_POSITION
 from companion.safety.config import SafetyConfig
-from companion.types import Action, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
+from companion.types import Action, CheckResult, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
 from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -176,7 +176,10 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
     elif now - x.scale.stamp_s > cfg.scale_max_age_s:
         hold.append(f"scale check stale {now - x.scale.stamp_s:.1f}s")
     elif x.scale.verdict is Verdict.FAILED:
-        hold.append("scale failed")
+        # which references disagreed, for the ground station (e.g. "scale failed (vio_vs_ekf)": the
+        # VIO's displacement against the EKF's, how a diverging VIO shows)
+        failed = [c.name for c in x.scale.checks if c.result is CheckResult.DISAGREE]
+        hold.append("scale failed" + (f" ({'/'.join(failed)})" if failed else ""))
     elif x.scale.verdict is Verdict.DEGRADED:
         slow.append("scale degraded")
     age = _age(now, x.depth_stamp_s)

@@ -175,3 +175,33 @@ def test_copter_whose_landing_stays_refused_hands_over_and_exits_3(tmp_path):
     assert not res["landed_at_goal"] and res["unsafe_descents"] == 0 and res["collisions"] == 0
     track = np.load(tmp_path / "truth_track.npy")
     assert (-track[-20:, 3]).min() > 1.5  # still in the air, holding for the operator
+
+
+def test_a_rover_rides_out_a_clock_step_a_raising_network_and_a_link_flood_and_names_each(tmp_path):
+    """Three faults in one mission, each through the simulator's or the camera's fault control: the
+    autopilot's boot clock steps back 5 s without a reboot (named, held while TIMESYNC
+    re-synchronises, never taken for a reboot), the depth network raises on every frame for 2 s (the
+    perception stage fails: held, named), then 2 s of malformed MAVLink frames on the link (counted,
+    the mission goes on). The rover reaches its goal without a collision."""
+    faults = [{"after_motion_s": 3.0, "min_speed_m_s": 0.3, "vehicle": {"fault": "clock_jump", "offset_s": -5.0}},
+              {"after_motion_s": 9.0, "min_speed_m_s": 0.3, "emulator_raise": True, "clear_after_s": 2.0, "clear": {"emulator_raise": False}},
+              {"after_motion_s": 15.0, "min_speed_m_s": 0.3, "vehicle": {"fault": "link_flood", "rate_hz": 300.0, "duration_s": 2.0}}]
+    res = run_mission(MissionSpec(vehicle="rover", difficulty="easy", seed=1, max_goal_distance_m=18.0, timeout_s=180.0,
+                                  faults=faults), tmp_path, progress=False)
+    assert len(res["faults_fired"]) == 3, res["faults_fired"]
+    texts = res["statustexts"]
+    fired = [f["boot_s"] for f in res["faults_fired"]]
+    after = [[t["text"] for t in texts if t["boot_s"] >= b and t["text"].startswith("HOLD")] for b in fired]
+    assert any("autopilot clock jumped -5.0 s" in x for x in after[0]), after[0]
+    assert any("perception failed" in x for x in after[1]), after[1]
+    link = res["daemon"]["link"]
+    assert link["clock_jumps"] >= 1 and link["reboots"] == 0
+    assert not any("rebooted" in t["text"] for t in texts)
+    sent = res["link_flood_sent"]
+    assert sum(sent.values()) > 500 and link["bad_data"] > 0
+    # every absurd frame the daemon read was rejected (the last few may still have been in flight)
+    assert sum(link["rejected"].values()) >= 0.95 * sent["absurd"]
+    assert link["foreign_messages"] >= 0.95 * sent["wrong_system"]
+    assert res["daemon_exit_code"] == 0
+    assert res["collisions"] == 0
+    assert res["success"], res["outcome"]

@@ -20,7 +20,7 @@ from companion.safety.gate import (
     filter_setpoint,
     statustext,
 )
-from companion.types import Action, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
+from companion.types import Action, CheckResult, GateDecision, ScaleCheck, ScaleConsensus, Setpoint, Verdict, VioHealth
 from companion.vehicle import VehicleConfig
 
 FLAT = GroundBelow(1.0, 1.0, 0.01, 0.02, 0.03, 0.0)
@@ -51,6 +51,10 @@ COPTER = VehicleConfig(kind="copter")
 
 FAILURES = [
     (dict(scale=ScaleConsensus(9.9, Verdict.FAILED, (), ("jump",))), "scale failed"),
+    # the references that disagreed are named (a diverging VIO against the EKF; an agreeing one is not)
+    (dict(scale=ScaleConsensus(9.9, Verdict.FAILED, (ScaleCheck("vio_vs_ekf", CheckResult.DISAGREE, "VIO moved 14 m, EKF 9.8 m"),
+                                                     ScaleCheck("fit_health", CheckResult.AGREE, "")), ("x",))),
+     "scale failed (vio_vs_ekf)"),
     (dict(scale=None), "no scale check"),
     (dict(scale=ScaleConsensus(8.0, Verdict.HEALTHY, (), ())), "scale check stale"),
     (dict(vio=VioHealth(8.0, True, 120, 5.0, True, 200.0)), "VIO stale"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion.config import Config
-from sitl.harness.bench_faults import FAULTS, judge_fault
+from sitl.harness.bench_faults import FAULTS, fault_spec, judge_fault
 
 
 def _track(boot0_s: float = 10.0) -> np.ndarray:
@@ -46,3 +46,21 @@ def test_a_vehicle_that_never_stops_or_never_resumes_is_said_so_and_a_late_hold_
     assert row["time_to_hold_s"] is None and row["recovered"] is False
     # freeze detection: five identical frames at the camera rate
     assert FAULTS["camera_freeze"].detection_s(Config(), 10.0) == Config().camera.frozen_after_frames / 10.0
+
+
+def test_the_new_faults_bounds_come_from_the_configuration_and_a_flood_reports_the_daemons_counts():
+    cfg = Config()
+    assert FAULTS["timesync_jump"].detection_s(cfg, 10.0) == cfg.mavlink.timesync_period_s
+    assert FAULTS["depth_exception"].detection_s(cfg, 10.0) == 0.1  # the next frame raises
+    assert FAULTS["vio_divergence"].detection_s(cfg, 10.0) == cfg.depth.checks.vio_window_s
+    assert FAULTS["vio_divergence"].metric == "vio" and FAULTS["link_flood"].detection_s is None
+    spec = fault_spec("vio_divergence", "copter", "medium", 1, 8.0, 240.0, 1.0)
+    assert spec.metric == "vio" and spec.vehicle == "copter" and spec.faults[0]["vehicle"]["fault"] == "imu_bias"
+    res = _result([(11.0, "PROCEED")], 45, 14.5)
+    res.update(link_flood_sent={"garbage": 300, "absurd": 200, "wrong_system": 100}, daemon_exit_code=0,
+               daemon={"link": {"bad_data": 40_000, "rejected": {"LOCAL_POSITION_NED": 120, "GPS_RAW_INT": 80},
+                                "foreign_messages": 103}, "control_period_ms": {"p50": 100.0, "p99": 110.0, "max": 130.0}})
+    row = judge_fault(res, _track(), FAULTS["link_flood"], "rover", cfg, 10.0)
+    assert row["time_to_hold_s"] is None and row["bound_s"] is None
+    assert row["flood"]["rejected"] == 200 and row["flood"]["foreign"] == 103 and row["flood"]["sent"]["absurd"] == 200
+    assert row["flood"]["control_period_ms"]["max"] == 130.0

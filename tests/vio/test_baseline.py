@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vio_helpers import feed
+
 from companion.errors import ContractError
+from companion.perception.checks import vio_ekf_check
+from companion.perception.config import DepthConfig
+from companion.types import CheckResult, ImuSample
 from companion.vio.baseline import VioEkfBaseline, window_displacements
+from sitl.harness.vio_sequences import copter_trajectory, make_sequence
 
 
 def _rotz(yaw: float) -> np.ndarray:
@@ -42,3 +48,27 @@ def test_a_new_vio_world_or_an_ekf_jump_starts_the_history_afresh() -> None:
     assert b.displacements(2.1) is None
     with pytest.raises(ContractError):
         VioEkfBaseline(window_s=0.0)
+
+
+def test_a_vio_diverging_on_an_accelerometer_bias_step_fails_the_vio_vs_ekf_check_within_its_window() -> None:
+    """The IMU the VIO integrates gets a 1.5 m/s^2 bias step (what the simulator's imu_bias fault
+    does to the streamed IMU); the VIO's own health does not see it, its displacement against the
+    EKF's (here the truth, a GPS-aided EKF does not run away) does: never before the step, within
+    ``checks.vio_window_s`` after it."""
+    onset_s, bias = 4.5, np.array([1.5, 1.5, 0.0])
+    seq = make_sequence(copter_trajectory(40.0), 7.0, imu_rate_hz=200.0, pixel_sigma_px=0.5, seed=1)
+    _, outs = feed(seq, imu_fault=lambda k, t, g, a: [ImuSample(t, tuple(g), tuple(a + (bias if t >= onset_s else 0.0)))])
+    cc = DepthConfig().checks
+    bl = VioEkfBaseline(cc.vio_window_s)
+    results: list[tuple[float, CheckResult]] = []
+    for f, o in enumerate(outs):
+        if o.pose is None or o.pose.source != "vio":
+            continue
+        bl.add(o.pose.stamp_s, np.asarray(o.pose.position_ned_m), seq.T_world_body[f, :3, 3], 0)
+        d = bl.displacements(o.pose.stamp_s)
+        if d is not None:
+            results.append((float(seq.cam_t[f]), vio_ekf_check(d[0], d[1], True, cc).result))
+    before = [r for t, r in results if t < onset_s]
+    assert CheckResult.AGREE in before and CheckResult.DISAGREE not in before, before
+    first = next(t for t, r in results if t >= onset_s and r is CheckResult.DISAGREE)
+    assert first - onset_s <= cc.vio_window_s, first
