@@ -59,7 +59,7 @@ def test_the_new_faults_bounds_come_from_the_configuration_and_a_flood_reports_t
     res = _result([(11.0, "PROCEED")], 45, 14.5)
     res.update(link_flood_sent={"garbage": 300, "absurd": 200, "wrong_system": 100}, daemon_exit_code=0,
                daemon={"link": {"bad_data": 40_000, "rejected": {"LOCAL_POSITION_NED": 120, "GPS_RAW_INT": 80},
-                                "foreign_messages": 103}, "control_period_ms": {"p50": 100.0, "p99": 110.0, "max": 130.0}})
+                                "foreign_messages": 103}, "control_period_ms": {"median": 100.0, "p99": 110.0, "max": 130.0}})
     row = judge_fault(res, _track(), FAULTS["link_flood"], "rover", cfg, 10.0)
     assert row["time_to_hold_s"] is None and row["bound_s"] is None
     assert row["flood"]["rejected"] == 200 and row["flood"]["foreign"] == 103 and row["flood"]["sent"]["absurd"] == 200
