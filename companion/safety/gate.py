@@ -5,7 +5,9 @@ raw verdict: reasons to HOLD, reasons to SLOW, and reasons to refuse descent. :c
 adds hysteresis (worse is immediate; better needs ``good_ticks_to_release`` consecutive better
 evaluations, and HOLD lasts at least ``min_hold_s`` after the last evaluation that called for it; descent needs ``descent_good_ticks`` good
 evaluations), logs every change with its reasons and queues a :class:`GateEvent` whose ``text`` is
-ready for STATUSTEXT (<= 50 characters) with a MAVLink severity.
+ready for STATUSTEXT (<= 50 characters) with a MAVLink severity. A fault that appears while the gate
+already holds (for a stale input it caused, say) gets an event of its own, so the ground station
+hears every fault named.
 
 :func:`filter_setpoint` applies a decision to a setpoint: HOLD gives a :class:`HoldCommand`, SLOW and
 PROCEED clamp the speed (velocity and how far the position target may lead), and a refused descent
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -280,6 +283,9 @@ def filter_setpoint(setpoint: Setpoint, decision: GateDecision, position_ned_m: 
     return replace(setpoint, position_ned_m=(pn, pe, pd), velocity_ned_m_s=(vn, ve, vd))
 
 
+_FIGURES = re.compile(r"[-+]?\d+(\.\d+)?")  # a reason's numbers, which change from tick to tick
+
+
 class SafetyGate:
     """Hysteresis, logging and events around :func:`evaluate` (see the module doc)."""
 
@@ -296,6 +302,7 @@ class SafetyGate:
         self._descent_ticks = 0
         self._last_inputs: GateInputs | None = None
         self._last_assessment: Assessment | None = None
+        self._faults_named: frozenset[str] = frozenset()  # the faults held on, as last told (numbers aside)
         self.decision = GateDecision(-math.inf, Action.HOLD, False, 0.0, self._reasons)
         self.events: deque[GateEvent] = deque(maxlen=64)
 
@@ -340,7 +347,11 @@ class SafetyGate:
             reasons = tuple(dict.fromkeys((*reasons, *(descent_reasons or ("recovering",)))))
         self.decision = GateDecision(x.stamp_s, self._action, self._allow_descent, speed, reasons)
         self._last_inputs, self._last_assessment = x, a
-        if first or self._action is not prev_action or self._allow_descent is not prev_descent:
+        held = self._reasons if self._action is Action.HOLD else ()
+        faults = frozenset(_FIGURES.sub("#", r) for r in held if r.startswith("fault "))
+        new_fault = bool(faults - self._faults_named)
+        self._faults_named = faults
+        if first or self._action is not prev_action or self._allow_descent is not prev_descent or new_fault:
             self._emit(x.stamp_s, prev_action)
         return self.decision
 

@@ -262,3 +262,20 @@ def test_statustext_is_short() -> None:
     t = statustext(Action.HOLD, False, ("scale failed", "depth stale 12.3s", "map stale 12.3s", "pose stale 1.0s"))
     assert len(t) <= STATUSTEXT_MAX and t.startswith("HOLD: scale failed")
     assert statustext(Action.PROCEED, True, ()) == "PROCEED"
+
+
+def test_a_fault_that_appears_while_holding_is_told_once_and_its_changing_figures_are_not() -> None:
+    """A fault whose first sign is a stale input (a clock step rejects the poses before it is
+    confirmed) finds the gate already holding: the ground station still hears the fault named."""
+    gate = SafetyGate(CFG, COPTER)
+    for k in range(30):
+        gate.update(good(10.0 + k * 0.1))
+    gate.pop_events()
+    gate.update(good(13.0, pose_stamp_s=12.5))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: pose stale 0.5s"]
+    gate.update(good(13.1, pose_stamp_s=12.5, faults=("autopilot clock jumped +5.0 s",)))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault autopilot clock jumped +5.0 s, pose s~"]
+    for k in range(5):  # the same faults with other figures: nothing new to tell
+        gate.update(good(13.2 + 0.1 * k, pose_stamp_s=12.5, faults=(f"autopilot clock runs at 0.{k + 3}x real time",
+                                                                    "autopilot clock jumped +5.0 s")))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault autopilot clock runs at 0.3x real tim~"]
