@@ -348,16 +348,20 @@ class SafetyGate:
         self.decision = GateDecision(x.stamp_s, self._action, self._allow_descent, speed, reasons)
         self._last_inputs, self._last_assessment = x, a
         held = self._reasons if self._action is Action.HOLD else ()
-        faults = frozenset(_FIGURES.sub("#", r) for r in held if r.startswith("fault "))
-        new_fault = bool(faults - self._faults_named)
-        self._faults_named = faults
-        if first or self._action is not prev_action or self._allow_descent is not prev_descent or new_fault:
-            self._emit(x.stamp_s, prev_action)
+        faults = {_FIGURES.sub("#", r): r for r in held if r.startswith("fault ")}
+        new_faults = tuple(r for k, r in faults.items() if k not in self._faults_named)
+        self._faults_named = frozenset(faults)
+        if first or self._action is not prev_action or self._allow_descent is not prev_descent or new_faults:
+            for lead in new_faults or (None,):  # one event per new fault, each leading its own text
+                self._emit(x.stamp_s, prev_action, lead)
         return self.decision
 
-    def _emit(self, stamp_s: float, prev: Action) -> None:
+    def _emit(self, stamp_s: float, prev: Action, lead: str | None = None) -> None:
+        """Queue the decision as an event; ``lead`` (a fault new to the ground station) comes first in its text."""
         d = self.decision
         shown = d.reasons if d.action is not Action.PROCEED or not d.allow_descent else ()
+        if lead is not None:
+            shown = (lead, *(r for r in shown if r != lead))
         text = statustext(d.action, d.allow_descent, shown)
         sev = (SEVERITY_WARNING if d.action is Action.HOLD else
                SEVERITY_NOTICE if (d.action is Action.SLOW or not d.allow_descent) else SEVERITY_INFO)

@@ -279,3 +279,9 @@ def test_a_fault_that_appears_while_holding_is_told_once_and_its_changing_figure
         gate.update(good(13.2 + 0.1 * k, pose_stamp_s=12.5, faults=(f"autopilot clock runs at 0.{k + 3}x real time",
                                                                     "autopilot clock jumped +5.0 s")))
     assert [e.text for e in gate.pop_events()] == ["HOLD: fault autopilot clock runs at 0.3x real tim~"]
+    # a new one leads the text, ahead of the faults already told (a STATUSTEXT holds 50 characters);
+    # two new at once get a text each
+    gate.update(good(13.8, pose_stamp_s=12.5, faults=("autopilot clock runs at 0.8x real time", "autopilot clock jumped +5.0 s",
+                                                      "perception failed: ModelError: no output", "camera: stalled")))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault perception failed: ModelError: no out~",
+                                                   "HOLD: fault camera: stalled, fault autopilot cloc~"]
