@@ -178,8 +178,9 @@ def test_rover_identity_denied_imu_guided_drive_reboot_and_tlog(rover_sim, tmp_p
             assert control(ctl, {"fault": "reboot"}).get("ok")
             st = link.wait_for(lambda s: s.reboot_count >= 1, 15.0)
             n = st.imu_count
-            link.wait_for(lambda s: s.imu_count > n + 20 and s.link_ok, 15.0)  # streams requested again
-            assert link.state.imu_rate_hz > 20.0
+            # streams requested again: the IMU back at its rate (the rate's window fills after the samples
+            # flow again, which is as soon as the first TIMESYNC round on the new clock is in)
+            link.wait_for(lambda s: s.imu_count > n + 20 and s.link_ok and s.imu_rate_hz > 20.0, 15.0)
     finally:
         relay.close()
 
