@@ -5,7 +5,9 @@ raw verdict: reasons to HOLD, reasons to SLOW, and reasons to refuse descent. :c
 adds hysteresis (worse is immediate; better needs ``good_ticks_to_release`` consecutive better
 evaluations, and HOLD lasts at least ``min_hold_s`` after the last evaluation that called for it; descent needs ``descent_good_ticks`` good
 evaluations), logs every change with its reasons and queues a :class:`GateEvent` whose ``text`` is
-ready for STATUSTEXT (<= 50 characters) with a MAVLink severity.
+ready for STATUSTEXT (<= 50 characters) with a MAVLink severity. A fault that appears while the gate
+already holds (for a stale input it caused, say) gets an event of its own, so the ground station
+hears every fault named.
 
 :func:`filter_setpoint` applies a decision to a setpoint: HOLD gives a :class:`HoldCommand`, SLOW and
 PROCEED clamp the speed (velocity and how far the position target may lead), and a refused descent
@@ -29,13 +31,14 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections import deque
 from dataclasses import dataclass, replace
 
 from companion.mapping.elevation_map import GroundBelow
 from companion.planning.setpoints import COPTER_MASK_POS_VEL_YAW, ROVER_MASK_POSITION
 from companion.safety.config import SafetyConfig
-from companion.types import Action, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
+from companion.types import Action, CheckResult, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
 from companion.vehicle import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -176,7 +179,10 @@ def evaluate(x: GateInputs, cfg: SafetyConfig, vehicle: VehicleConfig) -> Assess
     elif now - x.scale.stamp_s > cfg.scale_max_age_s:
         hold.append(f"scale check stale {now - x.scale.stamp_s:.1f}s")
     elif x.scale.verdict is Verdict.FAILED:
-        hold.append("scale failed")
+        # which references disagreed, for the ground station (e.g. "scale failed (vio_vs_ekf)": the
+        # VIO's displacement against the EKF's, how a diverging VIO shows)
+        failed = [c.name for c in x.scale.checks if c.result is CheckResult.DISAGREE]
+        hold.append("scale failed" + (f" ({'/'.join(failed)})" if failed else ""))
     elif x.scale.verdict is Verdict.DEGRADED:
         slow.append("scale degraded")
     age = _age(now, x.depth_stamp_s)
@@ -277,6 +283,9 @@ def filter_setpoint(setpoint: Setpoint, decision: GateDecision, position_ned_m: 
     return replace(setpoint, position_ned_m=(pn, pe, pd), velocity_ned_m_s=(vn, ve, vd))
 
 
+_FIGURES = re.compile(r"[-+]?\d+(\.\d+)?")  # a reason's numbers, which change from tick to tick
+
+
 class SafetyGate:
     """Hysteresis, logging and events around :func:`evaluate` (see the module doc)."""
 
@@ -293,6 +302,7 @@ class SafetyGate:
         self._descent_ticks = 0
         self._last_inputs: GateInputs | None = None
         self._last_assessment: Assessment | None = None
+        self._faults_named: frozenset[str] = frozenset()  # the faults held on, as last told (numbers aside)
         self.decision = GateDecision(-math.inf, Action.HOLD, False, 0.0, self._reasons)
         self.events: deque[GateEvent] = deque(maxlen=64)
 
@@ -337,13 +347,21 @@ class SafetyGate:
             reasons = tuple(dict.fromkeys((*reasons, *(descent_reasons or ("recovering",)))))
         self.decision = GateDecision(x.stamp_s, self._action, self._allow_descent, speed, reasons)
         self._last_inputs, self._last_assessment = x, a
-        if first or self._action is not prev_action or self._allow_descent is not prev_descent:
-            self._emit(x.stamp_s, prev_action)
+        held = self._reasons if self._action is Action.HOLD else ()
+        faults = {_FIGURES.sub("#", r): r for r in held if r.startswith("fault ")}
+        new_faults = tuple(r for k, r in faults.items() if k not in self._faults_named)
+        self._faults_named = frozenset(faults)
+        if first or self._action is not prev_action or self._allow_descent is not prev_descent or new_faults:
+            for lead in new_faults or (None,):  # one event per new fault, each leading its own text
+                self._emit(x.stamp_s, prev_action, lead)
         return self.decision
 
-    def _emit(self, stamp_s: float, prev: Action) -> None:
+    def _emit(self, stamp_s: float, prev: Action, lead: str | None = None) -> None:
+        """Queue the decision as an event; ``lead`` (a fault new to the ground station) comes first in its text."""
         d = self.decision
         shown = d.reasons if d.action is not Action.PROCEED or not d.allow_descent else ()
+        if lead is not None:
+            shown = (lead, *(r for r in shown if r != lead))
         text = statustext(d.action, d.allow_descent, shown)
         sev = (SEVERITY_WARNING if d.action is Action.HOLD else
                SEVERITY_NOTICE if (d.action is Action.SLOW or not d.allow_descent) else SEVERITY_INFO)

@@ -20,7 +20,7 @@ from companion.safety.gate import (
     filter_setpoint,
     statustext,
 )
-from companion.types import Action, GateDecision, ScaleConsensus, Setpoint, Verdict, VioHealth
+from companion.types import Action, CheckResult, GateDecision, ScaleCheck, ScaleConsensus, Setpoint, Verdict, VioHealth
 from companion.vehicle import VehicleConfig
 
 FLAT = GroundBelow(1.0, 1.0, 0.01, 0.02, 0.03, 0.0)
@@ -51,6 +51,10 @@ COPTER = VehicleConfig(kind="copter")
 
 FAILURES = [
     (dict(scale=ScaleConsensus(9.9, Verdict.FAILED, (), ("jump",))), "scale failed"),
+    # the references that disagreed are named (a diverging VIO against the EKF; an agreeing one is not)
+    (dict(scale=ScaleConsensus(9.9, Verdict.FAILED, (ScaleCheck("vio_vs_ekf", CheckResult.DISAGREE, "VIO moved 14 m, EKF 9.8 m"),
+                                                     ScaleCheck("fit_health", CheckResult.AGREE, "")), ("x",))),
+     "scale failed (vio_vs_ekf)"),
     (dict(scale=None), "no scale check"),
     (dict(scale=ScaleConsensus(8.0, Verdict.HEALTHY, (), ())), "scale check stale"),
     (dict(vio=VioHealth(8.0, True, 120, 5.0, True, 200.0)), "VIO stale"),
@@ -258,3 +262,26 @@ def test_statustext_is_short() -> None:
     t = statustext(Action.HOLD, False, ("scale failed", "depth stale 12.3s", "map stale 12.3s", "pose stale 1.0s"))
     assert len(t) <= STATUSTEXT_MAX and t.startswith("HOLD: scale failed")
     assert statustext(Action.PROCEED, True, ()) == "PROCEED"
+
+
+def test_a_fault_that_appears_while_holding_is_told_once_and_its_changing_figures_are_not() -> None:
+    """A fault whose first sign is a stale input (a clock step rejects the poses before it is
+    confirmed) finds the gate already holding: the ground station still hears the fault named."""
+    gate = SafetyGate(CFG, COPTER)
+    for k in range(30):
+        gate.update(good(10.0 + k * 0.1))
+    gate.pop_events()
+    gate.update(good(13.0, pose_stamp_s=12.5))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: pose stale 0.5s"]
+    gate.update(good(13.1, pose_stamp_s=12.5, faults=("autopilot clock jumped +5.0 s",)))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault autopilot clock jumped +5.0 s, pose s~"]
+    for k in range(5):  # the same faults with other figures: nothing new to tell
+        gate.update(good(13.2 + 0.1 * k, pose_stamp_s=12.5, faults=(f"autopilot clock runs at 0.{k + 3}x real time",
+                                                                    "autopilot clock jumped +5.0 s")))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault autopilot clock runs at 0.3x real tim~"]
+    # a new one leads the text, ahead of the faults already told (a STATUSTEXT holds 50 characters);
+    # two new at once get a text each
+    gate.update(good(13.8, pose_stamp_s=12.5, faults=("autopilot clock runs at 0.8x real time", "autopilot clock jumped +5.0 s",
+                                                      "perception failed: ModelError: no output", "camera: stalled")))
+    assert [e.text for e in gate.pop_events()] == ["HOLD: fault perception failed: ModelError: no out~",
+                                                   "HOLD: fault camera: stalled, fault autopilot cloc~"]
