@@ -149,57 +149,100 @@ def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tup
         lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px, anchor_radius_m=cc.takeoff_anchor_radius_m)
 
 
-def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
-    """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
-    scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
-    frame, T_wb, points = inp.frame, inp.T_world_body, inp.points
-    T_wc = T_wb @ frame.T_body_cam
-    t2 = clock.now()
+@dataclass(frozen=True)
+class GroundPrior:
+    """The metric points one frame's fit gets (:func:`ground_prior`): the frame's own with the
+    flat-ground prior's (on the ground) or the hover prior's; ``level`` the pixels whose flat-ground
+    hit the map does not contradict (None without a map; the ground-plane check uses them too);
+    ``bootstrap`` True when the frame had fewer sparse points than the fit needs."""
+
+    points: SparsePoints
+    level: NDArray[np.bool_] | None
+    bootstrap: bool
+
+
+@dataclass(frozen=True)
+class GroundReference:
+    """What the map predicts the ground-plane checks should see (:func:`ground_reference`): where the
+    lower image's rays meet the mapped ground (``mapped``, on the ground; None: assume level) and, for
+    an airborne copter, its camera height above the take-off point with the take-off ground."""
+
+    mapped: Any
+    h_takeoff: float | None
+    takeoff: Any
+
+
+def ground_prior(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64], points: SparsePoints,
+                 camera_height_on_ground: float | None, costmap: Any,
+                 home_ned_m: tuple[float, float, float] | None) -> GroundPrior:
+    """The fit's points of one frame (no state: the daemon's perception stage and ``companion bench
+    pipeline`` call it alike)."""
+    T_wc = T_world_body @ frame.T_body_cam
     # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
     # the fit where motion gives no parallax yet (standing still, driving straight at the points)
     bootstrap = len(points) < cfg.depth.fit.min_points
-    mount_h = inp.camera_height_on_ground_m
-    level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
-    mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
+    mount_h = camera_height_on_ground
+    level = None
     if mount_h is not None:
-        cm = inp.costmap
-        if cm is not None:
-            R_bc = frame.T_body_cam[:3, :3]
-            cc = cfg.depth.checks
-            level = level_ground_mask(frame.intrinsics, R_bc, mount_h, T_wc, cm.level_at)
-            # the body origin sits on the ground (see camera_height_on_ground_m): the wheels' contact
-            mapped = mapped_ground_points(
-                frame.intrinsics, R_bc, mount_h, T_wc, cm.ground_up_at, T_wb[:3, 3],
-                usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
-                lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
+        if costmap is not None:
+            level = level_ground_mask(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, costmap.level_at)
         prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                    pixel_mask=level)
         points = points.concat(prior)
     elif bootstrap:
         # airborne without parallax (hovering): the ground near home as a flat plane under
         # gravity, a weaker prior (terrain relief), used only until tracks give points again
-        h_home = camera_height_above_home_m(inp.home_ned_m, T_wc)
+        h_home = camera_height_above_home_m(home_ned_m, T_wc)
         if h_home is not None:
             points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                         max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-    h_takeoff, takeoff = (takeoff_ground(cfg, frame, T_wc, inp.home_ned_m, inp.costmap) if mount_h is None
-                          else (None, None))
+    return GroundPrior(points, level, bootstrap)
+
+
+def ground_reference(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64],
+                     camera_height_on_ground: float | None, costmap: Any,
+                     home_ned_m: tuple[float, float, float] | None) -> GroundReference:
+    """The ground-plane checks' references of one frame from the map (no state)."""
+    T_wb = T_world_body
+    T_wc = T_wb @ frame.T_body_cam
+    mount_h = camera_height_on_ground
+    if mount_h is None:
+        return GroundReference(None, *takeoff_ground(cfg, frame, T_wc, home_ned_m, costmap))
+    if costmap is None:
+        return GroundReference(None, None, None)
+    cc = cfg.depth.checks
+    # the body origin sits on the ground (see camera_height_on_ground_m): the wheels' contact
+    return GroundReference(mapped_ground_points(
+        frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, costmap.ground_up_at, T_wb[:3, 3],
+        usable_at=partial(costmap.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
+        lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px), None, None)
+
+
+def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
+    """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
+    scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
+    frame = inp.frame
+    T_wc = inp.T_world_body @ frame.T_body_cam
+    t2 = clock.now()
+    gp = ground_prior(cfg, frame, inp.T_world_body, inp.points, inp.camera_height_on_ground_m, inp.costmap,
+                      inp.home_ned_m)
+    ref = ground_reference(cfg, frame, inp.T_world_body, inp.camera_height_on_ground_m, inp.costmap, inp.home_ned_m)
     t3 = clock.now()
     rel = inp.rel
     dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
-          else estimator.update(rel, points, T_wc, frame.intrinsics))
+          else estimator.update(rel, gp.points, T_wc, frame.intrinsics))
     t4 = clock.now()
     if rel is None:
         consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
     else:
-        consensus = estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=inp.ekf_ok,
-                                          ground_mask=level, mapped_ground=mapped,
-                                          height_above_takeoff_m=h_takeoff, takeoff_ground=takeoff,
+        consensus = estimator.check_scale(dm, mounting_height_m=inp.camera_height_on_ground_m, ekf_healthy=inp.ekf_ok,
+                                          ground_mask=gp.level, mapped_ground=ref.mapped,
+                                          height_above_takeoff_m=ref.h_takeoff, takeoff_ground=ref.takeoff,
                                           include_vio=inp.vio_baseline is not None,
                                           vio_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[0],
                                           ekf_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[1],
                                           **rangefinder_args(inp.rangefinder, frame))
-        if bootstrap and consensus.verdict is Verdict.HEALTHY:
+        if gp.bootstrap and consensus.verdict is Verdict.HEALTHY:
             # without points from motion the ground-plane check compares the prior with itself:
             # not an independent vouch, so slow motion only until parallax gives points
             consensus = replace(consensus, verdict=Verdict.DEGRADED,

@@ -63,6 +63,7 @@ class EstimatorStatus:
     reference_scale: float = math.nan  # filtered scale before this frame (for the jump check)
     valid_fraction: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
+    stage_cpu_ms: dict[str, float] = field(default_factory=dict)  # the same stages' thread CPU time [ms]
     reasons: tuple[str, ...] = ()
     edges_raw: NDArray[np.bool_] | None = None
     edges_dilated: NDArray[np.bool_] | None = None
@@ -102,12 +103,13 @@ class MetricDepthEstimator:
             raise ContractError(f"T_world_cam must be 4x4, got {T.shape}")
         cfg = self.cfg
         ms: dict[str, float] = {}
+        cpu: dict[str, float] = {}
         prev = self.status.filtered
         prev_ok = prev is not None and prev.usable
         ref_scale = prev.scale if prev_ok else math.nan  # type: ignore[union-attr]
 
         # 1. edges, on a metric-like inverse depth when a scale is known (scale/shift invariant then)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         affine = (prev.scale, prev.shift) if prev_ok else (1.0, 0.0)  # type: ignore[union-attr]
         # thresholds and radii are given for a reference image width: a pixel of a smaller image
         # spans more angle, so the per-pixel gradient of a smooth surface (the ground) is larger
@@ -121,14 +123,14 @@ class MetricDepthEstimator:
         if sky is not None:
             usable_px &= ~np.asarray(sky, dtype=bool)
         fit_ok = usable_px & ~dil
-        t1 = time.perf_counter()
-        ms["mask"] = (t1 - t0) * 1e3
+        t1, c1 = time.perf_counter(), time.thread_time()
+        ms["mask"], cpu["mask"] = (t1 - t0) * 1e3, (c1 - c0) * 1e3
 
         # 2. fit (edge and invalid pixels excluded); the filtered shift is held when the points do
         # not separate scale from shift (all at one depth)
         est = fit_scale_shift(inv, points, fit_ok, cfg.fit, shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
-        t2 = time.perf_counter()
-        ms["fit"] = (t2 - t1) * 1e3
+        t2, c2 = time.perf_counter(), time.thread_time()
+        ms["fit"], cpu["fit"] = (t2 - t1) * 1e3, (c2 - c1) * 1e3
 
         # 3. temporal filter, or the raw fit
         reasons: list[str] = []
@@ -138,8 +140,8 @@ class MetricDepthEstimator:
             filt = _raw_as_filtered(est, rel.stamp_s)
         usable = filt.usable and math.isfinite(filt.scale) and np.all(np.isfinite(filt.cov_2x2))
         reasons.extend(filt.reasons)
-        t3 = time.perf_counter()
-        ms["filter"] = (t3 - t2) * 1e3
+        t3, c3 = time.perf_counter(), time.thread_time()
+        ms["filter"], cpu["filter"] = (t3 - t2) * 1e3, (c3 - c2) * 1e3
 
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
@@ -156,12 +158,12 @@ class MetricDepthEstimator:
             valid = np.zeros(shp, bool)
             reasons.append(f"no usable metric scale (filter {filt.state.value}): depth map all invalid")
             log.warning("metric depth unavailable at %.3f s: %s", rel.stamp_s, "; ".join(reasons))
-        ms["sigma"] = (time.perf_counter() - t3) * 1e3
-        ms["total"] = sum(ms.values())
+        ms["sigma"], cpu["sigma"] = (time.perf_counter() - t3) * 1e3, (time.thread_time() - c3) * 1e3
+        ms["total"], cpu["total"] = sum(ms.values()), sum(cpu.values())
 
         self.status = EstimatorStatus(
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
-            reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, reasons=tuple(reasons),
+            reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,
                         T_world_cam=T, source=f"{rel.source}+scale_fit")

@@ -154,6 +154,36 @@ def depth_errors(dm: DepthMap, truth: NDArray, max_m: float) -> dict[str, float]
     }
 
 
+RANGE_BANDS_M = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0))  # true z-depth bands of the range figures [m]
+
+
+def band_sums(dm: DepthMap, truth: NDArray, bands_m=RANGE_BANDS_M) -> dict[str, list[float]]:  # type: ignore[no-untyped-def]
+    """Per true-depth band ``"lo-hi"``: [pixels, sum of |d - d*| / d*, pixels with max(d/d*, d*/d) < 1.25]
+    over the valid output pixels with finite truth in (lo, hi] m (add frames up, then :func:`band_figures`)."""
+    t = truth.astype(np.float64)
+    ok = dm.valid & np.isfinite(t) & (t > 0)
+    d, g = dm.depth_m[ok].astype(np.float64), t[ok]
+    out = {}
+    for lo, hi in bands_m:
+        m = (g > lo) & (g <= hi)
+        dd, gg = d[m], g[m]
+        ratio = dd / gg
+        out[f"{lo:g}-{hi:g}"] = [float(m.sum()), float(np.sum(np.abs(dd - gg) / gg)),
+                                 float(np.sum(np.maximum(ratio, 1.0 / ratio) < 1.25))]
+    return out
+
+
+def add_band_sums(acc: dict[str, list[float]], sums: dict[str, list[float]]) -> None:
+    for k, v in sums.items():
+        acc[k] = [a + b for a, b in zip(acc.get(k, [0.0, 0.0, 0.0]), v)]
+
+
+def band_figures(acc: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    """``{band: {"abs_rel", "delta1", "pixels"}}`` pooled over the pixels :func:`add_band_sums` added."""
+    return {k: {"abs_rel": round(s / n, 4) if n else math.nan, "delta1": round(d / n, 4) if n else math.nan,
+                "pixels": int(n)} for k, (n, s, d) in acc.items()}
+
+
 def phantoms(world, depth_m: NDArray, valid: NDArray, K, T_world_cam: NDArray,  # type: ignore[no-untyped-def]
              bands: dict[str, NDArray] | None = None, stride: int = 4, near_m: float = 6.0) -> dict[str, int]:
     """Phantom counts of the back-projected valid pixels on a ``stride`` grid.

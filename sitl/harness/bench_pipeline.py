@@ -469,6 +469,146 @@ def measure_latency(depth: str = "emulator", frames: int = 20, warmup: int = 3, 
             "stages_ms": {name: round(statistics.median(v), 2) for name, v in times.items()}}
 
 
+DEPTH_PATH_STAGES = ("prior", "mask", "fit", "filter", "sigma", "cloud")
+DEPTH_PATH_POSES = ("level", "terrain")
+
+
+def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, difficulty: str = "medium",
+                         n_points: int = 150, noise_rel: float = 0.02, outlier_share: float = 0.15,
+                         spacing_m: float = 0.5, fit_mode: str | None = None, pose: str = "level",
+                         save_npz: str | None = None) -> dict[str, object]:
+    """The daemon's per-frame depth path, stage by stage, on one thread at 640x480.
+
+    A rover stands at ``frames + warmup`` points ``spacing_m`` apart along a forest's shortest path,
+    its body origin on the ground; ``pose`` "level": the body level, heading along the path (as
+    :func:`_forest_frames`: the ground ahead rises and falls against the body's plane, as for a rover
+    on a flat patch facing a slope), "terrain": the body levelled on the terrain under it. Each frame is rendered, the depth-network
+    emulator gives its relative depth (in sequence, so its affine drifts as it does in a run), and
+    ``n_points`` sparse metric points are drawn (seeded) at random pixels whose true depth is within
+    the fit's range, with ``noise_rel`` 1-sigma relative noise and ``outlier_share`` gross outliers
+    (x0.5-x2). Each frame then goes through what the daemon's perception stage does with it, in its
+    order: the ground prior (:func:`companion.stages.ground_prior`: the flat-ground points, masked where
+    the map (the previous frames') says the ground is not level), the edge mask, fit, filter and metric depth + sigma (:class:`MetricDepthEstimator`), then the cloud the
+    mapping stage lifts (``ElevationMap.cloud``); the rest of mapping runs untimed so the next frame's
+    prior sees a map. The mapped-ground rays the ground-plane check is judged against
+    (:func:`companion.stages.ground_reference`) are timed beside the path as ``check_reference``, the
+    checks' input, not the depth's. Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole
+    path per frame. Accuracy: AbsRel and delta1 of the metric depth against the truth per range band,
+    pooled over the timed frames' valid pixels, with the prior (the daemon) and without it (an
+    estimator fed the same frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``.
+    ``save_npz``: the prior-on metric depth and sigma of every timed frame (to compare code versions).
+    """
+    import cv2
+    import numba
+    from dataclasses import replace
+
+    from sitl.camera.render import CameraModel, Renderer
+    from sitl.emulator import DepthNetworkEmulator
+    from sitl.harness.bench_depth import add_band_sums, band_figures, band_sums, levelled_body_pose
+    from sitl.world import generate_world
+
+    from companion.config import Config
+    from companion.mapping.mapper import Mapper
+    from companion.perception.pipeline import MetricDepthEstimator
+    from companion.stages import ground_prior, ground_reference
+    from companion.types import Frame, RelativeDepth, SparsePoints
+
+    cv2.setNumThreads(1)
+    numba.set_num_threads(1)
+    base = Config()
+    depth_cfg = base.depth if fit_mode is None else replace(base.depth, fit=replace(base.depth.fit, mode=fit_mode))
+    cfg = replace(base, vehicle=replace(base.vehicle, kind="rover"), depth=depth_cfg)
+    world = generate_world("forest", difficulty, seed)
+    cam = CameraModel(width=640, height=480)
+    K = cam.intrinsics()
+    renderer = Renderer(world, K, max_range_m=30.0)
+    _, wp = world.shortest_path(resolution_m=0.2)
+    T_body_cam = cam.T_body_cam()
+    mount_h = -float(T_body_cam[2, 3])  # the body origin on the ground (camera_height_on_ground_m)
+    emulator = DepthNetworkEmulator(seed=seed)
+    rng = np.random.default_rng(seed)
+    lo_m, hi_m = cfg.depth.fit.min_depth_m, cfg.depth.max_range_m
+    seq = []
+    for k in range(warmup + frames):
+        p, yaw = _along_path(wp, 2.0 + spacing_m * k)
+        if pose == "terrain":
+            T_wb = levelled_body_pose(world, float(p[0]), float(p[1]), yaw, height_m=0.0)
+        else:
+            T_wb = make_T(R_from_euler(0.0, 0.0, yaw), [p[0], p[1], float(world.terrain_down_m(p[0], p[1]))])
+        r = renderer.render(T_wb @ T_body_cam, noise_sigma=0.0)
+        truth = r.depth_m
+        stamp = 0.1 * k
+        rel = RelativeDepth(stamp, emulator.process(truth), "emulator")
+        cand = np.flatnonzero(np.isfinite(truth) & (truth >= lo_m) & (truth <= hi_m))
+        pick = rng.choice(cand, size=min(n_points, cand.size), replace=False)
+        z = truth.reshape(-1)[pick].astype(np.float64)
+        zm = z * (1.0 + noise_rel * rng.standard_normal(z.size))
+        bad = rng.random(z.size) < outlier_share
+        zm[bad] = z[bad] * rng.uniform(0.5, 2.0, int(bad.sum()))
+        uv = np.stack([pick % K.width, pick // K.width], axis=1).astype(np.float64)
+        pts = SparsePoints(stamp, uv, zm, noise_rel * zm, "bench-truth")
+        seq.append((Frame(stamp, k, r.bgr, K, T_body_cam, "sim"), T_wb, rel, pts, truth))
+    est_on = MetricDepthEstimator(cfg.depth)
+    est_off = MetricDepthEstimator(cfg.depth)
+    mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m, float(wp[0][0]), float(wp[0][1]))
+    wall: dict[str, list[float]] = {s: [] for s in DEPTH_PATH_STAGES + ("total",)}
+    cpu: dict[str, list[float]] = {s: [] for s in DEPTH_PATH_STAGES + ("total",)}
+    ref_wall: list[float] = []
+    ref_cpu: list[float] = []
+    acc_on: dict[str, list[float]] = {}
+    acc_off: dict[str, list[float]] = {}
+    prior_points: list[int] = []
+    saved: dict[str, list[NDArray]] = {"depth_m": [], "sigma_m": []}
+    cm = None
+    for k, (frame, T_wb, rel, pts, truth) in enumerate(seq):
+        T_wc = T_wb @ T_body_cam
+        t0, c0 = time.perf_counter(), time.thread_time()
+        gp = ground_prior(cfg, frame, T_wb, pts, mount_h, cm, None)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        dm = est_on.update(rel, gp.points, T_wc, K)
+        t2, c2 = time.perf_counter(), time.thread_time()
+        cloud = mapper.map.cloud(dm)
+        t3, c3 = time.perf_counter(), time.thread_time()
+        st = est_on.status
+        t4, c4 = time.perf_counter(), time.thread_time()
+        ground_reference(cfg, frame, T_wb, mount_h, cm, None)
+        t5, c5 = time.perf_counter(), time.thread_time()
+        pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
+        if st.usable:
+            cm = mapper.update(dm, pos)  # the mapping stage's rest, untimed: the next frame's map
+        dm_off = est_off.update(rel, pts, T_wc, K)
+        if k < warmup:
+            continue
+        for name, w, c in (("prior", t1 - t0, c1 - c0), ("cloud", t3 - t2, c3 - c2), ("total", t3 - t0, c3 - c0)):
+            wall[name].append(w * 1e3)
+            cpu[name].append(c * 1e3)
+        for name in ("mask", "fit", "filter", "sigma"):
+            wall[name].append(st.stage_ms[name])
+            cpu[name].append(st.stage_cpu_ms[name])
+        ref_wall.append((t5 - t4) * 1e3)
+        ref_cpu.append((c5 - c4) * 1e3)
+        prior_points.append(len(gp.points) - len(pts))
+        add_band_sums(acc_on, band_sums(dm, truth))
+        add_band_sums(acc_off, band_sums(dm_off, truth))
+        if save_npz:
+            saved["depth_m"].append(dm.depth_m)
+            saved["sigma_m"].append(dm.sigma_m)
+        del cloud
+    if save_npz:
+        np.savez_compressed(save_npz, **{k: np.stack(v) for k, v in saved.items()})
+
+    def stats(v: list[float]) -> dict[str, float]:
+        return {"median": round(statistics.median(v), 3), "p90": round(float(np.percentile(v, 90)), 3)}
+
+    return {"scene": f"forest-{difficulty}-seed{seed}", "resolution": f"{K.width}x{K.height}", "frames": frames,
+            "pose": pose, "fit_mode": cfg.depth.fit.mode, "sparse_points": n_points, "noise_rel": noise_rel,
+            "outlier_share": outlier_share, "prior_points_median": statistics.median(prior_points),
+            "stages_ms": {s: stats(v) for s, v in wall.items()},
+            "stages_cpu_ms": {s: round(statistics.median(v), 3) for s, v in cpu.items()},
+            "check_reference_ms": {**stats(ref_wall), "cpu_median": round(statistics.median(ref_cpu), 3)},
+            "bands_prior": band_figures(acc_on), "bands_no_prior": band_figures(acc_off)}
+
+
 def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "medium",
                    max_time_s: float = 120.0, dt_s: float = 0.1, max_step_m: float = 0.15,
                    depth: str = "oracle", width: int = 320, height: int = 240,
@@ -601,7 +741,7 @@ def _seed_range(text: str) -> list[int]:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="companion bench pipeline", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON")
-    ap.add_argument("--frames", type=int, default=40, help="timed frames")
+    ap.add_argument("--frames", type=int, default=None, help="timed frames (default 40; --depth-path 30)")
     ap.add_argument("--warmup", type=int, default=5, help="untimed frames first (JIT, caches)")
     ap.add_argument("--scene", choices=("auto", "forest", "analytic"), default="auto")
     ap.add_argument("--seed", type=int, default=1)
@@ -620,6 +760,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--resolution", default="640x480", metavar="WxH", help="camera resolution of the latency chain")
     ap.add_argument("--record", metavar="DIR", default=None,
                     help="also time the emulator chain with the daemon's recorder on, recording into DIR")
+    ap.add_argument("--depth-path", action="store_true",
+                    help="instead: the per-frame depth path stage by stage (prior, mask, fit, filter, sigma, "
+                         "cloud) on rendered frames with emulator depth, and its accuracy per range band")
+    ap.add_argument("--fit-mode", choices=("scale_shift", "scale_only"), default=None,
+                    help="--depth-path: depth.fit.mode (default: the daemon's)")
+    ap.add_argument("--pose", choices=DEPTH_PATH_POSES, default="level",
+                    help="--depth-path: the rover body level (as the mapping frames), or levelled on the terrain under it")
+    ap.add_argument("--sparse-points", type=int, default=150,
+                    help="--depth-path: sparse metric points per frame (drawn from the truth, 2 %% noise, 15 %% outliers)")
+    ap.add_argument("--save-npz", metavar="FILE", default=None,
+                    help="--depth-path: save the metric depth and sigma of the timed frames (to compare code versions)")
     a = ap.parse_args(argv)
     try:
         width, height = (int(v) for v in a.resolution.lower().split("x"))
@@ -641,8 +792,31 @@ def main(argv: list[str]) -> int:
                 print(r)
             print(f"success_rate {summary['success_rate']:.2f}  spl {summary['spl']:.3f}  collisions {summary['collisions']}")
         return 0
+    if a.frames is None:
+        a.frames = 30 if a.depth_path else 40
     if a.frames < 1 or a.warmup < 0:
         ap.error("--frames must be >= 1 and --warmup >= 0")
+    if a.depth_path:
+        d = depth_path_benchmark(a.frames, a.warmup, a.seed, a.difficulty, n_points=a.sparse_points,
+                                 fit_mode=a.fit_mode, pose=a.pose,
+                                 save_npz=a.save_npz)
+        if a.json:
+            print(json_text(d, indent=2))
+            return 0
+        print(f"depth path, {d['scene']}, {d['resolution']}, {d['frames']} frames, one thread, pose {d['pose']}, "
+              f"fit {d['fit_mode']}, "
+              f"{d['sparse_points']} sparse points ({d['prior_points_median']:.0f} prior points), pid {os.getpid()}")
+        for s, v in d["stages_ms"].items():  # type: ignore[union-attr]
+            print(f"  {s:<7} median {v['median']:7.3f} ms   p90 {v['p90']:7.3f} ms"
+                  f"   (cpu median {d['stages_cpu_ms'][s]:7.3f} ms)")  # type: ignore[index]
+        ref = d["check_reference_ms"]
+        print(f"  (beside the path: the ground-plane check's mapped-ground rays median {ref['median']:.3f} ms, "  # type: ignore[index]
+              f"cpu {ref['cpu_median']:.3f} ms)")  # type: ignore[index]
+        for name in ("bands_prior", "bands_no_prior"):
+            print(f"  {name[6:].replace('_', ' '):<9} " + "   ".join(
+                f"{b} m: AbsRel {f['abs_rel']:.3f} delta1 {f['delta1']:.3f}"
+                for b, f in d[name].items()))  # type: ignore[union-attr]
+        return 0
     r = run_benchmark(a.frames, a.warmup, a.scene, a.seed, a.difficulty, a.vehicle)
     latency: dict[str, dict[str, object]] = {}
     if a.latency_frames > 0:
