@@ -151,12 +151,14 @@ def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tup
 
 @dataclass(frozen=True)
 class GroundPrior:
-    """The metric points one frame's fit gets (:func:`ground_prior`): the frame's own with the
-    flat-ground prior's (on the ground) or the hover prior's; ``level`` the pixels whose flat-ground
+    """The metric points one frame's fit gets (:func:`ground_prior`): ``points`` the frame's own (or,
+    airborne without them, the hover prior's), ``prior`` the flat-ground prior's on the ground (None
+    airborne), which joins the fit while the frame's own do not pin the scale; ``level`` the pixels whose flat-ground
     hit the map does not contradict (None without a map; the ground-plane check uses them too);
     ``bootstrap`` True when the frame had fewer sparse points than the fit needs."""
 
     points: SparsePoints
+    prior: SparsePoints | None
     level: NDArray[np.bool_] | None
     bootstrap: bool
 
@@ -182,13 +184,12 @@ def ground_prior(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64], poin
     # the fit where motion gives no parallax yet (standing still, driving straight at the points)
     bootstrap = len(points) < cfg.depth.fit.min_points
     mount_h = camera_height_on_ground
-    level = None
+    level = prior = None
     if mount_h is not None:
         if costmap is not None:
             level = level_ground_mask(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, costmap.level_at)
         prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
                                    pixel_mask=level)
-        points = points.concat(prior)
     elif bootstrap:
         # airborne without parallax (hovering): the ground near home as a flat plane under
         # gravity, a weaker prior (terrain relief), used only until tracks give points again
@@ -196,7 +197,7 @@ def ground_prior(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64], poin
         if h_home is not None:
             points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                         max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-    return GroundPrior(points, level, bootstrap)
+    return GroundPrior(points, prior, level, bootstrap)
 
 
 def ground_reference(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64],
@@ -230,7 +231,7 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
     t3 = clock.now()
     rel = inp.rel
     dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
-          else estimator.update(rel, gp.points, T_wc, frame.intrinsics))
+          else estimator.update(rel, gp.points, T_wc, frame.intrinsics, prior=gp.prior))
     t4 = clock.now()
     if rel is None:
         consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))

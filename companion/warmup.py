@@ -74,9 +74,9 @@ def warm_up_pipeline(cfg: Config, K: CameraIntrinsics, T_body_cam: NDArray, fram
             pick = rng.choice(len(rr), size=min(120, len(rr)), replace=False)
             zp = z[rr[pick], cc[pick]].astype(np.float64)
             points = SparsePoints(0.1 * k, np.stack([cc[pick], rr[pick]], 1).astype(np.float64), zp, 0.03 * zp, "warm-up")
-            points = points.concat(flat_ground_points(K, T_wc[:3, :3], height, 0.1 * k))
+            prior = flat_ground_points(K, T_wc[:3, :3], height, 0.1 * k)
             inv = np.where(ok, 0.5 / np.where(ok, z, 1.0), 0.0).astype(np.float32)  # a network's relative output
-            dm = estimator.update(RelativeDepth(0.1 * k, inv, "warm-up"), points, T_wc, K)
+            dm = estimator.update(RelativeDepth(0.1 * k, inv, "warm-up"), points, T_wc, K, prior=prior)
             estimator.check_scale(dm, mounting_height_m=height, ekf_healthy=True)
             vehicle_ned = (float(body[0]), 0.0, 0.0 if cfg.vehicle.kind == "rover" else -height)
             cm = mapper.update(dm, vehicle_ned)

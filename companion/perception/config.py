@@ -51,6 +51,9 @@ class ScaleFitConfig:
     # a fitted shift less certain than this (1-sigma) is not used: the filter's shift is held, or 0
     # before there is one (points near the camera only pin s r + t there; mapping.fit doc) [1/m]
     max_shift_sigma: float = 0.01
+    # the flat-ground prior's points enter the fit only while the sparse points alone do not give a
+    # healthy scale this certain (1-sigma share of the scale): the prior is the bootstrap (fit_with_prior) [-]
+    prior_drop_scale_sigma_rel: float = 0.05
 
     def validate(self) -> None:
         if self.min_points < 3 or self.min_inliers < 2:
@@ -59,6 +62,8 @@ class ScaleFitConfig:
             raise ValueError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}")
         if self.ransac_iterations < 1 or self.ransac_threshold <= 0:
             raise ValueError("ransac_iterations must be >= 1 and ransac_threshold > 0")
+        if not self.prior_drop_scale_sigma_rel >= 0:
+            raise ValueError(f"prior_drop_scale_sigma_rel must be >= 0, got {self.prior_drop_scale_sigma_rel}")
 
 
 @dataclass

@@ -6,7 +6,8 @@
    (s, t) when there is one; edge pixels never enter the fit (whatever ``edge_mask`` says) and are
    removed from the output when ``edge_mask`` is on;
 2. robust fit of (s, t) on the sparse points (:func:`fit_scale_shift`), holding the filtered shift
-   when the points lie at one depth;
+   when the points lie at one depth, with a given prior's points (the flat-ground prior) only while
+   the sparse points alone do not pin the scale (:func:`fit_with_prior`);
 3. temporal filter (Kalman on (log s, t), or none when ``smoothing`` is off);
 4. metric depth, per-pixel sigma and validity (:mod:`depth_map`).
 
@@ -36,7 +37,7 @@ from companion.perception.scale_filter import (
     FilterState,
     ScaleKalmanFilter,
 )
-from companion.perception.scale_fit import fit_scale_shift
+from companion.perception.scale_fit import fit_with_prior
 from companion.types import (
     CameraIntrinsics,
     DepthMap,
@@ -65,6 +66,7 @@ class EstimatorStatus:
     stage_ms: dict[str, float] = field(default_factory=dict)
     stage_cpu_ms: dict[str, float] = field(default_factory=dict)  # the same stages' thread CPU time [ms]
     reasons: tuple[str, ...] = ()
+    prior_used: bool = False  # the prior's points entered this frame's fit (fit_with_prior)
     edges_raw: NDArray[np.bool_] | None = None
     edges_dilated: NDArray[np.bool_] | None = None
 
@@ -89,9 +91,11 @@ class MetricDepthEstimator:
 
     def update(
         self, rel: RelativeDepth, points: SparsePoints, T_world_cam: NDArray, intrinsics: CameraIntrinsics,
-        sky: NDArray | None = None,
+        sky: NDArray | None = None, prior: SparsePoints | None = None,
     ) -> DepthMap:
-        """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional mask."""
+        """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional
+        mask; ``prior`` metric points that join the fit only while ``points`` alone do not pin the scale
+        (the flat-ground prior, :func:`~companion.perception.scale_fit.fit_with_prior`)."""
         if not isinstance(rel, RelativeDepth):
             raise ContractError(f"update needs RelativeDepth, got {type(rel).__name__}")
         inv = np.asarray(rel.inv_depth, dtype=np.float32)
@@ -127,8 +131,9 @@ class MetricDepthEstimator:
         ms["mask"], cpu["mask"] = (t1 - t0) * 1e3, (c1 - c0) * 1e3
 
         # 2. fit (edge and invalid pixels excluded); the filtered shift is held when the points do
-        # not separate scale from shift (all at one depth)
-        est = fit_scale_shift(inv, points, fit_ok, cfg.fit, shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
+        # not separate scale from shift (all at one depth); the prior only while the points do not pin it
+        est, prior_used = fit_with_prior(inv, points, prior, fit_ok, cfg.fit,
+                                         shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
         t2, c2 = time.perf_counter(), time.thread_time()
         ms["fit"], cpu["fit"] = (t2 - t1) * 1e3, (c2 - c1) * 1e3
 
@@ -164,6 +169,7 @@ class MetricDepthEstimator:
         self.status = EstimatorStatus(
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
             reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
+            prior_used=prior_used,
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,
                         T_world_cam=T, source=f"{rel.source}+scale_fit")

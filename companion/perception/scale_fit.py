@@ -364,6 +364,46 @@ def fit_scale_shift(
 SIGMA_REASON = "scale 1-sigma"
 
 
+def pins_scale(est: ScaleEstimate, cfg: ScaleFitConfig) -> bool:
+    """True when ``est`` is healthy with its scale's 1-sigma within ``cfg.prior_drop_scale_sigma_rel``."""
+    if not (est.healthy and math.isfinite(est.scale) and est.scale > 0):
+        return False
+    return math.sqrt(max(est.cov_2x2[0][0], 0.0)) / est.scale <= cfg.prior_drop_scale_sigma_rel
+
+
+def fit_with_prior(
+    rel: RelativeDepth | NDArray,
+    points: SparsePoints,
+    prior: SparsePoints | None,
+    valid_mask: NDArray | None = None,
+    cfg: ScaleFitConfig | None = None,
+    shift_prior: float | None = None,
+    use_numba: bool = True,
+) -> tuple[ScaleEstimate, bool]:
+    """:func:`fit_scale_shift` on the sparse ``points`` alone when they pin the scale
+    (:func:`pins_scale`), else on them with the ``prior``'s points (the flat-ground prior; None: none).
+    Returns (the fit, whether the prior entered it).
+
+    The prior's points are many (a grid over the lower image), near, and share one error: the ground's
+    tilt against the body's plane, which nothing in a frame averages away. Fitted together with
+    sparse points they outnumber them: most RANSAC pairs are the prior's, and the robust residual
+    scale (MAD) is theirs, so where the ground ahead rises or falls against the body (a slope ahead,
+    a rover on a flat patch facing one) the sparse points fall outside the inlier bound and the
+    prior's tilt bends the whole fit, the far field most (AbsRel 0.121 against 0.058 at 10-20 m on
+    the depth-path benchmark, 0.061 against 0.032 within 5 m). So the prior is the bootstrap: it
+    enters only while the sparse points alone cannot pin the scale (too few, standing still, or a
+    fit unhealthy or uncertain), and then exactly as before.
+    """
+    cfg = cfg or ScaleFitConfig()
+    if prior is None or len(prior) == 0:
+        return fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior), False
+    if len(points) >= cfg.min_points:
+        est = fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior)
+        if pins_scale(est, cfg):
+            return est, False
+    return fit_scale_shift(rel, points.concat(prior), valid_mask, cfg, use_numba, shift_prior), True
+
+
 def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: ScaleFitConfig,
          use_numba: bool, held_shift: float | None = None) -> ScaleEstimate:
     """RANSAC + IRLS on the usable points and the health verdict; with ``held_shift`` the scale

@@ -558,6 +558,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     acc_on: dict[str, list[float]] = {}
     acc_off: dict[str, list[float]] = {}
     prior_points: list[int] = []
+    prior_used = 0
     saved: dict[str, list[NDArray]] = {"depth_m": [], "sigma_m": []}
     cm = None
     for k, (frame, T_wb, rel, pts, truth) in enumerate(seq):
@@ -565,7 +566,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
         t0, c0 = time.perf_counter(), time.thread_time()
         gp = ground_prior(cfg, frame, T_wb, pts, mount_h, cm, None)
         t1, c1 = time.perf_counter(), time.thread_time()
-        dm = est_on.update(rel, gp.points, T_wc, K)
+        dm = est_on.update(rel, gp.points, T_wc, K, prior=gp.prior)
         t2, c2 = time.perf_counter(), time.thread_time()
         cloud = mapper.map.cloud(dm)
         t3, c3 = time.perf_counter(), time.thread_time()
@@ -587,7 +588,8 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
             cpu[name].append(st.stage_cpu_ms[name])
         ref_wall.append((t5 - t4) * 1e3)
         ref_cpu.append((c5 - c4) * 1e3)
-        prior_points.append(len(gp.points) - len(pts))
+        prior_points.append(0 if gp.prior is None else len(gp.prior))
+        prior_used += int(st.prior_used)
         add_band_sums(acc_on, band_sums(dm, truth))
         add_band_sums(acc_off, band_sums(dm_off, truth))
         if save_npz:
@@ -603,6 +605,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     return {"scene": f"forest-{difficulty}-seed{seed}", "resolution": f"{K.width}x{K.height}", "frames": frames,
             "pose": pose, "fit_mode": cfg.depth.fit.mode, "sparse_points": n_points, "noise_rel": noise_rel,
             "outlier_share": outlier_share, "prior_points_median": statistics.median(prior_points),
+            "prior_used_fraction": round(prior_used / frames, 3),
             "stages_ms": {s: stats(v) for s, v in wall.items()},
             "stages_cpu_ms": {s: round(statistics.median(v), 3) for s, v in cpu.items()},
             "check_reference_ms": {**stats(ref_wall), "cpu_median": round(statistics.median(ref_cpu), 3)},
@@ -689,9 +692,9 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
             sig = 0.03 * z
             pts = SparsePoints(now, np.stack([cc[pick], rr[pick]], 1).astype(np.float64),
                                z * (1.0 + 0.03 * rng.standard_normal(len(z))), sig, "truth-sampled")
-            if vehicle_kind == "rover":
-                pts = pts.concat(flat_ground_points(K, T_body_cam[:3, :3], -float(T_body_cam[2, 3]), now))
-            dm = estimator.update(RelativeDepth(now, emulator.process(d), "emulator"), pts, T, K)
+            prior = flat_ground_points(K, T_body_cam[:3, :3], -float(T_body_cam[2, 3]), now) \
+                if vehicle_kind == "rover" else None
+            dm = estimator.update(RelativeDepth(now, emulator.process(d), "emulator"), pts, T, K, prior=prior)
         cm = mapper.update(dm, (float(pos[0]), float(pos[1]), float(pos[2])))
         if planner.due(now) or path is None:
             try:
@@ -805,7 +808,8 @@ def main(argv: list[str]) -> int:
             return 0
         print(f"depth path, {d['scene']}, {d['resolution']}, {d['frames']} frames, one thread, pose {d['pose']}, "
               f"fit {d['fit_mode']}, "
-              f"{d['sparse_points']} sparse points ({d['prior_points_median']:.0f} prior points), pid {os.getpid()}")
+              f"{d['sparse_points']} sparse points ({d['prior_points_median']:.0f} prior points, in the fit in "
+              f"{100 * d['prior_used_fraction']:.0f} % of frames), pid {os.getpid()}")  # type: ignore[operator]
         for s, v in d["stages_ms"].items():  # type: ignore[union-attr]
             print(f"  {s:<7} median {v['median']:7.3f} ms   p90 {v['p90']:7.3f} ms"
                   f"   (cpu median {d['stages_cpu_ms'][s]:7.3f} ms)")  # type: ignore[index]
