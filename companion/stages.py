@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 
 from dataclasses import dataclass, replace
-from functools import partial
-from typing import Any
+from functools import cached_property, partial
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -149,18 +149,35 @@ def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tup
         lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px, anchor_radius_m=cc.takeoff_anchor_radius_m)
 
 
-@dataclass(frozen=True)
 class GroundPrior:
     """The metric points one frame's fit gets (:func:`ground_prior`): ``points`` the frame's own (or,
-    airborne without them, the hover prior's), ``prior`` the flat-ground prior's on the ground (None
-    airborne), which joins the fit while the frame's own do not pin the scale; ``level`` the pixels whose flat-ground
-    hit the map does not contradict (None without a map; the ground-plane check uses them too);
-    ``bootstrap`` True when the frame had fewer sparse points than the fit needs."""
+    airborne without them, the hover prior's); ``bootstrap`` True when they are fewer than the fit
+    needs. On the ground, :meth:`prior_points` gives the flat-ground prior's, which join the fit while
+    the frame's own do not pin the scale, and :meth:`level_mask` the pixels whose flat-ground hit the
+    map does not contradict (None without a map; the ground-plane check uses it where the map knows
+    nothing at the wheels). Both are made on the first call only: most frames need neither."""
 
-    points: SparsePoints
-    prior: SparsePoints | None
-    level: NDArray[np.bool_] | None
-    bootstrap: bool
+    def __init__(self, points: SparsePoints, bootstrap: bool,
+                 make_level: Callable[[], NDArray[np.bool_] | None] | None = None,
+                 make_prior: Callable[[NDArray[np.bool_] | None], SparsePoints] | None = None) -> None:
+        self.points = points
+        self.bootstrap = bootstrap
+        self._make_level = make_level
+        self._make_prior = make_prior
+
+    @cached_property
+    def _level(self) -> NDArray[np.bool_] | None:
+        return None if self._make_level is None else self._make_level()
+
+    @cached_property
+    def _prior(self) -> SparsePoints | None:
+        return None if self._make_prior is None else self._make_prior(self._level)
+
+    def level_mask(self) -> NDArray[np.bool_] | None:
+        return self._level
+
+    def prior_points(self) -> SparsePoints | None:
+        return self._prior
 
 
 @dataclass(frozen=True)
@@ -184,20 +201,19 @@ def ground_prior(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64], poin
     # the fit where motion gives no parallax yet (standing still, driving straight at the points)
     bootstrap = len(points) < cfg.depth.fit.min_points
     mount_h = camera_height_on_ground
-    level = prior = None
     if mount_h is not None:
-        if costmap is not None:
-            level = level_ground_mask(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, costmap.level_at)
-        prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
-                                   pixel_mask=level)
-    elif bootstrap:
+        K, R_bc = frame.intrinsics, frame.T_body_cam[:3, :3]
+        level = None if costmap is None else partial(level_ground_mask, K, R_bc, mount_h, T_wc, costmap.level_at)
+        return GroundPrior(points, bootstrap, level,
+                           lambda mask: flat_ground_points(K, R_bc, mount_h, frame.stamp_s, pixel_mask=mask))
+    if bootstrap:
         # airborne without parallax (hovering): the ground near home as a flat plane under
         # gravity, a weaker prior (terrain relief), used only until tracks give points again
         h_home = camera_height_above_home_m(home_ned_m, T_wc)
         if h_home is not None:
             points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
                                         max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-    return GroundPrior(points, prior, level, bootstrap)
+    return GroundPrior(points, bootstrap)
 
 
 def ground_reference(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64],
@@ -231,13 +247,14 @@ def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResul
     t3 = clock.now()
     rel = inp.rel
     dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
-          else estimator.update(rel, gp.points, T_wc, frame.intrinsics, prior=gp.prior))
+          else estimator.update(rel, gp.points, T_wc, frame.intrinsics, prior=gp.prior_points))
     t4 = clock.now()
     if rel is None:
         consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
     else:
         consensus = estimator.check_scale(dm, mounting_height_m=inp.camera_height_on_ground_m, ekf_healthy=inp.ekf_ok,
-                                          ground_mask=gp.level, mapped_ground=ref.mapped,
+                                          ground_mask=gp.level_mask() if ref.mapped is None else None,
+                                          mapped_ground=ref.mapped,
                                           height_above_takeoff_m=ref.h_takeoff, takeoff_ground=ref.takeoff,
                                           include_vio=inp.vio_baseline is not None,
                                           vio_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[0],

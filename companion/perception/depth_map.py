@@ -31,9 +31,12 @@ from companion.errors import ContractError
 # numpy's error model: a pixel whose inverse depth is exactly 0 (a network's ReLU output on the sky,
 # with a scale-only fit's zero shift) divides by zero to inf and is invalid; Python's would raise.
 @numba.njit(cache=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"}, nogil=True, error_model="numpy")
-def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
+def _kernel(rel, keep, prox, sh, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
             depth, sigma, valid):  # pragma: no cover - numba
+    # prox is read at (i >> sh, j >> sh): full resolution (sh = 0) or half (sh = 1, nearest upsampling,
+    # a row at a time into a buffer, so the pixel loop stays contiguous and vectorised)
     H, W = rel.shape
+    row = np.empty(W, np.float32)
     nan = np.float32(np.nan)
     s32, t32 = np.float32(s), np.float32(t)
     css32, cst2, ctt32 = np.float32(css), np.float32(2.0 * cst), np.float32(ctt)
@@ -41,6 +44,12 @@ def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
     zmin32, zmax32 = np.float32(zmin), np.float32(zmax)
     one, zero = np.float32(1.0), np.float32(0.0)
     for i in range(H):
+        if sh == 0:
+            row[:] = prox[i]
+        elif i % 2 == 0:
+            src = prox[i >> 1]
+            for j in range(W):
+                row[j] = src[j >> 1]
         for j in range(W):
             r = rel[i, j]
             rho = s32 * r + t32
@@ -49,7 +58,7 @@ def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
             z2 = z * z
             # var_fit = (r^2 Css + 2 r Cst + Ctt) z^4
             v_fit = (r * r * css32 + r * cst2 + ctt32) * z2 * z2
-            e = ke * prox[i, j]
+            e = ke * row[j]
             var = max(v_fit, zero) + z2 * (km2 + e * e)
             sg = np.sqrt(var)
             depth[i, j] = z if ok else nan
@@ -57,9 +66,15 @@ def _kernel(rel, keep, prox, s, t, css, cst, ctt, k_mod, k_edge, zmin, zmax,
             valid[i, j] = ok
 
 
-def _check(rel: NDArray, keep: NDArray, dist: NDArray) -> None:
-    if rel.ndim != 2 or keep.shape != rel.shape or dist.shape != rel.shape:
-        raise ContractError(f"rel, keep and dist must share one [H, W] shape, got {rel.shape}, {keep.shape}, {dist.shape}")
+def _check(rel: NDArray, keep: NDArray, dist: NDArray, half_ok: bool = False) -> int:
+    """The shift at which ``dist`` is read: 0 at ``rel``'s shape, 1 at half its (rounded up) with ``half_ok``."""
+    if rel.ndim == 2 and keep.shape == rel.shape:
+        if dist.shape == rel.shape:
+            return 0
+        if half_ok and dist.shape == ((rel.shape[0] + 1) // 2, (rel.shape[1] + 1) // 2):
+            return 1
+    raise ContractError(f"rel, keep and dist must share one [H, W] shape (edge_prox: or [ceil(H/2), ceil(W/2)]), "
+                        f"got {rel.shape}, {keep.shape}, {dist.shape}")
 
 
 def metric_depth_arrays(
@@ -72,16 +87,18 @@ def metric_depth_arrays(
     keep: ``[H, W]`` bool, False for pixels masked upstream (edges, sky). dist_to_edge_px: ``[H, W]``
     float32 distance to the nearest edge [px]. ``cov_2x2`` is the covariance of (scale, shift).
     ``edge_prox``: ``exp(-d / edge_decay_px)`` already computed (e.g. by
-    :func:`companion.perception.edges.edge_proximity`); ``dist_to_edge_px`` is then ignored (may be None).
+    :func:`companion.perception.edges.edge_proximity`), at ``[H, W]`` or at half resolution
+    ``[ceil(H/2), ceil(W/2)]`` (read nearest, as upsampled); ``dist_to_edge_px`` is then ignored (may
+    be None).
     """
     rel = np.ascontiguousarray(rel, dtype=np.float32)
     keep = np.ascontiguousarray(keep, dtype=np.bool_)
     if edge_prox is not None:
         prox = np.ascontiguousarray(edge_prox, dtype=np.float32)
-        _check(rel, keep, prox)
+        sh = _check(rel, keep, prox, half_ok=True)
     else:
         dist = np.ascontiguousarray(dist_to_edge_px, dtype=np.float32)
-        _check(rel, keep, dist)
+        sh = _check(rel, keep, dist)
         prox = np.empty(rel.shape, np.float32)
         cv2.multiply(dist, -1.0 / float(edge_decay_px), dst=prox)
         cv2.exp(prox, dst=prox)  # exp(-d / decay), the edge-proximity factor in [0, 1]
@@ -91,9 +108,9 @@ def metric_depth_arrays(
     depth = np.empty(rel.shape, np.float32)
     sigma = np.empty(rel.shape, np.float32)
     valid = np.empty(rel.shape, np.bool_)
-    _kernel(rel, keep, prox, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
-            float(model_sigma_rel), float(edge_sigma_rel), float(min_range_m), float(max_range_m),
-            depth, sigma, valid)
+    _kernel(rel, keep, prox, sh, float(scale), float(shift), float(C[0, 0]), float(C[0, 1]), float(C[1, 1]),
+                float(model_sigma_rel), float(edge_sigma_rel), float(min_range_m), float(max_range_m),
+                depth, sigma, valid)
     return depth, sigma, valid
 
 

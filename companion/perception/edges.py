@@ -126,11 +126,13 @@ def distance_to_edges_px(raw_edges: NDArray[np.bool_], half_resolution: bool = T
     return cv2.resize(d, (2 * w2, 2 * h2), interpolation=cv2.INTER_NEAREST)[:H, :W]
 
 
-def edge_proximity(raw_edges: NDArray[np.bool_], decay_px: float) -> NDArray[np.float32]:
+def edge_proximity(raw_edges: NDArray[np.bool_], decay_px: float, half: bool = False) -> NDArray[np.float32]:
     """``exp(-d / decay_px)`` ``[H, W]`` float32 in [0, 1], d the distance to the nearest raw edge [px].
 
     Computed on the 2x2 max-pooled edge map (distance, then the exponential, at half resolution) and
     upsampled (nearest): within about 2 px of the full-resolution distance, at a fraction of the cost.
+    ``half``: the half-resolution map itself, ``[ceil(H/2), ceil(W/2)]`` (pixel (i, j) of the full
+    map is its (i // 2, j // 2); :func:`~companion.perception.depth_map.metric_depth_arrays` reads it so).
     """
     if decay_px <= 0:
         raise ContractError(f"decay_px must be > 0, got {decay_px}")
@@ -138,7 +140,8 @@ def edge_proximity(raw_edges: NDArray[np.bool_], decay_px: float) -> NDArray[np.
     H, W = e.shape
     if min(H, W) < 4:
         d = distance_to_edges_px(e, half_resolution=False)
-        return np.exp(-d / np.float32(decay_px)).astype(np.float32)
+        full = np.exp(-d / np.float32(decay_px)).astype(np.float32)
+        return full[::2, ::2].copy() if half else full  # the top-left pixel of each block
     h2, w2 = (H + 1) // 2, (W + 1) // 2
     if H % 2 or W % 2:
         pad = np.zeros((2 * h2, 2 * w2), np.uint8)
@@ -150,6 +153,8 @@ def edge_proximity(raw_edges: NDArray[np.bool_], decay_px: float) -> NDArray[np.
     d = cv2.distanceTransform((pooled == 0).view(np.uint8), cv2.DIST_L2, 3)
     cv2.multiply(d, -2.0 / float(decay_px), dst=d)  # half-resolution distances count double
     cv2.exp(d, dst=d)
+    if half:
+        return d
     return cv2.resize(d, (2 * w2, 2 * h2), interpolation=cv2.INTER_NEAREST)[:H, :W]
 
 

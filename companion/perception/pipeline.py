@@ -21,7 +21,9 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -91,11 +93,12 @@ class MetricDepthEstimator:
 
     def update(
         self, rel: RelativeDepth, points: SparsePoints, T_world_cam: NDArray, intrinsics: CameraIntrinsics,
-        sky: NDArray | None = None, prior: SparsePoints | None = None,
+        sky: NDArray | None = None, prior: SparsePoints | Callable[[], SparsePoints | None] | None = None,
     ) -> DepthMap:
         """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional
         mask; ``prior`` metric points that join the fit only while ``points`` alone do not pin the scale
-        (the flat-ground prior, :func:`~companion.perception.scale_fit.fit_with_prior`)."""
+        (the flat-ground prior, or a function that makes them, called only then:
+        :func:`~companion.perception.scale_fit.fit_with_prior`)."""
         if not isinstance(rel, RelativeDepth):
             raise ContractError(f"update needs RelativeDepth, got {type(rel).__name__}")
         inv = np.asarray(rel.inv_depth, dtype=np.float32)
@@ -151,7 +154,7 @@ class MetricDepthEstimator:
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
         if usable:
-            prox = edge_proximity(raw, decay_px)
+            prox = edge_proximity(raw, decay_px, half=True)  # read at half resolution by the kernel
             s, t = filt.scale, filt.shift
             depth, sigma, valid = metric_depth_arrays(
                 inv, s, t, filt.cov_2x2, keep, None, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
@@ -168,7 +171,7 @@ class MetricDepthEstimator:
 
         self.status = EstimatorStatus(
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
-            reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
+            reference_scale=ref_scale, valid_fraction=cv2.countNonZero(valid.view(np.uint8)) / valid.size, stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
             prior_used=prior_used,
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,

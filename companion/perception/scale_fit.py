@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Callable
 
 import numba
 import numpy as np
@@ -374,15 +375,15 @@ def pins_scale(est: ScaleEstimate, cfg: ScaleFitConfig) -> bool:
 def fit_with_prior(
     rel: RelativeDepth | NDArray,
     points: SparsePoints,
-    prior: SparsePoints | None,
+    prior: SparsePoints | Callable[[], SparsePoints | None] | None,
     valid_mask: NDArray | None = None,
     cfg: ScaleFitConfig | None = None,
     shift_prior: float | None = None,
     use_numba: bool = True,
 ) -> tuple[ScaleEstimate, bool]:
     """:func:`fit_scale_shift` on the sparse ``points`` alone when they pin the scale
-    (:func:`pins_scale`), else on them with the ``prior``'s points (the flat-ground prior; None: none).
-    Returns (the fit, whether the prior entered it).
+    (:func:`pins_scale`), else on them with the ``prior``'s points (the flat-ground prior; None: none;
+    a function: called for them only then). Returns (the fit, whether the prior entered it).
 
     The prior's points are many (a grid over the lower image), near, and share one error: the ground's
     tilt against the body's plane, which nothing in a frame averages away. Fitted together with
@@ -395,13 +396,15 @@ def fit_with_prior(
     fit unhealthy or uncertain), and then exactly as before.
     """
     cfg = cfg or ScaleFitConfig()
-    if prior is None or len(prior) == 0:
-        return fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior), False
-    if len(points) >= cfg.min_points:
+    est = None
+    if prior is None or len(points) >= cfg.min_points:
         est = fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior)
-        if pins_scale(est, cfg):
+        if prior is None or pins_scale(est, cfg):
             return est, False
-    return fit_scale_shift(rel, points.concat(prior), valid_mask, cfg, use_numba, shift_prior), True
+    pts = prior() if callable(prior) else prior
+    if pts is None or len(pts) == 0:
+        return (fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior) if est is None else est), False
+    return fit_scale_shift(rel, points.concat(pts), valid_mask, cfg, use_numba, shift_prior), True
 
 
 def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: ScaleFitConfig,

@@ -487,12 +487,14 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     ``n_points`` sparse metric points are drawn (seeded) at random pixels whose true depth is within
     the fit's range, with ``noise_rel`` 1-sigma relative noise and ``outlier_share`` gross outliers
     (x0.5-x2). Each frame then goes through what the daemon's perception stage does with it, in its
-    order: the ground prior (:func:`companion.stages.ground_prior`: the flat-ground points, masked where
-    the map (the previous frames') says the ground is not level), the edge mask, fit, filter and metric depth + sigma (:class:`MetricDepthEstimator`), then the cloud the
-    mapping stage lifts (``ElevationMap.cloud``); the rest of mapping runs untimed so the next frame's
-    prior sees a map. The mapped-ground rays the ground-plane check is judged against
-    (:func:`companion.stages.ground_reference`) are timed beside the path as ``check_reference``, the
-    checks' input, not the depth's. Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole
+    order: the ground prior (:func:`companion.stages.ground_prior`), the edge mask, fit, filter and
+    metric depth + sigma (:class:`MetricDepthEstimator`), then the cloud the mapping stage lifts
+    (``ElevationMap.cloud``); the rest of mapping runs untimed so the next frame's prior sees a map.
+    The flat-ground points (masked where the map says the ground is not level) are made only when
+    the fit needs them, so their cost is in ``fit`` on those frames (``prior_used_fraction``). The
+    mapped-ground rays the ground-plane check is judged against (:func:`companion.stages.ground_reference`,
+    with the level mask where nothing is mapped at the wheels) are timed beside the path as
+    ``check_reference_ms``: the checks' input, not the depth's. Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole
     path per frame. Accuracy: AbsRel and delta1 of the metric depth against the truth per range band,
     pooled over the timed frames' valid pixels, with the prior (the daemon) and without it (an
     estimator fed the same frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``.
@@ -566,13 +568,14 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
         t0, c0 = time.perf_counter(), time.thread_time()
         gp = ground_prior(cfg, frame, T_wb, pts, mount_h, cm, None)
         t1, c1 = time.perf_counter(), time.thread_time()
-        dm = est_on.update(rel, gp.points, T_wc, K, prior=gp.prior)
+        dm = est_on.update(rel, gp.points, T_wc, K, prior=gp.prior_points)
         t2, c2 = time.perf_counter(), time.thread_time()
         cloud = mapper.map.cloud(dm)
         t3, c3 = time.perf_counter(), time.thread_time()
         st = est_on.status
         t4, c4 = time.perf_counter(), time.thread_time()
-        ground_reference(cfg, frame, T_wb, mount_h, cm, None)
+        if ground_reference(cfg, frame, T_wb, mount_h, cm, None).mapped is None:
+            gp.level_mask()  # as perceive(): the check's pixels where nothing is mapped at the wheels
         t5, c5 = time.perf_counter(), time.thread_time()
         pos = (float(T_wb[0, 3]), float(T_wb[1, 3]), float(T_wb[2, 3]))
         if st.usable:
@@ -588,8 +591,9 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
             cpu[name].append(st.stage_cpu_ms[name])
         ref_wall.append((t5 - t4) * 1e3)
         ref_cpu.append((c5 - c4) * 1e3)
-        prior_points.append(0 if gp.prior is None else len(gp.prior))
         prior_used += int(st.prior_used)
+        if st.prior_used:
+            prior_points.append(len(gp.prior_points() or ()))
         add_band_sums(acc_on, band_sums(dm, truth))
         add_band_sums(acc_off, band_sums(dm_off, truth))
         if save_npz:
@@ -604,7 +608,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
 
     return {"scene": f"forest-{difficulty}-seed{seed}", "resolution": f"{K.width}x{K.height}", "frames": frames,
             "pose": pose, "fit_mode": cfg.depth.fit.mode, "sparse_points": n_points, "noise_rel": noise_rel,
-            "outlier_share": outlier_share, "prior_points_median": statistics.median(prior_points),
+            "outlier_share": outlier_share, "prior_points_median": statistics.median(prior_points) if prior_points else 0,
             "prior_used_fraction": round(prior_used / frames, 3),
             "stages_ms": {s: stats(v) for s, v in wall.items()},
             "stages_cpu_ms": {s: round(statistics.median(v), 3) for s, v in cpu.items()},
@@ -808,7 +812,7 @@ def main(argv: list[str]) -> int:
             return 0
         print(f"depth path, {d['scene']}, {d['resolution']}, {d['frames']} frames, one thread, pose {d['pose']}, "
               f"fit {d['fit_mode']}, "
-              f"{d['sparse_points']} sparse points ({d['prior_points_median']:.0f} prior points, in the fit in "
+              f"{d['sparse_points']} sparse points (the prior's {d['prior_points_median']:.0f} in the fit in "
               f"{100 * d['prior_used_fraction']:.0f} % of frames), pid {os.getpid()}")  # type: ignore[operator]
         for s, v in d["stages_ms"].items():  # type: ignore[union-attr]
             print(f"  {s:<7} median {v['median']:7.3f} ms   p90 {v['p90']:7.3f} ms"

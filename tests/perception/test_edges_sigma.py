@@ -180,3 +180,29 @@ def test_edge_proximity_on_an_odd_sized_image():
     approx = edge_proximity(raw, 6.0)
     assert approx.shape == raw.shape
     np.testing.assert_array_less(np.abs(approx - exact), 0.4 * exact + 1e-6)
+
+
+@pytest.mark.parametrize("shape", [(61, 81), (60, 80)])
+def test_the_depth_kernel_reads_a_half_resolution_edge_proximity_as_its_nearest_upsampling(shape):
+    """The estimator hands the kernel the half-resolution proximity (no full-resolution copy): the
+    depth, sigma and validity are exactly those of the upsampled map, odd sizes included."""
+    from companion.errors import ContractError
+    from companion.perception.edges import edge_proximity
+
+    rng = np.random.default_rng(7)
+    h, w = shape
+    raw = rng.random(shape) < 0.02
+    half = edge_proximity(raw, 6.0, half=True)
+    full = edge_proximity(raw, 6.0)
+    assert half.shape == ((h + 1) // 2, (w + 1) // 2)
+    np.testing.assert_array_equal(full, np.repeat(np.repeat(half, 2, axis=0), 2, axis=1)[:h, :w])
+    rel = (0.05 + rng.random(shape)).astype(np.float32)
+    keep = rng.random(shape) > 0.2
+    C = np.array([[1e-4, 1e-5], [1e-5, 1e-4]])
+    a = metric_depth_arrays(rel, 1.0, 0.01, C, keep, None, 0.05, 0.2, 6.0, 0.2, 20.0, edge_prox=half)
+    b = metric_depth_arrays(rel, 1.0, 0.01, C, keep, None, 0.05, 0.2, 6.0, 0.2, 20.0, edge_prox=full)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert a[2].any() and not a[2].all()
+    with pytest.raises(ContractError, match="ceil"):
+        metric_depth_arrays(rel, 1.0, 0.01, C, keep, None, 0.05, 0.2, 6.0, 0.2, 20.0, edge_prox=half[:-1])

@@ -103,3 +103,24 @@ def test_an_uncertain_sparse_fit_takes_the_prior_in() -> None:
     assert used and est.n_points > n
     _, never = fit_with_prior(rel, pts, prior, None, ScaleFitConfig(prior_drop_scale_sigma_rel=math.inf))
     assert not never or not fit_scale_shift(rel, pts, None, cfg).healthy
+
+
+def test_the_prior_is_made_only_when_the_fit_needs_it() -> None:
+    """The estimator's prior may be a function (the daemon's: the level mask and the flat-ground points
+    cost a millisecond a frame): it is called only when the sparse points do not pin the scale."""
+    z = ground_ahead_depth(0.0)
+    rel = relative_from_depth(z, S0, T0)
+    prior = flat_ground_points(K, R_LEVEL, H_M, 0.0)
+    calls: list[int] = []
+
+    def make() -> SparsePoints:
+        calls.append(1)
+        return prior
+
+    cfg = ScaleFitConfig()
+    many, _ = sparse_points(np.minimum(z, 30.0), np.random.default_rng(5), n=80, outlier_share=0.1)
+    est, used = fit_with_prior(rel, many, make, None, cfg)
+    assert est.healthy and not used and calls == []
+    few, _ = sparse_points(np.minimum(z, 30.0), np.random.default_rng(5), n=6, outlier_share=0.0)
+    est, used = fit_with_prior(rel, few, make, None, cfg)
+    assert est.healthy and used and calls == [1]
