@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import math
+from functools import lru_cache
 from typing import Callable
 
 import numba
@@ -55,45 +56,59 @@ NAN_COV = ((math.nan, math.nan), (math.nan, math.nan))
 HELD_SHIFT_VAR = 1.0  # variance of a held shift [1/m^2]: orders above any fitted one (1e-4 to 1e-2)
 
 
+@numba.njit(cache=True, nogil=True)
+def _sample_kernel(im, vm, use_mask, us, vs, val, ok):  # pragma: no cover - numba
+    H, W = im.shape
+    for k in range(us.size):
+        u, v = us[k], vs[k]
+        val[k] = math.nan
+        ok[k] = False
+        if not (math.isfinite(u) and math.isfinite(v)):
+            continue
+        u0, v0 = int(math.floor(u)), int(math.floor(v))
+        if not (u0 >= 0 and v0 >= 0 and u0 + 1 < W and v0 + 1 < H):
+            # pixels exactly on the last row/column: a degenerate support on the border
+            if not (u >= 0 and v >= 0 and u <= W - 1 and v <= H - 1):
+                continue
+            u0, v0 = min(u0, W - 2), min(v0, H - 2)
+        fu, fv = u - u0, v - v0
+        a, b = np.float64(im[v0, u0]), np.float64(im[v0, u0 + 1])
+        c, d = np.float64(im[v0 + 1, u0]), np.float64(im[v0 + 1, u0 + 1])
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)):
+            continue
+        if use_mask and not (vm[v0, u0] and vm[v0, u0 + 1] and vm[v0 + 1, u0] and vm[v0 + 1, u0 + 1]):
+            continue
+        val[k] = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+        ok[k] = True
+
+
 def sample_bilinear(
     img: NDArray, uv_px: NDArray, valid: NDArray | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Bilinear samples of ``img [H, W]`` at pixels ``uv_px [N, 2]`` (u = column, v = row).
 
     Returns (values ``[N]``, ok ``[N]``). ``ok`` is False where the 2x2 support leaves the image, holds
-    a non-finite value, or touches a pixel where ``valid`` is False; values there are NaN.
+    a non-finite value, or touches a pixel where ``valid`` is False; values there are NaN. Pixels
+    exactly on the last row or column use the support just inside.
     """
     im = np.asarray(img)
     if im.ndim != 2:
         raise ContractError(f"image to sample must be [H, W], got {im.shape}")
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
-    H, W = im.shape
-    u, v = uv[:, 0], uv[:, 1]
-    fin = np.isfinite(u) & np.isfinite(v)
-    u0 = np.floor(np.where(fin, u, -10.0)).astype(np.int64)
-    v0 = np.floor(np.where(fin, v, -10.0)).astype(np.int64)
-    inside = fin & (u0 >= 0) & (v0 >= 0) & (u0 + 1 < W) & (v0 + 1 < H)
-    # pixels exactly on the last row/column: use a degenerate support on the border
-    on_edge = fin & ~inside & (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
-    u0 = np.where(on_edge, np.minimum(u0, W - 2), u0)
-    v0 = np.where(on_edge, np.minimum(v0, H - 2), v0)
-    inside |= on_edge
-    uc = np.where(inside, u0, 0)
-    vc = np.where(inside, v0, 0)
-    fu = np.where(inside, u - uc, 0.0)
-    fv = np.where(inside, v - vc, 0.0)
-    a = im[vc, uc].astype(np.float64)
-    b = im[vc, uc + 1].astype(np.float64)
-    c = im[vc + 1, uc].astype(np.float64)
-    d = im[vc + 1, uc + 1].astype(np.float64)
-    val = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
-    ok = inside & np.isfinite(a) & np.isfinite(b) & np.isfinite(c) & np.isfinite(d)
     if valid is not None:
         vm = np.asarray(valid, dtype=bool)
         if vm.shape != im.shape:
             raise ContractError(f"valid mask must be {im.shape}, got {vm.shape}")
-        ok &= vm[vc, uc] & vm[vc, uc + 1] & vm[vc + 1, uc] & vm[vc + 1, uc + 1]
-    val = np.where(ok, val, np.nan)
+    else:
+        vm = np.ones((1, 1), bool)
+    n = uv.shape[0]
+    val = np.empty(n, np.float64)
+    ok = np.empty(n, np.bool_)
+    if min(im.shape) >= 2:
+        _sample_kernel(np.ascontiguousarray(im), np.ascontiguousarray(vm), valid is not None,
+                       np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), val, ok)
+    else:
+        val[:], ok[:] = math.nan, False
     return val, ok
 
 
@@ -365,6 +380,18 @@ def fit_scale_shift(
 SIGMA_REASON = "scale 1-sigma"
 
 
+@lru_cache(maxsize=64)
+def _hypothesis_pairs(seed: int, n: int, m: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The RANSAC hypotheses' index pairs ``(i, j)``, ``i != j``, for ``n`` points: drawn by numpy's
+    generator seeded with ``seed`` (so a fit is reproducible), the same for every fit with that many
+    points, hence kept (read-only)."""
+    rng = np.random.default_rng(seed)
+    ii = rng.integers(0, n, size=m)
+    jj = (ii + rng.integers(1, n, size=m)) % n  # j != i
+    ii.flags.writeable = jj.flags.writeable = False
+    return ii, jj
+
+
 def pins_scale(est: ScaleEstimate, cfg: ScaleFitConfig) -> bool:
     """True when ``est`` is healthy with its scale's 1-sigma within ``cfg.prior_drop_scale_sigma_rel``."""
     if not (est.healthy and math.isfinite(est.scale) and est.scale > 0):
@@ -415,11 +442,7 @@ def _fit(x: NDArray, y: NDArray, sig: NDArray, n: int, scale_only: bool, cfg: Sc
     y_fit = y if held_shift is None else y - held_shift
     scale_only = scale_only or held_shift is not None
 
-    # hypotheses: index pairs drawn here (numpy's seeded generator), evaluated in the core
-    rng = np.random.default_rng(cfg.ransac_seed)
-    m = cfg.ransac_iterations
-    ii = rng.integers(0, n, size=m)
-    jj = (ii + rng.integers(1, n, size=m)) % n  # j != i
+    ii, jj = _hypothesis_pairs(cfg.ransac_seed, n, cfg.ransac_iterations)
     core = _fit_core_nb if use_numba else _fit_core_np
     code, s, t, c00, c01, c11, n_in, residual = core(
         x, y_fit, sig, ii, jj, scale_only, float(cfg.ransac_threshold), cfg.irls_loss == "tukey",
