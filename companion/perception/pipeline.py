@@ -171,7 +171,8 @@ class MetricDepthEstimator:
 
         self.status = EstimatorStatus(
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
-            reference_scale=ref_scale, valid_fraction=cv2.countNonZero(valid.view(np.uint8)) / valid.size, stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
+            reference_scale=ref_scale, valid_fraction=cv2.countNonZero(valid.view(np.uint8)) / valid.size,
+            stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
             prior_used=prior_used,
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,

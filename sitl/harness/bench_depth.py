@@ -157,7 +157,8 @@ def depth_errors(dm: DepthMap, truth: NDArray, max_m: float) -> dict[str, float]
 RANGE_BANDS_M = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0))  # true z-depth bands of the range figures [m]
 
 
-def band_sums(dm: DepthMap, truth: NDArray, bands_m=RANGE_BANDS_M) -> dict[str, list[float]]:  # type: ignore[no-untyped-def]
+def band_sums(dm: DepthMap, truth: NDArray,
+              bands_m: tuple[tuple[float, float], ...] = RANGE_BANDS_M) -> dict[str, list[float]]:
     """Per true-depth band ``"lo-hi"``: [pixels, sum of |d - d*| / d*, pixels with max(d/d*, d*/d) < 1.25]
     over the valid output pixels with finite truth in (lo, hi] m (add frames up, then :func:`band_figures`)."""
     t = truth.astype(np.float64)

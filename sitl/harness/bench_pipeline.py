@@ -7,6 +7,8 @@ rendered forest when ``sitl.world`` / ``sitl.camera.render`` are importable, els
 scene (sloped ground, boxes and a ditch) ray-cast here. ``latency_ms`` is the camera-to-setpoint
 processing latency of a frame through the daemon's stage code (:func:`measure_latency`), with the
 depth-network emulator and with a Depth Anything V2 Small-shaped network on the CPU.
+``--depth-path`` instead times the per-frame depth path stage by stage (prior, edge mask, fit,
+filter, metric depth + sigma, cloud) with its accuracy per range band (:func:`depth_path_benchmark`).
 """
 
 from __future__ import annotations
@@ -479,26 +481,29 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
                          save_npz: str | None = None) -> dict[str, object]:
     """The daemon's per-frame depth path, stage by stage, on one thread at 640x480.
 
-    A rover stands at ``frames + warmup`` points ``spacing_m`` apart along a forest's shortest path,
-    its body origin on the ground; ``pose`` "level": the body level, heading along the path (as
-    :func:`_forest_frames`: the ground ahead rises and falls against the body's plane, as for a rover
-    on a flat patch facing a slope), "terrain": the body levelled on the terrain under it. Each frame is rendered, the depth-network
-    emulator gives its relative depth (in sequence, so its affine drifts as it does in a run), and
-    ``n_points`` sparse metric points are drawn (seeded) at random pixels whose true depth is within
-    the fit's range, with ``noise_rel`` 1-sigma relative noise and ``outlier_share`` gross outliers
-    (x0.5-x2). Each frame then goes through what the daemon's perception stage does with it, in its
-    order: the ground prior (:func:`companion.stages.ground_prior`), the edge mask, fit, filter and
-    metric depth + sigma (:class:`MetricDepthEstimator`), then the cloud the mapping stage lifts
-    (``ElevationMap.cloud``); the rest of mapping runs untimed so the next frame's prior sees a map.
-    The flat-ground points (masked where the map says the ground is not level) are made only when
-    the fit needs them, so their cost is in ``fit`` on those frames (``prior_used_fraction``). The
-    mapped-ground rays the ground-plane check is judged against (:func:`companion.stages.ground_reference`,
-    with the level mask where nothing is mapped at the wheels) are timed beside the path as
-    ``check_reference_ms``: the checks' input, not the depth's. Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole
-    path per frame. Accuracy: AbsRel and delta1 of the metric depth against the truth per range band,
-    pooled over the timed frames' valid pixels, with the prior (the daemon) and without it (an
-    estimator fed the same frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``.
-    ``save_npz``: the prior-on metric depth and sigma of every timed frame (to compare code versions).
+    A rover stands at ``frames + warmup`` points ``spacing_m`` apart along a forest's shortest path, its
+    body origin on the ground; ``pose`` "level": the body level, heading along the path (as
+    :func:`_forest_frames`: the ground ahead rises and falls against the body's plane, as for a rover on
+    a flat patch facing a slope), "terrain": the body levelled on the terrain under it. Each frame is
+    rendered, the depth-network emulator gives its relative depth (in sequence, so its affine drifts as
+    it does in a run), and ``n_points`` sparse metric points are drawn (seeded) at random pixels whose
+    true depth is within the fit's range, with ``noise_rel`` 1-sigma relative noise and
+    ``outlier_share`` gross outliers (x0.5-x2). Each frame then goes through what the daemon's
+    perception stage does with it, in its order: the ground prior
+    (:func:`companion.stages.ground_prior`), the edge mask, fit, filter and metric depth + sigma
+    (:class:`MetricDepthEstimator`), then the cloud the mapping stage lifts (``ElevationMap.cloud``);
+    the rest of mapping runs untimed so the next frame's prior sees a map. The flat-ground points
+    (masked where the map says the ground is not level) are made only when the fit needs them, so their
+    cost is in ``fit`` on those frames (``prior_used_fraction``). The mapped-ground rays the ground-
+    plane check is judged against (:func:`companion.stages.ground_reference`, with the level mask where
+    nothing is mapped at the wheels) are timed beside the path as ``check_reference_ms``: the checks'
+    input, not the depth's.
+
+    Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole path per frame.
+    Accuracy: AbsRel and delta1 of the metric depth against the truth per range band, pooled over the
+    timed frames' valid pixels, with the prior (the daemon) and without it (an estimator fed the same
+    frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``; ``save_npz``: the prior-on
+    metric depth and sigma of every timed frame (to compare code versions).
     """
     import cv2
     import numba
@@ -608,7 +613,8 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
 
     return {"scene": f"forest-{difficulty}-seed{seed}", "resolution": f"{K.width}x{K.height}", "frames": frames,
             "pose": pose, "fit_mode": cfg.depth.fit.mode, "sparse_points": n_points, "noise_rel": noise_rel,
-            "outlier_share": outlier_share, "prior_points_median": statistics.median(prior_points) if prior_points else 0,
+            "outlier_share": outlier_share,
+            "prior_points_median": statistics.median(prior_points) if prior_points else 0,
             "prior_used_fraction": round(prior_used / frames, 3),
             "stages_ms": {s: stats(v) for s, v in wall.items()},
             "stages_cpu_ms": {s: round(statistics.median(v), 3) for s, v in cpu.items()},
@@ -773,9 +779,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--fit-mode", choices=("scale_shift", "scale_only"), default=None,
                     help="--depth-path: depth.fit.mode (default: the daemon's)")
     ap.add_argument("--pose", choices=DEPTH_PATH_POSES, default="level",
-                    help="--depth-path: the rover body level (as the mapping frames), or levelled on the terrain under it")
+                    help="--depth-path: the rover body level (as the mapping frames), or levelled on the terrain")
     ap.add_argument("--sparse-points", type=int, default=150,
-                    help="--depth-path: sparse metric points per frame (drawn from the truth, 2 %% noise, 15 %% outliers)")
+                    help="--depth-path: sparse metric points a frame (from the truth, 2 %% noise, 15 %% outliers)")
     ap.add_argument("--save-npz", metavar="FILE", default=None,
                     help="--depth-path: save the metric depth and sigma of the timed frames (to compare code versions)")
     a = ap.parse_args(argv)
@@ -818,8 +824,8 @@ def main(argv: list[str]) -> int:
             print(f"  {s:<7} median {v['median']:7.3f} ms   p90 {v['p90']:7.3f} ms"
                   f"   (cpu median {d['stages_cpu_ms'][s]:7.3f} ms)")  # type: ignore[index]
         ref = d["check_reference_ms"]
-        print(f"  (beside the path: the ground-plane check's mapped-ground rays median {ref['median']:.3f} ms, "  # type: ignore[index]
-              f"cpu {ref['cpu_median']:.3f} ms)")  # type: ignore[index]
+        print(f"  (beside the path: the ground-plane check's mapped-ground rays median "
+              f"{ref['median']:.3f} ms, cpu {ref['cpu_median']:.3f} ms)")  # type: ignore[index]
         for name in ("bands_prior", "bands_no_prior"):
             print(f"  {name[6:].replace('_', ' '):<9} " + "   ".join(
                 f"{b} m: AbsRel {f['abs_rel']:.3f} delta1 {f['delta1']:.3f}"
