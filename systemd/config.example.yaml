@@ -116,7 +116,7 @@ depth:
     max_scale_sigma_rel: 0.1
     min_rel_spread: 1.0e-06
     max_shift_sigma: 0.01
-    prior_drop_scale_sigma_rel: 0.05
+    prior_drop_scale_sigma_rel: 0.0
   filter:
     kind: kalman
     ema_alpha: 0.2

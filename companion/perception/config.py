@@ -52,8 +52,9 @@ class ScaleFitConfig:
     # before there is one (points near the camera only pin s r + t there; mapping.fit doc) [1/m]
     max_shift_sigma: float = 0.01
     # the flat-ground prior's points enter the fit only while the sparse points alone do not give a
-    # healthy scale this certain (1-sigma share of the scale): the prior is the bootstrap (fit_with_prior) [-]
-    prior_drop_scale_sigma_rel: float = 0.05
+    # healthy scale this certain (1-sigma share of the scale; fit_with_prior); 0: in every fit (the
+    # default: the rover's recovery from a scale failure was tuned with it, docs/perception.md) [-]
+    prior_drop_scale_sigma_rel: float = 0.0
 
     def validate(self) -> None:
         if self.min_points < 3 or self.min_inliers < 2:

@@ -393,8 +393,9 @@ def _hypothesis_pairs(seed: int, n: int, m: int) -> tuple[NDArray[np.int64], NDA
 
 
 def pins_scale(est: ScaleEstimate, cfg: ScaleFitConfig) -> bool:
-    """True when ``est`` is healthy with its scale's 1-sigma within ``cfg.prior_drop_scale_sigma_rel``."""
-    if not (est.healthy and math.isfinite(est.scale) and est.scale > 0):
+    """True when ``est`` is healthy with its scale's 1-sigma within ``cfg.prior_drop_scale_sigma_rel``
+    (never when that is 0)."""
+    if not (cfg.prior_drop_scale_sigma_rel > 0 and est.healthy and math.isfinite(est.scale) and est.scale > 0):
         return False
     return math.sqrt(max(est.cov_2x2[0][0], 0.0)) / est.scale <= cfg.prior_drop_scale_sigma_rel
 
@@ -420,11 +421,12 @@ def fit_with_prior(
     prior's tilt bends the whole fit, the far field most (AbsRel 0.121 against 0.058 at 10-20 m on
     the depth-path benchmark, 0.061 against 0.032 within 5 m). So the prior is the bootstrap: it
     enters only while the sparse points alone cannot pin the scale (too few, standing still, or a
-    fit unhealthy or uncertain), and then exactly as before.
+    fit unhealthy or uncertain), and then exactly as before. With ``cfg.prior_drop_scale_sigma_rel``
+    0 (the default) it enters every fit: the rover's recovery from a scale failure leans on it.
     """
     cfg = cfg or ScaleFitConfig()
     est = None
-    if prior is None or len(points) >= cfg.min_points:
+    if prior is None or (cfg.prior_drop_scale_sigma_rel > 0 and len(points) >= cfg.min_points):
         est = fit_scale_shift(rel, points, valid_mask, cfg, use_numba, shift_prior)
         if prior is None or pins_scale(est, cfg):
             return est, False

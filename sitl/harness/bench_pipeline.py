@@ -478,6 +478,7 @@ DEPTH_PATH_POSES = ("level", "terrain")
 def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, difficulty: str = "medium",
                          n_points: int = 150, noise_rel: float = 0.02, outlier_share: float = 0.15,
                          spacing_m: float = 0.5, fit_mode: str | None = None, pose: str = "level",
+                         prior_drop: float | None = None,
                          save_npz: str | None = None) -> dict[str, object]:
     """The daemon's per-frame depth path, stage by stage, on one thread at 640x480.
 
@@ -502,8 +503,9 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     Per stage: wall-clock median / p90 and thread CPU median [ms]; ``total`` the whole path per frame.
     Accuracy: AbsRel and delta1 of the metric depth against the truth per range band, pooled over the
     timed frames' valid pixels, with the prior (the daemon) and without it (an estimator fed the same
-    frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``; ``save_npz``: the prior-on
-    metric depth and sigma of every timed frame (to compare code versions).
+    frames' sparse points only). ``fit_mode`` overrides ``depth.fit.mode``, ``prior_drop``
+    ``depth.fit.prior_drop_scale_sigma_rel``; ``save_npz``: the prior-on metric depth and sigma of every
+    timed frame (to compare code versions).
     """
     import cv2
     import numba
@@ -523,7 +525,10 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
     base = Config()
-    depth_cfg = base.depth if fit_mode is None else replace(base.depth, fit=replace(base.depth.fit, mode=fit_mode))
+    fit_cfg = base.depth.fit if fit_mode is None else replace(base.depth.fit, mode=fit_mode)
+    if prior_drop is not None:
+        fit_cfg = replace(fit_cfg, prior_drop_scale_sigma_rel=prior_drop)
+    depth_cfg = replace(base.depth, fit=fit_cfg)
     cfg = replace(base, vehicle=replace(base.vehicle, kind="rover"), depth=depth_cfg)
     world = generate_world("forest", difficulty, seed)
     cam = CameraModel(width=640, height=480)
@@ -612,7 +617,8 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
         return {"median": round(statistics.median(v), 3), "p90": round(float(np.percentile(v, 90)), 3)}
 
     return {"scene": f"forest-{difficulty}-seed{seed}", "resolution": f"{K.width}x{K.height}", "frames": frames,
-            "pose": pose, "fit_mode": cfg.depth.fit.mode, "sparse_points": n_points, "noise_rel": noise_rel,
+            "pose": pose, "fit_mode": cfg.depth.fit.mode,
+            "prior_drop_scale_sigma_rel": fit_cfg.prior_drop_scale_sigma_rel, "sparse_points": n_points, "noise_rel": noise_rel,
             "outlier_share": outlier_share,
             "prior_points_median": statistics.median(prior_points) if prior_points else 0,
             "prior_used_fraction": round(prior_used / frames, 3),
@@ -782,6 +788,9 @@ def main(argv: list[str]) -> int:
                     help="--depth-path: the rover body level (as the mapping frames), or levelled on the terrain")
     ap.add_argument("--sparse-points", type=int, default=150,
                     help="--depth-path: sparse metric points a frame (from the truth, 2 %% noise, 15 %% outliers)")
+    ap.add_argument("--prior-drop", type=float, default=None, metavar="SIGMA_REL",
+                    help="--depth-path: depth.fit.prior_drop_scale_sigma_rel (default: the daemon's; 0.05 drops "
+                         "the flat-ground prior once the sparse points pin the scale)")
     ap.add_argument("--save-npz", metavar="FILE", default=None,
                     help="--depth-path: save the metric depth and sigma of the timed frames (to compare code versions)")
     a = ap.parse_args(argv)
@@ -811,7 +820,7 @@ def main(argv: list[str]) -> int:
         ap.error("--frames must be >= 1 and --warmup >= 0")
     if a.depth_path:
         d = depth_path_benchmark(a.frames, a.warmup, a.seed, a.difficulty, n_points=a.sparse_points,
-                                 fit_mode=a.fit_mode, pose=a.pose,
+                                 fit_mode=a.fit_mode, pose=a.pose, prior_drop=a.prior_drop,
                                  save_npz=a.save_npz)
         if a.json:
             print(json_text(d, indent=2))

@@ -52,7 +52,7 @@ def test_the_prior_does_not_bend_the_far_field_once_the_sparse_points_pin_the_sc
     pts, _ = sparse_points(np.minimum(z, 30.0), rng, n=60, outlier_share=0.15)
     prior = flat_ground_points(K, R_LEVEL, H_M, 0.0, stride_px=8)  # the daemon's density at 640x480
     assert len(prior) > 4 * len(pts)
-    cfg = ScaleFitConfig()
+    cfg = ScaleFitConfig(prior_drop_scale_sigma_rel=0.05)
     alone = fit_scale_shift(rel, pts, None, cfg)
     est, used = fit_with_prior(rel, pts, prior, None, cfg)
     both = fit_scale_shift(rel, pts.concat(prior), None, cfg)
@@ -64,6 +64,9 @@ def test_the_prior_does_not_bend_the_far_field_once_the_sparse_points_pin_the_sc
     # regression this pins)
     assert abs_rel(both, rel, z, 0.0, 5.0) > 0.05
     assert abs_rel(both, rel, z, 10.0, 20.0) > abs_rel(est, rel, z, 10.0, 20.0)
+    # the default (0) keeps the prior in every fit: exactly the old rule
+    old, used_old = fit_with_prior(rel, pts, prior, None, ScaleFitConfig())
+    assert used_old and (old.scale, old.shift) == (both.scale, both.shift)
 
 
 def test_a_rover_with_too_few_sparse_points_still_gets_its_scale_from_the_prior() -> None:
@@ -73,7 +76,7 @@ def test_a_rover_with_too_few_sparse_points_still_gets_its_scale_from_the_prior(
     z = ground_ahead_depth(0.0)
     rel = relative_from_depth(z, S0, T0)
     prior = flat_ground_points(K, R_LEVEL, H_M, 0.0)
-    cfg = ScaleFitConfig()
+    cfg = ScaleFitConfig(prior_drop_scale_sigma_rel=0.05)
     pts, _ = sparse_points(np.minimum(z, 30.0), np.random.default_rng(3), n=8, outlier_share=0.0)
     assert not fit_scale_shift(rel, pts, None, cfg).healthy  # too few on their own
     est, used = fit_with_prior(rel, pts, prior, None, cfg)
@@ -117,7 +120,7 @@ def test_the_prior_is_made_only_when_the_fit_needs_it() -> None:
         calls.append(1)
         return prior
 
-    cfg = ScaleFitConfig()
+    cfg = ScaleFitConfig(prior_drop_scale_sigma_rel=0.05)
     many, _ = sparse_points(np.minimum(z, 30.0), np.random.default_rng(5), n=80, outlier_share=0.1)
     est, used = fit_with_prior(rel, many, make, None, cfg)
     assert est.healthy and not used and calls == []

@@ -9,7 +9,7 @@ from sitl.harness.bench_pipeline import DEPTH_PATH_STAGES, depth_path_benchmark
 
 def test_the_depth_path_benchmark_times_every_stage_and_scores_each_band(tmp_path) -> None:  # type: ignore[no-untyped-def]
     npz = tmp_path / "depth.npz"
-    r = depth_path_benchmark(frames=3, warmup=1, save_npz=str(npz))
+    r = depth_path_benchmark(frames=3, warmup=1, prior_drop=0.05, save_npz=str(npz))
     assert set(r["stages_ms"]) == set(DEPTH_PATH_STAGES) | {"total"}  # type: ignore[arg-type]
     assert all(v["median"] >= 0 for v in r["stages_ms"].values())  # type: ignore[union-attr]
     # the edge mask, the fit, the depth kernel and the cloud do real work on every frame
@@ -25,5 +25,5 @@ def test_the_depth_path_benchmark_times_every_stage_and_scores_each_band(tmp_pat
 
 
 def test_with_few_sparse_points_the_prior_enters_the_fit() -> None:
-    r = depth_path_benchmark(frames=2, warmup=1, n_points=8)
+    r = depth_path_benchmark(frames=2, warmup=1, n_points=8, prior_drop=0.05)
     assert r["prior_used_fraction"] == 1.0 and r["prior_points_median"] > 100  # type: ignore[operator]
