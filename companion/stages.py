@@ -11,20 +11,16 @@ from __future__ import annotations
 import math
 
 from dataclasses import dataclass, replace
-from functools import partial
-from typing import TYPE_CHECKING, Any
+from functools import cached_property, partial
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion import clock
 from companion.errors import CameraError, PlanningError
-from companion.perception.ground_prior import MappedGround, flat_ground_points, level_ground_mask, mapped_ground_points
-from companion.types import (CameraIntrinsics, DepthMap, Frame, Path as PlanPath, RelativeDepth, ScaleConsensus,
-                             SparsePoints, Verdict)
-
-if TYPE_CHECKING:
-    from companion.mapping.costmap import Costmap
+from companion.perception.ground_prior import flat_ground_points, level_ground_mask, mapped_ground_points
+from companion.types import DepthMap, Frame, Path as PlanPath, RelativeDepth, ScaleConsensus, SparsePoints, Verdict
 
 EMULATOR_ATTACHMENT = "emulator_inv_depth"
 ORACLE_ATTACHMENT = "oracle_depth_m"
@@ -153,68 +149,122 @@ def takeoff_ground(cfg: Any, frame: Frame, T_world_cam: NDArray, home_ned_m: tup
         lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px, anchor_radius_m=cc.takeoff_anchor_radius_m)
 
 
-def rover_ground_references(cc: Any, K: CameraIntrinsics, T_body_cam: NDArray, T_world_body: NDArray,
-                            mount_h: float, cm: Costmap) -> tuple[NDArray[np.bool_], MappedGround | None]:
-    """What a vehicle on the ground judges its depth's ground against (``cc``: the ChecksConfig):
-    the pixels whose flat-ground hit the map does not contradict (the prior's and the level check's),
-    and where the lower image's rays meet the mapped ground (None: assume level ground). The body
-    origin sits on the ground (see camera_height_on_ground_m): the wheels' contact. Only ground seen
-    from at least ``ground_view_baseline_m`` away judges this view's depth: a map made from the very
-    viewpoint of the depth took in its errors (a rover standing at its start)."""
-    R_bc = T_body_cam[:3, :3]
-    T_wc = T_world_body @ T_body_cam
-    level = level_ground_mask(K, R_bc, mount_h, T_wc, cm.level_at)
-    seen_elsewhere = partial(cm.ground_up_at, seen_away_from_ne_m=T_wc[:2, 3], min_baseline_m=cc.ground_view_baseline_m)
-    mapped = mapped_ground_points(K, R_bc, mount_h, T_wc, seen_elsewhere, T_world_body[:3, 3],
-                                  usable_at=partial(cm.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
-                                  lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px)
-    return level, mapped
+class GroundPrior:
+    """The metric points one frame's fit gets (:func:`ground_prior`): ``points`` the frame's own (or,
+    airborne without them, the hover prior's); ``bootstrap`` True when they are fewer than the fit
+    needs. On the ground, :meth:`prior_points` gives the flat-ground prior's, which join the fit while
+    the frame's own do not pin the scale, and :meth:`level_mask` the pixels whose flat-ground hit the
+    map does not contradict (None without a map; the ground-plane check uses it where the map knows
+    nothing at the wheels). Both are made on the first call only: most frames need neither."""
+
+    def __init__(self, points: SparsePoints, bootstrap: bool,
+                 make_level: Callable[[], NDArray[np.bool_] | None] | None = None,
+                 make_prior: Callable[[NDArray[np.bool_] | None], SparsePoints] | None = None) -> None:
+        self.points = points
+        self.bootstrap = bootstrap
+        self._make_level = make_level
+        self._make_prior = make_prior
+
+    @cached_property
+    def _level(self) -> NDArray[np.bool_] | None:
+        return None if self._make_level is None else self._make_level()
+
+    @cached_property
+    def _prior(self) -> SparsePoints | None:
+        return None if self._make_prior is None else self._make_prior(self._level)
+
+    def level_mask(self) -> NDArray[np.bool_] | None:
+        return self._level
+
+    def prior_points(self) -> SparsePoints | None:
+        return self._prior
+
+
+@dataclass(frozen=True)
+class GroundReference:
+    """What the map predicts the ground-plane checks should see (:func:`ground_reference`): where the
+    lower image's rays meet the mapped ground (``mapped``, on the ground; None: assume level) and, for
+    an airborne copter, its camera height above the take-off point with the take-off ground."""
+
+    mapped: Any
+    h_takeoff: float | None
+    takeoff: Any
+
+
+def ground_prior(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64], points: SparsePoints,
+                 camera_height_on_ground: float | None, costmap: Any,
+                 home_ned_m: tuple[float, float, float] | None) -> GroundPrior:
+    """The fit's points of one frame (no state: the daemon's perception stage and ``companion bench
+    pipeline`` call it alike)."""
+    T_wc = T_world_body @ frame.T_body_cam
+    # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
+    # the fit where motion gives no parallax yet (standing still, driving straight at the points)
+    bootstrap = len(points) < cfg.depth.fit.min_points
+    mount_h = camera_height_on_ground
+    if mount_h is not None:
+        K, R_bc = frame.intrinsics, frame.T_body_cam[:3, :3]
+        level = None if costmap is None else partial(level_ground_mask, K, R_bc, mount_h, T_wc, costmap.level_at)
+        return GroundPrior(points, bootstrap, level,
+                           lambda mask: flat_ground_points(K, R_bc, mount_h, frame.stamp_s, pixel_mask=mask))
+    if bootstrap:
+        # airborne without parallax (hovering): the ground near home as a flat plane under
+        # gravity, a weaker prior (terrain relief), used only until tracks give points again
+        h_home = camera_height_above_home_m(home_ned_m, T_wc)
+        if h_home is not None:
+            points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
+                                        max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
+    return GroundPrior(points, bootstrap)
+
+
+def ground_reference(cfg: Any, frame: Frame, T_world_body: NDArray[np.float64],
+                     camera_height_on_ground: float | None, costmap: Any,
+                     home_ned_m: tuple[float, float, float] | None) -> GroundReference:
+    """The ground-plane checks' references of one frame from the map (no state)."""
+    T_wb = T_world_body
+    T_wc = T_wb @ frame.T_body_cam
+    mount_h = camera_height_on_ground
+    if mount_h is None:
+        return GroundReference(None, *takeoff_ground(cfg, frame, T_wc, home_ned_m, costmap))
+    if costmap is None:
+        return GroundReference(None, None, None)
+    cc = cfg.depth.checks
+    # only ground the map saw from elsewhere judges this view's depth: a map made from the very
+    # viewpoint of the depth took in its errors (a rover standing at its start; docs/perception.md)
+    seen_elsewhere = partial(costmap.ground_up_at, seen_away_from_ne_m=T_wc[:2, 3],
+                             min_baseline_m=cc.ground_view_baseline_m)
+    # the body origin sits on the ground (see camera_height_on_ground_m): the wheels' contact
+    return GroundReference(mapped_ground_points(
+        frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, T_wc, seen_elsewhere, T_wb[:3, 3],
+        usable_at=partial(costmap.level_at, tol_m=math.inf, unknown=False),  # known, no obstacle
+        lower_fraction=cc.ground_region_rows, stride_px=cc.ground_stride_px), None, None)
 
 
 def perceive(cfg: Any, estimator: Any, inp: PerceptionInputs) -> PerceptionResult:
     """Relative depth + metric points -> scale fit + filter + edge mask -> :class:`DepthMap`, and the
     scale checks -> :class:`ScaleConsensus` (``estimator``: a MetricDepthEstimator, updated)."""
-    frame, T_wb, points = inp.frame, inp.T_world_body, inp.points
-    T_wc = T_wb @ frame.T_body_cam
+    frame = inp.frame
+    T_wc = inp.T_world_body @ frame.T_body_cam
     t2 = clock.now()
-    # on the ground, the flat ground near the vehicle is a metric reference too: it constrains
-    # the fit where motion gives no parallax yet (standing still, driving straight at the points)
-    bootstrap = len(points) < cfg.depth.fit.min_points
-    mount_h = inp.camera_height_on_ground_m
-    level = None  # the pixels whose flat-ground hit the map does not contradict (the prior's)
-    mapped = None  # where the lower image's rays meet the mapped ground (None: assume level)
-    if mount_h is not None:
-        if inp.costmap is not None:
-            level, mapped = rover_ground_references(cfg.depth.checks, frame.intrinsics, frame.T_body_cam, T_wb,
-                                                    mount_h, inp.costmap)
-        prior = flat_ground_points(frame.intrinsics, frame.T_body_cam[:3, :3], mount_h, frame.stamp_s,
-                                   pixel_mask=level)
-        points = points.concat(prior)
-    elif bootstrap:
-        # airborne without parallax (hovering): the ground near home as a flat plane under
-        # gravity, a weaker prior (terrain relief), used only until tracks give points again
-        h_home = camera_height_above_home_m(inp.home_ned_m, T_wc)
-        if h_home is not None:
-            points = flat_ground_points(frame.intrinsics, T_wc[:3, :3], h_home, frame.stamp_s,
-                                        max_depth_m=2.0 * h_home, slope_sigma_rad=0.15)
-    h_takeoff, takeoff = (takeoff_ground(cfg, frame, T_wc, inp.home_ned_m, inp.costmap) if mount_h is None
-                          else (None, None))
+    gp = ground_prior(cfg, frame, inp.T_world_body, inp.points, inp.camera_height_on_ground_m, inp.costmap,
+                      inp.home_ned_m)
+    ref = ground_reference(cfg, frame, inp.T_world_body, inp.camera_height_on_ground_m, inp.costmap, inp.home_ned_m)
     t3 = clock.now()
     rel = inp.rel
     dm = (oracle_depth_map(frame, T_wc, cfg.depth.max_range_m) if rel is None
-          else estimator.update(rel, points, T_wc, frame.intrinsics))
+          else estimator.update(rel, gp.points, T_wc, frame.intrinsics, prior=gp.prior_points))
     t4 = clock.now()
     if rel is None:
         consensus = ScaleConsensus(frame.stamp_s, Verdict.HEALTHY, (), ("oracle depth",))
     else:
-        consensus = estimator.check_scale(dm, mounting_height_m=mount_h, ekf_healthy=inp.ekf_ok,
-                                          ground_mask=level, mapped_ground=mapped,
-                                          height_above_takeoff_m=h_takeoff, takeoff_ground=takeoff,
+        consensus = estimator.check_scale(dm, mounting_height_m=inp.camera_height_on_ground_m, ekf_healthy=inp.ekf_ok,
+                                          ground_mask=gp.level_mask() if ref.mapped is None else None,
+                                          mapped_ground=ref.mapped,
+                                          height_above_takeoff_m=ref.h_takeoff, takeoff_ground=ref.takeoff,
                                           include_vio=inp.vio_baseline is not None,
                                           vio_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[0],
                                           ekf_displacement_m=None if inp.vio_baseline is None else inp.vio_baseline[1],
                                           **rangefinder_args(inp.rangefinder, frame))
-        if bootstrap and consensus.verdict is Verdict.HEALTHY:
+        if gp.bootstrap and consensus.verdict is Verdict.HEALTHY:
             # without points from motion the ground-plane check compares the prior with itself:
             # not an independent vouch, so slow motion only until parallax gives points
             consensus = replace(consensus, verdict=Verdict.DEGRADED,

@@ -6,7 +6,8 @@
    (s, t) when there is one; edge pixels never enter the fit (whatever ``edge_mask`` says) and are
    removed from the output when ``edge_mask`` is on;
 2. robust fit of (s, t) on the sparse points (:func:`fit_scale_shift`), holding the filtered shift
-   when the points lie at one depth;
+   when the points lie at one depth, with a given prior's points (the flat-ground prior) only while
+   the sparse points alone do not pin the scale (:func:`fit_with_prior`);
 3. temporal filter (Kalman on (log s, t), or none when ``smoothing`` is off);
 4. metric depth, per-pixel sigma and validity (:mod:`depth_map`).
 
@@ -20,7 +21,9 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -36,7 +39,7 @@ from companion.perception.scale_filter import (
     FilterState,
     ScaleKalmanFilter,
 )
-from companion.perception.scale_fit import fit_scale_shift
+from companion.perception.scale_fit import fit_with_prior
 from companion.types import (
     CameraIntrinsics,
     DepthMap,
@@ -63,7 +66,9 @@ class EstimatorStatus:
     reference_scale: float = math.nan  # filtered scale before this frame (for the jump check)
     valid_fraction: float = 0.0
     stage_ms: dict[str, float] = field(default_factory=dict)
+    stage_cpu_ms: dict[str, float] = field(default_factory=dict)  # the same stages' thread CPU time [ms]
     reasons: tuple[str, ...] = ()
+    prior_used: bool = False  # the prior's points entered this frame's fit (fit_with_prior)
     edges_raw: NDArray[np.bool_] | None = None
     edges_dilated: NDArray[np.bool_] | None = None
 
@@ -88,9 +93,12 @@ class MetricDepthEstimator:
 
     def update(
         self, rel: RelativeDepth, points: SparsePoints, T_world_cam: NDArray, intrinsics: CameraIntrinsics,
-        sky: NDArray | None = None,
+        sky: NDArray | None = None, prior: SparsePoints | Callable[[], SparsePoints | None] | None = None,
     ) -> DepthMap:
-        """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional mask."""
+        """One frame. ``rel.inv_depth`` must be ``[intrinsics.height, intrinsics.width]``; ``sky`` an optional
+        mask; ``prior`` metric points that join the fit only while ``points`` alone do not pin the scale
+        (the flat-ground prior, or a function that makes them, called only then:
+        :func:`~companion.perception.scale_fit.fit_with_prior`)."""
         if not isinstance(rel, RelativeDepth):
             raise ContractError(f"update needs RelativeDepth, got {type(rel).__name__}")
         inv = np.asarray(rel.inv_depth, dtype=np.float32)
@@ -102,12 +110,13 @@ class MetricDepthEstimator:
             raise ContractError(f"T_world_cam must be 4x4, got {T.shape}")
         cfg = self.cfg
         ms: dict[str, float] = {}
+        cpu: dict[str, float] = {}
         prev = self.status.filtered
         prev_ok = prev is not None and prev.usable
         ref_scale = prev.scale if prev_ok else math.nan  # type: ignore[union-attr]
 
         # 1. edges, on a metric-like inverse depth when a scale is known (scale/shift invariant then)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         affine = (prev.scale, prev.shift) if prev_ok else (1.0, 0.0)  # type: ignore[union-attr]
         # thresholds and radii are given for a reference image width: a pixel of a smaller image
         # spans more angle, so the per-pixel gradient of a smooth surface (the ground) is larger
@@ -121,14 +130,15 @@ class MetricDepthEstimator:
         if sky is not None:
             usable_px &= ~np.asarray(sky, dtype=bool)
         fit_ok = usable_px & ~dil
-        t1 = time.perf_counter()
-        ms["mask"] = (t1 - t0) * 1e3
+        t1, c1 = time.perf_counter(), time.thread_time()
+        ms["mask"], cpu["mask"] = (t1 - t0) * 1e3, (c1 - c0) * 1e3
 
         # 2. fit (edge and invalid pixels excluded); the filtered shift is held when the points do
-        # not separate scale from shift (all at one depth)
-        est = fit_scale_shift(inv, points, fit_ok, cfg.fit, shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
-        t2 = time.perf_counter()
-        ms["fit"] = (t2 - t1) * 1e3
+        # not separate scale from shift (all at one depth); the prior only while the points do not pin it
+        est, prior_used = fit_with_prior(inv, points, prior, fit_ok, cfg.fit,
+                                         shift_prior=prev.shift if prev_ok else None)  # type: ignore[union-attr]
+        t2, c2 = time.perf_counter(), time.thread_time()
+        ms["fit"], cpu["fit"] = (t2 - t1) * 1e3, (c2 - c1) * 1e3
 
         # 3. temporal filter, or the raw fit
         reasons: list[str] = []
@@ -138,13 +148,13 @@ class MetricDepthEstimator:
             filt = _raw_as_filtered(est, rel.stamp_s)
         usable = filt.usable and math.isfinite(filt.scale) and np.all(np.isfinite(filt.cov_2x2))
         reasons.extend(filt.reasons)
-        t3 = time.perf_counter()
-        ms["filter"] = (t3 - t2) * 1e3
+        t3, c3 = time.perf_counter(), time.thread_time()
+        ms["filter"], cpu["filter"] = (t3 - t2) * 1e3, (c3 - c2) * 1e3
 
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
         if usable:
-            prox = edge_proximity(raw, decay_px)
+            prox = edge_proximity(raw, decay_px, half=True)  # read at half resolution by the kernel
             s, t = filt.scale, filt.shift
             depth, sigma, valid = metric_depth_arrays(
                 inv, s, t, filt.cov_2x2, keep, None, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
@@ -156,12 +166,14 @@ class MetricDepthEstimator:
             valid = np.zeros(shp, bool)
             reasons.append(f"no usable metric scale (filter {filt.state.value}): depth map all invalid")
             log.warning("metric depth unavailable at %.3f s: %s", rel.stamp_s, "; ".join(reasons))
-        ms["sigma"] = (time.perf_counter() - t3) * 1e3
-        ms["total"] = sum(ms.values())
+        ms["sigma"], cpu["sigma"] = (time.perf_counter() - t3) * 1e3, (time.thread_time() - c3) * 1e3
+        ms["total"], cpu["total"] = sum(ms.values()), sum(cpu.values())
 
         self.status = EstimatorStatus(
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
-            reference_scale=ref_scale, valid_fraction=float(valid.mean()), stage_ms=ms, reasons=tuple(reasons),
+            reference_scale=ref_scale, valid_fraction=cv2.countNonZero(valid.view(np.uint8)) / valid.size,
+            stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
+            prior_used=prior_used,
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,
                         T_world_cam=T, source=f"{rel.source}+scale_fit")

@@ -458,14 +458,21 @@ def _map_from(north_m: float, slope: float = 0.0):
 
 def _rover_ground_check(cm, north_m: float, scale_error: float, baseline_m: float):
     """The ground-plane check as the daemon runs it for a rover at ``north_m`` on level ground."""
-    from companion.stages import rover_ground_references
+    from companion.config import Config
+    from companion.stages import ground_prior, ground_reference
+    from companion.types import Frame, SparsePoints
 
-    cc = ChecksConfig(ground_view_baseline_m=baseline_m)
+    cfg = Config()
+    cfg.depth.checks.ground_view_baseline_m = baseline_m
     T_bc, T_wb, T_wc = _rover_at(north_m)
     h = -T_bc[2, 3]
-    level, mapped = rover_ground_references(cc, K, T_bc, T_wb, h, cm)
-    cons = MetricDepthEstimator(DepthConfig(checks=cc)).check_scale(
-        _ray_depth(T_wc, scale_error=scale_error), mounting_height_m=h, mapped_ground=mapped, ground_mask=level)
+    frame = Frame(1.0, 1, np.zeros((K.height, K.width), np.uint8), K, T_bc)
+    mapped = ground_reference(cfg, frame, T_wb, h, cm, None).mapped
+    none = SparsePoints(1.0, np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    level = ground_prior(cfg, frame, T_wb, none, h, cm, None).level_mask()
+    cons = MetricDepthEstimator(cfg.depth).check_scale(
+        _ray_depth(T_wc, scale_error=scale_error), mounting_height_m=h, mapped_ground=mapped,
+        ground_mask=level if mapped is None else None)
     return mapped, next(c for c in cons.checks if c.name == "ground_plane")
 
 
