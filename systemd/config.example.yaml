@@ -255,7 +255,7 @@ mapping:
   hidden_min_gap_m: 0.5
   hidden_spacing_factor: 3.0
   negative_obstacle_width_m: 0.8
-  hidden_edge_loss_deg: 6.0
+  hidden_edge_loss_deg: 0.0
   fusion_gate_sigma: 3.0
   ground_view_tol_deg: 3.0
   top_lower_min_points: 8

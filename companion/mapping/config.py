@@ -30,10 +30,12 @@ class MappingConfig:
     # rover: the narrowest ditch it must be able to stop for; its speed is capped so that it can stop
     # within the range at which the hidden-ground rule flags one this wide (mapping.ground) [m]
     negative_obstacle_width_m: float = 0.8
-    # the angle of a ditch's hidden gap that the depth's edge blur and the edge mask take away: the
-    # lip's rows are smeared or masked, so the gap the rule sees is this much narrower than the
-    # geometry's (`companion bench ditch`: 5.6 deg on the depth emulator at 320x240, 4.4 at 640x480) [deg]
-    hidden_edge_loss_deg: float = 6.0
+    # the angle of a ditch's hidden gap that the depth's edge blur and the edge mask take away (the
+    # lip's rows are smeared or masked), for the speed limit's range model; 0 = the geometry's gap.
+    # `companion bench ditch` measured 5.6 deg on the depth emulator at 320x240 and 4.4 at 640x480;
+    # 6 makes the range the speed limit assumes the range a ditch is seen at, and halves a rover's
+    # speed (docs/perception.md) [deg]
+    hidden_edge_loss_deg: float = 0.0
     # fusion and decay
     fusion_gate_sigma: float = 3.0  # a measurement this many sigma off the cell resets it [sigma]
     ground_view_tol_deg: float = 3.0  # rover: a cell's ground is fused from views no shallower than its steepest by more than this (mapping.elevation_map) [deg]

@@ -12,9 +12,13 @@ Per approach (lateral offsets and headings across the ditch):
   ditch on the rover's line (along its heading) first turns *negative* (hidden ground: the rover keeps able to stop
   before it) and ``lethal_at_m`` when one first blocks the path;
 - ``assumed_m``: the range the speed limit lets the rover stop within (``companion.stages.sensing_range_m``),
-  ``speed_m_s`` the speed it allows, ``stopping_m`` the distance it needs at that speed
-  (latency x v + v^2 / 2a, plus the stop margin);
-- ``margin_m``: ``hidden_at_m - stopping_m`` (negative: the ditch is flagged too late to stop).
+  ``speed_m_s`` the speed the daemon's setpoint generator allows for it (its stop reserve kept:
+  stop margin + footprint + clearance), ``stopping_m`` the distance the camera travels before the
+  rover stands (latency x v + v^2 / 2a) plus the footprint's reach ahead of the camera;
+- ``margin_m``: ``hidden_at_m - stopping_m``, what is left of the ground before the ditch when the
+  rover stands (negative: it is in the ditch); ``reserve_kept_m``: ``hidden_at_m - assumed_m`` + the
+  stop reserve, the part of the reserve the speed limit plans with that the ditch leaves (below the
+  reserve: the limit assumed a range the ditch was not seen at).
 
 ``--depth true`` runs the exact depth instead (the map's own geometry, no network error).
 """
@@ -42,7 +46,7 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
     from companion.app import T_body_cam_from_config
     from companion.mapping.mapper import Mapper
     from companion.perception.pipeline import MetricDepthEstimator
-    from companion.planning.setpoints import max_safe_speed
+    from companion.planning.setpoints import SetpointGenerator
     from companion.stages import sensing_range_m
     from companion.types import CameraIntrinsics, RelativeDepth, SparsePoints
     from sitl.emulator import DepthNetworkEmulator
@@ -102,18 +106,24 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
         d -= step_m
         k += 1
     r = statistics.median(assumed) if assumed else float("nan")
-    speed = min(max_safe_speed(r, v.latency_s, a, v.stop_margin_m), cfg.vehicle.max_speed_m_s)
-    stopping = v.latency_s * speed + speed * speed / (2.0 * a) + v.stop_margin_m
+    gen = SetpointGenerator(cfg.planning, cfg.vehicle)
+    speed = gen.speed_limit(r)
+    reach = max(cfg.vehicle.footprint_radius_m - cam_fwd_m, 0.0)  # the body ahead of the camera
+    stopping = v.latency_s * speed + speed * speed / (2.0 * a) + reach
     return {"east_m": east_m, "yaw_deg": yaw_deg, "hidden_at_m": hidden_at, "lethal_at_m": lethal_at,
             "assumed_m": round(r, 2), "speed_m_s": round(speed, 2), "stopping_m": round(stopping, 2),
-            "margin_m": None if hidden_at is None else round(hidden_at - stopping, 2)}
+            "margin_m": None if hidden_at is None else round(hidden_at - stopping, 2),
+            "reserve_kept_m": None if hidden_at is None else round(hidden_at - r + gen.stop_reserve_m, 2)}
 
 
-def rover_config(decel_m_s2: float) -> Any:
-    """The daemon's rover configuration as the missions run it (scale-only fit)."""
+def rover_config(decel_m_s2: float, edge_loss_deg: float | None = None) -> Any:
+    """The daemon's rover configuration as the missions run it (scale-only fit); ``edge_loss_deg``
+    sets ``mapping.hidden_edge_loss_deg`` (None: the default)."""
     from companion.config import Config
 
     cfg = Config()
+    if edge_loss_deg is not None:
+        cfg.mapping.hidden_edge_loss_deg = edge_loss_deg
     cfg.vehicle.kind = "rover"
     cfg.vehicle.max_accel_m_s2 = decel_m_s2
     cfg.depth.fit.mode = "scale_only"
@@ -127,6 +137,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--decel", type=float, default=1.0,
                     help="braking deceleration [m/s^2] (the simulated car's 1.0, as the missions configure it)")
     ap.add_argument("--step-m", type=float, default=0.12, help="distance between frames [m] (1.2 m/s at 10 Hz)")
+    ap.add_argument("--edge-loss-deg", type=float, default=None,
+                    help="mapping.hidden_edge_loss_deg of the speed limit's range model (default: the configuration's)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -139,17 +151,23 @@ def main(argv: list[str]) -> int:
     import cv2
     import numba
 
+    from companion.planning.setpoints import SetpointGenerator
+
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
-    cfg = rover_config(a.decel)
+    cfg = rover_config(a.decel, a.edge_loss_deg)
     rows = [approach(cfg, width, height, e, y, a.depth, a.seed + i, a.step_m) for i, (e, y) in enumerate(APPROACHES)]
     flagged = [r["hidden_at_m"] for r in rows if r["hidden_at_m"] is not None]
     out = {"depth": a.depth, "resolution": f"{width}x{height}", "ditch_width_m": cfg.mapping.negative_obstacle_width_m,
+           "edge_loss_deg": cfg.mapping.hidden_edge_loss_deg,
            "ditch_depth_m": DITCH_DEPTH_M, "decel_m_s2": a.decel,
            "hidden_at_m_min": min(flagged) if flagged else None,
            "hidden_at_m_median": statistics.median(flagged) if flagged else None,
            "assumed_m_median": statistics.median(r["assumed_m"] for r in rows),
            "margin_m_min": min((r["margin_m"] for r in rows if r["margin_m"] is not None), default=None),
+           "reserve_kept_m_min": min((r["reserve_kept_m"] for r in rows if r["reserve_kept_m"] is not None),
+                                     default=None),
+           "stop_reserve_m": SetpointGenerator(cfg.planning, cfg.vehicle).stop_reserve_m,
            "missed": sum(r["hidden_at_m"] is None for r in rows), "approaches": rows}
     print(json_text(out, indent=1 if a.json else None))
     return 0
