@@ -156,6 +156,10 @@ def main(argv: list[str]) -> int:
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
     cfg = rover_config(a.decel, a.edge_loss_deg)
+    try:
+        cfg.mapping.validate()
+    except ValueError as e:
+        ap.error(f"--edge-loss-deg: {e}")
     rows = [approach(cfg, width, height, e, y, a.depth, a.seed + i, a.step_m) for i, (e, y) in enumerate(APPROACHES)]
     flagged = [r["hidden_at_m"] for r in rows if r["hidden_at_m"] is not None]
     out = {"depth": a.depth, "resolution": f"{width}x{height}", "ditch_width_m": cfg.mapping.negative_obstacle_width_m,
