@@ -48,9 +48,10 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.planning.setpoints import SetpointGenerator
     from companion.stages import sensing_range_m
-    from companion.types import CameraIntrinsics, RelativeDepth, SparsePoints
+    from companion.geometry.se3 import R_from_euler, make_T
+    from companion.types import CameraIntrinsics, RelativeDepth
     from sitl.emulator import DepthNetworkEmulator
-    from sitl.harness.bench_pipeline import AnalyticScene
+    from sitl.harness.bench_pipeline import AnalyticScene, truth_points
 
     w = cfg.mapping.negative_obstacle_width_m
     edge_n = 10.0
@@ -59,12 +60,10 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
     T_bc = T_body_cam_from_config(cfg)
     cam_fwd_m, cam_h = float(T_bc[0, 3]), -float(T_bc[2, 3])
     yaw = math.radians(yaw_deg)
-    R = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
     mapper = Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
     est = MetricDepthEstimator(cfg.depth)
     emu = DepthNetworkEmulator(seed=seed)
     rng = np.random.default_rng(seed)
-    v = cfg.planning
     a = cfg.vehicle.max_accel_m_s2
     hidden_at = lethal_at = None
     assumed: list[float] = []
@@ -74,19 +73,13 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
         # the camera d metres (along north) before the near edge
         cam_n = edge_n - d
         body_n, body_e = cam_n - cam_fwd_m * math.cos(yaw), east_m - cam_fwd_m * math.sin(yaw)
-        T_wb = np.eye(4)
-        T_wb[:3, :3] = R
-        T_wb[:3, 3] = (body_n, body_e, 0.0)
-        T_wc = T_wb @ T_bc
+        T_wc = make_T(R_from_euler(0.0, 0.0, yaw), [body_n, body_e, 0.0]) @ T_bc
         truth = scene.depth_map(K, T_wc, stamp_s=0.1 * k)
         if depth == "true":
             dm = truth
         else:
             z = truth.depth_m
-            uv = np.column_stack([rng.uniform(2, width - 2, 150), rng.uniform(2, height - 2, 150)])
-            zt = z[uv[:, 1].astype(int), uv[:, 0].astype(int)]
-            ok = np.isfinite(zt)
-            pts = SparsePoints(0.1 * k, uv[ok], zt[ok] * (1.0 + 0.02 * rng.standard_normal(ok.sum())), 0.02 * zt[ok])
+            pts = truth_points(z, rng, 0.1 * k, 150, 0.02, 0.0, cfg.depth.fit.min_depth_m, cfg.depth.max_range_m)
             dm = est.update(RelativeDepth(0.1 * k, emu.process(z), "emulator"), pts, T_wc, K)
         cm = mapper.update(dm, (body_n, body_e, 0.0))
         if k > 0:  # the first frame's range is no figure (the map is one frame old)
@@ -109,7 +102,7 @@ def approach(cfg: Any, width: int, height: int, east_m: float, yaw_deg: float, d
     gen = SetpointGenerator(cfg.planning, cfg.vehicle)
     speed = gen.speed_limit(r)
     reach = max(cfg.vehicle.footprint_radius_m - cam_fwd_m, 0.0)  # the body ahead of the camera
-    stopping = v.latency_s * speed + speed * speed / (2.0 * a) + reach
+    stopping = cfg.planning.latency_s * speed + speed * speed / (2.0 * a) + reach
     return {"east_m": east_m, "yaw_deg": yaw_deg, "hidden_at_m": hidden_at, "lethal_at_m": lethal_at,
             "assumed_m": round(r, 2), "speed_m_s": round(speed, 2), "stopping_m": round(stopping, 2),
             "margin_m": None if hidden_at is None else round(hidden_at - stopping, 2),

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from companion.geometry import R_body_cam_forward, R_from_euler, make_T
 from companion.run_stats import json_text
-from companion.types import CameraIntrinsics, DepthMap
+from companion.types import CameraIntrinsics, DepthMap, SparsePoints
 from companion.vehicle import VehicleConfig as VehicleConfigDefaults
 
 log = logging.getLogger(__name__)
@@ -475,6 +475,21 @@ DEPTH_PATH_STAGES = ("prior", "mask", "fit", "filter", "sigma", "cloud")
 DEPTH_PATH_POSES = ("level", "terrain")
 
 
+def truth_points(truth_m: NDArray, rng: np.random.Generator, stamp_s: float, n_points: int, noise_rel: float,
+                 outlier_share: float, min_m: float, max_m: float) -> SparsePoints:
+    """``n_points`` sparse metric points at random pixels (without repeats) whose true depth is within
+    ``[min_m, max_m]``, with multiplicative noise ``noise_rel`` and a share of gross outliers (x0.5-x2)."""
+    cand = np.flatnonzero(np.isfinite(truth_m) & (truth_m >= min_m) & (truth_m <= max_m))
+    pick = rng.choice(cand, size=min(n_points, cand.size), replace=False)
+    z = truth_m.reshape(-1)[pick].astype(np.float64)
+    zm = z * (1.0 + noise_rel * rng.standard_normal(z.size))
+    bad = rng.random(z.size) < outlier_share
+    zm[bad] = z[bad] * rng.uniform(0.5, 2.0, int(bad.sum()))
+    w = truth_m.shape[1]
+    uv = np.stack([pick % w, pick // w], axis=1).astype(np.float64)
+    return SparsePoints(stamp_s, uv, zm, noise_rel * zm, "bench-truth")
+
+
 def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, difficulty: str = "medium",
                          n_points: int = 150, noise_rel: float = 0.02, outlier_share: float = 0.15,
                          spacing_m: float = 0.5, fit_mode: str | None = None, pose: str = "level",
@@ -520,7 +535,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
     from companion.mapping.mapper import Mapper
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.stages import ground_prior, ground_reference
-    from companion.types import Frame, RelativeDepth, SparsePoints
+    from companion.types import Frame, RelativeDepth
 
     cv2.setNumThreads(1)
     numba.set_num_threads(1)
@@ -551,14 +566,7 @@ def depth_path_benchmark(frames: int = 30, warmup: int = 5, seed: int = 1, diffi
         truth = r.depth_m
         stamp = 0.1 * k
         rel = RelativeDepth(stamp, emulator.process(truth), "emulator")
-        cand = np.flatnonzero(np.isfinite(truth) & (truth >= lo_m) & (truth <= hi_m))
-        pick = rng.choice(cand, size=min(n_points, cand.size), replace=False)
-        z = truth.reshape(-1)[pick].astype(np.float64)
-        zm = z * (1.0 + noise_rel * rng.standard_normal(z.size))
-        bad = rng.random(z.size) < outlier_share
-        zm[bad] = z[bad] * rng.uniform(0.5, 2.0, int(bad.sum()))
-        uv = np.stack([pick % K.width, pick // K.width], axis=1).astype(np.float64)
-        pts = SparsePoints(stamp, uv, zm, noise_rel * zm, "bench-truth")
+        pts = truth_points(truth, rng, stamp, n_points, noise_rel, outlier_share, lo_m, hi_m)
         seq.append((Frame(stamp, k, r.bgr, K, T_body_cam, "sim"), T_wb, rel, pts, truth))
     est_on = MetricDepthEstimator(cfg.depth)
     est_off = MetricDepthEstimator(cfg.depth)
@@ -662,7 +670,7 @@ def kinematic_loop(seed: int, vehicle_kind: str = "rover", difficulty: str = "me
     from sitl.harness.mission import FIT_MODES
     from companion.perception.ground_prior import flat_ground_points
     from companion.perception.pipeline import MetricDepthEstimator
-    from companion.types import RelativeDepth, SparsePoints
+    from companion.types import RelativeDepth
     from sitl.emulator import DepthNetworkEmulator
     from sitl.vehicle.dynamics import terrain_frame
 

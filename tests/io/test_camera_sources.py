@@ -83,17 +83,23 @@ def test_sim_stream_delivers_frames_with_intrinsics_attachments_and_mapped_stamp
         src.close()
 
 
-def test_sim_stream_without_time_sync_stamps_on_arrival(server) -> None:
-    src = _sim_source(server)
+def _one_frame_stamped_on_arrival(server, src, capture_boot_us: int):
+    """Open ``src``, send it one frame captured at ``capture_boot_us``, and return the frame after
+    asserting it was stamped with its arrival time."""
     src.open()
     try:
         assert server.wait_for_clients(1)
         before = time.monotonic()
-        server.broadcast(fs.encode_frame(0, 123, _img(0), K))
+        server.broadcast(fs.encode_frame(0, capture_boot_us, _img(0), K))
         f = src.read(timeout_s=5.0)
         assert f is not None and before <= f.stamp_s <= time.monotonic()
+        return f
     finally:
         src.close()
+
+
+def test_sim_stream_without_time_sync_stamps_on_arrival(server) -> None:
+    _one_frame_stamped_on_arrival(server, _sim_source(server), 123)
 
 
 def test_sim_stream_stamps_on_arrival_where_the_mapping_is_seconds_off(server) -> None:
@@ -101,30 +107,14 @@ def test_sim_stream_stamps_on_arrival_where_the_mapping_is_seconds_off(server) -
     time it maps 5 s from the frame's arrival is not taken; the arrival time is, and counted."""
     offset = time.monotonic() - 2.0
     src = _sim_source(server, boot_to_local=lambda boot_s: boot_s + offset - 5.0)
-    src.open()
-    try:
-        assert server.wait_for_clients(1)
-        before = time.monotonic()
-        server.broadcast(fs.encode_frame(0, 2_000_000, _img(0), K))
-        f = src.read(timeout_s=5.0)
-        assert f is not None and before <= f.stamp_s <= time.monotonic()
-        assert f.capture_boot_s == pytest.approx(2.0) and src.stamps_on_arrival == 1
-    finally:
-        src.close()
+    f = _one_frame_stamped_on_arrival(server, src, 2_000_000)
+    assert f.capture_boot_s == pytest.approx(2.0) and src.stamps_on_arrival == 1
 
 
 def test_sim_stream_before_time_sync_stamps_on_arrival(server) -> None:
     src = _sim_source(server, boot_to_local=lambda boot_s: None)  # a time sync without an offset yet
-    src.open()
-    try:
-        assert server.wait_for_clients(1)
-        before = time.monotonic()
-        server.broadcast(fs.encode_frame(0, 123, _img(0), K))
-        f = src.read(timeout_s=5.0)
-        assert f is not None and before <= f.stamp_s <= time.monotonic()
-        assert f.capture_boot_s == pytest.approx(123e-6)
-    finally:
-        src.close()
+    f = _one_frame_stamped_on_arrival(server, src, 123)
+    assert f.capture_boot_s == pytest.approx(123e-6)
 
 
 def test_stall_is_reported_and_clears(server) -> None:
