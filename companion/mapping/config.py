@@ -21,7 +21,7 @@ class MappingConfig:
     # ground segmentation
     ground_slope_limit_deg: float = 35.0  # steepest ground the lowest-surface envelope follows [deg]
     obstacle_threshold_m: float = 0.12  # a point this far above the local ground is an obstacle [m]
-    overhead_margin_m: float = 0.4  # points this far above what the vehicle passes under are overhead (canopy) [m]
+    overhead_margin_m: float = 0.4  # rover: points this far above what it passes under are overhead (canopy) [m]
     ground_smoothing: bool = True  # 3x3 averaging of the ground estimate over observed cells
     # hidden ground (negative obstacles from missing observations)
     hidden_range_m: float = 10.0  # gaps in the observed ground are judged up to this range [m]
@@ -54,7 +54,7 @@ class MappingConfig:
     hidden_cost: float = 3.0  # extra cost of hidden ground that may be drivable (under a shallow ray, mapping.ground) [-]
     unknown_cost: float = 0.6  # extra cost of an unknown cell, relative to a free known cell [-]
     unknown_allowance_m: float = 0.8  # unknown cells this close to the vehicle cost nothing extra [m]
-    copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block [m]
+    copter_vertical_clearance_m: float = 0.8  # copter: obstacles above cruise height minus this block, and what hangs lower than cruise height + half its height + this [m]
     # costmap
     sigma_inflation_k: float = 1.0  # inflation grows by k x the obstacle's height 1-sigma [-]
     inflation_decay_m: float = 0.6  # soft cost beyond the lethal radius falls off over this [m]

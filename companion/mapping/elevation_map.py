@@ -199,8 +199,10 @@ class ElevationMap:
     def __init__(self, config: MappingConfig, north_m: float = 0.0, east_m: float = 0.0,
                  vehicle: VehicleConfig | None = None):
         """``vehicle``: points it passes under are not mapped: higher above the ground than its height
-        + ``overhead_margin_m`` (rover), or than its cruise height + half its height + the margin
-        (copter, e.g. canopies above the flight level). None maps everything."""
+        + ``overhead_margin_m`` (rover), or than its cruise height + half its height +
+        ``copter_vertical_clearance_m`` (copter: canopies above the flight level; the clearance it keeps
+        below, kept above too, since its height over the true ground varies by decimetres: mapped
+        ground under grass, the EKF's height, the climb over a rise). None maps everything."""
         config.validate()
         self.config = config
         if vehicle is None:
@@ -208,7 +210,7 @@ class ElevationMap:
         elif vehicle.kind == "rover":
             self.overhead_m = vehicle.height_m + config.overhead_margin_m
         else:
-            self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.overhead_margin_m
+            self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.copter_vertical_clearance_m
         self.hidden_steep_deg = (vehicle or VehicleConfig()).max_slope_deg  # see mapping.ground
         # the sparse-lower-sample rule (module doc) protects a ground vehicle from low rocks
         self.top_lower_min_points = 0 if vehicle is not None and vehicle.kind == "copter" else config.top_lower_min_points

@@ -59,12 +59,14 @@ def copter_down_profile(costmap: Costmap, waypoints_ne: NDArray, cruise_height_m
                         fallback_ground_elev_m: float) -> NDArray[np.float64]:
     """Target down [m] per waypoint: -(highest known ground within ``radius_m`` + cruise height).
 
-    Where no ground is known near a waypoint the previous waypoint's ground is kept (the first falls back
-    to ``fallback_ground_elev_m``).
+    Only cells the costmap does not block give ground: under a trunk or a canopy the ground is the
+    ground split's guess (its envelope climbs a trunk by a metre), and a copter routed past a trunk
+    climbed on it into the canopy above. Where no such ground is known near a waypoint the previous
+    waypoint's ground is kept (the first falls back to ``fallback_ground_elev_m``).
     """
     g = costmap.grid
     r = max(int(math.ceil(radius_m / g.resolution_m)), 0)
-    known = np.isfinite(costmap.ground)
+    known = np.isfinite(costmap.ground) & np.isfinite(costmap.cost)
     # highest known ground within the footprint square around every cell (unknown -> -1e6)
     top = cv2.dilate(np.where(known, costmap.ground, np.float32(-1e6)).astype(np.float32),
                      np.ones((2 * r + 1, 2 * r + 1), np.uint8))

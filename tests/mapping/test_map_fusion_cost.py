@@ -353,9 +353,11 @@ def test_rover_passes_under_a_canopy_but_not_under_a_low_branch() -> None:
         i0, j0 = g.cell_of(3.0, -0.9)
         i1, j1 = g.cell_of(4.0, 0.9)
         assert trav.lethal[i0:i1, j0:j1 + 1].any() == blocked, slab
-    # a copter cruising at 3 m maps the slab (it reaches its flight level) but not a canopy above it
+    # a copter cruising at 3 m maps the slab (it reaches its flight level) and a canopy within its
+    # vertical clearance above its top (3.0 + 0.2 + 0.8 m; one at 3.9 m was dropped as overhead, and a
+    # copter flying 0.4 m high over grass touched it: medium seed 1), but not one above that
     copter = VehicleConfig(kind="copter", cruise_height_m=3.0, height_m=0.4)
-    for slab, mapped in ((high, True), ((3.0, 4.0, -1.0, 1.0, 4.0, 6.0), False)):
+    for slab, mapped in ((high, True), ((3.0, 4.0, -1.0, 1.0, 3.9, 6.0), True), ((3.0, 4.0, -1.0, 1.0, 4.6, 6.0), False)):
         m = ElevationMap(MappingConfig(resolution_m=0.2, size_m=24.0), vehicle=copter)
         m.integrate(AnalyticScene(overhangs=[slab]).depth_map(K, camera_pose(0.0, 0.0, 3.0, 0.0, math.radians(5)), 0.0))
         assert (np.nanmax(m.elevation) > 1.5) == mapped

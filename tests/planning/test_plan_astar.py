@@ -258,6 +258,27 @@ def test_copter_path_height_follows_ground_plus_cruise_height() -> None:
     assert np.all(down[wp[:, 0] > 1.6] == pytest.approx(-4.0))
 
 
+def test_a_copter_passing_a_trunk_does_not_climb_on_the_ground_guessed_under_it() -> None:
+    # the ground split's envelope climbs a trunk: its blocked cells carry a ground a metre up. A path
+    # past them must keep the free ground's height (it climbed into the canopy above: medium seed 1)
+    from companion.planning.planner import copter_down_profile
+
+    cost = np.ones((60, 60), np.float32)
+    cost[28:32, 28:32] = np.inf  # the trunk and its inflation
+    ground = np.zeros((60, 60), np.float32)
+    ground[29:31, 29:31] = 1.1  # the guessed ground under the trunk
+    cm = replace(_costmap_from(cost), ground=ground)
+    g = cm.grid
+    # waypoints along the blocked cells' edge, within a footprint of them
+    n0, e0 = g.centre_ne(27, 26)
+    wp = np.array([[n0, e0 + k * g.resolution_m] for k in range(8)])
+    down = copter_down_profile(cm, wp, 3.0, 0.35, 0.0)
+    assert np.all(down == pytest.approx(-3.0))
+    # the same ground in free cells is real ground: the copter climbs over it
+    down_free = copter_down_profile(replace(cm, cost=np.ones((60, 60), np.float32)), wp, 3.0, 0.35, 0.0)
+    assert down_free.min() == pytest.approx(-4.1)
+
+
 def test_replanning_keeps_its_side_of_an_obstacle_unless_the_other_is_clearly_cheaper() -> None:
     # a block in the middle of a corridor: round it on the left (east) or the right (west) costs
     # the same; the first plan picks a side, then the other side becomes 10 % cheaper (the map's
