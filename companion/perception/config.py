@@ -111,6 +111,24 @@ class SigmaConfig:
 
 
 @dataclass
+class NearPointsConfig:
+    """Metric points the dense depth puts too far (perception.depth_map.overlay_near_points)."""
+
+    # a sparse metric point nearer than the dense depth at its pixel by more than this many combined
+    # sigma (and by min_rel) is a surface the network missed (a log's face read as the ground behind
+    # it): its pixel's neighbourhood takes the point's depth, so the map sees the surface there
+    enabled: bool = True
+    k_sigma: float = 3.0  # [sigma]
+    min_rel: float = 0.15  # and the dense depth farther than (1 + this) x the point's [-]
+    max_sigma_rel: float = 0.1  # only points whose own 1-sigma is at most this share of their depth [-]
+    radius_px: int = 8  # half side of the square written around the point, at edges.reference_width_px [px]
+
+    def validate(self) -> None:
+        if not (self.k_sigma >= 0 and self.min_rel >= 0 and self.max_sigma_rel > 0 and self.radius_px >= 1):
+            raise ValueError("near_points needs k_sigma >= 0, min_rel >= 0, max_sigma_rel > 0, radius_px >= 1")
+
+
+@dataclass
 class ChecksConfig:
     mounting_height_m: float = 0.0  # camera height above flat ground when on the ground (0 = unknown) [m]
     ground_region_rows: float = 0.35  # the ground plane is fitted in this lower share of the image [-]
@@ -160,12 +178,13 @@ class DepthConfig:
     filter: ScaleFilterConfig = field(default_factory=ScaleFilterConfig)  # temporal filter
     edges: EdgeConfig = field(default_factory=EdgeConfig)  # edge mask
     sigma: SigmaConfig = field(default_factory=SigmaConfig)  # per-pixel uncertainty
+    near_points: NearPointsConfig = field(default_factory=NearPointsConfig)  # metric points the dense depth misses
     checks: ChecksConfig = field(default_factory=ChecksConfig)  # independent scale references
 
     def validate(self) -> None:
         if not 0.0 < self.min_range_m < self.max_range_m:
             raise ValueError(f"need 0 < min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
-        for sub in (self.model, self.fit, self.filter, self.edges):
+        for sub in (self.model, self.fit, self.filter, self.edges, self.near_points):
             sub.validate()
         if not self.checks.vio_window_s > 0:
             raise ValueError(f"checks.vio_window_s must be > 0, got {self.checks.vio_window_s}")

@@ -135,3 +135,55 @@ def metric_depth_arrays_reference(
     depth = np.where(valid, z, np.nan).astype(np.float32)
     sigma = np.where(valid, sig, np.nan).astype(np.float32)
     return depth, sigma, valid
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_kernel(depth, sigma, valid, uv, z_pt, s_pt, k_sigma, min_rel, max_sigma_rel, radius, zmin, zmax):  # pragma: no cover - numba
+    H, W = depth.shape
+    n_near = 0
+    for k in range(z_pt.shape[0]):
+        z, s = z_pt[k], s_pt[k]
+        if not (z >= zmin and z <= zmax and s >= 0.0 and s <= max_sigma_rel * z):
+            continue
+        u = int(uv[k, 0] + 0.5)
+        v = int(uv[k, 1] + 0.5)
+        if u < 0 or v < 0 or u >= W or v >= H or not valid[v, u]:
+            continue
+        zd, sd = depth[v, u], sigma[v, u]
+        if not (zd - z > k_sigma * np.sqrt(s * s + sd * sd) and zd > (1.0 + min_rel) * z):
+            continue
+        n_near += 1
+        for i in range(max(v - radius, 0), min(v + radius + 1, H)):
+            for j in range(max(u - radius, 0), min(u + radius + 1, W)):
+                # a fronto-parallel patch at the point's depth, only where the dense depth is farther
+                # (invalid pixels, the edge mask's and the sky's, stay invalid)
+                if valid[i, j] and depth[i, j] > z:
+                    depth[i, j] = z
+                    sigma[i, j] = max(s, sigma[i, j])
+    return n_near
+
+
+def overlay_near_points(
+    depth: NDArray[np.float32], sigma: NDArray[np.float32], valid: NDArray[np.bool_], uv_px: NDArray,
+    depth_pt_m: NDArray, sigma_pt_m: NDArray, k_sigma: float, min_rel: float, max_sigma_rel: float,
+    radius_px: int, min_range_m: float, max_range_m: float,
+) -> int:
+    """Write metric points the dense depth puts too far into it, in place; returns how many.
+
+    A sparse point (pixel ``uv_px``, z-depth ``depth_pt_m`` with 1-sigma ``sigma_pt_m``) whose own
+    sigma is at most ``max_sigma_rel`` of its depth, at a valid pixel whose dense depth is farther by
+    more than ``k_sigma`` combined sigma and by ``min_rel`` of the point's, is a surface the dense map
+    missed (a network that runs the ground smoothly into a log's face puts the face at the ground
+    behind it): in the ``(2 radius + 1)`` square around it, every valid pixel whose depth is farther
+    takes the point's depth, with the larger of the two sigmas. Nearer depth is never pushed away,
+    invalid pixels (edges, sky) stay invalid, and a wrong near point costs a phantom patch, never a
+    missed obstacle.
+    """
+    shp = depth.shape
+    if sigma.shape != shp or valid.shape != shp:
+        raise ContractError(f"depth, sigma and valid must share one shape, got {shp}, {sigma.shape}, {valid.shape}")
+    n = len(depth_pt_m)
+    uv = np.ascontiguousarray(uv_px, dtype=np.float64).reshape(n, 2)
+    return int(_near_kernel(depth, sigma, valid, uv, np.ascontiguousarray(depth_pt_m, dtype=np.float64),
+                            np.ascontiguousarray(sigma_pt_m, dtype=np.float64), float(k_sigma), float(min_rel),
+                            float(max_sigma_rel), int(radius_px), float(min_range_m), float(max_range_m)))

@@ -30,6 +30,8 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 from companion.types import CameraIntrinsics, SparsePoints
 
+PRIOR_SOURCE = "ground_prior"  # SparsePoints.source of the flat-ground prior's points (not measurements)
+
 
 def flat_ground_points(
     K: CameraIntrinsics,
@@ -76,7 +78,7 @@ def flat_ground_points(
     sigma = z * slope_sigma_rad * r_perp / np.maximum(dot, 1e-9)
     sel = np.flatnonzero(ok)
     return SparsePoints(stamp_s, np.stack([u[sel], v[sel]], axis=1), z[sel], np.maximum(sigma[sel], 0.01 * z[sel]),
-                        source="ground_prior")
+                        source=PRIOR_SOURCE)
 
 
 def _flat_hits(

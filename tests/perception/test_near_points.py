@@ -1,0 +1,92 @@
+"""Metric points the dense depth puts too far: a surface the network missed reaches the map."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from perception_synth import relative_from_depth
+
+from companion.errors import ContractError
+from companion.mapping.config import MappingConfig
+from companion.mapping.mapper import Mapper
+from companion.perception.config import DepthConfig
+from companion.perception.depth_map import overlay_near_points
+from companion.perception.pipeline import MetricDepthEstimator
+from companion.types import CameraIntrinsics, RelativeDepth, SparsePoints
+from companion.vehicle import VehicleConfig
+from sitl.harness.bench_pipeline import AnalyticScene, camera_pose, truth_points
+
+K = CameraIntrinsics.from_fov(320, 240, 90.0)
+LOG = (3.0, 3.4, -2.0, 2.0, 0.35)  # north 3.0-3.4 m, across the view, 0.35 m tall
+T_WC = camera_pose(0.0, 0.0, 0.6, 0.0, math.radians(10.0))  # a rover's camera 0.6 m up
+
+
+def _overlay(depth, sigma, valid, uv, z, s, **kw):
+    args = dict(k_sigma=3.0, min_rel=0.15, max_sigma_rel=0.1, radius_px=2, min_range_m=0.2, max_range_m=20.0)
+    args.update(kw)
+    return overlay_near_points(depth, sigma, valid, np.asarray(uv, float), np.asarray(z, float),
+                               np.asarray(s, float), **args)
+
+
+def test_a_near_point_writes_its_depth_where_the_dense_depth_is_farther_and_nowhere_else() -> None:
+    depth = np.full((20, 20), 8.0, np.float32)
+    depth[:, 12:] = 2.0  # something already nearer on the right
+    sigma = np.full((20, 20), 0.4, np.float32)
+    valid = np.ones((20, 20), bool)
+    valid[10, 8] = False  # an edge pixel
+    n = _overlay(depth, sigma, valid, [[10, 10]], [3.0], [0.1])
+    assert n == 1
+    assert np.all(depth[8:13, 8:12][valid[8:13, 8:12]] == 3.0)  # the square, left of the nearer surface
+    assert np.all(depth[:, 12:] == 2.0)  # nearer depth is never pushed away
+    assert not valid[10, 8] and depth[7, 10] == 8.0 and depth[10, 7] == 8.0  # invalid stays; outside untouched
+    assert np.all(sigma[8:13, 8:12] == pytest.approx(0.4))  # the larger sigma
+    # a point that agrees within its sigmas, an uncertain one, one on an invalid pixel: nothing
+    for uv, z, s in (([[5, 5]], [7.5], [0.2]), ([[5, 5]], [3.0], [0.5]), ([[8, 10]], [3.0], [0.1])):
+        d = np.full((20, 20), 8.0, np.float32)
+        assert _overlay(d, sigma.copy(), valid.copy(), uv, z, s) == 0 and np.all(d == 8.0)
+    with pytest.raises(ContractError):
+        _overlay(depth, sigma[:5], valid, [[1, 1]], [1.0], [0.01])
+
+
+def _log_frames(est: MetricDepthEstimator, rng, n_frames: int, network_sees_the_log: bool):
+    """The sparse points see the log; the 'network' runs the ground smoothly into it unless told."""
+    z_true = AnalyticScene(boxes=[LOG], sigma_k=0.002).depth_map(K, T_WC).depth_m
+    z_net = z_true if network_sees_the_log else AnalyticScene(sigma_k=0.002).depth_map(K, T_WC).depth_m
+    rel = relative_from_depth(np.where(np.isfinite(z_net), z_net, 1e6), 0.04, 0.0)
+    out = []
+    for k in range(n_frames):
+        p = truth_points(z_true, rng, 0.1 * k, 250, 0.02, 0.0, 0.5, 15.0)
+        pts = SparsePoints(p.stamp_s, p.uv_px, p.depth_m, p.sigma_m, "vio")
+        out.append(est.update(RelativeDepth(0.1 * k, rel, "synthetic"), pts, T_WC, K))
+    return out
+
+
+def _log_lethal(dm) -> bool:
+    mapper = Mapper(MappingConfig(resolution_m=0.2, size_m=16.0), VehicleConfig(kind="rover"), 0.3)
+    mapper.update(dm, (0.0, 0.0, 0.0))
+    trav = mapper.traversability
+    g = trav.grid
+    i0, j0 = g.cell_of(2.9, -1.5)
+    i1, j1 = g.cell_of(3.5, 1.5)
+    return bool(trav.lethal[i0:i1 + 1, j0:j1 + 1].any())
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_points_on_a_log_the_network_ran_into_the_ground_put_the_log_in_the_map(rng, enabled: bool) -> None:
+    cfg = DepthConfig()
+    cfg.near_points.enabled = enabled
+    est = MetricDepthEstimator(cfg)
+    dm = _log_frames(est, rng, 5, network_sees_the_log=False)[-1]
+    assert est.status.usable
+    # without the points the log is not in the map: the network's depth carries no step there
+    assert _log_lethal(dm) == enabled
+    assert (est.status.near_points > 0) == enabled
+
+
+def test_depth_that_agrees_with_its_points_is_left_alone(rng) -> None:
+    est = MetricDepthEstimator(DepthConfig())
+    frames = _log_frames(est, rng, 5, network_sees_the_log=True)
+    assert est.status.near_points == 0
+    assert _log_lethal(frames[-1])
