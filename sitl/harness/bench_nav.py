@@ -35,6 +35,11 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
+# per mission, from the truth (sitl.harness.map_truth); None where the daemon left no map
+MAP_CELL_KEYS = ("missed_obstacle_cells", "missed_obstacle_cells_near", "phantom_lethal_cells",
+                 "phantom_lethal_cells_final")
+
+
 def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(results)
     ok = [r for r in results if r["success"]]
@@ -65,12 +70,16 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
                                         / sum(r.get("waypoints_total") or 0 for r in results), 4)
                                   if any(r.get("waypoints_total") for r in results) else None),
         "outcomes": {o: sum(r["outcome"] == o for r in results) for o in sorted({r["outcome"] for r in results})},
+        # the daemon's final map against the truth (sitl.harness.map_truth): totals over the missions
+        # that left a map and their medians
+        **{f"{k}{suffix}": fn(r.get(k) for r in results)
+           for k in MAP_CELL_KEYS for suffix, fn in (("_total", _total), ("_median", _median))},
     }
 
 
 ROW_KEYS = ("seed", "outcome", "success", "collisions", "spl", "path_length_m", "shortest_path_m", "time_s", "wall_s",
             "achieved_speedup", "min_clearance_m", "unsafe_descents", "start_delay_s", "daemon_exit_code",
-            "waypoints_reached", "waypoints_total")
+            "waypoints_reached", "waypoints_total", *MAP_CELL_KEYS, "seen_obstacle_cells", "ever_blocked_cells")
 
 
 def nav_row(spec: MissionSpec, report_dir: Path) -> dict[str, Any]:
@@ -83,6 +92,11 @@ def error_row(seed: int) -> dict[str, Any]:
     """The row of a seed whose mission failed twice (no outcome judged): not a success."""
     return {**dict.fromkeys(ROW_KEYS), "latency_ms_median": None, "seed": seed, "outcome": "error", "success": False,
             "spl": 0.0}
+
+
+def _total(values: Any) -> int | None:
+    v = [x for x in values if x is not None]
+    return sum(v) if v else None
 
 
 def _median(values: Any) -> float | None:
@@ -136,7 +150,9 @@ def main(argv: list[str]) -> int:
             print(f"seed {r['seed']}: error after {r['attempts']} attempts: {r['error']}", flush=True)
         else:
             print(f"seed {r['seed']}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
-                  f"time {r['time_s']} s, start delay {r['start_delay_s']} s (wall {r['wall_s']} s)"
+                  f"time {r['time_s']} s, start delay {r['start_delay_s']} s, missed obstacle cells "
+                  f"{r.get('missed_obstacle_cells')} ({r.get('missed_obstacle_cells_near')} near), phantom lethal cells "
+                  f"{r.get('phantom_lethal_cells')} (wall {r['wall_s']} s)"
                   + (f", attempt {r['attempts']} after {r['first_error']}" if r["attempts"] > 1 else ""), flush=True)
 
     t0 = time.monotonic()

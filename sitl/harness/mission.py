@@ -343,9 +343,22 @@ def daemon_config(spec: MissionSpec, mavlink_port: int, camera_port: int, report
 
 
 def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> dict[str, Any]:
+    """Run one mission (module doc) and return its result, also written to ``report_dir/result.json``.
+
+    Judged from the truth: ``outcome``, ``success``, ``collisions``, ``spl``, ``path_length_m``,
+    ``min_clearance_m``, ``unsafe_descents`` and the rest below. The daemon's final map against the
+    truth (:mod:`sitl.harness.map_truth`, cells of the map's resolution; None when the daemon left no
+    map): ``missed_obstacle_cells`` (true obstacles for this vehicle, observed by the final map and
+    left passable by its costmap, within 10 m of the driven track), ``missed_obstacle_cells_near``
+    (those within 3 m of the final position), ``phantom_lethal_cells`` (cells any costmap blocked
+    farther than the footprint + clearance + one cell + k x 0.1 m sigma from every true obstacle),
+    ``phantom_lethal_cells_final`` (the final costmap's), ``seen_obstacle_cells`` and
+    ``ever_blocked_cells`` (their denominators).
+    """
     from sitl.camera.follow import TruthJudge
     from sitl.camera.render import Renderer
     from sitl.camera.server import CameraSensor, FrameServer
+    from sitl.harness.map_truth import judge_daemon_map
     from sitl.emulator import DepthNetworkEmulator
     from sitl.vehicle.ekf_error import EkfErrorConfig
     from sitl.vehicle.simulator import Simulator, SimulatorConfig
@@ -536,6 +549,9 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         camera.close()
         server.close()
     daemon_summary = _read_json(report_dir / "daemon" / "daemon_summary.json")
+    with jsensor.lock:
+        truth_ne = np.array(jsensor.truth_ne_m, dtype=np.float64).reshape(-1, 2)
+    map_cells = judge_daemon_map(report_dir, world, (start_n, start_e), truth_ne)
     js = judge.summary()
     shortest = float(world.shortest_path_length_m(world.vehicle_radius_m))
     if spec.waypoints_sim_ne_m:
@@ -571,6 +587,7 @@ def run_mission(spec: MissionSpec, report_dir: Path, progress: bool = True) -> d
         "min_clearance_m": js["min_clearance_m"],
         "final_goal_distance_m": js["final_goal_distance_m"],
         "unsafe_descents": jsensor.unsafe_descents,
+        **map_cells,  # the daemon's final map against the truth (see above)
         "landed_at_goal": jsensor.landed_at_goal,
         # arming to the first metre moved (truth) [s]
         "start_delay_s": (round(jsensor.first_metre_s - jsensor.armed_s, 2)

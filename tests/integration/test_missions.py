@@ -32,6 +32,12 @@ def test_short_rover_mission_reaches_the_goal_without_collision(tmp_path):
     assert "companion: started" in texts
     assert any(t.startswith("PROCEED") for t in texts)
     assert (tmp_path / "report.png").stat().st_size > 10_000
+    # the final map against the truth (sitl.harness.map_truth): cell counts, each bounded by its denominator
+    for k in ("missed_obstacle_cells", "missed_obstacle_cells_near", "phantom_lethal_cells", "phantom_lethal_cells_final",
+              "seen_obstacle_cells", "ever_blocked_cells"):
+        assert isinstance(res[k], int) and res[k] >= 0, (k, res[k])
+    assert res["missed_obstacle_cells_near"] <= res["missed_obstacle_cells"] <= res["seen_obstacle_cells"]
+    assert res["phantom_lethal_cells"] <= res["ever_blocked_cells"]
 
 
 def test_short_rover_mission_on_its_own_vio_reaches_the_goal_and_the_vio_has_the_metric_scale(tmp_path):
