@@ -193,6 +193,14 @@ def shift_layer(a: NDArray, di: int, dj: int, fill: float | int | bool) -> NDArr
     return out
 
 
+def overhead_cut_m(config: MappingConfig, vehicle: VehicleConfig) -> float:
+    """How far above its cell's ground a point is overhead, passed under, not mapped [m] (see
+    :class:`ElevationMap`)."""
+    if vehicle.kind == "rover":
+        return vehicle.height_m + config.overhead_margin_m
+    return vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.copter_vertical_clearance_m
+
+
 class ElevationMap:
     """The rolling map (see the module doc). Not thread-safe: one writer, readers take :meth:`snapshot`."""
 
@@ -205,12 +213,7 @@ class ElevationMap:
         ground under grass, the EKF's height, the climb over a rise). None maps everything."""
         config.validate()
         self.config = config
-        if vehicle is None:
-            self.overhead_m = math.inf
-        elif vehicle.kind == "rover":
-            self.overhead_m = vehicle.height_m + config.overhead_margin_m
-        else:
-            self.overhead_m = vehicle.cruise_height_m + 0.5 * vehicle.height_m + config.copter_vertical_clearance_m
+        self.overhead_m = math.inf if vehicle is None else overhead_cut_m(config, vehicle)
         self.hidden_steep_deg = (vehicle or VehicleConfig()).max_slope_deg  # see mapping.ground
         # the sparse-lower-sample rule (module doc) protects a ground vehicle from low rocks
         self.top_lower_min_points = 0 if vehicle is not None and vehicle.kind == "copter" else config.top_lower_min_points

@@ -21,7 +21,8 @@ world holds something the vehicle cannot pass (:class:`ObstacleBand`, from the d
 - copter: a solid (trunks, canopies, rocks, logs) occupying some height between
   ``cruise_height_m - mapping.copter_vertical_clearance_m`` (at least 0.05 m, as the traversability
   takes it) and the daemon's overhead cut ``cruise_height_m + vehicle.height_m / 2 +
-  mapping.overhead_margin_m``; holes and ditches are flown over.
+  mapping.copter_vertical_clearance_m`` (:func:`~companion.mapping.elevation_map.overhead_cut_m`);
+  holes and ditches are flown over.
 
 Terrain slope is not judged (the generated worlds stay below the rover's 20 deg), and a log's column
 is taken as that of a level capsule at its axis height (exact for level logs).
@@ -56,6 +57,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from companion.config import Config, load_config
+from companion.mapping.elevation_map import overhead_cut_m
 from sitl.world.model import HOLE_WALL_M
 
 PHANTOM_SIGMA_M = 0.1  # the obstacle height 1-sigma whose inflation is not a phantom [m]
@@ -88,10 +90,10 @@ class MapCellCounts:
 def obstacle_band(cfg: Config) -> ObstacleBand:
     """The daemon's own limits (module doc) as an :class:`ObstacleBand`."""
     v, m = cfg.vehicle, cfg.mapping
+    top = overhead_cut_m(m, v)
     if v.kind == "copter":
-        return ObstacleBand(max(v.cruise_height_m - m.copter_vertical_clearance_m, 0.05),
-                            v.cruise_height_m + 0.5 * v.height_m + m.overhead_margin_m, None)
-    return ObstacleBand(min(m.max_obstacle_height_m, v.max_step_m), v.height_m + m.overhead_margin_m, v.max_step_m)
+        return ObstacleBand(max(v.cruise_height_m - m.copter_vertical_clearance_m, 0.05), top, None)
+    return ObstacleBand(min(m.max_obstacle_height_m, v.max_step_m), top, v.max_step_m)
 
 
 def phantom_distance_m(cfg: Config) -> float:

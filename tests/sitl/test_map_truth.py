@@ -62,7 +62,7 @@ def test_bands_are_the_daemon_s_own_limits() -> None:
                                  cfg.vehicle.height_m + cfg.mapping.overhead_margin_m, cfg.vehicle.max_step_m)
     assert (ROVER.low_m, ROVER.high_m, ROVER.max_drop_m) == pytest.approx((0.10, 1.2, 0.15))
     # the copter: its traversability's lethal height (cruise - vertical clearance) up to its overhead cut
-    assert (COPTER.low_m, COPTER.high_m, COPTER.max_drop_m) == pytest.approx((2.2, 3.8, None))
+    assert (COPTER.low_m, COPTER.high_m, COPTER.max_drop_m) == pytest.approx((2.2, 4.2, None))
     # footprint 0.35 + clearance 0.3 + one 0.2 m cell + k 1.0 x 0.1 m sigma
     assert phantom_distance_m(cfg) == pytest.approx(0.95)
 
