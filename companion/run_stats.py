@@ -21,6 +21,9 @@ from numpy.typing import NDArray
 from companion import clock
 
 STAGE_SAMPLES = 2000  # per-stage timings kept at the start and at the end of a run
+# a stage step that ran on a core for less than this share of its wall time waited for one: the
+# machine, not the code, set its latency then
+STARVED_CPU_SHARE = 0.67
 
 
 def json_text(obj: Any, indent: int | None = None) -> str:
@@ -62,6 +65,15 @@ class Stats:
     driven_ne_m: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=36_000))
     paths_ne_m: deque[NDArray[np.float64]] = field(default_factory=lambda: deque(maxlen=1_800))  # one every PATH_RECORD_S
 
+    # per stage step: its thread's CPU time / its wall time (1 = it never waited for a core)
+    cpu_share: dict[str, deque[float]] = field(default_factory=dict)
+
+    def add_cpu_share(self, name: str, wall_s: float, cpu_s: float) -> None:
+        """One step of a stage: ``wall_s`` on the wall (not the daemon's clock: a simulator's speedup
+        does not slow the machine) and ``cpu_s`` on its thread (``time.thread_time``)."""
+        if wall_s > 1e-4:
+            self.cpu_share.setdefault(name, deque(maxlen=10_000)).append(min(cpu_s / wall_s, 1.0))
+
     def add_ms(self, name: str, ms: float) -> None:
         self.stage_ms.setdefault(name, deque(maxlen=STAGE_SAMPLES)).append(ms)
         first = self.stage_ms_first.setdefault(name, [])
@@ -69,8 +81,26 @@ class Stats:
             first.append(ms)
 
 
+def compute_budget(stats: Stats, latency_budget_ms: float) -> dict[str, Any]:
+    """Whether the machine gave the daemon its compute (``daemon_summary.json``'s ``compute_budget``):
+    the share of camera-to-setpoint latencies within ``latency_budget_ms`` (what the speed limit
+    assumes, ``planning.latency_s``), and per stage the median share of its wall time its thread ran
+    on a core, with the share of steps that waited for one (``STARVED_CPU_SHARE``). A mission that
+    failed with a low ``latency_within_share`` and many starved steps failed on a starved machine."""
+    lat = np.asarray(stats.latency_ms, dtype=np.float64)
+    steps = [np.asarray(v, dtype=np.float64) for v in stats.cpu_share.values() if v]
+    allv = np.concatenate(steps) if steps else np.zeros(0)
+    return {
+        "latency_budget_ms": latency_budget_ms,
+        "latency_within_share": round(float(np.mean(lat <= latency_budget_ms)), 4) if lat.size else None,
+        "cpu_share_median": {k: round(float(np.median(v)), 3) for k, v in stats.cpu_share.items() if v},
+        "starved_step_share": round(float(np.mean(allv < STARVED_CPU_SHARE)), 4) if allv.size else None,
+    }
+
+
 def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, mapper: Any = None, blocked: Any = None,
-                 last_frame: Any = None, link_state: Any = None, keepalive: Any = None) -> None:
+                 last_frame: Any = None, link_state: Any = None, keepalive: Any = None,
+                 latency_budget_ms: float = math.nan) -> None:
     """``daemon_map.npz`` and ``daemon_summary.json`` into ``d`` (see the module docstring)."""
     d.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, Any] = {}
@@ -125,6 +155,7 @@ def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, map
         "control_period_ms": ({q: round(float(np.percentile(stats.control_period_ms, p)), 2)
                                for q, p in (("median", 50), ("p99", 99), ("max", 100))}
                               if stats.control_period_ms else None),
+        "compute_budget": compute_budget(stats, latency_budget_ms),
         "gate_events": list(stats.gate_events),
         "landing_refused": executor.landing_refused,
     }

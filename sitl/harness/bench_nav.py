@@ -65,6 +65,12 @@ def aggregate(results: list[dict[str, Any]]) -> dict[str, Any]:
         # latency on its (simulated) clock, against the latency its speed limit assumes
         "achieved_speedup_median": _median(r.get("achieved_speedup") for r in results),
         "latency_ms_median": _median(r.get("latency_ms_median") for r in results),
+        # the compute budget (run_stats.compute_budget): missions whose latency kept within the speed
+        # limit's budget less than WITHIN_BUDGET_MIN of the time ran starved; failures told apart
+        "latency_within_budget_share_median": _median(r.get("latency_within_budget_share") for r in results),
+        "starved_missions": sum(bool(r.get("starved")) for r in results),
+        "failures_starved": sum(bool(r.get("starved")) and not r["success"] for r in ran),
+        "failures_with_budget": sum(r.get("starved") is False and not r["success"] for r in ran),
         # per waypoint (missions of --waypoints N): the share of all waypoints reached
         "waypoint_success_rate": (round(sum(r.get("waypoints_reached") or 0 for r in results)
                                         / sum(r.get("waypoints_total") or 0 for r in results), 4)
@@ -82,15 +88,25 @@ ROW_KEYS = ("seed", "outcome", "success", "collisions", "spl", "path_length_m", 
             "waypoints_reached", "waypoints_total", *MAP_CELL_KEYS, "seen_obstacle_cells", "ever_blocked_cells")
 
 
+# a mission whose camera-to-setpoint latency kept within the speed limit's budget less often than
+# this ran on a starved machine: its outcome says more about the machine than about the code
+WITHIN_BUDGET_MIN = 0.9
+
+
 def nav_row(spec: MissionSpec, report_dir: Path) -> dict[str, Any]:
     """One seed's mission and its row (a task of :func:`sitl.harness.cluster.run_tasks`)."""
     r = run_mission(spec, report_dir, progress=False)
-    return {**{k: r[k] for k in ROW_KEYS}, "latency_ms_median": r["daemon"].get("latency_ms_median")}
+    budget = r["daemon"].get("compute_budget") or {}
+    within = budget.get("latency_within_share")
+    return {**{k: r[k] for k in ROW_KEYS}, "latency_ms_median": r["daemon"].get("latency_ms_median"),
+            "latency_within_budget_share": within, "starved_step_share": budget.get("starved_step_share"),
+            "starved": None if within is None else within < WITHIN_BUDGET_MIN}
 
 
 def error_row(seed: int) -> dict[str, Any]:
     """The row of a seed whose mission failed twice (no outcome judged): not a success."""
-    return {**dict.fromkeys(ROW_KEYS), "latency_ms_median": None, "seed": seed, "outcome": "error", "success": False,
+    return {**dict.fromkeys(ROW_KEYS), "latency_ms_median": None, "latency_within_budget_share": None,
+            "starved_step_share": None, "starved": None, "seed": seed, "outcome": "error", "success": False,
             "spl": 0.0}
 
 
@@ -152,7 +168,8 @@ def main(argv: list[str]) -> int:
             print(f"seed {r['seed']}: {r['outcome']}, spl {r['spl']:.2f}, collisions {r['collisions']}, "
                   f"time {r['time_s']} s, start delay {r['start_delay_s']} s, missed obstacle cells "
                   f"{r.get('missed_obstacle_cells')} ({r.get('missed_obstacle_cells_near')} near), phantom lethal cells "
-                  f"{r.get('phantom_lethal_cells')} (wall {r['wall_s']} s)"
+                  f"{r.get('phantom_lethal_cells')}, latency within budget {r.get('latency_within_budget_share')}"
+                  f"{' (starved)' if r.get('starved') else ''} (wall {r['wall_s']} s)"
                   + (f", attempt {r['attempts']} after {r['first_error']}" if r["attempts"] > 1 else ""), flush=True)
 
     t0 = time.monotonic()

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from companion.config import Config, to_dict
-from sitl.harness.bench_nav import aggregate, error_row
+from sitl.harness.bench_nav import WITHIN_BUDGET_MIN, aggregate, error_row
 from sitl.harness.map_truth import (ObstacleBand, cell_counts, judge_daemon_map, obstacle_band, phantom_distance_m,
                                     truth_obstacle_raster)
 from sitl.world import World
@@ -218,3 +218,14 @@ def test_the_bench_summary_totals_and_medians_the_cell_counts_over_missions_that
     assert out["missed_obstacle_cells_total"] == 9 and out["missed_obstacle_cells_median"] == 3
     assert out["phantom_lethal_cells_total"] == 75 and out["phantom_lethal_cells_median"] == 25
     assert out["phantom_lethal_cells_final_total"] == 3 and out["missed_obstacle_cells_near_total"] == 0
+
+
+def test_the_bench_summary_tells_failures_on_a_starved_machine_from_the_others() -> None:
+    def row(seed: int, success: bool, within: float | None) -> dict:
+        return {**error_row(seed), "outcome": "goal" if success else "timeout", "success": success, "collisions": 0,
+                "unsafe_descents": 0, "spl": 0.9 if success else 0.0, "wall_s": 60.0,
+                "latency_within_budget_share": within, "starved": None if within is None else within < WITHIN_BUDGET_MIN}
+    out = aggregate([row(1, True, 0.99), row(2, False, 0.55), row(3, False, 0.97), row(4, True, 0.8), row(5, False, None)])
+    assert out["starved_missions"] == 2
+    assert out["failures_starved"] == 1 and out["failures_with_budget"] == 1  # seed 5: no latency measured
+    assert out["latency_within_budget_share_median"] == pytest.approx(0.885)
