@@ -111,8 +111,8 @@ class SigmaConfig:
 
 
 @dataclass
-class NearPointsConfig:
-    """Metric points the dense depth puts too far (perception.depth_map.overlay_near_points)."""
+class PointOverlayConfig:
+    """Metric points the dense depth contradicts (perception.depth_map.overlay_points)."""
 
     # a sparse metric point nearer than the dense depth at its pixel by more than this many combined
     # sigma (and by min_rel) is a surface the network missed (a log's face read as the ground behind
@@ -122,10 +122,16 @@ class NearPointsConfig:
     min_rel: float = 0.15  # and the dense depth farther than (1 + this) x the point's [-]
     max_sigma_rel: float = 0.1  # only points whose own 1-sigma is at most this share of their depth [-]
     radius_px: int = 8  # half side of the square written around the point, at edges.reference_width_px [px]
+    # > 0: a point *farther* than the dense depth (the same test) gives its depth to the pixels of its
+    # square whose dense depth lies within this share of the dense depth at its pixel (the smooth
+    # surface it sees through: a hole the network reads as level ground); 0: near points only [-]
+    far_band_rel: float = 0.1
 
     def validate(self) -> None:
-        if not (self.k_sigma >= 0 and self.min_rel >= 0 and self.max_sigma_rel > 0 and self.radius_px >= 1):
-            raise ValueError("near_points needs k_sigma >= 0, min_rel >= 0, max_sigma_rel > 0, radius_px >= 1")
+        if not (self.k_sigma >= 0 and self.min_rel >= 0 and self.max_sigma_rel > 0 and self.radius_px >= 1
+                and 0 <= self.far_band_rel < 1):
+            raise ValueError("point_overlay needs k_sigma >= 0, min_rel >= 0, max_sigma_rel > 0, radius_px >= 1, "
+                             "0 <= far_band_rel < 1")
 
 
 @dataclass
@@ -178,13 +184,13 @@ class DepthConfig:
     filter: ScaleFilterConfig = field(default_factory=ScaleFilterConfig)  # temporal filter
     edges: EdgeConfig = field(default_factory=EdgeConfig)  # edge mask
     sigma: SigmaConfig = field(default_factory=SigmaConfig)  # per-pixel uncertainty
-    near_points: NearPointsConfig = field(default_factory=NearPointsConfig)  # metric points the dense depth misses
+    point_overlay: PointOverlayConfig = field(default_factory=PointOverlayConfig)  # metric points the dense depth contradicts
     checks: ChecksConfig = field(default_factory=ChecksConfig)  # independent scale references
 
     def validate(self) -> None:
         if not 0.0 < self.min_range_m < self.max_range_m:
             raise ValueError(f"need 0 < min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
-        for sub in (self.model, self.fit, self.filter, self.edges, self.near_points):
+        for sub in (self.model, self.fit, self.filter, self.edges, self.point_overlay):
             sub.validate()
         if not self.checks.vio_window_s > 0:
             raise ValueError(f"checks.vio_window_s must be > 0, got {self.checks.vio_window_s}")

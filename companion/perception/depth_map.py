@@ -138,9 +138,11 @@ def metric_depth_arrays_reference(
 
 
 @numba.njit(cache=True, nogil=True)
-def _near_kernel(depth, sigma, valid, uv, z_pt, s_pt, k_sigma, min_rel, max_sigma_rel, radius, zmin, zmax):  # pragma: no cover - numba
+def _overlay_kernel(depth, sigma, valid, uv, z_pt, s_pt, k_sigma, min_rel, max_sigma_rel, radius, zmin, zmax,
+                    far_band_rel):  # pragma: no cover - numba
     H, W = depth.shape
     n_near = 0
+    n_far = 0
     for k in range(z_pt.shape[0]):
         z, s = z_pt[k], s_pt[k]
         if not (z >= zmin and z <= zmax and s >= 0.0 and s <= max_sigma_rel * z):
@@ -150,40 +152,59 @@ def _near_kernel(depth, sigma, valid, uv, z_pt, s_pt, k_sigma, min_rel, max_sigm
         if u < 0 or v < 0 or u >= W or v >= H or not valid[v, u]:
             continue
         zd, sd = depth[v, u], sigma[v, u]
-        if not (zd - z > k_sigma * np.sqrt(s * s + sd * sd) and zd > (1.0 + min_rel) * z):
-            continue
-        n_near += 1
-        for i in range(max(v - radius, 0), min(v + radius + 1, H)):
-            for j in range(max(u - radius, 0), min(u + radius + 1, W)):
-                # a fronto-parallel patch at the point's depth, only where the dense depth is farther
-                # (invalid pixels, the edge mask's and the sky's, stay invalid)
-                if valid[i, j] and depth[i, j] > z:
-                    depth[i, j] = z
-                    sigma[i, j] = max(s, sigma[i, j])
-    return n_near
+        apart = k_sigma * np.sqrt(s * s + sd * sd)
+        if zd - z > apart and zd > (1.0 + min_rel) * z:
+            n_near += 1
+            for i in range(max(v - radius, 0), min(v + radius + 1, H)):
+                for j in range(max(u - radius, 0), min(u + radius + 1, W)):
+                    # a fronto-parallel patch at the point's depth, only where the dense depth is
+                    # farther (invalid pixels, the edge mask's and the sky's, stay invalid)
+                    if valid[i, j] and depth[i, j] > z:
+                        depth[i, j] = z
+                        sigma[i, j] = max(s, sigma[i, j])
+        elif far_band_rel > 0.0 and z - zd > apart and z > (1.0 + min_rel) * zd:
+            n_far += 1
+            lo, hi = zd * (1.0 - far_band_rel), zd * (1.0 + far_band_rel)
+            for i in range(max(v - radius, 0), min(v + radius + 1, H)):
+                for j in range(max(u - radius, 0), min(u + radius + 1, W)):
+                    # only the smooth surface the point sees through (within the band of the dense
+                    # depth at its pixel): a nearer object beside it keeps its depth
+                    d = depth[i, j]
+                    if valid[i, j] and d >= lo and d <= hi:
+                        depth[i, j] = z
+                        sigma[i, j] = max(s, sigma[i, j])
+    return n_near, n_far
 
 
-def overlay_near_points(
+def overlay_points(
     depth: NDArray[np.float32], sigma: NDArray[np.float32], valid: NDArray[np.bool_], uv_px: NDArray,
     depth_pt_m: NDArray, sigma_pt_m: NDArray, k_sigma: float, min_rel: float, max_sigma_rel: float,
-    radius_px: int, min_range_m: float, max_range_m: float,
-) -> int:
-    """Write metric points the dense depth puts too far into it, in place; returns how many.
+    radius_px: int, min_range_m: float, max_range_m: float, far_band_rel: float = 0.0,
+) -> tuple[int, int]:
+    """Write metric points the dense depth contradicts into it, in place; returns how many (near, far).
 
     A sparse point (pixel ``uv_px``, z-depth ``depth_pt_m`` with 1-sigma ``sigma_pt_m``) whose own
-    sigma is at most ``max_sigma_rel`` of its depth, at a valid pixel whose dense depth is farther by
-    more than ``k_sigma`` combined sigma and by ``min_rel`` of the point's, is a surface the dense map
-    missed (a network that runs the ground smoothly into a log's face puts the face at the ground
-    behind it): in the ``(2 radius + 1)`` square around it, every valid pixel whose depth is farther
-    takes the point's depth, with the larger of the two sigmas. Nearer depth is never pushed away,
-    invalid pixels (edges, sky) stay invalid, and a wrong near point costs a phantom patch, never a
-    missed obstacle.
+    sigma is at most ``max_sigma_rel`` of its depth, at a valid pixel whose dense depth differs from
+    it by more than ``k_sigma`` combined sigma and by ``min_rel`` of the nearer, is a measurement the
+    dense map got wrong, and wins in the ``(2 radius + 1)`` square around it:
+
+    - *near* (the dense depth farther: a network that runs the ground smoothly into a log's face puts
+      the face at the ground behind it): every valid pixel whose depth is farther takes the point's;
+      nearer depth is never pushed away, and a wrong near point costs a phantom patch, never a miss;
+    - *far* (the dense depth nearer: a hole the network reads as level ground), with ``far_band_rel``
+      > 0: the valid pixels whose depth lies within ``far_band_rel`` of the dense depth at the point's
+      pixel, the smooth surface it sees through, take the point's; a nearer object beside it, outside
+      the band, keeps its depth.
+
+    Written pixels keep the larger of the two sigmas; invalid pixels (edges, sky) stay invalid.
     """
     shp = depth.shape
     if sigma.shape != shp or valid.shape != shp:
         raise ContractError(f"depth, sigma and valid must share one shape, got {shp}, {sigma.shape}, {valid.shape}")
     n = len(depth_pt_m)
     uv = np.ascontiguousarray(uv_px, dtype=np.float64).reshape(n, 2)
-    return int(_near_kernel(depth, sigma, valid, uv, np.ascontiguousarray(depth_pt_m, dtype=np.float64),
-                            np.ascontiguousarray(sigma_pt_m, dtype=np.float64), float(k_sigma), float(min_rel),
-                            float(max_sigma_rel), int(radius_px), float(min_range_m), float(max_range_m)))
+    n_near, n_far = _overlay_kernel(depth, sigma, valid, uv, np.ascontiguousarray(depth_pt_m, dtype=np.float64),
+                                    np.ascontiguousarray(sigma_pt_m, dtype=np.float64), float(k_sigma),
+                                    float(min_rel), float(max_sigma_rel), int(radius_px), float(min_range_m),
+                                    float(max_range_m), float(far_band_rel))
+    return int(n_near), int(n_far)

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from companion.errors import ContractError
 from companion.perception import checks as _checks
 from companion.perception.config import DepthConfig
-from companion.perception.depth_map import metric_depth_arrays, overlay_near_points
+from companion.perception.depth_map import metric_depth_arrays, overlay_points
 from companion.perception.edges import edge_mask, edge_proximity
 from companion.perception.ground_prior import PRIOR_SOURCE, MappedGround
 from companion.perception.scale_filter import (
@@ -69,7 +69,8 @@ class EstimatorStatus:
     stage_cpu_ms: dict[str, float] = field(default_factory=dict)  # the same stages' thread CPU time [ms]
     reasons: tuple[str, ...] = ()
     prior_used: bool = False  # the prior's points entered this frame's fit (fit_with_prior)
-    near_points: int = 0  # metric points the dense depth put too far, written into it (overlay_near_points)
+    near_points: int = 0  # metric points the dense depth put too far, written into it (overlay_points)
+    far_points: int = 0  # and those it put too near (far_band_rel > 0)
     edges_raw: NDArray[np.bool_] | None = None
     edges_dilated: NDArray[np.bool_] | None = None
 
@@ -154,19 +155,19 @@ class MetricDepthEstimator:
 
         # 4. metric depth + sigma + validity
         keep = fit_ok if cfg.edge_mask else usable_px
-        n_near = 0
+        n_near = n_far = 0
         if usable:
             prox = edge_proximity(raw, decay_px, half=True)  # read at half resolution by the kernel
             s, t = filt.scale, filt.shift
             depth, sigma, valid = metric_depth_arrays(
                 inv, s, t, filt.cov_2x2, keep, None, cfg.sigma.model_sigma_rel, cfg.sigma.edge_sigma_rel,
                 decay_px, cfg.min_range_m, cfg.max_range_m, edge_prox=prox)
-            near = cfg.near_points
-            if near.enabled and len(points) and points.source != PRIOR_SOURCE:
-                n_near = overlay_near_points(depth, sigma, valid, points.uv_px, points.depth_m, points.sigma_m,
-                                             near.k_sigma, near.min_rel, near.max_sigma_rel,
-                                             max(1, round(near.radius_px * px_scale)), cfg.min_range_m,
-                                             cfg.max_range_m)
+            over = cfg.point_overlay
+            if over.enabled and len(points) and points.source != PRIOR_SOURCE:
+                n_near, n_far = overlay_points(depth, sigma, valid, points.uv_px, points.depth_m, points.sigma_m,
+                                                    over.k_sigma, over.min_rel, over.max_sigma_rel,
+                                                    max(1, round(over.radius_px * px_scale)), cfg.min_range_m,
+                                                    cfg.max_range_m, over.far_band_rel)
         else:
             s = t = math.nan
             depth = np.full(shp, np.nan, np.float32)
@@ -181,7 +182,7 @@ class MetricDepthEstimator:
             stamp_s=rel.stamp_s, fit=est, filtered=filt, scale_used=s, shift_used=t, usable=bool(usable),
             reference_scale=ref_scale, valid_fraction=cv2.countNonZero(valid.view(np.uint8)) / valid.size,
             stage_ms=ms, stage_cpu_ms=cpu, reasons=tuple(reasons),
-            prior_used=prior_used, near_points=n_near,
+            prior_used=prior_used, near_points=n_near, far_points=n_far,
             edges_raw=raw, edges_dilated=dil)
         return DepthMap(stamp_s=rel.stamp_s, depth_m=depth, sigma_m=sigma, valid=valid, intrinsics=intrinsics,
                         T_world_cam=T, source=f"{rel.source}+scale_fit")
