@@ -5,7 +5,8 @@ and sends "fly here" (MISSION_ITEM_INT, current=2) to the world's goal, then bac
 then to the goal again, each leg as soon as the companion says "fly-here reached" (or after
 ``--leg-timeout-s``). Reported: legs sent and reached, collisions, the daemon's resident memory and
 thread count over time (first, max, last, and the growth per hour of a line fitted to the second
-half), its stage latencies at the start and at the end of the run, its control-loop period, and
+half), its stage latencies at the start and at the end of the run, its control-loop period, whether
+the machine gave it its compute (``compute_budget``, :func:`companion.run_stats.compute_budget`), and
 any stall (a control-loop tick or a setpoint interval at the autopilot over 1 s).
 """
 
@@ -101,7 +102,7 @@ def run_soak(vehicle: str, minutes: float, out: Path, seed: int = 1, difficulty:
         "rss_mb": res.get("daemon_rss_mb"), "rss_mb_per_hour": _growth_per_hour(resources, 1),
         "threads": res.get("daemon_threads"), "threads_per_hour": _growth_per_hour(resources, 2),
         "stage_ms_start": daemon.get("stage_ms_first_median"), "stage_ms_end": daemon.get("stage_ms_median"),
-        "control_period_ms": period, "setpoint_gaps_s": gaps,
+        "control_period_ms": period, "setpoint_gaps_s": gaps, "compute_budget": daemon.get("compute_budget"),
         "stalls": {"control_tick_over_1s": (period.get("max") or 0.0) > 1000.0,
                    "setpoint_gap_over_1s": (gaps.get("max") or 0.0) > 1.0},
         "legs": legs,
