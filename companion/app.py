@@ -577,6 +577,11 @@ class Daemon:
         self.recorder.perception(inp, res, vo is not None, cm.stamp_s if cm is not None else None,
                                  self.estimator.status)
         self.stats.depth_maps += 1
+        est = self.estimator.status
+        if est.near_points or est.far_points:
+            self.stats.overlay_frames += 1
+            self.stats.overlay_near_points += est.near_points
+            self.stats.overlay_far_points += est.far_points
         self.stats.add_ms("network", (t1 - t0) * 1e3)
         self.stats.add_ms("odometry_wait", (t2 - t1) * 1e3)
         for name, ms in res.ms.items():

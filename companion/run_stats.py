@@ -52,6 +52,10 @@ class Stats:
     frames_tracked_only: int = 0  # tracked by the odometry's front end, not solved (newer frames waited)
     control_period_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))  # control loop, tick to tick
     estimate_jumps: int = 0  # jumps of the EKF's estimate (each restarted the map)
+    # metric points the dense depth contradicted and that were written into it (depth.point_overlay)
+    overlay_near_points: int = 0
+    overlay_far_points: int = 0
+    overlay_frames: int = 0  # depth maps with at least one
     plans: int = 0
     plan_failures: int = 0
     setpoints: int = 0
@@ -143,6 +147,8 @@ def write_report(d: Path, stats: Stats, executor: Any, fault: str, out: Any, map
         "frames_not_tracked": stats.frames_not_tracked,
         "frames_tracked_only": stats.frames_tracked_only,
         "estimate_jumps": stats.estimate_jumps,
+        "point_overlay": {"near_points": stats.overlay_near_points, "far_points": stats.overlay_far_points,
+                          "frames": stats.overlay_frames},
         "plans": stats.plans,
         "plan_failures": stats.plan_failures,
         "setpoints": stats.setpoints,
