@@ -28,10 +28,6 @@ from sitl.harness.mission import GcsContext, MissionSpec, add_run_args, run_miss
 GUIDED = {"rover": 15, "copter": 4}
 
 
-def _count(ctx: GcsContext, text: str) -> int:
-    return sum(t == text for t in ctx.texts())
-
-
 def soak_gcs(legs_ne_m: list[tuple[float, float]], minutes: float, leg_timeout_s: float, log: list[dict[str, Any]],
              vehicle: str) -> Any:
     """The ground-station script: fly here to each of ``legs_ne_m`` in turn until ``minutes`` are up."""
@@ -48,7 +44,9 @@ def soak_gcs(legs_ne_m: list[tuple[float, float]], minutes: float, leg_timeout_s
         k = 0
         while time.monotonic() < end and not ctx.stop.is_set():
             n, e = legs_ne_m[k % len(legs_ne_m)]
-            before = _count(ctx, "fly-here reached")
+            # counted on the total: the simulator keeps the newest 500 texts only, and an hour's
+            # gate changes fill it (the first hour-long soak took 10 of 55 reached legs for timeouts)
+            before = ctx.texts_total()
             t0 = time.monotonic()
             try:
                 clicks = ctx.fly_here(c, n, e)
@@ -56,7 +54,7 @@ def soak_gcs(legs_ne_m: list[tuple[float, float]], minutes: float, leg_timeout_s
                 clicks = None
             reached = False
             while time.monotonic() - t0 < leg_timeout_s and not ctx.stop.is_set():
-                if _count(ctx, "fly-here reached") > before:
+                if "fly-here reached" in ctx.texts_since(before):
                     reached = True
                     break
                 time.sleep(0.2)

@@ -131,6 +131,17 @@ class GcsContext:
     def texts(self) -> list[str]:
         return [t for _, _, t in list(self.sim.server.received_statustexts)]
 
+    def texts_total(self) -> int:
+        """How many STATUSTEXTs have come in so far (``texts()`` holds the newest 500 only)."""
+        return self.sim.server.statustexts_total
+
+    def texts_since(self, total: int) -> list[str]:
+        """The STATUSTEXTs that came in after ``texts_total()`` was ``total`` (the newest 500 at most)."""
+        srv = self.sim.server
+        recent, now = list(srv.received_statustexts), srv.statustexts_total
+        new = min(max(now - total, 0), len(recent))
+        return [t for _, _, t in recent[len(recent) - new:]]
+
     def wait_text(self, pred: Any, timeout_s: float) -> str:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not self.stop.is_set():

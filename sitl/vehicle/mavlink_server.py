@@ -110,6 +110,7 @@ class MavlinkServer:
         # STATUSTEXTs other systems/components sent us (a companion's reasons), as a ground station
         # routed through the autopilot would see them: (boot_s, severity, text), bounded
         self.received_statustexts: collections.deque[tuple[float, int, str]] = collections.deque(maxlen=500)
+        self.statustexts_total = 0  # every one received, also those the bounded list has let go
         # ODOMETRY a companion sent, as ArduPilot's visual-odometry front end takes it (frame_id
         # LOCAL_FRD and child_frame_id BODY_FRD, anything else dropped): (boot_s, x, y, z, quality,
         # reset_counter), bounded; the simulated EKF does not fuse it (its estimate is the truth's)
@@ -496,6 +497,7 @@ class MavlinkServer:
                     self._chunks[key] = text
                     return
             self.received_statustexts.append((self.sim.boot_s, int(msg.severity), text))
+            self.statustexts_total += 1
             log.info("statustext from %d/%d [%d]: %s", msg.get_srcSystem(), msg.get_srcComponent(), msg.severity, text)
         else:
             log.debug("%s from %d/%d: not handled", t, msg.get_srcSystem(), msg.get_srcComponent())

@@ -97,3 +97,30 @@ def test_long_statustexts_in_chunks_are_joined_as_a_ground_station_joins_them():
             c.conn.recv_match(blocking=True, timeout=0.1)
         c.close()
         assert [t for _, _, t in sim.server.received_statustexts] == [text, "short"]
+
+
+def test_a_ground_station_script_sees_a_text_that_comes_after_the_bounded_list_is_full():
+    # an hour's soak fills the simulator's list of the newest 500 texts; a script waiting for the
+    # next "fly-here reached" must count from the total, not from that list
+    from sitl.harness.mission import GcsContext
+
+    with running_simulator(vehicle="rover", speedup=4.0, ekf_delay_s=1.0) as sim:
+        ctx = GcsContext(tcp_port(sim), sim, None, None)
+        c = MavClient(f"tcp:127.0.0.1:{tcp_port(sim)}", source_system=1, source_component=191)
+        n = sim.server.received_statustexts.maxlen + 20
+        for k in range(n):
+            c.mav.statustext_send(6, f"gate {k}".encode() if k % 7 else b"fly-here reached", 0, 0)
+        end = sim.boot_s + 10.0
+        while sim.boot_s < end and ctx.texts_total() < n:
+            c.conn.recv_match(blocking=True, timeout=0.1)
+        assert ctx.texts_total() == n and len(ctx.texts()) == sim.server.received_statustexts.maxlen
+        before = ctx.texts_total()
+        assert ctx.texts_since(before) == []
+        c.mav.statustext_send(6, b"fly-here reached", 0, 0)
+        end = sim.boot_s + 5.0
+        while sim.boot_s < end and ctx.texts_total() == before:
+            c.conn.recv_match(blocking=True, timeout=0.1)
+        c.close()
+        assert ctx.texts_since(before) == ["fly-here reached"]
+        assert (n - 1) % 7 and ctx.texts_since(before - 1) == [f"gate {n - 1}", "fly-here reached"]
+        assert ctx.texts_since(0) == ctx.texts()  # no more than the list holds
