@@ -340,12 +340,23 @@ def build_mapper(cfg: Any) -> Any:
     return Mapper(cfg.mapping, cfg.vehicle, cfg.planning.clearance_m)
 
 
+def depth_config_for(cfg: Any) -> Any:
+    """The depth configuration a vehicle's estimator runs with: ``cfg.depth``, but a copter never
+    deepens the dense depth at far metric points (``point_overlay.far_band_rel``, for the holes and
+    ditches a ground vehicle must stop for): it flies over those, and beside a thin trunk the band
+    could take in the trunk's blurred pixels."""
+    d = cfg.depth
+    if cfg.vehicle.kind == "copter" and d.point_overlay.far_band_rel > 0:
+        return replace(d, point_overlay=replace(d.point_overlay, far_band_rel=0.0))
+    return d
+
+
 def build_stages(cfg: Any, backend: Any) -> StageSet:
     from companion.perception.pipeline import MetricDepthEstimator
     from companion.planning.planner import Planner
     from companion.planning.setpoints import SetpointGenerator
     from companion.safety.gate import SafetyGate
 
-    return StageSet(backend, MetricDepthEstimator(cfg.depth), build_mapper(cfg),
+    return StageSet(backend, MetricDepthEstimator(depth_config_for(cfg)), build_mapper(cfg),
                     Planner(cfg.planning, cfg.vehicle), SetpointGenerator(cfg.planning, cfg.vehicle),
                     SafetyGate(cfg.safety, cfg.vehicle))

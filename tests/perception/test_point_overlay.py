@@ -138,3 +138,16 @@ def test_depth_that_agrees_with_its_points_is_left_alone(rng) -> None:
     frames = _log_frames(est, rng, 5, network_sees_the_log=True)
     assert est.status.near_points == 0 and est.status.far_points == 0
     assert _log_lethal(frames[-1])
+
+
+def test_only_a_ground_vehicle_deepens_its_depth_at_far_points() -> None:
+    # a copter flies over holes; beside a thin trunk the far rule's band could take in the trunk
+    from companion.config import Config
+    from companion.stages import build_stages
+
+    rover, copter = Config(), Config()
+    copter.vehicle.kind = "copter"
+    assert build_stages(rover, None).estimator.cfg.point_overlay.far_band_rel == pytest.approx(0.1)
+    est = build_stages(copter, None).estimator
+    assert est.cfg.point_overlay.far_band_rel == 0.0 and est.cfg.point_overlay.enabled
+    assert copter.depth.point_overlay.far_band_rel == pytest.approx(0.1)  # the configuration itself unchanged
