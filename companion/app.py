@@ -525,10 +525,9 @@ class Daemon:
             odometry.ekf.reset("the EKF estimate jumped")
             if self.vio_baseline is not None:
                 self.vio_baseline.clear()  # the EKF's displacement across the jump is not the vehicle's
-        w0, c0 = time.perf_counter(), time.thread_time()
-        vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
-                                ekf_healthy=self.link.state.ekf_ok)
-        self.stats.add_cpu_share("odometry", time.perf_counter() - w0, time.thread_time() - c0)
+        with self.stats.cpu_share_of("odometry"):
+            vo = odometry.add_frame(frame, Pose(frame.stamp_s, T_wb, np.eye(6) * 1e-4, source="ekf"),
+                                    ekf_healthy=self.link.state.ekf_ok)
         # the output is that of the newest frame the IMU reached (its health's stamp), maybe not this one
         if self.vio_baseline is not None:
             own = vo.pose is not None and vo.pose.source == "vio"  # not the EKF triangulation standing in
@@ -568,9 +567,8 @@ class Daemon:
         inp = PerceptionInputs(frame, T_wb, rel, points, camera_height_on_ground_m(cfg, st.landed_state), ekf_ok,
                                self._fresh_rangefinder(st, frame), st.home_ned_m, cm.value if cm is not None else None,
                                self.vio_baseline.displacements(frame.stamp_s) if self.vio_baseline is not None else None)
-        w0, c0 = time.perf_counter(), time.thread_time()
-        res = perceive(cfg, self.estimator, inp)
-        self.stats.add_cpu_share("perception", time.perf_counter() - w0, time.thread_time() - c0)
+        with self.stats.cpu_share_of("perception"):
+            res = perceive(cfg, self.estimator, inp)
         dm, consensus = res.depth, res.consensus
         self.out.scale.put(consensus, frame.stamp_s)
         self.out.depth.put(dm, frame.stamp_s)
@@ -608,9 +606,8 @@ class Daemon:
         inp = MappingInputs(dm, st.position_ned_m, scale.value if scale is not None else None,
                             (goal.north_m, goal.east_m) if goal is not None else None,
                             camera_height_on_ground_m(self.cfg, st.landed_state), self.gcs.fence)
-        w0, c0 = time.perf_counter(), time.thread_time()
-        res = map_and_plan(self.cfg, self.mapper, self.planner, inp)
-        self.stats.add_cpu_share("mapping", time.perf_counter() - w0, time.thread_time() - c0)
+        with self.stats.cpu_share_of("mapping"):
+            res = map_and_plan(self.cfg, self.mapper, self.planner, inp)
         self.recorder.mapping(inp, res, restarted)
         cm = res.costmap
         if cm is None:

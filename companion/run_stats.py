@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,6 +79,13 @@ class Stats:
         does not slow the machine) and ``cpu_s`` on its thread (``time.thread_time``)."""
         if wall_s > 1e-4:
             self.cpu_share.setdefault(name, deque(maxlen=10_000)).append(min(cpu_s / wall_s, 1.0))
+
+    @contextmanager
+    def cpu_share_of(self, name: str) -> Iterator[None]:
+        """Time the step inside the ``with`` block for :meth:`add_cpu_share`."""
+        w0, c0 = time.perf_counter(), time.thread_time()
+        yield
+        self.add_cpu_share(name, time.perf_counter() - w0, time.thread_time() - c0)
 
     def add_ms(self, name: str, ms: float) -> None:
         self.stage_ms.setdefault(name, deque(maxlen=STAGE_SAMPLES)).append(ms)

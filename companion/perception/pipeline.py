@@ -165,9 +165,9 @@ class MetricDepthEstimator:
             over = cfg.point_overlay
             if over.enabled and len(points) and points.source != PRIOR_SOURCE:
                 n_near, n_far = overlay_points(depth, sigma, valid, points.uv_px, points.depth_m, points.sigma_m,
-                                                    over.k_sigma, over.min_rel, over.max_sigma_rel,
-                                                    max(1, round(over.radius_px * px_scale)), cfg.min_range_m,
-                                                    cfg.max_range_m, over.far_band_rel)
+                                               over.k_sigma, over.min_rel, over.max_sigma_rel,
+                                               max(1, round(over.radius_px * px_scale)), cfg.min_range_m,
+                                               cfg.max_range_m, over.far_band_rel)
         else:
             s = t = math.nan
             depth = np.full(shp, np.nan, np.float32)

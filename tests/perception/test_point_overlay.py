@@ -68,23 +68,10 @@ def test_a_far_point_deepens_only_the_smooth_surface_it_sees_through() -> None:
     assert np.all(d == before)
 
 
-def _log_frames(est: MetricDepthEstimator, rng, n_frames: int, network_sees_the_log: bool):
-    """The sparse points see the log; the 'network' runs the ground smoothly into it unless told."""
-    z_true = AnalyticScene(boxes=[LOG], sigma_k=0.002).depth_map(K, T_WC).depth_m
-    z_net = z_true if network_sees_the_log else AnalyticScene(sigma_k=0.002).depth_map(K, T_WC).depth_m
-    rel = relative_from_depth(np.where(np.isfinite(z_net), z_net, 1e6), 0.04, 0.0)
-    out = []
-    for k in range(n_frames):
-        p = truth_points(z_true, rng, 0.1 * k, 250, 0.02, 0.0, 0.5, 15.0)
-        pts = SparsePoints(p.stamp_s, p.uv_px, p.depth_m, p.sigma_m, "vio")
-        out.append(est.update(RelativeDepth(0.1 * k, rel, "synthetic"), pts, T_WC, K))
-    return out
-
-
-def _pit_frames(est: MetricDepthEstimator, rng, n_frames: int):
-    """A pit 0.6 m deep 2.5-3.5 m ahead the 'network' reads as level ground; the points see into it."""
-    z_true = AnalyticScene(ditches=[PIT], sigma_k=0.002).depth_map(K, T_WC).depth_m
-    z_net = AnalyticScene(sigma_k=0.002).depth_map(K, T_WC).depth_m
+def _frames(est: MetricDepthEstimator, rng, n_frames: int, truth: AnalyticScene, network: AnalyticScene):
+    """The sparse points see ``truth``; the 'network' sees ``network`` (the truth without what it missed)."""
+    z_true = truth.depth_map(K, T_WC).depth_m
+    z_net = network.depth_map(K, T_WC).depth_m
     rel = relative_from_depth(np.where(np.isfinite(z_net), z_net, 1e6), 0.04, 0.0)
     out = []
     for k in range(n_frames):
@@ -94,31 +81,38 @@ def _pit_frames(est: MetricDepthEstimator, rng, n_frames: int):
     return out
 
 
+LEVEL = AnalyticScene(sigma_k=0.002)  # the network runs the ground smoothly through what it missed
+WITH_LOG = AnalyticScene(boxes=[LOG], sigma_k=0.002)
+WITH_PIT = AnalyticScene(ditches=[PIT], sigma_k=0.002)
+
+
+def _rover_traversability(dm):
+    mapper = Mapper(MappingConfig(resolution_m=0.2, size_m=16.0), VehicleConfig(kind="rover"), 0.3)
+    mapper.update(dm, (0.0, 0.0, 0.0))
+    return mapper.traversability
+
+
+def _window(trav, n0: float, e0: float, n1: float, e1: float):
+    i0, j0 = trav.grid.cell_of(n0, e0)
+    i1, j1 = trav.grid.cell_of(n1, e1)
+    return np.s_[i0:i1 + 1, j0:j1 + 1]
+
+
 @pytest.mark.parametrize("far_band", [0.1, 0.0])
 def test_points_in_a_pit_the_network_read_as_level_ground_put_the_pit_in_the_map(rng, far_band: float) -> None:
     cfg = DepthConfig()
     cfg.point_overlay.far_band_rel = far_band
     est = MetricDepthEstimator(cfg)
-    dm = _pit_frames(est, rng, 5)[-1]
-    mapper = Mapper(MappingConfig(resolution_m=0.2, size_m=16.0), VehicleConfig(kind="rover"), 0.3)
-    mapper.update(dm, (0.0, 0.0, 0.0))
-    trav = mapper.traversability
-    g = trav.grid
-    i0, j0 = g.cell_of(2.6, -0.8)
-    i1, j1 = g.cell_of(3.4, 0.8)
-    pit = trav.lethal[i0:i1 + 1, j0:j1 + 1] | trav.negative[i0:i1 + 1, j0:j1 + 1]
+    trav = _rover_traversability(_frames(est, rng, 5, WITH_PIT, LEVEL)[-1])
+    w = _window(trav, 2.6, -0.8, 3.4, 0.8)
+    pit = trav.lethal[w] | trav.negative[w]
     assert pit.any() == (far_band > 0)
     assert (est.status.far_points > 0) == (far_band > 0)
 
 
 def _log_lethal(dm) -> bool:
-    mapper = Mapper(MappingConfig(resolution_m=0.2, size_m=16.0), VehicleConfig(kind="rover"), 0.3)
-    mapper.update(dm, (0.0, 0.0, 0.0))
-    trav = mapper.traversability
-    g = trav.grid
-    i0, j0 = g.cell_of(2.9, -1.5)
-    i1, j1 = g.cell_of(3.5, 1.5)
-    return bool(trav.lethal[i0:i1 + 1, j0:j1 + 1].any())
+    trav = _rover_traversability(dm)
+    return bool(trav.lethal[_window(trav, 2.9, -1.5, 3.5, 1.5)].any())
 
 
 @pytest.mark.parametrize("enabled", [True, False])
@@ -126,7 +120,7 @@ def test_points_on_a_log_the_network_ran_into_the_ground_put_the_log_in_the_map(
     cfg = DepthConfig()
     cfg.point_overlay.enabled = enabled
     est = MetricDepthEstimator(cfg)
-    dm = _log_frames(est, rng, 5, network_sees_the_log=False)[-1]
+    dm = _frames(est, rng, 5, WITH_LOG, LEVEL)[-1]
     assert est.status.usable
     # without the points the log is not in the map: the network's depth carries no step there
     assert _log_lethal(dm) == enabled
@@ -135,7 +129,7 @@ def test_points_on_a_log_the_network_ran_into_the_ground_put_the_log_in_the_map(
 
 def test_depth_that_agrees_with_its_points_is_left_alone(rng) -> None:
     est = MetricDepthEstimator(DepthConfig())
-    frames = _log_frames(est, rng, 5, network_sees_the_log=True)
+    frames = _frames(est, rng, 5, WITH_LOG, WITH_LOG)
     assert est.status.near_points == 0 and est.status.far_points == 0
     assert _log_lethal(frames[-1])
 
